@@ -1,0 +1,33 @@
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install test test-all demo lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip
+	$(BIN)/python -m pip install -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ''
+
+demo: $(STAMP)
+	$(BIN)/python -m stp3cli demo --out demo_out
+
+lint: $(STAMP)
+	$(BIN)/ruff check stp3 stp3cli data_tools benchmarks tests
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/data.py
+	$(BIN)/python benchmarks/model.py
+
+clean:
+	rm -rf $(VENV) demo_out .pytest_cache

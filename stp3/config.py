@@ -1,0 +1,363 @@
+"""Typed configuration: dataclass schema + OmegaConf presets, files and dotted overrides.
+
+Usage::
+
+    cfg = load_config("tiny", ["model.encoder.name=efficientnet_b0", "lift.d_bound=[2,50,1]"])
+    save_config(cfg, "run/config.yaml")
+    assert load_config("run/config.yaml") == cfg
+
+Presets live in ``stp3/configs/<name>.yaml`` and only override the schema defaults below, which follow the
+paper's appendix (nuScenes settings). Unknown keys and wrong types raise :class:`ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, List, Optional
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+CAMERAS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+
+
+class ConfigError(ValueError):
+    """A configuration problem; its message names the offending key or file."""
+
+
+@dataclass
+class BEVConfig:
+    # [min, max, resolution] in metres, ego frame (x forward, y left, z up)
+    x_bound: List[float] = field(default_factory=lambda: [-50.0, 50.0, 0.5])
+    y_bound: List[float] = field(default_factory=lambda: [-50.0, 50.0, 0.5])
+    z_bound: List[float] = field(default_factory=lambda: [-10.0, 10.0, 20.0])
+
+
+@dataclass
+class ImageConfig:
+    cameras: List[str] = field(default_factory=lambda: list(CAMERAS))
+    final_dim: List[int] = field(default_factory=lambda: [224, 480])  # (H, W) fed to the network
+    # resize factor applied to the original image; 0 = fit the original width to final_dim's width
+    resize_scale: float = 0.3
+    # rows cropped from the top after resizing; -1 = whatever remains above final_dim's height
+    top_crop: int = 46
+    mean: List[float] = field(default_factory=lambda: [0.485, 0.456, 0.406])
+    std: List[float] = field(default_factory=lambda: [0.229, 0.224, 0.225])
+    jpeg_quality: int = 95  # for --cache-images
+
+
+@dataclass
+class LiftConfig:
+    d_bound: List[float] = field(default_factory=lambda: [2.0, 50.0, 1.0])  # [min, max, step] metres -> D bins
+
+
+@dataclass
+class TimeConfig:
+    receptive_field: int = 3  # R: past + present frames
+    n_future: int = 4  # F: future frames predicted (the planning stage uses max(F, planning.horizon))
+    dt: float = 0.5  # seconds between keyframes
+
+
+@dataclass
+class EncoderConfig:
+    name: str = "efficientnet_b4"  # any torchvision efficientnet_b0..b7
+    pretrained: bool = False  # ImageNet weights through torchvision's weights API
+    out_channels: int = 64  # C
+    downsample: int = 8  # feature stride
+
+
+@dataclass
+class TemporalConfig:
+    accumulation_alpha: float = 0.5  # EAA discount
+    start_out_channels: int = 64
+    extra_in_channels: int = 6  # 6-DoF egomotion appended as channels
+    pyramid_pooling: bool = True
+
+
+@dataclass
+class DistributionConfig:
+    kind: str = "gaussian"  # gaussian | bernoulli
+    latent_dim: int = 32
+    min_log_sigma: float = -5.0
+    max_log_sigma: float = 5.0
+
+
+@dataclass
+class DecoderConfig:
+    trunk_channels: int = 64
+
+
+@dataclass
+class ModelConfig:
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)
+    distribution: DistributionConfig = field(default_factory=DistributionConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    bev_channels: int = 64  # channels of the BEV state after the temporal model
+
+
+@dataclass
+class EgoConfig:
+    # nuScenes' Renault Zoe
+    length: float = 4.084
+    width: float = 1.85
+    rear_axle_to_center: float = 1.44  # footprint centre ahead of the rear axle (ego frame origin)
+
+
+@dataclass
+class SemanticConfig:
+    vehicle_weights: List[float] = field(default_factory=lambda: [1.0, 2.0])
+    pedestrian_weights: List[float] = field(default_factory=lambda: [1.0, 10.0])
+    hdmap_weights: List[float] = field(default_factory=lambda: [1.0, 1.0])
+    top_k_ratio: float = 0.25
+    future_discount: float = 0.95
+    use_pedestrian: bool = True
+
+
+@dataclass
+class InstanceConfig:
+    center_sigma: float = 3.0  # Gaussian centerness sigma, in BEV cells
+    ignore_index: int = 255
+
+
+@dataclass
+class CostWeights:
+    safety: float = 1.0
+    safety_lambda: float = 1.0  # inflation (m) of the footprint for the speed-weighted safety term
+    headway: float = 1.0
+    headway_time: float = 1.5  # L = max(headway_min, v * headway_time)
+    headway_min: float = 5.0
+    lane: float = 1.0
+    lane_sigma: float = 1.0  # m, scale of exp(-d / sigma) around lane dividers
+    drivable: float = 1.0
+    learned: float = 1.0
+    learned_clip: float = 5.0
+    lateral_acc: float = 0.1
+    longitudinal_acc: float = 0.1
+    jerk: float = 0.1
+    progress: float = 0.5
+
+
+@dataclass
+class PlanningConfig:
+    enabled: bool = True
+    horizon: int = 6  # future keyframes planned (3 s)
+    n_samples: int = 1800  # trajectories sampled, split over LEFT / FORWARD / RIGHT
+    max_acceleration: float = 3.0
+    max_curvature: float = 0.25
+    gru_hidden: int = 256
+    front_camera: str = "CAM_FRONT"
+    command_threshold: float = 2.0  # m of lateral offset that makes LEFT / RIGHT
+    cost: CostWeights = field(default_factory=CostWeights)
+    seed: int = 0
+
+
+@dataclass
+class DepthConfig:
+    enabled: bool = True  # auxiliary depth loss against pseudo-depth
+    sweeps: int = 1  # LiDAR sweeps aggregated in preprocessing
+    use_released_dense: bool = False  # use depths/<CAM>/npy/<image>.npy when present
+    ignore_index: int = 255
+    loss_weight: float = 1.0
+
+
+@dataclass
+class DataConfig:
+    hdmap_layers: List[str] = field(default_factory=lambda: ["lane_divider", "drivable_area"])
+    filter_invisible_vehicles: bool = True  # drop visibility level 1 (and future-only instances)
+    min_visibility: int = 2
+    num_workers: int = 2
+    pin_memory: bool = True
+    persistent_workers: bool = True
+    cache_images: bool = False
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 2e-4
+    weight_decay: float = 1e-7
+    grad_clip: float = 5.0
+    batch_size: int = 1
+    epochs: int = 20
+    max_steps: int = 0  # 0 = run `epochs`
+    amp: bool = True  # mixed precision on CUDA only
+    seed: int = 0
+
+
+@dataclass
+class LoggingConfig:
+    log_every: int = 10
+    val_every: int = 0  # 0 = once per epoch
+    ckpt_every: int = 500
+    nan_patience: int = 5
+
+
+@dataclass
+class Config:
+    preset: str = "paper"
+    bev: BEVConfig = field(default_factory=BEVConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
+    lift: LiftConfig = field(default_factory=LiftConfig)
+    time: TimeConfig = field(default_factory=TimeConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    ego: EgoConfig = field(default_factory=EgoConfig)
+    semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    instance: InstanceConfig = field(default_factory=InstanceConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+
+    # Derived sizes, so that no module recomputes them differently.
+    @property
+    def depth_bins(self) -> int:
+        """D, the number of depth bins of ``lift.d_bound``."""
+        lo, hi, step = self.lift.d_bound
+        return int(round((hi - lo) / step))
+
+    @property
+    def bev_size(self) -> tuple[int, int]:
+        """(X, Y) cells of the BEV grid."""
+        return tuple(int(round((b[1] - b[0]) / b[2])) for b in (self.bev.x_bound, self.bev.y_bound))
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """(H_e, W_e) of the encoder's feature map."""
+        h, w = self.image.final_dim
+        return h // self.model.encoder.downsample, w // self.model.encoder.downsample
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.image.cameras)
+
+    def future_frames(self, planning: bool) -> int:
+        """Future frames in a window: F, or max(F, horizon) when the planner runs."""
+        return max(self.time.n_future, self.planning.horizon) if planning else self.time.n_future
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("stp3.configs").iterdir() if p.name.endswith(".yaml"))
+
+
+def _format_error(err: OmegaConfBaseException) -> str:
+    key = getattr(err, "full_key", None)
+    msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+    if key:
+        return f"config key '{key}': {msg}"
+    return f"config: {msg}"
+
+
+def _read_source(name_or_file: str):
+    path = Path(name_or_file)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            return OmegaConf.load(path)
+        except Exception as e:  # yaml errors carry positions; keep the first line
+            raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    names = preset_names()
+    if name_or_file not in names:
+        raise ConfigError(f"unknown config preset '{name_or_file}' (presets: {', '.join(names)}; or pass a YAML file)")
+    text = resources.files("stp3.configs").joinpath(f"{name_or_file}.yaml").read_text()
+    return OmegaConf.create(text)
+
+
+def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = None) -> Config:
+    """Schema defaults <- preset or YAML file <- dotted ``key=value`` overrides, validated.
+
+    Raises ConfigError naming the key for unknown keys, wrong types or inconsistent values.
+    """
+    schema = OmegaConf.structured(Config)
+    try:
+        merged = OmegaConf.merge(schema, _read_source(name_or_file))
+        for item in overrides or []:
+            if "=" not in item:
+                raise ConfigError(f"override '{item}' is not of the form key=value")
+            key = item.split("=", 1)[0].strip()
+            if OmegaConf.select(merged, key, default="__missing__") == "__missing__":
+                raise ConfigError(f"config key '{key}': unknown key")
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
+        cfg = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as e:
+        raise ConfigError(_format_error(e)) from None
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Cross-field checks that the type system cannot express."""
+    for name in ("x_bound", "y_bound", "z_bound"):
+        lo, hi, res = getattr(cfg.bev, name)
+        if not (hi > lo and res > 0):
+            raise ConfigError(f"config key 'bev.{name}': need max > min and resolution > 0, got {[lo, hi, res]}")
+        n = (hi - lo) / res
+        if abs(n - round(n)) > 1e-6:
+            raise ConfigError(f"config key 'bev.{name}': (max - min) / resolution must be an integer, got {n}")
+    lo, hi, step = cfg.lift.d_bound
+    if not (hi > lo > 0 and step > 0):
+        raise ConfigError(f"config key 'lift.d_bound': need max > min > 0 and step > 0, got {[lo, hi, step]}")
+    h, w = cfg.image.final_dim
+    ds = cfg.model.encoder.downsample
+    if h % ds or w % ds:
+        raise ConfigError(f"config key 'image.final_dim': {[h, w]} must be divisible by model.encoder.downsample={ds}")
+    unknown = [c for c in cfg.image.cameras if c not in CAMERAS]
+    if unknown:
+        raise ConfigError(f"config key 'image.cameras': unknown camera(s) {unknown}; known: {CAMERAS}")
+    X, Y = cfg.bev_size
+    if X % 8 or Y % 8:
+        raise ConfigError(f"config key 'bev': grid {X}x{Y} must be divisible by 8 (decoder strides)")
+    if cfg.model.distribution.kind not in ("gaussian", "bernoulli"):
+        raise ConfigError(f"config key 'model.distribution.kind': must be gaussian or bernoulli, got "
+                          f"'{cfg.model.distribution.kind}'")
+    if not cfg.model.encoder.name.startswith("efficientnet_b"):
+        raise ConfigError(f"config key 'model.encoder.name': expected efficientnet_b0..b7, got "
+                          f"'{cfg.model.encoder.name}'")
+    if cfg.time.receptive_field < 1 or cfg.time.n_future < 0:
+        raise ConfigError("config key 'time': receptive_field >= 1 and n_future >= 0 required")
+    if cfg.planning.n_samples < 3:
+        raise ConfigError("config key 'planning.n_samples': need at least 3 (one per command)")
+    if cfg.planning.front_camera not in cfg.image.cameras:
+        raise ConfigError(f"config key 'planning.front_camera': '{cfg.planning.front_camera}' is not in image.cameras")
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """Plain data (dicts, lists, numbers, strings): safe inside checkpoints and JSON."""
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Inverse of :func:`config_to_dict`, validated like a file."""
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(copy.deepcopy(data))))
+    except OmegaConfBaseException as e:
+        raise ConfigError(_format_error(e)) from None
+    validate(cfg)
+    return cfg
+
+
+def config_to_yaml(cfg: Config) -> str:
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Write the resolved config as YAML (atomically)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(config_to_yaml(cfg))
+    tmp.replace(path)
+
+
+def config_hash(cfg: Config | dict, sections: Optional[List[str]] = None) -> str:
+    """Short stable hash of the config (or of some of its top-level sections)."""
+    data = config_to_dict(cfg) if isinstance(cfg, Config) else cfg
+    if sections is not None:
+        data = {k: data[k] for k in sections}
+    return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]

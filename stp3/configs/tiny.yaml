@@ -1,0 +1,42 @@
+# Small images, a small BEV and a small backbone: runs on a CPU and on the synthetic world.
+preset: tiny
+bev:
+  x_bound: [-32.0, 32.0, 1.0]
+  y_bound: [-32.0, 32.0, 1.0]
+  z_bound: [-10.0, 10.0, 20.0]
+image:
+  final_dim: [64, 128]
+  resize_scale: 0.0    # fit the original width (400x225 -> 128x72), then
+  top_crop: -1         # crop the top rows that do not fit (8 here)
+lift:
+  d_bound: [2.0, 34.0, 2.0]   # D = 16
+time:
+  receptive_field: 3
+  n_future: 4
+model:
+  encoder:
+    name: efficientnet_b0
+    out_channels: 16
+  temporal:
+    start_out_channels: 16
+  distribution:
+    latent_dim: 16
+  decoder:
+    trunk_channels: 32
+  bev_channels: 16
+planning:
+  horizon: 6
+  n_samples: 300
+  gru_hidden: 64
+data:
+  num_workers: 0
+  persistent_workers: false
+  pin_memory: false
+optim:
+  lr: 1.0e-3
+  batch_size: 2
+  epochs: 1
+  amp: false
+logging:
+  log_every: 5
+  ckpt_every: 50

@@ -1,0 +1,3 @@
+from stp3cli.main import main
+
+main()
