@@ -1,0 +1,1 @@
+"""Session fixture building the cache of the small synthetic world (owned by the preprocess code)."""

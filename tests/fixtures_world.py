@@ -1,0 +1,1 @@
+"""Session fixture building the small synthetic world (owned by the synthetic-world code)."""
