@@ -19,7 +19,6 @@ COMMANDS = {
     "train": "stp3cli.train:train",
     "eval": "stp3cli.eval:eval_cmd",
     "predict": "stp3cli.predict:predict",
-    "bench": "stp3cli.bench:bench",
     "demo": "stp3cli.demo:demo",
 }
 
