@@ -1,0 +1,87 @@
+"""Planning baselines that see only the ego status, because open-loop L2 is known to reward ego status.
+
+- :class:`EgoMLP`: (speed, curvature, command one-hot) -> future trajectory (T, 3), trained with L1
+  (``stp3 train --stage ego-mlp``).
+- :func:`constant_velocity_trajectory`: the present speed and curvature held for T steps (no training).
+
+Both produce trajectories in the DESIGN.md convention: (x, y, yaw) of the future rear-axle poses in the present
+ego frame at dt, 2 dt, ..., T dt.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# Fixed input scales so that the MLP sees O(1) numbers (speeds are ~0-15 m/s, curvatures ~0-0.25 1/m).
+SPEED_SCALE = 10.0
+CURVATURE_SCALE = 10.0
+
+
+def ego_features(speed: torch.Tensor, curvature: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+    """Input vector of the ego-status MLP.
+
+    speed (B,) m/s, curvature (B,) 1/m, command (B,) int64 in {0, 1, 2} -> (B, 5) float32 =
+    [speed / 10, curvature * 10, one-hot(command)].
+    """
+    one_hot = torch.nn.functional.one_hot(command.long().clamp(0, 2), 3).to(torch.float32)
+    return torch.cat([(speed.float() / SPEED_SCALE)[:, None], (curvature.float() * CURVATURE_SCALE)[:, None],
+                      one_hot], dim=1)
+
+
+class EgoMLP(nn.Module):
+    """Ego-status-only planner: an MLP from :func:`ego_features` to (T, 3) waypoints.
+
+    forward(batch) reads batch['speed'] (B,), batch['curvature'] (B,), batch['command'] (B,) and returns
+    {'refined_trajectory': (B, T, 3), 'selected_trajectory': (B, T, 3)} (the same tensor: there is no sampler),
+    so that evaluation treats it like the network's planner output.
+    """
+
+    def __init__(self, cfg, hidden: int = 128):
+        super().__init__()
+        self.horizon = cfg.planning.horizon
+        self.net = nn.Sequential(
+            nn.Linear(5, hidden), nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+            nn.Linear(hidden, self.horizon * 3),
+        )
+
+    def forward(self, batch: dict) -> dict:
+        x = ego_features(batch["speed"], batch["curvature"], batch["command"])
+        traj = self.net(x).view(-1, self.horizon, 3)
+        return {"refined_trajectory": traj, "selected_trajectory": traj}
+
+
+class EgoMLPLoss(nn.Module):
+    """Masked L1 between the predicted and ground-truth trajectory.
+
+    forward(outputs, batch): outputs['refined_trajectory'] (B, T, 3), batch['gt_trajectory'] (B, T, 3),
+    batch['gt_trajectory_mask'] (B, T) bool -> {'l1': scalar, 'total': scalar}. The mean runs over valid
+    (sample, step) pairs and the 3 coordinates; no valid point gives a zero loss that still has a graph.
+    """
+
+    def forward(self, outputs: dict, batch: dict) -> dict:
+        pred = outputs["refined_trajectory"]
+        gt = batch["gt_trajectory"].to(pred.dtype)
+        mask = batch["gt_trajectory_mask"].to(pred.dtype)[..., None].expand_as(pred)
+        l1 = ((pred - gt).abs() * mask).sum() / mask.sum().clamp(min=1.0)
+        return {"l1": l1, "total": l1}
+
+
+def constant_velocity_trajectory(speed: torch.Tensor, curvature: torch.Tensor, horizon: int,
+                                 dt: float) -> torch.Tensor:
+    """Hold the present speed and curvature: arcs of a circle (straight line when curvature = 0).
+
+    speed (B,) m/s, curvature (B,) 1/m -> (B, T, 3) poses (x, y, yaw) at t = dt, ..., T dt in the present frame.
+    Along an arc of length s = v t and curvature k: yaw = k s, x = sin(k s) / k, y = (1 - cos(k s)) / k,
+    with the k -> 0 limit (x = s, y = k s^2 / 2) used where |k s| is tiny to avoid 0 / 0.
+    """
+    t = torch.arange(1, horizon + 1, dtype=torch.float64, device=speed.device) * dt  # (T,)
+    s = speed.double()[:, None] * t  # (B, T)
+    k = curvature.double()[:, None].expand_as(s)
+    yaw = k * s
+    small = yaw.abs() < 1e-6
+    k_safe = torch.where(small, torch.ones_like(k), k)
+    x = torch.where(small, s, torch.sin(yaw) / k_safe)
+    y = torch.where(small, 0.5 * k * s * s, (1 - torch.cos(yaw)) / k_safe)
+    return torch.stack([x, y, yaw], -1).to(torch.float32)
