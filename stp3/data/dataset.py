@@ -34,3 +34,337 @@ sample_token           list[str] of B                       present sample
 scene                  list[str] of B                       scene name
 =====================  ==========================  =======  ===============================================
 """
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, default_collate
+
+from stp3.config import Config, config_hash
+from stp3.data import cache as cache_mod
+from stp3.data.targets import depth_bin_targets, instance_targets, rasterize_boxes, visibility_keep
+from stp3.errors import UserError
+from stp3.geometry import (
+    BEVGrid,
+    command_from_trajectory,
+    intrinsics_after_resize_crop,
+    invert_pose,
+    resize_crop_params,
+)
+
+log = logging.getLogger(__name__)
+
+# split names accepted by the dataset -> the devkit split names stored in the cache that they select
+SPLIT_ALIASES = {"train": ("train", "mini_train"), "val": ("val", "mini_val"), "test": ("test",)}
+
+
+# ---------------------------------------------------------------------------------------------- images
+
+def image_transform(orig_hw: Sequence[int], image_cfg) -> tuple[float, int, int]:
+    """(scale, crop_top, crop_left) for an original (H, W) image under the config's resize and crop."""
+    return resize_crop_params(orig_hw, image_cfg.final_dim, image_cfg.resize_scale, image_cfg.top_crop)
+
+
+def resize_crop(img: np.ndarray, image_cfg) -> np.ndarray:
+    """Original (H, W, 3) uint8 -> (h, w, 3) uint8 at ``image.final_dim``: resize (area filter), then crop
+    ``crop_top`` rows and centre horizontally (geometry.resize_crop_params)."""
+    H, W = img.shape[:2]
+    scale, top, left = image_transform((H, W), image_cfg)
+    h, w = image_cfg.final_dim
+    new = (int(round(W * scale)), int(round(H * scale)))
+    small = cv2.resize(img, new, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(small[top:top + h, left:left + w])
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Decode an image file -> (H, W, 3) uint8 RGB; UserError naming the file when missing or corrupt."""
+    path = Path(path)
+    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
+    if img is None:
+        raise UserError(f"image {path} is missing or cannot be decoded; restore the file or skip it "
+                        f"(stp3 preprocess records such samples as skipped)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_jpeg(buf: np.ndarray) -> np.ndarray:
+    """Encoded JPEG (1-D uint8) -> (H, W, 3) uint8 RGB."""
+    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise UserError("a cached JPEG cannot be decoded; run `stp3 preprocess --check` on the cache")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:
+    """(H, W, 3) uint8 RGB -> JPEG bytes."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    assert ok
+    return buf.tobytes()
+
+
+def normalize_images(imgs: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """(..., H, W, 3) uint8 RGB -> (..., 3, H, W) float32 normalized with mean / std."""
+    t = torch.from_numpy(imgs).float().div_(255.0)
+    t = (t - torch.tensor(mean, dtype=torch.float32)) / torch.tensor(std, dtype=torch.float32)
+    return t.movedim(-1, -3).contiguous()
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+
+def resolve_split(split: str, available: Sequence[str]) -> set[str]:
+    """Dataset split name ('train', 'val', 'test' or a devkit split name) -> the cache split names it selects."""
+    names = set(SPLIT_ALIASES.get(split, ())) | {split}
+    hit = names & set(available)
+    known = sorted(set(SPLIT_ALIASES) | set(available))
+    if split not in SPLIT_ALIASES and split not in available:
+        raise UserError(f"unknown split '{split}'; this cache has {sorted(available)} (names: {known})")
+    return hit
+
+
+class SequenceDataset(Dataset):
+    """Windows of R past+present and F future keyframes of one scene (the batch contract above, without B).
+
+    Labels of all S frames are re-rasterized from the cached box tables directly in the PRESENT sample's ego
+    frame: exact (no nearest-neighbour resampling of rasters), nothing lost at the grid edges, and the
+    visibility filter is applied per box before painting. Windows whose S frames are not all inside the scene
+    and valid (not skipped by preprocessing) are dropped, as FIERY does; so gt_trajectory_mask is all True
+    whenever planning and F >= T.
+
+    cache_dir: output of ``stp3 preprocess``; split: 'train' | 'val' | 'test' | a devkit split name;
+    planning: F = cfg.future_frames(True); dataroot: where images are read when not cached;
+    images: 'auto' (cached when usable, else dataroot) | 'cache' | 'dataroot' | 'none' (no image key).
+    """
+
+    def __init__(self, cache_dir: str | Path, cfg: Config, split: str = "train", planning: bool = False,
+                 dataroot: str | Path | None = None, images: str = "auto"):
+        self.cache_dir = Path(cache_dir)
+        self.cfg = cfg
+        self.planning = planning
+        self.dataroot = Path(dataroot) if dataroot is not None else None
+        self.R = cfg.time.receptive_field
+        self.F = cfg.future_frames(planning)
+        self.S = self.R + self.F
+        self.T = cfg.planning.horizon
+        self.grid = BEVGrid.from_config(cfg.bev)
+        if not (self.cache_dir / cache_mod.MANIFEST).is_file():
+            raise UserError(f"no {cache_mod.MANIFEST} in {self.cache_dir}; run `stp3 preprocess --out {self.cache_dir}`")
+        manifest = cache_mod.read_manifest(self.cache_dir)
+        splits = resolve_split(split, list(manifest["splits"]))
+        names = sorted(n for n, s in manifest["scenes"].items() if s["split"] in splits)
+        self.scenes = [cache_mod.SceneReader(self.cache_dir / manifest["scenes"][n]["file"]) for n in names]
+        self._check_compatible()
+        self.images = self._image_source(images)
+        self.windows: list[tuple[int, int]] = []
+        for si, r in enumerate(self.scenes):
+            valid = r.arrays["valid"]
+            for p in range(self.R - 1, r.n - self.F):
+                if valid[p - self.R + 1:p + self.F + 1].all():
+                    self.windows.append((si, p))
+        if not self.windows:
+            log.warning("split '%s' of %s has no complete window of %d frames", split, self.cache_dir, self.S)
+
+    # -- set-up checks
+    def _check_compatible(self):
+        for r in self.scenes:
+            c = r.attrs["config"]
+            if c["bev"] != {k: list(v) for k, v in vars(self.cfg.bev).items()}:
+                raise UserError(f"cache {r.path} was made for BEV grid {c['bev']}, the config asks for "
+                                f"{vars(self.cfg.bev)}; rerun stp3 preprocess with this config")
+            missing = [x for x in self.cfg.data.hdmap_layers if x not in r.attrs["hdmap_layers"]]
+            if missing:
+                raise UserError(f"cache {r.path} has no map layer(s) {missing}; rerun stp3 preprocess with "
+                                f"data.hdmap_layers={self.cfg.data.hdmap_layers}")
+            cams = [x for x in self.cfg.image.cameras if x not in r.attrs["cameras"]]
+            if cams:
+                raise UserError(f"cache {r.path} has no camera(s) {cams}")
+        if self.scenes:
+            a = self.scenes[0].attrs
+            self.layer_idx = [a["hdmap_layers"].index(x) for x in self.cfg.data.hdmap_layers]
+            self.cam_idx = [a["cameras"].index(x) for x in self.cfg.image.cameras]
+
+    def _cached_images_match(self) -> bool:
+        ic = self.cfg.image
+        return all(r.has_jpeg and list(r.attrs["image_final_dim"]) == list(ic.final_dim)
+                   and float(r.attrs["image_resize_scale"]) == float(ic.resize_scale)
+                   and int(r.attrs["image_top_crop"]) == int(ic.top_crop) for r in self.scenes)
+
+    def _image_source(self, images: str) -> str:
+        if images not in ("auto", "cache", "dataroot", "none"):
+            raise UserError(f"images must be auto, cache, dataroot or none, got '{images}'")
+        cached = self._cached_images_match()
+        if images == "cache" and not cached:
+            raise UserError(f"cache {self.cache_dir} has no images at image.final_dim={self.cfg.image.final_dim}"
+                            " with this resize/crop; rerun stp3 preprocess --cache-images with this config")
+        if images == "auto":
+            images = "cache" if cached else "dataroot"
+        if images == "dataroot" and (self.dataroot is None or not self.dataroot.is_dir()):
+            raise UserError("images are not cached for this config: pass the nuScenes dataroot "
+                            f"(got {self.dataroot}) or rerun stp3 preprocess --cache-images")
+        return images
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def config_hash(self) -> str:
+        return config_hash(self.cfg)
+
+    # -- pieces of a window
+    def _window_boxes(self, r: cache_mod.SceneReader, frames: np.ndarray, to_present: np.ndarray):
+        """Boxes of the window's frames in the present frame. to_present: (S, 4, 4). Returns dict of (M,...)."""
+        sl = [np.arange(r.box_start[f], r.box_stop[f]) for f in frames]
+        rows = np.concatenate(sl) if sl else np.zeros(0, np.int64)
+        t = np.repeat(np.arange(len(frames)), [len(s) for s in sl])
+        A = r.arrays
+        c = A["boxes/center"][rows].astype(np.float64)
+        Rm = to_present[t, :2, :2]
+        center = np.einsum("mij,mj->mi", Rm, c[:, :2]) + to_present[t, :2, 3]
+        yaw = A["boxes/yaw"][rows] + np.arctan2(to_present[t, 1, 0], to_present[t, 0, 0])
+        return dict(t=t, center=center, size=A["boxes/size"][rows].astype(np.float64), yaw=yaw,
+                    inst=A["boxes/instance_id"][rows], cat=A["boxes/category"][rows],
+                    vis=A["boxes/visibility"][rows])
+
+    def _labels(self, b: dict, S: int) -> dict[str, np.ndarray]:
+        X, Y = self.grid.size
+        keep = np.ones(len(b["t"]), dtype=bool)
+        if self.cfg.data.filter_invisible_vehicles:
+            keep = visibility_keep(b["vis"], b["t"], b["inst"], self.R, self.cfg.data.min_visibility)
+        veh = keep & (b["cat"] == cache_mod.VEHICLE)
+        ped = keep & (b["cat"] == cache_mod.PEDESTRIAN)
+        # window instance ids 1..K in order of first appearance (boxes are in frame order)
+        vid = b["inst"][veh]
+        uniq, first = np.unique(vid, return_index=True)
+        rank = np.empty(len(uniq), dtype=np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(1, len(uniq) + 1)
+        win_id = rank[np.searchsorted(uniq, vid)] if len(vid) else np.zeros(0, np.int64)
+        instance = np.zeros((S, X, Y), dtype=np.int64)
+        pedestrian = np.zeros((S, X, Y), dtype=np.int64)
+        tv, tp = b["t"][veh], b["t"][ped]
+        for t in range(S):  # S frames; each frame's boxes are painted at once
+            m = tv == t
+            rasterize_boxes(self.grid, b["center"][veh][m], b["size"][veh][m], b["yaw"][veh][m], win_id[m],
+                            out=instance[t])
+            m = tp == t
+            rasterize_boxes(self.grid, b["center"][ped][m], b["size"][ped][m], b["yaw"][ped][m],
+                            np.ones(int(m.sum()), np.int64), out=pedestrian[t])
+        return {"instance": instance, "segmentation": (instance > 0).astype(np.int64), "pedestrian": pedestrian}
+
+    def _trajectory(self, r: cache_mod.SceneReader, p: int):
+        poses = r.arrays["ego_pose"]
+        T = self.T
+        traj = np.zeros((T, 3), dtype=np.float32)
+        mask = np.zeros(T, dtype=bool)
+        k = np.arange(1, T + 1)
+        ok = (p + k < r.n) & r.arrays["valid"][np.minimum(p + k, r.n - 1)]
+        # the trajectory stops at the first missing future sample
+        ok = np.logical_and.accumulate(ok)
+        if ok.any():
+            rel = invert_pose(poses[p])[None] @ poses[p + k[ok]]
+            traj[ok, 0] = rel[:, 0, 3]
+            traj[ok, 1] = rel[:, 1, 3]
+            traj[ok, 2] = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+            mask[ok] = True
+        last_y = float(traj[np.nonzero(mask)[0][-1], 1]) if mask.any() else 0.0
+        command = command_from_trajectory(last_y, self.cfg.planning.command_threshold)
+        return traj, mask, command
+
+    def _camera(self, r: cache_mod.SceneReader, frames: np.ndarray):
+        ci = self.cam_idx
+        sizes = r.arrays["camera/size"][frames][:, ci]  # (R, N, 2)
+        K = r.arrays["camera/intrinsics"][frames][:, ci]
+        E = r.arrays["camera/extrinsics"][frames][:, ci]
+        params = {}
+        for hw in {tuple(x) for x in sizes.reshape(-1, 2).tolist()}:  # usually one size per camera model
+            params[hw] = image_transform(hw, self.cfg.image)
+        flat = sizes.reshape(-1, 2)
+        scale = np.array([params[tuple(x)][0] for x in flat.tolist()])
+        crop = np.array([params[tuple(x)][1:] for x in flat.tolist()], dtype=np.float64)
+        Kf = np.stack([intrinsics_after_resize_crop(k, s, int(c[0]), int(c[1]))
+                       for k, s, c in zip(K.reshape(-1, 3, 3), scale, crop)]).reshape(K.shape)
+        return Kf.astype(np.float32), E.astype(np.float32), scale, crop
+
+    def _images(self, r: cache_mod.SceneReader, frames: np.ndarray) -> np.ndarray:
+        h, w = self.cfg.image.final_dim
+        out = np.empty((len(frames), len(self.cam_idx), h, w, 3), dtype=np.uint8)
+        for a, f in enumerate(frames):
+            if self.images == "cache":
+                bufs = r.jpeg(int(f))
+                for b, c in enumerate(self.cam_idx):
+                    out[a, b] = decode_jpeg(bufs[c])
+            else:
+                for b, c in enumerate(self.cam_idx):
+                    out[a, b] = resize_crop(read_image(self.dataroot / r.arrays["camera/path"][f, c]), self.cfg.image)
+        return out
+
+    def _depth(self, r, frames, scale, crop) -> np.ndarray:
+        pts = [r.depth_points(int(f), c) for f in frames for c in self.cam_idx]
+        d = depth_bin_targets(pts, scale, crop, tuple(self.cfg.image.final_dim), self.cfg.feature_size,
+                              self.cfg.lift.d_bound, self.cfg.depth.ignore_index)
+        return d.reshape(len(frames), len(self.cam_idx), *d.shape[-2:])
+
+    def __getitem__(self, idx: int) -> dict[str, Any]:
+        si, p = self.windows[idx]
+        r = self.scenes[si]
+        frames = np.arange(p - self.R + 1, p + self.F + 1)
+        poses = r.arrays["ego_pose"][frames]
+        to_present = invert_pose(r.arrays["ego_pose"][p])[None] @ poses  # (S, 4, 4)
+        labels = self._labels(self._window_boxes(r, frames, to_present), self.S)
+        tg = instance_targets(labels["instance"], self.cfg.instance.center_sigma, self.cfg.instance.ignore_index)
+        traj, mask, command = self._trajectory(r, p)
+        past = frames[:self.R]
+        K, E, scale, crop = self._camera(r, past)
+        out: dict[str, Any] = {}
+        if self.images != "none":
+            out["image"] = normalize_images(self._images(r, past), self.cfg.image.mean, self.cfg.image.std)
+        out.update({
+            "intrinsics": torch.from_numpy(K),
+            "extrinsics": torch.from_numpy(E),
+            "future_egomotion": torch.from_numpy(r.arrays["future_egomotion"][frames].astype(np.float32)),
+            "segmentation": torch.from_numpy(labels["segmentation"]),
+            "pedestrian": torch.from_numpy(labels["pedestrian"]),
+            "instance": torch.from_numpy(labels["instance"]),
+            "centerness": torch.from_numpy(tg["centerness"]),
+            "offset": torch.from_numpy(tg["offset"]),
+            "flow": torch.from_numpy(tg["flow"]),
+            "hdmap": torch.from_numpy(r.hdmap(p)[self.layer_idx].astype(np.int64)),
+            "gt_trajectory": torch.from_numpy(traj),
+            "gt_trajectory_mask": torch.from_numpy(mask),
+            "command": torch.tensor(command, dtype=torch.int64),
+            "speed": torch.tensor(float(r.arrays["speed"][p]), dtype=torch.float32),
+            "curvature": torch.tensor(float(r.arrays["curvature"][p]), dtype=torch.float32),
+            "depth": torch.from_numpy(self._depth(r, past, scale, crop)),
+            "sample_token": str(r.arrays["sample_token"][p]),
+            "scene": str(r.attrs["scene_name"]),
+        })
+        return out
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack a list of dataset items into the batch of the module docstring (strings become lists)."""
+    return default_collate(items)
+
+
+def _seed_worker(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2 ** 32
+    np.random.seed(seed)
+
+
+def make_dataloader(dataset: SequenceDataset, cfg: Config, shuffle: bool, sampler=None,
+                    batch_size: int | None = None, drop_last: bool = False) -> DataLoader:
+    """DataLoader with the config's workers, pinned memory (CUDA only) and persistent workers.
+
+    Pass ``sampler`` (e.g. DistributedSampler) instead of ``shuffle`` under DDP; ``batch_size`` defaults to
+    ``optim.batch_size``."""
+    workers = int(cfg.data.num_workers)
+    return DataLoader(
+        dataset, batch_size=batch_size or cfg.optim.batch_size, shuffle=shuffle if sampler is None else False,
+        sampler=sampler, num_workers=workers, collate_fn=collate, drop_last=drop_last,
+        pin_memory=bool(cfg.data.pin_memory and torch.cuda.is_available()),
+        persistent_workers=bool(cfg.data.persistent_workers and workers > 0),
+        worker_init_fn=_seed_worker if workers > 0 else None,
+    )

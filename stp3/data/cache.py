@@ -1,0 +1,392 @@
+"""The preprocessing cache: one HDF5 file per scene plus ``manifest.json`` (reader AND writer of the schema).
+
+Layout of ``<scene-name>.h5`` (n = keyframe samples of the scene in time order, N = cameras in
+``image.cameras`` order, (X, Y) = BEV grid, L = map layers, M = boxes over all samples, K = instances):
+
+====================  ==============  =========  ===========================================================
+dataset               shape           dtype      meaning
+====================  ==============  =========  ===========================================================
+sample_token          (n,)            str        keyframe sample tokens
+timestamp             (n,)            int64      LIDAR_TOP timestamp (us)
+valid                 (n,)            bool       False: sample skipped (missing / corrupt input, see attrs)
+ego_pose              (n, 4, 4)       float64    flat ego -> world (LIDAR_TOP ego pose, yaw only)
+future_egomotion      (n, 4, 4)       float64    ego frame t -> t+1; identity for the last sample
+speed                 (n,)            float32    m/s (attrs speed_source: can_bus | ego_pose)
+curvature             (n,)            float32    1/m, left positive
+camera/intrinsics     (n, N, 3, 3)    float32    original image intrinsics
+camera/extrinsics     (n, N, 4, 4)    float32    camera -> the sample's flat ego frame
+camera/size           (n, N, 2)       int32      original (H, W) from sample_data
+camera/path           (n, N)          str        image path relative to the dataroot
+camera/jpeg           (n, N)          vlen u8    optional: resized + cropped JPEG at image.final_dim
+labels/segmentation   (n, X, Y)       uint8      vehicles, own frame, no visibility filter
+labels/pedestrian     (n, X, Y)       uint8      pedestrians, own frame, no visibility filter
+labels/instance       (n, X, Y)       int32      scene instance ids (0 = background), own frame
+hdmap                 (n, L, X, Y)    uint8      map layers (attrs hdmap_layers), own frame
+boxes/sample_index    (M,)            int32      sample of each box
+boxes/instance_id     (M,)            int32      scene instance id, 1-based (instance_token[id - 1])
+boxes/category        (M,)            uint8      1 vehicle, 2 pedestrian
+boxes/visibility      (M,)            uint8      nuScenes visibility level 1..4
+boxes/center          (M, 3)          float32    box centre in its sample's flat ego frame (m)
+boxes/size            (M, 3)          float32    (width, length, height) m, nuScenes order
+boxes/yaw             (M,)            float32    rad, in its sample's flat ego frame
+instance_token        (K,)            str        nuScenes instance tokens
+depth/index           (n, N, 2)       int64      (start, count) into depth/uvd
+depth/uvd             (P, 3)          float32    LiDAR points: (u, v) original pixels, d = camera z (m)
+====================  ==============  =========  ===========================================================
+
+Attributes: schema_version, scene_name, scene_token, split, location, config (JSON), config_hash,
+devkit_version, speed_source, hdmap_layers (JSON), cameras (JSON), images_cached, image_final_dim (JSON),
+image_resize_scale, image_top_crop, sweeps, depth_source, skipped (JSON list of {sample_token, reason}).
+
+A file exists under its final name only when complete: :func:`write_scene` writes ``<name>.h5.tmp-<pid>`` and
+renames it. ``manifest.json`` is rebuilt from the complete files' attributes (:func:`write_manifest`), so shards
+on several machines never race on it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+VEHICLE, PEDESTRIAN = 1, 2
+
+# Sections of the config whose change makes a cache stale (the others only matter for training).
+CACHE_CONFIG_SECTIONS = ["bev", "image", "data", "depth", "planning"]
+
+_STR = h5py.string_dtype("utf-8")
+_COMPRESS = dict(compression="gzip", compression_opts=4, shuffle=True)
+_JPEG = h5py.vlen_dtype(np.uint8)
+
+# name -> (dtype kind, trailing shape spec) used by check(); spec entries: int, or a symbol resolved per file
+SCHEMA: dict[str, tuple[str, tuple]] = {
+    "sample_token": ("str", ("n",)),
+    "timestamp": ("int64", ("n",)),
+    "valid": ("bool", ("n",)),
+    "ego_pose": ("float64", ("n", 4, 4)),
+    "future_egomotion": ("float64", ("n", 4, 4)),
+    "speed": ("float32", ("n",)),
+    "curvature": ("float32", ("n",)),
+    "camera/intrinsics": ("float32", ("n", "N", 3, 3)),
+    "camera/extrinsics": ("float32", ("n", "N", 4, 4)),
+    "camera/size": ("int32", ("n", "N", 2)),
+    "camera/path": ("str", ("n", "N")),
+    "labels/segmentation": ("uint8", ("n", "X", "Y")),
+    "labels/pedestrian": ("uint8", ("n", "X", "Y")),
+    "labels/instance": ("int32", ("n", "X", "Y")),
+    "hdmap": ("uint8", ("n", "L", "X", "Y")),
+    "boxes/sample_index": ("int32", ("M",)),
+    "boxes/instance_id": ("int32", ("M",)),
+    "boxes/category": ("uint8", ("M",)),
+    "boxes/visibility": ("uint8", ("M",)),
+    "boxes/center": ("float32", ("M", 3)),
+    "boxes/size": ("float32", ("M", 3)),
+    "boxes/yaw": ("float32", ("M",)),
+    "instance_token": ("str", ("K",)),
+    "depth/index": ("int64", ("n", "N", 2)),
+    "depth/uvd": ("float32", ("P", 3)),
+}
+OPTIONAL = {"camera/jpeg": ("jpeg", ("n", "N"))}
+
+
+@dataclass
+class SceneData:
+    """Everything one scene file holds, as numpy arrays (shapes in the module docstring)."""
+
+    arrays: dict[str, np.ndarray]
+    attrs: dict[str, Any]
+    jpeg: list[list[bytes]] | None = None  # (n, N) JPEG bytes when images are cached
+
+
+def scene_file(cache_dir: str | Path, scene_name: str) -> Path:
+    return Path(cache_dir) / f"{scene_name}.h5"
+
+
+def write_scene(path: str | Path, data: SceneData) -> Path:
+    """Write one scene atomically: a temporary name, then rename. Returns the final path."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        # track_times=False keeps identical content byte-comparable across runs
+        with h5py.File(tmp, "w", track_order=True) as f:
+            for name, arr in data.arrays.items():
+                kind = SCHEMA[name][0]
+                if kind == "str":
+                    f.create_dataset(name, data=np.asarray(arr, dtype=object), dtype=_STR, track_times=False)
+                elif arr.ndim >= 3 and arr.size > 4096:
+                    chunks = (1,) + arr.shape[1:]  # one sample per chunk: the dataset reads per sample
+                    f.create_dataset(name, data=arr, chunks=chunks, track_times=False, **_COMPRESS)
+                else:
+                    f.create_dataset(name, data=arr, track_times=False)
+            if data.jpeg is not None:
+                n, N = len(data.jpeg), len(data.jpeg[0]) if data.jpeg else 0
+                ds = f.create_dataset("camera/jpeg", shape=(n, N), dtype=_JPEG, track_times=False)
+                for i, row in enumerate(data.jpeg):
+                    for j, b in enumerate(row):
+                        ds[i, j] = np.frombuffer(b, dtype=np.uint8)
+            for k, v in data.attrs.items():
+                f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
+            f.attrs["schema_version"] = SCHEMA_VERSION
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _attr(v):
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, np.generic):
+        v = v.item()
+    return v
+
+
+def read_attrs(path: str | Path) -> dict[str, Any]:
+    """Attributes of a scene file, JSON ones decoded."""
+    with h5py.File(path, "r") as f:
+        out = {k: _attr(v) for k, v in f.attrs.items()}
+    for k in ("config", "hdmap_layers", "cameras", "image_final_dim", "skipped"):
+        if k in out and isinstance(out[k], str):
+            out[k] = json.loads(out[k])
+    return out
+
+
+def is_complete(path: str | Path, config_hash: str | None = None) -> bool:
+    """True when ``path`` is a readable scene file of this schema (and of this config hash, if given)."""
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        attrs = read_attrs(path)
+    except OSError:
+        return False
+    if attrs.get("schema_version") != SCHEMA_VERSION:
+        return False
+    return config_hash is None or attrs.get("config_hash") == config_hash
+
+
+class SceneReader:
+    """Read access to one scene file. Small arrays are loaded once; rasters and JPEGs are read per sample.
+
+    Opens the HDF5 file lazily and reopens it after a fork (h5py handles must not cross processes).
+    """
+
+    SMALL = ["sample_token", "timestamp", "valid", "ego_pose", "future_egomotion", "speed", "curvature",
+             "camera/intrinsics", "camera/extrinsics", "camera/size", "camera/path", "boxes/sample_index",
+             "boxes/instance_id", "boxes/category", "boxes/visibility", "boxes/center", "boxes/size",
+             "boxes/yaw", "depth/index", "depth/uvd"]
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.attrs = read_attrs(self.path)
+        self._file = None
+        self._pid = None
+        f = self._h5()
+        self.arrays: dict[str, np.ndarray] = {}
+        for name in self.SMALL:
+            arr = f[name][()]
+            if SCHEMA[name][0] == "str":
+                arr = np.array([[_attr(x) for x in row] for row in arr] if arr.ndim == 2
+                               else [_attr(x) for x in arr], dtype=object)
+            self.arrays[name] = arr
+        self.has_jpeg = "camera/jpeg" in f
+        self.n = len(self.arrays["sample_token"])
+        # boxes grouped by sample: start/stop per sample (boxes are written sorted by sample)
+        si = self.arrays["boxes/sample_index"]
+        self.box_start = np.searchsorted(si, np.arange(self.n), side="left")
+        self.box_stop = np.searchsorted(si, np.arange(self.n), side="right")
+
+    def _h5(self) -> h5py.File:
+        if self._file is None or self._pid != os.getpid():
+            self._file = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._file
+
+    def __getstate__(self):  # picklable for DataLoader workers: drop the handle
+        d = dict(self.__dict__)
+        d["_file"] = None
+        d["_pid"] = None
+        return d
+
+    def hdmap(self, i: int) -> np.ndarray:
+        """(L, X, Y) uint8 map layers of sample i."""
+        return self._h5()["hdmap"][i]
+
+    def raster(self, name: str, i: int) -> np.ndarray:
+        """(X, Y) own-frame label raster ``labels/<name>`` of sample i."""
+        return self._h5()[f"labels/{name}"][i]
+
+    def jpeg(self, i: int) -> list[np.ndarray]:
+        """N encoded JPEGs (1-D uint8 arrays) of sample i."""
+        return list(self._h5()["camera/jpeg"][i])
+
+    def boxes(self, i: int) -> dict[str, np.ndarray]:
+        """Box table rows of sample i (keys without the ``boxes/`` prefix)."""
+        s, e = self.box_start[i], self.box_stop[i]
+        return {k[6:]: v[s:e] for k, v in self.arrays.items() if k.startswith("boxes/")}
+
+    def depth_points(self, i: int, cam: int) -> np.ndarray:
+        """(P_i, 3) (u, v, d) LiDAR points of sample i in camera ``cam`` (original pixels, metres)."""
+        s, c = self.arrays["depth/index"][i, cam]
+        return self.arrays["depth/uvd"][s:s + c]
+
+    def close(self):
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = None
+
+
+# ---------------------------------------------------------------------------------------------- manifest
+
+def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Rebuild ``manifest.json`` from the complete scene files in ``cache_dir`` (atomic write)."""
+    cache_dir = Path(cache_dir)
+    scenes: dict[str, Any] = {}
+    skipped: list[dict[str, Any]] = []
+    hashes = set()
+    for p in sorted(cache_dir.glob("*.h5")):
+        if not is_complete(p):
+            continue
+        a = read_attrs(p)
+        with h5py.File(p, "r") as f:
+            valid = f["valid"][()]
+        scenes[a["scene_name"]] = {
+            "file": p.name, "split": a["split"], "n_samples": int(len(valid)), "n_valid": int(valid.sum()),
+            "speed_source": a["speed_source"], "images_cached": bool(a["images_cached"]),
+            "config_hash": a["config_hash"],
+        }
+        skipped += [dict(s, scene=a["scene_name"]) for s in a.get("skipped", [])]
+        hashes.add(a["config_hash"])
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "config_hash": sorted(hashes)[0] if len(hashes) == 1 else sorted(hashes),
+        "n_scenes": len(scenes),
+        "n_samples": sum(s["n_samples"] for s in scenes.values()),
+        "splits": {sp: sorted(n for n, s in scenes.items() if s["split"] == sp)
+                   for sp in sorted({s["split"] for s in scenes.values()})},
+        "scenes": scenes,
+        "skipped": skipped,
+    }
+    if extra:
+        manifest.update(extra)
+    tmp = cache_dir / f"{MANIFEST}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    os.replace(tmp, cache_dir / MANIFEST)
+    return manifest
+
+
+def read_manifest(cache_dir: str | Path) -> dict[str, Any]:
+    p = Path(cache_dir) / MANIFEST
+    return json.loads(p.read_text())
+
+
+# ---------------------------------------------------------------------------------------------- check / hash
+
+@dataclass
+class CheckResult:
+    scene_file: str
+    ok: bool
+    problems: list[str] = field(default_factory=list)
+    n_samples: int = 0
+
+
+def check_scene(path: str | Path) -> CheckResult:
+    """Validate one scene file: opens, schema version, every dataset present with the right dtype and
+    consistent shapes, finite floats, box / depth indices in range."""
+    path = Path(path)
+    res = CheckResult(path.name, True)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        return CheckResult(path.name, False, [f"cannot open (truncated or corrupt HDF5): {str(e).splitlines()[0]}"])
+    try:
+        with f:
+            v = _attr(f.attrs.get("schema_version"))
+            if v != SCHEMA_VERSION:
+                res.problems.append(f"schema_version {v}, expected {SCHEMA_VERSION}")
+            sizes: dict[str, int] = {}
+            for name, (kind, spec) in {**SCHEMA, **OPTIONAL}.items():
+                if name not in f:
+                    if name not in OPTIONAL:
+                        res.problems.append(f"missing dataset {name}")
+                    continue
+                try:
+                    ds = f[name]
+                    shape, dtype = ds.shape, ds.dtype
+                    if len(shape) != len(spec):
+                        res.problems.append(f"{name}: shape {shape}, expected {spec}")
+                        continue
+                    for dim, s in zip(shape, spec):
+                        if isinstance(s, int):
+                            if dim != s:
+                                res.problems.append(f"{name}: shape {shape}, expected {spec}")
+                        elif sizes.setdefault(s, dim) != dim:
+                            res.problems.append(f"{name}: size {s}={dim}, elsewhere {sizes[s]}")
+                    if kind == "str":
+                        ok_dtype = h5py.check_string_dtype(dtype) is not None
+                    elif kind == "jpeg":
+                        ok_dtype = h5py.check_vlen_dtype(dtype) is not None
+                    else:
+                        ok_dtype = dtype == np.dtype(kind)
+                    if not ok_dtype:
+                        res.problems.append(f"{name}: dtype {dtype}, expected {kind}")
+                    if kind.startswith("float"):
+                        data = ds[()]  # reading everything also catches truncated chunks
+                        if not np.isfinite(data).all():
+                            res.problems.append(f"{name}: non-finite values")
+                    elif kind != "jpeg":
+                        data = ds[()]
+                        if name == "depth/index" and data.size:
+                            if (data[..., 0] + data[..., 1]).max() > f["depth/uvd"].shape[0] or data.min() < 0:
+                                res.problems.append("depth/index: out of range of depth/uvd")
+                        if name == "boxes/sample_index" and data.size:
+                            if data.min() < 0 or data.max() >= f["sample_token"].shape[0] or np.any(np.diff(data) < 0):
+                                res.problems.append("boxes/sample_index: out of range or unsorted")
+                    else:
+                        for i in range(shape[0]):
+                            ds[i]
+                except (OSError, RuntimeError, KeyError) as e:
+                    res.problems.append(f"{name}: unreadable ({str(e).splitlines()[0]})")
+            res.n_samples = sizes.get("n", 0)
+    except (OSError, RuntimeError) as e:
+        res.problems.append(f"unreadable: {str(e).splitlines()[0]}")
+    res.ok = not res.problems
+    return res
+
+
+def check_cache(cache_dir: str | Path) -> list[CheckResult]:
+    """:func:`check_scene` on every ``*.h5`` of the cache, plus leftover temporary files."""
+    cache_dir = Path(cache_dir)
+    out = [check_scene(p) for p in sorted(cache_dir.glob("*.h5"))]
+    for p in sorted(cache_dir.glob("*.h5.tmp-*")):
+        out.append(CheckResult(p.name, False, ["incomplete temporary file (an interrupted run; rerun preprocess)"]))
+    return out
+
+
+def hash_scene(path: str | Path) -> str:
+    """SHA-1 over every dataset's name, shape, dtype and content (not HDF5 bytes, which hold timestamps)."""
+    h = hashlib.sha1()
+    with h5py.File(path, "r") as f:
+        names: list[str] = []
+        f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+        for name in sorted(names):
+            ds = f[name]
+            h.update(f"{name}{ds.shape}{ds.dtype}".encode())
+            if name == "camera/jpeg":
+                for row in ds[()]:
+                    for b in row:
+                        h.update(np.asarray(b).tobytes())
+            elif h5py.check_string_dtype(ds.dtype) is not None:
+                h.update("\x00".join(_attr(x) for x in np.asarray(ds[()]).ravel()).encode())
+            else:
+                h.update(np.ascontiguousarray(ds[()]).tobytes())
+    return h.hexdigest()
