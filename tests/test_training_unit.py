@@ -1,0 +1,255 @@
+"""Training loop pieces on toy data: checkpoints, RNG state, data order, exact resume, NaN policy, baselines."""
+
+import json
+import math
+import pickle
+import random
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import default_collate
+
+from stp3.config import load_config
+from stp3.errors import UserError
+from stp3.models.baselines import EgoMLP, EgoMLPLoss, constant_velocity_trajectory, ego_features
+from stp3.training import (
+    EpochSampler,
+    Trainer,
+    TrainingDiverged,
+    _rng_state,
+    _set_rng_state,
+    load_checkpoint,
+    load_model_state,
+    read_metrics,
+    save_checkpoint,
+)
+
+# ---------------------------------------------------------------------------------------------- toy task
+
+
+class ToyData(torch.utils.data.Dataset):
+    """y = x . w_true; sample ``nan_at`` has a NaN target (to exercise the NaN policy)."""
+
+    def __init__(self, n=24, nan_at=()):
+        g = torch.Generator().manual_seed(123)
+        self.x = torch.randn(n, 4, generator=g)
+        self.y = self.x @ torch.tensor([1.0, -2.0, 0.5, 3.0])
+        for i in nan_at:
+            self.y[i] = float("nan")
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return {"x": self.x[i], "y": self.y[i], "scene": f"s{i}"}
+
+
+class ToyModel(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(4, 1)
+        self.drop = nn.Dropout(0.3)  # consumes the torch RNG: exact resume must restore it
+
+    def forward(self, batch):
+        return {"y": self.lin(self.drop(batch["x"]))[:, 0]}
+
+
+class ToyLoss(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.log_w = nn.Parameter(torch.zeros(()))  # a learnable loss weight, like STP3Loss's
+
+    def forward(self, out, batch):
+        mse = ((out["y"] - batch["y"]) ** 2).mean()
+        return {"mse": mse, "total": torch.exp(-self.log_w) * mse + self.log_w}
+
+
+def toy_cfg(**over):
+    items = [f"{k}={v}" for k, v in over.items()]
+    return load_config("tiny", ["optim.batch_size=4", "optim.lr=0.01", "logging.log_every=1",
+                                "logging.ckpt_every=0", *items])
+
+
+def toy_trainer(tmp, cfg, data=None, max_steps=None):
+    torch.manual_seed(0)
+    return Trainer(cfg, "perception", tmp, ToyModel(), ToyLoss(), data or ToyData(), ToyData(8),
+                   default_collate, max_steps=max_steps, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+
+def test_checkpoint_round_trip_weights_only(tmp_path):
+    payload = {"model": {"w": torch.arange(6.0).view(2, 3)}, "config": {"a": [1, 2]}, "step": 7,
+               "rng": [_rng_state(torch.device("cpu"))]}
+    p = save_checkpoint(tmp_path / "c" / "last.pt", payload)
+    assert not (tmp_path / "c" / "last.pt.tmp").exists()
+    back = torch.load(p, weights_only=True)  # only tensors and plain containers inside
+    assert back["step"] == 7 and back["config"] == {"a": [1, 2]}
+    assert torch.equal(back["model"]["w"], payload["model"]["w"])
+
+
+def test_rng_state_restores_every_generator():
+    torch.manual_seed(1)
+    np.random.seed(1)
+    random.seed(1)
+    torch.randn(3), np.random.randn(3), random.random()
+    state = _rng_state(torch.device("cpu"))
+    first = (torch.randn(5), np.random.randn(5), [random.random() for _ in range(5)])
+    torch.randn(100), np.random.randn(100), random.random()
+    _set_rng_state(state, torch.device("cpu"))
+    second = (torch.randn(5), np.random.randn(5), [random.random() for _ in range(5)])
+    assert torch.equal(first[0], second[0])
+    assert np.array_equal(first[1], second[1])
+    assert first[2] == second[2]
+
+
+class Evil:
+    """An arbitrary class: weights_only loading must refuse to build it."""
+
+
+def test_pickled_object_checkpoint_is_refused(tmp_path):
+    p = tmp_path / "evil.pt"
+    torch.save({"model": {}, "config": {}, "obj": Evil()}, p)
+    with pytest.raises(UserError, match="cannot be read"):
+        load_checkpoint(p)
+    (tmp_path / "junk.pt").write_bytes(pickle.dumps([1, 2]) + b"garbage")
+    with pytest.raises(UserError, match="junk.pt"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(UserError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_state_that_does_not_fit_is_one_line():
+    model = nn.Linear(4, 2)
+    with pytest.raises(UserError, match=r"does not fit the config: 'weight' has shape \(3, 4\)"):
+        load_model_state(model, {"weight": torch.zeros(3, 4), "bias": torch.zeros(2)}, strict=False, source="x")
+    missing, unexpected = load_model_state(model, {"weight": torch.ones(2, 4), "extra": torch.zeros(1)},
+                                           strict=False, source="x")
+    assert missing == ["bias"] and unexpected == ["extra"]
+    assert torch.equal(model.weight, torch.ones(2, 4))
+    with pytest.raises(UserError, match="1 missing and 1 unexpected"):
+        load_model_state(model, {"weight": torch.ones(2, 4), "extra": torch.zeros(1)}, strict=True, source="x")
+
+
+# ---------------------------------------------------------------------------------------------- data order
+
+def test_epoch_sampler_is_a_function_of_seed_and_epoch():
+    a, b = EpochSampler(10, seed=3), EpochSampler(10, seed=3)
+    a.set_epoch(2)
+    b.set_epoch(2)
+    assert a.indices() == b.indices()
+    assert sorted(a.indices()) == list(range(10))
+    b.set_epoch(3)
+    assert a.indices() != b.indices()
+    full = a.indices()
+    a.set_epoch(2, skip=4)
+    assert a.indices() == full[4:] and len(a) == 6
+
+
+def test_epoch_sampler_ranks_partition_the_padded_permutation():
+    ranks = [EpochSampler(11, world_size=2, rank=r, seed=0) for r in range(2)]
+    for s in ranks:
+        s.set_epoch(1)
+    single = EpochSampler(11, seed=0)
+    single.set_epoch(1)
+    perm = single.indices()
+    r0, r1 = ranks[0].indices(), ranks[1].indices()
+    assert len(r0) == len(r1) == 6
+    # global batch k of size 2B on one process == union of batch k (size B) of both ranks
+    padded = perm + perm[:1]
+    assert r0 == padded[0::2] and r1 == padded[1::2]
+
+
+# ---------------------------------------------------------------------------------------------- the loop
+
+def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path):
+    cfg = toy_cfg(**{"optim.epochs": 3, "logging.val_every": 4})  # 6 steps/epoch; validation mid-epoch
+    full = toy_trainer(tmp_path / "full", cfg).fit()
+    assert len(full.losses) == 18 and all(math.isfinite(x) for x in full.losses)
+
+    part = toy_trainer(tmp_path / "part", cfg, max_steps=8).fit()  # stops inside epoch 1
+    assert part.losses == full.losses[:8]
+    ck = load_checkpoint(tmp_path / "part" / "checkpoints" / "last.pt")
+    assert ck["step"] == 8 and ck["epoch"] == 1 and ck["batch_in_epoch"] == 2 and ck["finished"]
+    # scramble the global RNG: the resume must restore it from the checkpoint
+    torch.manual_seed(999)
+    t = toy_trainer(tmp_path / "part", cfg)
+    t.load_state(ck, "part")
+    rest = t.fit()
+    assert rest.losses == full.losses[8:]
+    rows = read_metrics(tmp_path / "part" / "metrics.jsonl")
+    train_steps = [r["step"] for r in rows if r["split"] == "train"]
+    assert train_steps == list(range(1, 19))
+    assert (tmp_path / "part" / "loss_curve.png").stat().st_size > 0
+    vals = [r for r in rows if r["split"] == "val"]
+    assert [v["step"] for v in vals] == [4, 8, 12, 16] and all(v["samples"] == 8 for v in vals)
+
+
+def test_training_reduces_the_toy_loss(tmp_path):
+    cfg = toy_cfg(**{"optim.epochs": 30, "optim.lr": 0.05, "logging.log_every": 6})
+    res = toy_trainer(tmp_path, cfg).fit()
+    assert np.mean(res.losses[-6:]) < 0.5 * np.mean(res.losses[:6])
+    rows = read_metrics(tmp_path / "metrics.jsonl")
+    assert all(r["step"] % 6 == 0 for r in rows if r["split"] == "train")
+    assert {"loss", "loss_avg", "grad_norm", "lr", "it_s", "loss/mse"} <= set(rows[0])
+
+
+def test_nan_loss_skips_the_step_and_counts_it(tmp_path):
+    cfg = toy_cfg(**{"optim.epochs": 1, "optim.batch_size": 1})
+    data = ToyData(nan_at=(3, 7))  # shuffled order: two separate NaN batches
+    t = toy_trainer(tmp_path, cfg, data)
+    before = {k: v.clone() for k, v in t.module.state_dict().items()}
+    res = t.fit()
+    assert res.nan_skipped == 2
+    assert sum(not math.isfinite(x) for x in res.losses) == 2
+    assert all(torch.isfinite(v).all() for v in t.module.state_dict().values())
+    assert any(not torch.equal(before[k], v) for k, v in t.module.state_dict().items())
+
+
+def test_nan_patience_stops_with_a_clear_message(tmp_path):
+    cfg = toy_cfg(**{"optim.epochs": 1, "optim.batch_size": 4, "logging.nan_patience": 3})
+    data = ToyData(nan_at=range(24))
+    with pytest.raises(TrainingDiverged, match="3 non-finite losses in a row"):
+        toy_trainer(tmp_path, cfg, data).fit()
+
+
+def test_empty_training_set_is_a_user_error(tmp_path):
+    with pytest.raises(UserError, match="no samples"):
+        Trainer(toy_cfg(), "perception", tmp_path, ToyModel(), ToyLoss(), ToyData(0), None, default_collate)
+
+
+# ---------------------------------------------------------------------------------------------- baselines
+
+def test_constant_velocity_straight_and_quarter_circle():
+    straight = constant_velocity_trajectory(torch.tensor([2.0]), torch.tensor([0.0]), 3, 0.5)
+    assert torch.allclose(straight[0], torch.tensor([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]]))
+    # radius 10 m (k = 0.1), speed chosen so that the arc after 1 step is a quarter circle: s = 5 pi
+    v = 5 * math.pi / 0.5
+    arc = constant_velocity_trajectory(torch.tensor([v]), torch.tensor([0.1]), 2, 0.5)
+    assert torch.allclose(arc[0, 0], torch.tensor([10.0, 10.0, math.pi / 2]), atol=1e-4)
+    assert torch.allclose(arc[0, 1], torch.tensor([0.0, 20.0, math.pi]), atol=1e-4)  # half circle
+    right = constant_velocity_trajectory(torch.tensor([v]), torch.tensor([-0.1]), 1, 0.5)
+    assert torch.allclose(right[0, 0], torch.tensor([10.0, -10.0, -math.pi / 2]), atol=1e-4)
+
+
+def test_ego_features_and_masked_l1():
+    f = ego_features(torch.tensor([5.0]), torch.tensor([-0.02]), torch.tensor([2]))
+    assert torch.allclose(f, torch.tensor([[0.5, -0.2, 0.0, 0.0, 1.0]]))
+    out = {"refined_trajectory": torch.zeros(1, 2, 3)}
+    batch = {"gt_trajectory": torch.tensor([[[1.0, 2.0, 3.0], [100.0, 100.0, 100.0]]]),
+             "gt_trajectory_mask": torch.tensor([[True, False]])}
+    assert EgoMLPLoss()(out, batch)["total"].item() == pytest.approx(2.0)  # (1 + 2 + 3) / 3
+
+
+def test_ego_mlp_shapes():
+    cfg = load_config("tiny")
+    out = EgoMLP(cfg)({"speed": torch.rand(4), "curvature": torch.zeros(4), "command": torch.tensor([0, 1, 2, 1])})
+    assert out["refined_trajectory"].shape == (4, cfg.planning.horizon, 3)
+
+
+def test_metrics_jsonl_is_json_per_line(tmp_path):
+    toy_trainer(tmp_path, toy_cfg(**{"optim.epochs": 1})).fit()
+    for line in (tmp_path / "metrics.jsonl").read_text().splitlines():
+        json.loads(line)
