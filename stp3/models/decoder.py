@@ -1,0 +1,82 @@
+"""BEV decoder (appendix "Decoders for BEV Representations").
+
+A shared trunk: ResNet-18's stem and first three stages (strides 2, 2, 4, 8; widths 64, 64, 128, 256; no max
+pool), then three x2 upsamplings, each added to the skip of the same resolution, back to full resolution with
+``model.decoder.trunk_channels`` channels; then heads of two convolutions (3x3-BN-ReLU, 1x1) each. Every frame is
+decoded (past, present and future, batched as B x S'); the HD-map head runs on the present frame only.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+
+from stp3.config import Config
+
+
+class _UpAdd(nn.Module):
+    """x2 bilinear upsampling, 3x3 conv-BN to the skip's channels, plus the skip."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.conv = nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x, skip):
+        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.conv(x) + skip
+
+
+def _head(c: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
+                         nn.Conv2d(c, cout, 1))
+
+
+class Decoder(nn.Module):
+    """forward(x (B, S', C, X, Y), present_index) -> dict:
+    'segmentation', 'pedestrian' (B, S', 2, X, Y) logits; 'hdmap' (B, 2L, X, Y) logits of the present frame
+    (2 per layer of ``data.hdmap_layers``); 'instance_center' (B, S', 1, X, Y) in [0, 1]; 'instance_offset',
+    'instance_flow' (B, S', 2, X, Y); 'costvolume' (B, S', X, Y). C = ``model.bev_channels``.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        cin = cfg.model.bev_channels
+        c = cfg.model.decoder.trunk_channels
+        res = torchvision.models.resnet18(weights=None)
+        self.stem = nn.Sequential(nn.Conv2d(cin, 64, 7, 2, 3, bias=False), res.bn1, res.relu)
+        self.layer1, self.layer2, self.layer3 = res.layer1, res.layer2, res.layer3
+        self.up3 = _UpAdd(256, 128)
+        self.up2 = _UpAdd(128, 64)
+        self.up1 = _UpAdd(64, c)
+        self.skip0 = nn.Conv2d(cin, c, 1)
+        self.heads = nn.ModuleDict({
+            "segmentation": _head(c, 2), "pedestrian": _head(c, 2), "hdmap": _head(c, 2 * len(cfg.data.hdmap_layers)),
+            "instance_center": _head(c, 1), "instance_offset": _head(c, 2), "instance_flow": _head(c, 2),
+            "costvolume": _head(c, 1)})
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B*, C, X, Y) -> (B*, trunk_channels, X, Y)."""
+        s1 = self.layer1(self.stem(x))  # /2, 64
+        s2 = self.layer2(s1)  # /4, 128
+        s3 = self.layer3(s2)  # /8, 256
+        return self.up1(self.up2(self.up3(s3, s2), s1), self.skip0(x))
+
+    def forward(self, x: torch.Tensor, present_index: int) -> dict[str, torch.Tensor]:
+        B, S = x.shape[:2]
+        feat = self.trunk(x.flatten(0, 1))
+        feat_s = feat.view(B, S, *feat.shape[1:])
+        out = {}
+        for name, head in self.heads.items():
+            if name == "hdmap":
+                out[name] = head(feat_s[:, present_index])
+                continue
+            y = head(feat)
+            y = y.view(B, S, *y.shape[1:])
+            if name == "instance_center":
+                y = torch.sigmoid(y)
+            elif name == "costvolume":
+                y = y[:, :, 0]
+            out[name] = y
+        return out

@@ -1,0 +1,185 @@
+"""The ST-P3 network: perception (EAA), prediction (dual pathway), BEV decoding and, in stage ``planning``,
+the planner (stp3.models.planning).
+
+``STP3(cfg, stage)``, stage in {"perception", "prediction", "planning"}:
+
+- perception: no future frames (F_m = 0), no planner;
+- prediction: F_m = ``cfg.time.n_future`` future frames;
+- planning: F_m = ``cfg.future_frames(True)`` = max(n_future, planning.horizon), and the planner.
+
+Parameter names are the same in every stage, so a checkpoint of one stage initialises the next (the planner's
+parameters are extra, under ``planner.``). In stage perception the present distribution and the predictor exist
+but are unused; their parameters are frozen (requires_grad False) so that optimizers and DDP skip them.
+
+``forward(batch) -> dict``; batch keys as in stp3/data/dataset.py (image, intrinsics, extrinsics,
+future_egomotion; in stage planning also command, speed, curvature, and in training gt_trajectory,
+gt_trajectory_mask). With S' = R + F_m, outputs:
+
+===================  ==========================  ===========================================================
+key                  shape                       meaning
+===================  ==========================  ===========================================================
+segmentation         (B, S', 2, X, Y)            vehicle logits
+pedestrian           (B, S', 2, X, Y)            pedestrian logits
+hdmap                (B, 2L, X, Y)               present-frame map logits, channels 2l, 2l+1 = layer l of
+                                                 ``data.hdmap_layers``
+instance_center      (B, S', 1, X, Y)            centerness in [0, 1] (sigmoid)
+instance_offset      (B, S', 2, X, Y)            offset to the instance centre (cells)
+instance_flow        (B, S', 2, X, Y)            flow to the next frame (cells)
+costvolume           (B, S', X, Y)               learned cost
+depth                (B, R, N, D, H_e, W_e)      depth logits (bins of ``lift.d_bound``)
+present_mu,          (B, latent)                 gaussian present distribution (F_m > 0)
+present_log_sigma
+present_log_prob     (B, latent, X, Y)           bernoulli present distribution (F_m > 0)
+planner outputs      see stp3.models.planning    stage planning only: 'trajectories' (B, K, T, 3), 'costs'
+                                                 (B, K), 'selected_trajectory', 'refined_trajectory'
+                                                 (B, T, 3) and the planner's training terms, unchanged
+===================  ==========================  ===========================================================
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from torch import nn
+
+from stp3.config import Config
+from stp3.errors import UserError
+from stp3.models.decoder import Decoder
+from stp3.models.distributions import build_distribution
+from stp3.models.encoder import Encoder
+from stp3.models.lift import bev_pool, frustum_to_present_ego, make_frustum, point_cells
+from stp3.models.prediction import DualPathwayPredictor
+from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
+
+log = logging.getLogger(__name__)
+
+STAGES = ("perception", "prediction", "planning")
+
+
+def future_frames_of_stage(cfg: Config, stage: str) -> int:
+    """F_m, the future frames the network predicts in ``stage``."""
+    if stage not in STAGES:
+        raise UserError(f"unknown stage '{stage}': use one of {', '.join(STAGES)}")
+    return {"perception": 0, "prediction": cfg.time.n_future, "planning": cfg.future_frames(True)}[stage]
+
+
+class STP3(nn.Module):
+    """The whole network; see the module docstring for the stages and the output keys."""
+
+    def __init__(self, cfg: Config, stage: str = "prediction"):
+        super().__init__()
+        self.cfg = cfg
+        self.stage = stage
+        self.n_future = future_frames_of_stage(cfg, stage)
+        self.receptive_field = cfg.time.receptive_field
+        self.bev_size = cfg.bev_size
+        self.encoder = Encoder(cfg)
+        self.temporal = TemporalModel(cfg)
+        self.distribution = build_distribution(cfg)
+        self.predictor = DualPathwayPredictor(cfg)
+        self.decoder = Decoder(cfg)
+        # the frustum depends on the config only: a buffer, but not in checkpoints
+        self.register_buffer("frustum", make_frustum(cfg), persistent=False)
+        if self.n_future == 0:
+            for p in list(self.distribution.parameters()) + list(self.predictor.parameters()):
+                p.requires_grad_(False)
+        self.planner = None
+        if stage == "planning":
+            from stp3.models.planning import Planner
+
+            self.planner = Planner(cfg)
+            layers = cfg.data.hdmap_layers
+            for name in ("drivable_area", "lane_divider"):
+                if name not in layers:
+                    log.warning("hdmap layer '%s' is not in data.hdmap_layers: the planner gets zeros for it", name)
+            self.front_camera = cfg.image.cameras.index(cfg.planning.front_camera)
+
+    # ------------------------------------------------------------------------------------------------ parts
+
+    def _check_batch(self, batch: dict) -> None:
+        for key in ("image", "intrinsics", "extrinsics", "future_egomotion"):
+            if key not in batch:
+                raise UserError(f"batch has no '{key}' (see stp3/data/dataset.py for the batch keys)")
+        img = batch["image"]
+        R, N = self.receptive_field, self.cfg.n_cameras
+        H, W = self.cfg.image.final_dim
+        if img.ndim != 6 or tuple(img.shape[1:]) != (R, N, 3, H, W):
+            raise UserError(f"batch 'image' has shape {tuple(img.shape)}, expected (B, {R}, {N}, 3, {H}, {W}) "
+                            "for this config")
+        if batch["future_egomotion"].shape[1] < R - 1:
+            raise UserError(f"batch 'future_egomotion' has {batch['future_egomotion'].shape[1]} frames, "
+                            f"need at least {R - 1}")
+
+    def perceive(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Encoder + lift + EAA + temporal model.
+
+        -> (states (B, R, C_bev, X, Y), image features (B, R, N, C, H_e, W_e), depth logits (B, R, N, D, H_e, W_e)).
+        """
+        img = batch["image"]
+        B, R, N = img.shape[:3]
+        feat, depth_logits = self.encoder(img.flatten(0, 2))
+        feat = feat.view(B, R, N, *feat.shape[1:])
+        depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
+        with torch.no_grad():  # geometry has no parameters
+            points = frustum_to_present_ego(self.frustum, batch["intrinsics"].float(), batch["extrinsics"].float(),
+                                            batch["future_egomotion"].float())
+            cell, valid = point_cells(points, self.cfg)
+        bev = bev_pool(feat, depth_logits.softmax(3), cell, valid, self.bev_size)
+        x = accumulate(bev, self.cfg.model.temporal.accumulation_alpha)
+        ego6 = past_egomotion_channels(batch["future_egomotion"].float(), R)
+        return self.temporal(x, ego6), feat, depth_logits
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        """batch (stp3/data/dataset.py keys) -> outputs (module docstring)."""
+        self._check_batch(batch)
+        R = self.receptive_field
+        states, feat, depth_logits = self.perceive(batch)
+        out: dict[str, torch.Tensor] = {}
+        if self.n_future > 0:
+            latent, params = self.distribution(states[:, -1])
+            out.update(params)
+            future = self.predictor(states, latent, self.n_future)
+            states = torch.cat([states, future], 1)
+        out.update(self.decoder(states, R - 1))
+        out["depth"] = depth_logits
+        if self.planner is not None:
+            out.update(self.plan(out, feat, batch))
+        return out
+
+    def planner_inputs(self, out: dict, feat: torch.Tensor, batch: dict) -> dict[str, torch.Tensor]:
+        """The planner's inputs from the decoded outputs (shapes in stp3.models.planning.Planner).
+
+        occupancy (B, T, X, Y) = 1 - (1 - p_vehicle)(1 - p_pedestrian) at frames R..R+T-1 (pedestrians only when
+        ``semantic.use_pedestrian``); drivable, lane_divider (B, X, Y) present-frame probabilities (zeros when the
+        layer is not in ``data.hdmap_layers``); cost_volume (B, T, X, Y); front_feature (B, C, H_e, W_e).
+        """
+        R, T = self.receptive_field, self.cfg.planning.horizon
+        p = out["segmentation"][:, R: R + T].softmax(2)[:, :, 1]
+        if self.cfg.semantic.use_pedestrian:
+            p_ped = out["pedestrian"][:, R: R + T].softmax(2)[:, :, 1]
+            p = 1 - (1 - p) * (1 - p_ped)
+        layers = self.cfg.data.hdmap_layers
+        hd = out["hdmap"]
+        B, _, X, Y = hd.shape
+
+        def layer(name):
+            if name not in layers:
+                return hd.new_zeros(B, X, Y)
+            i = layers.index(name)
+            return hd[:, 2 * i: 2 * i + 2].softmax(1)[:, 1]
+
+        return {"occupancy": p, "drivable": layer("drivable_area"), "lane_divider": layer("lane_divider"),
+                "cost_volume": out["costvolume"][:, R: R + T], "front_feature": feat[:, R - 1, self.front_camera]}
+
+    def plan(self, out: dict, feat: torch.Tensor, batch: dict) -> dict[str, torch.Tensor]:
+        """Run the planner; returns its output dict unchanged."""
+        for key in ("speed", "curvature", "command"):
+            if key not in batch:
+                raise UserError(f"batch has no '{key}', needed by the planning stage")
+        inp = self.planner_inputs(out, feat, batch)
+        gt = batch.get("gt_trajectory") if self.training else None
+        gt_mask = batch.get("gt_trajectory_mask") if self.training else None
+        return self.planner(inp["occupancy"], inp["drivable"], inp["lane_divider"], inp["cost_volume"],
+                            batch["speed"], batch["curvature"], batch["command"].long(), inp["front_feature"],
+                            gt_trajectory=gt, gt_mask=gt_mask)
