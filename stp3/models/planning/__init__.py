@@ -1,0 +1,59 @@
+"""ST-P3's planner: trajectory sampler, cost function, min-cost selection, GRU refinement, planning loss.
+
+Public interface (others code against it)::
+
+    from stp3.models.planning import Planner, planning_loss, sample_trajectories, TrajectoryCost
+
+``Planner(cfg)`` (nn.Module). ``forward(occupancy, drivable, lane_divider, cost_volume, speed, curvature, command,
+front_feature, gt_trajectory=None, gt_mask=None) -> dict``. Inputs, all in the present ego frame (DESIGN.md:
+x forward, y left, BEV axis -2 = x, axis -1 = y, cell i = floor((x - x_min) / res)), T = cfg.planning.horizon,
+(X, Y) = cfg.bev_size:
+
+==============  ==================  ==========================================================================
+occupancy       (B, T, X, Y)        occupancy probability in [0, 1] (vehicles or pedestrians), future frames
+                                    1..T (frame t scores step t)
+drivable        (B, X, Y)           drivable-area probability in [0, 1]
+lane_divider    (B, X, Y)           lane-divider probability in [0, 1]
+cost_volume     (B, T, X, Y)        learned cost (raw head output; clipped to [0, cost.learned_clip] here)
+speed           (B,)                m/s; curvature (B,) 1/m, left positive
+command         (B,) long           LEFT 0 / FORWARD 1 / RIGHT 2 (stp3.geometry)
+front_feature   (B, C, H_e, W_e)    encoder features of the front camera, C = cfg.model.encoder.out_channels
+gt_trajectory   (B, T, 3)           expert (x, y, yaw), optional; gt_mask (B, T) bool valid steps
+==============  ==================  ==========================================================================
+
+Outputs (K = cfg.planning.n_samples // 3, the trajectories of the command's group):
+
+===================  ============  ===================================================================
+trajectories         (B, K, T, 3)  sampled (x, y, yaw) rear-axle poses at dt..T dt
+valid                (B, K) bool   False for stop trajectories filling an otherwise empty group
+costs                (B, K)        total cost f = sum of the terms over the T steps
+cost_terms           {term: (B,K)} each weighted term of stp3.models.planning.cost.TERMS, summed over steps
+cost_steps           (B, K, T)     total cost per step (the planning loss masks it with gt_mask)
+selected_trajectory  (B, T, 3)     min-cost trajectory of the command's group
+selected_index       (B,) long     its index in ``trajectories``
+refined_trajectory   (B, T, 3)     the GRU's refinement of the selected trajectory
+expert_cost          (B,)          with gt_trajectory: f of the expert over its valid steps
+expert_cost_steps    (B, T)        with gt_trajectory: the expert's total cost per step
+===================  ============  ===================================================================
+
+``planning_loss(outputs, gt_trajectory, gt_mask) -> {'planning_margin', 'planning_l1'}`` (scalars, mean over
+the batch): max over samples of relu(f(expert) - f(tau) + L1(expert, tau)) over valid steps, and smooth L1
+between the refined trajectory and the expert over valid steps.
+
+``sample_trajectories(speed, curvature, cfg, generator=None, params=None) -> (trajectories (B, 3, K, T, 3),
+valid (B, 3, K))``: the trajectory set of every command group (see sampler.py).
+
+``TrajectoryCost(cfg)(trajectories (B, K, T, 3), occupancy, drivable, lane_divider, cost_volume, speed)
+-> {term: (B, K, T)}``: every weighted term per step (see cost.py for definitions and signs).
+"""
+
+from stp3.models.planning.cost import TERMS, TrajectoryCost, trajectory_kinematics
+from stp3.models.planning.loss import planning_loss
+from stp3.models.planning.planner import Planner
+from stp3.models.planning.refine import TrajectoryRefiner
+from stp3.models.planning.sampler import command_groups, draw_sampler_params, sample_trajectories
+
+__all__ = [
+    "Planner", "planning_loss", "sample_trajectories", "TrajectoryCost", "TrajectoryRefiner", "TERMS",
+    "trajectory_kinematics", "command_groups", "draw_sampler_params",
+]

@@ -1,0 +1,198 @@
+"""The planning cost f = f_o + f_v + f_r of ST-P3, vectorized over batch x samples x time.
+
+Every term is returned per step, weighted by ``cfg.planning.cost`` (CostWeights), as (B, K, T); a trajectory's
+cost is the sum over its (valid) steps. Maps are read at a fixed set of sample points per pose (a grid of cell
+midpoints inside the rotated ego rectangle, spacing half a BEV cell) by gathering the cell that contains each
+point (cell i = floor((x - x_min) / res), DESIGN.md). Area terms are integrals over the rectangle in m^2 (mean of
+the map over the points times the rectangle's area), so that their scale does not depend on the BEV resolution.
+
+Terms (sign and monotonicity, all per step t = 1..T):
+
+- ``safety`` >= 0: w_safety * (A_0(occ_t) + v_t * A_lambda(occ_t)), A_0 the occupied area under the footprint
+  (length x width, centre ``ego.rear_axle_to_center`` ahead of the rear axle, rotated by yaw), A_lambda under the
+  footprint inflated by ``safety_lambda`` m on every side, v_t the step speed. Non-decreasing in occupancy.
+- ``headway`` >= 0: w_headway * occupied drivable area (occ_t * drivable) of the box of ego width from the front
+  bumper to L = max(headway_min, v_t * headway_time) ahead. Non-decreasing in occupancy.
+- ``lane`` >= 0: w_lane * integral over the footprint of exp(-d / lane_sigma), d the distance (m) to the nearest
+  lane divider: a soft distance transform (max over a window of 3 sigma of divider(q) * exp(-|p - q| / sigma)),
+  equal to the exact transform's exp(-d / sigma) on a binary divider map and differentiable in the probabilities.
+  Non-decreasing in the divider map.
+- ``drivable`` >= 0: w_drivable * area of the footprint outside the drivable area (1 - drivable). Non-increasing
+  in the drivable map.
+- ``learned`` in [0, w_learned * learned_clip]: w_learned * mean over the footprint of the cost volume clipped to
+  [0, learned_clip] (unit-free: its scale is learned). Non-decreasing in the cost volume.
+- ``lateral_acc``, ``longitudinal_acc``, ``jerk`` >= 0: weights times the squares of v_t * yaw rate, of the
+  longitudinal acceleration and of its rate (finite differences at dt, the first from the current speed).
+- ``progress`` <= 0 for forward motion: -w_progress * (x_t - x_(t-1)); its sum over steps is -w * x_T.
+
+Outside the BEV grid nothing is known: occupancy, divider and cost volume read 0 and drivable reads 1.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from stp3.geometry import BEVGrid
+
+TERMS = ("safety", "headway", "lane", "drivable", "learned", "lateral_acc", "longitudinal_acc", "jerk", "progress")
+
+
+def _rectangle_points(length: float, width: float, spacing: float, x_offset: float = 0.0) -> torch.Tensor:
+    """Midpoints of a grid covering a length x width rectangle centred at (x_offset, 0): (P, 2) body frame."""
+    nl = max(1, math.ceil(length / spacing - 1e-9))
+    nw = max(1, math.ceil(width / spacing - 1e-9))
+    u = (torch.arange(nl, dtype=torch.float64) + 0.5) / nl * length - length / 2 + x_offset
+    w = (torch.arange(nw, dtype=torch.float64) + 0.5) / nw * width - width / 2
+    return torch.stack(torch.meshgrid(u, w, indexing="ij"), -1).reshape(-1, 2)
+
+
+def trajectory_kinematics(trajectories: torch.Tensor, speed: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
+    """Finite-difference kinematics of trajectories starting at the rear axle (0, 0, 0).
+
+    trajectories: (B, K, T, 3) (x, y, yaw); speed: (B,) current speed (m/s). Returns (B, K, T) tensors:
+    ``step`` (B, K, T, 2) displacement over each step, ``v`` step speed |step| / dt, ``a_lon`` longitudinal
+    acceleration (the first from the current speed, half a step earlier), ``a_lat`` v * yaw rate, ``jerk``
+    (0 at the first step).
+    """
+    xy = trajectories[..., :2]
+    prev = torch.cat([torch.zeros_like(xy[..., :1, :]), xy[..., :-1, :]], -2)
+    step = xy - prev
+    # sqrt with an epsilon: gradients stay finite for standing trajectories
+    v = torch.sqrt((step ** 2).sum(-1) + 1e-12) / dt
+    v0 = speed.to(v.dtype)[:, None, None].expand_as(v[..., :1])
+    a_first = (v[..., :1] - v0) / (dt / 2)  # v_1 is the mean speed over [0, dt], i.e. at dt / 2
+    a_lon = torch.cat([a_first, (v[..., 1:] - v[..., :-1]) / dt], -1)
+    jerk = torch.cat([torch.zeros_like(a_lon[..., :1]), (a_lon[..., 1:] - a_lon[..., :-1]) / dt], -1)
+    yaw = trajectories[..., 2]
+    dyaw = yaw - torch.cat([torch.zeros_like(yaw[..., :1]), yaw[..., :-1]], -1)
+    dyaw = torch.atan2(torch.sin(dyaw), torch.cos(dyaw))  # wrap to (-pi, pi]
+    return {"step": step, "v": v, "a_lon": a_lon, "a_lat": v * dyaw / dt, "jerk": jerk}
+
+
+class TrajectoryCost(nn.Module):
+    """f(tau) per step and per term; see the module docstring for every term's definition and sign.
+
+    No learnable parameters: the weights come from ``cfg.planning.cost`` (the learned part is the cost volume).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.grid = BEVGrid.from_config(cfg.bev)
+        self.w = cfg.planning.cost
+        self.dt = float(cfg.time.dt)
+        ego = cfg.ego
+        res_x, res_y = float(self.grid.resolution[0]), float(self.grid.resolution[1])
+        self.res = (res_x, res_y)
+        self.lower = (float(self.grid.lower[0]), float(self.grid.lower[1]))
+        spacing = min(res_x, res_y) / 2
+        lam = float(self.w.safety_lambda)
+        self.ego_length, self.ego_width = float(ego.length), float(ego.width)
+        self.front = float(ego.rear_axle_to_center) + ego.length / 2  # front bumper ahead of the rear axle
+        self.register_buffer("footprint", _rectangle_points(ego.length, ego.width, spacing, ego.rear_axle_to_center)
+                             .float(), persistent=False)
+        self.register_buffer("inflated", _rectangle_points(ego.length + 2 * lam, ego.width + 2 * lam, spacing,
+                                                           ego.rear_axle_to_center).float(), persistent=False)
+        self.area = ego.length * ego.width
+        self.area_inflated = (ego.length + 2 * lam) * (ego.width + 2 * lam)
+        # headway box: unit length along x (scaled by L per pose), ego width across; length sampled at the
+        # spacing of the longest box at 20 m/s
+        l_cap = max(self.w.headway_min, 20.0 * self.w.headway_time)
+        nh = max(1, math.ceil(l_cap / spacing))
+        across = _rectangle_points(spacing, ego.width, spacing)[:, 1]  # (nw,) lateral midpoints
+        u = (torch.arange(nh, dtype=torch.float64) + 0.5) / nh
+        unit = torch.stack(torch.meshgrid(u, across, indexing="ij"), -1).reshape(-1, 2)
+        self.register_buffer("headway_unit", unit.float(), persistent=False)
+        # soft distance transform window: taps within 3 sigma, weights exp(-distance / sigma)
+        sigma = float(self.w.lane_sigma)
+        self.lane_radius = (max(1, math.ceil(3 * sigma / res_x)), max(1, math.ceil(3 * sigma / res_y)))
+        rx, ry = self.lane_radius
+        di = torch.arange(-rx, rx + 1, dtype=torch.float64) * res_x
+        dj = torch.arange(-ry, ry + 1, dtype=torch.float64) * res_y
+        dist = torch.sqrt(di[:, None] ** 2 + dj[None, :] ** 2)
+        self.register_buffer("lane_kernel", torch.exp(-dist / max(sigma, 1e-6)).reshape(-1).float(),
+                             persistent=False)
+
+    # ------------------------------------------------------------------------------------------- maps
+
+    def lane_cost_map(self, lane_divider: torch.Tensor) -> torch.Tensor:
+        """Soft exp(-d / sigma) of the distance d to the nearest divider: (B, X, Y) in [0, 1] -> (B, X, Y)."""
+        B, X, Y = lane_divider.shape
+        rx, ry = self.lane_radius
+        padded = F.pad(lane_divider[:, None], (ry, ry, rx, rx))  # zeros: no divider outside the grid
+        windows = F.unfold(padded, kernel_size=(2 * rx + 1, 2 * ry + 1))  # (B, taps, X * Y)
+        return (windows * self.lane_kernel[None, :, None].to(windows.dtype)).amax(1).reshape(B, X, Y)
+
+    def _poses_to_points(self, trajectories: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
+        """Body-frame points to the present ego frame. trajectories (B, K, T, 3); body (P, 2) or (B, K, T, P, 2)
+        -> (B, K, T, P, 2)."""
+        x, y, yaw = (trajectories[..., i, None] for i in range(3))
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        bx, by = body[..., 0], body[..., 1]
+        return torch.stack([x + c * bx - s * by, y + s * bx + c * by], -1)
+
+    def _cells(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points (..., 2) m -> flat cell index i * Y + j (...,) long (0 where outside) and inside mask (...,)."""
+        X, Y = self.grid.size
+        i = torch.floor((points[..., 0] - self.lower[0]) / self.res[0]).long()
+        j = torch.floor((points[..., 1] - self.lower[1]) / self.res[1]).long()
+        inside = (i >= 0) & (i < X) & (j >= 0) & (j < Y)
+        return torch.where(inside, i * Y + j, torch.zeros_like(i)), inside
+
+    @staticmethod
+    def _read(maps: torch.Tensor, flat: torch.Tensor, inside: torch.Tensor, outside: float,
+              per_step: bool) -> torch.Tensor:
+        """Gather maps (B, T, X, Y) (per_step: step t reads frame t) or (B, X, Y) at flat indices (B, K, T, P)."""
+        B, K, T, P = flat.shape
+        if per_step:
+            XY = maps.shape[-2] * maps.shape[-1]
+            flat = flat + (torch.arange(T, device=flat.device) * XY)[None, None, :, None]
+        values = torch.gather(maps.reshape(B, -1), 1, flat.reshape(B, -1)).reshape(B, K, T, P)
+        return torch.where(inside, values, torch.full_like(values, outside))
+
+    # ------------------------------------------------------------------------------------------- cost
+
+    def forward(self, trajectories: torch.Tensor, occupancy: torch.Tensor, drivable: torch.Tensor,
+                lane_divider: torch.Tensor, cost_volume: torch.Tensor, speed: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Weighted cost terms per step.
+
+        trajectories: (B, K, T, 3) (x, y, yaw) rear-axle poses at dt..T dt; occupancy, cost_volume: (B, T, X, Y)
+        (frame t for step t); drivable, lane_divider: (B, X, Y) in [0, 1]; speed: (B,) m/s.
+        Returns {term: (B, K, T)} for every name in TERMS.
+        """
+        w = self.w
+        traj = trajectories.to(occupancy.dtype)
+        kin = trajectory_kinematics(traj, speed, self.dt)
+        v = kin["v"]
+
+        flat0, in0 = self._cells(self._poses_to_points(traj, self.footprint))
+        occ0 = self._read(occupancy, flat0, in0, 0.0, True).mean(-1)
+        flat1, in1 = self._cells(self._poses_to_points(traj, self.inflated))
+        occ1 = self._read(occupancy, flat1, in1, 0.0, True).mean(-1)
+        out = {"safety": w.safety * (occ0 * self.area + v * occ1 * self.area_inflated)}
+
+        # headway box: from the front bumper to L ahead, L from the step speed
+        L = torch.clamp(v * w.headway_time, min=w.headway_min)
+        hx = self.front + self.headway_unit[:, 0] * L[..., None]  # (B, K, T, Ph)
+        body = torch.stack([hx, self.headway_unit[:, 1].expand_as(hx)], -1)
+        flath, inh = self._cells(self._poses_to_points(traj, body))
+        ahead = self._read(occupancy, flath, inh, 0.0, True) * self._read(drivable, flath, inh, 1.0, False)
+        out["headway"] = w.headway * ahead.mean(-1) * L * self.ego_width
+
+        if w.lane != 0:
+            lane = self._read(self.lane_cost_map(lane_divider), flat0, in0, 0.0, False).mean(-1)
+            out["lane"] = w.lane * lane * self.area
+        else:
+            out["lane"] = torch.zeros_like(v)
+        out["drivable"] = w.drivable * (1 - self._read(drivable, flat0, in0, 1.0, False)).mean(-1) * self.area
+        learned = cost_volume.clamp(0.0, w.learned_clip)
+        out["learned"] = w.learned * self._read(learned, flat0, in0, 0.0, True).mean(-1)
+
+        out["lateral_acc"] = w.lateral_acc * kin["a_lat"] ** 2
+        out["longitudinal_acc"] = w.longitudinal_acc * kin["a_lon"] ** 2
+        out["jerk"] = w.jerk * kin["jerk"] ** 2
+        out["progress"] = -w.progress * kin["step"][..., 0]
+        return out
