@@ -151,6 +151,7 @@ class PlanningConfig:
     n_samples: int = 1800  # trajectories sampled, split over LEFT / FORWARD / RIGHT
     max_acceleration: float = 3.0
     max_curvature: float = 0.25
+    max_lateral_acceleration: float = 4.0  # m/s^2: bounds sampled curvature at speed (kappa <= a / v^2)
     gru_hidden: int = 256
     front_camera: str = "CAM_FRONT"
     command_threshold: float = 2.0  # m of lateral offset that makes LEFT / RIGHT
