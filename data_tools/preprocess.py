@@ -1,0 +1,330 @@
+"""`stp3 preprocess`: nuScenes -> one HDF5 file per scene + manifest.json (schema in stp3/data/cache.py).
+
+Orchestration: scene selection by split and shard, resume (complete files of the same config hash are skipped,
+partial ones redone), worker processes (forked after the devkit tables and maps are loaded, so they share them),
+per-sample skipping of missing / corrupt inputs, and the final summary.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from data_tools import depth as depth_mod
+from data_tools import labels as labels_mod
+from data_tools import nuscenes as nu
+from stp3.config import Config, config_hash, config_to_dict
+from stp3.data import cache
+from stp3.data.dataset import encode_jpeg, read_image, resize_crop
+from stp3.errors import UserError
+from stp3.geometry import BEVGrid, egomotion
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PreprocessOptions:
+    dataroot: str
+    version: str
+    out: str
+    splits: tuple[str, ...] = ("train", "val")
+    workers: int = 0  # 0 or 1: in this process
+    shard: tuple[int, int] = (0, 1)  # (k, n), 0 <= k < n: scenes k, k + n, k + 2n, ...
+    sweeps: int | None = None  # None: cfg.depth.sweeps
+    cache_images: bool | None = None  # None: cfg.data.cache_images
+    progress: bool = True
+
+
+@dataclass
+class Summary:
+    scenes_total: int = 0
+    scenes_done: int = 0
+    scenes_skipped_complete: int = 0
+    samples: int = 0
+    samples_skipped: int = 0
+    seconds: float = 0.0
+    bytes_on_disk: int = 0
+    speed_sources: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'k/n' -> (k, n) with 0 <= k < n."""
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise UserError(f"--shard must be k/n with integers 0 <= k < n, got '{text}'") from None
+    if not (n >= 1 and 0 <= k < n):
+        raise UserError(f"--shard must be k/n with 0 <= k < n, got '{text}'")
+    return k, n
+
+
+def effective_config(cfg: Config, opts: PreprocessOptions) -> Config:
+    """The config with the run's options folded in, so that the cache's config hash covers them."""
+    cfg = copy.deepcopy(cfg)
+    if opts.sweeps is not None:
+        cfg.depth.sweeps = int(opts.sweeps)
+    if opts.cache_images is not None:
+        cfg.data.cache_images = bool(opts.cache_images)
+    if cfg.depth.sweeps < 1:
+        raise UserError(f"--sweeps must be >= 1, got {cfg.depth.sweeps}")
+    return cfg
+
+
+def cache_config_hash(cfg: Config, version: str) -> str:
+    d = {k: config_to_dict(cfg)[k] for k in cache.CACHE_CONFIG_SECTIONS}
+    d["version"] = version
+    d["schema_version"] = cache.SCHEMA_VERSION
+    return config_hash(d)
+
+
+# ---------------------------------------------------------------------------------------------- one scene
+
+class SceneBuilder:
+    """Everything needed to turn scenes into cache files; built once, shared by forked workers."""
+
+    def __init__(self, nusc, cfg: Config, opts: PreprocessOptions, maps: dict, can, chash: str):
+        self.nusc, self.cfg, self.opts, self.maps, self.can, self.chash = nusc, cfg, opts, maps, can, chash
+        self.grid = BEVGrid.from_config(cfg.bev)
+        self.cameras = list(cfg.image.cameras)
+        self.dataroot = Path(opts.dataroot)
+
+    def _sample_inputs(self, sample: dict, cams: list[nu.CameraInfo]):
+        """Images (JPEG bytes or None) and sparse depth per camera; UserError for a missing / corrupt file."""
+        cfg = self.cfg
+        jpegs = []
+        for cam in cams:
+            p = self.dataroot / cam.path
+            img = read_image(p)  # full decode: a truncated JPEG must not slip through
+            if img.shape[:2] != cam.size:
+                raise UserError(f"image {p} is {img.shape[1]}x{img.shape[0]}, sample_data says "
+                                f"{cam.size[1]}x{cam.size[0]}")
+            jpegs.append(encode_jpeg(resize_crop(img, cfg.image), cfg.image.jpeg_quality)
+                         if cfg.data.cache_images else None)
+        pts_world = None
+        uvd = []
+        for name, cam in zip(self.cameras, cams):
+            dense = depth_mod.released_dense_path(self.dataroot, name, cam.path) if cfg.depth.use_released_dense \
+                else None
+            if dense is not None and dense.is_file():
+                try:
+                    uvd.append(depth_mod.dense_to_sparse(np.load(dense), cam.size))
+                except (OSError, ValueError) as e:
+                    raise UserError(f"dense depth map {dense} is corrupt ({e})") from None
+                continue
+            if pts_world is None:
+                pts_world = depth_mod.sweeps_to_world(nu.lidar_sweeps(self.nusc, sample, cfg.depth.sweeps))
+            uvd.append(depth_mod.project_to_camera(pts_world, cam.cam_to_world, cam.K, cam.size))
+        source = "released_dense" if cfg.depth.use_released_dense and pts_world is None else "lidar"
+        return jpegs, uvd, source
+
+    def build(self, scene: dict, split: str, on_sample=None) -> tuple[cache.SceneData, list[dict]]:
+        nusc, cfg, grid = self.nusc, self.cfg, self.grid
+        samples = nu.scene_samples(nusc, scene)
+        n, N = len(samples), len(self.cameras)
+        X, Y = grid.size
+        L = len(cfg.data.hdmap_layers)
+        log_rec = nusc.get("log", scene["log_token"])
+        nmap = self.maps[log_rec["location"]]
+        A: dict[str, Any] = {
+            "sample_token": [s["token"] for s in samples],
+            "timestamp": np.array([s["timestamp"] for s in samples], dtype=np.int64),
+            "valid": np.ones(n, dtype=bool),
+            "ego_pose": np.zeros((n, 4, 4)),
+            "camera/intrinsics": np.zeros((n, N, 3, 3), np.float32),
+            "camera/extrinsics": np.zeros((n, N, 4, 4), np.float32),
+            "camera/size": np.zeros((n, N, 2), np.int32),
+            "camera/path": [[""] * N for _ in range(n)],
+            "labels/segmentation": np.zeros((n, X, Y), np.uint8),
+            "labels/pedestrian": np.zeros((n, X, Y), np.uint8),
+            "labels/instance": np.zeros((n, X, Y), np.int32),
+            "hdmap": np.zeros((n, L, X, Y), np.uint8),
+            "depth/index": np.zeros((n, N, 2), np.int64),
+        }
+        inst_ids: dict[str, int] = {}
+        box_cols: dict[str, list] = {k: [] for k in ("sample_index", "instance_id", "category", "visibility",
+                                                       "center", "size", "yaw")}
+        uvd_all: list[np.ndarray] = []
+        n_pts = 0
+        jpeg = [[b""] * N for _ in range(n)] if cfg.data.cache_images else None
+        skipped: list[dict] = []
+        depth_sources = set()
+        for i, s in enumerate(samples):
+            pose = nu.sample_ego_pose(nusc, s)
+            A["ego_pose"][i] = pose
+            cams = nu.sample_cameras(nusc, s, self.cameras, pose)
+            for j, c in enumerate(cams):
+                A["camera/intrinsics"][i, j] = c.K
+                A["camera/extrinsics"][i, j] = c.extrinsics
+                A["camera/size"][i, j] = c.size
+                A["camera/path"][i][j] = c.path
+            anns = [a for a in nu.sample_annotations(nusc, s) if labels_mod.category_class(a.category)]
+            for a in anns:  # scene instance ids in order of first appearance
+                inst_ids.setdefault(a.instance_token, len(inst_ids) + 1)
+            if anns:
+                center, yaw = labels_mod.boxes_to_ego(np.stack([a.translation for a in anns]),
+                                                      np.array([a.yaw for a in anns]), pose)
+                size = np.stack([a.size for a in anns])
+                cat = np.array([labels_mod.category_class(a.category) for a in anns], np.uint8)
+                ids = np.array([inst_ids[a.instance_token] for a in anns], np.int32)
+                vis = np.array([a.visibility for a in anns], np.uint8)
+            else:
+                center, size = np.zeros((0, 3)), np.zeros((0, 3))
+                yaw, cat, ids, vis = np.zeros(0), np.zeros(0, np.uint8), np.zeros(0, np.int32), np.zeros(0, np.uint8)
+            for k, v in zip(("sample_index", "instance_id", "category", "visibility", "center", "size", "yaw"),
+                            (np.full(len(anns), i, np.int32), ids, cat, vis, center, size, yaw)):
+                box_cols[k].append(v)
+            r = labels_mod.label_rasters(grid, center, size, yaw, cat, ids)
+            for k in ("segmentation", "pedestrian", "instance"):
+                A[f"labels/{k}"][i] = r[k]
+            if L:
+                A["hdmap"][i] = labels_mod.map_layers(nmap, pose, grid, cfg.data.hdmap_layers)
+            try:
+                jp, uvd, src = self._sample_inputs(s, cams)
+                depth_sources.add(src)
+            except UserError as e:
+                # never a silently wrong sample: mark it, keep its (correct) pose for the time axis
+                log.warning("skipping sample %s of %s: %s", s["token"], scene["name"], e)
+                skipped.append({"sample_token": s["token"], "reason": str(e)})
+                A["valid"][i] = False
+                jp, uvd = [b""] * N, [np.zeros((0, 3), np.float32)] * N
+            for j, p in enumerate(uvd):
+                A["depth/index"][i, j] = (n_pts, len(p))
+                n_pts += len(p)
+                uvd_all.append(p)
+            if jpeg is not None:
+                jpeg[i] = jp
+            if on_sample is not None:
+                on_sample()
+        A["depth/uvd"] = np.concatenate(uvd_all, 0) if uvd_all else np.zeros((0, 3), np.float32)
+        A["future_egomotion"] = np.tile(np.eye(4), (n, 1, 1))
+        for i in range(n - 1):
+            A["future_egomotion"][i] = egomotion(A["ego_pose"][i], A["ego_pose"][i + 1])
+        can = nu.can_speed_curvature(self.can, scene["name"], A["timestamp"])
+        speed_source = "can_bus" if can is not None else "ego_pose"
+        if can is None:
+            can = nu.pose_speed_curvature(A["ego_pose"], A["timestamp"])
+        A["speed"] = np.asarray(can[0], np.float32)
+        A["curvature"] = np.asarray(can[1], np.float32)
+        A["boxes/center"] = np.concatenate(box_cols["center"]).astype(np.float32).reshape(-1, 3)
+        A["boxes/size"] = np.concatenate(box_cols["size"]).astype(np.float32).reshape(-1, 3)
+        for k, dt in (("sample_index", np.int32), ("instance_id", np.int32), ("category", np.uint8),
+                      ("visibility", np.uint8), ("yaw", np.float32)):
+            A[f"boxes/{k}"] = np.concatenate(box_cols[k]).astype(dt)
+        A["instance_token"] = list(inst_ids)
+        attrs = {
+            "scene_name": scene["name"], "scene_token": scene["token"], "split": split,
+            "location": log_rec["location"], "config": config_to_dict(cfg), "config_hash": self.chash,
+            "devkit_version": nu.devkit_version(), "version": self.opts.version, "speed_source": speed_source,
+            "hdmap_layers": list(cfg.data.hdmap_layers), "cameras": self.cameras,
+            "images_cached": bool(cfg.data.cache_images), "image_final_dim": list(cfg.image.final_dim),
+            "image_resize_scale": float(cfg.image.resize_scale), "image_top_crop": int(cfg.image.top_crop),
+            "sweeps": int(cfg.depth.sweeps), "depth_source": ",".join(sorted(depth_sources)) or "none",
+            "skipped": skipped,
+        }
+        arrays = {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in A.items()}
+        return cache.SceneData(arrays=arrays, attrs=attrs, jpeg=jpeg), skipped
+
+    def run_scene(self, scene: dict, split: str, on_sample=None) -> dict[str, Any]:
+        out = Path(self.opts.out)
+        final = cache.scene_file(out, scene["name"])
+        for stale in out.glob(f"{final.name}.tmp-*"):  # left by a killed run of this scene
+            stale.unlink(missing_ok=True)
+        data, skipped = self.build(scene, split, on_sample)
+        cache.write_scene(final, data)
+        return {"scene": scene["name"], "n": len(data.arrays["sample_token"]), "skipped": len(skipped),
+                "speed_source": data.attrs["speed_source"]}
+
+
+# ---------------------------------------------------------------------------------------------- workers
+
+_BUILDER: SceneBuilder | None = None
+
+
+def _worker(job: tuple[dict, str]) -> dict[str, Any]:
+    assert _BUILDER is not None
+    return _BUILDER.run_scene(*job)
+
+
+def run_preprocess(cfg: Config, opts: PreprocessOptions) -> Summary:
+    """Preprocess the chosen splits / shard of a nuScenes dataroot into ``opts.out``. Returns the summary."""
+    global _BUILDER
+    t0 = time.perf_counter()
+    cfg = effective_config(cfg, opts)
+    labels_mod.check_layers(cfg.data.hdmap_layers)
+    nusc = nu.open_dataset(opts.dataroot, opts.version)
+    scenes = nu.select_scenes(nusc, list(opts.splits))
+    if not scenes:
+        raise UserError(f"no scene of split(s) {list(opts.splits)} in {opts.dataroot}/{opts.version}")
+    k, n = opts.shard
+    scenes = scenes[k::n]
+    out = Path(opts.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create the output folder {out}: {e.strerror}") from None
+    if not os.access(out, os.W_OK):
+        raise UserError(f"output folder {out} is not writable")
+    locations = sorted({nusc.get("log", s["log_token"])["location"] for s, _ in scenes})
+    maps = {loc: nu.open_map(opts.dataroot, loc) for loc in locations} if cfg.data.hdmap_layers else \
+        {loc: None for loc in locations}
+    can = nu.open_can_bus(opts.dataroot)
+    chash = cache_config_hash(cfg, opts.version)
+    summary = Summary(scenes_total=len(scenes))
+    todo = []
+    for s, sp in scenes:
+        if cache.is_complete(cache.scene_file(out, s["name"]), chash):
+            summary.scenes_skipped_complete += 1
+        else:
+            todo.append((s, sp))
+    n_todo = sum(s["nbr_samples"] for s, _ in todo)
+    builder = SceneBuilder(nusc, cfg, opts, maps, can, chash)
+    bar = tqdm(total=n_todo, unit="sample", desc="preprocess", disable=not opts.progress)
+    results = []
+    try:
+        if opts.workers > 1 and len(todo) > 1:
+            _BUILDER = builder  # inherited by the forked workers: the devkit tables are not reloaded
+            ctx = mp.get_context("fork")
+            with ctx.Pool(min(opts.workers, len(todo))) as pool:
+                for r in pool.imap_unordered(_worker, todo):
+                    bar.update(r["n"])
+                    results.append(r)
+        else:
+            for s, sp in todo:
+                results.append(builder.run_scene(s, sp, on_sample=lambda: bar.update(1)))
+    finally:
+        bar.close()
+        _BUILDER = None
+    cache.write_manifest(out, extra={"version": opts.version, "dataroot": str(Path(opts.dataroot).resolve()),
+                                     "devkit_version": nu.devkit_version(), "config": config_to_dict(cfg)})
+    summary.scenes_done = len(results)
+    summary.samples = sum(r["n"] for r in results)
+    summary.samples_skipped = sum(r["skipped"] for r in results)
+    for r in results:
+        summary.speed_sources[r["speed_source"]] = summary.speed_sources.get(r["speed_source"], 0) + 1
+    summary.seconds = time.perf_counter() - t0
+    summary.bytes_on_disk = sum(p.stat().st_size for p in out.glob("*.h5"))
+    return summary
+
+
+def check(cache_dir: str | Path) -> list[cache.CheckResult]:
+    """Validate every scene file of a cache (stp3 preprocess --check)."""
+    cache_dir = Path(cache_dir)
+    if not cache_dir.is_dir():
+        raise UserError(f"cache folder {cache_dir} does not exist")
+    res = cache.check_cache(cache_dir)
+    if not res:
+        raise UserError(f"no scene files (*.h5) in {cache_dir}; run stp3 preprocess --out {cache_dir}")
+    return res
