@@ -13,7 +13,7 @@ from torch.utils.data import default_collate
 
 from stp3.config import load_config
 from stp3.errors import UserError
-from stp3.models.baselines import EgoMLP, EgoMLPLoss, constant_velocity_trajectory, ego_features
+from stp3.models.baselines import EgoMLP, EgoMLPLoss, ego_features
 from stp3.training import (
     EpochSampler,
     Trainer,
@@ -221,18 +221,6 @@ def test_empty_training_set_is_a_user_error(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- baselines
-
-def test_constant_velocity_straight_and_quarter_circle():
-    straight = constant_velocity_trajectory(torch.tensor([2.0]), torch.tensor([0.0]), 3, 0.5)
-    assert torch.allclose(straight[0], torch.tensor([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]]))
-    # radius 10 m (k = 0.1), speed chosen so that the arc after 1 step is a quarter circle: s = 5 pi
-    v = 5 * math.pi / 0.5
-    arc = constant_velocity_trajectory(torch.tensor([v]), torch.tensor([0.1]), 2, 0.5)
-    assert torch.allclose(arc[0, 0], torch.tensor([10.0, 10.0, math.pi / 2]), atol=1e-4)
-    assert torch.allclose(arc[0, 1], torch.tensor([0.0, 20.0, math.pi]), atol=1e-4)  # half circle
-    right = constant_velocity_trajectory(torch.tensor([v]), torch.tensor([-0.1]), 1, 0.5)
-    assert torch.allclose(right[0, 0], torch.tensor([10.0, -10.0, -math.pi / 2]), atol=1e-4)
-
 
 def test_ego_features_and_masked_l1():
     f = ego_features(torch.tensor([5.0]), torch.tensor([-0.02]), torch.tensor([2]))

@@ -2,9 +2,9 @@
 
 - :class:`EgoMLP`: (speed, curvature, command one-hot) -> future trajectory (T, 3), trained with L1
   (``stp3 train --stage ego-mlp``).
-- :func:`constant_velocity_trajectory`: the present speed and curvature held for T steps (no training).
+The constant-velocity / constant-motion baselines need no training and live in stp3.metrics.planning.
 
-Both produce trajectories in the DESIGN.md convention: (x, y, yaw) of the future rear-axle poses in the present
+Trajectories are in the DESIGN.md convention: (x, y, yaw) of the future rear-axle poses in the present
 ego frame at dt, 2 dt, ..., T dt.
 """
 
@@ -66,22 +66,3 @@ class EgoMLPLoss(nn.Module):
         mask = batch["gt_trajectory_mask"].to(pred.dtype)[..., None].expand_as(pred)
         l1 = ((pred - gt).abs() * mask).sum() / mask.sum().clamp(min=1.0)
         return {"l1": l1, "total": l1}
-
-
-def constant_velocity_trajectory(speed: torch.Tensor, curvature: torch.Tensor, horizon: int,
-                                 dt: float) -> torch.Tensor:
-    """Hold the present speed and curvature: arcs of a circle (straight line when curvature = 0).
-
-    speed (B,) m/s, curvature (B,) 1/m -> (B, T, 3) poses (x, y, yaw) at t = dt, ..., T dt in the present frame.
-    Along an arc of length s = v t and curvature k: yaw = k s, x = sin(k s) / k, y = (1 - cos(k s)) / k,
-    with the k -> 0 limit (x = s, y = k s^2 / 2) used where |k s| is tiny to avoid 0 / 0.
-    """
-    t = torch.arange(1, horizon + 1, dtype=torch.float64, device=speed.device) * dt  # (T,)
-    s = speed.double()[:, None] * t  # (B, T)
-    k = curvature.double()[:, None].expand_as(s)
-    yaw = k * s
-    small = yaw.abs() < 1e-6
-    k_safe = torch.where(small, torch.ones_like(k), k)
-    x = torch.where(small, s, torch.sin(yaw) / k_safe)
-    y = torch.where(small, 0.5 * k * s * s, (1 - torch.cos(yaw)) / k_safe)
-    return torch.stack([x, y, yaw], -1).to(torch.float32)

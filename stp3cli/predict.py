@@ -1,0 +1,69 @@
+"""`stp3 predict`: a checkpoint over one scene -> frame PNGs, optional MP4, predictions.json."""
+
+from __future__ import annotations
+
+import click
+
+
+def cache_one_scene(checkpoint, dataroot, version, scene, out):
+    """Preprocess one scene of a dataroot into ``out`` with the checkpoint's config (data_tools' SceneBuilder)."""
+    from pathlib import Path
+
+    from data_tools import nuscenes as nu
+    from data_tools import preprocess as pp
+    from stp3.data import cache
+    from stp3.errors import UserError
+    from stp3.training import checkpoint_config, load_checkpoint
+
+    cfg = checkpoint_config(load_checkpoint(checkpoint), checkpoint)
+    cfg.data.cache_images = False  # images are read from the dataroot
+    opts = pp.PreprocessOptions(dataroot=str(dataroot), version=version, out=str(out), progress=False)
+    cfg = pp.effective_config(cfg, opts)
+    nusc = nu.open_dataset(opts.dataroot, opts.version)
+    record = next((s for s in nusc.scene if s["name"] == scene), None)
+    if record is None:
+        raise UserError(f"scene '{scene}' is not in {dataroot}/{version}")
+    split = next((sp for s, sp in nu.select_scenes(nusc, list(nu.SPLITS)) if s["name"] == scene), "unknown")
+    location = nusc.get("log", record["log_token"])["location"]
+    maps = {location: nu.open_map(opts.dataroot, location) if cfg.data.hdmap_layers else None}
+    builder = pp.SceneBuilder(nusc, cfg, opts, maps, nu.open_can_bus(opts.dataroot),
+                              pp.cache_config_hash(cfg, version))
+    builder.run_scene(record, split)
+    cache.write_manifest(Path(out), extra={"version": version, "dataroot": str(Path(dataroot).resolve()),
+                                           "config": pp.config_to_dict(cfg)})
+
+
+@click.command("predict")
+@click.option("--checkpoint", required=True, type=click.Path(), help="ST-P3 checkpoint (planning stage for plans).")
+@click.option("--cache", "cache_dir", type=click.Path(), default=None, help="Cache folder (stp3 preprocess).")
+@click.option("--dataroot", type=click.Path(), default=None,
+              help="nuScenes dataroot: the scene is preprocessed into a temporary cache (or images are read here).")
+@click.option("--version", default=None, help="nuScenes version with --dataroot, e.g. v1.0-mini.")
+@click.option("--scene", required=True, help="Scene name, e.g. scene-0103.")
+@click.option("--out", "out_dir", type=click.Path(), default=None, help="Output folder (default predict_<scene>).")
+@click.option("--video", is_flag=True, help="Also write an MP4 of the frames.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None)
+@click.option("--no-progress", is_flag=True, help="No tqdm bar.")
+def predict(checkpoint, cache_dir, dataroot, version, scene, out_dir, video, device, no_progress):
+    """Per frame: six cameras with the plan drawn into CAM_FRONT, BEV panels, cost map; predictions.json."""
+    from stp3.errors import UserError
+    from stp3.inference import predict_scene
+
+    out_dir = out_dir or f"predict_{scene}"
+    if cache_dir is not None:
+        result = predict_scene(checkpoint, cache_dir, scene, out_dir, video=video, dataroot=dataroot, device=device,
+                               progress=not no_progress)
+    elif dataroot is not None:
+        if version is None:
+            raise UserError("--dataroot needs --version (e.g. v1.0-mini)")
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="stp3_predict_") as tmp:
+            cache_one_scene(checkpoint, dataroot, version, scene, tmp)
+            result = predict_scene(checkpoint, tmp, scene, out_dir, video=video, dataroot=dataroot, device=device,
+                                   progress=not no_progress)
+    else:
+        raise UserError("pass --cache CACHE or --dataroot D --version V")
+    click.echo(f"{scene}: {len(result['frames'])} frames -> {out_dir}/frames"
+               + (f", video {out_dir}/{result['video']}" if result.get("video") else "")
+               + f", {out_dir}/predictions.json")
