@@ -1,1 +1,46 @@
-"""Session fixture building the small synthetic world (owned by the synthetic-world code)."""
+"""Session fixtures building the small synthetic worlds once per test session (owned by the synthetic-world code).
+
+- ``synth_world``: 4 scenes x 16 samples at 400x225, seed 0, v1.0-mini (scene-0103 is the val scene), random
+  routes with turns, stops and speed changes.
+- ``synth_world_scenarios``: 3 scenes "straight", "left_turn", "right_turn", 12 samples each at 400x225, seed 1,
+  one intermediate LIDAR_TOP sweep per keyframe interval.
+
+Each yields a ``SynthWorld``: ``.dataroot`` (Path), ``.version``, ``.summary`` (the WorldSummary: truth per scene
+and sample, map layers, re-rendering; see data_tools/synthetic/__init__.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from data_tools.synthetic import WorldSummary, generate_world
+
+
+@dataclass
+class SynthWorld:
+    dataroot: Path
+    version: str
+    summary: WorldSummary
+
+    @property
+    def world(self) -> WorldSummary:
+        return self.summary
+
+
+@pytest.fixture(scope="session")
+def synth_world(tmp_path_factory) -> SynthWorld:
+    root = tmp_path_factory.mktemp("synth") / "world"
+    summary = generate_world(root, version="v1.0-mini", n_scenes=4, samples_per_scene=16, image_size=(400, 225),
+                             seed=0)
+    return SynthWorld(root, "v1.0-mini", summary)
+
+
+@pytest.fixture(scope="session")
+def synth_world_scenarios(tmp_path_factory) -> SynthWorld:
+    root = tmp_path_factory.mktemp("synth_scenarios") / "world"
+    summary = generate_world(root, version="v1.0-mini", n_scenes=3, samples_per_scene=12, image_size=(400, 225),
+                             seed=1, lidar_sweeps=1, scenarios=["straight", "left_turn", "right_turn"])
+    return SynthWorld(root, "v1.0-mini", summary)

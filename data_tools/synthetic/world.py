@@ -1,0 +1,600 @@
+"""The synthetic world: a grid city, its agents and the ego's route, as continuous functions of time.
+
+World frame: x east, y north, z up, metres, origin at the south-west corner of the map canvas (all coordinates
+positive, like nuScenes maps). Traffic drives on the right. Everything here is truth: the writer turns it into
+nuScenes tables and the renderer draws it; tests compare both against these objects.
+
+Road geometry (per road, across it from the centre line): 2 lanes of 3.5 m each way, then a 2.5 m parking strip
+(drivable), then a 3.5 m sidewalk. Intersections are squares of the road's drivable width, with a zebra crossing on
+each arm lying on the sidewalk band's extension.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+LOCATIONS = ("boston-seaport", "singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown")
+
+LANE_WIDTH = 3.5
+N_LANES = 2  # per direction
+PARKING = 2.5
+SIDEWALK = 3.5
+HALF_WIDTH = N_LANES * LANE_WIDTH + PARKING  # drivable half width of a road (m)
+CROSSWALK = SIDEWALK  # crossing band width along the road
+
+EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT, EGO_CENTER_AHEAD = 4.084, 1.85, 1.56, 1.44
+DT = 0.05  # motion integration step (s)
+KEYFRAME_DT = 0.5
+
+SCENARIOS = ("straight", "left_turn", "right_turn", "random")
+
+
+# ---------------------------------------------------------------------------------------------- categories
+
+@dataclass(frozen=True)
+class Kind:
+    category: str
+    size_mean: tuple  # (length, width, height)
+    size_jitter: tuple
+    colours: tuple  # RGB palette for the body
+
+
+CAR = Kind("vehicle.car", (4.5, 1.9, 1.6), (0.4, 0.1, 0.15),
+           ((200, 30, 30), (30, 60, 200), (230, 200, 20), (20, 160, 60), (160, 40, 180), (240, 120, 20),
+            (20, 180, 190), (120, 70, 30)))
+TRUCK = Kind("vehicle.truck", (7.0, 2.5, 3.0), (0.8, 0.1, 0.3), ((250, 250, 250), (60, 90, 140), (180, 30, 90)))
+BUS = Kind("vehicle.bus.rigid", (11.0, 2.9, 3.3), (0.8, 0.05, 0.1), ((230, 60, 40), (40, 120, 220)))
+PEDESTRIAN = Kind("human.pedestrian.adult", (0.7, 0.65, 1.75), (0.1, 0.1, 0.1),
+                  ((255, 0, 128), (0, 200, 255), (255, 160, 0), (140, 255, 0), (110, 0, 255)))
+BARRIER = Kind("movable_object.barrier", (0.5, 2.0, 1.0), (0.0, 0.2, 0.05), ((255, 90, 0), (255, 255, 80)))
+CONE = Kind("movable_object.trafficcone", (0.4, 0.4, 0.75), (0.05, 0.05, 0.1), ((255, 110, 0),))
+
+KINDS = {k.category: k for k in (CAR, TRUCK, BUS, PEDESTRIAN, BARRIER, CONE)}
+
+
+# ---------------------------------------------------------------------------------------------- city
+
+@dataclass
+class Building:
+    center: np.ndarray  # (2,)
+    size: np.ndarray  # (3,) length (x), width (y), height
+    colour: tuple
+
+
+@dataclass
+class City:
+    """A grid of ``n_roads`` x ``n_roads`` roads ``block`` metres apart, ``margin`` metres of land around."""
+
+    n_roads: int = 5
+    block: float = 60.0
+    margin: float = 45.0
+    buildings: list = field(default_factory=list)
+
+    @property
+    def road_coords(self) -> np.ndarray:
+        """(n_roads,) x of the north-south roads (= y of the east-west roads)."""
+        return self.margin + self.block * np.arange(self.n_roads)
+
+    @property
+    def size(self) -> float:
+        """Side of the square canvas (m)."""
+        return 2 * self.margin + self.block * (self.n_roads - 1)
+
+    def intersection(self, i: int, j: int) -> np.ndarray:
+        c = self.road_coords
+        return np.array([c[i], c[j]], dtype=np.float64)
+
+    def inside(self, i: int, j: int) -> bool:
+        return 0 <= i < self.n_roads and 0 <= j < self.n_roads
+
+
+def make_city(rng: np.random.Generator, n_roads: int = 5, block: float = 60.0) -> City:
+    """A city with a few buildings per block (static, not annotated: scenery for the cameras and LiDAR)."""
+    city = City(n_roads=n_roads, block=block)
+    c = city.road_coords
+    edge = HALF_WIDTH + SIDEWALK + 2.0  # set back from the sidewalk
+    lo = np.concatenate([[edge], c + edge])
+    hi = np.concatenate([c - edge, [city.size - edge]])
+    for bx0, bx1 in zip(lo, hi):
+        for by0, by1 in zip(lo, hi):
+            # 2 x 2 buildings per block, with gaps so that streets are not canyons
+            xs = np.linspace(bx0, bx1, 3)
+            ys = np.linspace(by0, by1, 3)
+            for a in range(2):
+                for b in range(2):
+                    if rng.random() < 0.25:
+                        continue
+                    w = (xs[a + 1] - xs[a]) * rng.uniform(0.55, 0.85)
+                    d = (ys[b + 1] - ys[b]) * rng.uniform(0.55, 0.85)
+                    cx = 0.5 * (xs[a] + xs[a + 1])
+                    cy = 0.5 * (ys[b] + ys[b + 1])
+                    g = int(rng.integers(120, 215))
+                    tint = rng.integers(-25, 26, size=3)
+                    col = tuple(int(np.clip(g + t, 0, 255)) for t in tint)
+                    city.buildings.append(Building(np.array([cx, cy]), np.array([w, d, rng.uniform(6, 22)]), col))
+    return city
+
+
+# ---------------------------------------------------------------------------------------------- paths
+
+class Path:
+    """A planar curve sampled every ~0.2 m: positions (M, 2), cumulative arc length s (M,), heading (M,)."""
+
+    def __init__(self, points: np.ndarray):
+        pts = np.asarray(points, dtype=np.float64)
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        keep = np.concatenate([[True], seg > 1e-9])
+        self.xy = pts[keep]
+        d = np.diff(self.xy, axis=0)
+        self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(d, axis=1))])
+        head = np.arctan2(d[:, 1], d[:, 0])
+        self.heading = np.unwrap(np.concatenate([head, head[-1:]]))
+        # curvature per sample, used for speed limits and CAN bus steering
+        dh = np.gradient(self.heading, self.s) if len(self.s) > 2 else np.zeros_like(self.s)
+        self.curvature = dh
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc length s (T,) -> xy (T, 2), yaw (T,), curvature (T,); clamped to the path's ends."""
+        s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
+        x = np.interp(s, self.s, self.xy[:, 0])
+        y = np.interp(s, self.s, self.xy[:, 1])
+        yaw = np.interp(s, self.s, self.heading)
+        k = np.interp(s, self.s, self.curvature)
+        return np.stack([x, y], -1), yaw, k
+
+
+def _fillet_polyline(corners: list, radii: list, step: float = 0.2) -> np.ndarray:
+    """Polyline through ``corners`` (K, 2) with each interior corner replaced by a tangent arc of ``radii[k-1]``."""
+    corners = [np.asarray(c, dtype=np.float64) for c in corners]
+    out = [corners[0][None]]
+    cur = corners[0]
+    for k in range(1, len(corners) - 1):
+        a, b, c = corners[k - 1], corners[k], corners[k + 1]
+        d0 = (b - a) / np.linalg.norm(b - a)
+        d1 = (c - b) / np.linalg.norm(c - b)
+        turn = math.atan2(d0[0] * d1[1] - d0[1] * d1[0], float(d0 @ d1))
+        R = radii[k - 1]
+        tlen = R * math.tan(abs(turn) / 2)
+        p0 = b - d0 * tlen
+        out.append(_segment(cur, p0, step))
+        normal = np.array([-d0[1], d0[0]]) * np.sign(turn)  # towards the arc centre
+        centre = p0 + normal * R
+        a0 = math.atan2(p0[1] - centre[1], p0[0] - centre[0])
+        n = max(2, int(abs(turn) * R / step) + 1)
+        ang = a0 + np.linspace(0, turn, n)
+        out.append(np.stack([centre[0] + R * np.cos(ang), centre[1] + R * np.sin(ang)], -1))
+        cur = b + d1 * tlen
+    out.append(_segment(cur, corners[-1], step))
+    return np.concatenate(out, 0)
+
+
+def _segment(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
+    n = max(2, int(np.linalg.norm(b - a) / step) + 1)
+    return a[None] + (b - a)[None] * np.linspace(0, 1, n)[:, None]
+
+
+DIRS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S as grid steps
+
+
+def lane_route(city: City, start: tuple, heading_dir: int, turns: list, offset: float,
+               r_left: float, r_right: float, lead_in: float = 0.0) -> tuple[Path, list]:
+    """A lane-following path through the grid.
+
+    start = (i, j) intersection the vehicle leaves, heading_dir in 0..3 (E, N, W, S), turns = list of
+    "S"/"L"/"R" decisions at the following intersections, offset = lane centre distance right of the road
+    centre line. ``lead_in`` metres of the previous leg are prepended. Returns the path and the list of
+    (i, j, decision) actually taken (a decision leaving the grid is replaced by a turn that stays inside).
+    """
+    i, j = start
+    d = heading_dir
+    nodes = [(i, j, d)]
+    taken = []
+    for t in turns:
+        ni, nj = i + DIRS[d][0], j + DIRS[d][1]
+        if not city.inside(ni, nj):
+            break
+        i, j = ni, nj
+        options = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}
+        choice = t
+        order = [t] + [o for o in "SLR" if o != t]
+        for o in order:
+            nd = options[o]
+            if city.inside(i + DIRS[nd][0], j + DIRS[nd][1]):
+                choice = o
+                break
+        taken.append((i, j, choice, d, options[choice]))
+        d = options[choice]
+        nodes.append((i, j, d))
+    # one more leg to the next intersection (or the canvas edge) so the path does not end inside a turn
+    corners = []
+    radii = []
+    first = city.intersection(*start)
+    dvec = DIRS[heading_dir].astype(np.float64)
+    right = np.array([dvec[1], -dvec[0]])
+    corners.append(first - dvec * lead_in + right * offset)
+    for (ii, jj, choice, d_in, d_out) in taken:
+        if choice == "S":
+            continue
+        c = city.intersection(ii, jj)
+        dprev = DIRS[d_in].astype(np.float64)
+        dnext = DIRS[d_out].astype(np.float64)
+        rin = np.array([dprev[1], -dprev[0]])
+        rout = np.array([dnext[1], -dnext[0]])
+        # the lane lines before and after the turn meet at the corner: c + rin*o + dprev*a = c + rout*o + dnext*b
+        ab = np.linalg.solve(np.stack([dprev, -dnext], 1), (rout - rin) * offset)
+        corners.append(c + rin * offset + dprev * ab[0])
+        radii.append(r_left if choice == "L" else r_right)
+    last_i, last_j, last_d = nodes[-1]
+    dl = DIRS[last_d].astype(np.float64)
+    rl = np.array([dl[1], -dl[0]])
+    end = city.intersection(last_i, last_j) + dl * city.block + rl * offset
+    end = np.clip(end, 1.0, city.size - 1.0)
+    corners.append(end)
+    return Path(_fillet_polyline(corners, radii)), [t[:3] for t in taken]
+
+
+# ---------------------------------------------------------------------------------------------- motion
+
+@dataclass
+class Track:
+    """Motion along a path: arc length sampled on the time grid ``times`` (s)."""
+
+    path: Path
+    times: np.ndarray  # (T,)
+    s: np.ndarray  # (T,)
+    reverse_yaw: bool = False
+
+    def state(self, t) -> dict:
+        """t (K,) seconds -> dict xy (K, 2), yaw (K,), speed (K,), accel (K,), curvature (K,)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        s = np.interp(t, self.times, self.s)
+        v_grid = np.gradient(self.s, self.times) if len(self.times) > 1 else np.zeros(1)
+        a_grid = np.gradient(v_grid, self.times) if len(self.times) > 1 else np.zeros(1)
+        xy, yaw, k = self.path.at(s)
+        return {"xy": xy, "yaw": yaw, "speed": np.interp(t, self.times, v_grid),
+                "accel": np.interp(t, self.times, a_grid), "curvature": k}
+
+
+def speed_profile(path: Path, times: np.ndarray, target: np.ndarray, s0: float, v0: float,
+                  a_acc: float = 1.5, a_dec: float = 2.5, a_lat: float = 2.0) -> np.ndarray:
+    """Integrate speed along ``path`` on the time grid (T,) towards ``target`` (T,) m/s, limited by
+    acceleration and by curvature ahead (v <= sqrt(a_lat / |k|), braking in time). Returns s (T,)."""
+    ds = 0.25
+    sg = np.arange(0.0, path.length + ds, ds)
+    _, _, k = path.at(sg)
+    vlim = np.sqrt(a_lat / np.maximum(np.abs(k), 1e-4))
+    # braking envelope: limits are reachable with deceleration a_dec (backward recursion along s)
+    for m in range(len(sg) - 2, -1, -1):
+        vlim[m] = min(vlim[m], math.sqrt(vlim[m + 1] ** 2 + 2 * a_dec * ds))
+    s = np.empty_like(times)
+    s[0] = s0
+    v = v0
+    for n in range(1, len(times)):
+        dt = times[n] - times[n - 1]
+        lim = float(np.interp(s[n - 1], sg, vlim))
+        goal = min(target[n - 1], lim)
+        v = min(v + a_acc * dt, goal) if goal >= v else max(v - a_dec * dt, goal)
+        v = max(v, 0.0)
+        s[n] = s[n - 1] + v * dt
+    return s
+
+
+# ---------------------------------------------------------------------------------------------- agents
+
+@dataclass
+class Agent:
+    """One annotated object. size = (length, width, height); ``track`` None for static objects."""
+
+    index: int  # 1-based id in the id buffers
+    kind: Kind
+    size: np.ndarray
+    colour: tuple
+    track: Track | None = None
+    static_xy: np.ndarray | None = None
+    static_yaw: float = 0.0
+    parked: bool = False
+
+    def state(self, t) -> dict:
+        """t (K,) -> xy (K, 2), yaw (K,), speed (K,) (speed 0 for static objects)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        if self.track is None:
+            return {"xy": np.repeat(self.static_xy[None], len(t), 0), "yaw": np.full(len(t), self.static_yaw),
+                    "speed": np.zeros(len(t))}
+        st = self.track.state(t)
+        return {"xy": st["xy"], "yaw": st["yaw"], "speed": st["speed"]}
+
+    def velocity(self, t) -> np.ndarray:
+        """(K, 2) world-frame velocity."""
+        st = self.state(t)
+        return st["speed"][:, None] * np.stack([np.cos(st["yaw"]), np.sin(st["yaw"])], -1)
+
+    def attribute(self, t: float) -> str:
+        speed = float(self.state([t])["speed"][0])
+        if self.kind is PEDESTRIAN:
+            return "pedestrian.moving" if speed > 0.2 else "pedestrian.standing"
+        if self.kind.category.startswith("vehicle"):
+            if self.parked:
+                return "vehicle.parked"
+            return "vehicle.moving" if speed > 0.3 else "vehicle.stopped"
+        return ""
+
+
+def _rect_overlap(c1, yaw1, half1, c2, yaw2, half2, margin: float) -> np.ndarray:
+    """Separating-axis test of oriented rectangles over time: c (T, 2), yaw (T,), half (2,) -> (T,) bool."""
+    axes = []
+    for yaw in (yaw1, yaw2):
+        axes.append(np.stack([np.cos(yaw), np.sin(yaw)], -1))
+        axes.append(np.stack([-np.sin(yaw), np.cos(yaw)], -1))
+    d = c2 - c1
+    overlap = np.ones(len(d), dtype=bool)
+    u1, v1, u2, v2 = axes
+    for ax in axes:
+        r1 = half1[0] * np.abs(np.sum(u1 * ax, -1)) + half1[1] * np.abs(np.sum(v1 * ax, -1))
+        r2 = half2[0] * np.abs(np.sum(u2 * ax, -1)) + half2[1] * np.abs(np.sum(v2 * ax, -1))
+        overlap &= np.abs(np.sum(d * ax, -1)) <= r1 + r2 + margin
+    return overlap
+
+
+# ---------------------------------------------------------------------------------------------- scenes
+
+@dataclass
+class SceneWorld:
+    """One scene: the ego's track, the agents, keyframe times (s, relative) and absolute start (us)."""
+
+    index: int
+    name: str
+    location: str
+    scenario: str
+    ego: Track
+    agents: list
+    key_times: np.ndarray  # (K,) seconds from scene start
+    start_us: int
+    decisions: list  # (i, j, "S"/"L"/"R") of the ego route
+
+    def ego_state(self, t) -> dict:
+        return self.ego.state(t)
+
+    def ego_pose(self, t: float) -> np.ndarray:
+        """4x4 rear-axle ego -> world at time t (s): yaw only, z = 0."""
+        st = self.ego.state([t])
+        return planar_pose(st["xy"][0], float(st["yaw"][0]))
+
+    def timestamp(self, t: float) -> int:
+        """Absolute microseconds of scene time t (s)."""
+        return int(self.start_us + round(t * 1e6))
+
+    def boxes(self, t: float) -> dict:
+        """All agents at time t: index (A,), center (A, 3), size (A, 3) as (l, w, h), yaw (A,), velocity (A, 2)."""
+        if not self.agents:
+            z = np.zeros((0,))
+            return {"index": z.astype(int), "center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "yaw": z,
+                    "velocity": np.zeros((0, 2))}
+        xy, yaw, vel = [], [], []
+        for a in self.agents:
+            st = a.state([t])
+            xy.append(st["xy"][0])
+            yaw.append(st["yaw"][0])
+            vel.append(a.velocity([t])[0])
+        size = np.array([a.size for a in self.agents])
+        center = np.concatenate([np.array(xy), size[:, 2:3] / 2], 1)
+        return {"index": np.array([a.index for a in self.agents]), "center": center, "size": size,
+                "yaw": np.array(yaw), "velocity": np.array(vel)}
+
+
+def planar_pose(xy, yaw: float, z: float = 0.0) -> np.ndarray:
+    """(x, y), yaw -> 4x4 with rotation about z."""
+    T = np.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[0, 3], T[1, 3], T[2, 3] = xy[0], xy[1], z
+    return T
+
+
+def _time_grid(n_samples: int, pre: float, post: float) -> np.ndarray:
+    return np.arange(-pre, (n_samples - 1) * KEYFRAME_DT + post + DT, DT)
+
+
+def make_scene(city: City, rng: np.random.Generator, index: int, name: str, location: str,
+               n_samples: int, scenario: str, start_us: int) -> SceneWorld:
+    """Ego route + agents for one scene. ``scenario`` in SCENARIOS."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; use one of {SCENARIOS}")
+    pre, post = 1.0, 1.0  # seconds of motion before the first / after the last keyframe (sweeps, cameras)
+    times = _time_grid(n_samples, pre, post)
+    duration = times[-1] - times[0]
+    n = city.n_roads
+    ego_offset = LANE_WIDTH * 1.5  # right (outer) lane
+    if scenario == "straight":
+        v = 7.0
+        d = int(rng.integers(4))
+        start = _edge_start(n, d, rng)
+        path, taken = lane_route(city, start, d, ["S"] * n, ego_offset, 10.5, 6.0, lead_in=30.0)
+        s0 = 10.0
+        s = s0 + v * (times - times[0])
+    elif scenario in ("left_turn", "right_turn"):
+        v = 4.0
+        d = int(rng.integers(4))
+        turn = "L" if scenario == "left_turn" else "R"
+        # start one block before an inner intersection, turn there, mid-scene
+        for _ in range(100):
+            i, j = (int(x) for x in rng.integers(0, n, size=2))
+            d = int(rng.integers(4))
+            ni, nj = i + DIRS[d][0], j + DIRS[d][1]
+            nd = (d + 1) % 4 if turn == "L" else (d + 3) % 4
+            if city.inside(ni, nj) and city.inside(ni + DIRS[nd][0], nj + DIRS[nd][1]):
+                break
+        path, taken = lane_route(city, (i, j), d, [turn, "S"], ego_offset, 10.5, 6.0, lead_in=40.0)
+        # arc length of the turn's middle: where heading has changed by 45 degrees
+        h = np.abs(path.heading - path.heading[0])
+        s_mid = float(path.s[np.argmax(h >= np.pi / 4)])
+        t_mid = 0.5 * (n_samples - 1) * KEYFRAME_DT
+        s = s_mid + v * (times - t_mid)
+    else:
+        d = int(rng.integers(4))
+        start = (int(rng.integers(n)), int(rng.integers(n)))
+        turns = list(rng.choice(["S", "L", "R"], size=2 * n, p=[0.4, 0.3, 0.3]))
+        path, taken = lane_route(city, start, d, turns, ego_offset, 10.5, 6.0, lead_in=30.0)
+        # target speeds change every few seconds; sometimes a stop of 1.5-3 s
+        target = np.empty_like(times)
+        tcur = times[0]
+        level = rng.uniform(5, 10)
+        while tcur <= times[-1]:
+            seg = rng.uniform(2.0, 4.0)
+            m = (times >= tcur) & (times < tcur + seg)
+            target[m] = level
+            tcur += seg
+            level = 0.0 if (rng.random() < 0.3 and level > 0) else rng.uniform(3, 11)
+        s = speed_profile(path, times, target, s0=30.0, v0=float(target[0]) * 0.6)
+    if s[-1] > path.length - 1.0 or s[0] < 0:
+        raise RuntimeError(f"scene {name}: route too short for {duration:.1f} s (city too small)")
+    ego = Track(path, times, s)
+    scene = SceneWorld(index=index, name=name, location=location, scenario=scenario, ego=ego, agents=[],
+                       key_times=np.arange(n_samples) * KEYFRAME_DT, start_us=start_us, decisions=taken)
+    _populate(scene, city, rng, times)
+    return scene
+
+
+def _edge_start(n: int, d: int, rng: np.random.Generator) -> tuple:
+    k = int(rng.integers(1, n - 1)) if n > 2 else 0
+    return {0: (0, k), 1: (k, 0), 2: (n - 1, k), 3: (k, n - 1)}[d]
+
+
+def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np.ndarray) -> None:
+    """Moving vehicles, parked vehicles, pedestrians and barriers near the ego's route, without collisions."""
+    est = scene.ego.state(times)
+    ego_c = est["xy"] + EGO_CENTER_AHEAD * np.stack([np.cos(est["yaw"]), np.sin(est["yaw"])], -1)
+    placed = [(ego_c, est["yaw"], np.array([EGO_LENGTH / 2, EGO_WIDTH / 2]))]
+    agents = []
+    n = city.n_roads
+    near = est["xy"][:: max(1, len(times) // 8)]
+
+    def try_add(kind, size, colour, track=None, xy=None, yaw=0.0, parked=False, margin=0.6):
+        ag = Agent(index=len(agents) + 1, kind=kind, size=size, colour=colour, track=track,
+                   static_xy=xy, static_yaw=yaw, parked=parked)
+        st = ag.state(times)
+        half = size[:2] / 2
+        for c, y, h in placed:
+            # bounding circles first: most pairs are far apart at all times
+            if np.min(np.sum((c - st["xy"]) ** 2, -1)) > (np.hypot(*h) + np.hypot(*half) + margin) ** 2:
+                continue
+            if np.any(_rect_overlap(c, y, h, st["xy"], st["yaw"], half, margin)):
+                return False
+        placed.append((st["xy"], st["yaw"], half))
+        agents.append(ag)
+        return True
+
+    def sized(kind):
+        return np.array(kind.size_mean) + rng.uniform(-1, 1, 3) * np.array(kind.size_jitter)
+
+    def colour(kind):
+        return tuple(int(c) for c in kind.colours[int(rng.integers(len(kind.colours)))])
+
+    # moving vehicles: inner lanes, random routes starting close to the ego's positions
+    for _ in range(14):
+        p = near[int(rng.integers(len(near)))]
+        i = int(np.clip(np.argmin(np.abs(city.road_coords - p[0])) + rng.integers(-1, 2), 0, n - 1))
+        j = int(np.clip(np.argmin(np.abs(city.road_coords - p[1])) + rng.integers(-1, 2), 0, n - 1))
+        d = int(rng.integers(4))
+        if not city.inside(i + DIRS[d][0], j + DIRS[d][1]):
+            continue
+        kind = rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS])
+        path, _ = lane_route(city, (i, j), d, list(rng.choice(["S", "L", "R"], size=n)),
+                             LANE_WIDTH * 0.5, 7.0, 8.0, lead_in=float(rng.uniform(0, 30)))
+        v = rng.uniform(4, 10)
+        s = speed_profile(path, times, np.full(len(times), v), s0=float(rng.uniform(0, 20)), v0=v)
+        if s[-1] > path.length - 1:
+            continue
+        try_add(kind, sized(kind), colour(kind), track=Track(path, times, s))
+    # parked vehicles along the parking strips of roads near the ego
+    for _ in range(24):
+        p = near[int(rng.integers(len(near)))]
+        horizontal = rng.random() < 0.5
+        side = rng.choice([-1.0, 1.0])
+        c = city.road_coords
+        if horizontal:
+            y_road = c[np.argmin(np.abs(c - p[1]))]
+            x = p[0] + rng.uniform(-50, 50)
+            xy = np.array([x, y_road + side * (HALF_WIDTH - PARKING / 2)])
+            yaw = 0.0 if side < 0 else math.pi
+            along = x
+        else:
+            x_road = c[np.argmin(np.abs(c - p[0]))]
+            y = p[1] + rng.uniform(-50, 50)
+            xy = np.array([x_road + side * (HALF_WIDTH - PARKING / 2), y])
+            yaw = math.pi / 2 if side > 0 else -math.pi / 2
+            along = y
+        if np.min(np.abs(c - along)) < HALF_WIDTH + CROSSWALK + 3.0 or not (5 < along < city.size - 5):
+            continue
+        size = sized(CAR)
+        size[1] = min(size[1], PARKING - 0.4 + 0.5)
+        try_add(CAR, size, colour(CAR), xy=xy, yaw=yaw, parked=True, margin=0.3)
+    # pedestrians: walk on sidewalks between block corners and cross at crosswalks
+    a = HALF_WIDTH + SIDEWALK / 2
+    for _ in range(16):
+        p = near[int(rng.integers(len(near)))]
+        i = int(np.argmin(np.abs(city.road_coords - p[0])))
+        j = int(np.argmin(np.abs(city.road_coords - p[1])))
+        sx, sy = rng.choice([-1, 1]), rng.choice([-1, 1])
+        pts = [city.intersection(i, j) + a * np.array([sx, sy])]
+        for _step in range(3):
+            move = int(rng.integers(3))
+            if move == 0:
+                sx = -sx  # cross the north/south arm
+            elif move == 1:
+                sy = -sy  # cross the east/west arm
+            else:  # walk along the block side to the neighbouring intersection's corner
+                if rng.random() < 0.5 and city.inside(i + sx, j):
+                    i, sx = i + sx, -sx
+                elif city.inside(i, j + sy):
+                    j, sy = j + sy, -sy
+            pts.append(city.intersection(i, j) + a * np.array([sx, sy]))
+        path = Path(np.concatenate([_segment(pts[k], pts[k + 1], 0.2) for k in range(len(pts) - 1)]))
+        if path.length < 5:
+            continue
+        v = 0.0 if rng.random() < 0.15 else rng.uniform(1.0, 1.6)
+        s0 = float(rng.uniform(0, max(0.1, path.length - v * (times[-1] - times[0]) - 1)))
+        s = s0 + v * (times - times[0])
+        if s[-1] > path.length:
+            continue
+        try_add(PEDESTRIAN, sized(PEDESTRIAN), colour(PEDESTRIAN), track=Track(path, times, s), margin=0.3)
+    # barriers and cones in parking strips near intersections
+    for _ in range(5):
+        p = near[int(rng.integers(len(near)))]
+        c = city.road_coords
+        i = int(np.argmin(np.abs(c - p[0])))
+        j = int(np.argmin(np.abs(c - p[1])))
+        kind = BARRIER if rng.random() < 0.6 else CONE
+        arm = int(rng.integers(4))
+        dvec = DIRS[arm].astype(np.float64)
+        right = np.array([dvec[1], -dvec[0]])
+        xy = city.intersection(i, j) + dvec * (HALF_WIDTH + CROSSWALK + rng.uniform(2, 10)) \
+            + right * (HALF_WIDTH - PARKING / 2)
+        yaw = math.atan2(dvec[1], dvec[0]) + (math.pi / 2 if kind is BARRIER else 0.0)
+        if kind is BARRIER:
+            yaw = math.atan2(dvec[1], dvec[0])  # along the curb
+        try_add(kind, sized(kind), colour(kind), xy=xy, yaw=yaw, margin=0.2)
+    scene.agents = agents
+
+
+def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_samples: int,
+                      scenarios: list, base_us: int = 1_533_151_603_547_590) -> list:
+    """All scenes of a world; scene k's location cycles through LOCATIONS."""
+    scenes = []
+    for k, (name, sc) in enumerate(zip(names, scenarios)):
+        start_us = base_us + k * 3_600_000_000  # an hour apart
+        for attempt in range(20):
+            try:
+                scenes.append(make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc,
+                                         start_us))
+                break
+            except RuntimeError:
+                if attempt == 19:
+                    raise
+    return scenes
