@@ -88,24 +88,21 @@ class TrajectoryCost(nn.Module):
         res_x, res_y = float(self.grid.resolution[0]), float(self.grid.resolution[1])
         self.res = (res_x, res_y)
         self.lower = (float(self.grid.lower[0]), float(self.grid.lower[1]))
+        # footprint sampled at half a cell, the larger inflated and headway boxes at one cell
         spacing = min(res_x, res_y) / 2
+        self.spacing = 2 * spacing
         lam = float(self.w.safety_lambda)
         self.ego_length, self.ego_width = float(ego.length), float(ego.width)
         self.front = float(ego.rear_axle_to_center) + ego.length / 2  # front bumper ahead of the rear axle
         self.register_buffer("footprint", _rectangle_points(ego.length, ego.width, spacing, ego.rear_axle_to_center)
                              .float(), persistent=False)
-        self.register_buffer("inflated", _rectangle_points(ego.length + 2 * lam, ego.width + 2 * lam, spacing,
+        self.register_buffer("inflated", _rectangle_points(ego.length + 2 * lam, ego.width + 2 * lam, self.spacing,
                                                            ego.rear_axle_to_center).float(), persistent=False)
         self.area = ego.length * ego.width
         self.area_inflated = (ego.length + 2 * lam) * (ego.width + 2 * lam)
-        # headway box: unit length along x (scaled by L per pose), ego width across; length sampled at the
-        # spacing of the longest box at 20 m/s
-        l_cap = max(self.w.headway_min, 20.0 * self.w.headway_time)
-        nh = max(1, math.ceil(l_cap / spacing))
-        across = _rectangle_points(spacing, ego.width, spacing)[:, 1]  # (nw,) lateral midpoints
-        u = (torch.arange(nh, dtype=torch.float64) + 0.5) / nh
-        unit = torch.stack(torch.meshgrid(u, across, indexing="ij"), -1).reshape(-1, 2)
-        self.register_buffer("headway_unit", unit.float(), persistent=False)
+        # headway box: lateral midpoints across the ego width; the count along x follows the longest box
+        self.register_buffer("headway_across", _rectangle_points(self.spacing, ego.width, self.spacing)[:, 1].float(),
+                             persistent=False)
         # soft distance transform window: taps within 3 sigma, weights exp(-distance / sigma)
         sigma = float(self.w.lane_sigma)
         self.lane_radius = (max(1, math.ceil(3 * sigma / res_x)), max(1, math.ceil(3 * sigma / res_y)))
@@ -126,32 +123,42 @@ class TrajectoryCost(nn.Module):
         windows = F.unfold(padded, kernel_size=(2 * rx + 1, 2 * ry + 1))  # (B, taps, X * Y)
         return (windows * self.lane_kernel[None, :, None].to(windows.dtype)).amax(1).reshape(B, X, Y)
 
-    def _poses_to_points(self, trajectories: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
-        """Body-frame points to the present ego frame. trajectories (B, K, T, 3); body (P, 2) or (B, K, T, P, 2)
-        -> (B, K, T, P, 2)."""
-        x, y, yaw = (trajectories[..., i, None] for i in range(3))
+    def _pose_matrices(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """(B, K, T, 3) poses -> (B, K, T, 3, 2) affine maps A with [bx, by, 1] @ A = the body point's continuous
+        cell coordinates in the grid padded by one cell (i.e. (x - x_min) / res_x + 1, (y - y_min) / res_y + 1)."""
+        x, y, yaw = trajectories.unbind(-1)
         c, s = torch.cos(yaw), torch.sin(yaw)
-        bx, by = body[..., 0], body[..., 1]
-        return torch.stack([x + c * bx - s * by, y + s * bx + c * by], -1)
+        rx, ry = self.res
+        rows = [torch.stack([c / rx, s / ry], -1), torch.stack([-s / rx, c / ry], -1),
+                torch.stack([(x - self.lower[0]) / rx + 1, (y - self.lower[1]) / ry + 1], -1)]
+        return torch.stack(rows, -2)
 
-    def _cells(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Points (..., 2) m -> flat cell index i * Y + j (...,) long (0 where outside) and inside mask (...,)."""
+    def _flat_index(self, cells: torch.Tensor) -> torch.Tensor:
+        """Continuous padded cell coordinates (B, K, T, P, 2) -> flat index (B, K, T, P) long into the maps of
+        :meth:`_padded`; points outside the grid land on the padding ring, which holds the 'unknown' value."""
+        B, K, T, P, _ = cells.shape
         X, Y = self.grid.size
-        i = torch.floor((points[..., 0] - self.lower[0]) / self.res[0]).long()
-        j = torch.floor((points[..., 1] - self.lower[1]) / self.res[1]).long()
-        inside = (i >= 0) & (i < X) & (j >= 0) & (j < Y)
-        return torch.where(inside, i * Y + j, torch.zeros_like(i)), inside
+        hi = torch.tensor([X + 1.0, Y + 1.0], dtype=cells.dtype, device=cells.device)
+        cells = torch.minimum(torch.floor(cells).clamp_(min=0.0), hi)
+        stride = torch.tensor([Y + 2.0, 1.0], dtype=cells.dtype, device=cells.device)
+        flat = (cells @ stride).long()
+        # frame t for step t, then batch element b
+        per_t = (X + 2) * (Y + 2)
+        offset = (torch.arange(B, device=flat.device)[:, None] * T + torch.arange(T, device=flat.device)) * per_t
+        return flat + offset[:, None, :, None]
 
     @staticmethod
-    def _read(maps: torch.Tensor, flat: torch.Tensor, inside: torch.Tensor, outside: float,
-              per_step: bool) -> torch.Tensor:
-        """Gather maps (B, T, X, Y) (per_step: step t reads frame t) or (B, X, Y) at flat indices (B, K, T, P)."""
-        B, K, T, P = flat.shape
-        if per_step:
-            XY = maps.shape[-2] * maps.shape[-1]
-            flat = flat + (torch.arange(T, device=flat.device) * XY)[None, None, :, None]
-        values = torch.gather(maps.reshape(B, -1), 1, flat.reshape(B, -1)).reshape(B, K, T, P)
-        return torch.where(inside, values, torch.full_like(values, outside))
+    def _padded(maps: torch.Tensor) -> torch.Tensor:
+        """(B, T, X, Y[, C]) -> rows (B * T * (X + 2) * (Y + 2)[, C]), zero-padded by one cell in x and y."""
+        pad = (1, 1, 1, 1) if maps.ndim == 4 else (0, 0, 1, 1, 1, 1)
+        p = F.pad(maps, pad)
+        return p.reshape(-1, maps.shape[-1]) if maps.ndim == 5 else p.reshape(-1)
+
+    @staticmethod
+    def _read(rows: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+        """rows (N[, C]) at flat (B, K, T, P) -> mean over the P points (B, K, T[, C])."""
+        out = torch.index_select(rows, 0, flat.reshape(-1))
+        return out.reshape(*flat.shape, *rows.shape[1:]).mean(3)
 
     # ------------------------------------------------------------------------------------------- cost
 
@@ -168,29 +175,34 @@ class TrajectoryCost(nn.Module):
         kin = trajectory_kinematics(traj, speed, self.dt)
         v = kin["v"]
 
-        flat0, in0 = self._cells(self._poses_to_points(traj, self.footprint))
-        occ0 = self._read(occupancy, flat0, in0, 0.0, True).mean(-1)
-        flat1, in1 = self._cells(self._poses_to_points(traj, self.inflated))
-        occ1 = self._read(occupancy, flat1, in1, 0.0, True).mean(-1)
-        out = {"safety": w.safety * (occ0 * self.area + v * occ1 * self.area_inflated)}
+        T = traj.shape[2]
+        A = self._pose_matrices(traj)  # (B, K, T, 3, 2)
 
-        # headway box: from the front bumper to L ahead, L from the step speed
-        L = torch.clamp(v * w.headway_time, min=w.headway_min)
-        hx = self.front + self.headway_unit[:, 0] * L[..., None]  # (B, K, T, Ph)
-        body = torch.stack([hx, self.headway_unit[:, 1].expand_as(hx)], -1)
-        flath, inh = self._cells(self._poses_to_points(traj, body))
-        ahead = self._read(occupancy, flath, inh, 0.0, True) * self._read(drivable, flath, inh, 1.0, False)
-        out["headway"] = w.headway * ahead.mean(-1) * L * self.ego_width
+        def cells(body: torch.Tensor) -> torch.Tensor:  # body (P, 2) -> padded cell coordinates (B, K, T, P, 2)
+            return torch.cat([body, torch.ones_like(body[:, :1])], -1).to(A.dtype) @ A
 
-        if w.lane != 0:
-            lane = self._read(self.lane_cost_map(lane_divider), flat0, in0, 0.0, False).mean(-1)
-            out["lane"] = w.lane * lane * self.area
-        else:
-            out["lane"] = torch.zeros_like(v)
-        out["drivable"] = w.drivable * (1 - self._read(drivable, flat0, in0, 1.0, False)).mean(-1) * self.area
-        learned = cost_volume.clamp(0.0, w.learned_clip)
-        out["learned"] = w.learned * self._read(learned, flat0, in0, 0.0, True).mean(-1)
+        # channels read under the footprint; 'unknown' (padding, outside the grid) reads 0 in every one of them
+        lane = self.lane_cost_map(lane_divider) if w.lane != 0 else torch.zeros_like(drivable)
+        static = torch.stack([1 - drivable, lane], -1)[:, None].expand(-1, T, -1, -1, -1)
+        under = torch.cat([torch.stack([occupancy, cost_volume.clamp(0.0, w.learned_clip)], -1), static], -1)
+        foot = self._read(self._padded(under), self._flat_index(cells(self.footprint)))  # (B, K, T, 4)
+        occ1 = self._read(self._padded(occupancy), self._flat_index(cells(self.inflated)))
+        out = {"safety": w.safety * (foot[..., 0] * self.area + v * occ1 * self.area_inflated)}
 
+        # headway box: from the front bumper to L = max(headway_min, v * headway_time) ahead
+        L = torch.clamp(v * w.headway_time, min=w.headway_min)  # (B, K, T)
+        nh = max(1, math.ceil(float(L.detach().max()) / self.spacing - 1e-9))
+        u = (torch.arange(nh, dtype=A.dtype, device=A.device) + 0.5) / nh
+        base = torch.stack(torch.meshgrid(torch.full_like(u, self.front), self.headway_across.to(A.dtype),
+                                          indexing="ij"), -1).reshape(-1, 2)
+        along = u.repeat_interleave(self.headway_across.numel())  # (Ph,) fraction of L of each base point
+        hcells = cells(base) + along[:, None] * (L[..., None] * A[..., 0, :])[..., None, :]
+        ahead = self._read(self._padded(occupancy * drivable[:, None]), self._flat_index(hcells))
+        out["headway"] = w.headway * ahead * L * self.ego_width
+
+        out["lane"] = w.lane * foot[..., 3] * self.area
+        out["drivable"] = w.drivable * foot[..., 2] * self.area
+        out["learned"] = w.learned * foot[..., 1]
         out["lateral_acc"] = w.lateral_acc * kin["a_lat"] ** 2
         out["longitudinal_acc"] = w.longitudinal_acc * kin["a_lon"] ** 2
         out["jerk"] = w.jerk * kin["jerk"] ** 2

@@ -144,7 +144,7 @@ def sample_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg, gener
     group = command_groups(pool[:, :, -1, 1], pc.command_threshold)  # (B, M)
     member = group[:, None, :] == torch.arange(3, device=pool.device)[None, :, None]  # (B, 3, M)
     # members in priority order first, then non-members; the first K members (repeated when fewer) are kept
-    key = params.priority.to(pool.device)[None, None, :] + 2.0 * (~member)
+    key = params.priority.to(pool.device)[None, None, :] + 10.0 * (~member)  # priorities lie in [-3, 1)
     order = torch.argsort(key, dim=-1, stable=True)  # (B, 3, M)
     count = member.sum(-1, keepdim=True)  # (B, 3, 1)
     slot = torch.arange(k, device=pool.device)[None, None, :] % count.clamp(min=1)  # (B, 3, K)
