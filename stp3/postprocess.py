@@ -62,13 +62,27 @@ def group_pixels(centers: torch.Tensor, offset: torch.Tensor, foreground: torch.
     return out
 
 
+def unique_ids(ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sorted distinct values of a non-negative int64 tensor and each element's position among them.
+
+    ids: (...) int64 >= 0. Returns (U,) values and (...) int64 inverse, as torch.unique(return_inverse=True), but
+    by a bincount lookup table when the largest id is small (torch.unique sorts: much slower on BEV maps)."""
+    flat = ids.reshape(-1)
+    top = int(flat.max()) if flat.numel() else 0
+    if top >= 1 << 16:
+        u, inv = torch.unique(flat, return_inverse=True)
+        return u, inv.reshape(ids.shape)
+    present = torch.bincount(flat, minlength=top + 1) > 0
+    u = torch.nonzero(present).reshape(-1)
+    lut = torch.zeros(top + 1, dtype=torch.int64, device=ids.device)
+    lut[u] = torch.arange(len(u), device=ids.device)
+    return u, lut[ids]
+
+
 def _consecutive(ids: torch.Tensor) -> torch.Tensor:
     """Renumber the nonzero ids of (X, Y) to 1..K keeping their order; 0 stays 0."""
-    present = torch.unique(ids)
-    present = present[present > 0]
-    lut = torch.zeros(int(ids.max()) + 1 if ids.numel() else 1, dtype=torch.int64, device=ids.device)
-    lut[present] = torch.arange(1, len(present) + 1, device=ids.device)
-    return lut[ids]
+    u, inv = unique_ids(ids)
+    return inv + 1 if (len(u) == 0 or int(u[0]) != 0) else inv
 
 
 def instance_segmentation(center: torch.Tensor, offset: torch.Tensor, foreground: torch.Tensor,
@@ -122,7 +136,7 @@ def make_temporally_consistent(instance: torch.Tensor, flow: torch.Tensor,
         largest = int(out[b, 0].max())
         for t in range(S - 1):
             prev = out[b, t]
-            prev_ids = torch.unique(prev)
+            prev_ids = unique_ids(prev)[0]
             prev_ids = prev_ids[prev_ids > 0]
             nxt = instance[b, t + 1]
             n_next = int(nxt.max())
@@ -178,5 +192,5 @@ def static_instances(present: torch.Tensor, n_frames: int) -> torch.Tensor:
     return present[:, None].expand(-1, n_frames, -1, -1).clone()
 
 
-__all__: List[str] = ["find_instance_centers", "group_pixels", "instance_segmentation", "instance_means",
+__all__: List[str] = ["unique_ids", "find_instance_centers", "group_pixels", "instance_segmentation", "instance_means",
                       "make_temporally_consistent", "predict_instances", "static_instances"]

@@ -21,7 +21,7 @@ import torch
 from stp3.errors import UserError
 from stp3.metrics import CounterMetric, safe_ratio
 from stp3.metrics.segmentation import BinaryIoU, logits_to_mask
-from stp3.postprocess import predict_instances, static_instances
+from stp3.postprocess import predict_instances, static_instances, unique_ids
 
 
 def match_instances(pred: torch.Tensor, gt: torch.Tensor, iou_threshold: float = 0.5):
@@ -29,8 +29,8 @@ def match_instances(pred: torch.Tensor, gt: torch.Tensor, iou_threshold: float =
 
     pred, gt: (X, Y) int64 ids, 0 = background. Returns (gt_ids (M,), pred_ids (M,), ious (M,) float64) of the
     matched pairs, and the ids present in each frame: (gt_present (G,), pred_present (P,))."""
-    g_ids, g_inv = torch.unique(gt.reshape(-1), return_inverse=True)
-    p_ids, p_inv = torch.unique(pred.reshape(-1), return_inverse=True)
+    g_ids, g_inv = unique_ids(gt.reshape(-1).long())
+    p_ids, p_inv = unique_ids(pred.reshape(-1).long())
     G, P = len(g_ids), len(p_ids)
     joint = torch.bincount(g_inv * P + p_inv, minlength=G * P).reshape(G, P).double()
     union = joint.sum(1, keepdim=True) + joint.sum(0, keepdim=True) - joint
