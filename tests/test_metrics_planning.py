@@ -176,3 +176,24 @@ def test_constant_velocity_and_constant_motion_baselines():
     yaws = traj[:, 2].tolist()
     expected = [math.pi / 2, math.pi, -math.pi / 2, 0.0]
     assert all(abs(math.remainder(y - e, 2 * math.pi)) < 1e-6 for y, e in zip(yaws, expected))
+
+
+def test_reference_footprint_on_the_paper_grid_has_the_references_32_cells():
+    grid = BEVGrid((-50.0, 50.0, 0.5), (-50.0, 50.0, 0.5), (-10.0, 10.0, 20.0))
+    cells = reference_footprint_cells(grid, 4.084, 1.85)
+    # bx = -49.75: forward (-1.542 + 49.75) / 0.5 = 96.4 .. 104.6, sideways 97.65 .. 101.35
+    assert {tuple(c) for c in cells.tolist()} == {(i, j) for i in range(97, 105) for j in range(98, 102)}
+
+
+def test_bad_input_is_a_user_error():
+    from stp3.errors import UserError
+
+    with pytest.raises(UserError, match="protocol"):
+        PlanningMetrics(GRID, T, 0.5, "vad")
+    m = PlanningMetrics(GRID, T, 0.5, "stp3")
+    with pytest.raises(UserError, match="trajectories"):
+        m.update(torch.zeros(1, T, 2), torch.zeros(1, T, 2), None, torch.zeros(1, T, 20, 20))
+    with pytest.raises(UserError, match="occupancy"):
+        m.update(torch.zeros(1, T, 3), torch.zeros(1, T, 3), None, torch.zeros(1, T, 10, 10))
+    with pytest.raises(UserError, match="pedestrian"):
+        m.update(torch.zeros(1, T, 3), torch.zeros(1, T, 3), None, torch.zeros(1, T, 20, 20))
