@@ -100,9 +100,14 @@ class TrajectoryCost(nn.Module):
                                                            ego.rear_axle_to_center).float(), persistent=False)
         self.area = ego.length * ego.width
         self.area_inflated = (ego.length + 2 * lam) * (ego.width + 2 * lam)
-        # headway box: lateral midpoints across the ego width; the count along x follows the longest box
-        self.register_buffer("headway_across", _rectangle_points(self.spacing, ego.width, self.spacing)[:, 1].float(),
-                             persistent=False)
+        # headway box: a fixed grid of (fraction of L, lateral offset), one cell apart for the box at 20 m/s
+        # (fixed, so that a trajectory's cost never depends on the other trajectories of the batch)
+        l_cap = max(self.w.headway_min, 20.0 * self.w.headway_time)
+        nh = max(1, math.ceil(l_cap / self.spacing - 1e-9))
+        across = _rectangle_points(self.spacing, ego.width, self.spacing)[:, 1]
+        along = (torch.arange(nh, dtype=torch.float64) + 0.5) / nh
+        unit = torch.stack(torch.meshgrid(along, across, indexing="ij"), -1).reshape(-1, 2)
+        self.register_buffer("headway_unit", unit.float(), persistent=False)
         # soft distance transform window: taps within 3 sigma, weights exp(-distance / sigma)
         sigma = float(self.w.lane_sigma)
         self.lane_radius = (max(1, math.ceil(3 * sigma / res_x)), max(1, math.ceil(3 * sigma / res_y)))
@@ -191,11 +196,8 @@ class TrajectoryCost(nn.Module):
 
         # headway box: from the front bumper to L = max(headway_min, v * headway_time) ahead
         L = torch.clamp(v * w.headway_time, min=w.headway_min)  # (B, K, T)
-        nh = max(1, math.ceil(float(L.detach().max()) / self.spacing - 1e-9))
-        u = (torch.arange(nh, dtype=A.dtype, device=A.device) + 0.5) / nh
-        base = torch.stack(torch.meshgrid(torch.full_like(u, self.front), self.headway_across.to(A.dtype),
-                                          indexing="ij"), -1).reshape(-1, 2)
-        along = u.repeat_interleave(self.headway_across.numel())  # (Ph,) fraction of L of each base point
+        base = torch.stack([torch.full_like(self.headway_unit[:, 1], self.front), self.headway_unit[:, 1]], -1)
+        along = self.headway_unit[:, 0].to(A.dtype)  # (Ph,) fraction of L of each base point
         hcells = cells(base) + along[:, None] * (L[..., None] * A[..., 0, :])[..., None, :]
         ahead = self._read(self._padded(occupancy * drivable[:, None]), self._flat_index(hcells))
         out["headway"] = w.headway * ahead * L * self.ego_width
