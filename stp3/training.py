@@ -271,11 +271,13 @@ def build_loss(cfg: Config, stage: str) -> nn.Module:
     return STP3Loss(cfg, stage)
 
 
-def build_dataset(cache_dir: str | Path, cfg: Config, split: str, stage: str):
-    """SequenceDataset of a split; the windows include the planning horizon for planning and ego-mlp."""
+def build_dataset(cache_dir: str | Path, cfg: Config, split: str, stage: str, dataroot=None):
+    """SequenceDataset of a split; the windows include the planning horizon for planning and ego-mlp, and the
+    ego-mlp stage reads no images (it sees the ego status only)."""
     from stp3.data.dataset import SequenceDataset
 
-    return SequenceDataset(cache_dir, cfg, split, planning=stage in ("planning", "ego-mlp"))
+    return SequenceDataset(cache_dir, cfg, split, planning=stage in ("planning", "ego-mlp"), dataroot=dataroot,
+                           images="none" if stage == "ego-mlp" else "auto")
 
 
 def collate_fn():
@@ -372,8 +374,9 @@ class Trainer:
 
     def __init__(self, cfg: Config, stage: str, out_dir: str | Path, model: nn.Module, loss: nn.Module,
                  train_set, val_set=None, collate: Optional[Callable] = None, info: Optional[DistInfo] = None,
-                 max_steps: Optional[int] = None, progress: bool = True):
+                 max_steps: Optional[int] = None, progress: bool = True, time_budget_s: Optional[float] = None):
         self.cfg, self.stage = cfg, stage
+        self.time_budget_s = time_budget_s
         self.out_dir = Path(out_dir)
         self.info = info or DistInfo()
         self.train_set, self.val_set, self.collate = train_set, val_set, collate
@@ -589,6 +592,11 @@ class Trainer:
                             f"to continue", stop.signum or signal.SIGTERM)
                     if self.step >= self.total_steps:
                         break
+                    if self._over_budget(t0):
+                        log.warning("time budget of %.0f s reached at step %d: stopping", self.time_budget_s,
+                                    self.step)
+                        self.total_steps = self.step
+                        break
         bar.close()
         self.save()
         if info.is_main:
@@ -601,6 +609,13 @@ class Trainer:
         result.nan_skipped = self.nan_skipped
         result.seconds = time.time() - t0
         return result
+
+    def _over_budget(self, t0: float) -> bool:
+        if not self.time_budget_s:
+            return False
+        flag = torch.tensor([float(time.time() - t0 > self.time_budget_s)])
+        return bool(_all_reduce(flag, self.info, dist.ReduceOp.MAX).item()) if self.info.distributed else \
+            bool(flag.item())
 
     def _stop_requested(self, stop: _StopFlag) -> bool:
         flag = torch.tensor([float(stop.signum)])
@@ -650,12 +665,15 @@ class Trainer:
 
 def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, init: Optional[str | Path] = None,
           resume: bool = False, max_steps: Optional[int] = None, device: Optional[str] = None,
-          progress: bool = True, info: Optional[DistInfo] = None) -> TrainResult:
+          progress: bool = True, info: Optional[DistInfo] = None, time_budget_s: Optional[float] = None,
+          dataroot: Optional[str | Path] = None) -> TrainResult:
     """Train one stage from a cache into ``out_dir`` (see the module docstring for what lands there).
 
     ``init``: a checkpoint of an earlier stage (or any compatible one) whose matching tensors initialise the model
     (strict=False; missing / unexpected keys are logged). ``resume``: continue ``out_dir/checkpoints/last.pt``
     exactly. Under torchrun (WORLD_SIZE > 1) every process calls this; rank 0 logs and saves.
+    ``time_budget_s``: stop (and save) after that many seconds of training; ``dataroot``: where images are read
+    when the cache holds none.
     """
     if stage not in STAGES:
         raise UserError(f"unknown stage '{stage}' (stages: {', '.join(STAGES)})")
@@ -674,11 +692,11 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
         cache_dir = Path(cache_dir)
         if not cache_dir.exists():
             raise UserError(f"cache not found: {cache_dir}; run `stp3 preprocess` first")
-        train_set = build_dataset(cache_dir, cfg, "train", stage)
+        train_set = build_dataset(cache_dir, cfg, "train", stage, dataroot)
         if len(train_set) == 0:
             raise UserError(f"the train split of {cache_dir} has no samples; check the cache or the split")
         try:
-            val_set = build_dataset(cache_dir, cfg, "val", stage)
+            val_set = build_dataset(cache_dir, cfg, "val", stage, dataroot)
         except UserError as e:  # a cache without a val split trains without validation
             log.warning("no validation: %s", e)
             val_set = None
@@ -700,7 +718,7 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
                 except RuntimeError:
                     pass
         trainer = Trainer(cfg, stage, out_dir, model, loss, train_set, val_set, collate_fn(), info, max_steps,
-                          progress=progress)
+                          progress=progress, time_budget_s=time_budget_s)
         seed_everything(cfg.optim.seed + 1 + info.rank)  # per-rank streams for stochastic layers
         if resume:
             ck = load_checkpoint(ckpt_path, map_location=info.device)

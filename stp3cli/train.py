@@ -20,8 +20,11 @@ from stp3cli.common import config_options, resolve_config
 @click.option("--resume", is_flag=True, help="Continue OUT/checkpoints/last.pt exactly.")
 @click.option("--max-steps", type=int, default=None, help="Stop after N steps (overrides optim.max_steps).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None, help="Default: CUDA when available.")
+@click.option("--dataroot", type=click.Path(), default=None, help="nuScenes dataroot when images are not cached.")
+@click.option("--time-budget", type=float, default=None, help="Stop (and save) after this many seconds.")
 @click.option("--no-progress", is_flag=True, help="No tqdm bar.")
-def train(cache_dir, config_name, overrides, stage, out_dir, init, resume, max_steps, device, no_progress):
+def train(cache_dir, config_name, overrides, stage, out_dir, init, resume, max_steps, device, dataroot, time_budget,
+          no_progress):
     """Train a stage: Adam, gradient clipping, AMP on CUDA, DDP under torchrun (rank 0 logs and saves).
 
     Multi-GPU / multi-process: torchrun --nproc_per_node=G -m stp3cli train ...
@@ -31,7 +34,7 @@ def train(cache_dir, config_name, overrides, stage, out_dir, init, resume, max_s
     logging.getLogger("stp3").setLevel(logging.INFO)
     cfg = resolve_config(config_name, overrides)
     result = run_training(cache_dir, cfg, stage, out_dir, init=init, resume=resume, max_steps=max_steps,
-                          device=device, progress=not no_progress)
+                          device=device, progress=not no_progress, dataroot=dataroot, time_budget_s=time_budget)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
