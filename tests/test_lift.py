@@ -1,0 +1,137 @@
+"""Lift + BEV pooling: sparse pooling vs a naive per-point loop, floor indexing, known pixel -> known cell, EAA."""
+
+import math
+
+import numpy as np
+import torch
+
+from stp3.config import load_config
+from stp3.geometry import egomotion, invert_pose, pose_matrix, yaw_quaternion
+from stp3.models.lift import (
+    bev_pool,
+    bev_pool_cumsum_baseline,
+    bev_pool_naive,
+    frustum_to_present_ego,
+    make_frustum,
+    point_cells,
+)
+
+# camera axes (x right, y down, z forward) -> ego axes (x forward, y left, z up), a camera looking along +x
+CAM_TO_EGO_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def _random_case(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    B, R, N, C, He, We, D = 2, 2, 2, 3, 3, 4, 5
+    X, Y = 6, 5
+    f = torch.randn(B, R, N, C, He, We, dtype=torch.float64, generator=g)
+    dp = torch.rand(B, R, N, D, He, We, dtype=torch.float64, generator=g)
+    ix = torch.randint(-2, X + 2, (B, R, N, He, We, D), generator=g)  # some outside the grid on every side
+    iy = torch.randint(-2, Y + 2, (B, R, N, He, We, D), generator=g)
+    ix[..., 1] = ix[..., 0]  # force depth bins of one pixel sharing a cell (merged entries)
+    iy[..., 1] = iy[..., 0]
+    valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y)
+    frame = (torch.arange(B)[:, None] * R + torch.arange(R)).view(B, R, 1, 1, 1, 1)
+    cell = (frame * X + ix) * Y + iy
+    return f, dp, cell, valid, (X, Y)
+
+
+def test_bev_pool_equals_naive_loop_forward_and_backward():
+    f, dp, cell, valid, size = _random_case()
+    assert (~valid).any() and valid.any()
+    f1, dp1 = f.clone().requires_grad_(), dp.clone().requires_grad_()
+    f2, dp2 = f.clone().requires_grad_(), dp.clone().requires_grad_()
+    out = bev_pool(f1, dp1, cell, valid, size)
+    ref = bev_pool_naive(f2, dp2, cell, valid, size)
+    assert out.shape == (2, 2, 3, 6, 5)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    g = torch.randn_like(ref)
+    ga = torch.autograd.grad((out * g).sum(), [f1, dp1])
+    gb = torch.autograd.grad((ref * g).sum(), [f2, dp2])
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    # points outside the grid get no gradient
+    assert torch.all(ga[1].permute(0, 1, 2, 4, 5, 3)[~valid] == 0)
+
+
+def test_cumsum_baseline_equals_naive_loop():
+    f, dp, cell, valid, size = _random_case(1)
+    torch.testing.assert_close(bev_pool_cumsum_baseline(f, dp, cell, valid, size),
+                               bev_pool_naive(f, dp, cell, valid, size), rtol=1e-10, atol=1e-10)
+
+
+def test_point_cells_floor_indexing():
+    cfg = load_config("tiny")  # x, y in [-32, 32) at 1 m, z in [-10, 10)
+    pts = torch.tensor([[-32.01, 0.2, 0.0], [-31.99, 0.2, 0.0], [31.99, -32.0, 0.0], [32.0, 0.0, 0.0],
+                        [0.5, 0.5, 10.5], [0.5, -0.5, -9.9]], dtype=torch.float64).view(1, 1, 1, 1, 1, 6, 3)
+    cell, valid = point_cells(pts, cfg)
+    assert valid.flatten().tolist() == [False, True, True, False, False, True]
+    X, Y = cfg.bev_size
+    # (0, 32), (63, 0), (32, 31)
+    assert cell.flatten()[[1, 2, 5]].tolist() == [0 * Y + 32, 63 * Y + 0, 32 * Y + 31]
+
+
+def _one_camera_batch(cfg, K, cam_to_ego, n_frames=1, egomotions=None):
+    R = n_frames
+    intr = torch.as_tensor(K, dtype=torch.float64).expand(1, R, 1, 3, 3)
+    ext = torch.as_tensor(np.stack(cam_to_ego), dtype=torch.float64).view(1, R, 1, 4, 4)
+    ego = torch.eye(4, dtype=torch.float64).expand(1, R, 4, 4) if egomotions is None else \
+        torch.as_tensor(np.stack(egomotions), dtype=torch.float64)[None]
+    return intr, ext, ego
+
+
+def _splat_one(cfg, intr, ext, ego, h, w, k):
+    """BEV (R, X, Y) of a unit feature at feature pixel (h, w), all its depth mass in bin k, every frame."""
+    R = intr.shape[1]
+    He, We = cfg.feature_size
+    D = cfg.depth_bins
+    pts = frustum_to_present_ego(make_frustum(cfg, torch.float64), intr, ext, ego)
+    cell, valid = point_cells(pts, cfg)
+    feat = torch.zeros(1, R, 1, 1, He, We, dtype=torch.float64)
+    feat[..., h, w] = 1.0
+    prob = torch.zeros(1, R, 1, D, He, We, dtype=torch.float64)
+    prob[:, :, :, k] = 1.0
+    return bev_pool(feat, prob, cell, valid, cfg.bev_size)[0, :, 0]
+
+
+def test_feature_at_known_pixel_and_depth_lands_in_expected_cell():
+    cfg = load_config("tiny")  # stride 8, depth bins [2, 34, 2], grid [-32, 32, 1]
+    # feature pixel (h=4, w=10) is centred on image pixel (u, v) = (10*8 + 3.5, 4*8 + 3.5) = (83.5, 35.5);
+    # depth bin 5 is centred on 2 + 5.5 * 2 = 13 m
+    K = np.array([[40.0, 0.0, 63.5], [0.0, 40.0, 35.5], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = CAM_TO_EGO_ROT
+    T[:3, 3] = [1.5, 0.0, 1.6]
+    bev = _splat_one(cfg, *_one_camera_batch(cfg, K, [T]), h=4, w=10, k=5)
+    # camera point: z = 13, x = 13 * (83.5 - 63.5) / 40 = 6.5 (right), y = 0 -> ego (1.5 + 13, -6.5, 1.6)
+    # cell i = floor(14.5 + 32) = 46, j = floor(-6.5 + 32) = 25
+    nz = torch.nonzero(bev[0]).tolist()
+    assert nz == [[46, 25]]
+    assert bev[0, 46, 25].item() == 1.0
+
+
+def test_eaa_static_point_lands_in_same_present_cell_for_every_frame():
+    cfg = load_config("tiny")
+    R = 3
+    # ego poses (ego -> world) while driving forward and turning; the present is frame 2
+    poses = [pose_matrix(yaw_quaternion(y), [x, yy, 0.0]) for x, yy, y in
+             [(100.0, 50.0, 0.3), (103.0, 51.2, 0.45), (106.0, 53.0, 0.6)]]
+    p_world = np.array([118.3, 58.6, 0.7, 1.0])
+    d_k = 2 + 5.5 * 2  # bin 5 centre
+    K = np.array([[40.0, 0.0, 83.5], [0.0, 40.0, 35.5], [0.0, 0.0, 1.0]])  # principal point = pixel (4, 10)
+    cams = []
+    for t in range(R):
+        p_ego = (invert_pose(poses[t]) @ p_world)[:3]
+        # a camera whose optical axis (yawed by 0.2 rad) passes through the point at exactly d_k metres
+        rot = pose_matrix(yaw_quaternion(0.2 * t - 0.1), [0, 0, 0])[:3, :3] @ CAM_TO_EGO_ROT
+        T = np.eye(4)
+        T[:3, :3] = rot
+        T[:3, 3] = p_ego - d_k * rot[:, 2]
+        cams.append(T)
+    egos = [egomotion(poses[t], poses[t + 1]) for t in range(R - 1)] + [np.eye(4)]
+    bev = _splat_one(cfg, *_one_camera_batch(cfg, K, cams, R, egos), h=4, w=10, k=5)
+    p_present = (invert_pose(poses[-1]) @ p_world)[:2]
+    i, j = math.floor(p_present[0] + 32), math.floor(p_present[1] + 32)
+    assert 0 <= i < 64 and 0 <= j < 64
+    for t in range(R):
+        assert torch.nonzero(bev[t]).tolist() == [[i, j]], f"frame {t}"

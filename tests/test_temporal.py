@@ -1,0 +1,49 @@
+"""EAA accumulation (hand-computed), egomotion channels (past only), temporal model shape and causality."""
+
+import numpy as np
+import torch
+
+from stp3.config import load_config
+from stp3.geometry import pose_vec_to_matrix
+from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
+
+
+def test_accumulation_hand_computed():
+    # x1 = b1; x2 = b2 + .5 x1; x3 = b3 + .5 x2 + .25 x1, with b = 1, 10, 100
+    b = torch.tensor([1.0, 10.0, 100.0]).view(1, 3, 1, 1, 1).expand(2, 3, 2, 2, 3)
+    x = accumulate(b, 0.5)
+    x1 = 1.0
+    x2 = 10 + 0.5 * x1
+    x3 = 100 + 0.5 * x2 + 0.25 * x1
+    assert torch.allclose(x[:, :, 0, 0, 0], torch.tensor([x1, x2, x3]).expand(2, 3))
+    assert x.shape == b.shape
+
+
+def test_egomotion_channels_are_past_motion_only():
+    v = torch.tensor([[1.0, 0.2, 0.0, 0.0, 0.0, 0.1], [2.0, -0.3, 0.0, 0.0, 0.0, -0.05],
+                      [3.0, 0.0, 0.0, 0.0, 0.0, 0.2], [4.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    ego = pose_vec_to_matrix(v)[None]  # (1, 4, 4, 4): frame t -> t+1
+    ch = past_egomotion_channels(ego, 3)
+    assert ch.shape == (1, 3, 6)
+    assert torch.all(ch[0, 0] == 0)
+    torch.testing.assert_close(ch[0, 1:], v[:2])  # frame t gets the motion t-1 -> t
+    ego2 = ego.clone()
+    ego2[0, 2] = torch.eye(4, dtype=torch.float64)  # the present -> next motion must not matter
+    assert torch.equal(past_egomotion_channels(ego2, 3), ch)
+
+
+def test_temporal_model_shape_and_causality():
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    m = TemporalModel(cfg).eval()
+    C = cfg.model.encoder.out_channels
+    x = torch.randn(2, 3, C, 16, 16)
+    e = torch.randn(2, 3, 6)
+    y = m(x, e)
+    assert y.shape == (2, 3, cfg.model.bev_channels, 16, 16)
+    x2 = x.clone()
+    x2[:, 2] += 1.0  # change the last frame only
+    y2 = m(x2, e)
+    assert torch.equal(y[:, :2], y2[:, :2])
+    assert not torch.allclose(y[:, 2], y2[:, 2])
+    assert np.isfinite(y.detach().numpy()).all()
