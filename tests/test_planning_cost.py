@@ -230,3 +230,18 @@ def test_terms_are_monotone_and_signed(seed, speed, which, scale):
     for term in TERMS:
         if term != "progress":
             assert (before[term] >= -1e-6).all(), term
+
+
+def test_cost_is_exact_under_autocast_and_half_inputs(cfg, cost):
+    g = torch.Generator().manual_seed(5)
+    maps = {k: torch.rand(v.shape, generator=g) for k, v in _maps(cfg).items()}
+    traj, _ = sample_trajectories(torch.tensor([7.0]), torch.tensor([0.02]), cfg)
+    traj = traj[:, 1]
+    ref = cost(traj, speed=torch.tensor([7.0]), **maps)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        amp = cost(traj, speed=torch.tensor([7.0]), **maps)
+    half = cost(traj, speed=torch.tensor([7.0]), **{k: v.half() for k, v in maps.items()})
+    for k in TERMS:
+        assert amp[k].dtype == torch.float32
+        torch.testing.assert_close(amp[k], ref[k])
+        torch.testing.assert_close(half[k], ref[k], rtol=1e-2, atol=1e-2)

@@ -182,28 +182,29 @@ def test_margin_is_zero_when_the_expert_is_much_cheaper():
 
 
 def test_margin_and_l1_by_hand():
-    # d(expert, tau_0) = |2.5 - 2| = 0.5; d(expert, tau_1) = 0 + 1 + 0.5 + 2 = 3.5
-    # margins: relu(4 - 3 + 0.5) = 1.5, relu(4 - 6 + 3.5) = 1.5 -> make them differ: costs 3 and 5
-    refined = [[[1.0, 0.5, 0.0], [4.5, 0.0, 0.0]]]  # smooth L1: 0.5 * 0.5^2 = 0.125; |2| - 0.5 = 1.5
+    # d(expert, tau_0) = |2.5 - 2| = 0.5; d(expert, tau_1) = (0 + 1) + (0.5 + 2) = 3.5
+    # margins: relu(4 - 3 + 0.5) = 1.5 and relu(4 - 5 + 3.5) = 2.5 -> max 2.5
+    refined = [[[1.0, 0.5, 0.0], [4.5, 0.0, 0.0]]]  # smooth L1 per step: 0.5 * 0.5^2 = 0.125; |2| - 0.5 = 1.5
     out = _loss_outputs([[3.0, 5.0]], [4.0], TRAJ, refined)
     loss = planning_loss(out, GT, torch.ones(1, 2, dtype=torch.bool))
-    assert loss["planning_margin"].item() == pytest.approx(max(4 - 3 + 0.5, 4 - 5 + 3.5))  # 2.5
+    assert loss["planning_margin"].item() == pytest.approx(2.5)
     assert loss["planning_l1"].item() == pytest.approx((0.125 + 1.5) / 2)
 
 
 def test_masked_steps_leave_the_loss():
-    # per-step costs: only the first step is valid
+    # per-step costs, only the first step valid: tau_0 = (1, 10), tau_1 = (2, 10), expert = (3, 0)
     out = _loss_outputs([[0.0, 0.0]], [0.0], TRAJ, [[[1.0, 0.5, 0.0], [9.0, 9.0, 0.0]]])
     out["cost_steps"] = torch.tensor([[[1.0, 10.0], [2.0, 10.0]]])
     out["expert_cost_steps"] = torch.tensor([[3.0, 0.0]])
     loss = planning_loss(out, GT, torch.tensor([[True, False]]))
-    # tau_0: relu(3 - 1 + 0) = 2; tau_1: relu(3 - 2 + |0 - 1|) = 2 ... tau_1 d = |1-1| + |0-1| = 1 -> 2
+    # first step: d(tau_0) = 0, d(tau_1) = |0 - 1| = 1: relu(3 - 1 + 0) = 2, relu(3 - 2 + 1) = 2
+    # (both steps would give relu(3 - 11 + 0.5) = relu(3 - 12 + 3.5) = 0)
     assert loss["planning_margin"].item() == pytest.approx(2.0)
-    assert loss["planning_l1"].item() == pytest.approx(0.125)
+    assert loss["planning_l1"].item() == pytest.approx(0.125)  # only (1, 0.5) vs (1, 0)
+    # a filler sample (valid False) never counts: tau_0 gives relu(1.5 - 1) = 0.5, tau_1 would give 2.5
     out["valid"] = torch.tensor([[True, False]])
     out["expert_cost_steps"] = torch.tensor([[1.5, 0.0]])
-    # tau_0: relu(1.5 - 1) = 0.5; tau_1 (excluded) would give relu(1.5 - 2 + 1) = 0.5 as well; make it larger
-    out["cost_steps"] = torch.tensor([[[1.0, 10.0], [0.0, 10.0]]])  # tau_1: 1.5 - 0 + 1 = 2.5, excluded
+    out["cost_steps"] = torch.tensor([[[1.0, 10.0], [0.0, 10.0]]])
     assert planning_loss(out, GT, torch.tensor([[True, False]]))["planning_margin"].item() == pytest.approx(0.5)
 
 

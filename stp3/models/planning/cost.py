@@ -173,10 +173,16 @@ class TrajectoryCost(nn.Module):
 
         trajectories: (B, K, T, 3) (x, y, yaw) rear-axle poses at dt..T dt; occupancy, cost_volume: (B, T, X, Y)
         (frame t for step t); drivable, lane_divider: (B, X, Y) in [0, 1]; speed: (B,) m/s.
-        Returns {term: (B, K, T)} for every name in TERMS.
+        Returns {term: (B, K, T)} float32 for every name in TERMS. Computed in float32 with autocast off: cell
+        indices go through float matmuls, which half precision would round to the wrong cell.
         """
+        with torch.autocast(device_type=occupancy.device.type, enabled=False):
+            f = [t.float() for t in (trajectories, occupancy, drivable, lane_divider, cost_volume, speed)]
+            return self._terms(*f)
+
+    def _terms(self, trajectories, occupancy, drivable, lane_divider, cost_volume, speed):
         w = self.w
-        traj = trajectories.to(occupancy.dtype)
+        traj = trajectories
         kin = trajectory_kinematics(traj, speed, self.dt)
         v = kin["v"]
 
