@@ -178,8 +178,20 @@ def ground_texture(mat: np.ndarray, seed: int) -> np.ndarray:
     """(rows, cols, 3) uint8 RGB ground colours from materials, with deterministic low-contrast noise so that
     surfaces have texture."""
     rng = np.random.default_rng(seed)
-    noise = rng.standard_normal(mat.shape).astype(np.float32)
-    noise = cv2.GaussianBlur(noise, (0, 0), 1.5) * 4.0 + cv2.GaussianBlur(noise, (0, 0), 12) * 20.0
-    amp = np.array([1.6, 0.6, 0.7, 0.7, 0.3, 0.2, 0.3], np.float32)[mat]
-    col = MATERIAL_COLOURS[mat] + (noise * amp)[..., None]
-    return np.clip(col, 0, 255).astype(np.uint8)
+    n0, n1 = mat.shape
+    # fine grain: a blurred 256 x 256 tile repeated; coarse blotches: noise at 1/16 resolution, upsampled
+    tile = np.pad(rng.standard_normal((256, 256)).astype(np.float32), 8, mode="wrap")
+    tile = cv2.GaussianBlur(tile, (0, 0), 1.0)[8:-8, 8:-8]  # blurred with wrap-around so tiles join seamlessly
+    fine = np.tile(tile, (n0 // 256 + 1, n1 // 256 + 1))[:n0, :n1]
+    coarse = cv2.GaussianBlur(rng.standard_normal((n0 // 16 + 1, n1 // 16 + 1)).astype(np.float32), (0, 0), 1.0)
+    coarse = cv2.resize(coarse, (n1, n0), interpolation=cv2.INTER_LINEAR)
+    noise = fine * 5.0 + coarse * 18.0
+    amp = np.array([1.6, 0.6, 0.7, 0.7, 0.3, 0.2, 0.3], np.float32)
+    def lut(values):  # cv2.LUT: a 256-entry table lookup, ~10x faster than np.take on 10M pixels
+        table = np.zeros(256, np.float32)
+        table[:len(values)] = values
+        return cv2.LUT(mat, table)
+
+    na = cv2.multiply(noise, lut(amp))
+    chans = [cv2.add(lut(MATERIAL_COLOURS[:, c]), na) for c in range(3)]
+    return cv2.convertScaleAbs(cv2.max(cv2.merge(chans), 0.0))  # saturating float -> uint8

@@ -112,6 +112,7 @@ class Renderer:
         self.bld_size = np.array([x.size for x in b]).reshape(-1, 3)
         self.bld_yaw = np.zeros(len(b))
         self.bld_colour = np.array([x.colour for x in b], dtype=np.float32).reshape(-1, 3)
+        self._sky_cache: dict = {}
 
     # ------------------------------------------------------------------------------------------ scene boxes
     def _boxes(self, scene: SceneWorld, t: float, centre_xy: np.ndarray, radius: float):
@@ -163,42 +164,62 @@ class Renderer:
             images[k], depth[k], ids[k] = img, dep, idb
         return CameraFrame(images, depth, ids, projected)
 
+    def _ground_sky(self, cam_to_world, K, size):
+        """Per-pixel ground depth tg (H, W), and the affine blend (a, b) with image = texture * a + b: haze on the
+        ground, a sky gradient above the horizon. With a level rig (roll = pitch = 0) these depend on the
+        camera's height, tilt and intrinsics only, not on the ego's position or yaw, so they are cached."""
+        W, H = size
+        key = (W, H, tuple(np.round(cam_to_world[2], 9)), tuple(np.round(K.ravel(), 9)))
+        hit = self._sky_cache.get(key)
+        if hit is not None:
+            return hit
+        M = cam_to_world[:3, :3] @ _inv_intrinsics(K)
+        C = cam_to_world[:3, 3]
+        u = np.arange(W, dtype=np.float64)[None, :]
+        v = np.arange(H, dtype=np.float64)[:, None]
+        dz = M[2, 0] * u + M[2, 1] * v + M[2, 2]  # world z of the ray per unit camera depth
+        with np.errstate(divide="ignore"):
+            tg = np.where(dz < -1e-9, -C[2] / dz, np.inf)
+        ground = tg < 1500.0
+        tg = np.where(ground, tg, np.inf).astype(np.float32)
+        norm = np.sqrt((M[0, 0] * u + M[0, 1] * v + M[0, 2]) ** 2 + (M[1, 0] * u + M[1, 1] * v + M[1, 2]) ** 2
+                       + dz ** 2)
+        elev = np.clip(dz / norm, 0, 1)[..., None]
+        horizon = np.array([205, 215, 225], np.float32)
+        sky = horizon * (1 - elev) + np.array([80, 130, 205], np.float32) * elev
+        haze = (1 - np.exp(-np.where(ground, tg, 0) / 300.0))[..., None]
+        a = np.where(ground[..., None], 1 - haze, 0).astype(np.float32)
+        b = np.where(ground[..., None], horizon * haze, sky).astype(np.float32)
+        if len(self._sky_cache) > 64:
+            self._sky_cache.clear()
+        self._sky_cache[key] = (tg, a, b)
+        return tg, a, b
+
     def _render_one(self, cam_to_world, K, size, boxes, projected):
         W, H = size
         R = cam_to_world[:3, :3]
         C = cam_to_world[:3, 3]
-        M = R @ np.linalg.inv(K)  # pixel (u, v, 1) -> world ray direction (camera z component = 1)
+        M = R @ _inv_intrinsics(K)  # pixel (u, v, 1) -> world ray direction (camera z component = 1)
         # ground: ray-plane intersection as a homography pixel -> ground (x, y) -> texture (col, row)
         G = np.stack([C[0] * M[2] - C[2] * M[0], C[1] * M[2] - C[2] * M[1], M[2]])
         # texel (c, r) covers x in [c res, (c + 1) res): its centre is at texture coordinate c
         A = np.array([[1.0 / self.res, 0, -0.5], [0, 1.0 / self.res, -0.5], [0, 0, 1.0]])
-        Hm = A @ G
-        img = cv2.warpPerspective(self.texture, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(86, 125, 60)).astype(np.float32)
-        u = np.arange(W, dtype=np.float32)[None, :]
-        v = np.arange(H, dtype=np.float32)[:, None]
-        dz = M[2, 0] * u + M[2, 1] * v + M[2, 2]  # world z of the ray per unit camera depth
-        with np.errstate(divide="ignore"):
-            tg = np.where(dz < -1e-6, -C[2] / dz, np.inf).astype(np.float32)
-        ground = tg < 1500.0
-        # sky gradient by elevation of the ray, haze towards the horizon
-        norm = np.sqrt((M[0, 0] * u + M[0, 1] * v + M[0, 2]) ** 2 + (M[1, 0] * u + M[1, 1] * v + M[1, 2]) ** 2 + dz ** 2)
-        elev = np.clip(dz / norm, 0, 1)[..., None]
-        sky = np.array([205, 215, 225], np.float32) * (1 - elev) + np.array([80, 130, 205], np.float32) * elev
-        haze = (1 - np.exp(-np.where(ground, tg, 0) / 300.0))[..., None]
-        img = np.where(ground[..., None], img * (1 - haze) + np.array([205, 215, 225], np.float32) * haze, sky)
-        zbuf = np.where(ground, tg, np.inf).astype(np.float32)
+        tex = cv2.warpPerspective(self.texture, A @ G, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(86, 125, 60))
+        tg, a, b = self._ground_sky(cam_to_world, K, size)
+        img = tex * a + b
+        zbuf = tg.copy()
         idbuf = np.zeros((H, W), np.int32)
         self._draw_boxes(cam_to_world, K, (W, H), boxes, img, zbuf, idbuf, projected)
         depth = np.where(np.isfinite(zbuf), zbuf, 0).astype(np.float32)
-        return np.clip(img, 0, 255).astype(np.uint8), depth, idbuf
+        return cv2.convertScaleAbs(img), depth, idbuf  # img >= 0; saturates at 255
 
     def _draw_boxes(self, cam_to_world, K, size, boxes, img, zbuf, idbuf, projected):
         W, H = size
         centers, sizes, yaws, colours, ids = boxes
         if len(ids) == 0:
             return
-        world_to_cam = np.linalg.inv(cam_to_world)
+        world_to_cam = _inv_rigid(cam_to_world)
         corners = self._corners(centers, sizes, yaws)  # (B, 8, 3)
         cc = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
         in_front = (cc[..., 2] > NEAR).any(1)
@@ -217,7 +238,7 @@ class Renderer:
         if len(cand) == 0:
             return
         # face normals in world (rotate box-frame normals by yaw), shading from the sun
-        Kinv = np.linalg.inv(K)
+        Kinv = _inv_intrinsics(K)
         for b in cand:
             c, s = math.cos(yaws[b]), math.sin(yaws[b])
             Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
@@ -257,10 +278,8 @@ class Renderer:
                     zf = (d / den).astype(np.float32)
                 m &= np.isfinite(zf) & (zf > NEAR * 0.5)
                 if ids[b] > 0:
-                    if obj_mask is None:
-                        obj_mask = {}
-                    obj_mask[(y0, x0)] = obj_mask.get((y0, x0), [])
-                    obj_mask[(y0, x0)].append(m.copy())
+                    obj_mask = [] if obj_mask is None else obj_mask
+                    obj_mask.append((y0, x0, m.copy()))
                 zb = zbuf[y0:y1 + 1, x0:x1 + 1]
                 win = m & (zf < zb)
                 zb[win] = zf[win]
@@ -268,10 +287,13 @@ class Renderer:
                 img[y0:y1 + 1, x0:x1 + 1][win] = colours[b] * shade[f]
             if obj_mask is not None:
                 # unoccluded silhouette: union of the front faces (they share edge pixels, so OR, not add)
-                sil = np.zeros((H, W), bool)
-                for (y0, x0), ms in obj_mask.items():
-                    for m in ms:
-                        sil[y0:y0 + m.shape[0], x0:x0 + m.shape[1]] |= m
+                oy = min(y for y, _, _ in obj_mask)
+                ox = min(x for _, x, _ in obj_mask)
+                sh = max(y + m.shape[0] for y, _, m in obj_mask) - oy
+                sw = max(x + m.shape[1] for _, x, m in obj_mask) - ox
+                sil = np.zeros((sh, sw), bool)
+                for y0, x0, m in obj_mask:
+                    sil[y0 - oy:y0 - oy + m.shape[0], x0 - ox:x0 - ox + m.shape[1]] |= m
                 projected[int(ids[b])] = projected.get(int(ids[b]), 0) + int(sil.sum())
 
     # ------------------------------------------------------------------------------------------ LiDAR
@@ -293,39 +315,33 @@ class Renderer:
         tbest = np.minimum(tbest, tg)
         hit_id = np.zeros(len(d_w), np.int32)
         centers, sizes, yaws, _, ids = self._boxes(scene, t, o[:2], LIDAR_RANGE)
+        refl = np.where(ids > 0, 40.0, 25.0)
+        peds = {a.index for a in scene.agents if a.kind is PEDESTRIAN}
+        refl = np.where(np.isin(ids, list(peds)), 15.0, refl)
         intensity_box = np.zeros(len(d_w), np.float32)
-        if len(ids):
-            # slab test in each box's frame (boxes rotate about z only)
-            c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
-            ox, oy = o[0] - centers[:, 0:1], o[1] - centers[:, 1:2]
-            lox, loy = c * ox + s * oy, -s * ox + c * oy  # (B, 1)
-            ldx = c * d_w[None, :, 0] + s * d_w[None, :, 1]  # (B, R)
-            ldy = -s * d_w[None, :, 0] + c * d_w[None, :, 1]
-            ldz = np.broadcast_to(d_w[None, :, 2], ldx.shape)
-            tn = np.zeros(ldx.shape)
-            tf = np.full(ldx.shape, np.inf)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                for lo_, hi_, oo, dd in ((-sizes[:, 0:1] / 2, sizes[:, 0:1] / 2, lox, ldx),
-                                         (-sizes[:, 1:2] / 2, sizes[:, 1:2] / 2, loy, ldy),
-                                         (np.zeros((len(ids), 1)), sizes[:, 2:3], o[2] - centers[:, 2:3], ldz)):
-                    t1 = (lo_ - oo) / dd
-                    t2 = (hi_ - oo) / dd
-                    inside = (oo >= lo_) & (oo <= hi_)
-                    par = dd == 0
-                    a = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
-                    b_ = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
-                    tn = np.maximum(tn, a)
-                    tf = np.minimum(tf, b_)
-            hit = (tn <= tf) & (tn > 0.05)
-            tb = np.where(hit, tn, np.inf)
-            k = np.argmin(tb, 0)
-            tk = tb[k, np.arange(tb.shape[1])]
-            closer = tk < tbest
-            tbest = np.where(closer, tk, tbest)
-            hit_id = np.where(closer, ids[k], hit_id)
-            refl = np.where(ids > 0, 40.0, 25.0)
-            refl = np.where(np.isin(ids, [a.index for a in scene.agents if a.kind is PEDESTRIAN]), 15.0, refl)
-            intensity_box = refl[k].astype(np.float32)
+        E, A = len(el), len(az)
+        yaw_l = math.atan2(L2W[1, 0], L2W[0, 0])  # the LiDAR frame is yaw-only in the world (flat ego)
+        corners = self._corners(centers, sizes, yaws)[:, :4, :2] - o[:2]  # (B, 4, 2) footprint rel. to sensor
+        ang = np.arctan2(corners[..., 1], corners[..., 0])
+        ctr_ang = np.arctan2(centers[:, 1] - o[1], centers[:, 0] - o[0])
+        rel = (ang - ctr_ang[:, None] + np.pi) % (2 * np.pi) - np.pi
+        step = 2 * np.pi / A
+        # each box is tested only against the ray columns inside its azimuth interval (a few percent of rays)
+        i_lo = np.ceil((ctr_ang + rel.min(1) - yaw_l + np.pi) / step).astype(np.int64)
+        i_hi = np.floor((ctr_ang + rel.max(1) - yaw_l + np.pi) / step).astype(np.int64)
+        rows = np.arange(E)[:, None] * A
+        for b in range(len(ids)):
+            if i_hi[b] < i_lo[b]:
+                continue
+            cols = np.arange(i_lo[b], i_hi[b] + 1) % A
+            sel = (rows + cols[None]).reshape(-1)
+            t_hit = _ray_box(o, d_w[sel], centers[b], sizes[b], yaws[b])
+            closer = t_hit < tbest[sel]
+            if closer.any():
+                s_ = sel[closer]
+                tbest[s_] = t_hit[closer]
+                hit_id[s_] = ids[b]
+                intensity_box[s_] = refl[b]
         ok = tbest <= LIDAR_RANGE
         pts_w = o + d_w * np.where(ok, tbest, 0)[:, None]
         ground_hit = ok & (hit_id == 0)
@@ -337,6 +353,40 @@ class Renderer:
         p_l = d_l[ok] * tbest[ok, None]
         out = np.concatenate([p_l, inten[ok, None], ring[ok, None]], 1).astype(np.float32)
         return out, hit_id[ok].astype(np.int32)
+
+
+def _inv_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 (closed form: cheaper and thread-free compared with np.linalg.inv)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _inv_intrinsics(K: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 pinhole matrix without skew."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    return np.array([[1 / fx, 0, -cx / fx], [0, 1 / fy, -cy / fy], [0, 0, 1.0]])
+
+
+def _ray_box(o: np.ndarray, d: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float) -> np.ndarray:
+    """Entry distance of rays o + t d (o (3,), d (R, 3)) into a bottom-centred box rotated by yaw about z
+    (slab test); inf where missed. (R,)"""
+    c, s = math.cos(yaw), math.sin(yaw)
+    ox, oy = o[0] - center[0], o[1] - center[1]
+    lo = np.array([c * ox + s * oy, -s * ox + c * oy, o[2] - center[2]])
+    ld = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+    bmin = np.array([-size[0] / 2, -size[1] / 2, 0.0])
+    bmax = np.array([size[0] / 2, size[1] / 2, size[2]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (bmin - lo) / ld
+        t2 = (bmax - lo) / ld
+    # a ray parallel to a slab: inside the slab -> no constraint, outside -> miss
+    inside = (lo >= bmin) & (lo <= bmax)
+    par = ld == 0
+    tmin = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2)).max(1)
+    tmax = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2)).min(1)
+    return np.where((tmin <= tmax) & (tmin > 0.05), tmin, np.inf)
 
 
 def _clip_near(poly: np.ndarray) -> np.ndarray | None:

@@ -249,17 +249,18 @@ class Track:
     path: Path
     times: np.ndarray  # (T,)
     s: np.ndarray  # (T,)
-    reverse_yaw: bool = False
+
+    def __post_init__(self):
+        self.v_grid = np.gradient(self.s, self.times)
+        self.a_grid = np.gradient(self.v_grid, self.times)
 
     def state(self, t) -> dict:
         """t (K,) seconds -> dict xy (K, 2), yaw (K,), speed (K,), accel (K,), curvature (K,)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         s = np.interp(t, self.times, self.s)
-        v_grid = np.gradient(self.s, self.times) if len(self.times) > 1 else np.zeros(1)
-        a_grid = np.gradient(v_grid, self.times) if len(self.times) > 1 else np.zeros(1)
         xy, yaw, k = self.path.at(s)
-        return {"xy": xy, "yaw": yaw, "speed": np.interp(t, self.times, v_grid),
-                "accel": np.interp(t, self.times, a_grid), "curvature": k}
+        return {"xy": xy, "yaw": yaw, "speed": np.interp(t, self.times, self.v_grid),
+                "accel": np.interp(t, self.times, self.a_grid), "curvature": k}
 
 
 def speed_profile(path: Path, times: np.ndarray, target: np.ndarray, s0: float, v0: float,
@@ -357,6 +358,7 @@ class SceneWorld:
     key_times: np.ndarray  # (K,) seconds from scene start
     start_us: int
     decisions: list  # (i, j, "S"/"L"/"R") of the ego route
+    _grid: tuple | None = field(default=None, repr=False)
 
     def ego_state(self, t) -> dict:
         return self.ego.state(t)
@@ -370,22 +372,34 @@ class SceneWorld:
         """Absolute microseconds of scene time t (s)."""
         return int(self.start_us + round(t * 1e6))
 
+    def _agent_grid(self):
+        """Agent states on the motion time grid, stacked: (A, T) x, y, yaw (unwrapped), speed; cached."""
+        if getattr(self, "_grid", None) is None:
+            times = self.ego.times
+            sts = [a.state(times) for a in self.agents]
+            self._grid = (times, np.array([s["xy"][:, 0] for s in sts]).reshape(-1, len(times)),
+                          np.array([s["xy"][:, 1] for s in sts]).reshape(-1, len(times)),
+                          np.array([np.unwrap(s["yaw"]) for s in sts]).reshape(-1, len(times)),
+                          np.array([s["speed"] for s in sts]).reshape(-1, len(times)))
+        return self._grid
+
     def boxes(self, t: float) -> dict:
-        """All agents at time t: index (A,), center (A, 3), size (A, 3) as (l, w, h), yaw (A,), velocity (A, 2)."""
-        if not self.agents:
-            z = np.zeros((0,))
-            return {"index": z.astype(int), "center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "yaw": z,
-                    "velocity": np.zeros((0, 2))}
-        xy, yaw, vel = [], [], []
-        for a in self.agents:
-            st = a.state([t])
-            xy.append(st["xy"][0])
-            yaw.append(st["yaw"][0])
-            vel.append(a.velocity([t])[0])
-        size = np.array([a.size for a in self.agents])
-        center = np.concatenate([np.array(xy), size[:, 2:3] / 2], 1)
-        return {"index": np.array([a.index for a in self.agents]), "center": center, "size": size,
-                "yaw": np.array(yaw), "velocity": np.array(vel)}
+        """All agents at time t (s, inside the motion grid): index (A,), center (A, 3) (z = half height),
+        size (A, 3) as (l, w, h), yaw (A,), velocity (A, 2) world frame. Linear in time between grid steps
+        of DT = 0.05 s (the renderer and the annotations both use this, so they agree exactly)."""
+        times, X, Y, YAW, V = self._agent_grid()
+        k = int(np.clip(np.searchsorted(times, t) - 1, 0, len(times) - 2))
+        w = float(np.clip((t - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0))
+
+        def lerp(G):
+            return G[:, k] * (1 - w) + G[:, k + 1] * w
+
+        size = np.array([a.size for a in self.agents]).reshape(-1, 3)
+        yaw = lerp(YAW)
+        speed = lerp(V)
+        center = np.stack([lerp(X), lerp(Y), size[:, 2] / 2], 1)
+        return {"index": np.array([a.index for a in self.agents], dtype=int), "center": center, "size": size,
+                "yaw": yaw, "velocity": speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)}
 
 
 def planar_pose(xy, yaw: float, z: float = 0.0) -> np.ndarray:

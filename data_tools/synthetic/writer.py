@@ -612,9 +612,10 @@ def _map_expansion(m, tok) -> dict:
 
 
 def _quat(R: np.ndarray) -> list:
-    from stp3.geometry import matrix_to_quaternion
+    from pyquaternion import Quaternion  # not stp3.geometry: keeps torch out of `stp3 synth`
 
-    return [float(x) for x in matrix_to_quaternion(R)]
+    q = Quaternion(matrix=np.asarray(R, dtype=np.float64), atol=1e-6).elements
+    return [float(x) for x in (q if q[0] >= 0 else -q)]
 
 
 def _yaw_quat(yaw: float) -> np.ndarray:

@@ -1,0 +1,57 @@
+"""`stp3 synth`: generate a synthetic world as a nuScenes dataroot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from stp3.errors import UserError
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--image-size {text!r} is not WIDTHxHEIGHT, e.g. 1600x900") from None
+    return w, h
+
+
+@click.command("synth")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataroot (must not exist or be empty).")
+@click.option("--version", default="v1.0-mini", show_default=True,
+              help="v1.0-mini (at most 10 scenes) or v1.0-trainval.")
+@click.option("--scenes", default=4, show_default=True, type=int, help="Number of scenes.")
+@click.option("--samples-per-scene", default=16, show_default=True, type=int, help="Keyframes (2 Hz) per scene.")
+@click.option("--image-size", default="1600x900", show_default=True, help="Camera image WIDTHxHEIGHT.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same bytes).")
+@click.option("--lidar-sweeps", default=0, show_default=True, type=int,
+              help="Intermediate LIDAR_TOP sweeps per keyframe interval.")
+@click.option("--scenario", "scenarios", multiple=True,
+              help="Force scene k's ego behaviour (repeat, in scene order): straight, left_turn, right_turn, random.")
+def synth(out, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios):
+    """Generate a synthetic city drive in the nuScenes on-disk format (tables, cameras, LiDAR, maps, CAN bus)."""
+    from tqdm import tqdm
+
+    from data_tools.synthetic import generate_world
+
+    size = _parse_size(image_size)
+    bars = []  # created on the first progress call, so that bad arguments print only their error line
+
+    def progress(done, total):
+        if not bars:
+            bars.append(tqdm(total=total, unit="sample", desc="synth", leave=False))
+        bars[0].n = done
+        bars[0].refresh()
+
+    try:
+        summary = generate_world(out, version=version, n_scenes=scenes, samples_per_scene=samples_per_scene,
+                                 image_size=size, seed=seed, lidar_sweeps=lidar_sweeps,
+                                 scenarios=list(scenarios) or None, progress=progress)
+    finally:
+        for b in bars:
+            b.close()
+    n_val = sum(s.split == "val" for s in summary.scenes)
+    click.echo(f"wrote {len(summary.scenes)} scenes ({n_val} val), {summary.n_samples} samples, "
+               f"{size[0]}x{size[1]} images, {lidar_sweeps} LiDAR sweeps per interval, {version}, to {out} "
+               f"in {summary.seconds:.1f} s")
