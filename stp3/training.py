@@ -199,6 +199,9 @@ def load_model_state(model: nn.Module, state: dict, strict: bool, source: str) -
                         f"use the config the checkpoint was trained with")
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
+    if own and len(missing) == len(own):
+        raise UserError(f"checkpoint {source} does not fit the model: none of its {len(state)} tensors has a name "
+                        f"of this model (e.g. '{next(iter(state), '')}'); check --stage and the checkpoint")
     if strict and (missing or unexpected):
         what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
         raise UserError(f"checkpoint {source} does not fit the model: {len(missing)} missing and "
