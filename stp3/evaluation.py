@@ -32,7 +32,7 @@ import torch
 
 from stp3.config import config_hash
 from stp3.errors import UserError
-from stp3.training import check_writable, move_to_device
+from stp3.training import check_cache, check_writable, move_to_device
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
                             f"{cfg.planning.horizon}; train it with the same planning.horizon")
         ego_prov = _provenance(ego_mlp, ego_ck, ego_cfg)
 
+    check_cache(cache_dir)
     ds = SequenceDataset(cache_dir, cfg, split, planning=True, dataroot=dataroot)
     if len(ds) == 0:
         raise UserError(f"split '{split}' of {cache_dir} has no sample to evaluate (no window of "

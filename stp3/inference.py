@@ -29,6 +29,7 @@ from stp3 import viz
 from stp3.errors import UserError
 from stp3.training import (
     build_model,
+    check_cache,
     check_writable,
     checkpoint_config,
     load_checkpoint,
@@ -53,12 +54,9 @@ def scene_dataset(cache_dir: str | Path, cfg, scene: str, dataroot=None, plannin
     """SequenceDataset restricted to the windows of one scene (whatever split holds it)."""
     from torch.utils.data import Subset
 
-    from stp3.data import cache as cache_mod
     from stp3.data.dataset import SequenceDataset
 
-    manifest = cache_mod.read_manifest(cache_dir) if (Path(cache_dir) / cache_mod.MANIFEST).is_file() else None
-    if manifest is None:
-        raise UserError(f"no {cache_mod.MANIFEST} in {cache_dir}; run `stp3 preprocess --out {cache_dir}`")
+    manifest = check_cache(cache_dir)
     if scene not in manifest["scenes"]:
         names = sorted(manifest["scenes"])
         raise UserError(f"scene '{scene}' is not in the cache {cache_dir} (it has {len(names)} scenes, e.g. "
