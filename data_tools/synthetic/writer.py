@@ -565,7 +565,9 @@ def _map_expansion(m, tok) -> dict:
         return t
 
     da_token = tok("map-drivable_area", 0)
-    drivable = [{"token": da_token, "polygon_tokens": [polygon(r["geom"]) for r in m.drivable_area]}]
+    # the drivable area as the road segments and intersections that tile it (simple rectangles, as many small
+    # polygons as in nuScenes): the devkit's rasterizer fills all exteriors, then clears all holes of a layer
+    drivable = [{"token": da_token, "polygon_tokens": [polygon(r["geom"]) for r in m.road_segment]}]
     seg_tokens = [tok("map-road_segment", k) for k in range(len(m.road_segment))]
     road_segment = [{"token": seg_tokens[k], "polygon_token": polygon(r["geom"]),
                      "is_intersection": bool(r["is_intersection"]), "drivable_area_token": da_token}
