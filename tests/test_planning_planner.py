@@ -213,3 +213,10 @@ def test_margin_is_a_batch_mean():
     out = _loss_outputs([[3.0, 5.0], [50.0, 60.0]], [4.0, 1.0], traj, GT.repeat(2, 1, 1).tolist())
     loss = planning_loss(out, GT.repeat(2, 1, 1), torch.ones(2, 2, dtype=torch.bool))
     assert loss["planning_margin"].item() == pytest.approx((2.5 + 0.0) / 2)
+
+
+def test_loss_without_expert_cost_says_what_to_do():
+    out = _loss_outputs([[3.0, 5.0]], [4.0], TRAJ, GT.tolist())
+    del out["expert_cost"]
+    with pytest.raises(UserError, match="gt_trajectory"):
+        planning_loss(out, GT, None)

@@ -27,6 +27,9 @@ def planning_loss(outputs: dict, gt_trajectory: torch.Tensor, gt_mask: torch.Ten
     mask = torch.ones(B, T, dtype=torch.bool, device=traj.device) if gt_mask is None else gt_mask
     m = mask.to(traj.dtype)
     gt = gt_trajectory.to(traj.dtype)
+    if "expert_cost_steps" not in outputs and "expert_cost" not in outputs:
+        raise UserError("planning_loss: the planner outputs have no expert cost; call the Planner with "
+                        "gt_trajectory (it only scores the expert, selection and refinement never see it)")
     if "cost_steps" in outputs and "expert_cost_steps" in outputs:
         sample_cost = (outputs["cost_steps"] * m[:, None]).sum(-1)
         expert_cost = (outputs["expert_cost_steps"] * m).sum(-1)
