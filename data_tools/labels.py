@@ -54,20 +54,60 @@ def check_layers(layers: list[str]) -> None:
                         f"choose from {POLYGON_LAYERS + LINE_LAYERS}")
 
 
+def _robust_get_map_mask(nusc_map, patch_box, patch_angle, layers, canvas_size):
+    """``get_map_mask``, retried with the patch moved by 0.1 mm when the devkit trips over a patch edge that
+    coincides with a polygon edge (the intersection then holds a LineString, which its rasterizer rejects)."""
+    x, y, h, w = patch_box
+    for k in range(4):
+        try:
+            return nusc_map.get_map_mask((x + 1e-4 * k, y + 1e-4 * k, h, w), patch_angle, layers, canvas_size)
+        except AttributeError:
+            if k == 3:
+                raise
+    raise AssertionError  # unreachable
+
+
+def _mask_at_cell_centres(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str],
+                          supersample: int) -> np.ndarray:
+    """get_map_mask on a canvas ``supersample`` times finer than the grid, read at the cell centres.
+
+    The devkit rounds polygon vertices to integer pixels and puts pixel k at patch coordinate k; so with the patch
+    centred on the grid centre, fine pixel k sits at x_min + k * res / s, and fine pixel i * s + s // 2 at the centre
+    of cell i (s even). With s = 1 the patch is shifted by half a cell and padded by one cell instead."""
+    X, Y = grid.size
+    rx, ry = grid.resolution[:2]
+    s = supersample
+    get = _robust_get_map_mask
+    yaw = np.degrees(np.arctan2(ego_to_world[1, 0], ego_to_world[0, 0]))
+    if s == 1:
+        mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2 + rx / 2,
+                        (grid.y_bound[0] + grid.y_bound[1]) / 2 + ry / 2, 0.0, 1.0])
+        centre = ego_to_world @ mid
+        mask = get(nusc_map, (centre[0], centre[1], (Y + 2) * ry, (X + 2) * rx), yaw, list(layers), (Y + 2, X + 2))
+        return mask[:, 1:-1, 1:-1]
+    mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2, (grid.y_bound[0] + grid.y_bound[1]) / 2, 0.0, 1.0])
+    centre = ego_to_world @ mid
+    mask = get(nusc_map, (centre[0], centre[1], Y * ry, X * rx), yaw, list(layers), (Y * s, X * s))
+    return mask[:, s // 2::s, s // 2::s]
+
+
 def map_layers(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str]) -> np.ndarray:
     """HD-map layers on the BEV grid of the flat ego frame, from ``get_map_mask``.
 
-    The devkit's rasterizer puts pixel k at patch coordinate k (its polygons are rounded to integer pixels), so
-    the patch is centred half a cell off the grid centre to sample every cell at its centre, and padded by one
-    cell on each side so that the border cells see their polygons unclipped.
+    Polygon layers (drivable_area, ped_crossing, ...) are rasterized on a canvas about 8 cells per metre and
+    read at the cell centres, so that a cell is set when its centre lies in the polygon (the devkit's own
+    rounding of vertices to whole pixels would otherwise shift edges by up to half a cell). Line layers
+    (lane_divider, road_divider) keep the devkit's 2-pixel-wide lines at the grid's own resolution, as ST-P3.
     ego_to_world: (4, 4) flat. Returns (L, X, Y) uint8."""
     X, Y = grid.size
-    rx, ry = grid.resolution[:2]
-    mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2 + rx / 2,
-                    (grid.y_bound[0] + grid.y_bound[1]) / 2 + ry / 2, 0.0, 1.0])
-    centre = ego_to_world @ mid
-    yaw = np.degrees(np.arctan2(ego_to_world[1, 0], ego_to_world[0, 0]))
-    w, h = (X + 2) * rx, (Y + 2) * ry  # patch width along ego x, height along ego y
-    mask = nusc_map.get_map_mask((centre[0], centre[1], h, w), yaw, list(layers), canvas_size=(Y + 2, X + 2))
-    # (L, rows = y, cols = x) -> (L, X, Y), padding removed
-    return np.ascontiguousarray(mask[:, 1:-1, 1:-1].transpose(0, 2, 1)).astype(np.uint8)
+    out = np.zeros((len(layers), X, Y), np.uint8)
+    poly = [k for k, name in enumerate(layers) if name in POLYGON_LAYERS]
+    line = [k for k, name in enumerate(layers) if name not in POLYGON_LAYERS]
+    res = float(grid.resolution[:2].max())
+    s = 2 * max(1, int(np.ceil(res / 0.25)))  # fine pixels of <= 0.125 m
+    for idx, ss in ((poly, s), (line, 1)):
+        if idx:
+            m = _mask_at_cell_centres(nusc_map, ego_to_world, grid, [layers[k] for k in idx], ss)
+            # (L, rows = y, cols = x) -> (L, X, Y)
+            out[idx] = m.transpose(0, 2, 1)
+    return out

@@ -183,7 +183,7 @@ class SceneReader:
     SMALL = ["sample_token", "timestamp", "valid", "ego_pose", "future_egomotion", "speed", "curvature",
              "camera/intrinsics", "camera/extrinsics", "camera/size", "camera/path", "boxes/sample_index",
              "boxes/instance_id", "boxes/category", "boxes/visibility", "boxes/center", "boxes/size",
-             "boxes/yaw", "depth/index", "depth/uvd"]
+             "boxes/yaw", "instance_token", "depth/index", "depth/uvd"]
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
