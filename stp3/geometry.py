@@ -18,14 +18,14 @@ from typing import Sequence
 
 import numpy as np
 
-try:  # torch is a dependency, but geometry stays importable without it for data tools
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None
-
 
 def _xp(a):
-    return torch if (torch is not None and isinstance(a, torch.Tensor)) else np
+    """torch for torch tensors, numpy otherwise; torch is imported lazily so that data tools start fast."""
+    if type(a).__module__.startswith("torch"):
+        import torch
+
+        return torch
+    return np
 
 
 # ---------------------------------------------------------------------------------------------- rotations, poses
@@ -77,7 +77,7 @@ def invert_pose(T):
     xp = _xp(T)
     R = T[..., :3, :3]
     t = T[..., :3, 3:]
-    Rt = R.transpose(-1, -2) if xp is torch else np.swapaxes(R, -1, -2)
+    Rt = np.swapaxes(R, -1, -2) if xp is np else R.transpose(-1, -2)
     out = xp.zeros_like(T)
     out[..., :3, :3] = Rt
     out[..., :3, 3:] = -Rt @ t
@@ -175,17 +175,20 @@ class BEVGrid:
         xp = _xp(xy)
         lo = self.lower[:2]
         res = self.resolution[:2]
-        if xp is torch:
+        if xp is not np:
+            torch = xp
             lo = torch.as_tensor(lo, dtype=xy.dtype, device=xy.device)
             res = torch.as_tensor(res, dtype=xy.dtype, device=xy.device)
-        return xp.floor((xy - lo) / res).astype(np.int64) if xp is np else torch.floor((xy - lo) / res).long()
+        cells = xp.floor((xy - lo) / res)
+        return cells.astype(np.int64) if xp is np else cells.long()
 
     def cell_to_metric(self, ij):
         """Cell indices (..., 2) -> metric centre of the cell (..., 2). *array-generic*."""
         xp = _xp(ij)
         lo = self.lower[:2]
         res = self.resolution[:2]
-        if xp is torch:
+        if xp is not np:
+            torch = xp
             lo = torch.as_tensor(lo, dtype=torch.float64, device=ij.device)
             res = torch.as_tensor(res, dtype=torch.float64, device=ij.device)
             return lo + (ij.double() + 0.5) * res
