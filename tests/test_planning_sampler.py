@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stp3.config import load_config
 from stp3.geometry import FORWARD, LEFT, RIGHT, command_from_trajectory
@@ -124,3 +126,19 @@ def test_diverse_set(cfg):
     ends = traj[0, FORWARD, :, -1, :2]
     assert len(torch.unique(ends.round(decimals=2), dim=0)) > 0.5 * ends.shape[0]
     assert math.isclose(float(ends[:, 1].abs().max()), 2.0, abs_tol=0.5)  # FORWARD spans its whole band
+
+
+_CFG = load_config("tiny")
+
+
+@settings(max_examples=30, deadline=None)
+@given(v=st.floats(0.0, 35.0), k=st.floats(-0.3, 0.3))
+def test_every_group_is_full_and_follows_the_rule_for_any_state(v, k):
+    traj, valid = _sample(_CFG, v, k)
+    assert torch.isfinite(traj).all()
+    for group in (LEFT, FORWARD, RIGHT):
+        real = traj[0, group][valid[0, group]]
+        assert len(real) > 0 or torch.equal(traj[0, group], torch.zeros_like(traj[0, group]))
+        for y in real[:, -1, 1].tolist():
+            assert command_from_trajectory(y, _CFG.planning.command_threshold) == group
+    assert valid[0, FORWARD].all()  # the constant-speed straight line is always FORWARD

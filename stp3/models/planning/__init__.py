@@ -45,6 +45,12 @@ valid (B, 3, K))``: the trajectory set of every command group (see sampler.py).
 
 ``TrajectoryCost(cfg)(trajectories (B, K, T, 3), occupancy, drivable, lane_divider, cost_volume, speed)
 -> {term: (B, K, T)}``: every weighted term per step (see cost.py for definitions and signs).
+
+Decisions: the sampled set is a deterministic function of (speed, curvature) for a given cfg.planning.seed (the
+random draws are fixed at construction); costs use fixed CostWeights, not learned weights (the learned part is the
+cost volume); the GRU's target point is the selected trajectory's last point in training and evaluation alike;
+the refined yaw is the selected yaw rotated by the GRU's change of each step's direction. The expert is only
+scored (expert_cost), never used for selection or refinement, so gt_trajectory may be passed in evaluation too.
 """
 
 from stp3.models.planning.cost import TERMS, TrajectoryCost, trajectory_kinematics
