@@ -21,8 +21,8 @@ from stp3.geometry import flat_pose_matrix, invert_pose, pose_matrix, quaternion
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test", "mini_train", "mini_val", "train_detect", "train_track")
-# 'train' / 'val' also take the mini lists, so one name works for v1.0-mini and v1.0-trainval
-SPLIT_LISTS = {"train": ("train", "mini_train"), "val": ("val", "mini_val")}
+# 'train' / 'val' of a mini version are the devkit's mini lists (some mini_train scenes are in the full val list)
+MINI_SPLITS = {"train": "mini_train", "val": "mini_val"}
 
 
 def devkit_version() -> str:
@@ -54,7 +54,9 @@ def open_dataset(dataroot: str | Path, version: str):
 
 
 def select_scenes(nusc, splits: list[str]) -> list[tuple[dict, str]]:
-    """(scene record, split name) for the scenes of ``splits`` present in the dataset, in table order."""
+    """(scene record, split name) for the scenes of ``splits`` present in the dataset, in table order.
+
+    For a ``*-mini`` version, 'train' and 'val' select the devkit's mini_train and mini_val lists."""
     from nuscenes.utils.splits import create_splits_scenes
 
     lists = create_splits_scenes()
@@ -62,10 +64,10 @@ def select_scenes(nusc, splits: list[str]) -> list[tuple[dict, str]]:
     if bad:
         raise UserError(f"unknown split(s) {bad}; choose from {', '.join(SPLITS)}")
     owner: dict[str, str] = {}
+    mini = "mini" in str(nusc.version)
     for sp in splits:
-        for lst in SPLIT_LISTS.get(sp, (sp,)):
-            for name in lists[lst]:
-                owner.setdefault(name, sp)
+        for name in lists[MINI_SPLITS.get(sp, sp) if mini else sp]:
+            owner.setdefault(name, sp)
     return [(s, owner[s["name"]]) for s in nusc.scene if s["name"] in owner]
 
 
