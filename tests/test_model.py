@@ -81,14 +81,15 @@ def expected_shapes(cfg, stage, B):
 STAGES = ["perception", "prediction"] + (["planning"] if _planner_available() else [])
 
 
-@pytest.mark.parametrize("stage", STAGES)
-def test_tiny_shapes(stage):
+@pytest.mark.parametrize("stage,B", [("perception", 1), ("prediction", 2)])
+def test_tiny_shapes(stage, B):
     cfg = load_config("tiny")
     torch.manual_seed(0)
     model = STP3(cfg, stage)
-    batch = make_batch(cfg, stage)
-    out = model(batch)
-    for k, shape in expected_shapes(cfg, stage, 2).items():
+    batch = make_batch(cfg, stage, B=B)
+    with torch.no_grad():
+        out = model(batch)
+    for k, shape in expected_shapes(cfg, stage, B).items():
         assert tuple(out[k].shape) == shape, k
     c = out["instance_center"]
     assert c.min() >= 0 and c.max() <= 1
@@ -96,12 +97,8 @@ def test_tiny_shapes(stage):
     if stage == "perception":
         assert "present_mu" not in out
     else:
-        assert out["present_mu"].shape == (2, L) and out["present_log_sigma"].shape == (2, L)
+        assert out["present_mu"].shape == (B, L) and out["present_log_sigma"].shape == (B, L)
         assert out["present_log_sigma"].min() >= cfg.model.distribution.min_log_sigma
-    if stage == "planning":
-        T, K = cfg.planning.horizon, cfg.planning.n_samples // 3
-        assert out["trajectories"].shape == (2, K, T, 3)
-        assert out["refined_trajectory"].shape == (2, T, 3) and out["selected_trajectory"].shape == (2, T, 3)
 
 
 def test_bernoulli_distribution_outputs():
@@ -135,7 +132,7 @@ def test_gradients_reach_every_trainable_parameter(stage):
     torch.manual_seed(0)
     model = STP3(cfg, stage).train()
     loss_fn = STP3Loss(cfg, stage)
-    batch = make_batch(cfg, stage)
+    batch = make_batch(cfg, stage, B=1)
     terms = loss_fn(model(batch), batch)
     assert torch.isfinite(terms["total"])
     terms["total"].backward()
@@ -151,15 +148,24 @@ def test_gradients_reach_every_trainable_parameter(stage):
 
 
 @pytest.mark.skipif(not _planner_available(), reason="planner not available")
-def test_planning_stage_gradients_and_loss_terms():
+def test_planning_stage_shapes_gradients_and_loss_terms():
     cfg = load_config("tiny")
     torch.manual_seed(0)
     model = STP3(cfg, "planning").train()
     loss_fn = STP3Loss(cfg, "planning")
-    batch = make_batch(cfg, "planning")
-    terms = loss_fn(model(batch), batch)
+    batch = make_batch(cfg, "planning", B=1)
+    out = model(batch)
+    for k, shape in expected_shapes(cfg, "planning", 1).items():
+        assert tuple(out[k].shape) == shape, k
+    T, K = cfg.planning.horizon, cfg.planning.n_samples // 3
+    assert out["trajectories"].shape == (1, K, T, 3) and out["costs"].shape == (1, K)
+    assert out["refined_trajectory"].shape == (1, T, 3) and out["selected_trajectory"].shape == (1, T, 3)
+    terms = loss_fn(out, batch)
     assert {"planning_margin", "planning_l1"} <= set(terms)
     terms["total"].backward()
+    no_grad = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None
+               and not n.startswith("planner.")]
+    assert no_grad == []
     cv = [p for n, p in model.named_parameters() if n.startswith("decoder.heads.costvolume")]
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in cv)
 

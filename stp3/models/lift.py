@@ -68,13 +68,13 @@ def frustum_to_present_ego(frustum: torch.Tensor, intrinsics: torch.Tensor, extr
     # (u d, v d, d): the homogeneous pixel scaled by the depth along the optical axis
     uvd = torch.cat([frustum[..., :2] * frustum[..., 2:], frustum[..., 2:]], -1)  # (H_e, W_e, D, 3)
     pts = torch.einsum("brnij,hwdj->brnhwdi", rot, uvd.to(rot.dtype))
-    return pts + trans[:, :, :, None, None, None, :]
+    return pts.add_(trans[:, :, :, None, None, None, :])
 
 
 def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
     """Flattened BEV cell of every point and its validity.
 
-    points (B, R, N, H_e, W_e, D, 3) -> cell (B, R, N, H_e, W_e, D) int64 index into (B, R, X, Y) flattened,
+    points (B, R, N, H_e, W_e, D, 3) -> cell (B, R, N, H_e, W_e, D) int32 index into (B, R, X, Y) flattened,
     valid (same shape) bool: inside the x, y and z bounds. Indices are floor((p - min) / res), so a point just
     below a lower bound gets index -1 and falls outside (truncation toward zero would put it in row 0).
     """
@@ -85,16 +85,18 @@ def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.
     res = torch.tensor([cfg.bev.x_bound[2], cfg.bev.y_bound[2], cfg.bev.z_bound[2]], dtype=points.dtype,
                        device=points.device)
     nz = int(round((cfg.bev.z_bound[1] - cfg.bev.z_bound[0]) / cfg.bev.z_bound[2]))
-    idx = torch.floor((points - lo) / res).long()
-    ix, iy, iz = idx.unbind(-1)
+    # one coordinate at a time, in int32: keeps the temporaries small at the paper's size (1.45 M points)
+    ix, iy, iz = (torch.floor((points[..., a] - lo[a]) / res[a]).to(torch.int32) for a in range(3))
     valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (iz >= 0) & (iz < nz)
+    del iz
     frame = (torch.arange(B, device=points.device)[:, None] * R + torch.arange(R, device=points.device)[None])
-    cell = (frame.view(B, R, 1, 1, 1, 1) * X + ix) * Y + iy
+    cell = ix.add_(frame.view(B, R, 1, 1, 1, 1).to(torch.int32) * X).mul_(Y).add_(iy)
     return cell, valid
 
 
 class _SparseSplat(torch.autograd.Function):
-    """bev (n_cells, C) = M^T-transposed product; M (n_pixels x n_cells) CSR with rows = pixels."""
+    """bev (n_cells, C) = M^T @ features (n_pixels, C); M (n_pixels x n_cells) CSR of depth probabilities
+    (crow (n_pixels + 1,), col, values (nnz,)); gradients for features and values."""
 
     @staticmethod
     def forward(ctx, features, values, crow, col, n_cells):
@@ -141,27 +143,31 @@ def bev_pool(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tenso
     probs = depth_prob.permute(0, 1, 2, 4, 5, 3).reshape(n_pix, -1).to(dtype)  # points in (pixel, d) order
     # CSR needs sorted, distinct columns per row: sort each pixel's D cells (a small batched sort, invalid
     # points pushed to the end by a sentinel), then merge the depth bins of one pixel that share a cell
-    key = torch.where(valid, cell, torch.full_like(cell, n_cells)).reshape(n_pix, -1)
-    key, perm = torch.sort(key, dim=1)
+    idx = torch.int32 if n_cells < 2**31 - 1 and n_pix * probs.shape[1] < 2**31 - 1 else torch.int64
+    key = torch.where(valid, cell.to(idx), torch.full((), n_cells, dtype=idx, device=cell.device))
+    key, perm = torch.sort(key.reshape(n_pix, -1), dim=1)
     probs = probs.gather(1, perm)
+    del perm
     keep = key < n_cells
     first = keep.clone()
     first[:, 1:] &= key[:, 1:] != key[:, :-1]
-    run = torch.cumsum(first.reshape(-1), 0) - 1  # index of each point's (pixel, cell) entry
-    n_entries = int(first.sum())
+    run = torch.cumsum(first.reshape(-1), 0, dtype=idx) - 1  # index of each point's (pixel, cell) entry
+    n_entries = int(run[-1]) + 1 if run.numel() else 0
     keep = keep.reshape(-1)
-    values = probs.new_zeros(n_entries).index_add(0, run[keep], probs.reshape(-1)[keep])
+    values = probs.new_zeros(n_entries).index_add_(0, run[keep], probs.reshape(-1)[keep])
+    del run, probs
     col = key[first]
-    crow = torch.zeros(n_pix + 1, dtype=torch.long, device=features.device)
-    crow[1:] = torch.cumsum(first.sum(1), 0)
+    crow = torch.zeros(n_pix + 1, dtype=idx, device=features.device)
+    crow[1:] = torch.cumsum(first.sum(1, dtype=idx), 0, dtype=idx)
+    del key, first, keep
     bev = _SparseSplat.apply(feats, values, crow, col, n_cells)  # (B*R*X*Y, C)
     return bev.view(B, R, X, Y, C).permute(0, 1, 4, 2, 3).to(features.dtype)
 
 
 def bev_pool_naive(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tensor, valid: torch.Tensor,
                    bev_size: tuple[int, int]) -> torch.Tensor:
-    """Reference for tests: the same sum as :func:`bev_pool`, materialising the outer product and adding the
-    points one by one in Python. Shapes as :func:`bev_pool`. Only for tiny inputs."""
+    """Reference for tests: the same sum as :func:`bev_pool`, adding the points one by one in Python.
+    Shapes as :func:`bev_pool`. Only for tiny inputs."""
     B, R, N, C, He, We = features.shape
     X, Y = bev_size
     D = depth_prob.shape[3]
@@ -192,7 +198,7 @@ def bev_pool_cumsum_baseline(features: torch.Tensor, depth_prob: torch.Tensor, c
         for t in range(R):
             x = lifted[b, t].reshape(-1, C)
             m = valid[b, t].reshape(-1)
-            c = cell[b, t].reshape(-1)[m] - (b * R + t) * X * Y
+            c = cell[b, t].reshape(-1)[m].long() - (b * R + t) * X * Y
             x = x[m]
             order = torch.argsort(c)
             c, x = c[order], x[order]

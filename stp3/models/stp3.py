@@ -125,6 +125,7 @@ class STP3(nn.Module):
             points = frustum_to_present_ego(self.frustum, batch["intrinsics"].float(), batch["extrinsics"].float(),
                                             batch["future_egomotion"].float())
             cell, valid = point_cells(points, self.cfg)
+            del points  # 17 MB per sample at the paper's size, not needed while pooling
         bev = bev_pool(feat, depth_logits.softmax(3), cell, valid, self.bev_size)
         x = accumulate(bev, self.cfg.model.temporal.accumulation_alpha)
         ego6 = past_egomotion_channels(batch["future_egomotion"].float(), R)

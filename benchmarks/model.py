@@ -1,0 +1,224 @@
+"""Model benchmark: time and peak memory of the ST-P3 network and of lift + BEV pooling, on this CPU.
+
+    .venv/bin/python benchmarks/model.py [--quick] [--threads N]
+
+Tables (medians of several runs; --quick: fewer runs):
+
+1. STP3 forward (no grad) and forward + backward (train mode, sum of the outputs' means) for ``tiny``
+   (batch 2) and ``paper`` (batch 1), stage prediction.
+2. Lift + BEV pooling at the paper's size (B=1, R=3, N=6, C=64, D=48, 28x60 features, 200x200 grid), forward and
+   forward + backward: ours (stp3.models.lift.bev_pool: sparse product, no outer product) against the Lift-Splat
+   baseline measured in the same run (outer product materialised, then per sample and per frame: sort by cell,
+   cumulative sum, last of each run: ``bev_pool_cumsum_baseline``), with ratios. Both include the geometry
+   (frustum to the present ego frame, cell indices) and the depth softmax; the backward receives a precomputed
+   upstream gradient of the BEV's shape.
+
+Peak memory: every measurement runs in a fresh subprocess (inputs and model built, one warm-up run); during one
+more run a thread samples the resident set size (/proc/self/statm) every 0.5 ms; peak = maximum sampled RSS minus
+the RSS just before the run (with MALLOC_MMAP_THRESHOLD_=65536), i.e. the extra memory the operation needs as the OS sees it (torch's CPU allocator
+hands large blocks back to the OS, so freed tensors do not linger in the RSS). Times exclude the warm-up run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import threading
+import time
+
+import numpy as np
+import torch
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _rig(cfg, B):
+    """Surround-camera intrinsics (B, R, N, 3, 3), extrinsics (B, R, N, 4, 4) and 2 m/frame forward egomotion."""
+    from stp3.geometry import pose_matrix, pose_vec_to_matrix, yaw_quaternion
+
+    R, N = cfg.time.receptive_field, cfg.n_cameras
+    H, W = cfg.image.final_dim
+    f = 0.5 * W / math.tan(math.radians(35))
+    K = torch.tensor([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1]], dtype=torch.float32)
+    cam_to_ego = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    ext = []
+    for yaw in [55.0, 0.0, -55.0, 110.0, 180.0, -110.0][:N]:
+        T = pose_matrix(yaw_quaternion(math.radians(yaw)), [1.0, 0.0, 1.6])
+        T[:3, :3] = T[:3, :3] @ cam_to_ego
+        ext.append(T)
+    ext = torch.tensor(np.stack(ext), dtype=torch.float32)
+    S = R + cfg.time.n_future
+    ego = pose_vec_to_matrix(torch.tensor([-2.0, 0.1, 0, 0, 0, 0.02])).float()
+    return K.expand(B, R, N, 3, 3).clone(), ext.expand(B, R, N, 4, 4).clone(), ego.expand(B, S, 4, 4).clone()
+
+
+def _peak_rss_during(fn) -> tuple[float, int]:
+    """(seconds, peak extra RSS bytes) of one call of fn, RSS sampled by a thread (torch ops release the GIL)."""
+    before = _rss_bytes()
+    peak = [before]
+    done = threading.Event()
+
+    def sample():
+        while not done.is_set():
+            peak[0] = max(peak[0], _rss_bytes())
+            time.sleep(0.0005)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    t0 = time.perf_counter()
+    fn()
+    dt = time.perf_counter() - t0
+    done.set()
+    th.join()
+    peak[0] = max(peak[0], _rss_bytes())
+    return dt, peak[0] - before
+
+
+def _measure(fn, runs: int) -> dict:
+    fn()  # warm-up: thread pools, lazily loaded kernels, first-touch allocations
+    dt, peak = _peak_rss_during(fn)
+    times = [dt]
+    for _ in range(runs - 1):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"time_s": statistics.median(times), "peak_bytes": max(peak, 0)}
+
+
+def _job_model(preset: str, B: int, backward: bool, runs: int, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    from stp3.config import load_config
+    from stp3.models import STP3
+
+    torch.manual_seed(0)
+    cfg = load_config(preset)
+    model = STP3(cfg, "prediction")
+    R, N = cfg.time.receptive_field, cfg.n_cameras
+    H, W = cfg.image.final_dim
+    intr, ext, ego = _rig(cfg, B)
+    batch = {"image": torch.randn(B, R, N, 3, H, W), "intrinsics": intr, "extrinsics": ext, "future_egomotion": ego}
+
+    def fwd():
+        model.eval()
+        with torch.no_grad():
+            model(batch)
+
+    def fwd_bwd():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        out = model(batch)
+        sum(v.float().mean() for v in out.values()).backward()
+
+    return _measure(fwd_bwd if backward else fwd, runs)
+
+
+def _job_pool(method: str, backward: bool, runs: int, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    from stp3.config import load_config
+    from stp3.models.lift import (
+        bev_pool,
+        bev_pool_cumsum_baseline,
+        frustum_to_present_ego,
+        make_frustum,
+        point_cells,
+    )
+
+    cfg = load_config("paper")
+    B, R, N = 1, cfg.time.receptive_field, cfg.n_cameras
+    C, D = cfg.model.encoder.out_channels, cfg.depth_bins
+    He, We = cfg.feature_size
+    g = torch.Generator().manual_seed(0)
+    feat = torch.randn(B, R, N, C, He, We, generator=g, requires_grad=backward)
+    logits = torch.randn(B, R, N, D, He, We, generator=g, requires_grad=backward)
+    intr, ext, ego = _rig(cfg, B)
+    frustum = make_frustum(cfg)
+    pool = bev_pool if method == "sparse" else bev_pool_cumsum_baseline
+    X, Y = cfg.bev_size
+    upstream = torch.randn(B, R, C, X, Y, generator=g)  # the gradient arriving from the temporal model: an input
+
+    def run():
+        with torch.set_grad_enabled(backward):
+            pts = frustum_to_present_ego(frustum, intr, ext, ego)
+            cell, valid = point_cells(pts, cfg)
+            del pts
+            bev = pool(feat, logits.softmax(3), cell, valid, cfg.bev_size)
+            if backward:
+                feat.grad = logits.grad = None
+                bev.backward(upstream)
+
+    return _measure(run, runs)
+
+
+def _in_subprocess(target, *args) -> dict:
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        return pool.apply(target, args)
+
+
+def _fmt_mb(b: int) -> str:
+    return f"{b / 2**20:,.0f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer runs (1 for paper-size models)")
+    ap.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1))
+    ap.add_argument("--json", help="also write the results to this JSON file")
+    args = ap.parse_args(argv)
+    # a fixed mmap threshold: glibc then returns every freed block over 64 KB to the OS at once, so the sampled RSS
+    # follows the live tensors (otherwise its dynamic threshold keeps freed blocks of up to 32 MB in the heap)
+    os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "65536")
+    runs_small, runs_big = (3, 1) if args.quick else (7, 2)
+    results = {"threads": args.threads, "torch": torch.__version__, "model": [], "pool": []}
+
+    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"torch {torch.__version__}, {args.threads} threads, medians "
+          f"({runs_small} runs tiny / {runs_big} runs paper); peak = extra resident memory (MB)\n")
+    print("| model (stage prediction) | batch | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
+    print("|---|---|---|---|---|---|")
+    for preset, B, runs in (("tiny", 2, runs_small), ("paper", 1, runs_big)):
+        f = _in_subprocess(_job_model, preset, B, False, runs, args.threads)
+        fb = _in_subprocess(_job_model, preset, B, True, runs, args.threads)
+        results["model"].append({"preset": preset, "batch": B, "forward": f, "forward_backward": fb})
+        print(f"| {preset} | {B} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
+              f"{_fmt_mb(fb['peak_bytes'])} |")
+        sys.stdout.flush()
+
+    print("\n| lift + BEV pooling, paper size | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
+    print("|---|---|---|---|---|")
+    rows = {}
+    for method, label in (("sparse", "ours: sparse product"), ("baseline", "baseline: outer product + cumsum")):
+        f = _in_subprocess(_job_pool, method, False, runs_small, args.threads)
+        fb = _in_subprocess(_job_pool, method, True, runs_small, args.threads)
+        rows[method] = (f, fb)
+        results["pool"].append({"method": method, "forward": f, "forward_backward": fb})
+        print(f"| {label} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
+              f"{_fmt_mb(fb['peak_bytes'])} |")
+        sys.stdout.flush()
+    (sf, sfb), (bf, bfb) = rows["sparse"], rows["baseline"]
+
+    def ratio(a, b):
+        return f"{a / b:.1f}x" if b > 0 else "inf"
+
+    print(f"| baseline / ours | {ratio(bf['time_s'], sf['time_s'])} | "
+          f"{ratio(bf['peak_bytes'], sf['peak_bytes'])} | {ratio(bfb['time_s'], sfb['time_s'])} | "
+          f"{ratio(bfb['peak_bytes'], sfb['peak_bytes'])} |")
+    print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
+    if args.json:
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(results, fh, indent=1)
+        os.replace(tmp, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
