@@ -13,8 +13,9 @@ Tables (medians of several runs; --quick: fewer runs):
    (frustum to the present ego frame, cell indices) and the depth softmax; the backward receives a precomputed
    upstream gradient of the BEV's shape.
 
-Peak memory: every measurement runs in a fresh subprocess (inputs and model built, one warm-up run); during one
-more run a thread samples the resident set size (/proc/self/statm) every 0.5 ms; peak = maximum sampled RSS minus
+Times: medians after warm-up runs (oneDNN builds its kernels over the first calls), in a fresh subprocess.
+Peak memory: in another fresh subprocess (inputs and model built, one warm-up run); during one more run a thread
+samples the resident set size (/proc/self/statm) every 0.5 ms; peak = maximum sampled RSS minus
 the RSS just before the run (with MALLOC_MMAP_THRESHOLD_=65536), i.e. the extra memory the operation needs as the OS sees it (torch's CPU allocator
 hands large blocks back to the OS, so freed tensors do not linger in the RSS). Times exclude the warm-up run.
 """
@@ -83,18 +84,22 @@ def _peak_rss_during(fn) -> tuple[float, int]:
 
 
 def _measure(fn, runs: int) -> dict:
-    fn()  # warm-up: thread pools, lazily loaded kernels, first-touch allocations
-    dt, peak = _peak_rss_during(fn)
-    times = [dt]
-    for _ in range(runs - 1):
+    """runs == 0: peak memory of one run after a warm-up; else: median time of ``runs`` runs after warm-ups."""
+    if runs == 0:
+        fn()  # warm-up: thread pools, lazily loaded kernels, oneDNN primitives
+        return {"peak_bytes": max(_peak_rss_during(fn)[1], 0)}
+    for _ in range(2 if runs > 1 else 1):  # oneDNN builds its primitives over the first calls of a shape
+        fn()
+    times = []
+    for _ in range(runs):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return {"time_s": statistics.median(times), "peak_bytes": max(peak, 0)}
+    return {"time_s": statistics.median(times)}
 
 
-def _job_model(preset: str, B: int, backward: bool, runs: int, threads: int) -> dict:
-    torch.set_num_threads(threads)
+def _job_model(preset: str, B: int, backward: bool, runs: int) -> dict:
+    torch.set_num_threads(int(os.environ["STP3_BENCH_THREADS"]))
     from stp3.config import load_config
     from stp3.models import STP3
 
@@ -120,8 +125,8 @@ def _job_model(preset: str, B: int, backward: bool, runs: int, threads: int) -> 
     return _measure(fwd_bwd if backward else fwd, runs)
 
 
-def _job_pool(method: str, backward: bool, runs: int, threads: int) -> dict:
-    torch.set_num_threads(threads)
+def _job_pool(method: str, backward: bool, runs: int) -> dict:
+    torch.set_num_threads(int(os.environ["STP3_BENCH_THREADS"]))
     from stp3.config import load_config
     from stp3.models.lift import (
         bev_pool,
@@ -157,10 +162,30 @@ def _job_pool(method: str, backward: bool, runs: int, threads: int) -> dict:
     return _measure(run, runs)
 
 
-def _in_subprocess(target, *args) -> dict:
+def _in_subprocess(target, *args, malloc_env: bool = False) -> dict:
+    """Run target(*args) in a fresh spawned process; ``malloc_env``: with a fixed glibc mmap threshold (64 KB), so
+    that every freed block over 64 KB goes back to the OS at once and the sampled RSS follows the live tensors
+    (glibc's dynamic threshold otherwise keeps freed blocks of up to 32 MB in the heap). Timings run without it
+    (the fixed threshold makes every large allocation a fresh mmap, which is slower than normal use)."""
     ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        return pool.apply(target, args)
+    old = os.environ.get("MALLOC_MMAP_THRESHOLD_")
+    if malloc_env:
+        os.environ["MALLOC_MMAP_THRESHOLD_"] = "65536"
+    try:
+        with ctx.Pool(1) as pool:
+            return pool.apply(target, args)
+    finally:
+        if malloc_env:
+            if old is None:
+                os.environ.pop("MALLOC_MMAP_THRESHOLD_", None)
+            else:
+                os.environ["MALLOC_MMAP_THRESHOLD_"] = old
+
+
+def _time_and_peak(target, *args, runs: int) -> dict:
+    out = _in_subprocess(target, *args, runs)
+    out.update(_in_subprocess(target, *args, 0, malloc_env=True))
+    return out
 
 
 def _fmt_mb(b: int) -> str:
@@ -173,9 +198,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1))
     ap.add_argument("--json", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
-    # a fixed mmap threshold: glibc then returns every freed block over 64 KB to the OS at once, so the sampled RSS
-    # follows the live tensors (otherwise its dynamic threshold keeps freed blocks of up to 32 MB in the heap)
-    os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "65536")
+    os.environ["STP3_BENCH_THREADS"] = str(args.threads)  # read by the spawned workers
     runs_small, runs_big = (3, 1) if args.quick else (7, 2)
     results = {"threads": args.threads, "torch": torch.__version__, "model": [], "pool": []}
 
@@ -185,8 +208,8 @@ def main(argv=None) -> int:
     print("| model (stage prediction) | batch | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
     print("|---|---|---|---|---|---|")
     for preset, B, runs in (("tiny", 2, runs_small), ("paper", 1, runs_big)):
-        f = _in_subprocess(_job_model, preset, B, False, runs, args.threads)
-        fb = _in_subprocess(_job_model, preset, B, True, runs, args.threads)
+        f = _time_and_peak(_job_model, preset, B, False, runs=runs)
+        fb = _time_and_peak(_job_model, preset, B, True, runs=runs)
         results["model"].append({"preset": preset, "batch": B, "forward": f, "forward_backward": fb})
         print(f"| {preset} | {B} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
               f"{_fmt_mb(fb['peak_bytes'])} |")
@@ -196,8 +219,8 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|")
     rows = {}
     for method, label in (("sparse", "ours: sparse product"), ("baseline", "baseline: outer product + cumsum")):
-        f = _in_subprocess(_job_pool, method, False, runs_small, args.threads)
-        fb = _in_subprocess(_job_pool, method, True, runs_small, args.threads)
+        f = _time_and_peak(_job_pool, method, False, runs=runs_small)
+        fb = _time_and_peak(_job_pool, method, True, runs=runs_small)
         rows[method] = (f, fb)
         results["pool"].append({"method": method, "forward": f, "forward_backward": fb})
         print(f"| {label} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
