@@ -5,6 +5,14 @@ devkit path, and JPEG decoding alone. Prints a table of medians over several run
 
 A synthetic world at 1600x900 is generated (data_tools.synthetic) and preprocessed with the `paper` BEV and
 image settings (--cache-images). One process, no DataLoader workers, so the numbers are per core.
+
+Rows: the dataset from the cache (uint8 images decoded from cached JPEGs straight into the batch layout, or
+decoded + resized from the 1600x900 files; labels, targets, map, trajectory, precomputed depth bins); the same
+without images; the on-the-fly devkit path (the reference code's way, conservatively: it computes neither the
+instance targets nor the image normalisation that the reference code also does per sample); and the decode
+limits: bare ``cv2.imdecode`` of the same R x N cached JPEGs, and of the R x N 1600x900 files. The last row is
+what normalising a window's images on the CPU would cost; the network does it on its device instead
+(stp3.data.dataset.normalize_images).
 """
 
 from __future__ import annotations
@@ -68,11 +76,12 @@ def main():
     ap.add_argument("--work", default=None, help="folder for the world and the cache (default: a temp dir)")
     ap.add_argument("--repeats", type=int, default=None)
     args = ap.parse_args()
+
     from data_tools import nuscenes as nu
     from data_tools.preprocess import PreprocessOptions, run_preprocess
     from data_tools.synthetic import generate_world
     from stp3.config import load_config
-    from stp3.data.dataset import SequenceDataset, decode_jpeg, read_image
+    from stp3.data.dataset import SequenceDataset, normalize_images, read_image
 
     n_scenes, n_samples = (1, 12) if args.quick else (2, 16)
     repeats = args.repeats or (2 if args.quick else 3)
@@ -89,6 +98,7 @@ def main():
     split = "train"
     ds_c = SequenceDataset(cache_dir, cfg, split, images="cache")
     ds_d = SequenceDataset(cache_dir, cfg, split, images="dataroot", dataroot=root)
+    ds_n = SequenceDataset(cache_dir, cfg, split, images="none")
     n = len(ds_c)
     R, F, N = ds_c.R, ds_c.F, len(cfg.image.cameras)
     nusc = nu.open_dataset(root, "v1.0-mini")
@@ -100,31 +110,43 @@ def main():
     raw_paths = [root / ds_c.scenes[si].arrays["camera/path"][f, c] for si, p in ds_c.windows
                  for f in range(p - R + 1, p + 1) for c in range(N)]
     per_window = R * N
+    h, w = cfg.image.final_dim
+    uint8_window = ds_c[0]["image"]  # (R, N, 3, H, W) uint8
+
+    def decode(i):
+        for b in jpegs[(i % n) * per_window:(i % n + 1) * per_window]:
+            cv2.imdecode(b, cv2.IMREAD_COLOR)
 
     rows = {}
+    limit = f"JPEG decode alone, {per_window} x {w}x{h}"
     runs = {
         "cache, cached images": lambda i: ds_c[i % n],
         "cache, images from dataroot": lambda i: ds_d[i % n],
+        "cache, no images": lambda i: ds_n[i % n],
         "on the fly (devkit)": lambda i: onthefly_window(nusc, maps, cfg, scene_samples[windows[i % n][0]],
                                                          windows[i % n][1], R, F, root),
-        f"JPEG decode alone, {per_window} x 224x480": lambda i: [decode_jpeg(b) for b in
-                                                                 jpegs[(i % n) * per_window:(i % n + 1) * per_window]],
+        limit: decode,
         f"JPEG decode alone, {per_window} x 1600x900": lambda i: [read_image(p) for p in
                                                                   raw_paths[(i % n) * per_window:(i % n + 1) * per_window]],
+        "(normalize_images of a window on the CPU)": lambda i: normalize_images(uint8_window, cfg.image.mean,
+                                                                                cfg.image.std),
     }
     for name, fn in runs.items():
         fn(0)  # warm-up: file handles, caches
-        k = n if "devkit" in name or "1600" in name else 2 * n
+        k = n if "devkit" in name or "1600" in name or "dataroot" in name else 4 * n
         rows[name] = statistics.median(timed(fn, k) for _ in range(repeats))
     dev = rows["on the fly (devkit)"]
-    lim = rows[f"JPEG decode alone, {per_window} x 224x480"]
+    lim = rows[limit]
     print(f"world: {n_scenes} scene(s) x {n_samples} samples at 1600x900 ({t_world:.0f} s); preprocess "
           f"{summ.samples} samples in {summ.seconds:.1f} s ({summ.samples_per_s:.2f} samples/s, "
           f"{summ.bytes_on_disk / 2**20:.1f} MiB); windows R={R} F={F}, {n} windows, BEV {cfg.bev_size}, "
           f"images {cfg.image.final_dim}, median of {repeats} runs, 1 process")
-    print(f"{'path':44s} {'windows/s':>10s} {'vs devkit':>10s} {'vs decode':>10s}")
+    print(f"{'path':44s} {'windows/s':>10s} {'ms/window':>10s} {'vs devkit':>10s} {'vs decode':>10s}")
     for name, v in rows.items():
-        print(f"{name:44s} {v:10.2f} {v / dev:9.1f}x {v / lim:9.2f}x")
+        print(f"{name:44s} {v:10.2f} {1000 / v:10.1f} {v / dev:9.1f}x {v / lim:9.2f}x")
+    c = rows["cache, cached images"]
+    print(f"goals: cache / devkit = {c / dev:.1f}x (>= 10x: {'met' if c / dev >= 10 else 'NOT met'}); "
+          f"cache / decode limit = {c / lim:.2f}x (>= 0.5x: {'met' if c / lim >= 0.5 else 'NOT met'})")
 
 
 if __name__ == "__main__":

@@ -24,7 +24,14 @@ from data_tools import labels as labels_mod
 from data_tools import nuscenes as nu
 from stp3.config import Config, config_hash, config_to_dict
 from stp3.data import cache
-from stp3.data.dataset import encode_jpeg, read_image, resize_crop
+from stp3.data.dataset import (
+    check_depth_bins_config,
+    depth_bins_spec,
+    encode_jpeg,
+    read_image,
+    resize_crop,
+    sample_depth_bins,
+)
 from stp3.errors import UserError
 from stp3.geometry import BEVGrid, egomotion
 
@@ -80,6 +87,7 @@ def effective_config(cfg: Config, opts: PreprocessOptions) -> Config:
         cfg.data.cache_images = bool(opts.cache_images)
     if cfg.depth.sweeps < 1:
         raise UserError(f"--sweeps must be >= 1, got {cfg.depth.sweeps}")
+    check_depth_bins_config(cfg)
     return cfg
 
 
@@ -152,6 +160,7 @@ class SceneBuilder:
             "labels/instance": np.zeros((n, X, Y), np.int32),
             "hdmap": np.zeros((n, L, X, Y), np.uint8),
             "depth/index": np.zeros((n, N, 2), np.int64),
+            "depth/bins": np.full((n, N, *cfg.feature_size), cfg.depth.ignore_index, np.uint8),
         }
         inst_ids: dict[str, int] = {}
         box_cols: dict[str, list] = {k: [] for k in ("sample_index", "instance_id", "category", "visibility",
@@ -200,6 +209,8 @@ class SceneBuilder:
                 skipped.append({"sample_token": s["token"], "reason": str(e)})
                 A["valid"][i] = False
                 jp, uvd = [b""] * N, [np.zeros((0, 3), np.float32)] * N
+            # the targets at the feature resolution, so that loading never bins points (sparse points kept too)
+            A["depth/bins"][i] = sample_depth_bins(uvd, A["camera/size"][i], cfg)
             for j, p in enumerate(uvd):
                 A["depth/index"][i, j] = (n_pts, len(p))
                 n_pts += len(p)
@@ -232,6 +243,7 @@ class SceneBuilder:
             "images_cached": bool(cfg.data.cache_images), "image_final_dim": list(cfg.image.final_dim),
             "image_resize_scale": float(cfg.image.resize_scale), "image_top_crop": int(cfg.image.top_crop),
             "sweeps": int(cfg.depth.sweeps), "depth_source": ",".join(sorted(depth_sources)) or "none",
+            "depth_bins": depth_bins_spec(cfg),
             "skipped": skipped,
         }
         arrays = {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in A.items()}

@@ -10,7 +10,15 @@ import torch
 
 from stp3.config import config_to_dict, load_config
 from stp3.data import cache
-from stp3.data.dataset import SequenceDataset, collate, encode_jpeg, make_dataloader
+from stp3.data.dataset import (
+    SequenceDataset,
+    collate,
+    depth_bins_spec,
+    encode_jpeg,
+    make_dataloader,
+    normalize_images,
+    sample_depth_bins,
+)
 from stp3.errors import UserError
 from stp3.geometry import LEFT, egomotion, flat_pose_matrix, yaw_quaternion
 
@@ -26,7 +34,8 @@ def ego_pose_world(k, turn_radius=None):
     return flat_pose_matrix(yaw_quaternion(a), [turn_radius * math.sin(a), turn_radius * (1 - math.cos(a)), 0.0])
 
 
-def make_scene(cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_box=True, split="train"):
+def make_scene(cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_box=True, split="train",
+               depth_bins=True):
     n, N = N_SAMPLES, len(cfg.image.cameras)
     X, Y = cfg.bev_size
     poses = np.stack([ego_pose_world(k, turn_radius) for k in range(n)])
@@ -76,6 +85,9 @@ def make_scene(cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_
         "depth/index": index, "depth/uvd": np.tile(uvd, (n, 1)),
     }
     arrays["hdmap"][:, 0, 5, 7] = 1
+    # stored depth bins as preprocessing computes them (checked against hand-computed bins below)
+    arrays["depth/bins"] = np.stack([sample_depth_bins([arrays["depth/uvd"][s:s + c] for s, c in index[k]],
+                                                       arrays["camera/size"][k], cfg) for k in range(n)])
     h, w = cfg.image.final_dim
     img = np.zeros((h, w, 3), np.uint8)
     img[..., 0] = 200
@@ -86,7 +98,9 @@ def make_scene(cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_
              "hdmap_layers": list(cfg.data.hdmap_layers), "cameras": list(cfg.image.cameras),
              "images_cached": jpeg, "image_final_dim": list(cfg.image.final_dim),
              "image_resize_scale": float(cfg.image.resize_scale), "image_top_crop": int(cfg.image.top_crop),
-             "sweeps": 1, "depth_source": "lidar", "skipped": []}
+             "sweeps": 1, "depth_source": "lidar", "skipped": [],
+             # depth_bins=False: bins made for another d_bound, so the dataset must bin the sparse points itself
+             "depth_bins": depth_bins_spec(cfg) if depth_bins else dict(depth_bins_spec(cfg), d_bound=[1.0, 9.0, 4.0])}
     cache.write_scene(cache.scene_file(path, name), cache.SceneData(arrays, attrs, jp))
 
 
@@ -116,7 +130,7 @@ def test_windows_and_shapes(hand_cache, tiny):
     b = ds[0]
     X, Y = tiny.bev_size
     He, We = tiny.feature_size
-    assert b["image"].shape == (R, 6, 3, 64, 128) and b["image"].dtype == torch.float32
+    assert b["image"].shape == (R, 6, 3, 64, 128) and b["image"].dtype == torch.uint8
     assert b["segmentation"].shape == (R + F, X, Y) and b["segmentation"].dtype == torch.int64
     assert b["centerness"].shape == (R + F, 1, X, Y) and b["offset"].shape == (R + F, 2, X, Y)
     assert b["hdmap"].shape == (2, X, Y) and b["hdmap"][0, 5, 7] == 1 and b["hdmap"].sum() == 1
@@ -187,21 +201,49 @@ def test_left_turn_command(tmp_path, tiny):
     assert int(b["command"]) == LEFT
 
 
-def test_images_intrinsics_depth(hand_cache, tiny):
-    b = SequenceDataset(hand_cache, tiny, "train")[0]
-    img = b["image"][0, 0]  # (3, H, W)
-    expect = (np.array([200, 50, 0]) / 255 - np.array(tiny.image.mean)) / np.array(tiny.image.std)
-    np.testing.assert_allclose(img.mean((1, 2)).numpy(), expect, atol=0.03)
+@pytest.mark.parametrize("stored_bins", [True, False])
+def test_images_intrinsics_depth(tmp_path, tiny, stored_bins):
+    make_scene(tiny, tmp_path, depth_bins=stored_bins)
+    cache.write_manifest(tmp_path)
+    ds = SequenceDataset(tmp_path, tiny, "train")
+    assert ds.depth_from_cache == stored_bins
+    b = ds[0]
+    img = b["image"][0, 0]  # (3, H, W) uint8 RGB planes
+    assert img.dtype == torch.uint8
+    np.testing.assert_allclose(img.double().mean((1, 2)).numpy(), [200, 50, 0], atol=3)
     # 400x225 -> scale 0.32 -> 128x72, 8 rows cropped from the top
     np.testing.assert_allclose(b["intrinsics"][0, 0].numpy(),
                                [[101.12, 0, 64.0], [0, 101.12, 36.0 - 8], [0, 0, 1]], atol=1e-3)
     d = b["depth"][0, 0].numpy()  # (8, 16)
+    assert b["depth"].dtype == torch.int64
     # (200, 112.5) -> (64, 28) final -> feature cell (3, 8); 11 m -> bin floor((11 - 2) / 2) = 4
     # (10, 200) -> (3.2, 56) -> cell (7, 0); 40 m beyond d_max 34 -> ignored
     expect = np.full((8, 16), 255)
     expect[3, 8] = 4
     np.testing.assert_array_equal(d, expect)
     assert (b["depth"][0, 1:] == 255).all()
+
+
+def test_normalize_images_hand_values_and_refuses_float():
+    img = torch.zeros(1, 2, 3, 2, 2, dtype=torch.uint8)  # (B, N, 3, H, W)
+    img[..., 0, :, :] = 255
+    img[..., 1, :, :] = 51
+    mean, std = [0.5, 0.2, 0.1], [0.25, 0.5, 2.0]
+    out = normalize_images(img, mean, std)
+    assert out.dtype == torch.float32 and out.shape == img.shape and out.device == img.device
+    # (255/255 - 0.5) / 0.25 = 2; (51/255 - 0.2) / 0.5 = 0; (0 - 0.1) / 2 = -0.05
+    np.testing.assert_allclose(out[0, 0, :, 0, 0].numpy(), [2.0, 0.0, -0.05], atol=1e-6)
+    assert torch.all(out[..., 1, :, :].abs() < 1e-6)
+    with pytest.raises(UserError, match="uint8"):
+        normalize_images(out, mean, std)  # already normalized: refuse to do it twice
+    with pytest.raises(UserError, match="3, H, W"):
+        normalize_images(torch.zeros(2, 4, 4, dtype=torch.uint8), mean, std)
+
+
+def test_depth_bins_config_must_fit_uint8(tiny):
+    bad = load_config("tiny", ["depth.ignore_index=3"])  # collides with bin 3
+    with pytest.raises(UserError, match="ignore_index"):
+        sample_depth_bins([np.zeros((0, 3), np.float32)], np.array([[225, 400]]), bad)
 
 
 def test_collate_and_dataloader(hand_cache, tiny):

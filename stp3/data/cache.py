@@ -17,7 +17,9 @@ camera/intrinsics     (n, N, 3, 3)    float32    original image intrinsics
 camera/extrinsics     (n, N, 4, 4)    float32    camera -> the sample's flat ego frame
 camera/size           (n, N, 2)       int32      original (H, W) from sample_data
 camera/path           (n, N)          str        image path relative to the dataroot
-camera/jpeg           (n, N)          vlen u8    optional: resized + cropped JPEG at image.final_dim
+camera/jpeg_index     (n, N, 2)       int64      optional: (start, count) of each image's bytes in jpeg_data
+camera/jpeg_data      (J,)            uint8      optional: resized + cropped JPEGs at image.final_dim, one after
+                                                 the other in (sample, camera) order
 labels/segmentation   (n, X, Y)       uint8      vehicles, own frame, no visibility filter
 labels/pedestrian     (n, X, Y)       uint8      pedestrians, own frame, no visibility filter
 labels/instance       (n, X, Y)       int32      scene instance ids (0 = background), own frame
@@ -32,11 +34,17 @@ boxes/yaw             (M,)            float32    rad, in its sample's flat ego f
 instance_token        (K,)            str        nuScenes instance tokens
 depth/index           (n, N, 2)       int64      (start, count) into depth/uvd
 depth/uvd             (P, 3)          float32    LiDAR points: (u, v) original pixels, d = camera z (m)
+depth/bins            (n, N, He, We)  uint8      depth-bin targets at the feature resolution (attrs depth_bins:
+                                                 feature_size, d_bound, ignore_index; targets.depth_bin_targets)
 ====================  ==============  =========  ===========================================================
 
 Attributes: schema_version, scene_name, scene_token, split, location, config (JSON), config_hash,
 devkit_version, speed_source, hdmap_layers (JSON), cameras (JSON), images_cached, image_final_dim (JSON),
-image_resize_scale, image_top_crop, sweeps, depth_source, skipped (JSON list of {sample_token, reason}).
+image_resize_scale, image_top_crop, sweeps, depth_source, depth_bins (JSON), skipped (JSON list of
+{sample_token, reason}).
+
+Schema 2 (from 1): JPEGs in one flat byte array with an index instead of a variable-length dataset (one read per
+window instead of one per sample), and the depth-bin targets precomputed (the sparse points are kept).
 
 A file exists under its final name only when complete: :func:`write_scene` writes ``<name>.h5.tmp-<pid>`` and
 renames it. ``manifest.json`` is rebuilt from the complete files' attributes (:func:`write_manifest`), so shards
@@ -55,7 +63,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
 VEHICLE, PEDESTRIAN = 1, 2
 
@@ -64,7 +72,6 @@ CACHE_CONFIG_SECTIONS = ["bev", "image", "data", "depth", "planning"]
 
 _STR = h5py.string_dtype("utf-8")
 _COMPRESS = dict(compression="gzip", compression_opts=4, shuffle=True)
-_JPEG = h5py.vlen_dtype(np.uint8)
 
 # name -> (dtype kind, trailing shape spec) used by check(); spec entries: int, or a symbol resolved per file
 SCHEMA: dict[str, tuple[str, tuple]] = {
@@ -93,8 +100,9 @@ SCHEMA: dict[str, tuple[str, tuple]] = {
     "instance_token": ("str", ("K",)),
     "depth/index": ("int64", ("n", "N", 2)),
     "depth/uvd": ("float32", ("P", 3)),
+    "depth/bins": ("uint8", ("n", "N", "He", "We")),
 }
-OPTIONAL = {"camera/jpeg": ("jpeg", ("n", "N"))}
+OPTIONAL = {"camera/jpeg_index": ("int64", ("n", "N", 2)), "camera/jpeg_data": ("uint8", ("J",))}
 
 
 @dataclass
@@ -104,6 +112,16 @@ class SceneData:
     arrays: dict[str, np.ndarray]
     attrs: dict[str, Any]
     jpeg: list[list[bytes]] | None = None  # (n, N) JPEG bytes when images are cached
+
+
+def pack_jpegs(jpeg: list[list[bytes]]) -> tuple[np.ndarray, np.ndarray]:
+    """(n, N) JPEG byte strings -> (index (n, N, 2) int64 (start, count), data (J,) uint8), (sample, camera)
+    order, so that consecutive samples are one contiguous byte range."""
+    n, N = len(jpeg), len(jpeg[0]) if jpeg else 0
+    counts = np.array([[len(b) for b in row] for row in jpeg], dtype=np.int64).reshape(n, N)
+    starts = np.cumsum(counts.ravel()) - counts.ravel()
+    data = np.frombuffer(b"".join(b for row in jpeg for b in row), dtype=np.uint8)
+    return np.stack([starts.reshape(n, N), counts], -1), data
 
 
 def scene_file(cache_dir: str | Path, scene_name: str) -> Path:
@@ -127,11 +145,10 @@ def write_scene(path: str | Path, data: SceneData) -> Path:
                 else:
                     f.create_dataset(name, data=arr, track_times=False)
             if data.jpeg is not None:
-                n, N = len(data.jpeg), len(data.jpeg[0]) if data.jpeg else 0
-                ds = f.create_dataset("camera/jpeg", shape=(n, N), dtype=_JPEG, track_times=False)
-                for i, row in enumerate(data.jpeg):
-                    for j, b in enumerate(row):
-                        ds[i, j] = np.frombuffer(b, dtype=np.uint8)
+                index, jdata = pack_jpegs(data.jpeg)
+                f.create_dataset("camera/jpeg_index", data=index, track_times=False)
+                # uncompressed: JPEG bytes do not compress, and a window's images are one plain slice read
+                f.create_dataset("camera/jpeg_data", data=jdata, track_times=False)
             for k, v in data.attrs.items():
                 f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
             f.attrs["schema_version"] = SCHEMA_VERSION
@@ -154,7 +171,7 @@ def read_attrs(path: str | Path) -> dict[str, Any]:
     """Attributes of a scene file, JSON ones decoded."""
     with h5py.File(path, "r") as f:
         out = {k: _attr(v) for k, v in f.attrs.items()}
-    for k in ("config", "hdmap_layers", "cameras", "image_final_dim", "skipped"):
+    for k in ("config", "hdmap_layers", "cameras", "image_final_dim", "skipped", "depth_bins"):
         if k in out and isinstance(out[k], str):
             out[k] = json.loads(out[k])
     return out
@@ -175,21 +192,25 @@ def is_complete(path: str | Path, config_hash: str | None = None) -> bool:
 
 
 class SceneReader:
-    """Read access to one scene file. Small arrays are loaded once; rasters and JPEGs are read per sample.
+    """Read access to one scene file. Small arrays (poses, calibration, box tables, indices) are loaded once;
+    rasters, depth bins and JPEG bytes are read per window, the R or S frames of a window in one slice read.
 
-    Opens the HDF5 file lazily and reopens it after a fork (h5py handles must not cross processes).
+    Opens the HDF5 file lazily, keeps its dataset handles (an h5py name lookup costs more than a small read),
+    and reopens it after a fork (h5py handles must not cross processes). The sparse depth points are not loaded
+    (they are the largest array and the dataset uses the precomputed bins); :meth:`depth_points` reads them.
     """
 
     SMALL = ["sample_token", "timestamp", "valid", "ego_pose", "future_egomotion", "speed", "curvature",
              "camera/intrinsics", "camera/extrinsics", "camera/size", "camera/path", "boxes/sample_index",
              "boxes/instance_id", "boxes/category", "boxes/visibility", "boxes/center", "boxes/size",
-             "boxes/yaw", "instance_token", "depth/index", "depth/uvd"]
+             "boxes/yaw", "instance_token", "depth/index"]
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.attrs = read_attrs(self.path)
         self._file = None
         self._pid = None
+        self._ds: dict[str, h5py.Dataset] = {}
         f = self._h5()
         self.arrays: dict[str, np.ndarray] = {}
         for name in self.SMALL:
@@ -198,7 +219,9 @@ class SceneReader:
                 arr = np.array([[_attr(x) for x in row] for row in arr] if arr.ndim == 2
                                else [_attr(x) for x in arr], dtype=object)
             self.arrays[name] = arr
-        self.has_jpeg = "camera/jpeg" in f
+        self.has_jpeg = "camera/jpeg_index" in f and "camera/jpeg_data" in f
+        if self.has_jpeg:
+            self.arrays["camera/jpeg_index"] = f["camera/jpeg_index"][()]
         self.n = len(self.arrays["sample_token"])
         # boxes grouped by sample: start/stop per sample (boxes are written sorted by sample)
         si = self.arrays["boxes/sample_index"]
@@ -209,25 +232,49 @@ class SceneReader:
         if self._file is None or self._pid != os.getpid():
             self._file = h5py.File(self.path, "r")
             self._pid = os.getpid()
+            self._ds = {}
         return self._file
 
-    def __getstate__(self):  # picklable for DataLoader workers: drop the handle
+    def _dataset(self, name: str) -> h5py.Dataset:
+        f = self._h5()
+        ds = self._ds.get(name)
+        if ds is None:
+            ds = self._ds[name] = f[name]
+        return ds
+
+    def __getstate__(self):  # picklable for DataLoader workers: drop the handles
         d = dict(self.__dict__)
         d["_file"] = None
         d["_pid"] = None
+        d["_ds"] = {}
         return d
 
     def hdmap(self, i: int) -> np.ndarray:
         """(L, X, Y) uint8 map layers of sample i."""
-        return self._h5()["hdmap"][i]
+        return self._dataset("hdmap")[i]
 
     def raster(self, name: str, i: int) -> np.ndarray:
         """(X, Y) own-frame label raster ``labels/<name>`` of sample i."""
-        return self._h5()[f"labels/{name}"][i]
+        return self._dataset(f"labels/{name}")[i]
+
+    def depth_bins(self, start: int, stop: int) -> np.ndarray:
+        """(stop - start, N, He, We) uint8 precomputed depth-bin targets of samples start..stop-1 (attrs
+        ``depth_bins`` says for which feature size, d_bound and ignore index)."""
+        return self._dataset("depth/bins")[start:stop]
+
+    def jpeg_bytes(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """Encoded JPEGs of samples start..stop-1 in one read: (data (J,) uint8, index (stop - start, N, 2)
+        (offset into data, count))."""
+        idx = self.arrays["camera/jpeg_index"][start:stop]
+        lo = int(idx[0, 0, 0])
+        hi = int(idx[-1, -1, 0] + idx[-1, -1, 1])
+        data = self._dataset("camera/jpeg_data")[lo:hi]
+        return data, idx - np.array([lo, 0])
 
     def jpeg(self, i: int) -> list[np.ndarray]:
         """N encoded JPEGs (1-D uint8 arrays) of sample i."""
-        return list(self._h5()["camera/jpeg"][i])
+        data, idx = self.jpeg_bytes(i, i + 1)
+        return [data[s:s + c] for s, c in idx[0]]
 
     def boxes(self, i: int) -> dict[str, np.ndarray]:
         """Box table rows of sample i (keys without the ``boxes/`` prefix)."""
@@ -237,12 +284,13 @@ class SceneReader:
     def depth_points(self, i: int, cam: int) -> np.ndarray:
         """(P_i, 3) (u, v, d) LiDAR points of sample i in camera ``cam`` (original pixels, metres)."""
         s, c = self.arrays["depth/index"][i, cam]
-        return self.arrays["depth/uvd"][s:s + c]
+        return self._dataset("depth/uvd")[s:s + c]
 
     def close(self):
         if self._file is not None and self._pid == os.getpid():
             self._file.close()
         self._file = None
+        self._ds = {}
 
 
 # ---------------------------------------------------------------------------------------------- manifest
@@ -301,7 +349,8 @@ class CheckResult:
 
 def check_scene(path: str | Path) -> CheckResult:
     """Validate one scene file: opens, schema version, every dataset present with the right dtype and
-    consistent shapes, finite floats, box / depth indices in range."""
+    consistent shapes, finite floats, box / depth / JPEG indices in range, depth bins in [0, D) or the ignore
+    index of the file's ``depth_bins`` attribute, the feature size of that attribute."""
     path = Path(path)
     res = CheckResult(path.name, True)
     try:
@@ -314,6 +363,7 @@ def check_scene(path: str | Path) -> CheckResult:
             if v != SCHEMA_VERSION:
                 res.problems.append(f"schema_version {v}, expected {SCHEMA_VERSION}")
             sizes: dict[str, int] = {}
+            data: dict[str, np.ndarray] = {}
             for name, (kind, spec) in {**SCHEMA, **OPTIONAL}.items():
                 if name not in f:
                     if name not in OPTIONAL:
@@ -325,42 +375,61 @@ def check_scene(path: str | Path) -> CheckResult:
                     if len(shape) != len(spec):
                         res.problems.append(f"{name}: shape {shape}, expected {spec}")
                         continue
-                    for dim, s in zip(shape, spec):
-                        if isinstance(s, int):
-                            if dim != s:
+                    for dim, sp in zip(shape, spec):
+                        if isinstance(sp, int):
+                            if dim != sp:
                                 res.problems.append(f"{name}: shape {shape}, expected {spec}")
-                        elif sizes.setdefault(s, dim) != dim:
-                            res.problems.append(f"{name}: size {s}={dim}, elsewhere {sizes[s]}")
-                    if kind == "str":
-                        ok_dtype = h5py.check_string_dtype(dtype) is not None
-                    elif kind == "jpeg":
-                        ok_dtype = h5py.check_vlen_dtype(dtype) is not None
-                    else:
-                        ok_dtype = dtype == np.dtype(kind)
+                        elif sizes.setdefault(sp, dim) != dim:
+                            res.problems.append(f"{name}: size {sp}={dim}, elsewhere {sizes[sp]}")
+                    ok_dtype = h5py.check_string_dtype(dtype) is not None if kind == "str" else dtype == np.dtype(kind)
                     if not ok_dtype:
                         res.problems.append(f"{name}: dtype {dtype}, expected {kind}")
-                    if kind.startswith("float"):
-                        data = ds[()]  # reading everything also catches truncated chunks
-                        if not np.isfinite(data).all():
-                            res.problems.append(f"{name}: non-finite values")
-                    elif kind != "jpeg":
-                        data = ds[()]
-                        if name == "depth/index" and data.size:
-                            if (data[..., 0] + data[..., 1]).max() > f["depth/uvd"].shape[0] or data.min() < 0:
-                                res.problems.append("depth/index: out of range of depth/uvd")
-                        if name == "boxes/sample_index" and data.size:
-                            if data.min() < 0 or data.max() >= f["sample_token"].shape[0] or np.any(np.diff(data) < 0):
-                                res.problems.append("boxes/sample_index: out of range or unsorted")
-                    else:
-                        for i in range(shape[0]):
-                            ds[i]
+                    arr = ds[()]  # reading everything also catches truncated chunks
+                    if kind.startswith("float") and not np.isfinite(arr).all():
+                        res.problems.append(f"{name}: non-finite values")
+                    if name in ("depth/index", "boxes/sample_index", "camera/jpeg_index", "depth/bins"):
+                        data[name] = arr
                 except (OSError, RuntimeError, KeyError) as e:
                     res.problems.append(f"{name}: unreadable ({str(e).splitlines()[0]})")
+            res.problems += _check_indices(f, data, sizes)
             res.n_samples = sizes.get("n", 0)
     except (OSError, RuntimeError) as e:
         res.problems.append(f"unreadable: {str(e).splitlines()[0]}")
     res.ok = not res.problems
     return res
+
+
+def _check_indices(f: h5py.File, data: dict[str, np.ndarray], sizes: dict[str, int]) -> list[str]:
+    """Cross-dataset checks of :func:`check_scene` on the index arrays it read."""
+    out = []
+    d = data.get("depth/index")
+    if d is not None and d.size and ((d[..., 0] + d[..., 1]).max() > sizes.get("P", 0) or d.min() < 0):
+        out.append("depth/index: out of range of depth/uvd")
+    b = data.get("boxes/sample_index")
+    if b is not None and b.size and (b.min() < 0 or b.max() >= sizes.get("n", 0) or np.any(np.diff(b) < 0)):
+        out.append("boxes/sample_index: out of range or unsorted")
+    if ("camera/jpeg_index" in f) != ("camera/jpeg_data" in f):
+        out.append("camera/jpeg_index and camera/jpeg_data: only one of the two is present")
+    j = data.get("camera/jpeg_index")
+    if j is not None and j.size:
+        flat = j.reshape(-1, 2)
+        if flat.min() < 0 or (flat[:, 0] + flat[:, 1]).max() > sizes.get("J", 0) or np.any(
+                flat[1:, 0] != flat[:-1, 0] + flat[:-1, 1]):
+            out.append("camera/jpeg_index: out of range of camera/jpeg_data or not contiguous")
+    bins = data.get("depth/bins")
+    if bins is not None:
+        meta = _attr(f.attrs.get("depth_bins"))
+        try:
+            meta = json.loads(meta)
+            lo, hi, step = meta["d_bound"]
+            D, ignore = int(round((hi - lo) / step)), int(meta["ignore_index"])
+            if list(bins.shape[2:]) != list(meta["feature_size"]):
+                out.append(f"depth/bins: feature size {list(bins.shape[2:])}, attrs say {meta['feature_size']}")
+            if bins.size and np.any((bins >= D) & (bins != ignore)):
+                out.append(f"depth/bins: values outside [0, {D}) and != ignore index {ignore}")
+        except (TypeError, ValueError, KeyError):
+            out.append("depth/bins: attribute depth_bins missing or malformed")
+    return out
 
 
 def check_cache(cache_dir: str | Path) -> list[CheckResult]:
@@ -381,11 +450,7 @@ def hash_scene(path: str | Path) -> str:
         for name in sorted(names):
             ds = f[name]
             h.update(f"{name}{ds.shape}{ds.dtype}".encode())
-            if name == "camera/jpeg":
-                for row in ds[()]:
-                    for b in row:
-                        h.update(np.asarray(b).tobytes())
-            elif h5py.check_string_dtype(ds.dtype) is not None:
+            if h5py.check_string_dtype(ds.dtype) is not None:
                 h.update("\x00".join(_attr(x) for x in np.asarray(ds[()]).ravel()).encode())
             else:
                 h.update(np.ascontiguousarray(ds[()]).tobytes())

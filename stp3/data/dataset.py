@@ -10,7 +10,9 @@ present sample (index R-1), axis -2 = x (forward), axis -1 = y (left).
 =====================  ==========================  =======  ===============================================
 key                    shape                       dtype    meaning
 =====================  ==========================  =======  ===============================================
-image                  (B, R, N, 3, H, W)          float32  normalized (ImageNet mean/std), resized + cropped
+image                  (B, R, N, 3, H, W)          uint8    RGB, resized + cropped, NOT normalized: the network
+                                                            normalizes it on its device first
+                                                            (normalize_images below)
 intrinsics             (B, R, N, 3, 3)             float32  after resize and crop
 extrinsics             (B, R, N, 4, 4)             float32  camera -> that frame's flat ego frame
 future_egomotion       (B, S, 4, 4)                float32  frame t -> frame t+1; identity after scene end
@@ -30,6 +32,7 @@ command                (B,)                        int64    LEFT 0, FORWARD 1, R
 speed                  (B,)                        float32  m/s at the present sample
 curvature              (B,)                        float32  1/m at the present sample (left positive)
 depth                  (B, R, N, H_e, W_e)         int64    depth bin index; depth.ignore_index = no depth
+                                                            (precomputed in the cache, see cache.py)
 sample_token           list[str] of B                       present sample
 scene                  list[str] of B                       scene name
 =====================  ==========================  =======  ===============================================
@@ -108,17 +111,66 @@ def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:
     return buf.tobytes()
 
 
-def normalize_images(imgs: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
-    """(..., H, W, 3) uint8 RGB -> (..., 3, H, W) float32 (x / 255 - mean) / std.
+def decode_jpeg_into(buf: np.ndarray, out: np.ndarray) -> None:
+    """Decode an encoded JPEG (1-D uint8) straight into ``out`` (3, H, W) uint8 as RGB planes (channel-first),
+    without an intermediate RGB image: cv2.split writes the B, G, R planes into out[2], out[1], out[0]."""
+    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise UserError("a cached JPEG cannot be decoded; run `stp3 preprocess --check` on the cache")
+    if img.shape[:2] != out.shape[1:]:
+        raise UserError(f"a cached JPEG is {img.shape[1]}x{img.shape[0]}, expected {out.shape[2]}x{out.shape[1]} "
+                        "(image.final_dim); rerun stp3 preprocess --cache-images with this config")
+    cv2.split(img, [out[2], out[1], out[0]])
 
-    A 256-entry table per channel: one gather pass, about twice as fast as float arithmetic on the CPU."""
-    mean, std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
-    lut = ((np.arange(256)[None] / 255.0 - mean[:, None]) / std[:, None]).astype(np.float32)  # (3, 256)
-    x = np.moveaxis(imgs, -1, -3)
-    out = np.empty(x.shape, np.float32)
-    for c in range(3):
-        np.take(lut[c], x[..., c, :, :], out=out[..., c, :, :])
-    return torch.from_numpy(out)
+
+def normalize_images(image: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """The batch's uint8 images -> float32 (x / 255 - mean) / std, on image's device (call it there, e.g. as the
+    network's first operation, so that the loader moves 4x fewer bytes).
+
+    image: (..., 3, H, W) uint8 RGB (the batch key ``image``: (B, R, N, 3, H, W)); mean, std: 3 floats in [0, 1]
+    units. Returns (..., 3, H, W) float32. Raises UserError for any other dtype (float input is most likely
+    already normalized: normalizing twice would silently shift every pixel)."""
+    if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8:
+        got = image.dtype if isinstance(image, torch.Tensor) else type(image).__name__
+        raise UserError(f"normalize_images needs the batch's uint8 'image' tensor (..., 3, H, W), got {got}: "
+                        "images are normalized once, by the network (stp3/data/dataset.py)")
+    if image.ndim < 3 or image.shape[-3] != 3:
+        raise UserError(f"normalize_images needs images (..., 3, H, W), got shape {tuple(image.shape)}")
+    mean_t = torch.as_tensor(mean, dtype=torch.float32, device=image.device).view(3, 1, 1)
+    std_t = torch.as_tensor(std, dtype=torch.float32, device=image.device).view(3, 1, 1)
+    # one multiply-add per pixel: x * (1 / (255 std)) + (-mean / std)
+    return torch.addcmul(-mean_t / std_t, image.to(torch.float32), 1.0 / (255.0 * std_t))
+
+
+# ---------------------------------------------------------------------------------------------- depth bins
+
+def depth_bins_spec(cfg: Config) -> dict[str, Any]:
+    """What the precomputed depth bins depend on (stored as the cache attribute ``depth_bins``)."""
+    return {"feature_size": list(cfg.feature_size), "d_bound": [float(x) for x in cfg.lift.d_bound],
+            "ignore_index": int(cfg.depth.ignore_index)}
+
+
+def check_depth_bins_config(cfg: Config) -> None:
+    """UserError unless D bins and the ignore index fit the cache's uint8 depth bins without colliding."""
+    ignore, D = int(cfg.depth.ignore_index), cfg.depth_bins
+    if not (D <= ignore <= 255):
+        raise UserError(f"config keys 'depth.ignore_index'={ignore} and 'lift.d_bound' ({D} bins): the cache stores "
+                        "depth bins as uint8, so the ignore index must be in [D, 255] (and D <= 255)")
+
+
+def sample_depth_bins(uvd: list[np.ndarray], sizes_hw: np.ndarray, cfg: Config) -> np.ndarray:
+    """Depth-bin targets of one sample's cameras for the cache (targets.depth_bin_targets under the config's
+    resize and crop).
+
+    uvd: N arrays (P_c, 3) (u, v original pixels, d metres); sizes_hw: (N, 2) original (H, W).
+    Returns (N, H_e, W_e) uint8. UserError when the bins or the ignore index do not fit in uint8."""
+    check_depth_bins_config(cfg)
+    ignore = int(cfg.depth.ignore_index)
+    params = [image_transform(tuple(int(x) for x in hw), cfg.image) for hw in np.asarray(sizes_hw)]
+    scale = np.array([p[0] for p in params], np.float64)
+    crop = np.array([p[1:] for p in params], np.float64).reshape(-1, 2)
+    d = depth_bin_targets(uvd, scale, crop, tuple(cfg.image.final_dim), cfg.feature_size, cfg.lift.d_bound, ignore)
+    return d.astype(np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------- dataset
@@ -166,6 +218,12 @@ class SequenceDataset(Dataset):
         self.scenes = [cache_mod.SceneReader(self.cache_dir / manifest["scenes"][n]["file"]) for n in names]
         self._check_compatible()
         self.images = self._image_source(images)
+        spec = depth_bins_spec(cfg)
+        self.depth_from_cache = all(r.attrs.get("depth_bins") == spec for r in self.scenes)
+        if not self.depth_from_cache:
+            log.warning("cache %s has no depth bins for feature size %s, d_bound %s, ignore index %s: computing "
+                        "them from the sparse points at load time (slower; rerun stp3 preprocess to store them)",
+                        self.cache_dir, spec["feature_size"], spec["d_bound"], spec["ignore_index"])
         self.windows: list[tuple[int, int]] = []
         for si, r in enumerate(self.scenes):
             valid = r.arrays["valid"]
@@ -250,14 +308,11 @@ class SequenceDataset(Dataset):
         win_id = rank[np.searchsorted(uniq, vid)] if len(vid) else np.zeros(0, np.int64)
         instance = np.zeros((S, X, Y), dtype=np.int64)
         pedestrian = np.zeros((S, X, Y), dtype=np.int64)
-        tv, tp = b["t"][veh], b["t"][ped]
-        for t in range(S):  # S frames; each frame's boxes are painted at once
-            m = tv == t
-            rasterize_boxes(self.grid, b["center"][veh][m], b["size"][veh][m], b["yaw"][veh][m], win_id[m],
-                            out=instance[t])
-            m = tp == t
-            rasterize_boxes(self.grid, b["center"][ped][m], b["size"][ped][m], b["yaw"][ped][m],
-                            np.ones(int(m.sum()), np.int64), out=pedestrian[t])
+        # every frame's boxes painted in one call (each on its own frame's raster)
+        rasterize_boxes(self.grid, b["center"][veh], b["size"][veh], b["yaw"][veh], win_id, out=instance,
+                        frame=b["t"][veh])
+        rasterize_boxes(self.grid, b["center"][ped], b["size"][ped], b["yaw"][ped], np.ones(int(ped.sum()), np.int64),
+                        out=pedestrian, frame=b["t"][ped])
         return {"instance": instance, "segmentation": (instance > 0).astype(np.int64), "pedestrian": pedestrian}
 
     def _trajectory(self, r: cache_mod.SceneReader, p: int):
@@ -295,19 +350,27 @@ class SequenceDataset(Dataset):
         return Kf.astype(np.float32), E.astype(np.float32), scale, crop
 
     def _images(self, r: cache_mod.SceneReader, frames: np.ndarray) -> np.ndarray:
+        """(R, N, 3, H, W) uint8 RGB of the consecutive ``frames`` (R,)."""
         h, w = self.cfg.image.final_dim
-        out = np.empty((len(frames), len(self.cam_idx), h, w, 3), dtype=np.uint8)
-        for a, f in enumerate(frames):
-            if self.images == "cache":
-                bufs = r.jpeg(int(f))
+        out = np.empty((len(frames), len(self.cam_idx), 3, h, w), dtype=np.uint8)
+        if self.images == "cache":
+            data, index = r.jpeg_bytes(int(frames[0]), int(frames[-1]) + 1)  # one read for the whole window
+            for a in range(len(frames)):
                 for b, c in enumerate(self.cam_idx):
-                    out[a, b] = decode_jpeg(bufs[c])
-            else:
+                    st, n = index[a, c]
+                    decode_jpeg_into(data[st:st + n], out[a, b])
+        else:
+            for a, f in enumerate(frames):
                 for b, c in enumerate(self.cam_idx):
-                    out[a, b] = resize_crop(read_image(self.dataroot / r.arrays["camera/path"][f, c]), self.cfg.image)
+                    img = resize_crop(read_image(self.dataroot / r.arrays["camera/path"][f, c]), self.cfg.image)
+                    np.copyto(out[a, b], img.transpose(2, 0, 1))
         return out
 
     def _depth(self, r, frames, scale, crop) -> np.ndarray:
+        """(R, N, H_e, W_e) int64 depth-bin targets of the consecutive ``frames`` (R,): the cache's precomputed
+        bins when they were made for this config, else from the sparse points (scale (R*N,), crop (R*N, 2))."""
+        if self.depth_from_cache:
+            return r.depth_bins(int(frames[0]), int(frames[-1]) + 1)[:, self.cam_idx].astype(np.int64)
         pts = [r.depth_points(int(f), c) for f in frames for c in self.cam_idx]
         d = depth_bin_targets(pts, scale, crop, tuple(self.cfg.image.final_dim), self.cfg.feature_size,
                               self.cfg.lift.d_bound, self.cfg.depth.ignore_index)
@@ -326,7 +389,7 @@ class SequenceDataset(Dataset):
         K, E, scale, crop = self._camera(r, past)
         out: dict[str, Any] = {}
         if self.images != "none":
-            out["image"] = normalize_images(self._images(r, past), self.cfg.image.mean, self.cfg.image.std)
+            out["image"] = torch.from_numpy(self._images(r, past))
         out.update({
             "intrinsics": torch.from_numpy(K),
             "extrinsics": torch.from_numpy(E),

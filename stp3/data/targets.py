@@ -27,40 +27,55 @@ def box_corners_2d(center: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.
 
 
 def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray,
-                    values: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+                    values: np.ndarray, out: np.ndarray | None = None, frame: np.ndarray | None = None) -> np.ndarray:
     """Paint boxes on the grid: a cell takes a box's value when the cell's centre lies inside the box's
-    footprint (closed rectangle). Later boxes overwrite earlier ones.
+    footprint (closed rectangle). Later boxes overwrite earlier ones (of the same frame).
 
     center: (M, 2+) metres, size: (M, 2+) (width, length), yaw: (M,), values: (M,) ints.
-    out: optional (X, Y) array painted in place. Returns (X, Y) int64 (or out's dtype).
+    frame: optional (M,) ints, the index t of the raster ``out[t]`` each box is painted on (all frames at once).
+    out: optional (X, Y) array, or (S, X, Y) with ``frame``, painted in place.
+    Returns (X, Y) int64 (or out, whatever its dtype).
     """
     X, Y = grid.size
     if out is None:
-        out = np.zeros((X, Y), dtype=np.int64)
+        out = np.zeros((X, Y) if frame is None else (int(np.max(frame, initial=-1)) + 1, X, Y), dtype=np.int64)
     M = len(center)
     if M == 0:
         return out
+    frame = np.zeros(M, np.int64) if frame is None else np.asarray(frame, np.int64)
     res = grid.resolution[:2]
     lo = grid.lower[:2]
-    # candidate cells: the axis-aligned square around each centre that holds the whole footprint
-    half_diag = 0.5 * np.hypot(size[:, 0], size[:, 1])
-    r = int(np.ceil(half_diag.max() / res.min())) + 1
-    ci = np.floor((center[:, :2] - lo) / res).astype(np.int64)  # (M, 2)
-    off = np.arange(-r, r + 1)
-    ii = ci[:, 0, None, None] + off[None, :, None]  # (M, K, 1)
-    jj = ci[:, 1, None, None] + off[None, None, :]  # (M, 1, K)
-    ii, jj = np.broadcast_arrays(ii, jj)  # (M, K, K)
-    px = lo[0] + (ii + 0.5) * res[0] - center[:, 0, None, None]
-    py = lo[1] + (jj + 0.5) * res[1] - center[:, 1, None, None]
-    c, s = np.cos(yaw)[:, None, None], np.sin(yaw)[:, None, None]
-    lx = c * px + s * py  # cell centre in the box frame
-    ly = -s * px + c * py
-    eps = 1e-9  # closed rectangle, robust to rounding of cell centres lying exactly on an edge
-    inside = (np.abs(lx) <= size[:, 1, None, None] / 2 + eps) & (np.abs(ly) <= size[:, 0, None, None] / 2 + eps)
-    inside &= (ii >= 0) & (ii < X) & (jj >= 0) & (jj < Y)
-    m = np.nonzero(inside)
-    # numpy fancy assignment writes in order, so later boxes win where they overlap
-    out[ii[m], jj[m]] = np.asarray(values)[m[0]]
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = size[:, 1] / 2, size[:, 0] / 2
+    # candidate cells: each box's own axis-aligned bounding rectangle (in cells, with a margin of one cell);
+    # boxes go in buckets of similar window size so that a bus does not make every car's window large
+    ext = np.stack([np.abs(c) * hl + np.abs(s) * hw, np.abs(s) * hl + np.abs(c) * hw], -1)  # (M, 2) metres
+    first = np.floor((center[:, :2] - ext - lo) / res - 0.5).astype(np.int64) - 1  # (M, 2)
+    span = np.ceil(2 * ext / res).astype(np.int64) + 3  # (M, 2) cells
+    bucket = np.ceil(np.log2(np.maximum(span.max(1), 4))).astype(np.int64)
+    cells, box_idx = [], []
+    for k in np.unique(bucket):  # a handful of window sizes, each fully vectorized
+        m = np.nonzero(bucket == k)[0]
+        off = np.arange(int(span[m].max()))
+        ii = first[m, 0, None, None] + off[None, :, None]  # (m, K, 1)
+        jj = first[m, 1, None, None] + off[None, None, :]  # (m, 1, K)
+        ii, jj = np.broadcast_arrays(ii, jj)  # (m, K, K)
+        px = lo[0] + (ii + 0.5) * res[0] - center[m, 0, None, None]
+        py = lo[1] + (jj + 0.5) * res[1] - center[m, 1, None, None]
+        cm, sm = c[m, None, None], s[m, None, None]
+        lx = cm * px + sm * py  # cell centre in the box frame
+        ly = -sm * px + cm * py
+        eps = 1e-9  # closed rectangle, robust to rounding of cell centres lying exactly on an edge
+        inside = (np.abs(lx) <= hl[m, None, None] + eps) & (np.abs(ly) <= hw[m, None, None] + eps)
+        inside &= (ii >= 0) & (ii < X) & (jj >= 0) & (jj < Y)
+        q = np.nonzero(inside)
+        cells.append(np.stack([frame[m][q[0]], ii[q], jj[q]]))
+        box_idx.append(m[q[0]])
+    box_idx = np.concatenate(box_idx)
+    # box order restored (stable), and numpy fancy assignment writes in order: later boxes win where they overlap
+    order = np.argsort(box_idx, kind="stable")
+    t, i, j = np.concatenate(cells, 1)[:, order]
+    out[(i, j) if out.ndim == 2 else (t, i, j)] = np.asarray(values)[box_idx[order]]
     return out
 
 
@@ -87,74 +102,89 @@ def visibility_keep(visibility: np.ndarray, frame: np.ndarray, instance: np.ndar
     return seen[inv, frame]
 
 
-def instance_centers(instance: np.ndarray, n_ids: int) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid (in cells) of each instance's cells.
+def _foreground(instance: np.ndarray):
+    """instance (S, X, Y) -> (t, i, j, id) of its foreground cells, each (P,) int64, in raster order."""
+    S, X, Y = instance.shape
+    fg = np.flatnonzero(instance)
+    t, rem = np.divmod(fg, X * Y)
+    ii, jj = np.divmod(rem, Y)
+    return t, ii, jj, instance.reshape(-1)[fg].astype(np.int64)
 
-    instance: (X, Y) ints in [0, n_ids], 0 = background. Returns centers (n_ids + 1, 2) float64 (row 0 unused)
-    and present (n_ids + 1,) bool.
-    """
-    X, Y = instance.shape
-    flat = instance.ravel()
-    ii, jj = np.divmod(np.arange(flat.size), Y)
-    cnt = np.bincount(flat, minlength=n_ids + 1).astype(np.float64)
-    sx = np.bincount(flat, weights=ii, minlength=n_ids + 1)
-    sy = np.bincount(flat, weights=jj, minlength=n_ids + 1)
-    present = cnt > 0
-    present[0] = False
+
+def _centroids(t, ii, jj, ids, S: int, n_ids: int) -> tuple[np.ndarray, np.ndarray]:
+    """Foreground cells (P,) -> centers (S, n_ids + 1, 2) float64 (NaN where absent), present (S, n_ids + 1)."""
+    key = t * (n_ids + 1) + ids
+    n = S * (n_ids + 1)
+    # bincount adds each instance's cells in raster order (deterministic sums)
+    cnt = np.bincount(key, minlength=n).astype(np.float64)
+    sx = np.bincount(key, weights=ii, minlength=n)
+    sy = np.bincount(key, weights=jj, minlength=n)
+    present = (cnt > 0).reshape(S, n_ids + 1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        centers = np.stack([sx / cnt, sy / cnt], -1)
+        centers = np.stack([sx / cnt, sy / cnt], -1).reshape(S, n_ids + 1, 2)
     centers[~present] = np.nan
     return centers, present
+
+
+def instance_centers(instance: np.ndarray, n_ids: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid (in cells) of each instance's cells, per frame.
+
+    instance: (X, Y) or (S, X, Y) ints in [0, n_ids], 0 = background. Returns centers (..., n_ids + 1, 2) float64
+    (row 0 and absent ids NaN) and present (..., n_ids + 1) bool, with the leading S axis when given.
+    """
+    single = instance.ndim == 2
+    inst = instance[None] if single else instance
+    centers, present = _centroids(*_foreground(inst), inst.shape[0], n_ids)
+    return (centers[0], present[0]) if single else (centers, present)
 
 
 def instance_targets(instance: np.ndarray, sigma: float, ignore_index: float) -> dict[str, np.ndarray]:
     """FIERY's instance targets for a window whose frames share one ego frame.
 
     - centerness: max over instances of exp(-||p - c||^2 / sigma^2) (c = centroid of the instance's cells),
-      evaluated within 4 sigma of each centre (beyond, exp(-16) < 1e-6 is stored as 0);
+      evaluated on the (2r+1)^2 cells around round(c), r = ceil(4 sigma) (beyond, exp(-16) < 1e-6 is stored as 0);
     - offset: c - p (cells) on the instance's cells, ``ignore_index`` elsewhere;
     - flow: c_{t+1} - c_t (cells) on the instance's cells at t when the instance also exists at t+1,
       ``ignore_index`` elsewhere and on the last frame.
 
-    instance: (S, X, Y) ints, 0 = background, ids consistent across frames.
+    Vectorized over all frames: the work is proportional to the foreground cells and the Gaussian windows,
+    not to the grid. instance: (S, X, Y) ints, 0 = background, ids consistent across frames.
     Returns centerness (S, 1, X, Y), offset (S, 2, X, Y), flow (S, 2, X, Y), all float32.
     """
     S, X, Y = instance.shape
     n_ids = int(instance.max()) if instance.size else 0
-    centers = np.full((S, n_ids + 1, 2), np.nan)
-    present = np.zeros((S, n_ids + 1), dtype=bool)
-    for t in range(S):  # S frames (<= ~10), everything inside is vectorized
-        centers[t], present[t] = instance_centers(instance[t], n_ids)
-
-    ii = np.arange(X, dtype=np.float64)[:, None]
-    jj = np.arange(Y, dtype=np.float64)[None, :]
+    t, ii, jj, ids = _foreground(instance)  # (P,) each
+    centers, present = _centroids(t, ii, jj, ids, S, n_ids)  # (S, n_ids + 1, 2), (S, n_ids + 1)
     offset = np.full((S, 2, X, Y), ignore_index, dtype=np.float32)
     flow = np.full((S, 2, X, Y), ignore_index, dtype=np.float32)
     centerness = np.zeros((S, 1, X, Y), dtype=np.float32)
-    r = int(np.ceil(4 * sigma))
-    d = np.arange(-r, r + 1)
-    for t in range(S):
-        inst = instance[t]
-        fg = inst > 0
-        c = centers[t][inst]  # (X, Y, 2); NaN on background, masked below
-        offset[t, 0][fg] = (c[..., 0] - ii)[fg]
-        offset[t, 1][fg] = (c[..., 1] - jj)[fg]
-        if t + 1 < S:
-            both = present[t] & present[t + 1]
-            motion = centers[t + 1] - centers[t]  # (n_ids + 1, 2)
-            has = fg & both[inst]
-            flow[t, 0][has] = motion[inst[has], 0]
-            flow[t, 1][has] = motion[inst[has], 1]
-        ids = np.nonzero(present[t])[0]
-        if len(ids):
-            cc = centers[t][ids]  # (K, 2)
-            base = np.round(cc).astype(np.int64)
-            pi = base[:, 0, None, None] + d[None, :, None]  # (K, 2r+1, 1)
-            pj = base[:, 1, None, None] + d[None, None, :]
-            pi, pj = np.broadcast_arrays(pi, pj)
-            g = np.exp(-((pi - cc[:, 0, None, None]) ** 2 + (pj - cc[:, 1, None, None]) ** 2) / sigma ** 2)
-            ok = (pi >= 0) & (pi < X) & (pj >= 0) & (pj < Y)
-            np.maximum.at(centerness[t, 0], (pi[ok], pj[ok]), g[ok].astype(np.float32))
+
+    c = centers[t, ids]  # (P, 2)
+    offset[t, 0, ii, jj] = c[:, 0] - ii
+    offset[t, 1, ii, jj] = c[:, 1] - jj
+    # flow where the instance exists at t and t + 1
+    both = np.zeros_like(present)
+    both[:-1] = present[:-1] & present[1:]
+    motion = np.zeros_like(centers)
+    motion[:-1] = centers[1:] - centers[:-1]
+    has = both[t, ids]
+    th, ih, jh, idh = t[has], ii[has], jj[has], ids[has]
+    flow[th, 0, ih, jh] = motion[th, idh, 0]
+    flow[th, 1, ih, jh] = motion[th, idh, 1]
+
+    tk, kk = np.nonzero(present)  # every (frame, instance) with cells
+    if len(tk):
+        r = int(np.ceil(4 * sigma))
+        d = np.arange(-r, r + 1)
+        cc = centers[tk, kk]  # (K, 2)
+        base = np.round(cc).astype(np.int64)
+        pi = base[:, 0, None, None] + d[None, :, None]  # (K, 2r+1, 1)
+        pj = base[:, 1, None, None] + d[None, None, :]
+        pi, pj = np.broadcast_arrays(pi, pj)
+        g = np.exp(-((pi - cc[:, 0, None, None]) ** 2 + (pj - cc[:, 1, None, None]) ** 2) / sigma ** 2)
+        ok = (pi >= 0) & (pi < X) & (pj >= 0) & (pj < Y)
+        tt = np.broadcast_to(tk[:, None, None], pi.shape)
+        np.maximum.at(centerness.reshape(-1), (tt[ok] * X + pi[ok]) * Y + pj[ok], g[ok].astype(np.float32))
     return {"centerness": centerness, "offset": offset, "flow": flow}
 
 
