@@ -1,7 +1,7 @@
 """Data throughput: dataset from the cache (with / without cached images) vs the reference code's on-the-fly
 devkit path, and JPEG decoding alone. Prints a table of medians over several runs.
 
-    .venv/bin/python benchmarks/data.py [--quick] [--work DIR] [--repeats 3]
+    .venv/bin/python benchmarks/data.py [--quick] [--work DIR] [--repeats 5]
 
 A synthetic world at 1600x900 is generated (data_tools.synthetic) and preprocessed with the `paper` BEV and
 image settings (--cache-images). One process, no DataLoader workers, so the numbers are per core.
@@ -84,7 +84,7 @@ def main():
     from stp3.data.dataset import SequenceDataset, normalize_images, read_image
 
     n_scenes, n_samples = (1, 12) if args.quick else (2, 16)
-    repeats = args.repeats or (2 if args.quick else 3)
+    repeats = args.repeats or (2 if args.quick else 5)
     work = Path(args.work or tempfile.mkdtemp(prefix="stp3-bench-data-"))
     root = work / "world"
     t0 = time.perf_counter()
@@ -117,7 +117,6 @@ def main():
         for b in jpegs[(i % n) * per_window:(i % n + 1) * per_window]:
             cv2.imdecode(b, cv2.IMREAD_COLOR)
 
-    rows = {}
     limit = f"JPEG decode alone, {per_window} x {w}x{h}"
     runs = {
         "cache, cached images": lambda i: ds_c[i % n],
@@ -131,10 +130,15 @@ def main():
         "(normalize_images of a window on the CPU)": lambda i: normalize_images(uint8_window, cfg.image.mean,
                                                                                 cfg.image.std),
     }
-    for name, fn in runs.items():
+    for fn in runs.values():
         fn(0)  # warm-up: file handles, caches
-        k = n if "devkit" in name or "1600" in name or "dataroot" in name else 4 * n
-        rows[name] = statistics.median(timed(fn, k) for _ in range(repeats))
+    # repeats interleaved over the paths, so that a change of load on a shared machine hits all of them alike
+    samples = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, fn in runs.items():
+            k = n if "devkit" in name or "1600" in name or "dataroot" in name else 4 * n
+            samples[name].append(timed(fn, k))
+    rows = {name: statistics.median(v) for name, v in samples.items()}
     dev = rows["on the fly (devkit)"]
     lim = rows[limit]
     print(f"world: {n_scenes} scene(s) x {n_samples} samples at 1600x900 ({t_world:.0f} s); preprocess "

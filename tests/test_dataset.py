@@ -277,3 +277,20 @@ def test_check_reports_truncated_file(hand_cache):
     p.write_bytes(data[: len(data) // 2])
     res = check(hand_cache)
     assert len(res) == 1 and not res[0].ok and res[0].problems
+
+
+def test_check_reports_bad_depth_bins_and_jpeg_index(hand_cache, tiny):
+    import h5py
+
+    from data_tools.preprocess import check
+
+    p = cache.scene_file(hand_cache, "scene-0001")
+    with h5py.File(p, "r+") as f:
+        f["depth/bins"][0, 0, 0, 0] = 16  # tiny: 16 bins (0..15), ignore 255 -> 16 is neither
+        idx = f["camera/jpeg_index"][()]
+        idx[3, 2, 1] += 10 ** 6  # beyond the byte array
+        f["camera/jpeg_index"][...] = idx
+    (res,) = check(hand_cache)
+    assert not res.ok
+    assert any("depth/bins: values outside [0, 16)" in x for x in res.problems)
+    assert any("camera/jpeg_index" in x for x in res.problems)

@@ -313,7 +313,8 @@ class SequenceDataset(Dataset):
                         frame=b["t"][veh])
         rasterize_boxes(self.grid, b["center"][ped], b["size"][ped], b["yaw"][ped], np.ones(int(ped.sum()), np.int64),
                         out=pedestrian, frame=b["t"][ped])
-        return {"instance": instance, "segmentation": (instance > 0).astype(np.int64), "pedestrian": pedestrian}
+        # ids are >= 0, so min(id, 1) is the vehicle mask (one pass, already int64)
+        return {"instance": instance, "segmentation": np.minimum(instance, 1), "pedestrian": pedestrian}
 
     def _trajectory(self, r: cache_mod.SceneReader, p: int):
         poses = r.arrays["ego_pose"]
@@ -421,6 +422,8 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
 def _seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2 ** 32
     np.random.seed(seed)
+    # parallelism comes from the workers: OpenCV's own threads would only oversubscribe the cores
+    cv2.setNumThreads(1)
 
 
 def make_dataloader(dataset: SequenceDataset, cfg: Config, shuffle: bool, sampler=None,

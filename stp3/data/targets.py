@@ -160,17 +160,21 @@ def instance_targets(instance: np.ndarray, sigma: float, ignore_index: float) ->
     centerness = np.zeros((S, 1, X, Y), dtype=np.float32)
 
     c = centers[t, ids]  # (P, 2)
-    offset[t, 0, ii, jj] = c[:, 0] - ii
-    offset[t, 1, ii, jj] = c[:, 1] - jj
+    plane = X * Y
+    base = t * (2 * plane) + ii * Y + jj  # flat index of channel 0 of (S, 2, X, Y) at each foreground cell
+    off_flat = offset.reshape(-1)
+    off_flat[base] = c[:, 0] - ii
+    off_flat[base + plane] = c[:, 1] - jj
     # flow where the instance exists at t and t + 1
     both = np.zeros_like(present)
     both[:-1] = present[:-1] & present[1:]
     motion = np.zeros_like(centers)
     motion[:-1] = centers[1:] - centers[:-1]
     has = both[t, ids]
-    th, ih, jh, idh = t[has], ii[has], jj[has], ids[has]
-    flow[th, 0, ih, jh] = motion[th, idh, 0]
-    flow[th, 1, ih, jh] = motion[th, idh, 1]
+    mv = motion[t[has], ids[has]]  # (P', 2)
+    flow_flat = flow.reshape(-1)
+    flow_flat[base[has]] = mv[:, 0]
+    flow_flat[base[has] + plane] = mv[:, 1]
 
     tk, kk = np.nonzero(present)  # every (frame, instance) with cells
     if len(tk):
