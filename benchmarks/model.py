@@ -109,7 +109,7 @@ def _job_model(preset: str, B: int, backward: bool, runs: int) -> dict:
     R, N = cfg.time.receptive_field, cfg.n_cameras
     H, W = cfg.image.final_dim
     intr, ext, ego = _rig(cfg, B)
-    batch = {"image": torch.randn(B, R, N, 3, H, W), "intrinsics": intr, "extrinsics": ext, "future_egomotion": ego}
+    batch = {"image": torch.randint(0, 256, (B, R, N, 3, H, W), dtype=torch.uint8), "intrinsics": intr, "extrinsics": ext, "future_egomotion": ego}
 
     def fwd():
         model.eval()

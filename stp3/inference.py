@@ -91,7 +91,7 @@ def frame_picture(batch: dict, out: dict, b: int, cfg, n_sampled: int = 60) -> n
     E = batch["extrinsics"][b, R - 1].cpu().numpy()
     cams = []
     for n, name in enumerate(cfg.image.cameras):
-        img = viz.denormalize_image(imgs[n], cfg.image.mean, cfg.image.std)
+        img = np.ascontiguousarray(imgs[n].transpose(1, 2, 0))  # batch images are uint8 RGB (3, H, W)
         if name == cfg.planning.front_camera:
             img = viz.draw_trajectory_on_camera(img, batch["gt_trajectory"][b].cpu().numpy(), K[n], E[n],
                                                 viz.COLORS["gt"])

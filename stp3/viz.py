@@ -145,12 +145,6 @@ def _put_title(img: np.ndarray, text: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- cameras
 
-def denormalize_image(image: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
-    """Network input (3, H, W) float (ImageNet-normalised) -> RGB uint8 (H, W, 3)."""
-    img = np.asarray(image, dtype=np.float32).transpose(1, 2, 0) * np.asarray(std) + np.asarray(mean)
-    return (np.clip(img, 0, 1) * 255).round().astype(np.uint8)
-
-
 def project_ego_points(points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
                        min_depth: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Points (P, 3) in the ego frame -> pixels (P, 2) (u, v) and a visibility mask (P,) (in front of the camera).

@@ -39,7 +39,7 @@ def make_batch(cfg, stage, B=2, seed=0):
     offset = torch.randint(0, 3, (B, S, 2, X, Y), generator=g).float()
     offset[offset == 2] = float(cfg.instance.ignore_index)
     batch = {
-        "image": torch.randn(B, R, N, 3, H, W, generator=g),
+        "image": torch.randint(0, 256, (B, R, N, 3, H, W), generator=g, dtype=torch.uint8),
         "intrinsics": K.expand(B, R, N, 3, 3).clone(),
         "extrinsics": ext.expand(B, R, N, 4, 4).clone(),
         "future_egomotion": ego.expand(B, S, 4, 4).clone(),

@@ -11,7 +11,7 @@ Parameter names are the same in every stage, so a checkpoint of one stage initia
 parameters are extra, under ``planner.``). In stage perception the present distribution and the predictor exist
 but are unused; their parameters are frozen (requires_grad False) so that optimizers and DDP skip them.
 
-``forward(batch) -> dict``; batch keys as in stp3/data/dataset.py (image, intrinsics, extrinsics,
+``forward(batch) -> dict``; batch keys as in stp3/data/dataset.py (image: uint8, normalised by the network; intrinsics, extrinsics,
 future_egomotion; in stage planning also command, speed, curvature, and in training gt_trajectory,
 gt_trajectory_mask). With S' = R + F_m, outputs:
 
@@ -44,6 +44,7 @@ import torch
 from torch import nn
 
 from stp3.config import Config
+from stp3.data.dataset import normalize_images
 from stp3.errors import UserError
 from stp3.models.decoder import Decoder
 from stp3.models.distributions import build_distribution
@@ -116,7 +117,8 @@ class STP3(nn.Module):
 
         -> (states (B, R, C_bev, X, Y), image features (B, R, N, C, H_e, W_e), depth logits (B, R, N, D, H_e, W_e)).
         """
-        img = batch["image"]
+        # uint8 images are normalised here, on the model's device (4x fewer bytes through the loader)
+        img = normalize_images(batch["image"], self.cfg.image.mean, self.cfg.image.std)
         B, R, N = img.shape[:3]
         feat, depth_logits = self.encoder(img.flatten(0, 2))
         feat = feat.view(B, R, N, *feat.shape[1:])
