@@ -540,22 +540,36 @@ class Trainer:
         self.module.eval()
         sums: dict[str, float] = {}
         count = 0
-        for batch in loader:
-            batch = move_to_device(batch, self.info.device)
-            with torch.autocast("cuda", enabled=self.amp):
-                _, losses = self.module(batch)
-            n = len(batch["scene"]) if "scene" in batch else 1
-            for k, v in losses.items():
-                if isinstance(v, torch.Tensor) and v.numel() == 1:
-                    sums[k] = sums.get(k, 0.0) + _scalar(v) * n
-            count += n
+        # present-frame IoU beside the losses (not for the ego-status MLP, which has no BEV outputs)
+        iou = None
+        if self.stage != "ego-mlp":
+            from stp3.metrics.segmentation import PerceptionMetrics
+
+            iou = PerceptionMetrics.from_config(self.cfg)
+        with torch.no_grad():
+            for batch in loader:
+                batch = move_to_device(batch, self.info.device)
+                with torch.autocast("cuda", enabled=self.amp):
+                    outputs, losses = self.module(batch)
+                if iou is not None:
+                    iou.update(outputs, batch)
+                n = len(batch["scene"]) if "scene" in batch else 1
+                for k, v in losses.items():
+                    if isinstance(v, torch.Tensor) and v.numel() == 1:
+                        sums[k] = sums.get(k, 0.0) + _scalar(v) * n
+                count += n
         self.module.train()
         _set_rng_state(saved, self.info.device)
         keys = sorted(sums)
         t = torch.tensor([sums[k] for k in keys] + [float(count)], dtype=torch.float64)
         t = _all_reduce(t, self.info)
         total_n = max(t[-1].item(), 1.0)
-        return {k: t[i].item() / total_n for i, k in enumerate(keys)} | {"samples": int(t[-1].item())}
+        out = {k: t[i].item() / total_n for i, k in enumerate(keys)} | {"samples": int(t[-1].item())}
+        if iou is not None:
+            if self.info.world_size > 1:
+                iou.all_reduce()
+            out |= {f"iou_{k}": v for k, v in iou.compute().items()}
+        return out
 
     # ------------------------------------------------------------------ main loop
     def fit(self) -> TrainResult:

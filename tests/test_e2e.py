@@ -17,7 +17,8 @@ from stp3cli.main import main
 
 VAL_SCENE = "scene-0103"
 SAMPLES_PER_SCENE = 16
-FAST = ["--set", "optim.batch_size=1", "--set", "logging.log_every=1", "--set", "planning.n_samples=60"]
+FAST = ["--set", "optim.batch_size=1", "--set", "logging.log_every=1", "--set", "planning.n_samples=60",
+        "--set", "logging.val_every=2"]
 
 
 def run_cli(*args):
@@ -58,6 +59,11 @@ def test_each_stage_writes_its_run_folder(pipeline):
         assert [r["step"] for r in rows] == list(range(1, ck["step"] + 1))
         assert all(math.isfinite(r["loss"]) for r in rows)
         assert (run / "config.yaml").is_file()
+        # validation ran at step 2 (logging.val_every=2) with finite losses, and IoU for the BEV stages
+        val = [r for r in read_metrics(run / "metrics.jsonl") if r["split"] == "val"]
+        assert val and val[0]["step"] == 2 and val[0]["samples"] > 0 and math.isfinite(val[0]["total"])
+        if stage != "ego-mlp":
+            assert 0.0 <= val[0]["iou_drivable_area"] <= 100.0
         png = cv2.imread(str(run / "loss_curve.png"))
         assert png is not None and png.shape[2] == 3
 

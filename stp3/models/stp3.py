@@ -12,8 +12,8 @@ parameters are extra, under ``planner.``). In stage perception the present distr
 but are unused; their parameters are frozen (requires_grad False) so that optimizers and DDP skip them.
 
 ``forward(batch) -> dict``; batch keys as in stp3/data/dataset.py (image: uint8, normalised by the network; intrinsics, extrinsics,
-future_egomotion; in stage planning also command, speed, curvature, and in training gt_trajectory,
-gt_trajectory_mask). With S' = R + F_m, outputs:
+future_egomotion; in stage planning also command, speed, curvature, and, when present, gt_trajectory,
+gt_trajectory_mask, which are only scored for the loss). With S' = R + F_m, outputs:
 
 ===================  ==========================  ===========================================================
 key                  shape                       meaning
@@ -181,8 +181,9 @@ class STP3(nn.Module):
             if key not in batch:
                 raise UserError(f"batch has no '{key}', needed by the planning stage")
         inp = self.planner_inputs(out, feat, batch)
-        gt = batch.get("gt_trajectory") if self.training else None
-        gt_mask = batch.get("gt_trajectory_mask") if self.training else None
+        # the expert is only scored (for the margin loss, also in validation); selection and refinement never see it
+        gt = batch.get("gt_trajectory")
+        gt_mask = batch.get("gt_trajectory_mask")
         return self.planner(inp["occupancy"], inp["drivable"], inp["lane_divider"], inp["cost_volume"],
                             batch["speed"], batch["curvature"], batch["command"].long(), inp["front_feature"],
                             gt_trajectory=gt, gt_mask=gt_mask)
