@@ -168,31 +168,35 @@ class BEVGrid:
         """(X, Y)."""
         return self.shape[:2]
 
+    def _lower_res(self, like, dtype=None):
+        """(lower, resolution) of x, y as arrays of ``like``'s kind (numpy, or torch on its device)."""
+        lo, res = self.lower[:2], self.resolution[:2]
+        if _xp(like) is np:
+            return lo, res
+        import torch
+
+        dtype = dtype or like.dtype
+        return (torch.as_tensor(lo, dtype=dtype, device=like.device),
+                torch.as_tensor(res, dtype=dtype, device=like.device))
+
     def metric_to_cell(self, xy):
         """Metric (..., 2) -> integer cell indices (..., 2) by floor (points below the grid get negative ids).
 
         *array-generic*."""
-        xp = _xp(xy)
-        lo = self.lower[:2]
-        res = self.resolution[:2]
-        if xp is not np:
-            torch = xp
-            lo = torch.as_tensor(lo, dtype=xy.dtype, device=xy.device)
-            res = torch.as_tensor(res, dtype=xy.dtype, device=xy.device)
-        cells = xp.floor((xy - lo) / res)
-        return cells.astype(np.int64) if xp is np else cells.long()
+        lo, res = self._lower_res(xy)
+        cells = _xp(xy).floor((xy - lo) / res)
+        return cells.astype(np.int64) if _xp(xy) is np else cells.long()
 
     def cell_to_metric(self, ij):
-        """Cell indices (..., 2) -> metric centre of the cell (..., 2). *array-generic*."""
-        xp = _xp(ij)
-        lo = self.lower[:2]
-        res = self.resolution[:2]
-        if xp is not np:
-            torch = xp
-            lo = torch.as_tensor(lo, dtype=torch.float64, device=ij.device)
-            res = torch.as_tensor(res, dtype=torch.float64, device=ij.device)
-            return lo + (ij.double() + 0.5) * res
-        return lo + (np.asarray(ij, dtype=np.float64) + 0.5) * res
+        """Cell indices (..., 2) -> metric centre of the cell (..., 2), float64. *array-generic*."""
+        if _xp(ij) is np:
+            ij = np.asarray(ij, dtype=np.float64)
+        else:
+            import torch
+
+            ij = ij.to(torch.float64)
+        lo, res = self._lower_res(ij)
+        return lo + (ij + 0.5) * res
 
     def in_grid(self, ij):
         """Boolean mask (...,) of cell indices (..., 2) inside the grid. *array-generic*."""
