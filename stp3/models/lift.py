@@ -94,35 +94,167 @@ def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.
     return cell, valid
 
 
-class _SparseSplat(torch.autograd.Function):
-    """bev (n_cells, C) = M^T @ features (n_pixels, C); M (n_pixels x n_cells) CSR of depth probabilities
-    (crow (n_pixels + 1,), col, values (nnz,)); gradients for features and values."""
+def ray_cells(frustum: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
+              future_egomotion: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """BEV cell key of every frustum point, straight from the rays (never builds the 3-D points).
+
+    frustum (H_e, W_e, D, 3) from :func:`make_frustum`; intrinsics (B, R, N, 3, 3); extrinsics (B, R, N, 4, 4);
+    future_egomotion (B, S, 4, 4), S >= R - 1 -> key (B, R, N, D, H_e, W_e) int32 (the layout of the depth
+    probabilities): the index into (B, R, X, Y) flattened, or B*R*X*Y for points outside the x, y, z bounds.
+    Same cells as ``point_cells(frustum_to_present_ego(...))`` up to rounding at a cell boundary: a point is
+    depth * ray + origin, with ray = cam_to_present_rot @ K^-1 @ (u, v, 1) per pixel, so only one (B, R, N, D,
+    H_e, W_e) coordinate lives at a time (5.8 MB at the paper's size) instead of the (..., 3) points and their
+    einsum temporaries.
+    """
+    B, R, N = intrinsics.shape[:3]
+    He, We, D = frustum.shape[:3]
+    X, Y = cfg.bev_size
+    n_cells = B * R * X * Y
+    to_present = frames_to_present(future_egomotion.to(extrinsics.dtype), R)  # (B, R, 4, 4)
+    cam_to_present = to_present[:, :, None] @ extrinsics  # (B, R, N, 4, 4)
+    rot = cam_to_present[..., :3, :3] @ torch.linalg.inv(intrinsics)  # pixel (u, v, 1) * depth -> present ego
+    origin = cam_to_present[..., :3, 3].reshape(B * R * N, 3, 1)
+    uv1 = torch.cat([frustum[:, :, 0, :2], torch.ones_like(frustum[:, :, 0, :1])], -1).to(rot.dtype)
+    rays = torch.einsum("brnij,hwj->brnihw", rot, uv1).reshape(B * R * N, 3, He * We)
+    depth = frustum[0, 0, :, 2].to(rot.dtype).view(1, D, 1)
+    # float keys are exact integers while the grid index fits the mantissa; float64 beyond that
+    kdtype = rot.dtype if n_cells < 2 ** (24 if rot.dtype == torch.float32 else 53) else torch.float64
+    bounds = (cfg.bev.x_bound, cfg.bev.y_bound, cfg.bev.z_bound)
+    sizes = (X, Y, int(round((bounds[2][1] - bounds[2][0]) / bounds[2][2])))
+    fkey = coord = None
+    valid = None
+    for a in range(3):  # the three coordinates, one at a time
+        coord = torch.addcmul(origin[:, a:a + 1], depth, rays[:, a:a + 1], out=coord)  # (B R N, D, H_e W_e)
+        coord.sub_(bounds[a][0]).div_(bounds[a][2]).floor_()  # floor((p - min) / res): -1 just below min
+        inside = (coord >= 0) & (coord < sizes[a])
+        valid = inside if valid is None else valid.logical_and_(inside)
+        del inside
+        if a == 0:
+            fkey = coord.to(kdtype, copy=True)
+        elif a == 1:
+            fkey.mul_(Y).add_(coord)
+    del coord
+    frame = torch.arange(B * R, device=fkey.device, dtype=kdtype).repeat_interleave(N).view(B * R * N, 1, 1)
+    fkey.add_(frame * (X * Y))
+    key = fkey.to(torch.int32 if n_cells < 2**31 - 1 else torch.int64)
+    del fkey
+    key.masked_fill_(~valid, n_cells)
+    return key.view(B, R, N, D, He, We)
+
+
+# channels per chunk of the backward: the upstream gradient is transposed into (cells, chunk) rows one chunk at a
+# time (7.7 MB at the paper's size for 16 channels instead of 31 MB for all 64)
+_BACKWARD_CHANNELS = 16
+
+
+def _csr(crow, col, values, size):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+        return torch.sparse_csr_tensor(crow, col, values, size=size)
+
+
+class _Splat(torch.autograd.Function):
+    """bev (B, R, C, X, Y) from features (B, R, N, C, H_e, W_e), probs (B, R, N, D, H_e, W_e) and
+    ``make_keys() -> (B, R, N, D, H_e, W_e)`` int cell keys (n_cells = B*R*X*Y for points outside).
+
+    Forward: one global sort of the keys gives the (cells x pixels) CSR matrix of depth probabilities (rows =
+    cells, so it multiplies the (pixels x C) features in place into a zeroed output: ``addmm_``, no temporary of
+    the output's size). Backward: the keys are recomputed (cheap) and sorted per pixel into the transposed
+    (pixels x cells) CSR (depth bins of one pixel that share a cell merged), which gives the feature gradient
+    (sparse product) and the probability gradient (``sampled_addmm``: <grad_bev[cell(p)], feature[pixel(p)]>).
+    Nothing of the point count is kept between forward and backward.
+    """
 
     @staticmethod
-    def forward(ctx, features, values, crow, col, n_cells):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
-            m = torch.sparse_csr_tensor(crow, col, values, size=(features.shape[0], n_cells))
-            out = m.t() @ features
-        ctx.save_for_backward(features, values, crow, col)
-        ctx.n_cells = n_cells
-        return out
+    def forward(ctx, features, probs, make_keys, bev_shape):
+        B, R, N, C, He, We = features.shape
+        D = probs.shape[3]
+        X, Y = bev_shape
+        n_pix, HW, n_cells = B * R * N * He * We, He * We, B * R * X * Y
+        dtype = features.dtype if features.dtype in (torch.float32, torch.float64) else torch.float32
+        key = make_keys().reshape(-1)  # point q = ((b r n) D + d) HW + hw: the layout of probs
+        idx = key.dtype
+        sorted_key, order = torch.sort(key)
+        del key
+        n_valid = int(torch.searchsorted(sorted_key, torch.tensor([n_cells], dtype=idx, device=sorted_key.device)))
+        sorted_key = sorted_key[:n_valid]
+        crow = torch.searchsorted(sorted_key, torch.arange(n_cells + 1, dtype=idx, device=sorted_key.device),
+                                  out_int32=idx == torch.int32)
+        del sorted_key
+        order = order[:n_valid]
+        values = probs.reshape(-1)[order].to(dtype)
+        order = order.to(idx)
+        pix = torch.div(order, D * HW, rounding_mode="floor").mul_(HW).add_(order.remainder_(HW))  # pixel of q
+        del order
+        feats = features.permute(0, 1, 2, 4, 5, 3).reshape(n_pix, C).to(dtype)  # (pixels, C) rows
+        bev = feats.new_zeros(n_cells, C)
+        bev.addmm_(_csr(crow, pix, values, (n_cells, n_pix)), feats)
+        del feats, crow, pix, values
+        ctx.save_for_backward(features, probs)
+        ctx.make_keys, ctx.bev_shape = make_keys, bev_shape
+        return bev.view(B, R, X, Y, C).permute(0, 1, 4, 2, 3)
 
     @staticmethod
-    def backward(ctx, grad_out):
-        features, values, crow, col = ctx.saved_tensors
-        grad_features = grad_values = None
-        grad_out = grad_out.contiguous()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            m = torch.sparse_csr_tensor(crow, col, values, size=(features.shape[0], ctx.n_cells))
-            if ctx.needs_input_grad[0]:
-                grad_features = m @ grad_out
-            if ctx.needs_input_grad[1]:
-                # d out[c] / d value[p] = features[pixel(p)], so grad[p] = <grad_out[cell(p)], features[pixel(p)]>:
-                # the product features @ grad_out^T sampled at M's pattern only
-                grad_values = torch.sparse.sampled_addmm(m, features, grad_out.t(), beta=0.0).values()
-        return grad_features, grad_values, None, None, None
+    def backward(ctx, grad_bev):
+        features, probs = ctx.saved_tensors
+        need_f, need_p = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        B, R, N, C, He, We = features.shape
+        D = probs.shape[3]
+        X, Y = ctx.bev_shape
+        BRN, HW = B * R * N, He * We
+        n_pix, n_cells = BRN * HW, B * R * X * Y
+        dtype = features.dtype if features.dtype in (torch.float32, torch.float64) else torch.float32
+        with torch.no_grad():
+            key = ctx.make_keys().reshape(BRN, D, HW).transpose(1, 2)  # (pixels, D) rows
+            skey, perm = torch.sort(key, dim=2)
+            del key
+            skey = skey.reshape(n_pix, D)
+            p_sorted = probs.reshape(BRN, D, HW).transpose(1, 2).gather(2, perm).reshape(n_pix, D).to(dtype)
+            perm = perm.to(torch.int16 if D <= 2**15 else torch.int64)  # kept until the end: small
+            keep = skey < n_cells
+            first = keep.clone()  # first point of each (pixel, cell) entry
+            first[:, 1:] &= skey[:, 1:] != skey[:, :-1]
+            idx = skey.dtype
+            run = torch.cumsum(first.reshape(-1), 0, dtype=idx).sub_(1)  # entry of each point
+            n_entries = int(run[-1]) + 1 if run.numel() else 0
+            values = p_sorted.new_zeros(n_entries).index_add_(0, run[keep.reshape(-1)], p_sorted[keep])
+            del run, p_sorted
+            col = skey[first]
+            del skey
+            crow = torch.zeros(n_pix + 1, dtype=idx, device=features.device)
+            torch.cumsum(first.sum(1, dtype=idx), 0, dtype=idx, out=crow[1:])
+            m = _csr(crow, col, values, (n_pix, n_cells))
+            grad_f = features.new_zeros(features.shape) if need_f else None
+            grad_v = values.new_zeros(n_entries) if need_p else None
+            for c0 in range(0, C, _BACKWARD_CHANNELS):
+                c1 = min(c0 + _BACKWARD_CHANNELS, C)
+                g = grad_bev[:, :, c0:c1].permute(0, 1, 3, 4, 2).reshape(n_cells, c1 - c0).to(dtype)
+                if need_f:
+                    out = g.new_zeros(n_pix, c1 - c0)
+                    out.addmm_(m, g)
+                    grad_f[:, :, :, c0:c1].copy_(out.view(B, R, N, He, We, c1 - c0).permute(0, 1, 2, 5, 3, 4))
+                    del out
+                if need_p and n_entries:
+                    f = features[:, :, :, c0:c1].permute(0, 1, 2, 4, 5, 3).reshape(n_pix, c1 - c0).to(dtype)
+                    grad_v += torch.sparse.sampled_addmm(m, f, g.t(), beta=0.0).values()
+                    del f
+                del g
+            del m, col, values, crow
+            grad_p = None
+            if need_p:
+                grad_p = probs.new_zeros(probs.shape)
+                if n_entries:
+                    run = torch.cumsum(first.reshape(-1), 0, dtype=idx).sub_(1).clamp_(min=0)
+                    g_sorted = grad_v[run].masked_fill_(~keep.reshape(-1), 0).to(probs.dtype)
+                    del run, grad_v
+                    grad_p.view(BRN, D, HW).transpose(1, 2).scatter_(2, perm.view(BRN, HW, D).long(),
+                                                                     g_sorted.view(BRN, HW, D))
+        return grad_f, grad_p, None, None
+
+
+def _splat(features, depth_prob, make_keys, bev_size):
+    out = _Splat.apply(features, depth_prob, make_keys, tuple(bev_size))
+    return out.to(features.dtype)
 
 
 def bev_pool(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tensor, valid: torch.Tensor,
@@ -133,35 +265,33 @@ def bev_pool(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tenso
     (B, R, N, H_e, W_e, D) from :func:`point_cells` -> bev (B, R, C, X, Y) with
     bev[b, t, :, i, j] = sum over valid points p of frame (b, t) in cell (i, j) of depth_prob[p] * features[pixel(p)].
     """
-    B, R, N, C, He, We = features.shape
+    B, R = features.shape[:2]
     X, Y = bev_size
-    n_pix = B * R * N * He * We
     n_cells = B * R * X * Y
-    # sparse kernels: float32 or float64 (half inputs under autocast go through float32)
-    dtype = features.dtype if features.dtype in (torch.float32, torch.float64) else torch.float32
-    feats = features.permute(0, 1, 2, 4, 5, 3).reshape(n_pix, C).to(dtype)
-    probs = depth_prob.permute(0, 1, 2, 4, 5, 3).reshape(n_pix, -1).to(dtype)  # points in (pixel, d) order
-    # CSR needs sorted, distinct columns per row: sort each pixel's D cells (a small batched sort, invalid
-    # points pushed to the end by a sentinel), then merge the depth bins of one pixel that share a cell
-    idx = torch.int32 if n_cells < 2**31 - 1 and n_pix * probs.shape[1] < 2**31 - 1 else torch.int64
-    key = torch.where(valid, cell.to(idx), torch.full((), n_cells, dtype=idx, device=cell.device))
-    key, perm = torch.sort(key.reshape(n_pix, -1), dim=1)
-    probs = probs.gather(1, perm)
-    del perm
-    keep = key < n_cells
-    first = keep.clone()
-    first[:, 1:] &= key[:, 1:] != key[:, :-1]
-    run = torch.cumsum(first.reshape(-1), 0, dtype=idx) - 1  # index of each point's (pixel, cell) entry
-    n_entries = int(run[-1]) + 1 if run.numel() else 0
-    keep = keep.reshape(-1)
-    values = probs.new_zeros(n_entries).index_add_(0, run[keep], probs.reshape(-1)[keep])
-    del run, probs
-    col = key[first]
-    crow = torch.zeros(n_pix + 1, dtype=idx, device=features.device)
-    crow[1:] = torch.cumsum(first.sum(1, dtype=idx), 0, dtype=idx)
-    del key, first, keep
-    bev = _SparseSplat.apply(feats, values, crow, col, n_cells)  # (B*R*X*Y, C)
-    return bev.view(B, R, X, Y, C).permute(0, 1, 4, 2, 3).to(features.dtype)
+    idx = torch.int32 if n_cells < 2**31 - 1 and cell.numel() < 2**31 - 1 else torch.int64
+
+    def make_keys():  # (B, R, N, D, H_e, W_e), n_cells outside
+        return torch.where(valid, cell.to(idx), torch.full((), n_cells, dtype=idx, device=cell.device)
+                           ).permute(0, 1, 2, 5, 3, 4)
+
+    return _splat(features, depth_prob, make_keys, bev_size)
+
+
+def lift_splat(features: torch.Tensor, depth_prob: torch.Tensor, frustum: torch.Tensor, intrinsics: torch.Tensor,
+               extrinsics: torch.Tensor, future_egomotion: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """Lift + egocentric alignment + BEV pooling in one call: :func:`bev_pool` with the cells of
+    :func:`ray_cells`, which are computed inside (and again in the backward) instead of being kept.
+
+    features (B, R, N, C, H_e, W_e); depth_prob (B, R, N, D, H_e, W_e); frustum (H_e, W_e, D, 3);
+    intrinsics (B, R, N, 3, 3); extrinsics (B, R, N, 4, 4); future_egomotion (B, S, 4, 4) -> bev (B, R, C, X, Y).
+    """
+    geometry = (frustum.detach(), intrinsics.detach(), extrinsics.detach(), future_egomotion.detach())
+
+    def make_keys():
+        with torch.no_grad():
+            return ray_cells(*geometry, cfg)
+
+    return _splat(features, depth_prob, make_keys, cfg.bev_size)
 
 
 def bev_pool_naive(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tensor, valid: torch.Tensor,
