@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 # share of the training budget per stage (perception learns the BEV that everything else builds on)
-STAGE_SHARE = {"perception": 0.45, "prediction": 0.2, "planning": 0.3, "ego-mlp": 0.05}
+STAGE_SHARE = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
 VAL_SCENE = "scene-0103"
 
 
