@@ -3,10 +3,12 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from stp3.config import load_config
 from stp3.geometry import egomotion, invert_pose, pose_matrix, yaw_quaternion
+from stp3.models import lift as lift_module
 from stp3.models.lift import (
     bev_pool,
     bev_pool_cumsum_baseline,
@@ -80,8 +82,9 @@ def _one_camera_batch(cfg, K, cam_to_ego, n_frames=1, egomotions=None):
     return intr, ext, ego
 
 
-def _splat_one(cfg, intr, ext, ego, h, w, k):
-    """BEV (R, X, Y) of a unit feature at feature pixel (h, w), all its depth mass in bin k, every frame."""
+def _splat_one(cfg, intr, ext, ego, h, w, k, fused=False):
+    """BEV (R, X, Y) of a unit feature at feature pixel (h, w), all its depth mass in bin k, every frame
+    (``fused``: through lift_splat, whose cells come from the rays)."""
     R = intr.shape[1]
     He, We = cfg.feature_size
     D = cfg.depth_bins
@@ -91,10 +94,13 @@ def _splat_one(cfg, intr, ext, ego, h, w, k):
     feat[..., h, w] = 1.0
     prob = torch.zeros(1, R, 1, D, He, We, dtype=torch.float64)
     prob[:, :, :, k] = 1.0
+    if fused:
+        return lift_module.lift_splat(feat, prob, make_frustum(cfg, torch.float64), intr, ext, ego, cfg)[0, :, 0]
     return bev_pool(feat, prob, cell, valid, cfg.bev_size)[0, :, 0]
 
 
-def test_feature_at_known_pixel_and_depth_lands_in_expected_cell():
+@pytest.mark.parametrize("fused", [False, True])
+def test_feature_at_known_pixel_and_depth_lands_in_expected_cell(fused):
     cfg = load_config("tiny")  # stride 8, depth bins [2, 34, 2], grid [-32, 32, 1]
     # feature pixel (h=4, w=10) is centred on image pixel (u, v) = (10*8 + 3.5, 4*8 + 3.5) = (83.5, 35.5);
     # depth bin 5 is centred on 2 + 5.5 * 2 = 13 m
@@ -102,7 +108,7 @@ def test_feature_at_known_pixel_and_depth_lands_in_expected_cell():
     T = np.eye(4)
     T[:3, :3] = CAM_TO_EGO_ROT
     T[:3, 3] = [1.5, 0.0, 1.6]
-    bev = _splat_one(cfg, *_one_camera_batch(cfg, K, [T]), h=4, w=10, k=5)
+    bev = _splat_one(cfg, *_one_camera_batch(cfg, K, [T]), h=4, w=10, k=5, fused=fused)
     # camera point: z = 13, x = 13 * (83.5 - 63.5) / 40 = 6.5 (right), y = 0 -> ego (1.5 + 13, -6.5, 1.6)
     # cell i = floor(14.5 + 32) = 46, j = floor(-6.5 + 32) = 25
     nz = torch.nonzero(bev[0]).tolist()
@@ -110,7 +116,8 @@ def test_feature_at_known_pixel_and_depth_lands_in_expected_cell():
     assert bev[0, 46, 25].item() == 1.0
 
 
-def test_eaa_static_point_lands_in_same_present_cell_for_every_frame():
+@pytest.mark.parametrize("fused", [False, True])
+def test_eaa_static_point_lands_in_same_present_cell_for_every_frame(fused):
     cfg = load_config("tiny")
     R = 3
     # ego poses (ego -> world) while driving forward and turning; the present is frame 2
@@ -129,9 +136,87 @@ def test_eaa_static_point_lands_in_same_present_cell_for_every_frame():
         T[:3, 3] = p_ego - d_k * rot[:, 2]
         cams.append(T)
     egos = [egomotion(poses[t], poses[t + 1]) for t in range(R - 1)] + [np.eye(4)]
-    bev = _splat_one(cfg, *_one_camera_batch(cfg, K, cams, R, egos), h=4, w=10, k=5)
+    bev = _splat_one(cfg, *_one_camera_batch(cfg, K, cams, R, egos), h=4, w=10, k=5, fused=fused)
     p_present = (invert_pose(poses[-1]) @ p_world)[:2]
     i, j = math.floor(p_present[0] + 32), math.floor(p_present[1] + 32)
     assert 0 <= i < 64 and 0 <= j < 64
     for t in range(R):
         assert torch.nonzero(bev[t]).tolist() == [[i, j]], f"frame {t}"
+
+
+def test_bev_pool_backward_channel_chunks_equal_naive_loop():
+    # more channels than one backward chunk, not a multiple of it
+    g = torch.Generator().manual_seed(3)
+    B, R, N, C, He, We, D, X, Y = 1, 2, 1, 37, 2, 3, 4, 4, 3
+    f = torch.randn(B, R, N, C, He, We, dtype=torch.float64, generator=g)
+    dp = torch.rand(B, R, N, D, He, We, dtype=torch.float64, generator=g)
+    ix = torch.randint(-1, X + 1, (B, R, N, He, We, D), generator=g)
+    iy = torch.randint(-1, Y + 1, (B, R, N, He, We, D), generator=g)
+    valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y)
+    cell = ((torch.arange(R).view(1, R, 1, 1, 1, 1) * X + ix) * Y + iy)
+    f1, dp1 = f.clone().requires_grad_(), dp.clone().requires_grad_()
+    f2, dp2 = f.clone().requires_grad_(), dp.clone().requires_grad_()
+    out, ref = bev_pool(f1, dp1, cell, valid, (X, Y)), bev_pool_naive(f2, dp2, cell, valid, (X, Y))
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    up = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def _surround_rig(cfg, R=2, seed=0):
+    """Six yawed cameras at random offsets and heights (no point exactly on a cell boundary, where the two
+    geometries may round differently), driving and turning: points fall inside and outside the grid."""
+    rng = np.random.default_rng(seed)
+    K = torch.tensor([[40.0, 0.0, 63.5], [0.0, 40.0, 35.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    exts = []
+    for yaw in [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]:
+        T = pose_matrix(yaw_quaternion(math.radians(yaw) + rng.normal(0, 0.05)),
+                        [rng.normal(1, 0.3), rng.normal(0, 0.3), rng.normal(1.6, 0.05)])
+        T[:3, :3] = T[:3, :3] @ CAM_TO_EGO_ROT
+        exts.append(T)
+    ext = torch.tensor(np.stack(exts), dtype=torch.float64).expand(1, R, 6, 4, 4).clone()
+    ego = torch.tensor(np.stack([pose_matrix(yaw_quaternion(0.05 * (t + 1)), [2.0 + t, 0.3, 0.0])
+                                 for t in range(R)]), dtype=torch.float64)[None]
+    return K.expand(1, R, 6, 3, 3).clone(), ext, ego
+
+
+def test_ray_cells_match_the_points_cells_inside_and_outside():
+    cfg = load_config("tiny")
+    intr, ext, ego = _surround_rig(cfg)
+    frustum = make_frustum(cfg, torch.float64)
+    cell, valid = point_cells(frustum_to_present_ego(frustum, intr, ext, ego), cfg)
+    key = lift_module.ray_cells(frustum, intr, ext, ego, cfg)
+    n_cells = 2 * cfg.bev_size[0] * cfg.bev_size[1]
+    assert key.dtype == torch.int32 and key.shape == (1, 2, 6, cfg.depth_bins, *cfg.feature_size)
+    ref = torch.where(valid, cell, n_cells).permute(0, 1, 2, 5, 3, 4)
+    assert valid.any() and (~valid).any()
+    assert torch.equal(key, ref.to(torch.int32))
+
+
+def _index_add_reference(f, dp, cell, valid, bev_size):
+    """The pooling sum written point by point with one vectorized index_add (autograd-cheap, unlike the loop)."""
+    B, R, N, C = f.shape[:4]
+    X, Y = bev_size
+    lifted = (dp.unsqueeze(3) * f.unsqueeze(4)).permute(0, 1, 2, 5, 6, 4, 3)  # (B, R, N, H_e, W_e, D, C)
+    out = f.new_zeros(B * R * X * Y, C).index_add(0, cell[valid].long(), lifted[valid])
+    return out.view(B, R, X, Y, C).permute(0, 1, 4, 2, 3)
+
+
+def test_lift_splat_equals_pointwise_sum_forward_and_backward():
+    cfg = load_config("tiny", ["model.encoder.out_channels=5"])
+    intr, ext, ego = _surround_rig(cfg, seed=1)
+    frustum = make_frustum(cfg, torch.float64)
+    g = torch.Generator().manual_seed(0)
+    He, We = cfg.feature_size
+    f = torch.randn(1, 2, 6, 5, He, We, dtype=torch.float64, generator=g)
+    dp = torch.rand(1, 2, 6, cfg.depth_bins, He, We, dtype=torch.float64, generator=g)
+    cell, valid = point_cells(frustum_to_present_ego(frustum, intr, ext, ego), cfg)
+    assert valid.any() and (~valid).any()
+    f1, dp1 = f.clone().requires_grad_(), dp.clone().requires_grad_()
+    f2, dp2 = f.clone().requires_grad_(), dp.clone().requires_grad_()
+    out = lift_module.lift_splat(f1, dp1, frustum, intr, ext, ego, cfg)
+    ref = _index_add_reference(f2, dp2, cell, valid, cfg.bev_size)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    up = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)

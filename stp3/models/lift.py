@@ -287,8 +287,8 @@ def lift_splat(features: torch.Tensor, depth_prob: torch.Tensor, frustum: torch.
     """
     geometry = (frustum.detach(), intrinsics.detach(), extrinsics.detach(), future_egomotion.detach())
 
-    def make_keys():
-        with torch.no_grad():
+    def make_keys():  # full precision even under autocast (a half-precision point lands in the wrong cell)
+        with torch.no_grad(), torch.autocast(frustum.device.type, enabled=False):
             return ray_cells(*geometry, cfg)
 
     return _splat(features, depth_prob, make_keys, cfg.bev_size)

@@ -49,7 +49,7 @@ from stp3.errors import UserError
 from stp3.models.decoder import Decoder
 from stp3.models.distributions import build_distribution
 from stp3.models.encoder import Encoder
-from stp3.models.lift import bev_pool, frustum_to_present_ego, make_frustum, point_cells
+from stp3.models.lift import lift_splat, make_frustum
 from stp3.models.prediction import DualPathwayPredictor
 from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
 
@@ -123,12 +123,9 @@ class STP3(nn.Module):
         feat, depth_logits = self.encoder(img.flatten(0, 2))
         feat = feat.view(B, R, N, *feat.shape[1:])
         depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
-        with torch.no_grad():  # geometry has no parameters
-            points = frustum_to_present_ego(self.frustum, batch["intrinsics"].float(), batch["extrinsics"].float(),
-                                            batch["future_egomotion"].float())
-            cell, valid = point_cells(points, self.cfg)
-            del points  # 17 MB per sample at the paper's size, not needed while pooling
-        bev = bev_pool(feat, depth_logits.softmax(3), cell, valid, self.bev_size)
+        # geometry (no parameters) + pooling in one call: the points' cells are computed inside, never kept
+        bev = lift_splat(feat, depth_logits.softmax(3), self.frustum, batch["intrinsics"].float(),
+                         batch["extrinsics"].float(), batch["future_egomotion"].float(), self.cfg)
         x = accumulate(bev, self.cfg.model.temporal.accumulation_alpha)
         ego6 = past_egomotion_channels(batch["future_egomotion"].float(), R)
         return self.temporal(x, ego6), feat, depth_logits
