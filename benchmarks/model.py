@@ -1,17 +1,19 @@
 """Model benchmark: time and peak memory of the ST-P3 network and of lift + BEV pooling, on this CPU.
 
-    .venv/bin/python benchmarks/model.py [--quick] [--threads N]
+    .venv/bin/python benchmarks/model.py [--quick] [--threads N] [--pooling-only]
 
 Tables (medians of several runs; --quick: fewer runs):
 
 1. STP3 forward (no grad) and forward + backward (train mode, sum of the outputs' means) for ``tiny``
    (batch 2) and ``paper`` (batch 1), stage prediction.
 2. Lift + BEV pooling at the paper's size (B=1, R=3, N=6, C=64, D=48, 28x60 features, 200x200 grid), forward and
-   forward + backward: ours (stp3.models.lift.bev_pool: sparse product, no outer product) against the Lift-Splat
-   baseline measured in the same run (outer product materialised, then per sample and per frame: sort by cell,
-   cumulative sum, last of each run: ``bev_pool_cumsum_baseline``), with ratios. Both include the geometry
-   (frustum to the present ego frame, cell indices) and the depth softmax; the backward receives a precomputed
-   upstream gradient of the BEV's shape.
+   forward + backward: ours (stp3.models.lift.lift_splat, what the model runs: cells computed from the rays inside
+   the sparse pooling, no outer product; and, for reference, bev_pool on cells precomputed by frustum_to_present_ego
+   + point_cells) against the Lift-Splat baseline measured in the same run (outer product materialised, then per
+   sample and per frame: sort by cell, cumulative sum, last of each run: ``bev_pool_cumsum_baseline``, on cells
+   from frustum_to_present_ego + point_cells), with ratios (baseline / lift_splat). Every row includes the
+   geometry (frustum to the present ego frame, cell indices), the depth softmax and the (B, R, C, X, Y) output;
+   the backward receives a precomputed upstream gradient of the BEV's shape. --pooling-only: table 2 only.
 
 Times: medians after warm-up runs (oneDNN builds its kernels over the first calls), in a fresh subprocess.
 Peak memory: in another fresh subprocess (inputs and model built, one warm-up run); during one more run a thread
@@ -132,6 +134,7 @@ def _job_pool(method: str, backward: bool, runs: int) -> dict:
         bev_pool,
         bev_pool_cumsum_baseline,
         frustum_to_present_ego,
+        lift_splat,
         make_frustum,
         point_cells,
     )
@@ -145,16 +148,19 @@ def _job_pool(method: str, backward: bool, runs: int) -> dict:
     logits = torch.randn(B, R, N, D, He, We, generator=g, requires_grad=backward)
     intr, ext, ego = _rig(cfg, B)
     frustum = make_frustum(cfg)
-    pool = bev_pool if method == "sparse" else bev_pool_cumsum_baseline
+    pool = bev_pool if method == "sparse_cells" else bev_pool_cumsum_baseline
     X, Y = cfg.bev_size
     upstream = torch.randn(B, R, C, X, Y, generator=g)  # the gradient arriving from the temporal model: an input
 
     def run():
         with torch.set_grad_enabled(backward):
-            pts = frustum_to_present_ego(frustum, intr, ext, ego)
-            cell, valid = point_cells(pts, cfg)
-            del pts
-            bev = pool(feat, logits.softmax(3), cell, valid, cfg.bev_size)
+            if method == "sparse":
+                bev = lift_splat(feat, logits.softmax(3), frustum, intr, ext, ego, cfg)
+            else:
+                pts = frustum_to_present_ego(frustum, intr, ext, ego)
+                cell, valid = point_cells(pts, cfg)
+                del pts
+                bev = pool(feat, logits.softmax(3), cell, valid, cfg.bev_size)
             if backward:
                 feat.grad = logits.grad = None
                 bev.backward(upstream)
@@ -197,6 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer runs (1 for paper-size models)")
     ap.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1))
     ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--pooling-only", action="store_true", help="only the lift + BEV pooling table")
     args = ap.parse_args(argv)
     os.environ["STP3_BENCH_THREADS"] = str(args.threads)  # read by the spawned workers
     runs_small, runs_big = (3, 1) if args.quick else (7, 2)
@@ -205,9 +212,10 @@ def main(argv=None) -> int:
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"torch {torch.__version__}, {args.threads} threads, medians "
           f"({runs_small} runs tiny / {runs_big} runs paper); peak = extra resident memory (MB)\n")
-    print("| model (stage prediction) | batch | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
-    print("|---|---|---|---|---|---|")
-    for preset, B, runs in (("tiny", 2, runs_small), ("paper", 1, runs_big)):
+    if not args.pooling_only:
+        print("| model (stage prediction) | batch | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
+        print("|---|---|---|---|---|---|")
+    for preset, B, runs in () if args.pooling_only else (("tiny", 2, runs_small), ("paper", 1, runs_big)):
         f = _time_and_peak(_job_model, preset, B, False, runs=runs)
         fb = _time_and_peak(_job_model, preset, B, True, runs=runs)
         results["model"].append({"preset": preset, "batch": B, "forward": f, "forward_backward": fb})
@@ -218,7 +226,9 @@ def main(argv=None) -> int:
     print("\n| lift + BEV pooling, paper size | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
     print("|---|---|---|---|---|")
     rows = {}
-    for method, label in (("sparse", "ours: sparse product"), ("baseline", "baseline: outer product + cumsum")):
+    for method, label in (("sparse", "ours: lift_splat (sparse product, cells from the rays)"),
+                          ("sparse_cells", "ours: bev_pool on precomputed cells"),
+                          ("baseline", "baseline: outer product + cumsum")):
         f = _time_and_peak(_job_pool, method, False, runs=runs_small)
         fb = _time_and_peak(_job_pool, method, True, runs=runs_small)
         rows[method] = (f, fb)
@@ -231,7 +241,7 @@ def main(argv=None) -> int:
     def ratio(a, b):
         return f"{a / b:.1f}x" if b > 0 else "inf"
 
-    print(f"| baseline / ours | {ratio(bf['time_s'], sf['time_s'])} | "
+    print(f"| baseline / lift_splat | {ratio(bf['time_s'], sf['time_s'])} | "
           f"{ratio(bf['peak_bytes'], sf['peak_bytes'])} | {ratio(bfb['time_s'], sfb['time_s'])} | "
           f"{ratio(bfb['peak_bytes'], sfb['peak_bytes'])} |")
     print(f"\nload average at end: {os.getloadavg()[0]:.1f}")

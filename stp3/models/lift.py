@@ -11,12 +11,20 @@ egomotion before pooling: T_{t -> R-1} = E_{R-2} ... E_{t}, with E_t = future_eg
 t+1 (DESIGN.md). BEV maps are never warped.
 
 BEV pooling (sum over the points of a cell, all heights) is the sparse product
-``bev[cell] = sum_p depth_prob[p] * feature[pixel(p)]``: a (pixels x cells) CSR matrix holding the depth
-probabilities (rows in the natural pixel order; only each pixel's D cells are sorted, and depth bins of one pixel
-that share a cell are merged), transposed-times the (pixels x C) features.
-This never materialises the C x D outer product (370 MB per sample at the paper's size); its backward is another
-sparse product for the features and a sampled dense-dense product (``torch.sparse.sampled_addmm``) for the depth
-probabilities. One call covers the whole batch, all frames and cameras: cells are flattened over (b, t, x, y).
+``bev[cell] = sum_p depth_prob[p] * feature[pixel(p)]`` with a (cells x pixels) CSR matrix of depth
+probabilities, built by one global sort of the points' cell keys and multiplied in place into the zeroed output
+(``addmm_``). It never materialises the C x D outer product (370 MB per sample at the paper's size). The backward
+recomputes the keys (nothing of the point count is kept between forward and backward), sorts them per pixel into
+the transposed (pixels x cells) CSR (depth bins of one pixel that share a cell merged) and gets the feature
+gradient from a sparse product and the probability gradient from a sampled product (``torch.sparse.sampled_addmm``),
+16 channels of the upstream gradient at a time. One call covers the whole batch, all frames and cameras: cells are
+flattened over (b, t, x, y). :func:`lift_splat` (what the model runs) computes the keys straight from the rays
+(:func:`ray_cells`), one coordinate at a time, never the (..., 3) points.
+
+Memory at the paper's size (B=1, R=3, N=6, C=64, D=48, 28x60 features, 200x200 grid; 1.45 M points, 88 % inside):
+forward peak = output 31 MB + (pixels, C) features 7.7 MB + CSR (pixel indices + values, int32/float32) 10 MB +
+depth softmax 5.8 MB; the backward adds the upstream gradient chunk (7.7 MB), the feature gradient (7.7 MB), the
+per-pixel CSR (10 MB) and the probability gradient (5.8 MB), while the 31 MB output is still held by the caller.
 """
 
 from __future__ import annotations
