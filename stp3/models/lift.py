@@ -190,7 +190,7 @@ class _Splat(torch.autograd.Function):
                                   out_int32=idx == torch.int32)
         del sorted_key
         order = order[:n_valid]
-        values = probs.reshape(-1)[order].to(dtype)
+        values = probs.reshape(-1).index_select(0, order).to(dtype)
         order = order.to(idx)
         pix = torch.div(order, D * HW, rounding_mode="floor").mul_(HW).add_(order.remainder_(HW))  # pixel of q
         del order
@@ -225,7 +225,9 @@ class _Splat(torch.autograd.Function):
             idx = skey.dtype
             run = torch.cumsum(first.reshape(-1), 0, dtype=idx).sub_(1)  # entry of each point
             n_entries = int(run[-1]) + 1 if run.numel() else 0
-            values = p_sorted.new_zeros(n_entries).index_add_(0, run[keep.reshape(-1)], p_sorted[keep])
+            # points outside (sorted after the row's entries) add zero to the entry before them: no masked copies
+            values = p_sorted.new_zeros(max(n_entries, 1)).index_add_(
+                0, run.clamp_(min=0), p_sorted.masked_fill_(~keep, 0).reshape(-1))[:n_entries]
             del run, p_sorted
             col = skey[first]
             del skey
@@ -253,7 +255,7 @@ class _Splat(torch.autograd.Function):
                 grad_p = probs.new_zeros(probs.shape)
                 if n_entries:
                     run = torch.cumsum(first.reshape(-1), 0, dtype=idx).sub_(1).clamp_(min=0)
-                    g_sorted = grad_v[run].masked_fill_(~keep.reshape(-1), 0).to(probs.dtype)
+                    g_sorted = grad_v.index_select(0, run).masked_fill_(~keep.reshape(-1), 0).to(probs.dtype)
                     del run, grad_v
                     grad_p.view(BRN, D, HW).transpose(1, 2).scatter_(2, perm.view(BRN, HW, D).long(),
                                                                      g_sorted.view(BRN, HW, D))
