@@ -154,6 +154,10 @@ class PlanningConfig:
     max_lateral_acceleration: float = 4.0  # m/s^2: bounds sampled curvature at speed (kappa <= a / v^2)
     gru_hidden: int = 256
     front_camera: str = "CAM_FRONT"
+    # The prior-knowledge costs read the perceived occupancy and map as fixed inputs: letting the margin loss
+    # reach them teaches the network to hallucinate occupancy off the expert's path (it wrecked vehicle IoU in
+    # a few dozen steps on the synthetic world); the learned cost volume and the front features stay trainable.
+    detach_perception: bool = True
     command_threshold: float = 2.0  # m of lateral offset that makes LEFT / RIGHT
     cost: CostWeights = field(default_factory=CostWeights)
     seed: int = 0

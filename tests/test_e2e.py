@@ -118,3 +118,21 @@ def test_predict_frames_video_and_json(pipeline):
         assert np.array(f["refined_trajectory"]).shape == (T, 3)
         assert len(f["metrics"]["l2"]) == T and all(v >= 0 for v in f["metrics"]["l2"])
         assert f["command"] in (0, 1, 2)
+
+
+def test_predict_from_dataroot_matches_the_cache_run(pipeline, tmp_path):
+    """`stp3 predict --dataroot D --version V`: the scene is preprocessed on the fly; the same frames and ground
+    truth as the run from the cache (both come from the same world)."""
+    root, runs, cache = pipeline
+    ckpt = runs["planning"] / "checkpoints" / "last.pt"
+    out = tmp_path / "pred_dataroot"
+    assert run_cli("predict", "--checkpoint", ckpt, "--dataroot", cache.synth.dataroot, "--version",
+                   cache.synth.version, "--scene", VAL_SCENE, "--out", out, "--no-progress") == 0
+    a = json.loads((out / "predictions.json").read_text())
+    b = json.loads((root / "pred" / "predictions.json").read_text())
+    assert [f["sample_token"] for f in a["frames"]] == [f["sample_token"] for f in b["frames"]]
+    for fa, fb in zip(a["frames"], b["frames"]):
+        assert np.allclose(fa["gt_trajectory"], fb["gt_trajectory"], atol=1e-4)
+        assert fa["command"] == fb["command"]
+    assert len(list((out / "frames").glob("*.png"))) == len(a["frames"])
+

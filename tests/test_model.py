@@ -12,6 +12,7 @@ from stp3.geometry import pose_matrix, pose_vec_to_matrix, yaw_quaternion
 from stp3.losses import STP3Loss
 from stp3.models import STP3
 from stp3.models.encoder import Encoder, pretrained_weights_path
+from stp3.models.planning import planning_loss
 
 CAM_YAWS = [55.0, 0.0, -55.0, 110.0, 180.0, -110.0]  # image.cameras order
 CAM_TO_EGO_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -223,3 +224,26 @@ def test_paper_forward_batch_1():
     for k, shape in expected_shapes(cfg, "prediction", 1).items():
         assert tuple(out[k].shape) == shape, k
     assert out["depth"].shape[-2:] == (28, 60) and out["segmentation"].shape[-2:] == (200, 200)
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_planning_margin_reaches_perception_heads_only_when_not_detached(detach):
+    # the margin loss alone: with planning.detach_perception the segmentation / map heads get no gradient from it
+    # (the prior-knowledge costs read them as fixed inputs), the learned cost volume always does
+    cfg = load_config("tiny", [f"planning.detach_perception={str(detach).lower()}"])
+    torch.manual_seed(0)
+    model = STP3(cfg, "planning").train()
+    batch = make_batch(cfg, "planning", B=1)
+    out = model(batch)
+    planning_loss(out, batch["gt_trajectory"], batch["gt_trajectory_mask"])["planning_margin"].backward()
+
+    def grad_sum(prefix):
+        return sum(float(p.grad.abs().sum()) for n, p in model.named_parameters()
+                   if n.startswith(prefix) and p.grad is not None)
+
+    assert grad_sum("decoder.heads.costvolume") > 0
+    for head in ("segmentation", "hdmap"):
+        if detach:
+            assert grad_sum(f"decoder.heads.{head}") == 0.0, head
+        else:
+            assert grad_sum(f"decoder.heads.{head}") > 0.0, head

@@ -152,7 +152,8 @@ class STP3(nn.Module):
 
         occupancy (B, T, X, Y) = 1 - (1 - p_vehicle)(1 - p_pedestrian) at frames R..R+T-1 (pedestrians only when
         ``semantic.use_pedestrian``); drivable, lane_divider (B, X, Y) present-frame probabilities (zeros when the
-        layer is not in ``data.hdmap_layers``); cost_volume (B, T, X, Y); front_feature (B, C, H_e, W_e).
+        layer is not in ``data.hdmap_layers``), detached when ``planning.detach_perception``; cost_volume (B, T, X, Y);
+        front_feature (B, C, H_e, W_e).
         """
         R, T = self.receptive_field, self.cfg.planning.horizon
         p = out["segmentation"][:, R: R + T].softmax(2)[:, :, 1]
@@ -169,7 +170,10 @@ class STP3(nn.Module):
             i = layers.index(name)
             return hd[:, 2 * i: 2 * i + 2].softmax(1)[:, 1]
 
-        return {"occupancy": p, "drivable": layer("drivable_area"), "lane_divider": layer("lane_divider"),
+        drivable, lane = layer("drivable_area"), layer("lane_divider")
+        if self.cfg.planning.detach_perception:  # see PlanningConfig.detach_perception
+            p, drivable, lane = p.detach(), drivable.detach(), lane.detach()
+        return {"occupancy": p, "drivable": drivable, "lane_divider": lane,
                 "cost_volume": out["costvolume"][:, R: R + T], "front_feature": feat[:, R - 1, self.front_camera]}
 
     def plan(self, out: dict, feat: torch.Tensor, batch: dict) -> dict[str, torch.Tensor]:
