@@ -551,6 +551,8 @@ class Trainer:
                 batch = move_to_device(batch, self.info.device)
                 with torch.autocast("cuda", enabled=self.amp):
                     outputs, losses = self.module(batch)
+                if iou is not None and not {"segmentation", "pedestrian", "hdmap"} <= set(outputs):
+                    iou = None  # a model without BEV outputs (same on every rank): losses only
                 if iou is not None:
                     iou.update(outputs, batch)
                 n = len(batch["scene"]) if "scene" in batch else 1
