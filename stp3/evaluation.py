@@ -69,10 +69,9 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
              ego_mlp: Optional[str | Path] = None, dataroot: Optional[str | Path] = None,
              device: Optional[str] = None, batch_size: Optional[int] = None, progress: bool = True) -> dict:
     """Score a checkpoint (any ST-P3 stage) and the baselines on ``split`` of a cache. Returns the report."""
-    from torch.utils.data import DataLoader
     from tqdm.auto import tqdm
 
-    from stp3.data.dataset import SequenceDataset, collate
+    from stp3.data.dataset import SequenceDataset, make_dataloader
     from stp3.inference import load_trained_model
     from stp3.metrics import PerceptionMetrics, PlanningMetrics, PredictionMetrics, baseline_trajectories
 
@@ -99,8 +98,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     if len(ds) == 0:
         raise UserError(f"split '{split}' of {cache_dir} has no sample to evaluate (no window of "
                         f"{ds.S} valid frames); check the split or the cache")
-    loader = DataLoader(ds, batch_size=batch_size or cfg.optim.batch_size, shuffle=False, collate_fn=collate,
-                        num_workers=cfg.data.num_workers)
+    loader = make_dataloader(ds, cfg, shuffle=False, batch_size=batch_size)
     R = cfg.time.receptive_field
     perception = PerceptionMetrics.from_config(cfg)
     prediction = PredictionMetrics.from_config(cfg) if stage in ("prediction", "planning") else None

@@ -14,6 +14,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from stp3.geometry import invert_pose, transform_points
+
 # RGB colours of the BEV layers
 COLORS = {
     "background": (255, 255, 255),
@@ -151,9 +153,8 @@ def project_ego_points(points: np.ndarray, intrinsics: np.ndarray, extrinsics: n
 
     intrinsics (3, 3) after resize/crop; extrinsics (4, 4) camera -> ego.
     """
-    ego_to_cam = np.linalg.inv(np.asarray(extrinsics, dtype=np.float64))
-    p = np.asarray(points, dtype=np.float64)
-    cam = p @ ego_to_cam[:3, :3].T + ego_to_cam[:3, 3]
+    ego_to_cam = invert_pose(np.asarray(extrinsics, dtype=np.float64))
+    cam = transform_points(ego_to_cam, np.asarray(points, dtype=np.float64))
     depth = cam[:, 2]
     ok = depth > min_depth
     uvw = cam @ np.asarray(intrinsics, dtype=np.float64).T

@@ -34,7 +34,7 @@ from typing import Dict, Optional, Sequence
 import torch
 
 from stp3.errors import UserError
-from stp3.geometry import BEVGrid
+from stp3.geometry import BEVGrid, invert_pose
 from stp3.metrics import CounterMetric, safe_ratio
 
 # ST-P3 / UniAD evaluate_single_coll: box from -L/2 + 0.5 to L/2 + 0.5 along x (forward), -W/2..W/2 along y.
@@ -276,7 +276,8 @@ class PlanningMetrics(CounterMetric):
 # ---------------------------------------------------------------------------------------------- baselines
 
 def _inverse_flat(E: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.inv(E.double())
+    """Rigid transforms E (..., 4, 4) -> their inverses (..., 4, 4) float64."""
+    return invert_pose(E.double())
 
 
 def speed_from_egomotion(egomotion: torch.Tensor, dt: float) -> torch.Tensor:
