@@ -10,7 +10,6 @@ from __future__ import annotations
 import copy
 import logging
 import multiprocessing as mp
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,7 @@ from stp3.data.dataset import (
     resize_crop,
     sample_depth_bins,
 )
-from stp3.errors import UserError
+from stp3.errors import UserError, check_writable
 from stp3.geometry import BEVGrid, egomotion
 
 log = logging.getLogger(__name__)
@@ -221,8 +220,8 @@ class SceneBuilder:
                 on_sample()
         A["depth/uvd"] = np.concatenate(uvd_all, 0) if uvd_all else np.zeros((0, 3), np.float32)
         A["future_egomotion"] = np.tile(np.eye(4), (n, 1, 1))
-        for i in range(n - 1):
-            A["future_egomotion"][i] = egomotion(A["ego_pose"][i], A["ego_pose"][i + 1])
+        # invert_pose is batched, so all consecutive pairs at once; the last frame keeps the identity
+        A["future_egomotion"][:-1] = egomotion(A["ego_pose"][:-1], A["ego_pose"][1:])
         can = nu.can_speed_curvature(self.can, scene["name"], A["timestamp"])
         speed_source = "can_bus" if can is not None else "ego_pose"
         if can is None:
@@ -283,12 +282,7 @@ def run_preprocess(cfg: Config, opts: PreprocessOptions) -> Summary:
     k, n = opts.shard
     scenes = scenes[k::n]
     out = Path(opts.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create the output folder {out}: {e.strerror}") from None
-    if not os.access(out, os.W_OK):
-        raise UserError(f"output folder {out} is not writable")
+    check_writable(out)
     locations = sorted({nusc.get("log", s["log_token"])["location"] for s, _ in scenes})
     maps = {loc: nu.open_map(opts.dataroot, loc) for loc in locations} if cfg.data.hdmap_layers else \
         {loc: None for loc in locations}

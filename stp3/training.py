@@ -42,7 +42,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
 from stp3.config import Config, config_from_dict, config_to_dict, save_config
-from stp3.errors import UserError
+from stp3.errors import UserError, check_writable
 
 log = logging.getLogger(__name__)
 
@@ -321,19 +321,6 @@ def check_cache(cache_dir: str | Path) -> dict:
 def move_to_device(batch: dict, device: torch.device) -> dict:
     """Tensors of a batch dict to ``device`` (lists of strings stay)."""
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-
-
-def check_writable(folder: str | Path, what: str = "output folder") -> Path:
-    """Create ``folder`` if needed and prove it is writable; otherwise a one-line UserError."""
-    folder = Path(folder)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".write_probe_{os.getpid()}"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        raise UserError(f"cannot write to {what} {folder}: {e.strerror or e}; choose another --out") from None
-    return folder
 
 
 # ---------------------------------------------------------------------------------------------- the loop

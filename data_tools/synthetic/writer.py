@@ -19,7 +19,7 @@ from pathlib import Path as FsPath
 import cv2
 import numpy as np
 
-from stp3.errors import UserError
+from stp3.errors import UserError, check_writable
 
 from .render import CAMERA_SPECS, CAMERAS, Renderer, SensorRig, make_rig
 from .world import (
@@ -274,12 +274,7 @@ def generate_world(out_dir, version: str = "v1.0-mini", n_scenes: int = 4, sampl
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"output folder {out} exists and is not empty: remove it or choose another --out")
     parent = out.parent if str(out.parent) else FsPath(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create output folder {parent}: {e.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"output folder {parent} is not writable: choose another --out")
+    check_writable(parent)
     summary = build_world(version, n_scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios,
                           lidar_azimuths, dataroot=out)
     tmp = parent / (out.name + ".tmp-synth")
