@@ -42,6 +42,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
 from stp3.config import Config, config_from_dict, config_to_dict, save_config
+from stp3.data.dataset import collate
 from stp3.errors import UserError, check_writable
 
 log = logging.getLogger(__name__)
@@ -281,16 +282,6 @@ def build_dataset(cache_dir: str | Path, cfg: Config, split: str, stage: str, da
 
     return SequenceDataset(cache_dir, cfg, split, planning=stage in ("planning", "ego-mlp"), dataroot=dataroot,
                            images="none" if stage == "ego-mlp" else "auto")
-
-
-def collate_fn():
-    """The dataset module's collate function."""
-    from stp3.data import dataset as ds
-
-    for name in ("collate", "collate_fn", "collate_batch"):
-        if hasattr(ds, name):
-            return getattr(ds, name)
-    return None
 
 
 def check_cache(cache_dir: str | Path) -> dict:
@@ -747,7 +738,7 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
                     loss.load_state_dict(ck["loss"])
                 except RuntimeError:
                     pass
-        trainer = Trainer(cfg, stage, out_dir, model, loss, train_set, val_set, collate_fn(), info, max_steps,
+        trainer = Trainer(cfg, stage, out_dir, model, loss, train_set, val_set, collate, info, max_steps,
                           progress=progress, time_budget_s=time_budget_s)
         seed_everything(cfg.optim.seed + 1 + info.rank)  # per-rank streams for stochastic layers
         if resume:
