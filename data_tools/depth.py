@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stp3.geometry import invert_pose, transform_points
+from stp3.geometry import invert_pose, project_points, transform_points
 
 MIN_DEPTH = 0.1  # m in front of the camera; closer points are behind / on the lens
 
@@ -19,11 +19,7 @@ def project_to_camera(points_world: np.ndarray, cam_to_world: np.ndarray, K: np.
 
     cam_to_world: (4, 4), K: (3, 3) original intrinsics, size_hw: original (H, W)."""
     pc = transform_points(invert_pose(cam_to_world), points_world)
-    d = pc[:, 2]
-    front = d > MIN_DEPTH
-    pc, d = pc[front], d[front]
-    uv = pc @ np.asarray(K).T
-    uv = uv[:, :2] / uv[:, 2:3]
+    uv, d = project_points(pc[pc[:, 2] > MIN_DEPTH], K)
     H, W = size_hw
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     return np.concatenate([uv[inside], d[inside, None]], 1).astype(np.float32)

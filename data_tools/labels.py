@@ -8,7 +8,7 @@ import numpy as np
 from stp3.data.cache import PEDESTRIAN, VEHICLE
 from stp3.data.targets import rasterize_boxes
 from stp3.errors import UserError
-from stp3.geometry import BEVGrid, invert_pose
+from stp3.geometry import BEVGrid, invert_pose, transform_points
 
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway", "stop_line",
                   "carpark_area")
@@ -27,8 +27,7 @@ def category_class(name: str) -> int:
 def boxes_to_ego(translation: np.ndarray, yaw: np.ndarray, ego_to_world: np.ndarray):
     """World boxes -> the flat ego frame. translation: (M, 3), yaw: (M,), ego_to_world: (4, 4) flat.
     Returns center (M, 3) and yaw (M,) in the ego frame."""
-    w2e = invert_pose(ego_to_world)
-    center = translation @ w2e[:3, :3].T + w2e[:3, 3]
+    center = transform_points(invert_pose(ego_to_world), translation)
     ego_yaw = np.arctan2(ego_to_world[1, 0], ego_to_world[0, 0])
     return center, np.angle(np.exp(1j * (yaw - ego_yaw)))
 

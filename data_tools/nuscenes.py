@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from stp3.errors import UserError
-from stp3.geometry import flat_pose_matrix, invert_pose, pose_matrix, quaternion_yaw
+from stp3.geometry import flat_pose_matrix, invert_pose, pose_matrix, quaternion_yaw, sensor_to_world
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +186,8 @@ def sample_cameras(nusc, sample: dict, cameras: list[str], ego_to_world: np.ndar
         sd = nusc.get("sample_data", sample["data"][cam])
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
-        cam_to_world = pose_matrix(ep["rotation"], ep["translation"]) @ pose_matrix(cs["rotation"], cs["translation"])
+        cam_to_world = sensor_to_world(pose_matrix(cs["rotation"], cs["translation"]),
+                                       pose_matrix(ep["rotation"], ep["translation"]))
         out.append(CameraInfo(np.asarray(cs["camera_intrinsic"], dtype=np.float64), world_to_ego @ cam_to_world,
                               cam_to_world, sd["filename"], (int(sd["height"]), int(sd["width"]))))
     return out
@@ -243,7 +244,8 @@ def lidar_sweeps(nusc, sample: dict, n_sweeps: int) -> list[tuple[np.ndarray, np
             raise UserError(f"LiDAR file {path} is missing or corrupt ({e})") from None
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
-        l2w = pose_matrix(ep["rotation"], ep["translation"]) @ pose_matrix(cs["rotation"], cs["translation"])
+        l2w = sensor_to_world(pose_matrix(cs["rotation"], cs["translation"]),
+                              pose_matrix(ep["rotation"], ep["translation"]))
         out.append((pts, l2w, path))
         tok = sd["prev"]
         if not tok:

@@ -294,6 +294,8 @@ class SequenceDataset(Dataset):
                     vis=A["boxes/visibility"][rows])
 
     def _labels(self, b: dict, S: int) -> dict[str, np.ndarray]:
+        """Window rasters from _window_boxes' (M, ...) columns: instance (S, X, Y) int64 (window ids 1..K),
+        segmentation (S, X, Y) int64 in {0, 1}, pedestrian (S, X, Y) int64 in {0, 1}."""
         X, Y = self.grid.size
         keep = np.ones(len(b["t"]), dtype=bool)
         if self.cfg.data.filter_invisible_vehicles:
@@ -317,6 +319,7 @@ class SequenceDataset(Dataset):
         return {"instance": instance, "segmentation": np.minimum(instance, 1), "pedestrian": pedestrian}
 
     def _trajectory(self, r: cache_mod.SceneReader, p: int):
+        """Future ego (x, y, yaw) in the present frame p: traj (T, 3) float32, mask (T,) bool, command int."""
         poses = r.arrays["ego_pose"]
         T = self.T
         traj = np.zeros((T, 3), dtype=np.float32)
@@ -336,6 +339,8 @@ class SequenceDataset(Dataset):
         return traj, mask, command
 
     def _camera(self, r: cache_mod.SceneReader, frames: np.ndarray):
+        """frames (R,) -> intrinsics after resize/crop (R, N, 3, 3) float32, extrinsics (R, N, 4, 4) float32,
+        scale (R*N,), crop (R*N, 2) (crop_top, crop_left)."""
         ci = self.cam_idx
         sizes = r.arrays["camera/size"][frames][:, ci]  # (R, N, 2)
         K = r.arrays["camera/intrinsics"][frames][:, ci]
@@ -367,7 +372,7 @@ class SequenceDataset(Dataset):
                     np.copyto(out[a, b], img.transpose(2, 0, 1))
         return out
 
-    def _depth(self, r, frames, scale, crop) -> np.ndarray:
+    def _depth(self, r: cache_mod.SceneReader, frames: np.ndarray, scale: np.ndarray, crop: np.ndarray) -> np.ndarray:
         """(R, N, H_e, W_e) int64 depth-bin targets of the consecutive ``frames`` (R,): the cache's precomputed
         bins when they were made for this config, else from the sparse points (scale (R*N,), crop (R*N, 2))."""
         if self.depth_from_cache:
