@@ -34,6 +34,7 @@ import warnings
 import torch
 
 from stp3.config import Config
+from stp3.geometry import BEVGrid
 
 
 def make_frustum(cfg: Config, dtype=torch.float32, device=None) -> torch.Tensor:
@@ -88,11 +89,10 @@ def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.
     """
     B, R = points.shape[:2]
     X, Y = cfg.bev_size
-    lo = torch.tensor([cfg.bev.x_bound[0], cfg.bev.y_bound[0], cfg.bev.z_bound[0]], dtype=points.dtype,
-                      device=points.device)
-    res = torch.tensor([cfg.bev.x_bound[2], cfg.bev.y_bound[2], cfg.bev.z_bound[2]], dtype=points.dtype,
-                       device=points.device)
-    nz = int(round((cfg.bev.z_bound[1] - cfg.bev.z_bound[0]) / cfg.bev.z_bound[2]))
+    grid = BEVGrid.from_config(cfg.bev)
+    lo = torch.as_tensor(grid.lower, dtype=points.dtype, device=points.device)
+    res = torch.as_tensor(grid.resolution, dtype=points.dtype, device=points.device)
+    nz = grid.shape[2]
     # one coordinate at a time, in int32: keeps the temporaries small at the paper's size (1.45 M points)
     ix, iy, iz = (torch.floor((points[..., a] - lo[a]) / res[a]).to(torch.int32) for a in range(3))
     valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (iz >= 0) & (iz < nz)
@@ -156,6 +156,7 @@ _BACKWARD_CHANNELS = 16
 
 
 def _csr(crow, col, values, size):
+    """Sparse CSR matrix of ``size`` (rows, cols): crow (rows + 1,), col and values (nnz,)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
         return torch.sparse_csr_tensor(crow, col, values, size=size)
@@ -263,6 +264,8 @@ class _Splat(torch.autograd.Function):
 
 
 def _splat(features, depth_prob, make_keys, bev_size):
+    """:class:`_Splat` in the features' dtype: features (B, R, N, C, H_e, W_e), depth_prob (B, R, N, D, H_e, W_e),
+    make_keys() -> (B, R, N, D, H_e, W_e) cell keys -> bev (B, R, C, X, Y)."""
     out = _Splat.apply(features, depth_prob, make_keys, tuple(bev_size))
     return out.to(features.dtype)
 
