@@ -8,7 +8,7 @@ import numpy as np
 from stp3.data.cache import PEDESTRIAN, VEHICLE
 from stp3.data.targets import rasterize_boxes
 from stp3.errors import UserError
-from stp3.geometry import BEVGrid, invert_pose, transform_points
+from stp3.geometry import BEVGrid, invert_pose, matrix_yaw, transform_points
 
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway", "stop_line",
                   "carpark_area")
@@ -28,7 +28,7 @@ def boxes_to_ego(translation: np.ndarray, yaw: np.ndarray, ego_to_world: np.ndar
     """World boxes -> the flat ego frame. translation: (M, 3), yaw: (M,), ego_to_world: (4, 4) flat.
     Returns center (M, 3) and yaw (M,) in the ego frame."""
     center = transform_points(invert_pose(ego_to_world), translation)
-    ego_yaw = np.arctan2(ego_to_world[1, 0], ego_to_world[0, 0])
+    ego_yaw = matrix_yaw(ego_to_world)
     return center, np.angle(np.exp(1j * (yaw - ego_yaw)))
 
 
@@ -77,7 +77,7 @@ def _mask_at_cell_centres(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, lay
     rx, ry = grid.resolution[:2]
     s = supersample
     get = _robust_get_map_mask
-    yaw = np.degrees(np.arctan2(ego_to_world[1, 0], ego_to_world[0, 0]))
+    yaw = np.degrees(matrix_yaw(ego_to_world))
     if s == 1:
         mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2 + rx / 2,
                         (grid.y_bound[0] + grid.y_bound[1]) / 2 + ry / 2, 0.0, 1.0])

@@ -16,7 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from stp3.errors import UserError
-from stp3.geometry import flat_pose_matrix, invert_pose, pose_matrix, quaternion_yaw, sensor_to_world
+from stp3.geometry import (
+    flat_pose_matrix,
+    invert_pose,
+    matrix_yaw,
+    pose_matrix,
+    quaternion_yaw,
+    sensor_to_world,
+)
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +153,7 @@ def pose_speed_curvature(poses: np.ndarray, timestamps: np.ndarray, min_dist: fl
     i = np.arange(n)
     a, b = np.maximum(i - 1, 0), np.minimum(i + 1, n - 1)
     pos = poses[:, :2, 3]
-    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    yaw = matrix_yaw(poses)
     dt = (timestamps[b] - timestamps[a]) * 1e-6
     ds = np.linalg.norm(pos[b] - pos[a], axis=1)
     # sign of the motion along the heading, so that reversing gives a negative speed

@@ -59,6 +59,11 @@ def quaternion_yaw(q: Sequence[float]) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
+def matrix_yaw(T):
+    """Yaw (rad, CCW about z) of the rotation(s) in T (..., 3+, 3+) -> (...). *array-generic*."""
+    return _xp(T).arctan2(T[..., 1, 0], T[..., 0, 0])
+
+
 def pose_matrix(rotation: Sequence[float], translation: Sequence[float], inverse: bool = False) -> np.ndarray:
     """nuScenes (rotation quaternion wxyz, translation xyz) -> 4x4 child -> parent (or parent -> child)."""
     T = np.eye(4)
@@ -102,7 +107,7 @@ def sensor_to_present_ego(sensor_to_ego: np.ndarray, ego_to_world: np.ndarray,
 
 
 def egomotion(pose_t: np.ndarray, pose_t1: np.ndarray) -> np.ndarray:
-    """4x4 mapping points of ego frame t into ego frame t+1, from the two ego -> world poses."""
+    """(..., 4, 4) mapping points of ego frame t into ego frame t+1, from the ego -> world poses (..., 4, 4)."""
     return invert_pose(pose_t1) @ pose_t
 
 

@@ -162,3 +162,9 @@ def test_fit_width_resize_crop():
                                    (-2.0, g.RIGHT), (-7.0, g.RIGHT)])
 def test_command_rule(y, cmd):
     assert g.command_from_trajectory(y) == cmd
+
+
+def test_matrix_yaw_numpy_and_torch():
+    T = np.stack([g.pose_matrix(g.yaw_quaternion(y), [1, 2, 0]) for y in (0.0, np.pi / 2, -2.5)])
+    np.testing.assert_allclose(g.matrix_yaw(T), [0.0, np.pi / 2, -2.5], atol=1e-12)
+    np.testing.assert_allclose(g.matrix_yaw(torch.tensor(T)).numpy(), [0.0, np.pi / 2, -2.5], atol=1e-12)

@@ -58,6 +58,7 @@ from stp3.geometry import (
     command_from_trajectory,
     intrinsics_after_resize_crop,
     invert_pose,
+    matrix_yaw,
     resize_crop_params,
 )
 
@@ -288,7 +289,7 @@ class SequenceDataset(Dataset):
         c = A["boxes/center"][rows].astype(np.float64)
         Rm = to_present[t, :2, :2]
         center = np.einsum("mij,mj->mi", Rm, c[:, :2]) + to_present[t, :2, 3]
-        yaw = A["boxes/yaw"][rows] + np.arctan2(to_present[t, 1, 0], to_present[t, 0, 0])
+        yaw = A["boxes/yaw"][rows] + matrix_yaw(to_present[t])
         return dict(t=t, center=center, size=A["boxes/size"][rows].astype(np.float64), yaw=yaw,
                     inst=A["boxes/instance_id"][rows], cat=A["boxes/category"][rows],
                     vis=A["boxes/visibility"][rows])
@@ -332,7 +333,7 @@ class SequenceDataset(Dataset):
             rel = invert_pose(poses[p])[None] @ poses[p + k[ok]]
             traj[ok, 0] = rel[:, 0, 3]
             traj[ok, 1] = rel[:, 1, 3]
-            traj[ok, 2] = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+            traj[ok, 2] = matrix_yaw(rel)
             mask[ok] = True
         last_y = float(traj[np.nonzero(mask)[0][-1], 1]) if mask.any() else 0.0
         command = command_from_trajectory(last_y, self.cfg.planning.command_threshold)
