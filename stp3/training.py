@@ -33,16 +33,17 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader
 
 from stp3.config import Config, config_from_dict, config_to_dict, save_config
 from stp3.data.dataset import collate
+from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
 
 log = logging.getLogger(__name__)
@@ -63,91 +64,6 @@ class TrainingInterrupted(UserError):
     def __init__(self, message: str, signum: int):
         super().__init__(message)
         self.exit_code = 128 + int(signum)
-
-
-# ---------------------------------------------------------------------------------------------- distributed
-
-@dataclass
-class DistInfo:
-    """Where this process sits in a (possibly 1-process) job."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-
-def setup_distributed(device: Optional[str] = None) -> DistInfo:
-    """Initialise torch.distributed from torchrun's environment when WORLD_SIZE > 1.
-
-    Backend: nccl on CUDA, gloo on CPU. ``device`` = "cpu" | "cuda" | None (CUDA when available).
-    """
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
-    if use_cuda and not torch.cuda.is_available():
-        raise UserError("--device cuda was asked for but no CUDA device is visible; use --device cpu")
-    dev = torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1)) if use_cuda else torch.device("cpu")
-    if use_cuda:
-        torch.cuda.set_device(dev)
-    if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo", init_method="env://")
-    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev)
-
-
-def cleanup_distributed() -> None:
-    if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
-
-
-def _all_reduce(t: torch.Tensor, info: DistInfo, op=None) -> torch.Tensor:
-    if info.distributed:
-        dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
-    return t
-
-
-# ---------------------------------------------------------------------------------------------- data order
-
-class EpochSampler(Sampler):
-    """This rank's sample indices for one epoch; the order is a pure function of (seed, epoch).
-
-    Like DistributedSampler: a permutation of range(n) (or range(n) unshuffled), padded by wrapping around to a
-    multiple of ``world_size``, and rank r takes positions r, r + W, r + 2W, ... ``set_epoch(epoch, skip)``
-    drops the first ``skip`` of this rank's indices, which is how a resumed run re-enters an epoch mid-way.
-    """
-
-    def __init__(self, n: int, world_size: int = 1, rank: int = 0, shuffle: bool = True, seed: int = 0):
-        self.n, self.world_size, self.rank, self.shuffle, self.seed = n, world_size, rank, shuffle, seed
-        self.epoch, self.skip = 0, 0
-        self.per_rank = math.ceil(n / world_size) if n else 0
-
-    def set_epoch(self, epoch: int, skip: int = 0) -> None:
-        self.epoch, self.skip = epoch, skip
-
-    def indices(self) -> list[int]:
-        if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-            order = torch.randperm(self.n, generator=g).tolist()
-        else:
-            order = list(range(self.n))
-        total = self.per_rank * self.world_size
-        order = (order * (total // max(self.n, 1) + 1))[:total]  # wrap-around padding
-        return order[self.rank::self.world_size][self.skip:]
-
-    def __iter__(self) -> Iterator[int]:
-        return iter(self.indices())
-
-    def __len__(self) -> int:
-        return max(self.per_rank - self.skip, 0)
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
@@ -542,7 +458,7 @@ class Trainer:
         _set_rng_state(saved, self.info.device)
         keys = sorted(sums)
         t = torch.tensor([sums[k] for k in keys] + [float(count)], dtype=torch.float64)
-        t = _all_reduce(t, self.info)
+        t = all_reduce(t, self.info)
         total_n = max(t[-1].item(), 1.0)
         out = {k: t[i].item() / total_n for i, k in enumerate(keys)} | {"samples": int(t[-1].item())}
         if iou is not None:
@@ -636,7 +552,7 @@ class Trainer:
         if not self.time_budget_s:
             return False
         flag = torch.tensor([float(time.time() - t0 > self.time_budget_s)])
-        return bool(_all_reduce(flag, self.info, dist.ReduceOp.MAX).item()) if self.info.distributed else \
+        return bool(all_reduce(flag, self.info, dist.ReduceOp.MAX).item()) if self.info.distributed else \
             bool(flag.item())
 
     def _stop_requested(self, stop: _StopFlag) -> bool:

@@ -12,10 +12,10 @@ from torch import nn
 from torch.utils.data import default_collate
 
 from stp3.config import load_config
+from stp3.distributed import EpochSampler
 from stp3.errors import UserError
 from stp3.models.baselines import EgoMLP, EgoMLPLoss, ego_features
 from stp3.training import (
-    EpochSampler,
     Trainer,
     TrainingDiverged,
     _rng_state,
