@@ -45,10 +45,10 @@ from stp3.config import Config, config_from_dict, config_to_dict, save_config
 from stp3.data.dataset import collate
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
+from stp3.stages import STAGES, build_loss, build_model, get_stage
 
 log = logging.getLogger(__name__)
 
-STAGES = ("perception", "prediction", "planning", "ego-mlp")
 CHECKPOINT_NAME = "last.pt"
 
 
@@ -167,37 +167,13 @@ def seed_everything(seed: int) -> None:
 
 # ---------------------------------------------------------------------------------------------- builders
 
-def build_model(cfg: Config, stage: str) -> nn.Module:
-    """The network of a stage: STP3(cfg, stage), or the ego-status MLP for ``ego-mlp``."""
-    if stage not in STAGES:
-        raise UserError(f"unknown stage '{stage}' (stages: {', '.join(STAGES)})")
-    if stage == "ego-mlp":
-        from stp3.models.baselines import EgoMLP
-
-        return EgoMLP(cfg)
-    from stp3.models.stp3 import STP3
-
-    return STP3(cfg, stage)
-
-
-def build_loss(cfg: Config, stage: str) -> nn.Module:
-    """The training objective of a stage (an nn.Module; its learnable weights are optimised too)."""
-    if stage == "ego-mlp":
-        from stp3.models.baselines import EgoMLPLoss
-
-        return EgoMLPLoss()
-    from stp3.losses import STP3Loss
-
-    return STP3Loss(cfg, stage)
-
-
 def build_dataset(cache_dir: str | Path, cfg: Config, split: str, stage: str, dataroot=None):
-    """SequenceDataset of a split; the windows include the planning horizon for planning and ego-mlp, and the
-    ego-mlp stage reads no images (it sees the ego status only)."""
+    """SequenceDataset of a split for ``stage``: planning windows and images as the stage registry says."""
     from stp3.data.dataset import SequenceDataset
 
-    return SequenceDataset(cache_dir, cfg, split, planning=stage in ("planning", "ego-mlp"), dataroot=dataroot,
-                           images="none" if stage == "ego-mlp" else "auto")
+    st = get_stage(stage)
+    return SequenceDataset(cache_dir, cfg, split, planning=st.planning_window, dataroot=dataroot,
+                           images="auto" if st.reads_images else "none")
 
 
 def check_cache(cache_dir: str | Path) -> dict:
@@ -434,9 +410,9 @@ class Trainer:
         self.module.eval()
         sums: dict[str, float] = {}
         count = 0
-        # present-frame IoU beside the losses (not for the ego-status MLP, which has no BEV outputs)
+        # present-frame IoU beside the losses (not for a baseline, which has no BEV outputs)
         iou = None
-        if self.stage != "ego-mlp":
+        if self.stage not in STAGES or STAGES[self.stage].network:
             from stp3.metrics.segmentation import PerceptionMetrics
 
             iou = PerceptionMetrics.from_config(self.cfg)
@@ -613,8 +589,7 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
     ``time_budget_s``: stop (and save) after that many seconds of training; ``dataroot``: where images are read
     when the cache holds none.
     """
-    if stage not in STAGES:
-        raise UserError(f"unknown stage '{stage}' (stages: {', '.join(STAGES)})")
+    get_stage(stage)  # an unknown stage is a UserError before anything is written
     out_dir = Path(out_dir)
     own_info = info is None
     info = info or setup_distributed(device)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import click
 
+from stp3.stages import STAGES
+
 # share of the training budget per stage (perception learns the BEV that everything else builds on)
 STAGE_SHARE = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
 VAL_SCENE = "scene-0103"
@@ -47,9 +49,8 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides):
     budget = minutes * 60.0
     t_train = time.time()
     ckpt = {}
-    prev = None
-    for stage in ("perception", "prediction", "planning", "ego-mlp"):
-        init = prev if stage in ("prediction", "planning") else None
+    for stage, st in STAGES.items():
+        init = ckpt.get(st.init_from) if st.init_from else None
         # unused time of earlier stages carries over to later ones
         left = budget - (time.time() - t_train)
         share = STAGE_SHARE[stage] / sum(v for k, v in STAGE_SHARE.items()
@@ -63,8 +64,6 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides):
         ckpt[stage] = res.checkpoint
         click.echo(f"[demo]   {res.step} steps in {res.seconds:.0f} s, last loss "
                    f"{next((x for x in reversed(res.losses) if x == x), float('nan')):.4f}")
-        if stage != "ego-mlp":
-            prev = res.checkpoint
     train_s = time.time() - t_train
     click.echo("[demo] evaluate on val")
     report = evaluate(ckpt["planning"], cache, "val", "all", ego_mlp=ckpt["ego-mlp"])

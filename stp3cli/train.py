@@ -6,14 +6,15 @@ import logging
 
 import click
 
+from stp3.stages import STAGE_NAMES, STAGES
 from stp3cli.common import config_options, resolve_config
 
 
 @click.command("train")
 @click.option("--cache", "cache_dir", required=True, type=click.Path(), help="Cache folder (stp3 preprocess).")
 @config_options
-@click.option("--stage", type=click.Choice(["perception", "prediction", "planning", "ego-mlp"]), required=True,
-              help="Training stage; ego-mlp trains the ego-status-only baseline.")
+@click.option("--stage", type=click.Choice(STAGE_NAMES), required=True,
+              help="Training stage, in schedule order: " + "; ".join(f"{s.name}: {s.help}" for s in STAGES.values()))
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Run folder (checkpoints, logs).")
 @click.option("--init", "init", type=click.Path(), default=None,
               help="Initialise from a checkpoint of an earlier stage (matching tensors only).")

@@ -52,17 +52,12 @@ from stp3.models.encoder import Encoder
 from stp3.models.lift import lift_splat, make_frustum
 from stp3.models.prediction import DualPathwayPredictor
 from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
+from stp3.stages import NETWORK_STAGES, future_frames_of_stage
 
 log = logging.getLogger(__name__)
 
-STAGES = ("perception", "prediction", "planning")
-
-
-def future_frames_of_stage(cfg: Config, stage: str) -> int:
-    """F_m, the future frames the network predicts in ``stage``."""
-    if stage not in STAGES:
-        raise UserError(f"unknown stage '{stage}': use one of {', '.join(STAGES)}")
-    return {"perception": 0, "prediction": cfg.time.n_future, "planning": cfg.future_frames(True)}[stage]
+# the stages of the network and their future frames come from the stage registry (stp3.stages)
+STAGES = NETWORK_STAGES
 
 
 class STP3(nn.Module):
