@@ -30,6 +30,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from stp3.checkpoint import load_trained_model
 from stp3.config import config_hash
 from stp3.errors import UserError
 from stp3.training import check_cache, check_writable, move_to_device
@@ -72,7 +73,6 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     from tqdm.auto import tqdm
 
     from stp3.data.dataset import SequenceDataset, make_dataloader
-    from stp3.inference import load_trained_model
     from stp3.metrics import PerceptionMetrics, PlanningMetrics, PredictionMetrics, baseline_trajectories
 
     if protocol not in PROTOCOL_CHOICES:

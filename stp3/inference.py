@@ -26,28 +26,11 @@ import numpy as np
 import torch
 
 from stp3 import viz
+from stp3.checkpoint import load_trained_model
 from stp3.errors import UserError
-from stp3.training import (
-    build_model,
-    check_cache,
-    check_writable,
-    checkpoint_config,
-    load_checkpoint,
-    load_model_state,
-    move_to_device,
-)
+from stp3.training import check_cache, check_writable, move_to_device
 
 log = logging.getLogger(__name__)
-
-
-def load_trained_model(checkpoint: str | Path, device: torch.device | str = "cpu"):
-    """(model in eval mode, config, checkpoint dict) from a checkpoint; its own config builds the model."""
-    ckpt = load_checkpoint(checkpoint)
-    cfg = checkpoint_config(ckpt, checkpoint)
-    stage = ckpt.get("stage", "planning")
-    model = build_model(cfg, stage)
-    load_model_state(model, ckpt["model"], strict=True, source=str(checkpoint))
-    return model.to(device).eval(), cfg, ckpt
 
 
 def scene_dataset(cache_dir: str | Path, cfg, scene: str, dataroot=None, planning: bool = True):

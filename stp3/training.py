@@ -28,7 +28,6 @@ import json
 import logging
 import math
 import os
-import random
 import signal
 import time
 from dataclasses import dataclass, field
@@ -41,7 +40,16 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
 
-from stp3.config import Config, config_from_dict, config_to_dict, save_config
+from stp3.checkpoint import (
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    load_model_state,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+)
+from stp3.config import Config, config_to_dict, save_config
 from stp3.data.dataset import collate
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
@@ -49,7 +57,6 @@ from stp3.stages import STAGES, build_loss, build_model, get_stage
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "last.pt"
 
 
 class TrainingDiverged(UserError):
@@ -64,105 +71,6 @@ class TrainingInterrupted(UserError):
     def __init__(self, message: str, signum: int):
         super().__init__(message)
         self.exit_code = 128 + int(signum)
-
-
-# ---------------------------------------------------------------------------------------------- checkpoints
-
-def save_checkpoint(path: str | Path, payload: dict) -> Path:
-    """Write ``payload`` atomically (``<path>.tmp`` then rename). It must hold only tensors / plain data."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Read a checkpoint with ``torch.load(weights_only=True)``; any failure is a one-line UserError."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # corrupt file, pickled objects, wrong format
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise UserError(f"checkpoint {path} cannot be read as a stp3 checkpoint ({first[:200]})") from None
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise UserError(f"checkpoint {path} is not a stp3 checkpoint (no 'model' / 'config' entries)")
-    return ckpt
-
-
-def checkpoint_config(ckpt: dict, path: str | Path = "checkpoint") -> Config:
-    """The resolved config stored in a checkpoint."""
-    try:
-        return config_from_dict(ckpt["config"])
-    except Exception as e:
-        raise UserError(f"checkpoint {path} holds an invalid config: {e}") from None
-
-
-def load_model_state(model: nn.Module, state: dict, strict: bool, source: str) -> tuple[list[str], list[str]]:
-    """Load a state dict; a tensor whose shape does not match the model is a one-line UserError.
-
-    With ``strict`` missing / unexpected keys are errors too; otherwise they are returned (and logged) so that a
-    later stage can start from an earlier one (same parameter names across stages).
-    """
-    own = model.state_dict()
-    bad = [k for k, v in state.items() if k in own and tuple(own[k].shape) != tuple(v.shape)]
-    if bad:
-        k = bad[0]
-        raise UserError(f"checkpoint {source} does not fit the config: '{k}' has shape {tuple(state[k].shape)} in "
-                        f"the checkpoint but {tuple(own[k].shape)} in the model ({len(bad)} such tensors); "
-                        f"use the config the checkpoint was trained with")
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    if own and len(missing) == len(own):
-        raise UserError(f"checkpoint {source} does not fit the model: none of its {len(state)} tensors has a name "
-                        f"of this model (e.g. '{next(iter(state), '')}'); check --stage and the checkpoint")
-    if strict and (missing or unexpected):
-        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
-        raise UserError(f"checkpoint {source} does not fit the model: {len(missing)} missing and "
-                        f"{len(unexpected)} unexpected keys ({what}); check --stage and --config")
-    model.load_state_dict(state, strict=False)
-    return missing, unexpected
-
-
-def _rng_state(device: torch.device) -> dict:
-    np_state = np.random.get_state()
-    state = {
-        "torch": torch.get_rng_state(),
-        # numpy arrays are not allowed under weights_only: store the MT19937 key as a tensor
-        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
-        "python": _to_lists(random.getstate()),
-    }
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _to_lists(x):
-    return [_to_lists(v) for v in x] if isinstance(x, (tuple, list)) else x
-
-
-def _to_tuples(x):
-    return tuple(_to_tuples(v) for v in x) if isinstance(x, (tuple, list)) else x
-
-
-def _set_rng_state(state: dict, device: torch.device) -> None:
-    torch.set_rng_state(state["torch"].cpu())
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-                         n["cached_gaussian"]))
-    random.setstate(_to_tuples(state["python"]))
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 # ---------------------------------------------------------------------------------------------- builders
@@ -305,7 +213,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        rng = _rng_state(self.info.device)
+        rng = rng_state(self.info.device)
         if self.info.distributed:
             gathered = [None] * self.info.world_size
             dist.all_gather_object(gathered, rng)
@@ -356,7 +264,7 @@ class Trainer:
         self.nan_streak = int(ckpt.get("nan_streak", 0))
         rngs = ckpt.get("rng") or []
         if len(rngs) == self.info.world_size:
-            _set_rng_state(rngs[self.info.rank], self.info.device)
+            set_rng_state(rngs[self.info.rank], self.info.device)
         else:
             log.warning("checkpoint has RNG states for %d processes, this run has %d: reseeding; the resumed run "
                         "will not repeat the uninterrupted one exactly", len(rngs), self.info.world_size)
@@ -400,7 +308,7 @@ class Trainer:
         """Mean loss terms over the val split (sharded across ranks, reduced), under preserved RNG states."""
         if self.val_set is None or len(self.val_set) == 0:
             return {}
-        saved = _rng_state(self.info.device)  # validation must not shift the training RNG stream
+        saved = rng_state(self.info.device)  # validation must not shift the training RNG stream
         sampler = EpochSampler(len(self.val_set), self.info.world_size, self.info.rank, shuffle=False)
         # padding repeats samples when n % W != 0; drop them so every sample counts once
         idx = [i for j, i in enumerate(sampler.indices()) if j * self.info.world_size + self.info.rank
@@ -431,7 +339,7 @@ class Trainer:
                         sums[k] = sums.get(k, 0.0) + _scalar(v) * n
                 count += n
         self.module.train()
-        _set_rng_state(saved, self.info.device)
+        set_rng_state(saved, self.info.device)
         keys = sorted(sums)
         t = torch.tensor([sums[k] for k in keys] + [float(count)], dtype=torch.float64)
         t = all_reduce(t, self.info)

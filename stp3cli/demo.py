@@ -83,6 +83,6 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides):
 
 
 def _step(path) -> int:
-    from stp3.training import load_checkpoint
+    from stp3.checkpoint import load_checkpoint
 
     return load_checkpoint(path)["step"]

@@ -11,9 +11,9 @@ def cache_one_scene(checkpoint, dataroot, version, scene, out):
 
     from data_tools import nuscenes as nu
     from data_tools import preprocess as pp
+    from stp3.checkpoint import checkpoint_config, load_checkpoint
     from stp3.data import cache
     from stp3.errors import UserError
-    from stp3.training import checkpoint_config, load_checkpoint
 
     cfg = checkpoint_config(load_checkpoint(checkpoint), checkpoint)
     cfg.data.cache_images = False  # images are read from the dataroot

@@ -6,8 +6,8 @@ import shutil
 import pytest
 import torch
 
+from stp3.checkpoint import save_checkpoint
 from stp3.config import config_to_dict, load_config
-from stp3.training import save_checkpoint
 from stp3cli.main import main
 
 

@@ -6,8 +6,9 @@ comes back from the checkpoint."""
 import pytest
 import torch
 
+from stp3.checkpoint import load_checkpoint
 from stp3.config import load_config
-from stp3.training import load_checkpoint, read_metrics, train
+from stp3.training import read_metrics, train
 
 OVR = ["optim.batch_size=1", "logging.log_every=1", "logging.ckpt_every=0", "logging.val_every=0"]
 

@@ -11,20 +11,12 @@ import torch
 from torch import nn
 from torch.utils.data import default_collate
 
+from stp3.checkpoint import load_checkpoint, load_model_state, rng_state, save_checkpoint, set_rng_state
 from stp3.config import load_config
 from stp3.distributed import EpochSampler
 from stp3.errors import UserError
 from stp3.models.baselines import EgoMLP, EgoMLPLoss, ego_features
-from stp3.training import (
-    Trainer,
-    TrainingDiverged,
-    _rng_state,
-    _set_rng_state,
-    load_checkpoint,
-    load_model_state,
-    read_metrics,
-    save_checkpoint,
-)
+from stp3.training import Trainer, TrainingDiverged, read_metrics
 
 # ---------------------------------------------------------------------------------------------- toy task
 
@@ -82,7 +74,7 @@ def toy_trainer(tmp, cfg, data=None, max_steps=None):
 
 def test_checkpoint_round_trip_weights_only(tmp_path):
     payload = {"model": {"w": torch.arange(6.0).view(2, 3)}, "config": {"a": [1, 2]}, "step": 7,
-               "rng": [_rng_state(torch.device("cpu"))]}
+               "rng": [rng_state(torch.device("cpu"))]}
     p = save_checkpoint(tmp_path / "c" / "last.pt", payload)
     assert not (tmp_path / "c" / "last.pt.tmp").exists()
     back = torch.load(p, weights_only=True)  # only tensors and plain containers inside
@@ -95,10 +87,10 @@ def test_rng_state_restores_every_generator():
     np.random.seed(1)
     random.seed(1)
     torch.randn(3), np.random.randn(3), random.random()
-    state = _rng_state(torch.device("cpu"))
+    state = rng_state(torch.device("cpu"))
     first = (torch.randn(5), np.random.randn(5), [random.random() for _ in range(5)])
     torch.randn(100), np.random.randn(100), random.random()
-    _set_rng_state(state, torch.device("cpu"))
+    set_rng_state(state, torch.device("cpu"))
     second = (torch.randn(5), np.random.randn(5), [random.random() for _ in range(5)])
     assert torch.equal(first[0], second[0])
     assert np.array_equal(first[1], second[1])

@@ -1,0 +1,134 @@
+"""Checkpoints: the file (save / load), the config inside it, fitting its tensors into a model, RNG states, and
+the trained model of a checkpoint.
+
+A checkpoint is a dict of tensors and plain containers only (loadable with ``torch.load(weights_only=True)``):
+``model``, ``loss`` (learnable loss weights), ``optimizer``, ``scaler``, ``step``, ``epoch``, ``batch_in_epoch``,
+``nan_skipped``, ``nan_streak``, ``stage``, ``world_size``, ``rng`` (one entry per rank: torch, cuda, numpy,
+python states), ``config`` (``stp3.config.config_to_dict``) and ``finished``. The trainer (stp3.training) writes
+it; evaluation and inference read it through this module only.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from stp3.config import Config, config_from_dict
+from stp3.errors import UserError
+from stp3.stages import build_model
+
+CHECKPOINT_NAME = "last.pt"
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> Path:
+    """Write ``payload`` atomically (``<path>.tmp`` then rename). It must hold only tensors / plain data."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Read a checkpoint with ``torch.load(weights_only=True)``; any failure is a one-line UserError."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # corrupt file, pickled objects, wrong format
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UserError(f"checkpoint {path} cannot be read as a stp3 checkpoint ({first[:200]})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise UserError(f"checkpoint {path} is not a stp3 checkpoint (no 'model' / 'config' entries)")
+    return ckpt
+
+
+def checkpoint_config(ckpt: dict, path: str | Path = "checkpoint") -> Config:
+    """The resolved config stored in a checkpoint."""
+    try:
+        return config_from_dict(ckpt["config"])
+    except Exception as e:
+        raise UserError(f"checkpoint {path} holds an invalid config: {e}") from None
+
+
+def load_model_state(model: nn.Module, state: dict, strict: bool, source: str) -> tuple[list[str], list[str]]:
+    """Load a state dict; a tensor whose shape does not match the model is a one-line UserError.
+
+    With ``strict`` missing / unexpected keys are errors too; otherwise they are returned (and logged) so that a
+    later stage can start from an earlier one (same parameter names across stages).
+    """
+    own = model.state_dict()
+    bad = [k for k, v in state.items() if k in own and tuple(own[k].shape) != tuple(v.shape)]
+    if bad:
+        k = bad[0]
+        raise UserError(f"checkpoint {source} does not fit the config: '{k}' has shape {tuple(state[k].shape)} in "
+                        f"the checkpoint but {tuple(own[k].shape)} in the model ({len(bad)} such tensors); "
+                        f"use the config the checkpoint was trained with")
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    if own and len(missing) == len(own):
+        raise UserError(f"checkpoint {source} does not fit the model: none of its {len(state)} tensors has a name "
+                        f"of this model (e.g. '{next(iter(state), '')}'); check --stage and the checkpoint")
+    if strict and (missing or unexpected):
+        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
+        raise UserError(f"checkpoint {source} does not fit the model: {len(missing)} missing and "
+                        f"{len(unexpected)} unexpected keys ({what}); check --stage and --config")
+    model.load_state_dict(state, strict=False)
+    return missing, unexpected
+
+
+def rng_state(device: torch.device) -> dict:
+    """This process's torch, numpy, python (and CUDA on a CUDA ``device``) RNG states, as checkpoint data."""
+    np_state = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        # numpy arrays are not allowed under weights_only: store the MT19937 key as a tensor
+        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "python": _to_lists(random.getstate()),
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _to_lists(x):
+    return [_to_lists(v) for v in x] if isinstance(x, (tuple, list)) else x
+
+
+def _to_tuples(x):
+    return tuple(_to_tuples(v) for v in x) if isinstance(x, (tuple, list)) else x
+
+
+def set_rng_state(state: dict, device: torch.device) -> None:
+    """Restore what :func:`rng_state` returned."""
+    torch.set_rng_state(state["torch"].cpu())
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    random.setstate(_to_tuples(state["python"]))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def load_trained_model(checkpoint: str | Path, device: torch.device | str = "cpu"):
+    """(model in eval mode, config, checkpoint dict) from a checkpoint; its own config builds the model."""
+    ckpt = load_checkpoint(checkpoint)
+    cfg = checkpoint_config(ckpt, checkpoint)
+    stage = ckpt.get("stage", "planning")
+    model = build_model(cfg, stage)
+    load_model_state(model, ckpt["model"], strict=True, source=str(checkpoint))
+    return model.to(device).eval(), cfg, ckpt
