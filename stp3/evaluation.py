@@ -32,8 +32,9 @@ import torch
 
 from stp3.checkpoint import load_trained_model
 from stp3.config import config_hash
-from stp3.errors import UserError
-from stp3.training import check_cache, check_writable, move_to_device
+from stp3.data.cache import check_manifest
+from stp3.data.dataset import move_to_device
+from stp3.errors import UserError, check_writable
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +94,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
                             f"{cfg.planning.horizon}; train it with the same planning.horizon")
         ego_prov = _provenance(ego_mlp, ego_ck, ego_cfg)
 
-    check_cache(cache_dir)
+    check_manifest(cache_dir)
     ds = SequenceDataset(cache_dir, cfg, split, planning=True, dataroot=dataroot)
     if len(ds) == 0:
         raise UserError(f"split '{split}' of {cache_dir} has no sample to evaluate (no window of "

@@ -27,8 +27,9 @@ import torch
 
 from stp3 import viz
 from stp3.checkpoint import load_trained_model
-from stp3.errors import UserError
-from stp3.training import check_cache, check_writable, move_to_device
+from stp3.data.cache import check_manifest
+from stp3.data.dataset import move_to_device
+from stp3.errors import UserError, check_writable
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,7 @@ def scene_dataset(cache_dir: str | Path, cfg, scene: str, dataroot=None, plannin
 
     from stp3.data.dataset import SequenceDataset
 
-    manifest = check_cache(cache_dir)
+    manifest = check_manifest(cache_dir)
     if scene not in manifest["scenes"]:
         names = sorted(manifest["scenes"])
         raise UserError(f"scene '{scene}' is not in the cache {cache_dir} (it has {len(names)} scenes, e.g. "

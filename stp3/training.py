@@ -50,7 +50,8 @@ from stp3.checkpoint import (
     set_rng_state,
 )
 from stp3.config import Config, config_to_dict, save_config
-from stp3.data.dataset import collate
+from stp3.data import cache as cache_mod
+from stp3.data.dataset import collate, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
 from stp3.stages import STAGES, build_loss, build_model, get_stage
@@ -82,36 +83,6 @@ def build_dataset(cache_dir: str | Path, cfg: Config, split: str, stage: str, da
     st = get_stage(stage)
     return SequenceDataset(cache_dir, cfg, split, planning=st.planning_window, dataroot=dataroot,
                            images="auto" if st.reads_images else "none")
-
-
-def check_cache(cache_dir: str | Path) -> dict:
-    """The cache's manifest, after checking that it exists, is readable, has scenes and has this toolkit's schema
-    version (stp3.data.cache.SCHEMA_VERSION); otherwise a one-line UserError saying what to rerun."""
-    from stp3.data import cache as cache_mod
-
-    cache_dir = Path(cache_dir)
-    if not cache_dir.is_dir():
-        raise UserError(f"cache not found: {cache_dir}; run `stp3 preprocess --out {cache_dir}` first")
-    path = cache_dir / cache_mod.MANIFEST
-    if not path.is_file():
-        raise UserError(f"cache {cache_dir} is empty or incomplete (no {cache_mod.MANIFEST}); run "
-                        f"`stp3 preprocess --out {cache_dir}`")
-    try:
-        manifest = cache_mod.read_manifest(cache_dir)
-    except (OSError, ValueError) as e:
-        raise UserError(f"cache manifest {path} cannot be read ({e}); rerun stp3 preprocess") from None
-    version = manifest.get("schema_version")
-    if version != cache_mod.SCHEMA_VERSION:
-        raise UserError(f"cache {cache_dir} has schema version {version}, this toolkit reads version "
-                        f"{cache_mod.SCHEMA_VERSION}: rerun `stp3 preprocess --out {cache_dir}` (stale cache)")
-    if not manifest.get("scenes"):
-        raise UserError(f"cache {cache_dir} holds no scene; rerun `stp3 preprocess --out {cache_dir}`")
-    return manifest
-
-
-def move_to_device(batch: dict, device: torch.device) -> dict:
-    """Tensors of a batch dict to ``device`` (lists of strings stay)."""
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
 # ---------------------------------------------------------------------------------------------- the loop
@@ -511,7 +482,7 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
             raise UserError(f"{out_dir} already holds a run ({ckpt_path}); pass --resume to continue it or choose "
                             f"another --out")
         cache_dir = Path(cache_dir)
-        check_cache(cache_dir)
+        cache_mod.check_manifest(cache_dir)
         train_set = build_dataset(cache_dir, cfg, "train", stage, dataroot)
         if len(train_set) == 0:
             raise UserError(f"the train split of {cache_dir} has no samples; check the cache or the split")

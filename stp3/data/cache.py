@@ -63,6 +63,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from stp3.errors import UserError
+
 SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
 VEHICLE, PEDESTRIAN = 1, 2
@@ -335,6 +337,29 @@ def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -
 def read_manifest(cache_dir: str | Path) -> dict[str, Any]:
     p = Path(cache_dir) / MANIFEST
     return json.loads(p.read_text())
+
+
+def check_manifest(cache_dir: str | Path) -> dict:
+    """The cache's manifest, after checking that it exists, is readable, has scenes and has this toolkit's schema
+    version (SCHEMA_VERSION); otherwise a one-line UserError saying what to rerun."""
+    cache_dir = Path(cache_dir)
+    if not cache_dir.is_dir():
+        raise UserError(f"cache not found: {cache_dir}; run `stp3 preprocess --out {cache_dir}` first")
+    path = cache_dir / MANIFEST
+    if not path.is_file():
+        raise UserError(f"cache {cache_dir} is empty or incomplete (no {MANIFEST}); run "
+                        f"`stp3 preprocess --out {cache_dir}`")
+    try:
+        manifest = read_manifest(cache_dir)
+    except (OSError, ValueError) as e:
+        raise UserError(f"cache manifest {path} cannot be read ({e}); rerun stp3 preprocess") from None
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise UserError(f"cache {cache_dir} has schema version {version}, this toolkit reads version "
+                        f"{SCHEMA_VERSION}: rerun `stp3 preprocess --out {cache_dir}` (stale cache)")
+    if not manifest.get("scenes"):
+        raise UserError(f"cache {cache_dir} holds no scene; rerun `stp3 preprocess --out {cache_dir}`")
+    return manifest
 
 
 # ---------------------------------------------------------------------------------------------- check / hash
