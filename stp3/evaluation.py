@@ -99,7 +99,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     if len(ds) == 0:
         raise UserError(f"split '{split}' of {cache_dir} has no sample to evaluate (no window of "
                         f"{ds.S} valid frames); check the split or the cache")
-    loader = make_dataloader(ds, cfg, shuffle=False, batch_size=batch_size)
+    loader = make_dataloader(ds, cfg, shuffle=False, batch_size=batch_size, device=dev)
     R = cfg.time.receptive_field
     perception = PerceptionMetrics.from_config(cfg)
     prediction = PredictionMetrics.from_config(cfg) if stage in ("prediction", "planning") else None

@@ -150,10 +150,9 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
     """Run a checkpoint over every complete window of ``scene`` and write the outputs described above.
 
     Returns the predictions.json content (plus "video" when written)."""
-    from torch.utils.data import DataLoader
     from tqdm.auto import tqdm
 
-    from stp3.data.dataset import collate
+    from stp3.data.dataset import make_dataloader
 
     out_dir = check_writable(out_dir)
     frames_dir = check_writable(out_dir / "frames")
@@ -163,7 +162,7 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
     if stage == "ego-mlp":
         raise UserError(f"{checkpoint} is an ego-MLP baseline checkpoint; predict needs an ST-P3 checkpoint")
     subset, _ = scene_dataset(cache_dir, cfg, scene, dataroot=dataroot, planning=True)
-    loader = DataLoader(subset, batch_size=cfg.optim.batch_size, shuffle=False, collate_fn=collate)
+    loader = make_dataloader(subset, cfg, shuffle=False, device=dev)
     records, pngs = [], []
     for batch in tqdm(loader, desc=f"predict {scene}", disable=not progress):
         batch = move_to_device(batch, dev)

@@ -38,7 +38,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader
 
 from stp3.checkpoint import (
     CHECKPOINT_NAME,
@@ -51,7 +50,7 @@ from stp3.checkpoint import (
 )
 from stp3.config import Config, config_to_dict, save_config
 from stp3.data import cache as cache_mod
-from stp3.data.dataset import collate, move_to_device
+from stp3.data.dataset import collate, make_dataloader, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
 from stp3.stages import STAGES, build_loss, build_model, get_stage
@@ -176,6 +175,10 @@ class Trainer:
         self.sampler = EpochSampler(len(train_set), self.info.world_size, self.info.rank, shuffle=True,
                                     seed=cfg.optim.seed)
         self.steps_per_epoch = math.ceil(self.sampler.per_rank / B)
+        # one loader for the whole run, so that persistent workers persist; fit() reseeds its generator per epoch
+        self.train_loader = make_dataloader(train_set, cfg, sampler=self.sampler, batch_size=B,
+                                            collate_fn=self.collate, device=dev)
+        self._val_loader = None
         steps = max_steps if max_steps else cfg.optim.max_steps
         self.total_steps = int(steps) if steps else cfg.optim.epochs * self.steps_per_epoch
         self.step, self.nan_skipped, self.nan_streak = 0, 0, 0
@@ -281,11 +284,13 @@ class Trainer:
             return {}
         saved = rng_state(self.info.device)  # validation must not shift the training RNG stream
         sampler = EpochSampler(len(self.val_set), self.info.world_size, self.info.rank, shuffle=False)
-        # padding repeats samples when n % W != 0; drop them so every sample counts once
-        idx = [i for j, i in enumerate(sampler.indices()) if j * self.info.world_size + self.info.rank
-               < len(self.val_set)]
-        loader = DataLoader(self.val_set, batch_size=self.cfg.optim.batch_size, sampler=idx,
-                            collate_fn=self.collate, num_workers=0)
+        if self._val_loader is None:
+            # padding repeats samples when n % W != 0; drop them so every sample counts once
+            idx = [i for j, i in enumerate(sampler.indices()) if j * self.info.world_size + self.info.rank
+                   < len(self.val_set)]
+            self._val_loader = make_dataloader(self.val_set, self.cfg, sampler=idx, collate_fn=self.collate,
+                                               device=self.info.device)
+        loader = self._val_loader
         self.module.eval()
         sums: dict[str, float] = {}
         count = 0
@@ -345,12 +350,10 @@ class Trainer:
             while self.step < self.total_steps:
                 epoch, in_epoch = divmod(self.step, self.steps_per_epoch)
                 self.sampler.set_epoch(epoch, skip=in_epoch * B)
-                # the loader's own generator keeps it off the global RNG (worker seeds from (seed, epoch))
-                gen = torch.Generator().manual_seed(cfg.optim.seed * 1_000_003 + epoch)
-                loader = DataLoader(self.train_set, batch_size=B, sampler=self.sampler, collate_fn=self.collate,
-                                    num_workers=cfg.data.num_workers, generator=gen,
-                                    pin_memory=cfg.data.pin_memory and info.device.type == "cuda")
-                for batch in loader:
+                # the loader's own generator keeps it off the global RNG: worker seeds from (seed, epoch) (from the
+                # run's first epoch with persistent workers; the dataset draws no random numbers)
+                self.train_loader.generator.manual_seed(cfg.optim.seed * 1_000_003 + epoch)
+                for batch in self.train_loader:
                     loss_value, grad_norm, terms = self._train_step(batch)
                     self.step += 1
                     result.losses.append(loss_value)

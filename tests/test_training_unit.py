@@ -233,3 +233,40 @@ def test_metrics_jsonl_is_json_per_line(tmp_path):
     toy_trainer(tmp_path, toy_cfg(**{"optim.epochs": 1})).fit()
     for line in (tmp_path / "metrics.jsonl").read_text().splitlines():
         json.loads(line)
+
+
+# ---------------------------------------------------------------------------------------------- loaders
+
+class ThreadReportingData(ToyData):
+    """Each item carries cv2's thread count and the process id of the process that loaded it."""
+
+    def __getitem__(self, i):
+        import os
+
+        import cv2
+
+        return super().__getitem__(i) | {"cv2_threads": cv2.getNumThreads(), "pid": os.getpid()}
+
+
+def test_training_loader_workers_run_the_worker_initialiser(tmp_path):
+    import os
+
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(3)  # what a worker inherits unless the initialiser sets 1
+    try:
+        cfg = toy_cfg(**{"data.num_workers": 2, "data.persistent_workers": "true"})
+        tr = toy_trainer(tmp_path, cfg, data=ThreadReportingData())
+        assert tr.train_loader.persistent_workers and tr.train_loader.num_workers == 2
+        tr.sampler.set_epoch(0)
+        batches = list(tr.train_loader)
+        pids = {int(p) for b in batches for p in b["pid"]}
+        assert os.getpid() not in pids and len(pids) >= 1  # loaded in worker processes
+        assert all(int(t) == 1 for b in batches for t in b["cv2_threads"])
+        assert cv2.getNumThreads() == 3  # the main process keeps its own setting
+        # persistent: the second epoch is served by the same worker processes
+        tr.sampler.set_epoch(1)
+        assert {int(p) for b in tr.train_loader for p in b["pid"]} <= pids
+    finally:
+        cv2.setNumThreads(before)

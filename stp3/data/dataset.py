@@ -430,24 +430,35 @@ def move_to_device(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
-def _seed_worker(worker_id: int) -> None:
+def seed_worker(worker_id: int) -> None:
+    """DataLoader worker initialiser: numpy seeded from the worker's torch seed, OpenCV on one thread."""
     seed = torch.initial_seed() % 2 ** 32
     np.random.seed(seed)
     # parallelism comes from the workers: OpenCV's own threads would only oversubscribe the cores
     cv2.setNumThreads(1)
 
 
-def make_dataloader(dataset: SequenceDataset, cfg: Config, shuffle: bool, sampler=None,
-                    batch_size: int | None = None, drop_last: bool = False) -> DataLoader:
-    """DataLoader with the config's workers, pinned memory (CUDA only) and persistent workers.
+def make_dataloader(dataset, cfg: Config, shuffle: bool = False, sampler=None, batch_size: int | None = None,
+                    drop_last: bool = False, collate_fn=None, seed: int | None = None, device=None,
+                    num_workers: int | None = None) -> DataLoader:
+    """The one DataLoader factory (training, validation, evaluation, inference).
 
-    Pass ``sampler`` (e.g. DistributedSampler) instead of ``shuffle`` under DDP; ``batch_size`` defaults to
-    ``optim.batch_size``."""
-    workers = int(cfg.data.num_workers)
+    The config's workers (``data.num_workers``; ``num_workers`` overrides), each started by the worker initialiser
+    (OpenCV single-threaded, numpy seeded from the worker's torch seed), persistent across epochs when
+    ``data.persistent_workers``, pinned memory when ``data.pin_memory`` and the batches go to a CUDA ``device``
+    (None: whenever CUDA is available), and its own generator seeded with ``seed`` (default ``optim.seed``):
+    the loader draws its worker seeds (and a shuffle) from it, never from the global RNG. Reseed
+    ``loader.generator`` to make the next epoch's draws a function of the epoch.
+
+    ``sampler``: a Sampler or a list of indices (e.g. an EpochSampler under DDP) instead of ``shuffle``;
+    ``batch_size`` defaults to ``optim.batch_size``; ``collate_fn`` to :func:`collate`."""
+    workers = int(cfg.data.num_workers if num_workers is None else num_workers)
+    on_cuda = torch.cuda.is_available() if device is None else torch.device(device).type == "cuda"
+    generator = torch.Generator().manual_seed(int(cfg.optim.seed if seed is None else seed))
     return DataLoader(
         dataset, batch_size=batch_size or cfg.optim.batch_size, shuffle=shuffle if sampler is None else False,
-        sampler=sampler, num_workers=workers, collate_fn=collate, drop_last=drop_last,
-        pin_memory=bool(cfg.data.pin_memory and torch.cuda.is_available()),
+        sampler=sampler, num_workers=workers, collate_fn=collate_fn or collate, drop_last=drop_last,
+        pin_memory=bool(cfg.data.pin_memory and on_cuda),
         persistent_workers=bool(cfg.data.persistent_workers and workers > 0),
-        worker_init_fn=_seed_worker if workers > 0 else None,
+        worker_init_fn=seed_worker if workers > 0 else None, generator=generator,
     )
