@@ -12,7 +12,7 @@ without images; the on-the-fly devkit path (the reference code's way, conservati
 instance targets nor the image normalisation that the reference code also does per sample); and the decode
 limits: bare ``cv2.imdecode`` of the same R x N cached JPEGs, and of the R x N 1600x900 files. The last row is
 what normalising a window's images on the CPU would cost; the network does it on its device instead
-(stp3.data.dataset.normalize_images).
+(stp3.data.images.normalize_images).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def onthefly_window(nusc, maps, cfg, samples, p, R, F, dataroot):
 
     from data_tools import nuscenes as nu
     from data_tools.labels import map_layers
-    from stp3.data.dataset import read_image, resize_crop
+    from stp3.data.images import read_image, resize_crop
     from stp3.geometry import BEVGrid
 
     grid = BEVGrid.from_config(cfg.bev)
@@ -81,7 +81,8 @@ def main():
     from data_tools.preprocess import PreprocessOptions, run_preprocess
     from data_tools.synthetic import generate_world
     from stp3.config import load_config
-    from stp3.data.dataset import SequenceDataset, normalize_images, read_image
+    from stp3.data.dataset import SequenceDataset
+    from stp3.data.images import normalize_images, read_image
 
     n_scenes, n_samples = (1, 12) if args.quick else (2, 16)
     repeats = args.repeats or (2 if args.quick else 5)

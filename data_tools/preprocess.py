@@ -23,14 +23,8 @@ from data_tools import labels as labels_mod
 from data_tools import nuscenes as nu
 from stp3.config import Config, config_hash, config_to_dict
 from stp3.data import cache
-from stp3.data.dataset import (
-    check_depth_bins_config,
-    depth_bins_spec,
-    encode_jpeg,
-    read_image,
-    resize_crop,
-    sample_depth_bins,
-)
+from stp3.data.depth_bins import check_depth_bins_config, depth_bins_spec, sample_depth_bins
+from stp3.data.images import encode_jpeg, read_image, resize_crop
 from stp3.errors import UserError, check_writable
 from stp3.geometry import BEVGrid, egomotion
 

@@ -10,15 +10,9 @@ import torch
 
 from stp3.config import config_to_dict, load_config
 from stp3.data import cache
-from stp3.data.dataset import (
-    SequenceDataset,
-    collate,
-    depth_bins_spec,
-    encode_jpeg,
-    make_dataloader,
-    normalize_images,
-    sample_depth_bins,
-)
+from stp3.data.dataset import SequenceDataset, collate, make_dataloader
+from stp3.data.depth_bins import depth_bins_spec, sample_depth_bins
+from stp3.data.images import encode_jpeg, normalize_images
 from stp3.errors import UserError
 from stp3.geometry import LEFT, egomotion, flat_pose_matrix, yaw_quaternion
 

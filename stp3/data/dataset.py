@@ -12,7 +12,7 @@ key                    shape                       dtype    meaning
 =====================  ==========================  =======  ===============================================
 image                  (B, R, N, 3, H, W)          uint8    RGB, resized + cropped, NOT normalized: the network
                                                             normalizes it on its device first
-                                                            (normalize_images below)
+                                                            (stp3.data.images.normalize_images)
 intrinsics             (B, R, N, 3, 3)             float32  after resize and crop
 extrinsics             (B, R, N, 4, 4)             float32  camera -> that frame's flat ego frame
 future_egomotion       (B, S, 4, 4)                float32  frame t -> frame t+1; identity after scene end
@@ -51,6 +51,8 @@ from torch.utils.data import DataLoader, Dataset, default_collate
 
 from stp3.config import Config, config_hash
 from stp3.data import cache as cache_mod
+from stp3.data.depth_bins import depth_bins_spec
+from stp3.data.images import decode_jpeg_into, image_transform, read_image, resize_crop
 from stp3.data.targets import depth_bin_targets, instance_targets, rasterize_boxes, visibility_keep
 from stp3.errors import UserError
 from stp3.geometry import (
@@ -59,119 +61,12 @@ from stp3.geometry import (
     intrinsics_after_resize_crop,
     invert_pose,
     matrix_yaw,
-    resize_crop_params,
 )
 
 log = logging.getLogger(__name__)
 
 # split names accepted by the dataset -> the devkit split names stored in the cache that they select
 SPLIT_ALIASES = {"train": ("train", "mini_train"), "val": ("val", "mini_val"), "test": ("test",)}
-
-
-# ---------------------------------------------------------------------------------------------- images
-
-def image_transform(orig_hw: Sequence[int], image_cfg) -> tuple[float, int, int]:
-    """(scale, crop_top, crop_left) for an original (H, W) image under the config's resize and crop."""
-    return resize_crop_params(orig_hw, image_cfg.final_dim, image_cfg.resize_scale, image_cfg.top_crop)
-
-
-def resize_crop(img: np.ndarray, image_cfg) -> np.ndarray:
-    """Original (H, W, 3) uint8 -> (h, w, 3) uint8 at ``image.final_dim``: resize (area filter), then crop
-    ``crop_top`` rows and centre horizontally (geometry.resize_crop_params)."""
-    H, W = img.shape[:2]
-    scale, top, left = image_transform((H, W), image_cfg)
-    h, w = image_cfg.final_dim
-    new = (int(round(W * scale)), int(round(H * scale)))
-    small = cv2.resize(img, new, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    return np.ascontiguousarray(small[top:top + h, left:left + w])
-
-
-def read_image(path: str | Path) -> np.ndarray:
-    """Decode an image file -> (H, W, 3) uint8 RGB; UserError naming the file when missing or corrupt."""
-    path = Path(path)
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if img is None:
-        raise UserError(f"image {path} is missing or cannot be decoded; restore the file or skip it "
-                        f"(stp3 preprocess records such samples as skipped)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def decode_jpeg(buf: np.ndarray) -> np.ndarray:
-    """Encoded JPEG (1-D uint8) -> (H, W, 3) uint8 RGB."""
-    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise UserError("a cached JPEG cannot be decoded; run `stp3 preprocess --check` on the cache")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:
-    """(H, W, 3) uint8 RGB -> JPEG bytes."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    assert ok
-    return buf.tobytes()
-
-
-def decode_jpeg_into(buf: np.ndarray, out: np.ndarray) -> None:
-    """Decode an encoded JPEG (1-D uint8) straight into ``out`` (3, H, W) uint8 as RGB planes (channel-first),
-    without an intermediate RGB image: cv2.split writes the B, G, R planes into out[2], out[1], out[0]."""
-    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise UserError("a cached JPEG cannot be decoded; run `stp3 preprocess --check` on the cache")
-    if img.shape[:2] != out.shape[1:]:
-        raise UserError(f"a cached JPEG is {img.shape[1]}x{img.shape[0]}, expected {out.shape[2]}x{out.shape[1]} "
-                        "(image.final_dim); rerun stp3 preprocess --cache-images with this config")
-    cv2.split(img, [out[2], out[1], out[0]])
-
-
-def normalize_images(image: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
-    """The batch's uint8 images -> float32 (x / 255 - mean) / std, on image's device (call it there, e.g. as the
-    network's first operation, so that the loader moves 4x fewer bytes).
-
-    image: (..., 3, H, W) uint8 RGB (the batch key ``image``: (B, R, N, 3, H, W)); mean, std: 3 floats in [0, 1]
-    units. Returns (..., 3, H, W) float32. Raises UserError for any other dtype (float input is most likely
-    already normalized: normalizing twice would silently shift every pixel)."""
-    if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8:
-        got = image.dtype if isinstance(image, torch.Tensor) else type(image).__name__
-        raise UserError(f"normalize_images needs the batch's uint8 'image' tensor (..., 3, H, W), got {got}: "
-                        "images are normalized once, by the network (stp3/data/dataset.py)")
-    if image.ndim < 3 or image.shape[-3] != 3:
-        raise UserError(f"normalize_images needs images (..., 3, H, W), got shape {tuple(image.shape)}")
-    mean_t = torch.as_tensor(mean, dtype=torch.float32, device=image.device).view(3, 1, 1)
-    std_t = torch.as_tensor(std, dtype=torch.float32, device=image.device).view(3, 1, 1)
-    # one multiply-add per pixel: x * (1 / (255 std)) + (-mean / std)
-    return torch.addcmul(-mean_t / std_t, image.to(torch.float32), 1.0 / (255.0 * std_t))
-
-
-# ---------------------------------------------------------------------------------------------- depth bins
-
-def depth_bins_spec(cfg: Config) -> dict[str, Any]:
-    """What the precomputed depth bins depend on (stored as the cache attribute ``depth_bins``)."""
-    return {"feature_size": list(cfg.feature_size), "d_bound": [float(x) for x in cfg.lift.d_bound],
-            "ignore_index": int(cfg.depth.ignore_index)}
-
-
-def check_depth_bins_config(cfg: Config) -> None:
-    """UserError unless D bins and the ignore index fit the cache's uint8 depth bins without colliding."""
-    ignore, D = int(cfg.depth.ignore_index), cfg.depth_bins
-    if not (D <= ignore <= 255):
-        raise UserError(f"config keys 'depth.ignore_index'={ignore} and 'lift.d_bound' ({D} bins): the cache stores "
-                        "depth bins as uint8, so the ignore index must be in [D, 255] (and D <= 255)")
-
-
-def sample_depth_bins(uvd: list[np.ndarray], sizes_hw: np.ndarray, cfg: Config) -> np.ndarray:
-    """Depth-bin targets of one sample's cameras for the cache (targets.depth_bin_targets under the config's
-    resize and crop).
-
-    uvd: N arrays (P_c, 3) (u, v original pixels, d metres); sizes_hw: (N, 2) original (H, W).
-    Returns (N, H_e, W_e) uint8. UserError when the bins or the ignore index do not fit in uint8."""
-    check_depth_bins_config(cfg)
-    ignore = int(cfg.depth.ignore_index)
-    params = [image_transform(tuple(int(x) for x in hw), cfg.image) for hw in np.asarray(sizes_hw)]
-    scale = np.array([p[0] for p in params], np.float64)
-    crop = np.array([p[1:] for p in params], np.float64).reshape(-1, 2)
-    d = depth_bin_targets(uvd, scale, crop, tuple(cfg.image.final_dim), cfg.feature_size, cfg.lift.d_bound, ignore)
-    return d.astype(np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------- dataset

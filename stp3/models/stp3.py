@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from stp3.config import Config
-from stp3.data.dataset import normalize_images
+from stp3.data.images import normalize_images
 from stp3.errors import UserError
 from stp3.models.decoder import Decoder
 from stp3.models.distributions import build_distribution

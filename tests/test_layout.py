@@ -1,0 +1,43 @@
+"""Import boundaries of docs/design.md's module map, checked in fresh interpreters (sys.modules after an import)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def loaded_after(*modules: str) -> set[str]:
+    """Names in sys.modules after importing ``modules`` in a new interpreter run from this checkout."""
+    code = ("import json, sys\n" + "".join(f"import {m}\n" for m in modules)
+            + "print(json.dumps(sorted(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 0, out.stderr
+    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def test_evaluation_and_inference_import_none_of_the_training_loop():
+    mods = loaded_after("stp3.evaluation", "stp3.inference")
+    assert "stp3.evaluation" in mods and "stp3.checkpoint" in mods  # the probe itself works
+    assert "stp3.training" not in mods
+
+
+def test_network_needs_neither_the_dataset_nor_hdf5():
+    mods = loaded_after("stp3.models.stp3")
+    assert "stp3.data.images" in mods
+    assert "stp3.data.dataset" not in mods and "h5py" not in mods
+
+
+def test_preprocess_does_not_import_the_dataset():
+    mods = loaded_after("data_tools.preprocess")
+    assert "stp3.data.images" in mods and "stp3.data.depth_bins" in mods
+    assert "stp3.data.dataset" not in mods and "stp3.training" not in mods
+
+
+@pytest.mark.parametrize("module", ["stp3.stages", "stp3cli.main", "stp3cli.train"])
+def test_cli_and_stage_registry_start_without_torch(module):
+    assert "torch" not in loaded_after(module)
