@@ -51,9 +51,15 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def checkpoint_config(ckpt: dict, path: str | Path = "checkpoint") -> Config:
-    """The resolved config stored in a checkpoint."""
+    """The resolved config stored in a checkpoint (one written before ``optim.precision`` replaced
+    ``optim.amp`` reads as precision "16" for amp on, "32" for amp off)."""
+    data = ckpt["config"]
+    optim = data.get("optim") if isinstance(data, dict) else None
+    if isinstance(optim, dict) and "amp" in optim:
+        optim = {k: v for k, v in optim.items() if k != "amp"} | {"precision": "16" if optim["amp"] else "32"}
+        data = data | {"optim": optim}
     try:
-        return config_from_dict(ckpt["config"])
+        return config_from_dict(data)
     except Exception as e:
         raise UserError(f"checkpoint {path} holds an invalid config: {e}") from None
 

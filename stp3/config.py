@@ -19,12 +19,15 @@ import json
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 CAMERAS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+
+
+PRECISIONS = ("32", "16", "bf16")  # optim.precision
 
 
 class ConfigError(ValueError):
@@ -100,6 +103,8 @@ class ModelConfig:
     distribution: DistributionConfig = field(default_factory=DistributionConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     bev_channels: int = 64  # channels of the BEV state after the temporal model
+    # momentum of every BatchNorm of the model a stage trains (PyTorch's default 0.1; the reference uses 0.05)
+    bn_momentum: float = 0.1
 
 
 @dataclass
@@ -191,8 +196,20 @@ class OptimConfig:
     batch_size: int = 1
     epochs: int = 20
     max_steps: int = 0  # 0 = run `epochs`
-    amp: bool = True  # mixed precision on CUDA only
+    # "32" | "16" (fp16 autocast + gradient scaling) | "bf16" (bf16 autocast): mixed precision on CUDA only, the
+    # CPU always trains in fp32
+    precision: str = "16"
     seed: int = 0
+    # per stage: the stage's learning rate is optim.lr * lr_factor[stage]; the planning
+    # stage fine-tunes a trained network, at a tenth of the rate so that the new planning losses do not undo the
+    # perception learnt before (at the full rate the demo's vehicle IoU fell from 25 % to 13 %)
+    lr_factor: Dict[str, float] = field(default_factory=lambda: {"perception": 1.0, "prediction": 1.0,
+                                                                   "planning": 0.1, "ego-mlp": 1.0})
+    # per stage: weighted loss terms (stp3.losses.STP3Loss names) left out of the stage's total, so that their
+    # heads get no gradient; the reference trains no instance heads in its planning stage
+    skip_losses: Dict[str, List[str]] = field(default_factory=lambda: {
+        "perception": [], "prediction": [], "planning": ["instance_center", "instance_offset", "instance_flow"],
+        "ego-mlp": []})
 
 
 @dataclass
@@ -331,6 +348,25 @@ def validate(cfg: Config) -> None:
         raise ConfigError("config key 'planning.n_samples': need at least 3 (one per command)")
     if cfg.planning.front_camera not in cfg.image.cameras:
         raise ConfigError(f"config key 'planning.front_camera': '{cfg.planning.front_camera}' is not in image.cameras")
+    _validate_training_recipe(cfg)
+
+
+def _validate_training_recipe(cfg: Config) -> None:
+    """optim.precision, optim.lr_factor, optim.skip_losses and model.bn_momentum."""
+    from stp3.stages import STAGE_NAMES
+
+    if cfg.optim.precision not in PRECISIONS:
+        raise ConfigError(f"config key 'optim.precision': must be one of {', '.join(PRECISIONS)}, got "
+                          f"'{cfg.optim.precision}'")
+    for key in ("lr_factor", "skip_losses"):
+        unknown = sorted(set(getattr(cfg.optim, key)) - set(STAGE_NAMES))
+        if unknown:
+            raise ConfigError(f"config key 'optim.{key}': unknown stage(s) {unknown}; stages: {list(STAGE_NAMES)}")
+    bad = {k: v for k, v in cfg.optim.lr_factor.items() if not v > 0}
+    if bad:
+        raise ConfigError(f"config key 'optim.lr_factor': factors must be > 0, got {bad}")
+    if not 0.0 <= cfg.model.bn_momentum <= 1.0:
+        raise ConfigError(f"config key 'model.bn_momentum': must be in [0, 1], got {cfg.model.bn_momentum}")
 
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:

@@ -101,11 +101,44 @@ def future_frames_of_stage(cfg: Config, stage: str) -> int:
     return STAGES[stage].future(cfg)
 
 
+def lr_factor(cfg: Config, stage: str) -> float:
+    """The stage's learning rate is ``optim.lr`` times this (``optim.lr_factor[stage]``, 1 when absent)."""
+    return float(cfg.optim.lr_factor.get(get_stage(stage).name, 1.0))
+
+
+def set_bn_momentum(model: nn.Module, momentum: float) -> int:
+    """Set the momentum of every BatchNorm (1d, 2d, 3d, sync) of ``model``; returns how many there are."""
+    from torch.nn.modules.batchnorm import _BatchNorm
+
+    bns = [m for m in model.modules() if isinstance(m, _BatchNorm)]
+    for m in bns:
+        m.momentum = momentum
+    return len(bns)
+
+
 def build_model(cfg: Config, stage: str) -> nn.Module:
-    """The model a stage trains (STP3(cfg, stage), or the baseline of a baseline stage)."""
-    return get_stage(stage).model(cfg, stage)
+    """The model a stage trains (STP3(cfg, stage), or the baseline of a baseline stage), its BatchNorms at
+    ``model.bn_momentum``."""
+    model = get_stage(stage).model(cfg, stage)
+    set_bn_momentum(model, cfg.model.bn_momentum)
+    return model
 
 
 def build_loss(cfg: Config, stage: str) -> nn.Module:
-    """The training objective of a stage (an nn.Module; its learnable weights are optimised too)."""
-    return get_stage(stage).loss(cfg, stage)
+    """The training objective of a stage (an nn.Module; its learnable weights are optimised too).
+
+    The weighted terms named in ``optim.skip_losses[stage]`` are still computed (and logged) but left out of the
+    total, so that the heads only they supervise get no gradient; a name that is not a term of the stage's loss
+    is a ConfigError."""
+    loss = get_stage(stage).loss(cfg, stage)
+    skip = list(cfg.optim.skip_losses.get(stage, []))
+    if skip:
+        terms = list(getattr(loss, "weighted_terms", []))
+        unknown = [t for t in skip if t not in terms]
+        if unknown:
+            from stp3.config import ConfigError
+
+            raise ConfigError(f"config key 'optim.skip_losses.{stage}': {unknown} are not weighted terms of the "
+                              f"{stage} loss (terms: {terms})")
+        loss.weighted_terms = [t for t in terms if t not in skip]  # STP3Loss sums its total over these
+    return loss

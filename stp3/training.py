@@ -53,7 +53,7 @@ from stp3.data import cache as cache_mod
 from stp3.data.dataset import collate, make_dataloader, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
-from stp3.stages import STAGES, build_loss, build_model, get_stage
+from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
 
 log = logging.getLogger(__name__)
 
@@ -161,10 +161,14 @@ class Trainer:
             raise UserError(f"the training split has no samples; check the cache (stage {stage})")
         dev = self.info.device
         self.module = _TrainModule(model, loss).to(dev)
-        self.amp = bool(cfg.optim.amp) and dev.type == "cuda"
+        # optim.precision: autocast to fp16 (with gradient scaling) or bf16 on CUDA; fp32 otherwise
+        self.amp = cfg.optim.precision in ("16", "bf16") and dev.type == "cuda"
+        self.amp_dtype = torch.bfloat16 if cfg.optim.precision == "bf16" else torch.float16
+        self.scaled = self.amp and self.amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
         params = [p for p in self.module.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        self.lr = cfg.optim.lr * lr_factor(cfg, stage)
+        self.optimizer = torch.optim.Adam(params, lr=self.lr, weight_decay=cfg.optim.weight_decay)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.scaled)
         if self.info.distributed:
             self.ddp = nn.parallel.DistributedDataParallel(
                 self.module, device_ids=[dev.index] if dev.type == "cuda" else None,
@@ -231,7 +235,7 @@ class Trainer:
         except (RuntimeError, ValueError, KeyError) as e:
             raise UserError(f"checkpoint {source} does not fit the config (loss/optimizer state: "
                             f"{str(e).splitlines()[0][:160]})") from None
-        if self.amp and ckpt.get("scaler"):
+        if self.scaled and ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
         self.step = int(ckpt["step"])
         self.nan_skipped = int(ckpt.get("nan_skipped", 0))
@@ -303,7 +307,7 @@ class Trainer:
         with torch.no_grad():
             for batch in loader:
                 batch = move_to_device(batch, self.info.device)
-                with torch.autocast("cuda", enabled=self.amp):
+                with torch.autocast("cuda", dtype=self.amp_dtype, enabled=self.amp):
                     outputs, losses = self.module(batch)
                 if iou is not None and not {"segmentation", "pedestrian", "hdmap"} <= set(outputs):
                     iou = None  # a model without BEV outputs (same on every rank): losses only
@@ -425,7 +429,7 @@ class Trainer:
         """One optimisation step; a non-finite loss or gradient skips it (counted, and capped by nan_patience)."""
         cfg, info = self.cfg, self.info
         batch = move_to_device(batch, info.device)
-        with torch.autocast("cuda", enabled=self.amp):
+        with torch.autocast("cuda", dtype=self.amp_dtype, enabled=self.amp):
             _, losses = self.ddp(batch)
         total = losses["total"]
         # backward runs even for a non-finite loss so DDP's gradient reduction stays in step across ranks
@@ -438,14 +442,14 @@ class Trainer:
         if info.distributed:
             dist.all_reduce(stats)
             stats[0] /= info.world_size
-        finite = stats[1].item() == info.world_size and (self.amp or math.isfinite(_scalar(grad_norm)))
+        finite = stats[1].item() == info.world_size and (self.scaled or math.isfinite(_scalar(grad_norm)))
         if finite:
             self.scaler.step(self.optimizer)
             self.scaler.update()
             self.nan_streak = 0
         else:
             self.optimizer.zero_grad(set_to_none=True)
-            if self.amp:
+            if self.scaled:
                 self.scaler.update()
             self.nan_skipped += 1
             self.nan_streak += 1

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -56,11 +55,8 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides):
         share = STAGE_SHARE[stage] / sum(v for k, v in STAGE_SHARE.items()
                                          if list(STAGE_SHARE).index(k) >= list(STAGE_SHARE).index(stage))
         click.echo(f"[demo] train {stage} for up to {left * share:.0f} s" + (f" from {init}" if init else ""))
-        # the end-to-end planning stage fine-tunes a trained network: a tenth of the learning rate, so that the new
-        # planning losses do not undo the perception learnt before (at the full rate vehicle IoU fell from 25 % to 13 %)
-        stage_cfg = replace(cfg, optim=replace(cfg.optim, lr=cfg.optim.lr * 0.1)) if stage == "planning" else cfg
-        res = train(cache, stage_cfg, stage, runs / stage, init=init, time_budget_s=max(left * share, 5.0),
-                    progress=True)
+        # the stage's learning rate factor (optim.lr_factor) is applied by train itself
+        res = train(cache, cfg, stage, runs / stage, init=init, time_budget_s=max(left * share, 5.0), progress=True)
         ckpt[stage] = res.checkpoint
         click.echo(f"[demo]   {res.step} steps in {res.seconds:.0f} s, last loss "
                    f"{next((x for x in reversed(res.losses) if x == x), float('nan')):.4f}")

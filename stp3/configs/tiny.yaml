@@ -36,7 +36,7 @@ optim:
   lr: 1.0e-3
   batch_size: 2
   epochs: 1
-  amp: false
+  precision: "32"
 logging:
   log_every: 5
   ckpt_every: 50

@@ -1,0 +1,92 @@
+"""The stage registry and the training recipe hooks it carries (lr factor, skipped losses, BatchNorm momentum)."""
+
+import math
+
+import pytest
+import torch
+from test_losses import LN2, _outputs_and_batch
+from torch.utils.data import default_collate
+
+from stp3.config import ConfigError, load_config
+from stp3.errors import UserError
+from stp3.stages import (
+    NETWORK_STAGES,
+    STAGE_NAMES,
+    STAGES,
+    build_loss,
+    build_model,
+    future_frames_of_stage,
+    get_stage,
+)
+
+
+def test_registry_schedule_and_windows():
+    assert STAGE_NAMES == ("perception", "prediction", "planning", "ego-mlp")
+    assert NETWORK_STAGES == ("perception", "prediction", "planning")
+    cfg = load_config("tiny", ["time.n_future=2", "planning.horizon=6"])
+    # F_m: none, n_future, max(n_future, horizon)
+    assert [future_frames_of_stage(cfg, s) for s in NETWORK_STAGES] == [0, 2, 6]
+    # each stage of the network starts from the previous one; the baseline from nothing
+    assert [STAGES[s].init_from for s in STAGE_NAMES] == [None, "perception", "prediction", None]
+    assert not STAGES["ego-mlp"].reads_images and STAGES["ego-mlp"].planning_window
+    with pytest.raises(UserError, match="unknown stage 'plan'"):
+        get_stage("plan")
+    with pytest.raises(UserError, match="unknown stage 'ego-mlp'"):
+        future_frames_of_stage(cfg, "ego-mlp")  # not a stage of the network
+
+
+def test_cli_stage_choice_is_the_registry():
+    from stp3cli.train import train
+
+    opt = next(p for p in train.params if p.name == "stage")
+    assert tuple(opt.type.choices) == STAGE_NAMES
+
+
+def test_skipped_losses_are_reported_but_not_trained():
+    cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]",
+                               "optim.skip_losses.perception=[instance_center]"])
+    loss = build_loss(cfg, "perception")
+    outputs, batch = _outputs_and_batch(cfg, S=3)
+    outputs["instance_center"].requires_grad_(True)
+    terms = loss(outputs, batch)
+    # still computed for the log: (0.5 - 0)^2
+    assert math.isclose(terms["instance_center"].item(), 0.25, rel_tol=1e-6)
+    # but not in the total: 0.5 (4 ln2) + depth weight * ln 4 (the 0.5 * 0.25 of the centre term is gone)
+    expected = 0.5 * 4 * LN2 + cfg.depth.loss_weight * math.log(4)
+    assert math.isclose(terms["total"].item(), expected, rel_tol=1e-6)
+    terms["total"].backward()
+    assert outputs["instance_center"].grad is None  # its head would get no gradient
+
+
+def test_planning_stage_trains_no_instance_heads_by_default():
+    loss = build_loss(load_config("tiny"), "planning")
+    assert {"planning_margin", "planning_l1", "segmentation"} <= set(loss.weighted_terms)
+    assert not {"instance_center", "instance_offset", "instance_flow"} & set(loss.weighted_terms)
+
+
+def test_skip_losses_names_must_be_terms():
+    cfg = load_config("tiny", ["optim.skip_losses.prediction=[instance_centre]"])
+    with pytest.raises(ConfigError, match="optim.skip_losses.prediction"):
+        build_loss(cfg, "prediction")
+
+
+def test_bn_momentum_reaches_every_batchnorm():
+    cfg = load_config("tiny", ["model.bn_momentum=0.05"])
+    model = build_model(cfg, "perception")
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert len(bns) > 10 and all(m.momentum == 0.05 for m in bns)
+
+
+def test_stage_learning_rate_factor(tmp_path):
+    from test_training_unit import ToyData, ToyLoss, ToyModel
+
+    from stp3.training import Trainer
+
+    cfg = load_config("tiny", ["optim.lr=0.01", "optim.lr_factor.prediction=0.5"])
+    lrs = {}
+    for stage in ("perception", "prediction", "planning"):
+        tr = Trainer(cfg, stage, tmp_path / stage, ToyModel(), ToyLoss(), ToyData(), None, default_collate,
+                     progress=False)
+        lrs[stage] = tr.optimizer.param_groups[0]["lr"]
+    # 0.01 x 1, x 0.5 (override), x 0.1 (the planning default)
+    assert lrs == pytest.approx({"perception": 0.01, "prediction": 0.005, "planning": 0.001})
