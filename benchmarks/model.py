@@ -246,10 +246,10 @@ def main(argv=None) -> int:
           f"{ratio(bfb['peak_bytes'], sfb['peak_bytes'])} |")
     print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
+        from stp3.files import atomic_write
+
+        with atomic_write(args.json) as tmp, open(tmp, "w") as fh:
             json.dump(results, fh, indent=1)
-        os.replace(tmp, args.json)
     return 0
 
 

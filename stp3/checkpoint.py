@@ -10,7 +10,6 @@ it; evaluation and inference read it through this module only.
 
 from __future__ import annotations
 
-import os
 import random
 from pathlib import Path
 
@@ -20,18 +19,18 @@ from torch import nn
 
 from stp3.config import Config, config_from_dict
 from stp3.errors import UserError
+from stp3.files import atomic_write
 from stp3.stages import build_model
 
 CHECKPOINT_NAME = "last.pt"
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
-    """Write ``payload`` atomically (``<path>.tmp`` then rename). It must hold only tensors / plain data."""
+    """Write ``payload`` atomically (stp3.files.atomic_write). It must hold only tensors / plain data."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 

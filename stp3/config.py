@@ -391,9 +391,10 @@ def config_to_yaml(cfg: Config) -> str:
 def save_config(cfg: Config, path: str | Path) -> None:
     """Write the resolved config as YAML (atomically)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(config_to_yaml(cfg))
-    tmp.replace(path)
+    from stp3.files import atomic_write
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(config_to_yaml(cfg))
 
 
 def config_hash(cfg: Config | dict, sections: Optional[List[str]] = None) -> str:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -35,6 +34,7 @@ from stp3.config import config_hash
 from stp3.data.cache import check_manifest
 from stp3.data.dataset import move_to_device
 from stp3.errors import UserError, check_writable
+from stp3.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -143,12 +143,10 @@ def write_report(report: dict, out_dir: str | Path) -> Path:
     """metrics.json (atomically) and metrics.md (the table) into ``out_dir``; returns the JSON path."""
     out_dir = check_writable(out_dir)
     path = out_dir / "metrics.json"
-    tmp = path.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(report, indent=1, allow_nan=True))
-    os.replace(tmp, path)
-    md = out_dir / "metrics.md"
-    md.with_name("metrics.md.tmp").write_text(format_report(report) + "\n")
-    os.replace(md.with_name("metrics.md.tmp"), md)
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(report, indent=1, allow_nan=True))
+    with atomic_write(out_dir / "metrics.md") as tmp:
+        tmp.write_text(format_report(report) + "\n")
     return path
 
 

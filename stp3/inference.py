@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -30,6 +29,7 @@ from stp3.checkpoint import load_trained_model
 from stp3.data.cache import check_manifest
 from stp3.data.dataset import move_to_device
 from stp3.errors import UserError, check_writable
+from stp3.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -178,8 +178,7 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
     if video:
         result["video"] = str(viz.write_video(pngs, out_dir / f"{scene}.mp4", fps=1.0 / cfg.time.dt)
                               .relative_to(out_dir))
-    tmp = out_dir / "predictions.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1, allow_nan=True))
-    os.replace(tmp, out_dir / "predictions.json")
+    with atomic_write(out_dir / "predictions.json") as tmp:
+        tmp.write_text(json.dumps(result, indent=1, allow_nan=True))
     log.info("wrote %d frames of %s to %s", len(records), scene, out_dir)
     return result

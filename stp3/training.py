@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -53,6 +52,7 @@ from stp3.data import cache as cache_mod
 from stp3.data.dataset import collate, make_dataloader, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
+from stp3.files import atomic_write
 from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
 
 log = logging.getLogger(__name__)
@@ -276,9 +276,8 @@ class Trainer:
             return
         rows = [ln for ln in path.read_text().splitlines() if ln.strip()]
         keep = [ln for ln in rows if json.loads(ln).get("step", 0) <= self.step]
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(ln + "\n" for ln in keep))
-        os.replace(tmp, path)
+        with atomic_write(path) as tmp:
+            tmp.write_text("".join(ln + "\n" for ln in keep))
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()

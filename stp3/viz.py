@@ -8,12 +8,12 @@ Every array that enters is in the DESIGN.md convention; images that leave are RG
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
+from stp3.files import atomic_write
 from stp3.geometry import invert_pose, transform_points
 
 # RGB colours of the BEV layers
@@ -228,10 +228,9 @@ def save_png(img: np.ndarray, path: str | Path) -> Path:
     import cv2
 
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(img[..., ::-1])):
-        raise OSError(f"cannot write {path}")
-    os.replace(tmp, path)
+    with atomic_write(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(img[..., ::-1])):
+            raise OSError(f"cannot write {path}")
     return path
 
 
@@ -242,26 +241,25 @@ def write_video(frames: Sequence[np.ndarray | str | Path], path: str | Path, fps
     import cv2
 
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.mp4")
-    writer = None
-    try:
-        for f in frames:
-            img = cv2.imread(str(f)) if isinstance(f, (str, Path)) else np.ascontiguousarray(f[..., ::-1])
-            if writer is None:
-                h, w = img.shape[:2]
-                h, w = h - h % 2, w - w % 2  # most codecs want even sizes
-                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-                if not writer.isOpened():
-                    raise OSError(f"cv2.VideoWriter cannot open {tmp}")
-            if img.shape[:2] != (h, w):
-                img = cv2.resize(img, (w, h))
-            writer.write(img)
-    finally:
-        if writer is not None:
-            writer.release()
-    if writer is None:
-        raise ValueError("write_video: no frames")
-    os.replace(tmp, path)
+    with atomic_write(path, keep_suffix=True) as tmp:
+        writer = None
+        try:
+            for f in frames:
+                img = cv2.imread(str(f)) if isinstance(f, (str, Path)) else np.ascontiguousarray(f[..., ::-1])
+                if writer is None:
+                    h, w = img.shape[:2]
+                    h, w = h - h % 2, w - w % 2  # most codecs want even sizes
+                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                    if not writer.isOpened():
+                        raise OSError(f"cv2.VideoWriter cannot open {tmp}")
+                if img.shape[:2] != (h, w):
+                    img = cv2.resize(img, (w, h))
+                writer.write(img)
+        finally:
+            if writer is not None:
+                writer.release()
+        if writer is None:
+            raise ValueError("write_video: no frames")
     return path
 
 
@@ -288,8 +286,7 @@ def plot_loss_curve(metrics_jsonl: str | Path, png: str | Path) -> Optional[Path
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp)
+    with atomic_write(png, keep_suffix=True) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
-    os.replace(tmp, png)
     return png

@@ -76,7 +76,7 @@ def test_checkpoint_round_trip_weights_only(tmp_path):
     payload = {"model": {"w": torch.arange(6.0).view(2, 3)}, "config": {"a": [1, 2]}, "step": 7,
                "rng": [rng_state(torch.device("cpu"))]}
     p = save_checkpoint(tmp_path / "c" / "last.pt", payload)
-    assert not (tmp_path / "c" / "last.pt.tmp").exists()
+    assert [f.name for f in (tmp_path / "c").iterdir()] == ["last.pt"]  # no temporary left
     back = torch.load(p, weights_only=True)  # only tensors and plain containers inside
     assert back["step"] == 7 and back["config"] == {"a": [1, 2]}
     assert torch.equal(back["model"]["w"], payload["model"]["w"])

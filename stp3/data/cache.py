@@ -64,6 +64,7 @@ import h5py
 import numpy as np
 
 from stp3.errors import UserError
+from stp3.files import atomic_write
 
 SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
@@ -133,8 +134,7 @@ def scene_file(cache_dir: str | Path, scene_name: str) -> Path:
 def write_scene(path: str | Path, data: SceneData) -> Path:
     """Write one scene atomically: a temporary name, then rename. Returns the final path."""
     path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_write(path) as tmp:
         # track_times=False keeps identical content byte-comparable across runs
         with h5py.File(tmp, "w", track_order=True) as f:
             for name, arr in data.arrays.items():
@@ -154,10 +154,6 @@ def write_scene(path: str | Path, data: SceneData) -> Path:
             for k, v in data.attrs.items():
                 f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
             f.attrs["schema_version"] = SCHEMA_VERSION
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 
@@ -328,9 +324,8 @@ def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -
     }
     if extra:
         manifest.update(extra)
-    tmp = cache_dir / f"{MANIFEST}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
-    os.replace(tmp, cache_dir / MANIFEST)
+    with atomic_write(cache_dir / MANIFEST) as tmp:
+        tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
     return manifest
 
 
