@@ -328,3 +328,25 @@ def check(cache_dir: str | Path) -> list[cache.CheckResult]:
     if not res:
         raise UserError(f"no scene files (*.h5) in {cache_dir}; run stp3 preprocess --out {cache_dir}")
     return res
+
+
+def preprocess_one_scene(cfg: Config, dataroot: str | Path, version: str, scene: str, out: str | Path) -> Path:
+    """Preprocess the scene named ``scene`` of a dataroot into the cache folder ``out`` (images not cached: they
+    are read from the dataroot), with ``cfg`` (e.g. a checkpoint's config). Returns ``out``; UserError when the
+    dataroot has no such scene."""
+    cfg = copy.deepcopy(cfg)
+    cfg.data.cache_images = False
+    opts = PreprocessOptions(dataroot=str(dataroot), version=version, out=str(out), progress=False)
+    cfg = effective_config(cfg, opts)
+    nusc = nu.open_dataset(opts.dataroot, opts.version)
+    record = next((s for s in nusc.scene if s["name"] == scene), None)
+    if record is None:
+        raise UserError(f"scene '{scene}' is not in {dataroot}/{version}")
+    split = next((sp for s, sp in nu.select_scenes(nusc, list(nu.SPLITS)) if s["name"] == scene), "unknown")
+    location = nusc.get("log", record["log_token"])["location"]
+    maps = {location: nu.open_map(opts.dataroot, location) if cfg.data.hdmap_layers else None}
+    builder = SceneBuilder(nusc, cfg, opts, maps, nu.open_can_bus(opts.dataroot), cache_config_hash(cfg, version))
+    builder.run_scene(record, split)
+    cache.write_manifest(Path(out), extra={"version": version, "dataroot": str(Path(dataroot).resolve()),
+                                           "config": config_to_dict(cfg)})
+    return Path(out)

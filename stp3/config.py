@@ -24,7 +24,8 @@ from typing import Any, Dict, List, Optional
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-CAMERAS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+# the nuScenes cameras, in the order of every per-camera axis (the one camera list of the toolkit)
+CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 
 
 PRECISIONS = ("32", "16", "bf16")  # optim.precision
@@ -332,7 +333,7 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"config key 'image.final_dim': {[h, w]} must be divisible by model.encoder.downsample={ds}")
     unknown = [c for c in cfg.image.cameras if c not in CAMERAS]
     if unknown:
-        raise ConfigError(f"config key 'image.cameras': unknown camera(s) {unknown}; known: {CAMERAS}")
+        raise ConfigError(f"config key 'image.cameras': unknown camera(s) {unknown}; known: {list(CAMERAS)}")
     X, Y = cfg.bev_size
     if X % 8 or Y % 8:
         raise ConfigError(f"config key 'bev': grid {X}x{Y} must be divisible by 8 (decoder strides)")

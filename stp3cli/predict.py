@@ -5,34 +5,6 @@ from __future__ import annotations
 import click
 
 
-def cache_one_scene(checkpoint, dataroot, version, scene, out):
-    """Preprocess one scene of a dataroot into ``out`` with the checkpoint's config (data_tools' SceneBuilder)."""
-    from pathlib import Path
-
-    from data_tools import nuscenes as nu
-    from data_tools import preprocess as pp
-    from stp3.checkpoint import checkpoint_config, load_checkpoint
-    from stp3.data import cache
-    from stp3.errors import UserError
-
-    cfg = checkpoint_config(load_checkpoint(checkpoint), checkpoint)
-    cfg.data.cache_images = False  # images are read from the dataroot
-    opts = pp.PreprocessOptions(dataroot=str(dataroot), version=version, out=str(out), progress=False)
-    cfg = pp.effective_config(cfg, opts)
-    nusc = nu.open_dataset(opts.dataroot, opts.version)
-    record = next((s for s in nusc.scene if s["name"] == scene), None)
-    if record is None:
-        raise UserError(f"scene '{scene}' is not in {dataroot}/{version}")
-    split = next((sp for s, sp in nu.select_scenes(nusc, list(nu.SPLITS)) if s["name"] == scene), "unknown")
-    location = nusc.get("log", record["log_token"])["location"]
-    maps = {location: nu.open_map(opts.dataroot, location) if cfg.data.hdmap_layers else None}
-    builder = pp.SceneBuilder(nusc, cfg, opts, maps, nu.open_can_bus(opts.dataroot),
-                              pp.cache_config_hash(cfg, version))
-    builder.run_scene(record, split)
-    cache.write_manifest(Path(out), extra={"version": version, "dataroot": str(Path(dataroot).resolve()),
-                                           "config": pp.config_to_dict(cfg)})
-
-
 @click.command("predict")
 @click.option("--checkpoint", required=True, type=click.Path(), help="ST-P3 checkpoint (planning stage for plans).")
 @click.option("--cache", "cache_dir", type=click.Path(), default=None, help="Cache folder (stp3 preprocess).")
@@ -58,8 +30,12 @@ def predict(checkpoint, cache_dir, dataroot, version, scene, out_dir, video, dev
             raise UserError("--dataroot needs --version (e.g. v1.0-mini)")
         import tempfile
 
+        from data_tools.preprocess import preprocess_one_scene
+        from stp3.checkpoint import checkpoint_config, load_checkpoint
+
+        cfg = checkpoint_config(load_checkpoint(checkpoint), checkpoint)
         with tempfile.TemporaryDirectory(prefix="stp3_predict_") as tmp:
-            cache_one_scene(checkpoint, dataroot, version, scene, tmp)
+            preprocess_one_scene(cfg, dataroot, version, scene, tmp)
             result = predict_scene(checkpoint, tmp, scene, out_dir, video=video, dataroot=dataroot, device=device,
                                    progress=not no_progress)
     else:

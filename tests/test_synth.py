@@ -17,8 +17,8 @@ from pyquaternion import Quaternion
 
 from data_tools.synthetic import generate_world, visibility_level
 from data_tools.synthetic.world import HALF_WIDTH, LANE_WIDTH
+from stp3.config import CAMERAS
 
-CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 # official nuScenes names (from the nuScenes taxonomy), typed here as independent truth
 OFFICIAL_CATEGORIES = {
     "animal", "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",

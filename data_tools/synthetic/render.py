@@ -19,10 +19,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stp3.config import CAMERAS
+
 from .mapgeom import MATERIAL_INTENSITY, build_map, ground_texture, material_raster
 from .world import PEDESTRIAN, City, SceneWorld
 
-CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 # nuScenes-like rig: translation in the ego frame (m), yaw (deg), focal length at 1600 px width
 CAMERA_SPECS = {
     "CAM_FRONT_LEFT": ((1.52, 0.49, 1.51), 55.0, 1266.4),

@@ -19,9 +19,11 @@ from pathlib import Path as FsPath
 import cv2
 import numpy as np
 
+from stp3.config import CAMERAS
 from stp3.errors import UserError, check_writable
+from stp3.geometry import matrix_to_quaternion, yaw_quaternion
 
-from .render import CAMERA_SPECS, CAMERAS, Renderer, SensorRig, make_rig
+from .render import CAMERA_SPECS, Renderer, SensorRig, make_rig
 from .world import (
     BARRIER,
     BUS,
@@ -348,7 +350,7 @@ class _Writer:
             T2S = rig.lidar_to_ego if ch == "LIDAR_TOP" else rig.cam_to_ego[ch]
             T["calibrated_sensor"].append({
                 "token": cs_tok[ch], "sensor_token": tok("sensor", ch),
-                "translation": [float(x) for x in T2S[:3, 3]], "rotation": _quat(T2S[:3, :3]),
+                "translation": [float(x) for x in T2S[:3, 3]], "rotation": matrix_to_quaternion(T2S[:3, :3]).tolist(),
                 "camera_intrinsic": [] if ch == "LIDAR_TOP" else rig.intrinsics[ch].tolist()})
         n = len(sw.key_times)
         sample_tokens = [tok("sample", sc.name, k) for k in range(n)]
@@ -440,7 +442,7 @@ class _Writer:
                 token=tok("sample_annotation", sc.name, agent.index, k),
                 instance_token=tok("instance", sc.name, agent.index), agent_index=agent.index,
                 category=agent.kind.category, attributes=[attr] if attr else [], translation=c.copy(),
-                size=np.array([w_, l_, h_]), yaw=yaw, rotation=_yaw_quat(yaw), velocity=boxes["velocity"][a_i],
+                size=np.array([w_, l_, h_]), yaw=yaw, rotation=yaw_quaternion(yaw), velocity=boxes["velocity"][a_i],
                 visibility=visibility_level(frac), visible_fraction=min(frac, 1.0),
                 num_lidar_pts=int(lidar_counts[agent.index])))
         return st
@@ -462,7 +464,7 @@ class _Writer:
         return sd, pts, hit
 
     def _ego_pose(self, token, ts, pose):
-        self.tables["ego_pose"].append({"token": token, "timestamp": ts, "rotation": _quat(pose[:3, :3]),
+        self.tables["ego_pose"].append({"token": token, "timestamp": ts, "rotation": matrix_to_quaternion(pose[:3, :3]).tolist(),
                                         "translation": [float(x) for x in pose[:3, 3]]})
 
     # ------------------------------------------------------------------------------------------ CAN bus
@@ -481,7 +483,7 @@ class _Writer:
         for k in range(len(tt)):
             v, a, yw = float(st["speed"][k]), float(st["accel"][k]), float(st["yaw"][k])
             poses.append({"utime": sw.timestamp(tt[k]), "pos": [float(st["xy"][k, 0]), float(st["xy"][k, 1]), 0.0],
-                          "orientation": [float(x) for x in _yaw_quat(yw)], "vel": [v, 0.0, 0.0],
+                          "orientation": [float(x) for x in yaw_quaternion(yw)], "vel": [v, 0.0, 0.0],
                           "accel": [a, v * float(yaw_rate[k]), 9.81], "rotation_rate": [0.0, 0.0, float(yaw_rate[k])]})
         _dump(d / f"{sc.name}_pose.json", poses)
         tt, st = state(100)
@@ -491,7 +493,7 @@ class _Writer:
         yr = st["speed"] * st["curvature"]
         _dump(d / f"{sc.name}_ms_imu.json", [
             {"utime": sw.timestamp(tt[k]), "linear_accel": [float(st["accel"][k]), float(st["speed"][k] * yr[k]), 9.81],
-             "q": [float(x) for x in _yaw_quat(float(st["yaw"][k]))], "rotation_rate": [0.0, 0.0, float(yr[k])]}
+             "q": [float(x) for x in yaw_quaternion(float(st["yaw"][k]))], "rotation_rate": [0.0, 0.0, float(yr[k])]}
             for k in range(len(tt))])
         tt, st = state(2)
         steer = STEERING_RATIO * np.arctan(WHEELBASE * st["curvature"])
@@ -606,17 +608,6 @@ def _map_expansion(m, tok) -> dict:
             "lane": lanes, "ped_crossing": ped, "walkway": walk, "stop_line": [], "carpark_area": [],
             "road_divider": road_div, "lane_divider": lane_div, "traffic_light": [], "lane_connector": [],
             "arcline_path_3": arcs, "connectivity": conn}
-
-
-def _quat(R: np.ndarray) -> list:
-    from pyquaternion import Quaternion  # not stp3.geometry: keeps torch out of `stp3 synth`
-
-    q = Quaternion(matrix=np.asarray(R, dtype=np.float64), atol=1e-6).elements
-    return [float(x) for x in (q if q[0] >= 0 else -q)]
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
 def _dump(path: FsPath, obj) -> None:

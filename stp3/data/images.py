@@ -45,14 +45,6 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def decode_jpeg(buf: np.ndarray) -> np.ndarray:
-    """Encoded JPEG (1-D uint8) -> (H, W, 3) uint8 RGB."""
-    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise UserError("a cached JPEG cannot be decoded; run `stp3 preprocess --check` on the cache")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:
     """(H, W, 3) uint8 RGB -> JPEG bytes."""
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
