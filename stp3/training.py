@@ -264,8 +264,8 @@ class Trainer:
             return
         try:
             from torch.utils.tensorboard import SummaryWriter
-        except ImportError:  # tensorboard is optional
-            log.info("tensorboard is not installed: no event files")
+        except ImportError:  # a dependency (pyproject.toml); a stripped environment still trains
+            log.warning("tensorboard is not installed: no event files in %s", self.out_dir / "tb")
             return
         self._tb = SummaryWriter(str(self.out_dir / "tb"))
 
@@ -344,8 +344,13 @@ class Trainer:
         result = TrainResult(self.out_dir, self.ckpt_path, self.step, 0)
         B = cfg.optim.batch_size
         val_every = cfg.logging.val_every
-        bar = tqdm(total=self.total_steps, initial=self.step, disable=not (info.is_main and self.progress),
-                   desc=f"train {self.stage}", dynamic_ncols=True)
+        # with a time budget the bar counts seconds of the budget (the step total would be an epoch count that the
+        # budget cuts short); otherwise steps
+        timed = bool(self.time_budget_s)
+        bar = tqdm(total=int(math.ceil(self.time_budget_s)) if timed else self.total_steps,
+                   initial=0 if timed else self.step, unit="s" if timed else "it",
+                   disable=not (info.is_main and self.progress), dynamic_ncols=True,
+                   desc=f"train {self.stage}" + (f" ({self.time_budget_s:.0f} s budget)" if timed else ""))
         window: list[float] = []
         last_log = time.time()
         self.module.train()
@@ -360,10 +365,13 @@ class Trainer:
                     loss_value, grad_norm, terms = self._train_step(batch)
                     self.step += 1
                     result.losses.append(loss_value)
-                    bar.update(1)
+                    if timed:
+                        bar.n = min(int(time.time() - t0), bar.total)
+                        bar.set_postfix(step=self.step, refresh=False)
+                    bar.update(0 if timed else 1)
                     if math.isfinite(loss_value):
                         window.append(loss_value)
-                        bar.set_postfix(loss=f"{loss_value:.4f}", skipped=self.nan_skipped)
+                        bar.set_postfix(step=self.step, loss=f"{loss_value:.4f}", skipped=self.nan_skipped)
                     if self.step % cfg.logging.log_every == 0 or self.step == self.total_steps:
                         now = time.time()
                         row = {"split": "train", "step": self.step, "epoch": epoch, "loss": loss_value,
@@ -488,8 +496,14 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
             raise UserError(f"{out_dir} already holds a run ({ckpt_path}); pass --resume to continue it or choose "
                             f"another --out")
         cache_dir = Path(cache_dir)
-        cache_mod.check_manifest(cache_dir)
+        manifest = cache_mod.check_manifest(cache_dir)
+        stored = manifest.get("dataroot")
+        if dataroot is None and stored and Path(stored).is_dir():
+            dataroot = stored  # used only when the images are not cached (logged below)
         train_set = build_dataset(cache_dir, cfg, "train", stage, dataroot)
+        if getattr(train_set, "images", None) == "dataroot" and str(dataroot) == str(stored):
+            log.info("images are not cached in %s: reading them from the dataroot it was made from, %s", cache_dir,
+                     stored)
         if len(train_set) == 0:
             raise UserError(f"the train split of {cache_dir} has no samples; check the cache or the split")
         try:

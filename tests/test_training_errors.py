@@ -127,3 +127,22 @@ def test_predict_unknown_scene(capsys, synth_cache, tmp_path):
     code, err = run_cli(capsys, "predict", "--checkpoint", ck, "--cache", synth_cache.cache_dir, "--scene",
                         "scene-9999", "--out", tmp_path / "p")
     assert_one_error(code, err, "scene-9999")
+
+
+def test_train_reads_uncached_images_from_the_manifest_dataroot(synth_cache, tmp_path, caplog):
+    """The cache holds JPEGs at 64x128 only: at 56x128 the images must come from a dataroot, and with none given
+    train takes the one the cache was made from (recorded in its manifest) and says so."""
+    import logging
+
+    from stp3.data import cache as cache_mod
+    from stp3.training import train
+
+    stored = cache_mod.read_manifest(synth_cache.cache_dir)["dataroot"]
+    assert stored == str(synth_cache.synth.dataroot.resolve())
+    cfg = load_config("tiny", ["image.final_dim=[56,128]"])
+    with caplog.at_level(logging.INFO, logger="stp3.training"):
+        res = train(synth_cache.cache_dir, cfg, "perception", tmp_path / "run", max_steps=1, progress=False,
+                    device="cpu")
+    assert res.step == 1
+    assert any("reading them from the dataroot it was made from" in r.getMessage() and stored in r.getMessage()
+               for r in caplog.records)

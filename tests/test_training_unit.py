@@ -270,3 +270,18 @@ def test_training_loader_workers_run_the_worker_initialiser(tmp_path):
         assert {int(p) for b in tr.train_loader for p in b["pid"]} <= pids
     finally:
         cv2.setNumThreads(before)
+
+
+def test_every_run_writes_tensorboard_events(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    toy_trainer(tmp_path, toy_cfg(), max_steps=3).fit()
+    events = list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    assert len(events) == 1
+    acc = EventAccumulator(str(events[0]))
+    acc.Reload()
+    # one train/loss scalar per logged step (logging.log_every=1), equal to the metrics.jsonl rows
+    rows = [r for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"]
+    scalars = acc.Scalars("train/loss")
+    assert [s.step for s in scalars] == [1, 2, 3] == [r["step"] for r in rows]
+    assert [s.value for s in scalars] == pytest.approx([r["loss"] for r in rows], rel=1e-6)
