@@ -63,7 +63,7 @@ def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
 def frame_picture(batch: dict, out: dict, b: int, cfg, n_sampled: int = 60) -> np.ndarray:
     """Compose the picture of sample ``b`` of a batch (shapes: stp3/data/dataset.py, stp3/models/stp3.py).
 
-    Returns RGB uint8 (H, W, 3): camera mosaic | GT BEV | predicted BEV | cost map.
+    Returns RGB uint8 (H, W, 3): camera mosaic | GT BEV | predicted BEV | cost map, over a legend strip.
     """
     R = cfg.time.receptive_field
     xb, yb = cfg.bev.x_bound, cfg.bev.y_bound
@@ -112,9 +112,12 @@ def frame_picture(batch: dict, out: dict, b: int, cfg, n_sampled: int = 60) -> n
         S_out = out["costvolume"].shape[1]
         t = min(R, S_out - 1)  # first future frame (present when the stage predicts none)
         panels.append(viz.overlay_cost(out["costvolume"][b, t].detach().float().cpu().numpy(),
-                                       title=f"learned cost t+{t - R + 1}"))
+                                       title=f"learned cost t+{t - R + 1}", x_bound=xb, y_bound=yb, ego_size=ego))
     H = gt_panel.shape[0]
-    return viz.hstack_panels([viz.fit_height(mosaic, H)] + panels)
+    top = viz.hstack_panels([viz.fit_height(mosaic, H)] + panels)
+    names = ["drivable", "lane", "vehicle_now", "vehicle_future", "pedestrian_now", "pedestrian_future", "ego",
+             "gt"] + [n for n in ("sampled", "selected", "refined") if n in trajs]
+    return np.concatenate([top, viz.legend(top.shape[1], names)], 0)
 
 
 def frame_record(batch: dict, out: dict, b: int, cfg) -> dict:

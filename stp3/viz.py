@@ -31,6 +31,14 @@ COLORS = {
     "refined": (220, 0, 160),
     "gt": (0, 170, 0),
 }
+LABELS = {  # legend text of each colour
+    "drivable": "drivable area", "lane": "lane divider", "vehicle_now": "vehicle (now)",
+    "vehicle_future": "vehicle (future)", "pedestrian_now": "pedestrian (now)",
+    "pedestrian_future": "pedestrian (future)", "ego": "ego car (arrow: heading)", "gt": "expert (GT) trajectory",
+    "sampled": "sampled trajectories", "selected": "selected (lowest cost)", "refined": "refined (planned)",
+}
+BEV_PANEL_PX = 512  # BEV panels are upscaled to about this many pixels on their long side
+FONT = 0.5  # cv2.FONT_HERSHEY_SIMPLEX scale of titles and labels
 
 
 # ---------------------------------------------------------------------------------------------- BEV
@@ -70,21 +78,63 @@ def cost_to_rgb(cost: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap(u8, cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
 
 
+def panel_scale(X: int, Y: int) -> int:
+    """Integer upscaling of an (X, Y) BEV grid to about BEV_PANEL_PX pixels on its long side."""
+    return max(1, int(round(BEV_PANEL_PX / max(X, Y))))
+
+
+def draw_ego(img: np.ndarray, x_bound: Sequence[float], y_bound: Sequence[float], scale: float,
+             ego_size: tuple[float, float, float]) -> None:
+    """The ego footprint (filled, outlined) at the origin with a heading arrow, into a BEV panel (H, W, 3).
+
+    ego_size: (length, width, rear_axle_to_center) m; the frame origin is the rear axle."""
+    import cv2
+
+    length, width, ahead = ego_size
+    front, back = ahead + length / 2, ahead - length / 2
+    corners = np.array([[front, width / 2], [front, -width / 2], [back, -width / 2], [back, width / 2]])
+    pts = np.round(metric_to_display(corners, x_bound, y_bound, scale)).astype(np.int32)
+    cv2.fillPoly(img, [pts], COLORS["ego"])
+    cv2.polylines(img, [pts], True, (0, 0, 0), 1, cv2.LINE_AA)
+    # heading: an arrow from the footprint centre to a car length ahead of its front
+    a, b = metric_to_display(np.array([[ahead, 0.0], [front + length, 0.0]]), x_bound, y_bound, scale)
+    cv2.arrowedLine(img, tuple(int(v) for v in np.round(a)), tuple(int(v) for v in np.round(b)), (0, 0, 0), 2,
+                    cv2.LINE_AA, tipLength=0.35)
+
+
+def draw_scale_bar(img: np.ndarray, metres_per_pixel: float) -> None:
+    """A metric scale bar (a round length, about a fifth of the panel width) in the bottom-left corner."""
+    import cv2
+
+    H, W = img.shape[:2]
+    target = W / 5 * metres_per_pixel
+    length = max((v for v in (1, 2, 5, 10, 20, 50, 100) if v <= target), default=1)
+    px = int(round(length / metres_per_pixel))
+    x0, y0 = 10, H - 12
+    cv2.rectangle(img, (x0 - 5, y0 - 22), (x0 + px + 5, y0 + 6), (255, 255, 255), -1)
+    cv2.line(img, (x0, y0), (x0 + px, y0), (0, 0, 0), 3)
+    for x in (x0, x0 + px):
+        cv2.line(img, (x, y0 - 5), (x, y0 + 4), (0, 0, 0), 2)
+    cv2.putText(img, f"{length} m", (x0, y0 - 8), cv2.FONT_HERSHEY_SIMPLEX, FONT, (0, 0, 0), 1, cv2.LINE_AA)
+
+
 def render_bev(x_bound: Sequence[float], y_bound: Sequence[float], *, drivable: Optional[np.ndarray] = None,
                lane: Optional[np.ndarray] = None, vehicles: Optional[np.ndarray] = None,
                pedestrians: Optional[np.ndarray] = None, trajectories: Optional[dict] = None,
-               ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44), scale: int = 4,
+               ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44), scale: Optional[int] = None,
                title: Optional[str] = None) -> np.ndarray:
-    """One BEV panel, RGB uint8 (X * scale, Y * scale, 3), forward up.
+    """One BEV panel, RGB uint8 (X * scale, Y * scale, 3), forward up, with the ego car and a scale bar.
 
     drivable, lane: (X, Y) {0, 1}. vehicles, pedestrians: (S', X, Y) {0, 1} with index 0 = now and the rest the
     future (drawn lighter, behind). trajectories: name -> (T, 3) or (K, T, 3) metric (x, y, yaw) arrays; known
     names (sampled, selected, refined, gt) get their colours. ego_size: (length, width, rear_axle_to_center).
+    scale: pixels per cell (None: :func:`panel_scale`).
     """
     import cv2
 
     X = int(round((x_bound[1] - x_bound[0]) / x_bound[2]))
     Y = int(round((y_bound[1] - y_bound[0]) / y_bound[2]))
+    scale = scale or panel_scale(X, Y)
     img = np.full((X, Y, 3), COLORS["background"], dtype=np.uint8)
     if drivable is not None:
         _paint(img, bev_to_display(drivable > 0), COLORS["drivable"])
@@ -101,12 +151,7 @@ def render_bev(x_bound: Sequence[float], y_bound: Sequence[float], *, drivable: 
             _paint(img, bev_to_display(arr[1:].max(0) > 0), COLORS[fut_c], 0.8)
         _paint(img, bev_to_display(arr[0] > 0), COLORS[now_c])
     img = cv2.resize(img, (Y * scale, X * scale), interpolation=cv2.INTER_NEAREST)
-    # ego footprint at the origin, heading up
-    length, width, ahead = ego_size
-    corners = np.array([[ahead + length / 2, width / 2], [ahead + length / 2, -width / 2],
-                        [ahead - length / 2, -width / 2], [ahead - length / 2, width / 2]])
-    pts = np.round(metric_to_display(corners, x_bound, y_bound, scale)).astype(np.int32)
-    cv2.fillPoly(img, [pts], COLORS["ego"])
+    draw_ego(img, x_bound, y_bound, scale, ego_size)
     for name, traj in (trajectories or {}).items():
         if traj is None:
             continue
@@ -121,19 +166,36 @@ def render_bev(x_bound: Sequence[float], y_bound: Sequence[float], *, drivable: 
         cv2.polylines(img, list(px), False, color, thick, cv2.LINE_AA)
         if name != "sampled":
             for p in px.reshape(-1, 2)[1:]:
-                cv2.circle(img, (int(p[0]), int(p[1])), 2, color, -1)
+                cv2.circle(img, (int(p[0]), int(p[1])), 3, color, -1)
+    draw_scale_bar(img, x_bound[2] / scale)
+    cv2.rectangle(img, (0, 0), (img.shape[1] - 1, img.shape[0] - 1), (160, 160, 160), 1)  # panel edge on white
     if title:
         _put_title(img, title)
     return img
 
 
-def overlay_cost(cost: np.ndarray, scale: int = 4, title: Optional[str] = None) -> np.ndarray:
-    """Learned cost map (X, Y) -> RGB uint8 (X * scale, Y * scale, 3) panel, forward up."""
+def overlay_cost(cost: np.ndarray, scale: Optional[int] = None, title: Optional[str] = None,
+                 x_bound: Optional[Sequence[float]] = None, y_bound: Optional[Sequence[float]] = None,
+                 ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44)) -> np.ndarray:
+    """Learned cost map (X, Y) -> RGB uint8 (X * scale, Y * scale, 3) panel, forward up, with a low -> high colour
+    key; with the grid's ``x_bound`` / ``y_bound`` also the ego car and a scale bar."""
     import cv2
 
     rgb = bev_to_display(cost_to_rgb(cost))
     X, Y = rgb.shape[:2]
+    scale = scale or panel_scale(X, Y)
     img = cv2.resize(np.ascontiguousarray(rgb), (Y * scale, X * scale), interpolation=cv2.INTER_NEAREST)
+    if x_bound is not None and y_bound is not None:
+        draw_ego(img, x_bound, y_bound, scale, ego_size)
+        draw_scale_bar(img, x_bound[2] / scale)
+    # colour key (2nd-98th percentile of this map)
+    ramp = cost_to_rgb(np.linspace(0, 1, 128)[None].repeat(10, 0))
+    W = img.shape[1]
+    x0, y0 = W - 128 - 12, img.shape[0] - 34
+    cv2.rectangle(img, (x0 - 6, y0 - 20), (W - 6, y0 + 16), (255, 255, 255), -1)
+    img[y0:y0 + 10, x0:x0 + 128] = ramp
+    cv2.putText(img, "low", (x0, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "high cost", (x0 + 60, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
         _put_title(img, title)
     return img
@@ -142,7 +204,45 @@ def overlay_cost(cost: np.ndarray, scale: int = 4, title: Optional[str] = None) 
 def _put_title(img: np.ndarray, text: str) -> None:
     import cv2
 
-    cv2.putText(img, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    (w, h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, FONT + 0.1, 1)
+    cv2.rectangle(img, (0, 0), (w + 10, h + 12), (255, 255, 255), -1)
+    cv2.putText(img, text, (5, h + 6), cv2.FONT_HERSHEY_SIMPLEX, FONT + 0.1, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def legend(width: int, names: Sequence[str]) -> np.ndarray:
+    """A legend strip RGB uint8 (h, width, 3): a swatch (layers) or a line (trajectories) per COLORS name, with
+    its LABELS text, wrapped onto as many rows as needed."""
+    import cv2
+
+    lines = {"gt", "sampled", "selected", "refined"}
+    items = []
+    for n in names:
+        (tw, _), _ = cv2.getTextSize(LABELS.get(n, n), cv2.FONT_HERSHEY_SIMPLEX, FONT, 1)
+        items.append((n, 30 + tw + 24))
+    rows, row, used = [], [], 10
+    for n, w in items:
+        if row and used + w > width:
+            rows.append(row)
+            row, used = [], 10
+        row.append(n)
+        used += w
+    rows.append(row)
+    row_h = 26
+    img = np.full((row_h * len(rows) + 8, width, 3), 255, dtype=np.uint8)
+    for r, names_r in enumerate(rows):
+        x, yc = 10, 4 + r * row_h + row_h // 2
+        for n in names_r:
+            c = COLORS.get(n, (0, 0, 0))
+            if n in lines:
+                cv2.line(img, (x, yc), (x + 22, yc), c, 1 if n == "sampled" else 3, cv2.LINE_AA)
+            else:
+                cv2.rectangle(img, (x, yc - 8), (x + 22, yc + 8), c, -1)
+                cv2.rectangle(img, (x, yc - 8), (x + 22, yc + 8), (90, 90, 90), 1)
+            label = LABELS.get(n, n)
+            cv2.putText(img, label, (x + 30, yc + 5), cv2.FONT_HERSHEY_SIMPLEX, FONT, (0, 0, 0), 1, cv2.LINE_AA)
+            (tw, _), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, FONT, 1)
+            x += 30 + tw + 24
+    return img
 
 
 # ---------------------------------------------------------------------------------------------- cameras
@@ -193,7 +293,7 @@ def camera_grid(images: Sequence[np.ndarray], names: Sequence[str]) -> np.ndarra
     for img, name in zip(images, names):
         tile = np.ascontiguousarray(img[:, ::-1] if name.startswith("CAM_BACK") else img)
         cv2.putText(tile, name.replace("CAM_", ""), (3, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 0), 1,
-                    cv2.LINE_AA)
+                    cv2.LINE_AA)  # drawn at the tile's own resolution; the mosaic is scaled up afterwards
         tiles.append(tile)
     while len(tiles) % 3:
         tiles.append(np.zeros_like(tiles[0]))
