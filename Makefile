@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-all demo lint bench clean
+.PHONY: install test test-all demo lint format format-check check bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,8 +22,19 @@ test-all: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m stp3cli demo --out demo_out
 
+SRC := stp3 stp3cli data_tools benchmarks tests
+
 lint: $(STAMP)
-	$(BIN)/ruff check stp3 stp3cli data_tools benchmarks tests
+	$(BIN)/ruff check $(SRC)
+
+format: $(STAMP)
+	$(BIN)/ruff format $(SRC)
+
+format-check: $(STAMP)
+	$(BIN)/ruff format --check $(SRC)
+
+# what .ci/run runs: lint, formatting, tests
+check: lint format-check test
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/data.py

@@ -1,4 +1,4 @@
-"""Frames, poses, egomotion, the BEV grid and camera intrinsics (DESIGN.md: one convention everywhere).
+"""Frames, poses, egomotion, the BEV grid and camera intrinsics (docs/design.md: one convention everywhere).
 
 Conventions:
 - quaternions are (w, x, y, z) as in nuScenes; 4x4 matrices map points of the child frame into the parent frame
@@ -143,7 +143,7 @@ def pose_vec_to_matrix(v):
 
 @dataclass(frozen=True)
 class BEVGrid:
-    """The BEV grid of DESIGN.md: x_bound, y_bound, z_bound are [min, max, resolution]."""
+    """The BEV grid of docs/design.md: x_bound, y_bound, z_bound are [min, max, resolution]."""
 
     x_bound: tuple
     y_bound: tuple
@@ -268,7 +268,7 @@ COMMAND_NAMES = ("LEFT", "FORWARD", "RIGHT")
 
 
 def command_from_trajectory(final_y: float, threshold: float = 2.0) -> int:
-    """DESIGN.md's rule on the lateral offset y (m) of the last valid GT point: >= 2 LEFT, <= -2 RIGHT."""
+    """docs/design.md's rule on the lateral offset y (m) of the last valid GT point: >= 2 LEFT, <= -2 RIGHT."""
     if final_y >= threshold:
         return LEFT
     if final_y <= -threshold:

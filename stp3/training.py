@@ -1,25 +1,21 @@
 """The training loop: single process or torchrun DDP, checkpoints, exact resume, logs.
 
-Stages (``stage``): ``perception`` -> ``prediction`` -> ``planning`` (ST-P3's schedule, each usually initialised
-from the previous stage's checkpoint with ``init``) and ``ego-mlp`` (the ego-status baseline of
-:mod:`stp3.models.baselines`).
+What a stage is (future frames, windows, images, model and loss, learning-rate factor, skipped losses) comes from
+the stage registry, :mod:`stp3.stages`; the checkpoint format from :mod:`stp3.checkpoint`; ranks, reductions and
+the data order from :mod:`stp3.distributed`; the loaders from :func:`stp3.data.dataset.make_dataloader`.
 
 Run folder layout (``out_dir``)::
 
     config.yaml              resolved config
     metrics.jsonl            one JSON object per line: {"split": "train"|"val", "step", "epoch", "loss", ...}
-    checkpoints/last.pt      latest checkpoint (atomic: written to last.pt.tmp, then renamed)
+    checkpoints/last.pt      latest checkpoint (atomic: stp3.files.atomic_write); format in stp3.checkpoint
     loss_curve.png           train (and val) loss per step, written when the run ends
-    tb/                      TensorBoard events, only when tensorboard is importable
+    tb/                      TensorBoard events: the metrics.jsonl rows as scalars
 
-A checkpoint is a dict of tensors and plain containers only (loadable with ``torch.load(weights_only=True)``):
-``model``, ``loss`` (learnable loss weights), ``optimizer``, ``scaler``, ``step``, ``epoch``, ``batch_in_epoch``,
-``nan_skipped``, ``stage``, ``world_size``, ``rng`` (one entry per rank: torch, cuda, numpy, python states),
-``config`` (``stp3.config.config_to_dict``) and ``finished``.
-
-Exact resume: the data order is a pure function of (seed, epoch) (:class:`EpochSampler`), the position inside the
-epoch is restored by skipping the batches already seen, every RNG is restored per rank, and validation runs under
-saved-and-restored RNG states, so a resumed run produces the same losses as an uninterrupted one.
+Exact resume: the data order is a pure function of (seed, epoch) (:class:`stp3.distributed.EpochSampler`), the
+position inside the epoch is restored by skipping the batches already seen, every RNG is restored per rank, and
+validation runs under saved-and-restored RNG states, so a resumed run produces the same losses as an uninterrupted
+one.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Display orientation is decided here and only here: BEV panels show the ego heading *up* and the ego's left on the
 *left*, i.e. display row = X - 1 - i (axis -2, x forward) and display column = Y - 1 - j (axis -1, y left).
-Every array that enters is in the DESIGN.md convention; images that leave are RGB uint8 (H, W, 3).
+Every array that enters is in the docs/design.md convention; images that leave are RGB uint8 (H, W, 3).
 """
 
 from __future__ import annotations
@@ -285,7 +285,7 @@ def draw_trajectory_on_camera(image: np.ndarray, trajectory: np.ndarray, intrins
 
 
 def camera_grid(images: Sequence[np.ndarray], names: Sequence[str]) -> np.ndarray:
-    """Six RGB uint8 (H, W, 3) camera images (DESIGN.md order) -> a 2 x 3 mosaic (front row on top, back row
+    """Six RGB uint8 (H, W, 3) camera images (docs/design.md order) -> a 2 x 3 mosaic (front row on top, back row
     below, each back image mirrored so that left stays left as seen from above)."""
     import cv2
 

@@ -1,4 +1,4 @@
-"""Geometry against hand-computed cases (DESIGN.md frames)."""
+"""Geometry against hand-computed cases (docs/design.md frames)."""
 
 import numpy as np
 import pytest

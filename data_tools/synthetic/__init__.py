@@ -43,7 +43,7 @@ Truth (``WorldSummary``)::
                                  channel (list, or dict keyed by channel name)
     summary.lidar(scene, t, ego_pose) -> points (P, 5) float32 LiDAR frame (x, y, z, intensity, ring), ids (P,)
 
-Frames (DESIGN.md): world x east, y north, z up, map origin at the canvas' south-west corner; ego_pose = rear
+Frames (docs/design.md): world x east, y north, z up, map origin at the canvas' south-west corner; ego_pose = rear
 axle, yaw only, z = 0; calibrated_sensor = sensor -> ego (cameras: z forward, x right, y down; LIDAR_TOP at 1.84 m
 with yaw -90 degrees like nuScenes, x to the ego's right). Camera sample_data fire 5-45 ms around the LiDAR
 keyframe (as the LiDAR sweeps past them), each with its own ego_pose. Annotations: agents within 75 m seen by

@@ -2,7 +2,7 @@
 offset / flow, and depth-bin targets from sparse LiDAR points.
 
 All BEV arrays are (..., X, Y) on a :class:`stp3.geometry.BEVGrid`; "cells" means grid index units
-(axis -2 = x, axis -1 = y), as in DESIGN.md.
+(axis -2 = x, axis -1 = y), as in docs/design.md.
 """
 
 from __future__ import annotations

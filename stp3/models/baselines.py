@@ -4,7 +4,7 @@
   (``stp3 train --stage ego-mlp``).
 The constant-velocity / constant-motion baselines need no training and live in stp3.metrics.planning.
 
-Trajectories are in the DESIGN.md convention: (x, y, yaw) of the future rear-axle poses in the present
+Trajectories are in the docs/design.md convention: (x, y, yaw) of the future rear-axle poses in the present
 ego frame at dt, 2 dt, ..., T dt.
 """
 

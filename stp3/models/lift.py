@@ -8,7 +8,7 @@ so a depth d lands in bin floor((d - d_min) / step), the same rule as the pseudo
 
 Egocentric alignment: every frame's points are carried into the present ego frame (index R-1) by the chained
 egomotion before pooling: T_{t -> R-1} = E_{R-2} ... E_{t}, with E_t = future_egomotion[:, t] mapping frame t into
-t+1 (DESIGN.md). BEV maps are never warped.
+t+1 (docs/design.md). BEV maps are never warped.
 
 BEV pooling (sum over the points of a cell, all heights) is the sparse product
 ``bev[cell] = sum_p depth_prob[p] * feature[pixel(p)]`` with a (cells x pixels) CSR matrix of depth

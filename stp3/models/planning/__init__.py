@@ -5,7 +5,7 @@ Public interface (others code against it)::
     from stp3.models.planning import Planner, planning_loss, sample_trajectories, TrajectoryCost
 
 ``Planner(cfg)`` (nn.Module). ``forward(occupancy, drivable, lane_divider, cost_volume, speed, curvature, command,
-front_feature, gt_trajectory=None, gt_mask=None) -> dict``. Inputs, all in the present ego frame (DESIGN.md:
+front_feature, gt_trajectory=None, gt_mask=None) -> dict``. Inputs, all in the present ego frame (docs/design.md:
 x forward, y left, BEV axis -2 = x, axis -1 = y, cell i = floor((x - x_min) / res)), T = cfg.planning.horizon,
 (X, Y) = cfg.bev_size:
 

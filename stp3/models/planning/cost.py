@@ -3,7 +3,7 @@
 Every term is returned per step, weighted by ``cfg.planning.cost`` (CostWeights), as (B, K, T); a trajectory's
 cost is the sum over its (valid) steps. Maps are read at a fixed set of sample points per pose (a grid of cell
 midpoints inside the rotated ego rectangle, spacing half a BEV cell) by gathering the cell that contains each
-point (cell i = floor((x - x_min) / res), DESIGN.md). Area terms are integrals over the rectangle in m^2 (mean of
+point (cell i = floor((x - x_min) / res), docs/design.md). Area terms are integrals over the rectangle in m^2 (mean of
 the map over the points times the rectangle's area), so that their scale does not depend on the BEV resolution.
 
 Terms (sign and monotonicity, all per step t = 1..T):

@@ -1,6 +1,6 @@
 """ST-P3's trajectory set: straight lines, circles and clothoids from the current speed and curvature.
 
-Every trajectory is integrated with the kinematic (bicycle / unicycle-with-curvature) model in the DESIGN.md frame:
+Every trajectory is integrated with the kinematic (bicycle / unicycle-with-curvature) model in the docs/design.md frame:
 it starts at the rear axle (0, 0, 0) of the present ego frame, x forward, y left, yaw counter-clockwise from x, and
 is returned at t = dt, 2 dt, ..., T dt as (x, y, yaw).
 
@@ -17,7 +17,7 @@ current curvature is kept as the clothoid's start (clamped to max_curvature). Th
 the pool and always selected first: the constant-speed straight line, the constant-speed circle of the current
 curvature, and the full-brake straight line.
 
-A pool of candidates is split into LEFT / FORWARD / RIGHT by the DESIGN.md command rule on each candidate's final
+A pool of candidates is split into LEFT / FORWARD / RIGHT by the docs/design.md command rule on each candidate's final
 lateral offset y (``planning.command_threshold``), and K = n_samples // 3 are kept per group in a fixed, seeded
 priority order (anchors first). Where a group has fewer than K members its members are repeated; where it has none
 (e.g. at standstill with a small max_acceleration) it is filled with stop trajectories (all poses (0, 0, 0)),
@@ -112,7 +112,7 @@ def integrate_candidates(speed: torch.Tensor, curvature: torch.Tensor, params: S
 
 
 def command_groups(final_y: torch.Tensor, threshold: float) -> torch.Tensor:
-    """DESIGN.md's command rule, vectorized: final_y (...,) m -> (...,) long LEFT 0 / FORWARD 1 / RIGHT 2."""
+    """docs/design.md's command rule, vectorized: final_y (...,) m -> (...,) long LEFT 0 / FORWARD 1 / RIGHT 2."""
     g = torch.full_like(final_y, FORWARD, dtype=torch.long)
     g = torch.where(final_y >= threshold, torch.full_like(g, LEFT), g)
     return torch.where(final_y <= -threshold, torch.full_like(g, RIGHT), g)
