@@ -16,11 +16,15 @@ import copy
 import dataclasses
 import hashlib
 import json
+import math
+import os
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, List, Optional
 
+import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -259,20 +263,70 @@ def _format_error(err: OmegaConfBaseException) -> str:
     return f"config: {msg}"
 
 
+# A resolver call ``${name:...}`` (``oc.env``, ``oc.decode``, ...), possibly nested. Resolvers reach outside the
+# config (the environment above all): a shared YAML or a --set could copy secrets into config.yaml and checkpoints,
+# so they are refused everywhere; plain references to other keys (``${bev.x_bound}``) stay allowed.
+_RESOLVER = re.compile(r"\$\{\s*[A-Za-z_][\w.]*\s*:")
+
+
+def _refuse_resolvers(data, where: str, prefix: str = "") -> None:
+    """ConfigError naming the first key of ``data`` (plain dicts / lists / scalars) whose value calls a resolver."""
+    if isinstance(data, dict):
+        for k, v in data.items():
+            _refuse_resolvers(v, where, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(data, (list, tuple)):
+        for v in data:
+            _refuse_resolvers(v, where, prefix)
+    elif isinstance(data, str) and _RESOLVER.search(data):
+        raise ConfigError(f"config key '{prefix or '?'}' in {where}: interpolation with a resolver (e.g. "
+                          "${oc.env:VAR}) is not allowed; write the value itself")
+
+
+def _looks_like_path(arg: str) -> bool:
+    """A --config argument with a suffix or a folder separator is a file; anything else may name a preset."""
+    return Path(arg).suffix != "" or "/" in arg or os.sep in arg
+
+
+_YAML_KINDS = {yaml.SequenceNode: "a list", yaml.ScalarNode: "text"}
+
+
+def _load_file(path: Path):
+    """One YAML file -> DictConfig; ConfigError naming the file when it is not a YAML mapping of sections."""
+    if path.is_dir():
+        raise ConfigError(f"config {path} is a folder; pass a YAML file or a preset name ({', '.join(preset_names())})")
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        text = path.read_text(encoding="utf-8")
+        # compose (no construction, aliases not expanded) tells a mapping from a list or plain text cheaply
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {path} is not a text (YAML) file") from None
+    except yaml.YAMLError as e:  # yaml errors carry positions; keep the first line
+        raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if root is not None and not isinstance(root, yaml.MappingNode):
+        kind = _YAML_KINDS.get(type(root), "not a mapping")
+        if isinstance(root, yaml.ScalarNode) and re.fullmatch(r"[-+0-9.eE_]+|\.inf|\.nan", root.value.strip()):
+            kind = "a number"
+        raise ConfigError(f"config file {path} is {kind}, not a YAML mapping of sections (bev:, image:, optim:, ...)")
+    try:
+        src = OmegaConf.load(path)
+    except Exception as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    _refuse_resolvers(OmegaConf.to_container(src, resolve=False), f"config file {path}")
+    return src
+
+
 def _read_source(name_or_file: str):
-    path = Path(name_or_file)
-    if path.suffix in (".yaml", ".yml") or path.exists():
-        if not path.is_file():
-            raise ConfigError(f"config file not found: {path}")
-        try:
-            return OmegaConf.load(path)
-        except Exception as e:  # yaml errors carry positions; keep the first line
-            raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
     names = preset_names()
-    if name_or_file not in names:
-        raise ConfigError(f"unknown config preset '{name_or_file}' (presets: {', '.join(names)}; or pass a YAML file)")
-    text = resources.files("stp3.configs").joinpath(f"{name_or_file}.yaml").read_text()
-    return OmegaConf.create(text)
+    # presets win over a file or folder of the same name in the working directory (a run folder named `paper`)
+    if name_or_file in names and not _looks_like_path(name_or_file):
+        text = resources.files("stp3.configs").joinpath(f"{name_or_file}.yaml").read_text()
+        return OmegaConf.create(text)
+    path = Path(name_or_file)
+    if _looks_like_path(name_or_file) or path.exists():
+        return _load_file(path)
+    raise ConfigError(f"unknown config preset '{name_or_file}' (presets: {', '.join(names)}; or pass a YAML file)")
 
 
 def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = None) -> Config:
@@ -286,7 +340,8 @@ def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = No
         for item in overrides or []:
             if "=" not in item:
                 raise ConfigError(f"override '{item}' is not of the form key=value")
-            key = item.split("=", 1)[0].strip()
+            key, value = (x.strip() for x in item.split("=", 1))
+            _refuse_resolvers(value, "--set", key)
             if OmegaConf.select(merged, key, default="__missing__") == "__missing__":
                 raise ConfigError(f"config key '{key}': unknown key")
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
@@ -297,8 +352,126 @@ def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = No
     return cfg
 
 
+# Range of every numeric key: (key, test, what it needs). Checked first by validate, so that no later check divides
+# by zero or unpacks a list of the wrong length; each failure names its key.
+MAX_BEV_CELLS = 2048  # per BEV axis: 2048^2 cells already take ~100 MB per label raster and sample
+
+
+def _pos(v):
+    return v > 0
+
+
+def _nonneg(v):
+    return v >= 0
+
+
+def _unit(v):
+    return 0 < v <= 1
+
+
+def _n(n, test):
+    return lambda v: len(v) == n and all(test(x) for x in v)
+
+
+def _bound(v):
+    return len(v) == 3 and v[1] > v[0] and v[2] > 0
+
+
+RANGES = [
+    ("bev.x_bound", _bound, "[min, max, resolution] with max > min and resolution > 0"),
+    ("bev.y_bound", _bound, "[min, max, resolution] with max > min and resolution > 0"),
+    ("bev.z_bound", _bound, "[min, max, resolution] with max > min and resolution > 0"),
+    ("image.final_dim", _n(2, _pos), "two sizes [H, W] > 0"),
+    ("image.resize_scale", _nonneg, ">= 0 (0 = fit the width)"),
+    ("image.top_crop", lambda v: v >= -1, ">= -1 (-1 = whatever remains)"),
+    ("image.mean", _n(3, lambda x: True), "three values (RGB)"),
+    ("image.std", _n(3, _pos), "three values (RGB) > 0"),
+    ("image.jpeg_quality", lambda v: 1 <= v <= 100, "in [1, 100]"),
+    ("lift.d_bound", lambda v: len(v) == 3 and v[1] > v[0] > 0 and v[2] > 0, "[min, max, step] with max > min > 0 "
+     "and step > 0"),
+    ("time.receptive_field", lambda v: v >= 1, ">= 1"),
+    ("time.n_future", _nonneg, ">= 0"),
+    ("time.dt", _pos, "> 0 (seconds)"),
+    ("model.encoder.out_channels", _pos, "> 0"),
+    ("model.encoder.downsample", _pos, "> 0"),
+    ("model.temporal.accumulation_alpha", lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("model.temporal.start_out_channels", _pos, "> 0"),
+    ("model.temporal.extra_in_channels", _nonneg, ">= 0"),
+    ("model.distribution.latent_dim", _pos, "> 0"),
+    ("model.decoder.trunk_channels", _pos, "> 0"),
+    ("model.bev_channels", _pos, "> 0"),
+    ("ego.length", _pos, "> 0 (m)"),
+    ("ego.width", _pos, "> 0 (m)"),
+    ("semantic.vehicle_weights", _n(2, _nonneg), "two class weights >= 0"),
+    ("semantic.pedestrian_weights", _n(2, _nonneg), "two class weights >= 0"),
+    ("semantic.hdmap_weights", _n(2, _nonneg), "two class weights >= 0"),
+    ("semantic.top_k_ratio", _unit, "in (0, 1]"),
+    ("semantic.future_discount", _unit, "in (0, 1]"),
+    ("instance.center_sigma", _pos, "> 0 (cells)"),
+    ("instance.ignore_index", _nonneg, ">= 0"),
+    ("planning.horizon", lambda v: v >= 1, ">= 1"),
+    ("planning.n_samples", lambda v: v >= 3, ">= 3 (one per command)"),
+    ("planning.max_acceleration", _pos, "> 0"),
+    ("planning.max_curvature", _pos, "> 0"),
+    ("planning.max_lateral_acceleration", _pos, "> 0"),
+    ("planning.gru_hidden", _pos, "> 0"),
+    ("planning.command_threshold", _nonneg, ">= 0"),
+    *[(f"planning.cost.{f.name}", _nonneg, ">= 0") for f in dataclasses.fields(CostWeights)
+      if f.name not in ("lane_sigma", "learned_clip")],
+    ("planning.cost.lane_sigma", _pos, "> 0 (m)"),
+    ("planning.cost.learned_clip", _pos, "> 0"),
+    ("depth.sweeps", lambda v: v >= 1, ">= 1"),
+    ("depth.ignore_index", lambda v: 0 <= v <= 255, "in [0, 255] (stored as uint8)"),
+    ("depth.loss_weight", _nonneg, ">= 0"),
+    ("data.min_visibility", lambda v: 1 <= v <= 4, "a nuScenes visibility level 1..4"),
+    ("data.num_workers", _nonneg, ">= 0"),
+    ("optim.lr", _pos, "> 0"),
+    ("optim.weight_decay", _nonneg, ">= 0"),
+    ("optim.grad_clip", _pos, "> 0 (inf = no clipping)"),
+    ("optim.batch_size", lambda v: v >= 1, ">= 1"),
+    ("optim.epochs", _nonneg, ">= 0"),
+    ("optim.max_steps", _nonneg, ">= 0 (0 = run optim.epochs)"),
+    ("logging.log_every", lambda v: v >= 1, ">= 1"),
+    ("logging.val_every", _nonneg, ">= 0 (0 = once per epoch)"),
+    ("logging.ckpt_every", _nonneg, ">= 0 (0 = only at the end)"),
+    ("logging.nan_patience", lambda v: v >= 1, ">= 1"),
+]
+# keys where +inf means something (no limit); every other float must be finite
+_INF_OK = {"optim.grad_clip"}
+
+
+def _get(cfg, key: str):
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _check_finite(obj, prefix: str = "") -> None:
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            _check_finite(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            _check_finite(v, prefix)
+    elif isinstance(obj, float) and not math.isfinite(obj) and not (prefix in _INF_OK and obj == math.inf):
+        raise ConfigError(f"config key '{prefix}': must be a finite number, got {obj}")
+
+
+def _check_ranges(cfg: Config) -> None:
+    _check_finite(cfg)
+    for key, test, need in RANGES:
+        v = _get(cfg, key)
+        if not test(v):
+            raise ConfigError(f"config key '{key}': must be {need}, got {v}")
+    d = cfg.model.distribution
+    if d.min_log_sigma >= d.max_log_sigma:
+        raise ConfigError(f"config key 'model.distribution.min_log_sigma': must be < model.distribution.max_log_sigma "
+                          f"({d.max_log_sigma}), got {d.min_log_sigma}")
+
+
 def validate(cfg: Config) -> None:
     """Cross-field checks that the type system cannot express."""
+    _check_ranges(cfg)
     for name in ("x_bound", "y_bound", "z_bound"):
         lo, hi, res = getattr(cfg.bev, name)
         if not (hi > lo and res > 0):
@@ -306,6 +479,9 @@ def validate(cfg: Config) -> None:
         n = (hi - lo) / res
         if abs(n - round(n)) > 1e-6:
             raise ConfigError(f"config key 'bev.{name}': (max - min) / resolution must be an integer, got {n}")
+        if name != "z_bound" and round(n) > MAX_BEV_CELLS:
+            raise ConfigError(f"config key 'bev.{name}': {round(n)} cells, at most {MAX_BEV_CELLS} per axis "
+                              "(raise the resolution value or shrink the range)")
     lo, hi, step = cfg.lift.d_bound
     if not (hi > lo > 0 and step > 0):
         raise ConfigError(f"config key 'lift.d_bound': need max > min > 0 and step > 0, got {[lo, hi, step]}")
@@ -340,6 +516,7 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
 
 def config_from_dict(data: dict[str, Any]) -> Config:
     """Inverse of :func:`config_to_dict`, validated like a file."""
+    _refuse_resolvers(data, "the stored config")
     try:
         cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(copy.deepcopy(data))))
     except OmegaConfBaseException as e:
