@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,10 @@ from typing import Any
 
 import h5py
 import numpy as np
+
+from stp3.errors import CacheError
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
@@ -167,14 +172,45 @@ def _attr(v):
     return v
 
 
-def read_attrs(path: str | Path) -> dict[str, Any]:
-    """Attributes of a scene file, JSON ones decoded."""
-    with h5py.File(path, "r") as f:
+# h5py reports a truncated or corrupt file as OSError (open, data) or RuntimeError (metadata checksums)
+H5_ERRORS = (OSError, RuntimeError)
+
+
+def unreadable(path: str | Path, err: BaseException | str) -> CacheError:
+    """The one message for a scene file that cannot be read: its name, h5py's reason, what to run."""
+    path = Path(path)
+    why = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return CacheError(f"cache file {path} cannot be read (truncated or corrupt HDF5: {why}); run "
+                      f"`stp3 preprocess --check {path.parent}` and rerun stp3 preprocess to redo it")
+
+
+def open_scene(path: str | Path) -> h5py.File:
+    """Open a scene file for reading: every reader of the cache opens through here, so that a missing, truncated
+    or corrupt file always gives the same one-line CacheError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise CacheError(f"cache file {path} is missing; rerun stp3 preprocess (the manifest lists it)")
+    try:
+        return h5py.File(path, "r")
+    except H5_ERRORS as e:
+        raise unreadable(path, e) from None
+
+
+def _decode_attrs(f: h5py.File) -> dict[str, Any]:
+    try:
         out = {k: _attr(v) for k, v in f.attrs.items()}
+    except H5_ERRORS as e:
+        raise unreadable(f.filename, e) from None
     for k in ("config", "hdmap_layers", "cameras", "image_final_dim", "skipped", "depth_bins"):
         if k in out and isinstance(out[k], str):
             out[k] = json.loads(out[k])
     return out
+
+
+def read_attrs(path: str | Path) -> dict[str, Any]:
+    """Attributes of a scene file, JSON ones decoded."""
+    with open_scene(path) as f:
+        return _decode_attrs(f)
 
 
 def is_complete(path: str | Path, config_hash: str | None = None) -> bool:
@@ -184,20 +220,34 @@ def is_complete(path: str | Path, config_hash: str | None = None) -> bool:
         return False
     try:
         attrs = read_attrs(path)
-    except OSError:
+    except CacheError:
         return False
     if attrs.get("schema_version") != SCHEMA_VERSION:
         return False
     return config_hash is None or attrs.get("config_hash") == config_hash
 
 
+def _identity(f: h5py.File) -> tuple[int, int, int, int]:
+    """(device, inode, size, mtime) of an open file: which version of the path it is."""
+    try:
+        st = os.fstat(f.id.get_vfd_handle())
+    except (OSError, TypeError, ValueError):  # a driver without a descriptor: the path is the best we have
+        st = os.stat(f.filename)
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
 class SceneReader:
     """Read access to one scene file. Small arrays (poses, calibration, box tables, indices) are loaded once;
     rasters, depth bins and JPEG bytes are read per window, the R or S frames of a window in one slice read.
 
-    Opens the HDF5 file lazily, keeps its dataset handles (an h5py name lookup costs more than a small read),
-    and reopens it after a fork (h5py handles must not cross processes). The sparse depth points are not loaded
-    (they are the largest array and the dataset uses the precomputed bins); :meth:`depth_points` reads them.
+    Keeps the HDF5 file open and its dataset handles (an h5py name lookup costs more than a small read), and
+    reopens it in another process (h5py handles must not cross processes). The reopened file must be the version
+    the index was read from: ``stp3 preprocess`` may have renamed a new file over the path meanwhile (identity:
+    inode, size, mtime). Then a forked DataLoader worker reads the old version through the descriptor it
+    inherited from this process; where there is none (a spawned worker, a closed reader) the file is refused
+    with a CacheError instead of being read against the old index. The sparse depth points are not
+    loaded (they are the largest array and the dataset uses the precomputed bins); :meth:`depth_points` reads
+    them.
     """
 
     SMALL = ["sample_token", "timestamp", "valid", "ego_pose", "future_egomotion", "speed", "curvature",
@@ -207,30 +257,73 @@ class SceneReader:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.attrs = read_attrs(self.path)
-        self._file = None
-        self._pid = None
-        self._ds: dict[str, h5py.Dataset] = {}
-        f = self._h5()
+        # attributes, index arrays and the kept handle all come from one open: one version of the file
+        f = open_scene(self.path)
+        self._file, self._pid, self._ds = f, os.getpid(), {}
+        self._ident = _identity(f)
+        try:
+            self._fd: int | None = f.id.get_vfd_handle()
+        except (TypeError, ValueError):
+            self._fd = None
+        self.attrs = _decode_attrs(f)
         self.arrays: dict[str, np.ndarray] = {}
-        for name in self.SMALL:
-            arr = f[name][()]
-            if SCHEMA[name][0] == "str":
-                arr = np.array([[_attr(x) for x in row] for row in arr] if arr.ndim == 2
-                               else [_attr(x) for x in arr], dtype=object)
-            self.arrays[name] = arr
-        self.has_jpeg = "camera/jpeg_index" in f and "camera/jpeg_data" in f
-        if self.has_jpeg:
-            self.arrays["camera/jpeg_index"] = f["camera/jpeg_index"][()]
+        try:
+            for name in self.SMALL:
+                arr = f[name][()]
+                if SCHEMA[name][0] == "str":
+                    arr = np.array([[_attr(x) for x in row] for row in arr] if arr.ndim == 2
+                                   else [_attr(x) for x in arr], dtype=object)
+                self.arrays[name] = arr
+            self.has_jpeg = "camera/jpeg_index" in f and "camera/jpeg_data" in f
+            if self.has_jpeg:
+                self.arrays["camera/jpeg_index"] = f["camera/jpeg_index"][()]
+        except KeyError as e:
+            raise CacheError(f"cache file {self.path} lacks {e}; run `stp3 preprocess --check {self.path.parent}` "
+                             "and rerun stp3 preprocess") from None
+        except H5_ERRORS as e:
+            raise unreadable(self.path, e) from None
         self.n = len(self.arrays["sample_token"])
         # boxes grouped by sample: start/stop per sample (boxes are written sorted by sample)
         si = self.arrays["boxes/sample_index"]
         self.box_start = np.searchsorted(si, np.arange(self.n), side="left")
         self.box_stop = np.searchsorted(si, np.arange(self.n), side="right")
 
+    def _reopen(self) -> h5py.File:
+        """This version of the file in a new process (see the class docstring)."""
+        f = open_scene(self.path)
+        if _identity(f) == self._ident:
+            return f
+        f.close()
+        old = self._inherited()
+        if old is not None:
+            log.warning("cache file %s was replaced while this run reads it; reading the version it started with "
+                        "(a new run will see the new one)", self.path)
+            return old
+        raise CacheError(f"cache file {self.path} changed while reading (replaced, e.g. by another stp3 preprocess, "
+                         "after this run read its index); rerun once preprocessing has finished")
+
+    def _inherited(self) -> h5py.File | None:
+        """The version we indexed through the descriptor a forked process inherited, or None when that descriptor
+        is gone or now names another file. Read through a Python file object (slower than the path, but only
+        after a replacement): HDF5 itself cannot reopen a deleted file by name."""
+        if self._fd is None:
+            return None
+        try:
+            st = os.fstat(self._fd)
+            if (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns) != self._ident:
+                return None
+            fh = os.fdopen(os.dup(self._fd), "rb")
+        except OSError:
+            return None
+        try:
+            return h5py.File(fh, "r")
+        except H5_ERRORS as e:
+            fh.close()
+            raise unreadable(self.path, e) from None
+
     def _h5(self) -> h5py.File:
         if self._file is None or self._pid != os.getpid():
-            self._file = h5py.File(self.path, "r")
+            self._file = self._reopen()
             self._pid = os.getpid()
             self._ds = {}
         return self._file
@@ -239,10 +332,22 @@ class SceneReader:
         f = self._h5()
         ds = self._ds.get(name)
         if ds is None:
-            ds = self._ds[name] = f[name]
+            try:
+                ds = self._ds[name] = f[name]
+            except KeyError:
+                raise CacheError(f"cache file {self.path} lacks dataset {name}; run `stp3 preprocess --check "
+                                 f"{self.path.parent}` and rerun stp3 preprocess") from None
         return ds
 
-    def __getstate__(self):  # picklable for DataLoader workers: drop the handles
+    def _read(self, name: str, sel) -> np.ndarray:
+        """``dataset[sel]``; a truncated or corrupt chunk becomes the one CacheError naming the file."""
+        ds = self._dataset(name)
+        try:
+            return ds[sel]
+        except H5_ERRORS as e:
+            raise unreadable(self.path, e) from None
+
+    def __getstate__(self):  # picklable for DataLoader workers: drop the handles (the descriptor number stays)
         d = dict(self.__dict__)
         d["_file"] = None
         d["_pid"] = None
@@ -251,16 +356,16 @@ class SceneReader:
 
     def hdmap(self, i: int) -> np.ndarray:
         """(L, X, Y) uint8 map layers of sample i."""
-        return self._dataset("hdmap")[i]
+        return self._read("hdmap", i)
 
     def raster(self, name: str, i: int) -> np.ndarray:
         """(X, Y) own-frame label raster ``labels/<name>`` of sample i."""
-        return self._dataset(f"labels/{name}")[i]
+        return self._read(f"labels/{name}", i)
 
     def depth_bins(self, start: int, stop: int) -> np.ndarray:
         """(stop - start, N, He, We) uint8 precomputed depth-bin targets of samples start..stop-1 (attrs
         ``depth_bins`` says for which feature size, d_bound and ignore index)."""
-        return self._dataset("depth/bins")[start:stop]
+        return self._read("depth/bins", slice(start, stop))
 
     def jpeg_bytes(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
         """Encoded JPEGs of samples start..stop-1 in one read: (data (J,) uint8, index (stop - start, N, 2)
@@ -268,7 +373,7 @@ class SceneReader:
         idx = self.arrays["camera/jpeg_index"][start:stop]
         lo = int(idx[0, 0, 0])
         hi = int(idx[-1, -1, 0] + idx[-1, -1, 1])
-        data = self._dataset("camera/jpeg_data")[lo:hi]
+        data = self._read("camera/jpeg_data", slice(lo, hi))
         return data, idx - np.array([lo, 0])
 
     def jpeg(self, i: int) -> list[np.ndarray]:
@@ -284,12 +389,13 @@ class SceneReader:
     def depth_points(self, i: int, cam: int) -> np.ndarray:
         """(P_i, 3) (u, v, d) LiDAR points of sample i in camera ``cam`` (original pixels, metres)."""
         s, c = self.arrays["depth/index"][i, cam]
-        return self._dataset("depth/uvd")[s:s + c]
+        return self._read("depth/uvd", slice(s, s + c))
 
     def close(self):
         if self._file is not None and self._pid == os.getpid():
             self._file.close()
         self._file = None
+        self._fd = None  # the number may be reused by another file now
         self._ds = {}
 
 
@@ -304,8 +410,8 @@ def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -
     for p in sorted(cache_dir.glob("*.h5")):
         if not is_complete(p):
             continue
-        a = read_attrs(p)
-        with h5py.File(p, "r") as f:
+        with open_scene(p) as f:
+            a = _decode_attrs(f)
             valid = f["valid"][()]
         scenes[a["scene_name"]] = {
             "file": p.name, "split": a["split"], "n_samples": int(len(valid)), "n_valid": int(valid.sum()),
@@ -354,9 +460,9 @@ def check_scene(path: str | Path) -> CheckResult:
     path = Path(path)
     res = CheckResult(path.name, True)
     try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        return CheckResult(path.name, False, [f"cannot open (truncated or corrupt HDF5): {str(e).splitlines()[0]}"])
+        f = open_scene(path)
+    except CacheError as e:
+        return CheckResult(path.name, False, [f"cannot open: {e}"])
     try:
         with f:
             v = _attr(f.attrs.get("schema_version"))
@@ -444,7 +550,7 @@ def check_cache(cache_dir: str | Path) -> list[CheckResult]:
 def hash_scene(path: str | Path) -> str:
     """SHA-1 over every dataset's name, shape, dtype and content (not HDF5 bytes, which hold timestamps)."""
     h = hashlib.sha1()
-    with h5py.File(path, "r") as f:
+    with open_scene(path) as f:
         names: list[str] = []
         f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
         for name in sorted(names):
