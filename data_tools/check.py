@@ -24,6 +24,27 @@ CAN_BLACKLIST = {161, 162, 163, 164, 165, 166, 167, 168, 170, 171, 172, 173, 174
                  313, 314}
 
 
+JPEG_TAIL = 1024  # bytes searched for the end-of-image marker (tolerates padding or metadata after it)
+
+
+def jpeg_problem(path) -> str | None:
+    """Why an image file is unusable by its bytes alone, or None: empty, or a JPEG (start-of-image marker FFD8)
+    without the end-of-image marker FFD9 among its last bytes, i.e. cut short. OpenCV decodes a truncated JPEG
+    with grey rows and no error, so this is what finds truncation. Files that are not JPEGs by content are left
+    to the decoder. Reads 2 + up to JPEG_TAIL bytes."""
+    with open(path, "rb") as fh:
+        head = fh.read(2)
+        size = fh.seek(0, 2)
+        fh.seek(max(0, size - JPEG_TAIL))
+        tail = fh.read()
+    if size == 0:
+        return "empty file"
+    if head == b"\xff\xd8" and b"\xff\xd9" not in tail:
+        # FFD9 cannot occur inside entropy-coded data (an FF there is followed by 00 or a restart marker)
+        return "truncated JPEG (no end-of-image marker)"
+    return None
+
+
 @dataclass
 class DatasetReport:
     """Counts of what is present and missing; ``problems`` is empty when the dataset is complete."""
@@ -88,33 +109,41 @@ def check_dataset(dataroot, version: str, verify_images: bool = False) -> Datase
 
 
 def _check_sensor_files(nusc, root: Path, rep: DatasetReport, verify_images: bool) -> None:
-    first_missing = None
+    first = {"camera": {}, "lidar": {}}  # modality -> "missing" | "broken" -> first such filename
     for sd in nusc.sample_data:
+        modality = sd["sensor_modality"]
+        if modality not in first:  # radar: not used by ST-P3
+            continue
+        d = rep.images if modality == "camera" else rep.lidar
         path = root / sd["filename"]
-        cam = sd["sensor_modality"] == "camera"
         size = path.stat().st_size if path.is_file() else -1
         if size < 0:
-            (rep.images if cam else rep.lidar)["missing"] += 1
-            first_missing = first_missing or sd["filename"]
+            d["missing"] += 1
+            first[modality].setdefault("missing", sd["filename"])
             continue
-        if cam:
+        if modality == "camera":
             broken = size == 0
             if verify_images and not broken:
                 import cv2
                 import numpy as np
 
-                broken = cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR) is None
-            rep.images["broken" if broken else "present"] += 1
-        elif sd["sensor_modality"] == "lidar":
-            if size == 0 or size % 20:  # 5 float32 per point
-                rep.lidar["broken"] += 1
-            else:
-                rep.lidar["keyframes" if sd["is_key_frame"] else "sweeps"] += 1
-    for name, d in (("camera images", rep.images), ("LiDAR files", rep.lidar)):
+                broken = jpeg_problem(path) is not None or \
+                    cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR) is None
+        else:
+            broken = size == 0 or size % 20  # 5 float32 per point
+        if broken:
+            d["broken"] += 1
+            first[modality].setdefault("broken", sd["filename"])
+        elif modality == "camera":
+            d["present"] += 1
+        else:
+            d["keyframes" if sd["is_key_frame"] else "sweeps"] += 1
+    for modality, name, d in (("camera", "camera images", rep.images), ("lidar", "LiDAR files", rep.lidar)):
         if d["missing"]:
-            rep.problems.append(f"{d['missing']} {name} missing (first: {first_missing})")
+            rep.problems.append(f"{d['missing']} {name} missing (first: {first[modality]['missing']})")
         if d["broken"]:
-            rep.problems.append(f"{d['broken']} {name} broken (empty or truncated)")
+            rep.problems.append(f"{d['broken']} {name} broken (empty or truncated; first: "
+                                f"{first[modality]['broken']})")
 
 
 def _check_maps(nusc, root: Path, rep: DatasetReport) -> None:

@@ -8,9 +8,12 @@ per-sample skipping of missing / corrupt inputs, and the final summary.
 from __future__ import annotations
 
 import copy
+import fcntl
 import logging
 import multiprocessing as mp
+import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +24,7 @@ from tqdm import tqdm
 from data_tools import depth as depth_mod
 from data_tools import labels as labels_mod
 from data_tools import nuscenes as nu
+from data_tools.check import jpeg_problem
 from stp3.config import Config, config_hash, config_to_dict
 from stp3.data import cache
 from stp3.data.dataset import (
@@ -114,7 +118,10 @@ class SceneBuilder:
         jpegs = []
         for cam in cams:
             p = self.dataroot / cam.path
-            img = read_image(p)  # full decode: a truncated JPEG must not slip through
+            why = jpeg_problem(p) if p.is_file() else None  # OpenCV decodes a truncated JPEG without a word
+            if why:
+                raise UserError(f"image {p} is unusable: {why}")
+            img = read_image(p)  # full decode: missing or undecodable files
             if img.shape[:2] != cam.size:
                 raise UserError(f"image {p} is {img.shape[1]}x{img.shape[0]}, sample_data says "
                                 f"{cam.size[1]}x{cam.size[0]}")
@@ -251,12 +258,93 @@ class SceneBuilder:
     def run_scene(self, scene: dict, split: str, on_sample=None) -> dict[str, Any]:
         out = Path(self.opts.out)
         final = cache.scene_file(out, scene["name"])
-        for stale in out.glob(f"{final.name}.tmp-*"):  # left by a killed run of this scene
-            stale.unlink(missing_ok=True)
+        remove_stale_temps(final)  # left by a killed run of this scene
         data, skipped = self.build(scene, split, on_sample)
         cache.write_scene(final, data)
         return {"scene": scene["name"], "n": len(data.arrays["sample_token"]), "skipped": len(skipped),
                 "speed_source": data.attrs["speed_source"]}
+
+
+# ---------------------------------------------------------------------------------------------- concurrency
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, another user's
+        return True
+    return True
+
+
+def remove_stale_temps(final: Path) -> list[Path]:
+    """Remove the temporary files of ``final`` whose writer is dead (a pid of this host that no longer runs);
+    keep those of live writers (a concurrent run) and of other hosts (their pid means nothing here).
+    Returns the removed paths."""
+    final = Path(final)
+    here = cache.temp_path(final, 0).name.rsplit(".tmp-", 1)[1].rpartition("-")[0]
+    removed = []
+    for tmp in final.parent.glob(f"{final.name}.tmp-*"):
+        host, pid = cache.temp_owner(tmp)
+        if pid is None or host not in (None, here) or pid == os.getpid() or _pid_alive(pid):
+            continue
+        tmp.unlink(missing_ok=True)
+        removed.append(tmp)
+    return removed
+
+
+def _held_shards(out: Path) -> list[str]:
+    """Pids of the shard runs now holding their lock in ``out`` (each shard lock has one holder, who wrote it)."""
+    pids = []
+    for p in sorted(out.glob(".preprocess-*-of-*.lock")):
+        with open(p, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                pids.append(fh.read().strip() or "unknown")
+    return pids
+
+
+def _lock(path: Path, mode: int, out: Path):
+    fh = open(path, "a+")
+    try:
+        fcntl.flock(fh, mode | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        owner = fh.read().strip()
+        fh.close()
+        if mode == fcntl.LOCK_EX and path.name == ".preprocess.lock":  # held shared: by shard runs
+            owner = ", ".join(_held_shards(out)) or owner
+        raise UserError(f"another stp3 preprocess (pid {owner or 'unknown'}) is writing {out}; wait for it to finish "
+                        "or choose another --out") from None
+    if mode == fcntl.LOCK_EX:  # the holder's pid, for the message above
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+    return fh
+
+
+@contextmanager
+def preprocess_lock(out: Path, shard: tuple[int, int] = (0, 1)):
+    """Refuse a second preprocess writing the same scenes into ``out`` (flock, released when the process ends,
+    however it ends). A whole run locks ``.preprocess.lock`` exclusively; shard k/n locks it shared (shards of
+    one folder run side by side) plus ``.preprocess-k-of-n.lock`` exclusively. Overlapping shard schemes
+    (0/2 next to 0/3) are not detected; they only redo work: temp files are per process and renames atomic."""
+    out = Path(out)
+    k, n = shard
+    held = []
+    try:
+        if n == 1:
+            held.append(_lock(out / ".preprocess.lock", fcntl.LOCK_EX, out))
+        else:
+            held.append(_lock(out / f".preprocess-{k}-of-{n}.lock", fcntl.LOCK_EX, out))
+            held.append(_lock(out / ".preprocess.lock", fcntl.LOCK_SH, out))
+        yield
+    finally:
+        for fh in held:  # not unlinked: removing a lock file races with a process about to lock it
+            fh.close()
 
 
 # ---------------------------------------------------------------------------------------------- workers
@@ -271,7 +359,6 @@ def _worker(job: tuple[dict, str]) -> dict[str, Any]:
 
 def run_preprocess(cfg: Config, opts: PreprocessOptions) -> Summary:
     """Preprocess the chosen splits / shard of a nuScenes dataroot into ``opts.out``. Returns the summary."""
-    global _BUILDER
     t0 = time.perf_counter()
     cfg = effective_config(cfg, opts)
     labels_mod.check_layers(cfg.data.hdmap_layers)
@@ -283,6 +370,12 @@ def run_preprocess(cfg: Config, opts: PreprocessOptions) -> Summary:
     scenes = scenes[k::n]
     out = Path(opts.out)
     check_writable(out)
+    with preprocess_lock(out, opts.shard):
+        return _run_locked(cfg, opts, nusc, scenes, out, t0)
+
+
+def _run_locked(cfg: Config, opts: PreprocessOptions, nusc, scenes, out: Path, t0: float) -> Summary:
+    global _BUILDER
     locations = sorted({nusc.get("log", s["log_token"])["location"] for s, _ in scenes})
     maps = {loc: nu.open_map(opts.dataroot, loc) for loc in locations} if cfg.data.hdmap_layers else \
         {loc: None for loc in locations}

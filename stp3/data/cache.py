@@ -46,8 +46,8 @@ image_resize_scale, image_top_crop, sweeps, depth_source, depth_bins (JSON), ski
 Schema 2 (from 1): JPEGs in one flat byte array with an index instead of a variable-length dataset (one read per
 window instead of one per sample), and the depth-bin targets precomputed (the sparse points are kept).
 
-A file exists under its final name only when complete: :func:`write_scene` writes ``<name>.h5.tmp-<pid>`` and
-renames it. ``manifest.json`` is rebuilt from the complete files' attributes (:func:`write_manifest`), so shards
+A file exists under its final name only when complete: :func:`write_scene` writes ``<name>.h5.tmp-<host>-<pid>``
+and renames it. ``manifest.json`` is rebuilt from the complete files' attributes (:func:`write_manifest`), so shards
 on several machines never race on it.
 """
 
@@ -57,6 +57,7 @@ import hashlib
 import json
 import logging
 import os
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -133,10 +134,29 @@ def scene_file(cache_dir: str | Path, scene_name: str) -> Path:
     return Path(cache_dir) / f"{scene_name}.h5"
 
 
-def write_scene(path: str | Path, data: SceneData) -> Path:
-    """Write one scene atomically: a temporary name, then rename. Returns the final path."""
+def _host() -> str:
+    return socket.gethostname().replace("-", "_") or "localhost"
+
+
+def temp_path(path: str | Path, pid: int | None = None) -> Path:
+    """``<name>.tmp-<host>-<pid>``: the temporary name :func:`write_scene` writes ``path`` under, so that a
+    cleanup can tell whose it is (:func:`temp_owner`)."""
     path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    return path.with_name(f"{path.name}.tmp-{_host()}-{os.getpid() if pid is None else pid}")
+
+
+def temp_owner(tmp: str | Path) -> tuple[str | None, int | None]:
+    """(host, pid) of a temporary scene file; host None for the older ``.tmp-<pid>`` names (this host), pid
+    None when the name does not parse."""
+    tail = Path(tmp).name.rsplit(".tmp-", 1)[-1]
+    host, _, pid = tail.rpartition("-")
+    return (host or None), (int(pid) if pid.isdigit() else None)
+
+
+def write_scene(path: str | Path, data: SceneData) -> Path:
+    """Write one scene atomically: a temporary name (:func:`temp_path`), then rename. Returns the final path."""
+    path = Path(path)
+    tmp = temp_path(path)
     try:
         # track_times=False keeps identical content byte-comparable across runs
         with h5py.File(tmp, "w", track_order=True) as f:
