@@ -18,20 +18,23 @@ def _fsync(path: Path) -> None:
 
 
 @contextmanager
-def atomic_write(path: str | Path, keep_suffix: bool = False) -> Iterator[Path]:
+def atomic_write(path: str | Path, keep_suffix: bool = False, tmp: str | Path | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` to write to; when the block ends without an error the temporary is
     fsynced and renamed onto ``path`` (os.replace: readers see the old file or the new one, never a part). On
     an error it is removed and the error propagates, leaving ``path`` as it was.
 
     The temporary is ``<name>.tmp-<pid>`` in the same folder (a rename never crosses file systems);
     ``keep_suffix`` appends the final suffix again (``frame.png.tmp-<pid>.png``) for writers that pick the format
-    from it (cv2.imwrite, cv2.VideoWriter, matplotlib). Usage::
+    from it (cv2.imwrite, cv2.VideoWriter, matplotlib). ``tmp`` names the temporary explicitly (the cache's
+    scene files carry host and pid so that a cleanup can tell whose a stale one is). Usage::
 
         with atomic_write(out / "metrics.json") as tmp:
             tmp.write_text(text)
     """
     path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}" + (path.suffix if keep_suffix else ""))
+    if tmp is None:
+        tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}" + (path.suffix if keep_suffix else ""))
+    tmp = Path(tmp)
     try:
         yield tmp
         _fsync(tmp)
