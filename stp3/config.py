@@ -19,11 +19,12 @@ import json
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+LABEL_CONVENTIONS = ("centre", "reference")  # data.label_convention
 CAMERAS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
 
 
@@ -111,11 +112,25 @@ class EgoConfig:
 
 
 @dataclass
+class HDMapLayerLoss:
+    weights: List[float] = field(default_factory=lambda: [1.0, 1.0])  # cross-entropy class weights [off, on]
+    top_k_ratio: float = 1.0  # share of the hardest pixels averaged; 1.0 = every pixel (plain weighted mean)
+
+
+def _reference_hdmap_losses() -> Dict[str, HDMapLayerLoss]:
+    # ST-P3 stp3/config.py SEMANTIC_SEG.HDMAP: WEIGHTS [[1, 5], [1, 1]], USE_TOP_K [True, False], TOP_K_RATIO 0.25
+    return {"lane_divider": HDMapLayerLoss([1.0, 5.0], 0.25), "drivable_area": HDMapLayerLoss([1.0, 1.0], 1.0)}
+
+
+@dataclass
 class SemanticConfig:
     vehicle_weights: List[float] = field(default_factory=lambda: [1.0, 2.0])
     pedestrian_weights: List[float] = field(default_factory=lambda: [1.0, 10.0])
+    # per map layer (a name of data.hdmap_layers): class weights and top-k share of its loss (the reference's)
+    hdmap: Dict[str, HDMapLayerLoss] = field(default_factory=_reference_hdmap_losses)
+    # class weights of the map layers that `hdmap` does not list (those use top_k_ratio below)
     hdmap_weights: List[float] = field(default_factory=lambda: [1.0, 1.0])
-    top_k_ratio: float = 0.25
+    top_k_ratio: float = 0.25  # vehicle and pedestrian losses (and unlisted map layers)
     future_discount: float = 0.95
     use_pedestrian: bool = True
 
@@ -175,8 +190,15 @@ class DepthConfig:
 @dataclass
 class DataConfig:
     hdmap_layers: List[str] = field(default_factory=lambda: ["lane_divider", "drivable_area"])
-    filter_invisible_vehicles: bool = True  # drop visibility level 1 (and future-only instances)
+    # FIERY / ST-P3's rule: in past and present frames drop every box of visibility < min_visibility (level 1),
+    # in future frames keep only instances kept in some past or present frame (targets.visibility_keep)
+    filter_invisible_vehicles: bool = True
     min_visibility: int = 2
+    # which BEV cell a box or map polygon covers: "centre" (ours) = the cells whose centres lie inside it;
+    # "reference" = ST-P3's rasterization (corners rounded to the grid points x_min + i res, cv2.fillPoly; map
+    # layers straight from get_map_mask at the grid resolution), to score models trained on its labels.
+    # Part of the cache: a cache made with one convention is refused by a config asking the other.
+    label_convention: str = "centre"
     num_workers: int = 2
     pin_memory: bool = True
     persistent_workers: bool = True
@@ -329,6 +351,16 @@ def validate(cfg: Config) -> None:
         raise ConfigError("config key 'time': receptive_field >= 1 and n_future >= 0 required")
     if cfg.planning.n_samples < 3:
         raise ConfigError("config key 'planning.n_samples': need at least 3 (one per command)")
+    if cfg.data.label_convention not in LABEL_CONVENTIONS:
+        raise ConfigError(f"config key 'data.label_convention': must be one of {', '.join(LABEL_CONVENTIONS)}, got "
+                          f"'{cfg.data.label_convention}'")
+    for layer, h in cfg.semantic.hdmap.items():
+        if len(h.weights) != 2 or min(h.weights) < 0:
+            raise ConfigError(f"config key 'semantic.hdmap.{layer}.weights': need 2 non-negative class weights, "
+                              f"got {list(h.weights)}")
+        if not 0.0 < h.top_k_ratio <= 1.0:
+            raise ConfigError(f"config key 'semantic.hdmap.{layer}.top_k_ratio': must be in (0, 1], got "
+                              f"{h.top_k_ratio}")
     if cfg.planning.front_camera not in cfg.image.cameras:
         raise ConfigError(f"config key 'planning.front_camera': '{cfg.planning.front_camera}' is not in image.cameras")
 

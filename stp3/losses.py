@@ -10,8 +10,11 @@ Terms (targets as in stp3/data/dataset.py; S' = R + F_m, the output frames; targ
 - segmentation, pedestrian: top-k cross-entropy: per-pixel cross-entropy with class weights
   (``semantic.vehicle_weights`` / ``pedestrian_weights``), the largest ``semantic.top_k_ratio`` of the pixels of
   every (sample, frame), averaged (the BEV is mostly background);
-- hdmap_<layer> per layer of ``data.hdmap_layers``: top-k cross-entropy for lane layers, plain cross-entropy for
-  drivable_area (weights ``semantic.hdmap_weights``);
+- hdmap_<layer> per layer of ``data.hdmap_layers``: top-k cross-entropy with the layer's class weights and top-k
+  share from ``semantic.hdmap.<layer>`` (the reference's: lane_divider [1, 5] on its hardest 25 % of pixels,
+  drivable_area [1, 1] on every pixel); a layer not listed there uses ``semantic.hdmap_weights`` and
+  ``semantic.top_k_ratio``. As in the reference, the weighted per-pixel losses are averaged (not divided by the
+  sum of the weights, as F.cross_entropy's 'mean' would);
 - instance_center: L2; instance_offset, instance_flow: L1 over the elements whose target is not
   ``instance.ignore_index``;
 - depth: cross-entropy of the depth logits against batch['depth'] bins, ignoring ``depth.ignore_index``
@@ -58,6 +61,8 @@ def topk_cross_entropy(logits: torch.Tensor, target: torch.Tensor, class_weights
     if weights is not None:
         loss = loss * weights.view(1, S, 1)
     k = max(1, int(top_k_ratio * X * Y))
+    if k >= X * Y:  # every pixel: no selection needed
+        return loss.mean()
     return loss.topk(k, dim=-1, sorted=False).values.mean()
 
 
@@ -101,6 +106,14 @@ class STP3Loss(nn.Module):
         self.register_buffer("vehicle_weights", torch.tensor(sem.vehicle_weights, dtype=torch.float32))
         self.register_buffer("pedestrian_weights", torch.tensor(sem.pedestrian_weights, dtype=torch.float32))
         self.register_buffer("hdmap_weights", torch.tensor(sem.hdmap_weights, dtype=torch.float32))
+        # per map layer: class weights (2,) and top-k share; not persistent (they come from the config), so that
+        # the loss state of checkpoints keeps its keys
+        self.hdmap_top_k = {}
+        for layer in cfg.data.hdmap_layers:
+            h = sem.hdmap.get(layer)
+            w, k = (h.weights, h.top_k_ratio) if h is not None else (sem.hdmap_weights, sem.top_k_ratio)
+            self.register_buffer(f"hdmap_weights_{layer}", torch.tensor(w, dtype=torch.float32), persistent=False)
+            self.hdmap_top_k[layer] = float(k)
         names = ["segmentation"] + (["pedestrian"] if sem.use_pedestrian else [])
         names += [f"hdmap_{layer}" for layer in cfg.data.hdmap_layers]
         names += ["instance_center", "instance_offset", "instance_flow"]
@@ -137,11 +150,9 @@ class STP3Loss(nn.Module):
         for i, layer in enumerate(cfg.data.hdmap_layers):
             logits = outputs["hdmap"][:, 2 * i: 2 * i + 2].float()
             target = batch["hdmap"][:, i]
-            if layer == "drivable_area":
-                terms[f"hdmap_{layer}"] = F.cross_entropy(logits, target, weight=self.hdmap_weights)
-            else:
-                terms[f"hdmap_{layer}"] = topk_cross_entropy(logits[:, None], target[:, None], self.hdmap_weights,
-                                                             sem.top_k_ratio)
+            terms[f"hdmap_{layer}"] = topk_cross_entropy(logits[:, None], target[:, None],
+                                                         getattr(self, f"hdmap_weights_{layer}"),
+                                                         self.hdmap_top_k[layer])
         ign = float(cfg.instance.ignore_index)
         terms["instance_center"] = weighted_l2(outputs["instance_center"], self._target(batch, "centerness", S), fw)
         terms["instance_offset"] = masked_l1(outputs["instance_offset"], self._target(batch, "offset", S), ign, fw)

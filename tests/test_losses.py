@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from stp3.config import load_config
@@ -128,3 +129,42 @@ def test_drivable_area_is_plain_ce_and_lanes_topk():
     # lane: top 25 % = 16 pixels: (bad + 15 ln2) / 16; drivable: mean over 64 pixels
     assert math.isclose(terms["hdmap_lane_divider"].item(), (bad + 15 * LN2) / 16, rel_tol=1e-5)
     assert math.isclose(terms["hdmap_drivable_area"].item(), (bad + 63 * LN2) / 64, rel_tol=1e-5)
+
+
+def test_hdmap_layer_weights_and_top_k_are_the_references():
+    """lane_divider: class weights [1, 5] on its hardest 25 % of pixels; drivable_area: [1, 1] on every pixel
+    (ST-P3 stp3/config.py SEMANTIC_SEG.HDMAP), the weighted per-pixel losses averaged as in its HDmapLoss."""
+    cfg = load_config("paper")
+    assert {k: (list(v.weights), v.top_k_ratio) for k, v in cfg.semantic.hdmap.items()} == \
+        {"lane_divider": ([1.0, 5.0], 0.25), "drivable_area": ([1.0, 1.0], 1.0)}
+    cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]"])
+    loss = STP3Loss(cfg, "perception")
+    outputs, batch = _outputs_and_batch(cfg, S=3)  # 8 x 8 cells, uniform logits: ln2 per pixel before weights
+    batch["hdmap"][0, 0, 0, :2] = 1  # 2 lane pixels: 5 ln2 each; the top 16 are these 2 and 14 others (ln2)
+    batch["hdmap"][0, 1, 0, :4] = 1  # 4 drivable pixels: weight 1, mean over all 64 -> ln2
+    terms = loss(outputs, batch)
+    assert math.isclose(terms["hdmap_lane_divider"].item(), (2 * 5 + 14) * LN2 / 16, rel_tol=1e-6)
+    assert math.isclose(terms["hdmap_drivable_area"].item(), LN2, rel_tol=1e-6)
+    # weights [1, 3] on drivable: the mean of the weighted losses (4 * 3 + 60) ln2 / 64, not F.cross_entropy's
+    # weight-normalized mean (which would stay ln2)
+    cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]",
+                               "semantic.hdmap.drivable_area.weights=[1,3]"])
+    terms = STP3Loss(cfg, "perception")(outputs, batch)
+    assert math.isclose(terms["hdmap_drivable_area"].item(), (4 * 3 + 60) * LN2 / 64, rel_tol=1e-6)
+
+
+def test_unlisted_hdmap_layer_uses_the_fallback_weights():
+    cfg = load_config("tiny", ["data.hdmap_layers=[ped_crossing]", "semantic.hdmap_weights=[1,2]"])
+    loss = STP3Loss(cfg, "perception")
+    outputs, batch = _outputs_and_batch(cfg, S=3)
+    batch["hdmap"][0, 0, 0, :1] = 1  # one pixel 2 ln2, top 16 (top_k_ratio 0.25): (2 + 15) ln2 / 16
+    assert math.isclose(loss(outputs, batch)["hdmap_ped_crossing"].item(), 17 * LN2 / 16, rel_tol=1e-6)
+
+
+def test_bad_hdmap_loss_config_is_one_clear_error():
+    from stp3.config import ConfigError
+
+    with pytest.raises(ConfigError, match="semantic.hdmap.lane_divider.top_k_ratio"):
+        load_config("tiny", ["semantic.hdmap.lane_divider.top_k_ratio=0"])
+    with pytest.raises(ConfigError, match="semantic.hdmap.lane_divider.weights"):
+        load_config("tiny", ["semantic.hdmap.lane_divider.weights=[1,2,3]"])

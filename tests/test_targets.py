@@ -53,12 +53,51 @@ def test_visibility_filter_matches_fiery_rule():
     # instance 1: level 1 at t=0, level 3 at t=1, level 1 at t=2 (future)
     # instance 2: level 1 always -> never kept
     # instance 3: appears only in the future with level 4 -> dropped (not seen in past / present)
-    # instance 4: level 2 at t=0, level 1 at t=1 -> kept at both, and in the future
+    # instance 4: level 2 at t=0, level 1 at t=1 -> kept at t=0, dropped at t=1 (the reference skips every
+    #             level-1 box outside the prediction frames), kept in the future (it was kept at t=0)
     vis = np.array([1, 3, 1, 1, 1, 1, 4, 2, 1, 1])
     frame = np.array([0, 1, 2, 0, 1, 2, 2, 0, 1, 2])
     inst = np.array([1, 1, 1, 2, 2, 2, 3, 4, 4, 4])
     keep = visibility_keep(vis, frame, inst, R, min_visibility=2)
-    assert keep.tolist() == [False, True, True, False, False, False, False, True, True, True]
+    assert keep.tolist() == [False, True, True, False, False, False, False, True, False, True]
+
+
+def _reference_rule_by_hand(vis_seq, R):
+    """The reference's loop written out (ST-P3 NuscenesData.__getitem__ / get_birds_eye_view_label, one
+    instance): frames < R skip visibility 1 and otherwise register the instance; frames >= R keep it only when
+    registered."""
+    registered, out = False, []
+    for t, v in enumerate(vis_seq):
+        if t < R:
+            out.append(v != 1)
+            registered |= v != 1
+        else:
+            out.append(registered)
+    return out
+
+
+def test_visibility_window_seen_then_level1_then_seen_masks():
+    """One car seen (level 3), then level 1, then seen (level 4) in the past / present frames, then level 1 twice
+    in the future; R = 3, S = 5. The reference drops it at t = 1 only; the masks follow by hand."""
+    R, S = 3, 5
+    vis = np.array([3, 1, 4, 1, 1])
+    assert _reference_rule_by_hand(vis.tolist(), R) == [True, False, True, True, True]
+    frame = np.arange(S)
+    keep = visibility_keep(vis, frame, np.ones(S, np.int64), R, min_visibility=2)
+    # the car: 2 m long x 1 m wide, centred at (t, 0.5): x in [t - 1, t + 1] holds the cell centres t - 0.5 and
+    # t + 0.5, i.e. cells i = t + 3, t + 4 (centre of cell i: i - 3.5); y in [0, 1] holds centre 0.5, j = 4
+    centre = np.stack([frame, np.full(S, 0.5)], 1).astype(np.float64)
+    n = int(keep.sum())
+    masks = np.zeros((S, 8, 8), np.int64)
+    rasterize_boxes(GRID, centre[keep], np.tile([[1.0, 2.0]], (n, 1)), np.zeros(n), np.ones(n, np.int64),
+                    out=masks, frame=frame[keep])
+    expect = np.zeros((S, 8, 8), np.int64)
+    expect[0, 3:5, 4] = 1
+    expect[2, 5:7, 4] = 1
+    expect[3, 6:8, 4] = 1
+    expect[4, 7, 4] = 1  # cell 8 is off the grid
+    np.testing.assert_array_equal(masks, expect)
+    assert masks[1].sum() == 0  # seen before and after, but level 1 in a past frame: dropped there
 
 
 def test_instance_targets_centre_offset_flow():

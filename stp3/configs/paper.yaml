@@ -25,6 +25,10 @@ model:
     kind: gaussian
     latent_dim: 32
   bev_channels: 64
+semantic:
+  hdmap:                    # ST-P3 stp3/config.py SEMANTIC_SEG.HDMAP (WEIGHTS, USE_TOP_K, TOP_K_RATIO)
+    lane_divider: {weights: [1.0, 5.0], top_k_ratio: 0.25}
+    drivable_area: {weights: [1.0, 1.0], top_k_ratio: 1.0}
 planning:
   horizon: 6
   n_samples: 1800

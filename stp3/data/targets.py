@@ -83,23 +83,21 @@ def visibility_keep(visibility: np.ndarray, frame: np.ndarray, instance: np.ndar
                     min_visibility: int = 2) -> np.ndarray:
     """FIERY / ST-P3's visibility filter over one window, vectorized.
 
-    In past and present frames (t < R) a box is kept when its instance had visibility >= ``min_visibility``
-    at this frame or an earlier one of the window; in future frames (t >= R) only instances kept in some past
-    or present frame are kept (whatever their visibility then).
+    In past and present frames (t < R) a box is kept when its own visibility is >= ``min_visibility`` (a level-1
+    box is dropped in that frame even when its instance was visible earlier in the window); in future frames
+    (t >= R) a box is kept when its instance was kept in some past or present frame, whatever its visibility then.
+    This is the reference's rule: ST-P3 ``NuscenesData.get_birds_eye_view_label`` skips visibility 1 outside the
+    prediction frames and, in them, every instance not yet in ``instance_map`` (FIERY ``data.py`` likewise).
 
     visibility, frame, instance: (M,) ints (window frame index t in [0, S)). Returns (M,) bool.
     """
     M = len(visibility)
     if M == 0:
         return np.zeros(0, dtype=bool)
-    uid, inv = np.unique(instance, return_inverse=True)
-    S = int(frame.max()) + 1
-    seen = np.zeros((len(uid), max(S, receptive_field)), dtype=bool)
-    ok = (visibility >= min_visibility) & (frame < receptive_field)
-    seen[inv[ok], frame[ok]] = True
-    seen = np.logical_or.accumulate(seen, axis=1)
-    seen[:, receptive_field:] = seen[:, receptive_field - 1:receptive_field]  # frozen after the present
-    return seen[inv, frame]
+    past = frame < receptive_field
+    keep = past & (visibility >= min_visibility)
+    seen = np.unique(instance[keep])  # instances kept in some past / present frame
+    return keep | (~past & np.isin(instance, seen))
 
 
 def _foreground(instance: np.ndarray):
