@@ -33,15 +33,16 @@ def boxes_to_ego(translation: np.ndarray, yaw: np.ndarray, ego_to_world: np.ndar
 
 
 def label_rasters(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray, category: np.ndarray,
-                  instance_id: np.ndarray) -> dict[str, np.ndarray]:
-    """Own-frame rasters without any visibility filter.
+                  instance_id: np.ndarray, convention: str = "centre") -> dict[str, np.ndarray]:
+    """Own-frame rasters without any visibility filter, under ``data.label_convention`` (targets.rasterize_boxes).
 
     center (M, 3), size (M, 3), yaw (M,), category (M,), instance_id (M,). Returns segmentation (X, Y) uint8,
     pedestrian (X, Y) uint8, instance (X, Y) int32."""
     veh = category == VEHICLE
     ped = category == PEDESTRIAN
-    inst = rasterize_boxes(grid, center[veh], size[veh], yaw[veh], instance_id[veh])
-    pmask = rasterize_boxes(grid, center[ped], size[ped], yaw[ped], np.ones(int(ped.sum()), np.int64))
+    inst = rasterize_boxes(grid, center[veh], size[veh], yaw[veh], instance_id[veh], convention=convention)
+    pmask = rasterize_boxes(grid, center[ped], size[ped], yaw[ped], np.ones(int(ped.sum()), np.int64),
+                            convention=convention)
     return {"segmentation": (inst > 0).astype(np.uint8), "pedestrian": pmask.astype(np.uint8),
             "instance": inst.astype(np.int32)}
 
@@ -90,15 +91,33 @@ def _mask_at_cell_centres(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, lay
     return mask[:, s // 2::s, s // 2::s]
 
 
-def map_layers(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str]) -> np.ndarray:
+def _reference_map_mask(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str]) -> np.ndarray:
+    """ST-P3's map layers (``NuscenesData.voxelize_hd_map``): one ``get_map_mask`` at the grid's own resolution,
+    the patch centred on the grid centre (the ego origin for symmetric bounds, as the reference assumes), so that
+    pixel k sits at x_min + k res. ego_to_world: (4, 4) flat. Returns (L, X, Y) uint8."""
+    X, Y = grid.size
+    rx, ry = grid.resolution[:2]
+    mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2, (grid.y_bound[0] + grid.y_bound[1]) / 2, 0.0, 1.0])
+    centre = ego_to_world @ mid
+    yaw = np.degrees(matrix_yaw(ego_to_world))
+    mask = _robust_get_map_mask(nusc_map, (centre[0], centre[1], Y * ry, X * rx), yaw, list(layers), (Y, X))
+    return np.ascontiguousarray(mask.transpose(0, 2, 1)).astype(np.uint8)  # (L, rows = y, cols = x) -> (L, X, Y)
+
+
+def map_layers(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str],
+               convention: str = "centre") -> np.ndarray:
     """HD-map layers on the BEV grid of the flat ego frame, from ``get_map_mask``.
 
-    Polygon layers (drivable_area, ped_crossing, ...) are rasterized on a canvas about 8 cells per metre and
-    read at the cell centres, so that a cell is set when its centre lies in the polygon (the devkit's own
-    rounding of vertices to whole pixels would otherwise shift edges by up to half a cell). Line layers
-    (lane_divider, road_divider) keep the devkit's 2-pixel-wide lines at the grid's own resolution, as ST-P3.
+    convention "centre" (ours): polygon layers (drivable_area, ped_crossing, ...) are rasterized on a canvas
+    about 8 cells per metre and read at the cell centres, so that a cell is set when its centre lies in the
+    polygon (the devkit's own rounding of vertices to whole pixels would otherwise shift edges by up to half a
+    cell). Line layers (lane_divider, road_divider) keep the devkit's 2-pixel-wide lines at the grid's own
+    resolution, as ST-P3, centred on the cells. Convention "reference": :func:`_reference_map_mask`, every layer.
     ego_to_world: (4, 4) flat. Returns (L, X, Y) uint8."""
     X, Y = grid.size
+    if convention == "reference":
+        return _reference_map_mask(nusc_map, ego_to_world, grid, layers) if layers else \
+            np.zeros((0, X, Y), np.uint8)
     out = np.zeros((len(layers), X, Y), np.uint8)
     poly = [k for k, name in enumerate(layers) if name in POLYGON_LAYERS]
     line = [k for k, name in enumerate(layers) if name not in POLYGON_LAYERS]

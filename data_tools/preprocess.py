@@ -194,11 +194,12 @@ class SceneBuilder:
             for k, v in zip(("sample_index", "instance_id", "category", "visibility", "center", "size", "yaw"),
                             (np.full(len(anns), i, np.int32), ids, cat, vis, center, size, yaw)):
                 box_cols[k].append(v)
-            r = labels_mod.label_rasters(grid, center, size, yaw, cat, ids)
+            r = labels_mod.label_rasters(grid, center, size, yaw, cat, ids, cfg.data.label_convention)
             for k in ("segmentation", "pedestrian", "instance"):
                 A[f"labels/{k}"][i] = r[k]
             if L:
-                A["hdmap"][i] = labels_mod.map_layers(nmap, pose, grid, cfg.data.hdmap_layers)
+                A["hdmap"][i] = labels_mod.map_layers(nmap, pose, grid, cfg.data.hdmap_layers,
+                                                        cfg.data.label_convention)
             try:
                 jp, uvd, src = self._sample_inputs(s, cams)
                 depth_sources.add(src)
@@ -243,6 +244,7 @@ class SceneBuilder:
             "image_resize_scale": float(cfg.image.resize_scale), "image_top_crop": int(cfg.image.top_crop),
             "sweeps": int(cfg.depth.sweeps), "depth_source": ",".join(sorted(depth_sources)) or "none",
             "depth_bins": depth_bins_spec(cfg),
+            "label_convention": cfg.data.label_convention,  # also in config_hash (data section)
             "skipped": skipped,
         }
         arrays = {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in A.items()}

@@ -40,8 +40,9 @@ depth/bins            (n, N, He, We)  uint8      depth-bin targets at the featur
 
 Attributes: schema_version, scene_name, scene_token, split, location, config (JSON), config_hash,
 devkit_version, speed_source, hdmap_layers (JSON), cameras (JSON), images_cached, image_final_dim (JSON),
-image_resize_scale, image_top_crop, sweeps, depth_source, depth_bins (JSON), skipped (JSON list of
-{sample_token, reason}).
+image_resize_scale, image_top_crop, sweeps, depth_source, depth_bins (JSON), label_convention ("centre" |
+"reference": how the label rasters and map layers were rasterized, ``data.label_convention``; files without it
+were made before it existed, with "centre"), skipped (JSON list of {sample_token, reason}).
 
 Schema 2 (from 1): JPEGs in one flat byte array with an index instead of a variable-length dataset (one read per
 window instead of one per sample), and the depth-bin targets precomputed (the sparse points are kept).
@@ -293,6 +294,27 @@ class SceneReader:
         self._ds = {}
 
 
+# ---------------------------------------------------------------------------------------------- label convention
+
+DEFAULT_LABEL_CONVENTION = "centre"  # what files without the attribute were made with
+
+
+def label_convention_of(attrs: dict[str, Any]) -> str:
+    """The ``data.label_convention`` a scene file's labels and map layers were rasterized with."""
+    return str(attrs.get("label_convention", DEFAULT_LABEL_CONVENTION))
+
+
+def check_label_convention(attrs: dict[str, Any], path: str | Path, wanted: str) -> None:
+    """UserError (one line) unless the scene file at ``path`` (attributes ``attrs``) was made with ``wanted``."""
+    from stp3.errors import UserError
+
+    have = label_convention_of(attrs)
+    if have != wanted:
+        raise UserError(f"cache {path} was made with data.label_convention={have}, the config asks for {wanted}; "
+                        f"preprocess another cache with --set data.label_convention={wanted} or set "
+                        f"data.label_convention={have}")
+
+
 # ---------------------------------------------------------------------------------------------- manifest
 
 def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -310,13 +332,14 @@ def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -
         scenes[a["scene_name"]] = {
             "file": p.name, "split": a["split"], "n_samples": int(len(valid)), "n_valid": int(valid.sum()),
             "speed_source": a["speed_source"], "images_cached": bool(a["images_cached"]),
-            "config_hash": a["config_hash"],
+            "config_hash": a["config_hash"], "label_convention": label_convention_of(a),
         }
         skipped += [dict(s, scene=a["scene_name"]) for s in a.get("skipped", [])]
         hashes.add(a["config_hash"])
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "config_hash": sorted(hashes)[0] if len(hashes) == 1 else sorted(hashes),
+        "label_convention": sorted({s["label_convention"] for s in scenes.values()}),
         "n_scenes": len(scenes),
         "n_samples": sum(s["n_samples"] for s in scenes.values()),
         "splits": {sp: sorted(n for n, s in scenes.items() if s["split"] == sp)

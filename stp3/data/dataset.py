@@ -241,6 +241,7 @@ class SequenceDataset(Dataset):
             if c["bev"] != {k: list(v) for k, v in vars(self.cfg.bev).items()}:
                 raise UserError(f"cache {r.path} was made for BEV grid {c['bev']}, the config asks for "
                                 f"{vars(self.cfg.bev)}; rerun stp3 preprocess with this config")
+            cache_mod.check_label_convention(r.attrs, r.path, self.cfg.data.label_convention)
             missing = [x for x in self.cfg.data.hdmap_layers if x not in r.attrs["hdmap_layers"]]
             if missing:
                 raise UserError(f"cache {r.path} has no map layer(s) {missing}; rerun stp3 preprocess with "
@@ -312,10 +313,11 @@ class SequenceDataset(Dataset):
         instance = np.zeros((S, X, Y), dtype=np.int64)
         pedestrian = np.zeros((S, X, Y), dtype=np.int64)
         # every frame's boxes painted in one call (each on its own frame's raster)
+        conv = self.cfg.data.label_convention
         rasterize_boxes(self.grid, b["center"][veh], b["size"][veh], b["yaw"][veh], win_id, out=instance,
-                        frame=b["t"][veh])
+                        frame=b["t"][veh], convention=conv)
         rasterize_boxes(self.grid, b["center"][ped], b["size"][ped], b["yaw"][ped], np.ones(int(ped.sum()), np.int64),
-                        out=pedestrian, frame=b["t"][ped])
+                        out=pedestrian, frame=b["t"][ped], convention=conv)
         # ids are >= 0, so min(id, 1) is the vehicle mask (one pass, already int64)
         return {"instance": instance, "segmentation": np.minimum(instance, 1), "pedestrian": pedestrian}
 

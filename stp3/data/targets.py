@@ -7,6 +7,7 @@ All BEV arrays are (..., X, Y) on a :class:`stp3.geometry.BEVGrid`; "cells" mean
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from stp3.geometry import BEVGrid
@@ -26,11 +27,31 @@ def box_corners_2d(center: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.
     return np.einsum("mij,mkj->mki", rot, local) + center[:, None, :2]
 
 
-def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray,
-                    values: np.ndarray, out: np.ndarray | None = None, frame: np.ndarray | None = None) -> np.ndarray:
-    """Paint boxes on the grid: a cell takes a box's value when the cell's centre lies inside the box's
-    footprint (closed rectangle). Later boxes overwrite earlier ones (of the same frame).
+def _rasterize_reference(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray, values: np.ndarray,
+                         out: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """ST-P3's box rasterization (``NuscenesData._get_poly_region_in_image`` + ``cv2.fillPoly``): the corners are
+    rounded to the nearest grid point, point i standing for x_min + i res (so cell i "samples" x_min + i res, half
+    a cell before its centre), and the integer quadrilateral is filled by OpenCV, which also sets the cells its
+    edges pass through. Shapes as :func:`rasterize_boxes`; out (S, X, Y) painted in place."""
+    res = grid.resolution[:2]
+    start = grid.lower[:2] + res / 2  # the reference's bev_start_position; same arithmetic, same rounding
+    corners = box_corners_2d(center, size, yaw)  # (M, 4, 2) metres
+    pts = np.round((corners - start + res / 2) / res).astype(np.int32)[..., ::-1]  # (M, 4, 2) as (col j, row i)
+    pts = np.ascontiguousarray(pts)
+    planes = out.astype(np.int32)  # OpenCV paints 32-bit integer images; copied back below
+    for m in range(len(center)):  # one polygon call per box: OpenCV's fill rule is the point of this convention
+        cv2.fillPoly(planes[frame[m]], [pts[m]], int(values[m]))
+    out[...] = planes
+    return out
 
+
+def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray,
+                    values: np.ndarray, out: np.ndarray | None = None, frame: np.ndarray | None = None,
+                    convention: str = "centre") -> np.ndarray:
+    """Paint boxes on the grid. Later boxes overwrite earlier ones (of the same frame).
+
+    convention (``data.label_convention``): "centre": a cell takes a box's value when the cell's centre lies inside
+    the box's footprint (closed rectangle); "reference": ST-P3's rasterization (:func:`_rasterize_reference`).
     center: (M, 2+) metres, size: (M, 2+) (width, length), yaw: (M,), values: (M,) ints.
     frame: optional (M,) ints, the index t of the raster ``out[t]`` each box is painted on (all frames at once).
     out: optional (X, Y) array, or (S, X, Y) with ``frame``, painted in place.
@@ -43,6 +64,11 @@ def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np
     if M == 0:
         return out
     frame = np.zeros(M, np.int64) if frame is None else np.asarray(frame, np.int64)
+    if convention == "reference":
+        _rasterize_reference(grid, center, size, yaw, values, out if out.ndim == 3 else out[None], frame)
+        return out
+    if convention != "centre":
+        raise ValueError(f"unknown label convention '{convention}' (centre or reference)")
     res = grid.resolution[:2]
     lo = grid.lower[:2]
     c, s = np.cos(yaw), np.sin(yaw)
