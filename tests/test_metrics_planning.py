@@ -41,16 +41,21 @@ def test_reference_footprint_cells_at_origin():
     assert {tuple(c) for c in cells.tolist()} == expected
 
 
-def _two_sample_world():
-    """Sample A crosses a vehicle cell at step 4, sample B a pedestrian cell at step 6; the GT does not collide."""
+def _two_sample_world(orientation="stp3"):
+    """Sample A crosses a vehicle cell at step 4, sample B a pedestrian cell at step 6; the GT does not collide.
+    The cells are the ones the reference point lookup reads in the protocol's BEV layout."""
     x = torch.arange(1, T + 1, dtype=torch.float32)
     t = torch.arange(1, T + 1, dtype=torch.float32)
     pred = torch.stack([_traj(x, torch.full((T,), 0.3)), _traj(x, torch.full((T,), 3.3))])
     gt = torch.stack([_traj(x, 0.3 - t), _traj(x, 3.3 - 2 * t)])  # L2: t for A, 2t for B
     veh = torch.zeros(2, T, 20, 20, dtype=torch.long)
     ped = torch.zeros_like(veh)
-    veh[0, 3, 13, 9] = 1  # step 4: A's point (4, 0.3) -> index (trunc 13.5, trunc 9.8) = (13, 9)
-    ped[1, 5, 15, 12] = 1  # step 6: B's point (6, 3.3) -> (15, 12)
+    if orientation == "stp3":
+        veh[0, 3, 13, 9] = 1  # step 4: A's point (4, 0.3) -> index (trunc 13.5, trunc 9.8) = (13, 9)
+        ped[1, 5, 15, 12] = 1  # step 6: B's point (6, 3.3) -> (15, 12)
+    else:  # UniAD's layout: lateral -y, column c = our Y - 1 - c
+        veh[0, 3, 13, 10] = 1  # -0.3 -> trunc(9.2) = 9 -> our column 10
+        ped[1, 5, 15, 13] = 1  # -3.3 -> trunc(6.2) = 6 -> our column 13
     return pred, gt, veh, ped
 
 
@@ -84,7 +89,7 @@ def test_stp3_protocol_averages_over_steps_up_to_t():
 
 
 def test_uniad_protocol_value_at_step_vehicles_only():
-    pred, gt, veh, ped = _two_sample_world()
+    pred, gt, veh, ped = _two_sample_world("uniad")
     m = PlanningMetrics(GRID, T, 0.5, "uniad")
     m.update(pred, gt, None, veh, ped)
     res = m.compute()
@@ -100,8 +105,9 @@ def test_gt_collision_steps_are_excluded_but_still_counted():
     gt = _traj(x, torch.tensor([-5.0, 0.6, -5.0, -5.0, -5.0, -5.0]))[None]
     pred = _traj(x, torch.full((T,), 0.6))[None]
     veh = torch.zeros(1, T, 20, 20, dtype=torch.long)
-    veh[0, 1, 11, 10] = 1  # step 2: hit by the GT box (cells 10..14 x 9..10) and by the planned point and box
-    veh[0, 2, 12, 10] = 1  # step 3: hit by the plan only
+    # uniad: UniAD's layout, so at y = 0.6 the box covers our columns 10..11 and the point reads column 11
+    veh[0, 1, 11, 10] = 1  # step 2: hit by the GT box (cells 10..14 x 10..11) and by the planned box
+    veh[0, 2, 12, 11] = 1  # step 3: hit by the plan only (point (trunc 12.5, 19 - trunc 8.9) = (12, 11), and box)
     m = PlanningMetrics(GRID, T, 0.5, "uniad")
     m.update(pred, gt, None, veh)
     steps = m.per_step()
@@ -110,7 +116,8 @@ def test_gt_collision_steps_are_excluded_but_still_counted():
     assert steps["gt_box"] == pytest.approx([0, 100, 0, 0, 0, 0])
     assert m.compute()["gt_collision_box_steps"] == 1
     # the same step counts once the exclusion is off
-    keep = PlanningMetrics(GRID, T, 0.5, PlanningProtocol("raw", False, ("vehicle",), exclude_gt_collisions=False))
+    keep = PlanningMetrics(GRID, T, 0.5, PlanningProtocol("raw", False, ("vehicle",), exclude_gt_collisions=False,
+                                                          orientation="uniad"))
     keep.update(pred, gt, None, veh)
     assert keep.per_step()["box"] == pytest.approx([0, 100, 100, 0, 0, 0])
     # excluded steps stay in the denominator (as in both reference codes): two samples, one excluded
@@ -121,7 +128,7 @@ def test_gt_collision_steps_are_excluded_but_still_counted():
 
 
 def test_gt_mask_removes_steps_from_numerator_and_denominator():
-    pred, gt, veh, ped = _two_sample_world()
+    pred, gt, veh, ped = _two_sample_world("uniad")
     mask = torch.ones(2, T, dtype=torch.bool)
     mask[1, 3:] = False  # sample B ends after step 3
     m = PlanningMetrics(GRID, T, 0.5, "uniad")

@@ -23,6 +23,15 @@ with the footprint evaluated on the GT trajectory.
 Protocols (see docs/evaluation.md): ``stp3`` reports at horizon k steps the mean over steps 1..k of the per-step
 means over samples, occupancy = vehicles OR pedestrians; ``uniad`` reports the per-step mean over samples at step k,
 occupancy = vehicles only.
+
+Orientation of the reference formulas (``PlanningProtocol.orientation``): both reference files index the BEV
+with rows along the forward axis, but ST-P3's columns run to the LEFT (its BEV is the ego frame's: axis -1 = y)
+while UniAD's run to the RIGHT (+x of the LiDAR frame: UniAD's ``update`` negates x once more before the shared
+``evaluate_coll``). The half-cell-shifted truncation of ``point`` and the ``floor`` shift of ``box`` are not
+mirror-symmetric, so the same formula looks up different cells in the two layouts (a point on y = 0 reads cell
+Y/2 - 1 in ST-P3's layout and Y/2 in UniAD's). ``orientation="uniad"`` evaluates point and box in UniAD's own
+layout: the occupancy mirrored along y, the trajectories with y negated, on the grid whose lateral bounds are
+[-y_max, -y_min]; L2 and our footprint do not depend on it.
 """
 
 from __future__ import annotations
@@ -50,12 +59,16 @@ class PlanningProtocol:
     classes: tuple  # occupancy: ("vehicle", "pedestrian") or ("vehicle",)
     exclude_gt_collisions: bool = True  # both reference codes do
     seconds: tuple = (1.0, 2.0, 3.0)
+    orientation: str = "stp3"  # BEV layout the point / box formulas run in: "stp3" (columns = +y) | "uniad" (-y)
 
 
 PROTOCOLS: Dict[str, PlanningProtocol] = {
     "stp3": PlanningProtocol("stp3", cumulative=True, classes=("vehicle", "pedestrian")),
-    "uniad": PlanningProtocol("uniad", cumulative=False, classes=("vehicle",)),
+    # UniAD's own layout; PlanningProtocol("uniad", False, ("vehicle",)) is the former protocol of this toolkit
+    # (UniAD's aggregation in ST-P3's layout), kept reachable for comparisons with old reports
+    "uniad": PlanningProtocol("uniad", cumulative=False, classes=("vehicle",), orientation="uniad"),
 }
+ORIENTATIONS = ("stp3", "uniad")
 
 
 def get_protocol(name: str) -> PlanningProtocol:
@@ -122,6 +135,21 @@ def point_collision_reference(traj: torch.Tensor, occupancy: torch.Tensor, grid:
     return _gather(occupancy, i[..., None], j[..., None])[..., 0] & inside
 
 
+def mirrored_grid(grid: BEVGrid) -> BEVGrid:
+    """The grid in UniAD's lateral orientation: column c covers -y in [-y_max + c res, ...), i.e. our column
+    Y - 1 - c."""
+    lo, hi, res = grid.y_bound
+    return BEVGrid(tuple(grid.x_bound), (-hi, -lo, res), tuple(grid.z_bound))
+
+
+def to_uniad_layout(traj: torch.Tensor, occupancy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """traj (B, T, >=2) (x, y[, yaw]) and occupancy (B, T, X, Y) in our layout -> the same in UniAD's (y and yaw
+    negated, columns reversed); use with :func:`mirrored_grid`."""
+    flip = torch.ones(traj.shape[-1], dtype=traj.dtype, device=traj.device)
+    flip[1:3] = -1
+    return traj * flip, occupancy.flip(-1)
+
+
 def footprint_cells(traj: torch.Tensor, grid: BEVGrid, length: float, width: float,
                     rear_to_center: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Cells of the heading-aware footprint of each pose.
@@ -179,8 +207,13 @@ class PlanningMetrics(CounterMetric):
         self.horizon = horizon
         self.dt = dt
         self.protocol = get_protocol(protocol) if isinstance(protocol, str) else protocol
+        if self.protocol.orientation not in ORIENTATIONS:
+            raise UserError(f"planning protocol '{self.protocol.name}': orientation must be one of "
+                            f"{', '.join(ORIENTATIONS)}, got '{self.protocol.orientation}'")
         self.ego = (ego_length, ego_width, rear_axle_to_center)
-        self.cells = reference_footprint_cells(grid, ego_length, ego_width)
+        # the grid the reference formulas run on (UniAD's layout: mirrored lateral bounds)
+        self.ref_grid = mirrored_grid(grid) if self.protocol.orientation == "uniad" else grid
+        self.cells = reference_footprint_cells(self.ref_grid, ego_length, ego_width)
         for name in STEP_COUNTERS:
             self.add_counter(name, (horizon,))
 
@@ -214,15 +247,20 @@ class PlanningMetrics(CounterMetric):
         pred, gt = pred.to(dev), gt.to(dev)
         valid = torch.ones(pred.shape[:2], dtype=torch.bool, device=dev) if gt_mask is None else gt_mask.to(dev).bool()
         length, width, r2c = self.ego
-        gt_box = box_collision_reference(gt, occ, self.cells, self.grid)
+        if self.protocol.orientation == "uniad":
+            pred_ref, occ_ref = to_uniad_layout(pred, occ)
+            gt_ref, _ = to_uniad_layout(gt, occ[:, :0])
+        else:
+            pred_ref, gt_ref, occ_ref = pred, gt, occ
+        gt_box = box_collision_reference(gt_ref, occ_ref, self.cells, self.ref_grid)
         gt_fp = footprint_collision(gt, occ, self.grid, length, width, r2c)
         keep_ref = ~gt_box if self.protocol.exclude_gt_collisions else torch.ones_like(gt_box)
         keep_fp = ~gt_fp if self.protocol.exclude_gt_collisions else torch.ones_like(gt_fp)
         per_step = {
             "count": valid,
             "l2": torch.where(valid, l2_error(pred, gt), torch.zeros((), dtype=torch.float64, device=dev)),
-            "point": point_collision_reference(pred, occ, self.grid) & keep_ref & valid,
-            "box": box_collision_reference(pred, occ, self.cells, self.grid) & keep_ref & valid,
+            "point": point_collision_reference(pred_ref, occ_ref, self.ref_grid) & keep_ref & valid,
+            "box": box_collision_reference(pred_ref, occ_ref, self.cells, self.ref_grid) & keep_ref & valid,
             "footprint": footprint_collision(pred, occ, self.grid, length, width, r2c) & keep_fp & valid,
             "gt_box": gt_box & valid,
             "gt_footprint": gt_fp & valid,
@@ -321,7 +359,8 @@ def baseline_trajectories(batch: Dict[str, torch.Tensor], receptive_field: int, 
 
 __all__: Sequence[str] = [
     "REFERENCE_FOOTPRINT_FORWARD", "PlanningProtocol", "PROTOCOLS", "get_protocol", "l2_error",
-    "reference_footprint_cells", "box_collision_reference", "point_collision_reference", "footprint_cells",
+    "reference_footprint_cells", "box_collision_reference", "point_collision_reference", "mirrored_grid",
+    "to_uniad_layout", "footprint_cells",
     "footprint_collision", "PlanningMetrics", "speed_from_egomotion", "constant_velocity_trajectory",
     "constant_motion_trajectory", "baseline_trajectories",
 ]
