@@ -10,9 +10,15 @@ Report (``evaluate`` return value and metrics.json)::
      "ego_mlp_checkpoint": {...} | null, "cache": path,
      "samples": {"evaluated", "skipped", "skipped_reasons": {reason: count}},
      "perception": {"drivable_area", "lane_divider", "vehicle", "pedestrian", "mean"}       IoU %
-     "prediction": {"iou", "pq", "sq", "rq", "static_iou", "static_pq", ...} | null         (%; stage >= prediction)
-     "planning": {protocol: {method: {"l2_1s", ..., "collision_box_3s", ..., "per_step": {...}}}}
+     "prediction": {"iou", "pq", "sq", "rq", "static_iou", "static_pq", ..., "pedestrian_iou"} | null
+                                                                                   (%; stage >= prediction)
+     "evaluate_py": {"vehicle_iou", "pedestrian_iou", "frames"}   ST-P3 evaluate.py's IoU over the present and
+                                                                  every output future frame (%)
+     "planning": {protocol: {method: {"l2_1s", ..., "collision_box_3s", ..., "per_step": {...}}}},
+     "undefined": {dotted path: reason}   every metric that is null (undefined: an empty denominator) and why
     }
+
+metrics.json is strict JSON (no NaN / Infinity): undefined numbers are null, explained in "undefined".
 
 methods: "stp3" (the network; planning stage only), "constant_velocity", "constant_motion", "ego_mlp" (with an
 ego-MLP checkpoint).
@@ -32,6 +38,7 @@ import torch
 
 from stp3.config import config_hash
 from stp3.errors import UserError
+from stp3.metrics import json_safe
 from stp3.training import check_cache, check_writable, move_to_device
 
 log = logging.getLogger(__name__)
@@ -73,7 +80,14 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
 
     from stp3.data.dataset import SequenceDataset, make_dataloader
     from stp3.inference import load_trained_model
-    from stp3.metrics import PerceptionMetrics, PlanningMetrics, PredictionMetrics, baseline_trajectories
+    from stp3.metrics import (
+        PerceptionMetrics,
+        PlanningMetrics,
+        PredictionMetrics,
+        SequenceIoU,
+        baseline_trajectories,
+        null_undefined,
+    )
 
     if protocol not in PROTOCOL_CHOICES:
         raise UserError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOL_CHOICES)})")
@@ -102,6 +116,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     R = cfg.time.receptive_field
     perception = PerceptionMetrics.from_config(cfg)
     prediction = PredictionMetrics.from_config(cfg) if stage in ("prediction", "planning") else None
+    evaluate_py = SequenceIoU.from_config(cfg)
     methods = (["stp3"] if stage == "planning" else []) + ["constant_velocity", "constant_motion"] + \
         (["ego_mlp"] if ego_model is not None else [])
     planning = {p: {m: PlanningMetrics.from_config(cfg, p) for m in methods} for p in protocols}
@@ -110,6 +125,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         batch = move_to_device(batch, dev)
         out = model(batch)
         perception.update(out, batch)
+        evaluate_py.update(out, batch)
         if prediction is not None:
             prediction.update(out, batch)
         trajs = baseline_trajectories(batch, R, cfg.planning.horizon, cfg.time.dt)
@@ -123,6 +139,14 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         n += len(batch["sample_token"])
 
     skipped = skipped_samples(ds)
+    undefined: dict = {}
+    planning_report = {}
+    for p in protocols:
+        planning_report[p] = {}
+        for m in methods:
+            metric = planning[p][m]
+            planning_report[p][m] = null_undefined(metric.compute() | {"per_step": metric.per_step()},
+                                                   metric.undefined_reasons(), f"planning.{p}.{m}", undefined)
     report = {
         "split": split,
         "cache": str(cache_dir),
@@ -130,10 +154,13 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         "checkpoint": _provenance(checkpoint, ckpt, cfg),
         "ego_mlp_checkpoint": ego_prov,
         "samples": {"evaluated": n, "skipped": int(sum(skipped.values())), "skipped_reasons": skipped},
-        "perception": perception.compute(),
-        "prediction": prediction.compute() if prediction is not None else None,
-        "planning": {p: {m: planning[p][m].compute() | {"per_step": planning[p][m].per_step()} for m in methods}
-                     for p in protocols},
+        "perception": null_undefined(perception.compute(), perception.undefined_reasons(), "perception", undefined),
+        "prediction": null_undefined(prediction.compute(), prediction.undefined_reasons(), "prediction", undefined)
+        if prediction is not None else None,
+        "evaluate_py": null_undefined(evaluate_py.compute(), evaluate_py.undefined_reasons(), "evaluate_py",
+                                      undefined),
+        "planning": planning_report,
+        "undefined": undefined,
     }
     return report
 
@@ -143,7 +170,10 @@ def write_report(report: dict, out_dir: str | Path) -> Path:
     out_dir = check_writable(out_dir)
     path = out_dir / "metrics.json"
     tmp = path.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(report, indent=1, allow_nan=True))
+    report = dict(report)
+    report["undefined"] = dict(report.get("undefined") or {})
+    report = json_safe(report, report["undefined"])  # anything still non-finite: null, with a generic reason
+    tmp.write_text(json.dumps(report, indent=1, allow_nan=False))
     os.replace(tmp, path)
     md = out_dir / "metrics.md"
     md.with_name("metrics.md.tmp").write_text(format_report(report) + "\n")
@@ -174,12 +204,19 @@ def format_report(report: dict) -> str:
     q = report.get("prediction")
     if q:
         lines += ["### Prediction: vehicles, present + future frames (%)", "",
-                  "| method | future IoU | PQ | SQ | RQ |", "|---|---|---|---|---|",
-                  f"| ST-P3 | {_f(q['iou'])} | {_f(q['pq'])} | {_f(q['sq'])} | {_f(q['rq'])} |",
+                  "| method | future IoU | PQ | SQ | RQ | future pedestrian IoU |", "|---|---|---|---|---|---|",
+                  f"| ST-P3 | {_f(q['iou'])} | {_f(q['pq'])} | {_f(q['sq'])} | {_f(q['rq'])} | "
+                  f"{_f(q.get('pedestrian_iou'))} |",
                   f"| Static (present copied) | {_f(q['static_iou'])} | {_f(q['static_pq'])} | "
-                  f"{_f(q['static_sq'])} | {_f(q['static_rq'])} |", ""]
+                  f"{_f(q['static_sq'])} | {_f(q['static_rq'])} | - |", ""]
     else:
         lines += ["### Prediction", "", f"(not evaluated: a '{ck['stage']}' checkpoint predicts no future)", ""]
+    e = report.get("evaluate_py")
+    if e:
+        n = int(e["frames"]) if e.get("frames") is not None else 0
+        lines += [f"### ST-P3 evaluate.py IoU (%): present + {max(n - 1, 0)} future frames (every output frame)", "",
+                  "| method | vehicle | pedestrian |", "|---|---|---|",
+                  f"| ST-P3 | {_f(e.get('vehicle_iou'))} | {_f(e.get('pedestrian_iou'))} |", ""]
     for proto, methods in report["planning"].items():
         secs = [k[3:] for k in next(iter(methods.values())) if k.startswith("l2_")]
         head = " | ".join(f"L2 {s}" for s in secs) + " | " + " | ".join(f"col. {s}" for s in secs)
@@ -191,6 +228,10 @@ def format_report(report: dict) -> str:
             col = " | ".join(f"{_f(r[f'collision_box_{s}'], 2)} [{_f(r[f'collision_footprint_{s}'], 2)}]"
                              for s in secs)
             lines.append(f"| {METHOD_NAMES.get(m, m)} | {l2} | {col} |")
+        lines.append("")
+    if report.get("undefined"):
+        lines += ["Undefined (shown as -, null in metrics.json):"]
+        lines += [f"- `{k}`: {why}" for k, why in report["undefined"].items()]
         lines.append("")
     s = report["samples"]
     lines += [f"Samples evaluated: {s['evaluated']}; skipped: {s['skipped']}"]

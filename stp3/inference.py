@@ -16,7 +16,6 @@ IoUs of a frame are in percent (NaN when the frame has neither predicted nor tru
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from pathlib import Path
@@ -27,6 +26,7 @@ import torch
 
 from stp3 import viz
 from stp3.errors import UserError
+from stp3.metrics import dumps_strict
 from stp3.training import (
     build_model,
     check_cache,
@@ -196,7 +196,7 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
         result["video"] = str(viz.write_video(pngs, out_dir / f"{scene}.mp4", fps=1.0 / cfg.time.dt)
                               .relative_to(out_dir))
     tmp = out_dir / "predictions.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1, allow_nan=True))
+    tmp.write_text(dumps_strict(result, indent=1))  # strict JSON: non-finite numbers as null
     os.replace(tmp, out_dir / "predictions.json")
     log.info("wrote %d frames of %s to %s", len(records), scene, out_dir)
     return result

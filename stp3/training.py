@@ -44,6 +44,7 @@ from torch.utils.data import DataLoader, Sampler
 from stp3.config import Config, config_from_dict, config_to_dict, save_config
 from stp3.data.dataset import collate
 from stp3.errors import UserError, check_writable
+from stp3.metrics import dumps_strict
 
 log = logging.getLogger(__name__)
 
@@ -475,7 +476,7 @@ class Trainer:
         if not self.info.is_main:
             return
         with open(self.out_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+            f.write(dumps_strict(row) + "\n")  # strict JSON: a NaN loss is written as null
         if self._tb is not None:
             for k, v in row.items():
                 if isinstance(v, (int, float)) and k not in ("step", "epoch"):

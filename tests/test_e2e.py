@@ -70,14 +70,17 @@ def test_each_stage_writes_its_run_folder(pipeline):
 
 def test_eval_report_counts_and_ranges(pipeline):
     root, _, _ = pipeline
-    report = json.loads((root / "eval" / "metrics.json").read_text())
+    def refuse(name):
+        raise ValueError(f"metrics.json holds {name}: not strict JSON")
+
+    report = json.loads((root / "eval" / "metrics.json").read_text(), parse_constant=refuse)
     # the val scene's windows need R - 1 = 2 past and max(F, T) = 6 future samples
     expected = SAMPLES_PER_SCENE - 2 - 6
     assert report["samples"]["evaluated"] == expected
     assert report["samples"]["skipped"] == SAMPLES_PER_SCENE - expected
     assert set(report["perception"]) == {"drivable_area", "lane_divider", "vehicle", "pedestrian", "mean"}
-    for v in report["perception"].values():
-        assert math.isnan(v) or 0.0 <= v <= 100.0
+    for k, v in report["perception"].items():  # undefined IoUs are null, with their reason
+        assert (v is None and f"perception.{k}" in report["undefined"]) or 0.0 <= v <= 100.0
     assert {"iou", "pq", "sq", "rq", "static_iou", "static_pq"} <= set(report["prediction"])
     assert set(report["planning"]) == {"stp3", "uniad"}
     for proto in report["planning"].values():

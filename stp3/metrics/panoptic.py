@@ -98,14 +98,18 @@ class PredictionMetrics(CounterMetric):
     """
 
     def __init__(self, n_future: int, output_present: int, target_present: Optional[int] = None,
-                 include_present: bool = True, postprocess: Optional[dict] = None) -> None:
+                 include_present: bool = True, postprocess: Optional[dict] = None,
+                 use_pedestrian: bool = False) -> None:
         super().__init__()
         self.n_future = n_future
         self.output_present = output_present
         self.target_present = output_present if target_present is None else target_present
         self.include_present = include_present
         self.postprocess = dict(postprocess or {})
+        self.use_pedestrian = use_pedestrian  # also the future pedestrian IoU, on the same frames
         self.add_child("iou", BinaryIoU())
+        if use_pedestrian:
+            self.add_child("pedestrian_iou", BinaryIoU())
         self.add_child("pq", PanopticQuality())
         self.add_child("static_iou", BinaryIoU())
         self.add_child("static_pq", PanopticQuality())
@@ -115,7 +119,8 @@ class PredictionMetrics(CounterMetric):
                     include_present: bool = True):
         r = cfg.time.receptive_field - 1
         return cls(cfg.time.n_future, r if output_present is None else output_present,
-                   r if target_present is None else target_present, include_present)
+                   r if target_present is None else target_present, include_present,
+                   use_pedestrian=cfg.semantic.use_pedestrian)
 
     def update(self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor],
                pred_instance: Optional[torch.Tensor] = None) -> None:
@@ -137,6 +142,9 @@ class PredictionMetrics(CounterMetric):
         static_inst = static_instances(pred_instance[:, 0], 1 + n)
 
         self.child("iou").update(seg_pred[:, first:], seg_gt[:, first:])
+        if self.use_pedestrian:
+            ped_pred = logits_to_mask(outputs["pedestrian"][:, ro + first:ro + 1 + n], dim=2)
+            self.child("pedestrian_iou").update(ped_pred, batch["pedestrian"][:, rt + first:rt + 1 + n].bool())
         self.child("static_iou").update(static_seg[:, first:], seg_gt[:, first:])
         # ids were linked from the present on; the scored frames are [first:]
         self.child("pq").update(pred_instance[:, first:], gt_inst[:, first:])
@@ -146,4 +154,16 @@ class PredictionMetrics(CounterMetric):
         res = {"iou": self.child("iou").iou(), **self.child("pq").compute(),
                "static_iou": self.child("static_iou").iou()}
         res.update({f"static_{k}": v for k, v in self.child("static_pq").compute().items()})
+        if self.use_pedestrian:
+            res["pedestrian_iou"] = self.child("pedestrian_iou").iou()
         return res
+
+    def undefined_reasons(self) -> Dict[str, str]:
+        out = {}
+        for pre in ("", "static_"):
+            out[f"{pre}iou"] = "no vehicle cell in the labels or the predictions of the scored frames: IoU = 0 / 0"
+            out[f"{pre}pq"] = out[f"{pre}rq"] = ("no instance in the labels or the predictions of the scored frames "
+                                                 "(TP + FP/2 + FN/2 = 0)")
+            out[f"{pre}sq"] = "no matched instance in the scored frames (TP = 0)"
+        out["pedestrian_iou"] = "no pedestrian cell in the labels or the predictions of the scored frames"
+        return out

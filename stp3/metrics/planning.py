@@ -311,6 +311,17 @@ class PlanningMetrics(CounterMetric):
         return res
 
 
+    def undefined_reasons(self) -> Dict[str, str]:
+        out = {}
+        for s in self.protocol.seconds:
+            why = (f"a step up to {s:g} s has no valid ground-truth step in any sample" if self.protocol.cumulative
+                   else f"no sample has a valid ground-truth step at {s:g} s")
+            for name in ("l2", "collision_point", "collision_box", "collision_footprint"):
+                out[f"{name}_{s:g}s"] = why
+        out["per_step"] = "null entries: steps without any valid ground-truth step"
+        return out
+
+
 # ---------------------------------------------------------------------------------------------- baselines
 
 def _inverse_flat(E: torch.Tensor) -> torch.Tensor:

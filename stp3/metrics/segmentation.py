@@ -112,3 +112,59 @@ class PerceptionMetrics(CounterMetric):
         defined = vals[~torch.isnan(vals)]
         res["mean"] = float(defined.mean()) if len(defined) else float("nan")
         return res
+
+    def undefined_reasons(self) -> Dict[str, str]:
+        out = {name: f"no {name} cell in the labels or the predictions of the present frames: IoU = 0 / 0 (ST-P3 "
+                     f"reports {'1' if name in ('drivable_area', 'lane_divider') else '0'} there)"
+               for name in self.classes}
+        out["mean"] = "no class IoU is defined"
+        return out
+
+
+class SequenceIoU(CounterMetric):
+    """ST-P3 ``evaluate.py``'s vehicle and pedestrian IoU (%): TP / FP / FN summed over the present frame and EVERY
+    future frame the outputs hold (output frames ``output_present`` .. S'-1 against the batch frames from
+    ``target_present``), over all samples. So its frames follow the checkpoint's stage: present only for a
+    perception checkpoint, present + ``time.n_future`` for prediction, present + max(F, horizon) for planning, as
+    evaluate.py with each released config (N_FUTURE_FRAMES 0 / 4 / 6). Argmax masks, no threshold."""
+
+    def __init__(self, output_present: int, target_present: Optional[int] = None, use_pedestrian: bool = True):
+        super().__init__()
+        self.output_present = output_present
+        self.target_present = output_present if target_present is None else target_present
+        self.use_pedestrian = use_pedestrian
+        self.add_counter("frames")  # scored frames per sample (1 + future), the same for every batch
+        for name in self.classes:
+            self.add_child(name, BinaryIoU())
+
+    @classmethod
+    def from_config(cls, cfg, output_present: Optional[int] = None, target_present: Optional[int] = None):
+        r = cfg.time.receptive_field - 1
+        return cls(r if output_present is None else output_present, r if target_present is None else target_present,
+                   cfg.semantic.use_pedestrian)
+
+    @property
+    def classes(self) -> list:
+        return ["vehicle", "pedestrian"] if self.use_pedestrian else ["vehicle"]
+
+    def update(self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor]) -> None:
+        """outputs: 'segmentation', 'pedestrian' (B, S', 2, X, Y) logits; batch: 'segmentation', 'pedestrian'
+        (B, S, X, Y) with S - target_present >= S' - output_present."""
+        ro, rt = self.output_present, self.target_present
+        n = outputs["segmentation"].shape[1] - ro
+        if batch["segmentation"].shape[1] - rt < n:
+            raise UserError(f"evaluate.py IoU: outputs have {n} frames from the present, the batch has "
+                            f"{batch['segmentation'].shape[1] - rt}")
+        self.counter("frames").fill_(n)
+        for name in self.classes:
+            key = "segmentation" if name == "vehicle" else "pedestrian"
+            self.child(name).update(logits_to_mask(outputs[key][:, ro:], dim=2), batch[key][:, rt:rt + n])
+
+    def compute(self) -> Dict[str, float]:
+        res = {f"{name}_iou": self.child(name).iou() for name in self.classes}
+        res["frames"] = float(self.counter("frames"))
+        return res
+
+    def undefined_reasons(self) -> Dict[str, str]:
+        return {f"{name}_iou": f"no {name} cell in the labels or the predictions of the scored frames: IoU = 0 / 0 "
+                               "(ST-P3 reports 0 there)" for name in self.classes}
