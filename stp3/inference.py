@@ -16,7 +16,6 @@ IoUs of a frame are in percent (NaN when the frame has neither predicted nor tru
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Optional
@@ -30,6 +29,7 @@ from stp3.data.cache import check_manifest
 from stp3.data.dataset import move_to_device
 from stp3.errors import UserError, check_writable
 from stp3.files import atomic_write
+from stp3.metrics import dumps_strict
 
 log = logging.getLogger(__name__)
 
@@ -182,6 +182,6 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
         result["video"] = str(viz.write_video(pngs, out_dir / f"{scene}.mp4", fps=1.0 / cfg.time.dt)
                               .relative_to(out_dir))
     with atomic_write(out_dir / "predictions.json") as tmp:
-        tmp.write_text(json.dumps(result, indent=1, allow_nan=True))
+        tmp.write_text(dumps_strict(result, indent=1))  # strict JSON: non-finite numbers as null
     log.info("wrote %d frames of %s to %s", len(records), scene, out_dir)
     return result

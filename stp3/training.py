@@ -49,6 +49,7 @@ from stp3.data.dataset import collate, make_dataloader, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import UserError, check_writable
 from stp3.files import atomic_write
+from stp3.metrics import dumps_strict
 from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
 
 log = logging.getLogger(__name__)
@@ -249,7 +250,7 @@ class Trainer:
         if not self.info.is_main:
             return
         with open(self.out_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+            f.write(dumps_strict(row) + "\n")  # strict JSON: a NaN loss is written as null
         if self._tb is not None:
             for k, v in row.items():
                 if isinstance(v, (int, float)) and k not in ("step", "epoch"):
