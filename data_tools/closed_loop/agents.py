@@ -1,0 +1,179 @@
+"""Who drives: the network, and the baselines that make its numbers mean something, behind one interface.
+
+Every agent returns a plan: (T, 3) = (x, y, yaw) of the future rear-axle poses at dt, 2 dt, ... in the present
+ego frame (DESIGN.md's trajectory convention), from an :class:`Observation`.
+
+- ``model``: the ST-P3 network of a planning checkpoint (its refined trajectory);
+- ``ego-mlp``: :class:`stp3.models.baselines.EgoMLP` from an ego-mlp checkpoint (speed, curvature, command only);
+- ``constant-velocity``: straight ahead at the current speed (stp3.metrics.planning.constant_velocity_trajectory);
+- ``expert``: the world's own route follower: the scripted ego drive the route was generated with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from stp3.errors import UserError
+from stp3.geometry import invert_pose, matrix_yaw
+
+AGENTS = ("model", "constant-velocity", "ego-mlp", "expert")
+
+
+@dataclass
+class Observation:
+    """What an agent may use at a keyframe: time (s), ego pose (4, 4) ego -> world, speed (m/s), curvature
+    (1/m), command (LEFT 0 / FORWARD 1 / RIGHT 2), frames (the last R sensors.CameraFrame, oldest first; empty
+    for agents without cameras) and, for the expert only, the route."""
+
+    time: float
+    pose: np.ndarray
+    speed: float
+    curvature: float
+    command: int
+    frames: list = field(default_factory=list)
+    route: object = None
+
+
+def load_model(checkpoint: str | Path, device: str = "cpu"):
+    """(model in eval mode, its config, checkpoint dict): the one place of the closed loop that loads
+    checkpoints (repoint here when checkpoint loading moves)."""
+    from stp3.inference import load_trained_model
+
+    return load_trained_model(checkpoint, device)
+
+
+class Agent:
+    name = "agent"
+    uses_cameras = False
+    receptive_field = 1
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.horizon = int(cfg.planning.horizon)
+        self.dt = float(cfg.time.dt)
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        raise NotImplementedError
+
+
+class ConstantVelocityAgent(Agent):
+    name = "constant-velocity"
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        from stp3.metrics.planning import constant_velocity_trajectory
+
+        v = torch.tensor([max(obs.speed, 0.0)], dtype=torch.float64)
+        return constant_velocity_trajectory(v, self.horizon, self.dt)[0].numpy()
+
+
+class ExpertAgent(Agent):
+    """The route's script (the world's ego drive), expressed in the present ego frame."""
+
+    name = "expert"
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        inv = invert_pose(obs.pose)
+        rel = np.stack([inv @ obs.route.expert_pose(obs.time + k * self.dt) for k in range(1, self.horizon + 1)])
+        return np.stack([rel[:, 0, 3], rel[:, 1, 3], matrix_yaw(rel)], -1)
+
+
+class _TorchAgent(Agent):
+    def __init__(self, model, cfg, device: str):
+        super().__init__(cfg)
+        self.model = model
+        self.device = torch.device(device)
+
+    @torch.no_grad()
+    def _run(self, batch: dict) -> np.ndarray:
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        out = self.model(batch)
+        return out["refined_trajectory"][0].detach().double().cpu().numpy()
+
+
+class EgoMLPAgent(_TorchAgent):
+    name = "ego-mlp"
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        return self._run({"speed": torch.tensor([obs.speed], dtype=torch.float32),
+                          "curvature": torch.tensor([obs.curvature], dtype=torch.float32),
+                          "command": torch.tensor([obs.command], dtype=torch.int64)})
+
+
+class ModelAgent(_TorchAgent):
+    name = "model"
+    uses_cameras = True
+
+    def __init__(self, model, cfg, device: str):
+        super().__init__(model, cfg, device)
+        self.receptive_field = int(cfg.time.receptive_field)
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        from .sensors import build_batch
+
+        return self._run(build_batch(obs.frames, obs.speed, obs.curvature, obs.command, self.cfg))
+
+
+# config sections that decide what a network computes: a checkpoint must have been trained with the same
+_MODEL_SECTIONS = ("bev", "image", "lift", "time", "model", "planning", "data")
+
+
+def _config_difference(a, b) -> Optional[str]:
+    """First dotted key whose value differs between two configs (in the model-defining sections), or None."""
+    from stp3.config import config_to_dict
+
+    da, db = config_to_dict(a), config_to_dict(b)
+
+    def walk(x, y, prefix):
+        if isinstance(x, dict) and isinstance(y, dict):
+            for k in sorted(set(x) | set(y)):
+                r = walk(x.get(k), y.get(k), f"{prefix}.{k}" if prefix else k)
+                if r:
+                    return r
+            return None
+        return None if x == y else f"{prefix} (checkpoint: {x}, given: {y})"
+
+    for sec in _MODEL_SECTIONS:
+        if sec == "data":  # loader settings do not change the network; the map layers do
+            r = walk(da[sec].get("hdmap_layers"), db[sec].get("hdmap_layers"), "data.hdmap_layers")
+        else:
+            r = walk(da.get(sec), db.get(sec), sec)
+        if r:
+            return r
+    return None
+
+
+def make_agent(kind: str, checkpoint: Optional[str | Path] = None, cfg=None, device: str = "cpu") -> Agent:
+    """The agent ``kind`` (AGENTS). ``model`` and ``ego-mlp`` need a checkpoint of that stage; the checkpoint's
+    own config is used, and a given ``cfg`` must agree with it on every model-defining key (else one UserError
+    naming the key). The other agents use ``cfg`` (horizon, dt)."""
+    if kind not in AGENTS:
+        raise UserError(f"unknown agent {kind!r}: use one of {', '.join(AGENTS)}")
+    if kind in ("model", "ego-mlp"):
+        if checkpoint is None:
+            raise UserError(f"--agent {kind} needs --checkpoint (a checkpoint of the "
+                            f"{'planning' if kind == 'model' else 'ego-mlp'} stage)")
+        model, ckpt_cfg, ckpt = load_model(checkpoint, device)
+        stage = ckpt.get("stage", "planning")
+        if kind == "model" and stage != "planning":
+            hint = "use --agent ego-mlp" if stage == "ego-mlp" else "train the planning stage first"
+            raise UserError(f"checkpoint {checkpoint} is of stage '{stage}', --agent model needs a planning "
+                            f"checkpoint ({hint})")
+        if kind == "ego-mlp" and stage != "ego-mlp":
+            raise UserError(f"checkpoint {checkpoint} is of stage '{stage}', --agent ego-mlp needs an ego-mlp "
+                            "checkpoint (stp3 train --stage ego-mlp)")
+        if cfg is not None:
+            diff = _config_difference(ckpt_cfg, cfg)
+            if diff:
+                raise UserError(f"checkpoint {checkpoint} was trained with another config: {diff}; drop "
+                                "--config/--set to use the checkpoint's own config")
+        return (ModelAgent if kind == "model" else EgoMLPAgent)(model, ckpt_cfg, device)
+    if cfg is None:
+        from stp3.config import load_config
+
+        cfg = load_config("tiny")
+    return ConstantVelocityAgent(cfg) if kind == "constant-velocity" else ExpertAgent(cfg)

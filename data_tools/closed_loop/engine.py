@@ -1,0 +1,397 @@
+"""The closed loop over one route: observe at 2 Hz, plan, follow the plan, move everybody, detect events.
+
+Time: the world moves in substeps of 0.05 s (10 per 0.5 s keyframe interval, the synthetic world's own motion
+step). At keyframe t the cameras fire at their dataset offsets (t - 35 ms .. t + 45 ms), the agent plans from
+them, and the new control takes effect one substep later, at t + 0.05 s (the exposure-to-actuation latency; it
+keeps the loop causal: no camera sees a motion that its own plan caused).
+
+Controller: the ego follows the first 0.5 s of the plan kinematically: from its pose at t + 0.05 s it drives the
+circular arc tangent to its heading through the plan's first waypoint (x1, y1), at the constant speed that
+reaches it at t + 0.5 s, and keeps that arc and speed until the next control. Limits: acceleration 4 m/s^2,
+braking 8 m/s^2, speed 20 m/s, curvature 0.2 1/m and lateral acceleration 6 m/s^2; a waypoint behind the ego means
+stop (no reversing). Why this and not pure pursuit + PID: the plan is replanned every 0.5 s anyway, executing
+its first segment exactly scores the planner instead of a controller's tuning, and the expert (the world's own
+drive) is reproduced at every keyframe, which makes its score a check of the loop itself (it must be 100).
+
+Contacts: a substep that would move the ego into a vehicle, a static object or a building that it did not touch
+before is not executed (the ego stops there), the contact is registered; pedestrians do not stop the ego.
+Scripted actors move on regardless (CARLA's scripted actors would be stopped by physics; ours are not).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Callable, Optional
+
+import numpy as np
+
+from stp3.errors import UserError
+from stp3.geometry import invert_pose
+from stp3.metrics.closed_loop import (
+    BLOCKED_SPEED,
+    COUNTED,
+    PENALTIES,
+    ROUTE_DEVIATION,
+    CollisionFilter,
+    RouteProgress,
+    StopLineMonitor,
+    route_scores,
+)
+
+from .agents import Agent, Observation
+from .sensors import camera_frame, ego_status
+from .world_adapter import HISTORY_FRAMES, DriveWorld, Route, SceneView
+
+SUBSTEPS = 10
+A_MAX, B_MAX, V_MAX, K_MAX, A_LAT = 4.0, 8.0, 20.0, 0.2, 6.0
+BLOCKED_TIME = 10.0  # s below 0.1 m/s that end a route as blocked (CARLA: 180 s on routes of 1-2 km)
+# IDM (reactive vehicles): max acceleration, comfortable braking, time headway, jam distance, exponent
+IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA, IDM_HARD = 1.5, 2.5, 1.5, 2.0, 4.0, 8.0
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+def advance(x: float, y: float, yaw: float, v: float, k: float, dt: float) -> tuple[float, float, float]:
+    """Exact motion along a circular arc of curvature k at speed v for dt seconds."""
+    d = v * dt
+    if abs(k) < 1e-9:
+        return x + d * math.cos(yaw), y + d * math.sin(yaw), yaw
+    yaw1 = yaw + k * d
+    return x + (math.sin(yaw1) - math.sin(yaw)) / k, y - (math.cos(yaw1) - math.cos(yaw)) / k, yaw1
+
+
+def follow_plan(plan: np.ndarray, present_pose: np.ndarray, pose_now: np.ndarray, v_prev: float,
+                span: float) -> tuple[float, float]:
+    """The control (speed m/s, curvature 1/m) that takes the ego from pose_now (4, 4) to the plan's first
+    waypoint along an arc tangent to its heading in ``span`` seconds, within the module's limits.
+    plan: (T, 3) in the frame of present_pose (4, 4)."""
+    target = present_pose @ np.array([plan[0, 0], plan[0, 1], 0.0, 1.0])
+    x, y = (invert_pose(pose_now) @ target)[:2]
+    lo, hi = max(0.0, v_prev - B_MAX * 0.5), min(V_MAX, v_prev + A_MAX * 0.5)
+    if x <= 1e-3:  # the waypoint is beside or behind: stop
+        return float(np.clip(0.0, lo, hi)), 0.0
+    d2 = x * x + y * y
+    k = 2.0 * y / d2
+    arc = math.sqrt(d2) if abs(k) < 1e-9 else 2.0 * math.atan2(y, x) / k
+    v = float(np.clip(arc / span, lo, hi))
+    kmax = K_MAX if v < 1e-6 else min(K_MAX, A_LAT / (v * v))
+    return v, float(np.clip(k, -kmax, kmax))
+
+
+def box_overlap(c: np.ndarray, yaw: float, half: np.ndarray, C: np.ndarray, YAW: np.ndarray,
+                HALF: np.ndarray) -> np.ndarray:
+    """Separating-axis test of one oriented rectangle (centre (2,), yaw, half extents (2,)) against many
+    (C (A, 2), YAW (A,), HALF (A, 2)) -> (A,) bool; touching counts as overlap."""
+    if len(C) == 0:
+        return np.zeros(0, dtype=bool)
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    v = np.array([-u[1], u[0]])
+    U = np.stack([np.cos(YAW), np.sin(YAW)], -1)
+    V = np.stack([-U[:, 1], U[:, 0]], -1)
+    d = C - c
+    out = np.ones(len(C), dtype=bool)
+    for ax in (np.broadcast_to(u, U.shape), np.broadcast_to(v, U.shape), U, V):  # the four candidate axes
+        r1 = half[0] * np.abs(ax @ u) + half[1] * np.abs(ax @ v)
+        r2 = HALF[:, 0] * np.abs(np.sum(U * ax, -1)) + HALF[:, 1] * np.abs(np.sum(V * ax, -1))
+        out &= np.abs(np.sum(d * ax, -1)) <= r1 + r2
+    return out
+
+
+def segments_crossed(p: np.ndarray, q: np.ndarray, segs: np.ndarray) -> np.ndarray:
+    """Does the move p -> q (2,) cross each segment (K, 2, 2)? (K,) bool (proper crossings: the two
+    endpoints of each strictly on opposite sides of the other)."""
+    if len(segs) == 0 or np.allclose(p, q):
+        return np.zeros(len(segs), dtype=bool)
+    a, b = segs[:, 0], segs[:, 1]
+
+    def side(o, e, pt):
+        return (e[..., 0] - o[..., 0]) * (pt[..., 1] - o[..., 1]) - (e[..., 1] - o[..., 1]) * (pt[..., 0] - o[..., 0])
+
+    s1, s2 = side(a, b, p), side(a, b, q)
+    s3, s4 = side(p, q, a), side(p, q, b)
+    return (s1 * s2 < 0) & (s3 * s4 < 0)
+
+
+# ---------------------------------------------------------------------------------------------- state logs
+
+class _Log:
+    """States on the substep grid t = n * sub (n from n_first): rows of float arrays; linear interpolation."""
+
+    def __init__(self, n_first: int, sub: float):
+        self.n_first, self.sub = n_first, sub
+        self.rows: list = []
+
+    def push(self, row) -> None:
+        self.rows.append(row)
+
+    def at(self, t: float):
+        f = t / self.sub - self.n_first
+        i = int(np.clip(math.floor(f), 0, len(self.rows) - 1))
+        j = min(i + 1, len(self.rows) - 1)
+        w = float(np.clip(f - i, 0.0, 1.0))
+        return [a * (1 - w) + b * w for a, b in zip(self.rows[i], self.rows[j])]
+
+
+class Actors:
+    """Positions of the route's actors on the substep grid: scripted, or (reactive vehicles) IDM on their lane
+    w.r.t. the ego from the takeover time on."""
+
+    def __init__(self, route: Route, world: DriveWorld, reactive: bool, n_first: int, sub: float):
+        self.actors = route.actors
+        self.world = world
+        self.log = _Log(n_first, sub)
+        self.sub = sub
+        self.half = np.array([a.size[:2] / 2 for a in self.actors]).reshape(-1, 2)
+        self.kind = [a.kind for a in self.actors]
+        self.reactive = [i for i, a in enumerate(self.actors) if reactive and a.lane is not None]
+        self.s: dict = {}
+        self.v: dict = {}
+
+    def scripted(self, t: float):
+        A = len(self.actors)
+        xy, yaw, sp = np.zeros((A, 2)), np.zeros(A), np.zeros(A)
+        for i, a in enumerate(self.actors):
+            p, y, v = a.script(t)
+            xy[i], yaw[i], sp[i] = p[0], y[0], v[0]
+        return xy, yaw, sp
+
+    def push_scripted(self, t: float) -> None:
+        self.log.push(self.scripted(t))
+
+    def start_reactive(self, t: float) -> None:
+        for i in self.reactive:
+            a = self.actors[i]
+            self.s[i] = float(a.lane_s(t)[0])
+            self.v[i] = float(a.script(t)[2][0])
+
+    def step(self, t_new: float, ego_xy: np.ndarray, ego_yaw: float, ego_speed: float) -> None:
+        xy, yaw, sp = self.scripted(t_new)
+        L = self.world.ego_size[0]
+        for i in self.reactive:
+            a = self.actors[i]
+            s, v = self.s[i], self.v[i]
+            v0 = max(float(a.script(t_new)[2][0]), 0.1)
+            acc = IDM_A * (1 - (v / v0) ** IDM_DELTA)
+            s_p, dist = a.lane.project(ego_xy, s, s + 60.0)
+            if dist < self.world.lane_half_width + self.world.ego_size[1] / 2 and s_p > s:
+                gap = s_p - s - a.size[0] / 2 - L / 2
+                _, lane_yaw = a.lane.at([s_p])
+                dv = v - ego_speed * math.cos(ego_yaw - float(lane_yaw[0]))
+                if gap <= 0.1:
+                    acc = -IDM_HARD
+                else:
+                    s_star = IDM_S0 + max(0.0, v * IDM_T + v * dv / (2 * math.sqrt(IDM_A * IDM_B)))
+                    acc -= IDM_A * (s_star / gap) ** 2
+            acc = float(np.clip(acc, -IDM_HARD, IDM_A))
+            v = max(0.0, v + acc * self.sub)
+            s = min(s + v * self.sub, a.lane.length)
+            self.s[i], self.v[i] = s, v
+            p, y = a.lane.at([s])
+            xy[i], yaw[i], sp[i] = p[0], y[0], v
+        self.log.push((xy, yaw, sp))
+
+    def latest(self):
+        return self.log.rows[-1]
+
+    def state_at(self, t: float):
+        xy, yaw, _ = self.log.at(t)
+        return xy, yaw
+
+
+# ---------------------------------------------------------------------------------------------- one route
+
+def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = False,
+              frame_hook: Optional[Callable] = None, progress: Optional[Callable] = None) -> dict:
+    """Drive ``route`` with ``agent``; returns the route's result (docs/closed_loop.md: scores, infractions,
+    events with their step and time, termination). ``frame_hook(info)`` is called at every keyframe (videos);
+    ``progress(step, max_steps)`` after every step."""
+    cfg = agent.cfg
+    dt = float(cfg.time.dt)
+    if abs(dt - 0.5) > 1e-9:
+        raise UserError(f"config time.dt={dt}: the closed loop steps the world at its 2 Hz keyframes (0.5 s)")
+    R = agent.receptive_field
+    if R - 1 > HISTORY_FRAMES:
+        raise UserError(f"time.receptive_field={R}: the closed loop gives {HISTORY_FRAMES + 1} frames of history "
+                        "at most")
+    sub = dt / SUBSTEPS
+    n0 = int(round(route.t0 / sub))
+    n_first = n0 - (R - 1) * SUBSTEPS - 2  # covers the earliest camera exposure of the first frame
+    L, Wd, ahead = world.ego_size
+    half = np.array([L / 2, Wd / 2])
+    bc, bh, by = world.buildings
+    cameras = list(cfg.image.cameras)
+
+    # -- history: the expert's script up to the takeover
+    ego = _Log(n_first, sub)  # rows: (x, y, yaw, v, k) with v, k the control active from that time
+    actors = Actors(route, world, reactive, n_first, sub)
+    for n in range(n_first, n0 + 1):
+        t = n * sub
+        P = route.expert_pose(t)
+        v, k = route.expert_state(t)
+        ego.push(np.array([P[0, 3], P[1, 3], math.atan2(P[1, 0], P[0, 0]), v, k]))
+        actors.push_scripted(t)
+    actors.start_reactive(route.t0)
+    view = SceneView(route.actors, actors.state_at)
+
+    def pose_at(t):
+        x, y, yaw = ego.at(t)[:3]
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+    def observe(t):
+        times = world.camera_times(t, cameras)
+        poses = [pose_at(tc) for tc in times]
+        raw = world.render(view, times, poses, route.rig, cameras)
+        return camera_frame(raw, route.rig, cameras, poses, pose_at(t), cfg)
+
+    def status(t):
+        rows = np.array(ego.rows)
+        utime = route.start_us + np.round((n_first + np.arange(len(rows))) * sub * 1e6).astype(np.int64)
+        return ego_status(utime, rows[:, 3], rows[:, 3] * rows[:, 4], route.start_us + int(round(t * 1e6)))
+
+    frames: deque = deque(maxlen=R)
+    if agent.uses_cameras:
+        for j in range(R - 1, 0, -1):
+            frames.append(observe(route.t0 - j * dt))
+
+    prog = RouteProgress(route.waypoints, route.headings)
+    filt = CollisionFilter()
+    stops = StopLineMonitor() if world.stop_lines is not None else None
+    counts: dict = {k: 0 for k in tuple(PENALTIES) + COUNTED}
+    counts["red_light"] = "unavailable"  # the synthetic world has no traffic lights
+    if stops is None:
+        counts["stop_sign"] = "unavailable"  # no stop-line layer in this world's map (no lane graph yet)
+    events: list = []
+    state = {"v": float(ego.rows[-1][3]), "k": float(ego.rows[-1][4]), "distance": 0.0, "blocked": 0.0,
+             "n": n0, "step": 0}
+    max_steps = int(math.ceil((route.timeout - route.t0) / dt))
+
+    def event(kind, t, xy, **extra):
+        events.append({"type": kind, "step": state["step"], "time": round(t - route.t0, 6),
+                       "x": round(float(xy[0]), 3), "y": round(float(xy[1]), 3), **extra})
+
+    def centre_of(x, y, yaw):
+        return np.array([x + ahead * math.cos(yaw), y + ahead * math.sin(yaw)])
+
+    def substep() -> Optional[str]:
+        n = state["n"]
+        t_new = (n + 1) * sub
+        x, y, yaw = ego.rows[-1][:3]
+        nx, ny, nyaw = advance(x, y, yaw, state["v"], state["k"], sub)
+        c_old, c_new = centre_of(x, y, yaw), centre_of(nx, ny, nyaw)
+        actors.step(t_new, c_old, yaw, state["v"])
+        axy, ayaw, _ = actors.latest()
+        solid = np.array([k != "pedestrian" for k in actors.kind], dtype=bool)
+        hit_new = box_overlap(c_new, nyaw, half, axy, ayaw, actors.half)
+        hit_old = box_overlap(c_old, yaw, half, axy, ayaw, actors.half)
+        bld_new = box_overlap(c_new, nyaw, half, bc, by, bh)
+        bld_old = box_overlap(c_old, yaw, half, bc, by, bh)
+        if np.any(hit_new & ~hit_old & solid) or np.any(bld_new & ~bld_old):
+            contacts, bld = hit_new | hit_old, bld_new | bld_old  # the contact happens, the move does not
+            nx, ny, nyaw, c_new = x, y, yaw, c_old
+            state["v"] = 0.0
+        else:
+            contacts, bld = hit_new, bld_new
+        moved = float(np.hypot(nx - x, ny - y))
+        state["distance"] += moved
+        ego.push(np.array([nx, ny, nyaw, state["v"], state["k"]]))
+        state["n"] = n + 1
+        filt.tick(t_new, c_new)
+        for i in np.nonzero(contacts)[0]:
+            a = route.actors[i]
+            if filt.contact(t_new, a.id, a.kind, c_new):
+                name = {"vehicle": "collision_vehicle", "pedestrian": "collision_pedestrian"}.get(a.kind,
+                                                                                                  "collision_static")
+                counts[name] += 1
+                event(name, t_new, c_new, other=int(a.id), category=a.category)
+        for b in np.nonzero(bld)[0]:
+            if filt.contact(t_new, None, "static", c_new):
+                counts["collision_static"] += 1
+                event("collision_static", t_new, c_new, other=-1 - int(b), category="building")
+        # lanes: outside the drivable area, or in a lane against the route's direction (not at junctions)
+        lane = world.lane_direction(c_new)
+        wrong = lane is not None and float(lane @ prog.dir[min(prog.index + 1, len(prog.dir) - 1)]) < -0.5
+        prog.update(c_new, world.outside_lanes(c_new) or wrong)
+        for segs, name in ((world.lane_dividers, "lane_divider_crossing"), (world.road_dividers,
+                                                                            "road_divider_crossing")):
+            nx_ = int(segments_crossed(c_old, c_new, segs).sum())
+            if nx_:
+                counts[name] += nx_
+                event(name, t_new, c_new)
+        if stops is not None:
+            front = np.array([nx + (ahead + L / 2) * math.cos(nyaw), ny + (ahead + L / 2) * math.sin(nyaw)])
+            d = _approach(front, world.stop_lines, world.stop_headings, nyaw)
+            crossed = segments_crossed(c_old, c_new, world.stop_lines)
+            k = stops.update(d, state["v"], crossed)
+            if k:
+                counts["stop_sign"] += k
+                event("stop_sign", t_new, c_new)
+        # termination
+        if prog.completed(c_new):
+            return "completed"
+        if float(np.min(np.linalg.norm(route.waypoints - c_new, axis=1))) > ROUTE_DEVIATION:
+            counts["route_deviation"] += 1
+            event("route_deviation", t_new, c_new)
+            return "route_deviation"
+        state["blocked"] = state["blocked"] + sub if state["v"] < BLOCKED_SPEED else 0.0
+        if state["blocked"] >= BLOCKED_TIME - 1e-9:
+            counts["agent_blocked"] += 1
+            event("agent_blocked", t_new, c_new)
+            return "agent_blocked"
+        if t_new >= route.timeout - 1e-9:
+            counts["route_timeout"] += 1
+            event("route_timeout", t_new, c_new)
+            return "route_timeout"
+        return None
+
+    termination = None
+    while termination is None:
+        t_key = state["n"] * sub
+        termination = substep()  # the previous control runs on until the new one takes effect
+        if termination:
+            break
+        speed, curv = status(t_key)
+        command = route.command_at(float(prog.accum[prog.index]))
+        if agent.uses_cameras:
+            frames.append(observe(t_key))
+        obs = Observation(t_key, pose_at(t_key), speed, curv, command, list(frames),
+                          route if agent.name == "expert" else None)
+        plan = np.asarray(agent.plan(obs), dtype=np.float64)
+        if plan.ndim != 2 or plan.shape[1] < 2 or not np.all(np.isfinite(plan[:, :2])):
+            raise UserError(f"agent {agent.name} returned a plan of shape {plan.shape} / non-finite values")
+        v, k = follow_plan(plan, obs.pose, pose_at((state["n"]) * sub), state["v"], dt - sub)
+        state["v"], state["k"] = v, k
+        ego.rows[-1][3:] = (v, k)  # the control active from now on (the CAN-like log)
+        if frame_hook is not None:
+            frame_hook({"world": world, "route": route, "time": t_key, "step": state["step"], "pose": obs.pose,
+                        "plan": plan, "command": command, "speed": speed, "actors": actors.state_at(t_key),
+                        "frame": frames[-1] if frames else None, "view": view, "pose_at": pose_at,
+                        "counts": dict(counts), "completion": prog.percentage})
+        for _ in range(SUBSTEPS - 1):
+            termination = substep()
+            if termination:
+                break
+        state["step"] += 1
+        if progress is not None:
+            progress(state["step"], max_steps)
+    completed = termination == "completed"
+    counts["outside_route_lanes"] = round(prog.outside_percentage, 6)
+    scores = route_scores(counts, prog.percentage, completed, prog.outside_percentage)
+    return {"route": route.index, "name": route.name, "scenario": route.scenario, "agent": agent.name,
+            "reactive": bool(reactive), "length_m": round(prog.length, 6),
+            "distance_m": round(state["distance"], 6), "steps": state["step"],
+            "time_s": round(state["n"] * sub - route.t0, 6), "completed": completed, "termination": termination,
+            "scores": {k: round(float(v), 6) for k, v in scores.items()}, "infractions": counts, "events": events}
+
+
+def _approach(front: np.ndarray, lines: np.ndarray, headings: np.ndarray, yaw: float) -> np.ndarray:
+    """Distance (m) from the ego's front to each stop line along the line's approach heading; NaN where the ego
+    does not drive in that direction (more than 60 degrees off) or is beside the line."""
+    u = np.stack([np.cos(headings), np.sin(headings)], -1)
+    mid = lines.mean(1)
+    d = np.sum((mid - front) * u, -1)
+    lateral = np.abs((mid - front)[:, 0] * u[:, 1] - (mid - front)[:, 1] * u[:, 0])
+    half_len = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1) / 2
+    ok = (np.cos(yaw - headings) > 0.5) & (lateral <= half_len + 0.5)
+    return np.where(ok, d, np.nan)

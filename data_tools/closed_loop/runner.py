@@ -1,0 +1,190 @@
+"""``stp3 drive``: N routes of a world with one agent, in parallel processes, resumable, scored.
+
+Output folder::
+
+    run.json                 the run's settings (a rerun with other settings into the same folder is refused)
+    routes/route_XXX.json    one result per finished route, written atomically (a rerun skips these)
+    results.json             {"settings", "aggregate", "routes": [...]} (strict JSON), rewritten at the end
+    videos/route_XXX.mp4     with --video: BEV + front camera per keyframe; frames/route_XXX.png its middle frame
+
+Nothing in results.json depends on timing or on the number of workers: two runs with the same settings write
+the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from stp3.errors import UserError, check_writable
+from stp3.metrics.closed_loop import aggregate, format_table
+
+from .agents import AGENTS
+
+
+@dataclass
+class DriveOptions:
+    world: str
+    out: str
+    routes: int = 4
+    agent: str = "model"
+    checkpoint: Optional[str] = None
+    seed: int = 0
+    workers: int = 1
+    reactive: bool = False
+    video: bool = False
+    seconds: float = 20.0
+    image_size: Optional[tuple] = None
+    config: Optional[str] = None  # preset / YAML; None: the checkpoint's own (tiny for checkpoint-free agents)
+    overrides: list = field(default_factory=list)
+    device: str = "cpu"
+    progress: bool = True
+
+
+def _settings(o: DriveOptions, world, cfg) -> dict:
+    """What decides a route's result (the resume check compares these)."""
+    return {"world": o.world, "world_seed": int(world.seed), "image_size": list(world.image_size), "seed": o.seed,
+            "agent": o.agent, "checkpoint": str(Path(o.checkpoint).resolve()) if o.checkpoint else None,
+            "reactive": bool(o.reactive), "seconds": float(o.seconds), "horizon": int(cfg.planning.horizon),
+            "command_threshold": float(cfg.planning.command_threshold)}
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def _setup(o: DriveOptions):
+    """(world, agent, cfg) for these options; every bad input is a UserError here, before any route runs."""
+    from stp3.config import load_config
+
+    from .agents import make_agent
+    from .world_adapter import open_world
+
+    if o.agent not in AGENTS:
+        raise UserError(f"unknown agent {o.agent!r}: use one of {', '.join(AGENTS)}")
+    if o.routes < 1:
+        raise UserError(f"--routes must be at least 1 (got {o.routes})")
+    if o.workers < 1:
+        raise UserError(f"--workers must be at least 1 (got {o.workers})")
+    cfg = load_config(o.config, list(o.overrides)) if (o.config or o.overrides) else None
+    if cfg is None and o.agent not in ("model", "ego-mlp"):
+        cfg = load_config("tiny")
+    agent = make_agent(o.agent, o.checkpoint, cfg, o.device)
+    world = open_world(o.world, o.image_size)
+    return world, agent, agent.cfg
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(o: DriveOptions) -> None:
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)  # routes are the parallelism; one thread each keeps runs reproducible
+    cv2.setNumThreads(1)
+    _WORKER["setup"] = _setup(o)
+    _WORKER["opts"] = o
+
+
+def _run_one(index: int) -> dict:
+    import torch
+    from tqdm.auto import tqdm
+
+    from .engine import run_route
+    from .video import VideoRecorder
+    from .world_adapter import make_route
+
+    world, agent, cfg = _WORKER["setup"]
+    o: DriveOptions = _WORKER["opts"]
+    torch.manual_seed(o.seed * 100003 + index)
+    route = make_route(world, index, o.seed, o.seconds, int(cfg.planning.horizon), float(cfg.time.dt),
+                       float(cfg.planning.command_threshold))
+    rec = VideoRecorder(cfg) if o.video else None
+    ident = mp.current_process()._identity
+    bar = tqdm(total=None, desc=f"{route.name} ({route.scenario})", unit="step", leave=False,
+               position=(ident[0] - 1) % max(o.workers, 1) if ident else 0, disable=not o.progress)
+
+    def progress(step, total):
+        bar.total = total
+        bar.update(1)
+
+    t0 = time.perf_counter()
+    try:
+        result = run_route(world, route, agent, reactive=o.reactive, frame_hook=rec.hook if rec else None,
+                           progress=progress)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    out = Path(o.out)
+    if rec is not None:
+        rec.write(out / "videos" / f"{route.name}.mp4", out / "frames" / f"{route.name}.png")
+    _write_json(out / "routes" / f"{route.name}.json", result)
+    return {"index": index, "steps": result["steps"], "wall_s": wall}
+
+
+def run_drive(o: DriveOptions) -> dict:
+    """Run (or resume) the routes; returns {"results": results.json content, "table": str, "timing": {...}}."""
+    world, agent, cfg = _setup(o)  # validates everything in this process first: one clear line on bad input
+    out = check_writable(o.out)
+    check_writable(out / "routes")
+    if o.video:
+        check_writable(out / "videos")
+        check_writable(out / "frames")
+    settings = _settings(o, world, cfg)
+    run_file = out / "run.json"
+    if run_file.is_file():
+        try:
+            old = json.loads(run_file.read_text())
+        except ValueError:
+            old = None
+        if old != settings:
+            diff = sorted(k for k in set(settings) | set(old or {}) if (old or {}).get(k) != settings.get(k))
+            raise UserError(f"{out} holds a drive run with other settings ({', '.join(diff)}); choose another --out "
+                            "or remove it")
+    else:
+        _write_json(run_file, settings)
+    names = [f"route-{i:03d}" for i in range(o.routes)]
+    todo = [i for i, n in enumerate(names) if not _valid(out / "routes" / f"{n}.json")]
+    timing = {"steps": 0, "wall_s": 0.0, "routes_run": len(todo)}
+    if todo:
+        t0 = time.perf_counter()
+        if o.workers == 1 or len(todo) == 1:
+            _WORKER["setup"], _WORKER["opts"] = (world, agent, cfg), o
+            import torch
+
+            n_threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                stats = [_run_one(i) for i in todo]
+            finally:
+                torch.set_num_threads(n_threads)
+        else:
+            ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch / OpenCV thread state
+            with ctx.Pool(min(o.workers, len(todo)), initializer=_init_worker, initargs=(o,)) as pool:
+                stats = list(pool.imap_unordered(_run_one, todo))
+        timing = {"steps": sum(s["steps"] for s in stats), "wall_s": time.perf_counter() - t0,
+                  "route_wall_s": sum(s["wall_s"] for s in stats), "routes_run": len(todo)}
+    routes = [json.loads((out / "routes" / f"{n}.json").read_text()) for n in names]
+    agg = aggregate(routes)
+    results = {"settings": settings, "aggregate": agg, "routes": routes}
+    _write_json(out / "results.json", results)
+    rows = [(f"{r['name']} {r['scenario']}", r) for r in routes] + [(f"mean ({o.agent})", agg)]
+    return {"results": results, "table": format_table(rows), "timing": timing}
+
+
+def _valid(path: Path) -> bool:
+    """A finished route's file (a half-written one never has the final name; a corrupt one is rerun)."""
+    if not path.is_file():
+        return False
+    try:
+        return "scores" in json.loads(path.read_text())
+    except ValueError:
+        return False
