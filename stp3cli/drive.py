@@ -14,8 +14,7 @@ from stp3cli.synth import _parse_size
 @click.option("--routes", default=4, show_default=True, type=int, help="Number of routes.")
 @click.option("--out", default="drive_out", show_default=True, help="Output folder (a rerun resumes it).")
 @click.option("--agent", default="model", show_default=True,
-              type=click.Choice(["model", "constant-velocity", "ego-mlp", "expert"], case_sensitive=True),
-              help="Who drives.")
+              help="Who drives: model, constant-velocity, ego-mlp or expert.")
 @click.option("--video", is_flag=True, help="Write an MP4 per route (BEV + front camera) and its middle frame.")
 @click.option("--workers", default=1, show_default=True, type=int, help="Routes run in parallel processes.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Route seed (same seed, same routes).")
@@ -27,15 +26,17 @@ from stp3cli.synth import _parse_size
               "checkpoint's (default: the checkpoint's own, tiny for checkpoint-free agents).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override (repeatable).")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
+@click.option("--step-limit", default=None, type=int, help="End each route after this many 2 Hz steps (a quick "
+              "look; the scores then cover a partial route).")
 def drive(world, checkpoint, routes, out, agent, video, workers, seed, reactive, seconds, image_size, config_name,
-          overrides, device):
+          overrides, device, step_limit):
     """Drive N routes of the synthetic world in closed loop; print the score table and write results.json."""
     from data_tools.closed_loop.runner import DriveOptions, run_drive
 
     opts = DriveOptions(world=world, out=out, routes=routes, agent=agent, checkpoint=checkpoint, seed=seed,
                         workers=workers, reactive=reactive, video=video, seconds=seconds,
                         image_size=_parse_size(image_size) if image_size else None, config=config_name,
-                        overrides=list(overrides), device=device)
+                        overrides=list(overrides), device=device, step_limit=step_limit)
     res = run_drive(opts)
     click.echo(res["table"])
     t = res["timing"]

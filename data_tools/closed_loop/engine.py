@@ -202,10 +202,12 @@ class Actors:
 # ---------------------------------------------------------------------------------------------- one route
 
 def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = False,
-              frame_hook: Optional[Callable] = None, progress: Optional[Callable] = None) -> dict:
+              frame_hook: Optional[Callable] = None, progress: Optional[Callable] = None,
+              step_limit: Optional[int] = None) -> dict:
     """Drive ``route`` with ``agent``; returns the route's result (docs/closed_loop.md: scores, infractions,
     events with their step and time, termination). ``frame_hook(info)`` is called at every keyframe (videos);
-    ``progress(step, max_steps)`` after every step."""
+    ``progress(step, max_steps)`` after every step; ``step_limit`` ends the route after that many steps
+    (termination 'step_limit', no penalty: for quick looks and tests, not for scores)."""
     cfg = agent.cfg
     dt = float(cfg.time.dt)
     if abs(dt - 0.5) > 1e-9:
@@ -375,6 +377,8 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
         state["step"] += 1
         if progress is not None:
             progress(state["step"], max_steps)
+        if termination is None and step_limit is not None and state["step"] >= step_limit:
+            termination = "step_limit"
     completed = termination == "completed"
     counts["outside_route_lanes"] = round(prog.outside_percentage, 6)
     scores = route_scores(counts, prog.percentage, completed, prog.outside_percentage)

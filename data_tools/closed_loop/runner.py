@@ -44,6 +44,7 @@ class DriveOptions:
     overrides: list = field(default_factory=list)
     device: str = "cpu"
     progress: bool = True
+    step_limit: Optional[int] = None  # end each route after this many steps (quick looks / tests)
 
 
 def _settings(o: DriveOptions, world, cfg) -> dict:
@@ -51,7 +52,7 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
     return {"world": o.world, "world_seed": int(world.seed), "image_size": list(world.image_size), "seed": o.seed,
             "agent": o.agent, "checkpoint": str(Path(o.checkpoint).resolve()) if o.checkpoint else None,
             "reactive": bool(o.reactive), "seconds": float(o.seconds), "horizon": int(cfg.planning.horizon),
-            "command_threshold": float(cfg.planning.command_threshold)}
+            "command_threshold": float(cfg.planning.command_threshold), "step_limit": o.step_limit}
 
 
 def _write_json(path: Path, obj) -> None:
@@ -77,8 +78,14 @@ def _setup(o: DriveOptions):
     if cfg is None and o.agent not in ("model", "ego-mlp"):
         cfg = load_config("tiny")
     agent = make_agent(o.agent, o.checkpoint, cfg, o.device)
-    world = open_world(o.world, o.image_size)
-    return world, agent, agent.cfg
+    key = (o.world, tuple(o.image_size) if o.image_size else None)
+    if key not in _WORLDS:  # a world is static: build it once per process
+        _WORLDS.clear()
+        _WORLDS[key] = open_world(o.world, o.image_size)
+    return _WORLDS[key], agent, agent.cfg
+
+
+_WORLDS: dict = {}
 
 
 _WORKER: dict = {}
@@ -119,7 +126,7 @@ def _run_one(index: int) -> dict:
     t0 = time.perf_counter()
     try:
         result = run_route(world, route, agent, reactive=o.reactive, frame_hook=rec.hook if rec else None,
-                           progress=progress)
+                           progress=progress, step_limit=o.step_limit)
     finally:
         bar.close()
     wall = time.perf_counter() - t0

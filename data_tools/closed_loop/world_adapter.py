@@ -138,7 +138,6 @@ class DriveWorld:
     seed: int
     image_size: tuple  # (W, H) of the rendered cameras (before the config's resize / crop)
     city: object
-    renderer: object
     ego_size: tuple  # (length, width, rear axle -> box centre) of the rendered ego
     lane_half_width: float
     outside_raster: np.ndarray  # (rows=y, cols=x) bool: more than 1.3 m outside the drivable area
@@ -149,6 +148,17 @@ class DriveWorld:
     stop_lines: Optional[np.ndarray] = None  # (L, 2, 2) segments + approach headings, None: no stop-line layer
     stop_headings: Optional[np.ndarray] = None
     scenarios: tuple = field(default_factory=tuple)
+    _renderer: object = field(default=None, repr=False)
+
+    @property
+    def renderer(self):
+        """The world's Renderer, built on first use (its ground texture is most of a world's set-up time, and
+        camera-free agents without --video never render)."""
+        if self._renderer is None:
+            from data_tools.synthetic.render import Renderer
+
+            self._renderer = Renderer(self.city, seed=self.seed)
+        return self._renderer
 
     # ---- per-point map queries (the event detectors')
     def _pixel(self, xy: np.ndarray) -> tuple[int, int]:
@@ -300,25 +310,26 @@ def _image_size(version_dir: Path) -> tuple:
 
 def _build(spec: str, seed: int, image_size: tuple) -> DriveWorld:
     from data_tools.synthetic import world as W
-    from data_tools.synthetic.mapgeom import rasterize_polygons
-    from data_tools.synthetic.render import Renderer
+    from data_tools.synthetic.mapgeom import build_map, rasterize_polygons
 
     city = W.make_city(np.random.default_rng([seed, 1]))  # as writer.build_world
-    renderer = Renderer(city, seed=seed)
-    m = renderer.map
+    m = build_map(city)  # what Renderer(city) draws its ground from
     n = int(round(city.size / RASTER_RES))
     drivable = rasterize_polygons(m.polygons("drivable_area"), (n, n), RASTER_RES)
     dist = cv2.distanceTransform((drivable == 0).astype(np.uint8), cv2.DIST_L2, 5) * RASTER_RES
     lane_dir = np.zeros((n, n), np.uint8)
+    by_code: dict = {}
     for rec in m.lane:
         code = (1 if rec["direction"] > 0 else 2) if rec["axis"] == 0 else (3 if rec["direction"] > 0 else 4)
-        rasterize_polygons([rec["geom"]], (n, n), RASTER_RES, code, lane_dir)
+        by_code.setdefault(code, []).append(rec["geom"])
+    for code, geoms in sorted(by_code.items()):  # lanes of one direction never overlap another's
+        rasterize_polygons(geoms, (n, n), RASTER_RES, code, lane_dir)
     stop_lines, stop_headings = _stop_lines(m, lane_dir)
     b = city.buildings
     buildings = (np.array([x.center[:2] for x in b]).reshape(-1, 2),
                  np.array([x.size[:2] / 2 for x in b]).reshape(-1, 2), np.zeros(len(b)))
     return DriveWorld(spec=spec, seed=seed, image_size=tuple(int(v) for v in image_size), city=city,
-                      renderer=renderer, ego_size=(W.EGO_LENGTH, W.EGO_WIDTH, W.EGO_CENTER_AHEAD),
+                      ego_size=(W.EGO_LENGTH, W.EGO_WIDTH, W.EGO_CENTER_AHEAD),
                       lane_half_width=W.LANE_WIDTH / 2, outside_raster=dist > OUTSIDE_TOLERANCE,
                       lane_dir_raster=lane_dir, lane_dividers=_segments(m.polygons("lane_divider")),
                       road_dividers=_segments(m.polygons("road_divider")), buildings=buildings,

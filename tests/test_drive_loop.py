@@ -1,0 +1,122 @@
+"""The closed loop on the synthetic world: the expert scores 100 (the world's drives are collision-free by
+construction), constant velocity runs into a stopped vehicle at the step computed by hand, IDM vehicles stop
+behind the ego, and the ego status and egomotion of the batch match the world's script."""
+
+import math
+
+import numpy as np
+import pytest
+
+from data_tools.closed_loop.agents import make_agent
+from data_tools.closed_loop.engine import Actors, run_route
+from data_tools.closed_loop.world_adapter import make_route, open_world, stopped_vehicle
+from stp3.config import load_config
+
+
+@pytest.fixture(scope="module")
+def world():
+    return open_world("synthetic:0", (64, 36))
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config("tiny")
+
+
+def test_expert_completes_every_scenario_with_100(world, cfg):
+    expert = make_agent("expert", cfg=cfg)
+    for i in range(len(world.scenarios)):  # one route per scenario of the world
+        route = make_route(world, i, 5, 6.0, 6, 0.5, 2.0)
+        res = run_route(world, route, expert)
+        assert res["termination"] == "completed", (route.scenario, res["events"])
+        assert res["scores"] == {"route_completion": 100.0, "infraction_penalty": 1.0, "driving_score": 100.0}
+        assert not [e for e in res["events"] if e["type"].startswith("collision")]
+        assert res["infractions"]["outside_route_lanes"] == 0.0
+        assert res["infractions"]["stop_sign"] == "unavailable"  # today's map has no stop lines
+        # the expert reaches the goal at the script's end time (within one keyframe)
+        assert abs(res["time_s"] - (route.t_end - route.t0)) <= 0.5 + 1e-9
+        # the route length is the sum of its waypoint chords, as the leaderboard measures routes
+        chords = float(np.linalg.norm(np.diff(route.waypoints, axis=0), axis=1).sum())
+        assert res["length_m"] == pytest.approx(chords, abs=1e-5) and chords <= route.path.length + 1e-9
+
+
+def test_constant_velocity_hits_a_stopped_vehicle_at_the_hand_computed_step(world, cfg):
+    route = make_route(world, 0, 5, 6.0, 6, 0.5, 2.0, scenario="straight")
+    # the straight scenario drives at 7 m/s: the ego's front closes a gap of 10.33 m after 10.33 / 7 = 1.476 s,
+    # i.e. in the 30th motion substep of 0.05 s (0.35 m each: 29 * 0.35 = 10.15 < 10.33 <= 30 * 0.35 = 10.5),
+    # which ends at 1.50 s after the takeover; substeps 21..30 belong to decision step 2 (each step is 10)
+    gap, v = 10.33, 7.0
+    assert route.expert_state(route.t0)[0] == pytest.approx(v)
+    n = math.ceil(gap / (v * 0.05))
+    assert n == 30
+    route.actors.append(stopped_vehicle(world, route, gap, actor_id=999))
+    res = run_route(world, route, make_agent("constant-velocity", cfg=cfg))
+    hits = [e for e in res["events"] if e["type"] == "collision_vehicle"]
+    assert hits and hits[0]["other"] == 999
+    assert hits[0]["time"] == pytest.approx(n * 0.05)
+    assert hits[0]["step"] == (n - 1) // 10 == 2
+    assert res["infractions"]["collision_vehicle"] == 1  # pushing against it again is the same collision
+    assert res["scores"]["infraction_penalty"] == pytest.approx(0.6)
+    # the contact stopped the ego (no driving through), and standing still ends the route as blocked
+    assert res["termination"] == "agent_blocked"
+    assert res["distance_m"] == pytest.approx((n - 1) * 0.35, abs=1e-6)
+    # the expert (the world's script) knows nothing of the added car either: same contact at the same step
+    res_e = run_route(world, route, make_agent("expert", cfg=cfg))
+    assert [e["step"] for e in res_e["events"] if e["type"] == "collision_vehicle"][:1] == [2]
+
+
+def test_reactive_vehicle_stops_behind_a_standing_ego(world):
+    route = make_route(world, 0, 5, 6.0, 6, 0.5, 2.0, scenario="straight")
+    car = next(a for a in route.actors if a.lane is not None)
+    s0 = float(car.lane_s(route.t0)[0])
+    ego_xy, _ = car.lane.at([s0 + 30.0])  # the ego stands 30 m ahead on the car's lane
+    sub = 0.05
+    n0 = int(round(route.t0 / sub))
+    result = {}
+    for reactive in (False, True):
+        acts = Actors(route, world, reactive, n0, sub)
+        acts.push_scripted(route.t0)
+        acts.start_reactive(route.t0)
+        i = route.actors.index(car)
+        gaps = []
+        for n in range(1, 400):  # 20 s
+            acts.step(route.t0 + n * sub, ego_xy[0], 0.0, 0.0)
+            s_car, _ = car.lane.project(acts.latest()[0][i], 0.0, car.lane.length)
+            gaps.append(s0 + 30.0 - s_car - car.size[0] / 2 - world.ego_size[0] / 2)
+        result[reactive] = np.array(gaps)
+    assert result[False].min() < -5.0  # the script drives through the ego
+    assert result[True].min() > 0.5  # IDM keeps a gap
+    assert result[True][-1] < 10.0 and acts.v[i] < 0.1  # and it has stopped behind
+
+
+def test_ego_status_and_egomotion_follow_the_script(world, cfg):
+    """The batch's ego inputs, computed by the loop through the dataset's functions, equal the world's truth:
+    7 m/s straight ahead -> speed 7, curvature 0, each past egomotion 3.5 m forward; the command is FORWARD."""
+    from data_tools.closed_loop.sensors import build_batch
+
+    route = make_route(world, 0, 5, 3.0, 6, 0.5, 2.0, scenario="straight")
+    seen = []
+    conf = cfg
+
+    class Spy:
+        name, uses_cameras, receptive_field, cfg = "spy", True, 3, conf
+
+        def plan(self, obs):
+            seen.append(obs)
+            return make_agent("constant-velocity", cfg=cfg).plan(obs)
+
+    run_route(world, route, Spy())
+    obs = seen[0]
+    assert obs.speed == pytest.approx(7.0) and obs.curvature == pytest.approx(0.0, abs=1e-9)
+    assert obs.command == 1 and len(obs.frames) == 3
+    b = build_batch(obs.frames, obs.speed, obs.curvature, obs.command, cfg)
+    H, W = cfg.image.final_dim
+    assert tuple(b["image"].shape) == (1, 3, 6, 3, H, W)
+    ego = b["future_egomotion"][0].numpy()
+    for t in range(2):  # points of frame t seen from frame t+1: 3.5 m further back
+        assert ego[t, :3, 3] == pytest.approx([-3.5, 0.0, 0.0], abs=1e-4)
+    assert np.allclose(ego[2:], np.eye(4))
+    # CAM_FRONT fires 5 ms after the keyframe: 3.5 cm further along, so its extrinsics' x is the rig's + 0.035
+    k = list(cfg.image.cameras).index("CAM_FRONT")
+    x_rig = route.rig.cam_to_ego["CAM_FRONT"][0, 3]
+    assert float(b["extrinsics"][0, -1, k, 0, 3]) == pytest.approx(x_rig + 0.035, abs=1e-4)
