@@ -42,7 +42,7 @@ class Observation:
 def load_model(checkpoint: str | Path, device: str = "cpu"):
     """(model in eval mode, its config, checkpoint dict): the one place of the closed loop that loads
     checkpoints (repoint here when checkpoint loading moves)."""
-    from stp3.inference import load_trained_model
+    from stp3.checkpoint import load_trained_model
 
     return load_trained_model(checkpoint, device)
 
