@@ -25,6 +25,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 LABEL_CONVENTIONS = ("centre", "reference")  # data.label_convention
+OPEN_MAPPINGS = ("semantic.hdmap.",)  # mappings whose new entries an override may add (one per map layer)
 CAMERAS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
 
 
@@ -309,7 +310,8 @@ def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = No
             if "=" not in item:
                 raise ConfigError(f"override '{item}' is not of the form key=value")
             key = item.split("=", 1)[0].strip()
-            if OmegaConf.select(merged, key, default="__missing__") == "__missing__":
+            if OmegaConf.select(merged, key, default="__missing__") == "__missing__" and \
+                    not key.startswith(OPEN_MAPPINGS):
                 raise ConfigError(f"config key '{key}': unknown key")
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
         cfg = OmegaConf.to_object(merged)

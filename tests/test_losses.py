@@ -168,3 +168,17 @@ def test_bad_hdmap_loss_config_is_one_clear_error():
         load_config("tiny", ["semantic.hdmap.lane_divider.top_k_ratio=0"])
     with pytest.raises(ConfigError, match="semantic.hdmap.lane_divider.weights"):
         load_config("tiny", ["semantic.hdmap.lane_divider.weights=[1,2,3]"])
+
+
+def test_an_override_may_add_a_map_layer_entry_but_typos_are_errors():
+    from stp3.config import ConfigError
+
+    cfg = load_config("tiny", ["data.hdmap_layers=[ped_crossing]", "semantic.hdmap.ped_crossing.weights=[1,3]"])
+    assert list(cfg.semantic.hdmap["ped_crossing"].weights) == [1.0, 3.0]
+    assert cfg.semantic.hdmap["ped_crossing"].top_k_ratio == 1.0  # the entry's default: every pixel
+    loss = STP3Loss(cfg, "perception")
+    outputs, batch = _outputs_and_batch(cfg, S=3)
+    batch["hdmap"][0, 0, 0, :1] = 1  # one pixel 3 ln2, 63 pixels ln2, mean over all 64
+    assert math.isclose(loss(outputs, batch)["hdmap_ped_crossing"].item(), 66 * LN2 / 64, rel_tol=1e-6)
+    with pytest.raises(ConfigError, match="wieghts"):
+        load_config("tiny", ["semantic.hdmap.lane_divider.wieghts=[1,3]"])
