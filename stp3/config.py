@@ -34,6 +34,7 @@ CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "C
 
 PRECISIONS = ("32", "16", "bf16")  # optim.precision
 LABEL_CONVENTIONS = ("centre", "reference")  # data.label_convention
+OPEN_MAPPINGS = ("semantic.hdmap.",)  # mappings whose new entries an override may add (one per map layer)
 
 
 class ConfigError(ValueError):
@@ -382,7 +383,8 @@ def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = No
                 raise ConfigError(f"override '{item}' is not of the form key=value")
             key, value = (x.strip() for x in item.split("=", 1))
             _refuse_resolvers(value, "--set", key)
-            if OmegaConf.select(merged, key, default="__missing__") == "__missing__":
+            if OmegaConf.select(merged, key, default="__missing__") == "__missing__" and \
+                    not key.startswith(OPEN_MAPPINGS):
                 raise ConfigError(f"config key '{key}': unknown key")
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
         cfg = OmegaConf.to_object(merged)
