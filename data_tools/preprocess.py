@@ -282,7 +282,7 @@ def remove_stale_temps(final: Path) -> list[Path]:
     keep those of live writers (a concurrent run) and of other hosts (their pid means nothing here).
     Returns the removed paths."""
     final = Path(final)
-    here = cache.temp_path(final, 0).name.rsplit(".tmp-", 1)[1].rpartition("-")[0]
+    here = cache.temp_owner(cache.temp_path(final, 0))[0]
     removed = []
     for tmp in final.parent.glob(f"{final.name}.tmp-*"):
         host, pid = cache.temp_owner(tmp)
