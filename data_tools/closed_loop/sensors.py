@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from data_tools.nuscenes import can_speed_curvature
-from stp3.data.dataset import decode_jpeg, encode_jpeg, image_transform, resize_crop
+from stp3.data.images import decode_jpeg_into, encode_jpeg, image_transform, resize_crop
 from stp3.geometry import egomotion, intrinsics_after_resize_crop, sensor_to_present_ego
 
 WRITER_JPEG_QUALITY = 90  # generate_world's default (the images the dataset was made from)
@@ -37,15 +37,22 @@ class CameraFrame:
     raw: np.ndarray
 
 
+def _jpeg_roundtrip(img: np.ndarray, quality: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> the same image after a JPEG encode/decode at ``quality`` (what the dataset reads)."""
+    out = np.empty((3,) + img.shape[:2], np.uint8)
+    decode_jpeg_into(np.frombuffer(encode_jpeg(img, quality), np.uint8), out)
+    return np.ascontiguousarray(out.transpose(1, 2, 0))
+
+
 def camera_frame(raw: np.ndarray, rig, cameras, cam_poses: list, key_pose: np.ndarray, cfg) -> CameraFrame:
     """raw (N, H0, W0, 3) uint8 rendered images in ``cameras`` order, rig (render.SensorRig), cam_poses N ego
     poses (4, 4) at each camera's exposure, key_pose (4, 4) the keyframe's ego pose -> CameraFrame."""
     imgs, Ks, Es = [], [], []
     for n, name in enumerate(cameras):
-        jpg = decode_jpeg(np.frombuffer(encode_jpeg(raw[n], WRITER_JPEG_QUALITY), np.uint8))
+        jpg = _jpeg_roundtrip(raw[n], WRITER_JPEG_QUALITY)
         img = resize_crop(jpg, cfg.image)
         if cfg.data.cache_images:
-            img = decode_jpeg(np.frombuffer(encode_jpeg(img, cfg.image.jpeg_quality), np.uint8))
+            img = _jpeg_roundtrip(img, cfg.image.jpeg_quality)
         imgs.append(img.transpose(2, 0, 1))
         scale, top, left = image_transform(raw[n].shape[:2], cfg.image)
         Ks.append(intrinsics_after_resize_crop(rig.intrinsics[name], scale, top, left))
