@@ -254,7 +254,7 @@ def test_training_loader_workers_run_the_worker_initialiser(tmp_path):
     import cv2
 
     before = cv2.getNumThreads()
-    cv2.setNumThreads(3)  # what a worker inherits unless the initialiser sets 1
+    cv2.setNumThreads(3)  # what a worker would inherit unless the loader factory sets 1
     try:
         cfg = toy_cfg(**{"data.num_workers": 2, "data.persistent_workers": "true"})
         tr = toy_trainer(tmp_path, cfg, data=ThreadReportingData())
@@ -264,7 +264,9 @@ def test_training_loader_workers_run_the_worker_initialiser(tmp_path):
         pids = {int(p) for b in batches for p in b["pid"]}
         assert os.getpid() not in pids and len(pids) >= 1  # loaded in worker processes
         assert all(int(t) == 1 for b in batches for t in b["cv2_threads"])
-        assert cv2.getNumThreads() == 3  # the main process keeps its own setting
+        # set in this process before the workers fork: cv2.setNumThreads inside a forked worker can deadlock
+        # once this process has used OpenCV's thread pool
+        assert cv2.getNumThreads() == 1
         # persistent: the second epoch is served by the same worker processes
         tr.sampler.set_epoch(1)
         assert {int(p) for b in tr.train_loader for p in b["pid"]} <= pids

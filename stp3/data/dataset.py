@@ -328,11 +328,11 @@ def move_to_device(batch: dict, device: torch.device) -> dict:
 
 
 def seed_worker(worker_id: int) -> None:
-    """DataLoader worker initialiser: numpy seeded from the worker's torch seed, OpenCV on one thread."""
+    """DataLoader worker initialiser: numpy seeded from the worker's torch seed. (OpenCV's thread count is set
+    in the parent by :func:`make_dataloader`: cv2.setNumThreads in a forked child deadlocks once the parent has
+    used OpenCV's thread pool.)"""
     seed = torch.initial_seed() % 2 ** 32
     np.random.seed(seed)
-    # parallelism comes from the workers: OpenCV's own threads would only oversubscribe the cores
-    cv2.setNumThreads(1)
 
 
 def make_dataloader(dataset, cfg: Config, shuffle: bool = False, sampler=None, batch_size: int | None = None,
@@ -341,7 +341,8 @@ def make_dataloader(dataset, cfg: Config, shuffle: bool = False, sampler=None, b
     """The one DataLoader factory (training, validation, evaluation, inference).
 
     The config's workers (``data.num_workers``; ``num_workers`` overrides), each started by the worker initialiser
-    (OpenCV single-threaded, numpy seeded from the worker's torch seed), persistent across epochs when
+    (numpy seeded from the worker's torch seed; OpenCV single-threaded, set in this process before the workers
+    fork and inherited by them), persistent across epochs when
     ``data.persistent_workers``, pinned memory when ``data.pin_memory`` and the batches go to a CUDA ``device``
     (None: whenever CUDA is available), and its own generator seeded with ``seed`` (default ``optim.seed``):
     the loader draws its worker seeds (and a shuffle) from it, never from the global RNG. Reseed
@@ -352,6 +353,9 @@ def make_dataloader(dataset, cfg: Config, shuffle: bool = False, sampler=None, b
     workers = int(cfg.data.num_workers if num_workers is None else num_workers)
     on_cuda = torch.cuda.is_available() if device is None else torch.device(device).type == "cuda"
     generator = torch.Generator().manual_seed(int(cfg.optim.seed if seed is None else seed))
+    if workers > 0:
+        # parallelism comes from the workers: OpenCV's own threads would only oversubscribe the cores
+        cv2.setNumThreads(1)
     return DataLoader(
         dataset, batch_size=batch_size or cfg.optim.batch_size, shuffle=shuffle if sampler is None else False,
         sampler=sampler, num_workers=workers, collate_fn=collate_fn or collate, drop_last=drop_last,
