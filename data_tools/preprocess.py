@@ -33,6 +33,7 @@ from stp3.data.dataset import (
 )
 from stp3.errors import UserError, check_writable
 from stp3.geometry import BEVGrid, egomotion
+from stp3.metrics.breakdown import scenario_label
 
 log = logging.getLogger(__name__)
 
@@ -244,6 +245,8 @@ class SceneBuilder:
             "sweeps": int(cfg.depth.sweeps), "depth_source": ",".join(sorted(depth_sources)) or "none",
             "depth_bins": depth_bins_spec(cfg),
             "skipped": skipped,
+            # the scene's own label (synthetic scenario scenes: "scenario=..." in the description), for breakdowns
+            "description": scene.get("description", ""), "scenario": scenario_label(scene.get("description")) or "",
         }
         arrays = {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in A.items()}
         return cache.SceneData(arrays=arrays, attrs=attrs, jpeg=jpeg), skipped

@@ -74,6 +74,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     from stp3.data.dataset import SequenceDataset, make_dataloader
     from stp3.inference import load_trained_model
     from stp3.metrics import PerceptionMetrics, PlanningMetrics, PredictionMetrics, baseline_trajectories
+    from stp3.metrics.breakdown import PlanningBreakdown
 
     if protocol not in PROTOCOL_CHOICES:
         raise UserError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOL_CHOICES)})")
@@ -105,6 +106,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     methods = (["stp3"] if stage == "planning" else []) + ["constant_velocity", "constant_motion"] + \
         (["ego_mlp"] if ego_model is not None else [])
     planning = {p: {m: PlanningMetrics.from_config(cfg, p) for m in methods} for p in protocols}
+    breakdown = PlanningBreakdown.from_dataset(ds, lambda p: PlanningMetrics.from_config(cfg, p), protocols, methods)
     n = 0
     for batch in tqdm(loader, desc=f"eval {split}", disable=not progress):
         batch = move_to_device(batch, dev)
@@ -120,6 +122,8 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         for p in protocols:
             for m in methods:
                 planning[p][m].update_from_batch(trajs[m], batch, R - 1)
+        if breakdown is not None:
+            breakdown.update(trajs, batch, R - 1)
         n += len(batch["sample_token"])
 
     skipped = skipped_samples(ds)
@@ -135,6 +139,8 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         "planning": {p: {m: planning[p][m].compute() | {"per_step": planning[p][m].per_step()} for m in methods}
                      for p in protocols},
     }
+    if breakdown is not None:  # scenes labelled with a scenario (the synthetic world's event scenes)
+        report["planning_breakdown"] = breakdown.compute()
     return report
 
 
@@ -192,6 +198,10 @@ def format_report(report: dict) -> str:
                              for s in secs)
             lines.append(f"| {METHOD_NAMES.get(m, m)} | {l2} | {col} |")
         lines.append("")
+    from stp3.metrics.breakdown import format_breakdown
+
+    if report.get("planning_breakdown"):
+        lines += [format_breakdown(report["planning_breakdown"], METHOD_NAMES)]
     s = report["samples"]
     lines += [f"Samples evaluated: {s['evaluated']}; skipped: {s['skipped']}"]
     for why, k in s["skipped_reasons"].items():

@@ -29,7 +29,11 @@ EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT, EGO_CENTER_AHEAD = 4.084, 1.85, 1.56, 1.44
 DT = 0.05  # motion integration step (s)
 KEYFRAME_DT = 0.5
 
-SCENARIOS = ("straight", "left_turn", "right_turn", "random")
+BASIC_SCENARIOS = ("straight", "left_turn", "right_turn", "random")
+# scenes built around an event where the trivial planners are wrong (scenarios.py)
+EVENT_SCENARIOS = ("lead_brake", "ped_crossing", "cut_in", "intersection_yield", "intersection_left",
+                   "intersection_right")
+SCENARIOS = BASIC_SCENARIOS + EVENT_SCENARIOS
 
 
 # ---------------------------------------------------------------------------------------------- categories
@@ -358,6 +362,7 @@ class SceneWorld:
     key_times: np.ndarray  # (K,) seconds from scene start
     start_us: int
     decisions: list  # (i, j, "S"/"L"/"R") of the ego route
+    event_time: float | None = None  # event scenarios: s from scene start when the hazard begins
     _grid: tuple | None = field(default=None, repr=False)
 
     def ego_state(self, t) -> dict:
@@ -425,7 +430,13 @@ def make_scene(city: City, rng: np.random.Generator, index: int, name: str, loca
     duration = times[-1] - times[0]
     n = city.n_roads
     ego_offset = LANE_WIDTH * 1.5  # right (outer) lane
-    if scenario == "straight":
+    plan = None
+    if scenario in EVENT_SCENARIOS:
+        from .scenarios import make_plan
+
+        plan = make_plan(city, rng, scenario, times, n_samples)
+        path, taken, s = plan.path, plan.decisions, plan.s
+    elif scenario == "straight":
         v = 7.0
         d = int(rng.integers(4))
         start = _edge_start(n, d, rng)
@@ -470,8 +481,9 @@ def make_scene(city: City, rng: np.random.Generator, index: int, name: str, loca
         raise RuntimeError(f"scene {name}: route too short for {duration:.1f} s (city too small)")
     ego = Track(path, times, s)
     scene = SceneWorld(index=index, name=name, location=location, scenario=scenario, ego=ego, agents=[],
-                       key_times=np.arange(n_samples) * KEYFRAME_DT, start_us=start_us, decisions=taken)
-    _populate(scene, city, rng, times)
+                       key_times=np.arange(n_samples) * KEYFRAME_DT, start_us=start_us, decisions=taken,
+                       event_time=plan.event_time if plan else None)
+    _populate(scene, city, rng, times, plan)
     return scene
 
 
@@ -480,8 +492,10 @@ def _edge_start(n: int, d: int, rng: np.random.Generator) -> tuple:
     return {0: (0, k), 1: (k, 0), 2: (n - 1, k), 3: (k, n - 1)}[d]
 
 
-def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np.ndarray) -> None:
-    """Moving vehicles, parked vehicles, pedestrians and barriers near the ego's route, without collisions."""
+def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np.ndarray, plan=None) -> None:
+    """The scenario's actors (all of them, or RuntimeError), its candidate actors chosen greedily for the
+    keyframes where constant velocity would hit them, then moving vehicles, parked vehicles, pedestrians and
+    barriers near the ego's route; all without collisions against the ego's track and each other."""
     est = scene.ego.state(times)
     ego_c = est["xy"] + EGO_CENTER_AHEAD * np.stack([np.cos(est["yaw"]), np.sin(est["yaw"])], -1)
     placed = [(ego_c, est["yaw"], np.array([EGO_LENGTH / 2, EGO_WIDTH / 2]))]
@@ -509,6 +523,39 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
 
     def colour(kind):
         return tuple(int(c) for c in kind.colours[int(rng.integers(len(kind.colours)))])
+
+    if plan is not None:
+        from .scenarios import cv_collisions
+
+        for act in plan.actors:
+            if not try_add(act.kind, act.size, colour(act.kind), track=act.track, xy=act.static_xy,
+                           yaw=act.static_yaw, margin=0.3):
+                raise RuntimeError(f"scene {scene.name}: scenario actor collides with the ego")
+        cands = plan.info.get("candidates", [])
+        kt = scene.key_times
+
+        def cv_hits(act):
+            st = act.track.state(kt)
+            return cv_collisions(scene.ego, kt, [(st["xy"], st["yaw"], act.size[:2] / 2)])
+
+        covered = np.zeros(len(kt), bool)
+        hits = [cv_hits(a) for a in cands]
+        for _ in range(8):  # greedy: the candidate that adds most newly covered keyframes, if it fits
+            gains = [int((h & ~covered).sum()) for h in hits]
+            if not gains or max(gains) == 0:
+                break
+            k = int(np.argmax(gains))
+            act = cands.pop(k)
+            h = hits.pop(k)
+            if try_add(act.kind, act.size, colour(act.kind), track=act.track, margin=0.6):
+                covered |= h
+        # the point of the scene: constant velocity must hit one of the actors somewhere around the event
+        acts = agents[:]
+        states = [(st["xy"], st["yaw"], a.size[:2] / 2) for a in acts for st in [a.state(kt)]]
+        hit = cv_collisions(scene.ego, kt, states)
+        around = (kt >= plan.event_time - 0.5) & (kt <= plan.event_time + 3.0)
+        if hit[around].sum() < 3:
+            raise RuntimeError(f"scene {scene.name}: constant velocity hits nothing around the event")
 
     # moving vehicles: inner lanes, random routes starting close to the ego's positions
     for _ in range(14):

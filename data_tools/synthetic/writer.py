@@ -171,6 +171,16 @@ class WorldSummary:
 
 # ---------------------------------------------------------------------------------------------- names, splits
 
+def scene_description(sc: "SceneTruth") -> str:
+    """The scene table's description: machine-readable ``key=value`` fields first, separated by "; ", then prose,
+    e.g. "scenario=lead_brake; event_t=8.75; synthetic lead_brake drive, boston-seaport" (event_t: seconds from
+    the first keyframe to the event, event scenarios only). stp3.metrics.breakdown.parse_description reads it."""
+    fields = [f"scenario={sc.scenario}"]
+    if sc.world.event_time is not None:
+        fields.append(f"event_t={sc.world.event_time:.2f}")
+    return "; ".join(fields + [f"synthetic {sc.scenario} drive, {sc.location}"])
+
+
 def scene_names(version: str, n_scenes: int) -> list[tuple[str, str]]:
     """(name, split) of each scene from the devkit's official split lists; about a fifth (at least one when there
     are two or more) are val scenes."""
@@ -386,7 +396,7 @@ class _Writer:
                     "num_lidar_pts": int(ann.num_lidar_pts), "num_radar_pts": 0})
         T["scene"].append({"token": sc.token, "log_token": log_token, "nbr_samples": n,
                            "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
-                           "name": sc.name, "description": f"synthetic {sc.scenario} drive, {sc.location}"})
+                           "name": sc.name, "description": scene_description(sc)})
         self._can_bus(sc)
 
     def _sample(self, sc: SceneTruth, k: int, t: float, sample_tokens, logfile, cs_tok, sd_chain) -> SampleTruth:
