@@ -19,6 +19,10 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 @click.command("synth")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataroot (must not exist or be empty).")
+@click.option("--preset", type=click.Choice(["benchmark", "demo"]), default=None,
+              help="A named world (data_tools/synthetic/presets.py): benchmark = 50 v1.0-trainval scenes x 40 "
+                   "samples with the event scenarios (320 val windows); demo = the make-demo size. Options given "
+                   "explicitly override the preset's values.")
 @click.option("--version", default="v1.0-mini", show_default=True,
               help="v1.0-mini (at most 10 scenes) or v1.0-trainval.")
 @click.option("--scenes", default=4, show_default=True, type=int, help="Number of scenes.")
@@ -28,14 +32,29 @@ def _parse_size(text: str) -> tuple[int, int]:
 @click.option("--lidar-sweeps", default=0, show_default=True, type=int,
               help="Intermediate LIDAR_TOP sweeps per keyframe interval.")
 @click.option("--scenario", "scenarios", multiple=True,
-              help="Force scene k's ego behaviour (repeat, in scene order): straight, left_turn, right_turn, random.")
-def synth(out, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios):
+              help="Force scene k's scenario (repeat, in scene order): straight, left_turn, right_turn, random, "
+                   "lead_brake, ped_crossing, cut_in, intersection_yield, intersection_left, intersection_right.")
+@click.pass_context
+def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios):
     """Generate a synthetic city drive in the nuScenes on-disk format (tables, cameras, LiDAR, maps, CAN bus)."""
     from tqdm import tqdm
 
     from data_tools.synthetic import generate_world
 
     size = _parse_size(image_size)
+    if preset is not None:
+        from data_tools.synthetic.presets import preset_kwargs
+
+        given = {k for k in ("version", "scenes", "samples_per_scene", "image_size", "lidar_sweeps", "scenarios")
+                 if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE}
+        kw = preset_kwargs(preset, version=version if "version" in given else None,
+                           n_scenes=scenes if "scenes" in given else None,
+                           samples_per_scene=samples_per_scene if "samples_per_scene" in given else None,
+                           image_size=size if "image_size" in given else None,
+                           lidar_sweeps=lidar_sweeps if "lidar_sweeps" in given else None,
+                           scenarios=list(scenarios) if "scenarios" in given else None)
+        version, scenes, samples_per_scene = kw["version"], kw["n_scenes"], kw["samples_per_scene"]
+        size, lidar_sweeps, scenarios = kw["image_size"], kw["lidar_sweeps"], kw["scenarios"]
     bars = []  # created on the first progress call, so that bad arguments print only their error line
 
     def progress(done, total):

@@ -78,12 +78,20 @@ def test_devkit_loads_tables_and_links(nusc, synth_world):
     assert {a["name"] for a in nusc.attribute} <= OFFICIAL_ATTRIBUTES
     assert {v["token"] for v in nusc.visibility} == {"1", "2", "3", "4"}
     assert sum(len(st.annotations) for sc in summary.scenes for st in sc.samples) == len(nusc.sample_annotation)
-    # ego_pose tokens: every sample_data has its own pose at its own timestamp, on the z = 0 ground plane
+    # ego_pose tokens: every sample_data has its own pose at its own timestamp, standing on the scene's graded
+    # ground plane (z = gx x + gy y + z0): height on the plane, z axis along its normal, so roll / pitch follow it
+    truth = {sc.token: sc.world for sc in summary.scenes}
+    tilts = []
     for sd in nusc.sample_data:
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
-        assert ep["timestamp"] == sd["timestamp"] and abs(ep["translation"][2]) < 1e-9
-        q = ep["rotation"]
-        assert abs(q[1]) < 1e-9 and abs(q[2]) < 1e-9  # roll = pitch = 0
+        gx, gy, z0 = truth[nusc.get("sample", sd["sample_token"])["scene_token"]].ground
+        x, y, z = ep["translation"]
+        assert ep["timestamp"] == sd["timestamp"] and abs(z - (gx * x + gy * y + z0)) < 1e-9
+        R = Quaternion(ep["rotation"]).rotation_matrix
+        np.testing.assert_allclose(R[:, 2], np.array([-gx, -gy, 1.0]) / np.hypot(np.hypot(gx, gy), 1.0), atol=1e-9)
+        tilts.append(np.degrees(np.arccos(R[2, 2])))
+    # gentle grades (1-3 %), never flat
+    assert 0.5 < min(tilts) and max(tilts) < 1.8
 
 
 def test_calibration_frames(nusc):
@@ -228,7 +236,8 @@ def test_lidar_points_project_onto_the_same_surface(synth_world, nusc):
         l2w = _pose(nusc.get("ego_pose", lidar_sd["ego_pose_token"])) @ _pose(cs)
         world = l2w[:3, :3] @ pc.points[:3] + l2w[:3, 3:4]
         ground = hit == 0
-        assert np.abs(world[2, ground]).max() < 1e-3  # ground returns lie on z = 0
+        gx, gy, z0 = sc.world.ground
+        assert np.abs(world[2, ground] - (gx * world[0, ground] + gy * world[1, ground] + z0)).max() < 1e-3
         for ch in CAMERAS:
             sd = nusc.get("sample_data", st.camera_tokens[ch])
             ccs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
@@ -258,7 +267,7 @@ def _moving(sc, index: int) -> bool:
 
 def test_lidar_returns_inside_annotated_boxes(synth_world, nusc):
     summary = synth_world.summary
-    n_boxes = 0
+    n_boxes = n_points = 0
     for sc in summary.scenes:
         for st in sc.samples[::4]:
             sd = nusc.get("sample_data", st.lidar_token)
@@ -270,15 +279,13 @@ def test_lidar_returns_inside_annotated_boxes(synth_world, nusc):
             for box in boxes:
                 own = hit == index[box.token]
                 assert own.sum() == nbr[box.token]
-                if own.sum() == 0:
-                    continue
-                # every return from the object lies in its box (float32 points: 1 % tolerance) ...
-                assert points_in_box(box, pts[:, own], wlh_factor=1.01).all()
-                # ... and every point well inside the box is a return from it
-                assert (own[points_in_box(box, pts, wlh_factor=0.97)]).all()
+                # the devkit counts exactly the object's own returns in its (slightly larger) annotated box
+                inside = points_in_box(box, pts)
+                assert np.array_equal(inside, own), (int(inside.sum()), int(own.sum()))
                 n_boxes += 1
+                n_points += int(own.sum())
             del sd
-    assert n_boxes > 30
+    assert n_boxes > 30 and n_points > 1000
 
 
 def test_visibility_levels():

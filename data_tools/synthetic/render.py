@@ -1,7 +1,8 @@
 """Library renderer: world state at time t + ego pose -> six camera images with depth and object-id buffers, and
 -> a LIDAR_TOP sweep.
 
-Cameras: the ground is one homography per camera (pixel -> ground plane z = 0) sampling the city's ground
+Cameras: the ground is one homography per camera (pixel -> the scene's ground plane, z = gx x + gy y + z0: a
+gentle grade per location) sampling the city's ground
 texture with cv2.warpPerspective; cuboids (agents and buildings) are back-face culled, clipped at a near plane,
 filled with cv2.fillConvexPoly and depth-tested per pixel against the exact plane depth of each face. Pixel
 (row r, col c) is the ray through image coordinates (u, v) = (c, r) (OpenCV convention: integer coordinates are
@@ -120,10 +121,19 @@ class Renderer:
         colours (B, 3), ids (B,)."""
         bx = scene.boxes(t)
         ctr = bx["center"].copy()
-        ctr[:, 2] = 0.0
+        ctr[:, 2] -= bx["size"][:, 2] / 2  # bottom centres
         cols = np.array([a.colour for a in scene.agents], dtype=np.float32).reshape(-1, 3)
-        centers = np.concatenate([ctr, self.bld_center])
-        sizes = np.concatenate([bx["size"], self.bld_size])
+        # buildings reach down to the lowest corner of their footprint on the graded ground
+        half = self.bld_size[:, :2] / 2
+        lows = [scene.ground_z(self.bld_center[:, :2] + half * np.array(sgn)) for sgn in
+                ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+        bld = self.bld_center.copy()
+        bsize = self.bld_size.copy()
+        if len(bld):
+            bld[:, 2] = np.min(lows, 0)
+            bsize[:, 2] += np.max(lows, 0) - np.min(lows, 0)  # the nominal height above the highest corner
+        centers = np.concatenate([ctr, bld])
+        sizes = np.concatenate([bx["size"], bsize])
         yaws = np.concatenate([bx["yaw"], self.bld_yaw])
         colours = np.concatenate([cols, self.bld_colour])
         ids = np.concatenate([bx["index"], -1 - np.arange(len(self.bld_center))]).astype(np.int32)
@@ -160,53 +170,63 @@ class Renderer:
             if key not in cache:
                 cache[key] = self._boxes(scene, times[k], poses[k][:2, 3], 250.0)
             cam_to_world = poses[k] @ rig.cam_to_ego[name]
-            img, dep, idb = self._render_one(cam_to_world, rig.intrinsics[name], (W, H), cache[key], projected)
+            img, dep, idb = self._render_one(cam_to_world, rig.intrinsics[name], (W, H), cache[key], projected,
+                                             scene.ground)
             images[k], depth[k], ids[k] = img, dep, idb
         return CameraFrame(images, depth, ids, projected)
 
-    def _ground_sky(self, cam_to_world, K, size):
+    def _ground_sky(self, cam_to_world, K, size, ground=(0.0, 0.0, 0.0)):
         """Per-pixel ground depth tg (H, W), and the affine blend (a, b) with image = texture * a + b: haze on the
-        ground, a sky gradient above the horizon. With a level rig (roll = pitch = 0) these depend on the
-        camera's height, tilt and intrinsics only, not on the ego's position or yaw, so they are cached."""
+        ground, a sky gradient above the horizon (elevation measured from the ground plane). These depend on the
+        camera's height above the ground plane, its tilt against it and the intrinsics only, not on the ego's
+        position or yaw (the ego stands on the plane), so they are cached."""
         W, H = size
-        key = (W, H, tuple(np.round(cam_to_world[2], 9)), tuple(np.round(K.ravel(), 9)))
+        n = np.array([-ground[0], -ground[1], 1.0])
+        nn = np.linalg.norm(n)
+        M = cam_to_world[:3, :3] @ _inv_intrinsics(K)
+        C = cam_to_world[:3, 3]
+        dn = (n / nn) @ M  # (3,): the ray's component along the plane normal per unit camera depth, per pixel
+        hc = float(n @ C - ground[2]) / nn  # camera height above the plane
+        key = (W, H, tuple(np.round(dn, 7)), round(hc, 7), tuple(np.round(K.ravel(), 9)))
         hit = self._sky_cache.get(key)
         if hit is not None:
             return hit
-        M = cam_to_world[:3, :3] @ _inv_intrinsics(K)
-        C = cam_to_world[:3, 3]
         u = np.arange(W, dtype=np.float64)[None, :]
         v = np.arange(H, dtype=np.float64)[:, None]
-        dz = M[2, 0] * u + M[2, 1] * v + M[2, 2]  # world z of the ray per unit camera depth
+        dz = dn[0] * u + dn[1] * v + dn[2]
         with np.errstate(divide="ignore"):
-            tg = np.where(dz < -1e-9, -C[2] / dz, np.inf)
-        ground = tg < 1500.0
-        tg = np.where(ground, tg, np.inf).astype(np.float32)
-        norm = np.sqrt((M[0, 0] * u + M[0, 1] * v + M[0, 2]) ** 2 + (M[1, 0] * u + M[1, 1] * v + M[1, 2]) ** 2
-                       + dz ** 2)
+            tg = np.where(dz < -1e-9, -hc / dz, np.inf)
+        ground_px = tg < 1500.0
+        tg = np.where(ground_px, tg, np.inf).astype(np.float32)
+        Ki = _inv_intrinsics(K)  # |M p| = |K^-1 p|: the rotation keeps lengths
+        norm = np.sqrt((Ki[0, 0] * u + Ki[0, 2]) ** 2 + (Ki[1, 1] * v + Ki[1, 2]) ** 2 + 1.0)
         elev = np.clip(dz / norm, 0, 1)[..., None]
         horizon = np.array([205, 215, 225], np.float32)
         sky = horizon * (1 - elev) + np.array([80, 130, 205], np.float32) * elev
-        haze = (1 - np.exp(-np.where(ground, tg, 0) / 300.0))[..., None]
-        a = np.where(ground[..., None], 1 - haze, 0).astype(np.float32)
-        b = np.where(ground[..., None], horizon * haze, sky).astype(np.float32)
+        haze = (1 - np.exp(-np.where(ground_px, tg, 0) / 300.0))[..., None]
+        a = np.where(ground_px[..., None], 1 - haze, 0).astype(np.float32)
+        b = np.where(ground_px[..., None], horizon * haze, sky).astype(np.float32)
         if len(self._sky_cache) > 64:
             self._sky_cache.clear()
         self._sky_cache[key] = (tg, a, b)
         return tg, a, b
 
-    def _render_one(self, cam_to_world, K, size, boxes, projected):
+    def _render_one(self, cam_to_world, K, size, boxes, projected, ground=(0.0, 0.0, 0.0)):
         W, H = size
         R = cam_to_world[:3, :3]
         C = cam_to_world[:3, 3]
         M = R @ _inv_intrinsics(K)  # pixel (u, v, 1) -> world ray direction (camera z component = 1)
-        # ground: ray-plane intersection as a homography pixel -> ground (x, y) -> texture (col, row)
-        G = np.stack([C[0] * M[2] - C[2] * M[0], C[1] * M[2] - C[2] * M[1], M[2]])
+        # ground: intersection of the ray C + t M p with the plane n . X = z0, n = (-gx, -gy, 1), as a homography
+        # pixel -> ground (x, y) -> texture (col, row): X_xy = (C_xy (n M p) + (z0 - n . C) M_xy p) / (n M p)
+        n = np.array([-ground[0], -ground[1], 1.0])
+        nM = n @ M
+        h = ground[2] - n @ C
+        G = np.stack([C[0] * nM + h * M[0], C[1] * nM + h * M[1], nM])
         # texel (c, r) covers x in [c res, (c + 1) res): its centre is at texture coordinate c
         A = np.array([[1.0 / self.res, 0, -0.5], [0, 1.0 / self.res, -0.5], [0, 0, 1.0]])
         tex = cv2.warpPerspective(self.texture, A @ G, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                   borderMode=cv2.BORDER_CONSTANT, borderValue=(86, 125, 60))
-        tg, a, b = self._ground_sky(cam_to_world, K, size)
+        tg, a, b = self._ground_sky(cam_to_world, K, size, ground)
         img = tex * a + b
         zbuf = tg.copy()
         idbuf = np.zeros((H, W), np.int32)
@@ -310,8 +330,10 @@ class Renderer:
         d_w = d_l @ L2W[:3, :3].T
         o = L2W[:3, 3]
         tbest = np.full(len(d_w), np.inf)
+        n = np.array([-scene.ground[0], -scene.ground[1], 1.0])  # the ground plane n . X = z0
+        dn = d_w @ n
         with np.errstate(divide="ignore", invalid="ignore"):
-            tg = np.where(d_w[:, 2] < -1e-9, -o[2] / d_w[:, 2], np.inf)
+            tg = np.where(dn < -1e-9, (scene.ground[2] - n @ o) / dn, np.inf)
         tbest = np.minimum(tbest, tg)
         hit_id = np.zeros(len(d_w), np.int32)
         centers, sizes, yaws, _, ids = self._boxes(scene, t, o[:2], LIDAR_RANGE)
@@ -320,15 +342,16 @@ class Renderer:
         refl = np.where(np.isin(ids, list(peds)), 15.0, refl)
         intensity_box = np.zeros(len(d_w), np.float32)
         E, A = len(el), len(az)
-        yaw_l = math.atan2(L2W[1, 0], L2W[0, 0])  # the LiDAR frame is yaw-only in the world (flat ego)
+        yaw_l = math.atan2(L2W[1, 0], L2W[0, 0])  # the LiDAR's heading (it is tilted by the grade only)
         corners = self._corners(centers, sizes, yaws)[:, :4, :2] - o[:2]  # (B, 4, 2) footprint rel. to sensor
         ang = np.arctan2(corners[..., 1], corners[..., 0])
         ctr_ang = np.arctan2(centers[:, 1] - o[1], centers[:, 0] - o[0])
         rel = (ang - ctr_ang[:, None] + np.pi) % (2 * np.pi) - np.pi
         step = 2 * np.pi / A
         # each box is tested only against the ray columns inside its azimuth interval (a few percent of rays)
-        i_lo = np.ceil((ctr_ang + rel.min(1) - yaw_l + np.pi) / step).astype(np.int64)
-        i_hi = np.floor((ctr_ang + rel.max(1) - yaw_l + np.pi) / step).astype(np.int64)
+        # (widened by a few columns: the grade's tilt shifts the azimuth of inclined rays by up to ~0.02 rad)
+        i_lo = np.ceil((ctr_ang + rel.min(1) - yaw_l + np.pi) / step).astype(np.int64) - 4
+        i_hi = np.floor((ctr_ang + rel.max(1) - yaw_l + np.pi) / step).astype(np.int64) + 4
         rows = np.arange(E)[:, None] * A
         for b in range(len(ids)):
             if i_hi[b] < i_lo[b]:

@@ -27,6 +27,7 @@ CROSSWALK = SIDEWALK  # crossing band width along the road
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT, EGO_CENTER_AHEAD = 4.084, 1.85, 1.56, 1.44
 DT = 0.05  # motion integration step (s)
+FLOAT_GAP = 0.02  # objects stand this far above the ground (m): the annotation box's bottom lies in between
 KEYFRAME_DT = 0.5
 
 BASIC_SCENARIOS = ("straight", "left_turn", "right_turn", "random")
@@ -363,15 +364,23 @@ class SceneWorld:
     start_us: int
     decisions: list  # (i, j, "S"/"L"/"R") of the ego route
     event_time: float | None = None  # event scenarios: s from scene start when the hazard begins
+    ground: tuple = (0.0, 0.0, 0.0)  # the road grade of the scene's location: z = gx x + gy y + z0 (Ground)
     _grid: tuple | None = field(default=None, repr=False)
 
     def ego_state(self, t) -> dict:
         return self.ego.state(t)
 
+    def ground_z(self, xy) -> np.ndarray:
+        """Ground height (...,) at world points xy (..., 2)."""
+        gx, gy, z0 = self.ground
+        xy = np.asarray(xy, np.float64)
+        return gx * xy[..., 0] + gy * xy[..., 1] + z0
+
     def ego_pose(self, t: float) -> np.ndarray:
-        """4x4 rear-axle ego -> world at time t (s): yaw only, z = 0."""
+        """4x4 rear-axle ego -> world at time t (s): on the graded ground (z = ground height, z axis = ground
+        normal, x axis = the heading projected onto the ground), so roll and pitch follow the grade."""
         st = self.ego.state([t])
-        return planar_pose(st["xy"][0], float(st["yaw"][0]))
+        return ground_pose(st["xy"][0], float(st["yaw"][0]), self.ground)
 
     def timestamp(self, t: float) -> int:
         """Absolute microseconds of scene time t (s)."""
@@ -402,9 +411,40 @@ class SceneWorld:
         size = np.array([a.size for a in self.agents]).reshape(-1, 3)
         yaw = lerp(YAW)
         speed = lerp(V)
-        center = np.stack([lerp(X), lerp(Y), size[:, 2] / 2], 1)
+        xy = np.stack([lerp(X), lerp(Y)], 1)
+        # upright boxes on the graded ground: the bottom just above the highest corner of the footprint
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        corners = xy[:, None] + np.stack([
+            np.outer(c * size[:, 0] / 2, [1, 1, -1, -1]) - np.outer(s_ * size[:, 1] / 2, [1, -1, -1, 1]),
+            np.outer(s_ * size[:, 0] / 2, [1, 1, -1, -1]) + np.outer(c * size[:, 1] / 2, [1, -1, -1, 1])], -1)
+        bottom = self.ground_z(corners).max(1) + FLOAT_GAP if len(xy) else np.zeros(0)
+        center = np.concatenate([xy, (bottom + size[:, 2] / 2)[:, None]], 1)
         return {"index": np.array([a.index for a in self.agents], dtype=int), "center": center, "size": size,
                 "yaw": yaw, "velocity": speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)}
+
+
+def ground_grades(rng: np.random.Generator) -> dict:
+    """Per location a gentle road grade: 1-3 % uphill in a random direction -> (gx, gy) slopes."""
+    out = {}
+    for loc in LOCATIONS:
+        g, a = rng.uniform(0.01, 0.03), rng.uniform(-math.pi, math.pi)
+        out[loc] = (float(g * math.cos(a)), float(g * math.sin(a)))
+    return out
+
+
+def ground_pose(xy, yaw: float, ground=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4 of a frame standing on the ground plane z = gx x + gy y + z0 at xy, heading ``yaw`` (world, seen from
+    above): z axis = the plane's normal, x axis = the heading direction lying in the plane."""
+    gx, gy, z0 = ground
+    n = np.array([-gx, -gy, 1.0])
+    n /= np.linalg.norm(n)
+    h = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    h[2] = gx * h[0] + gy * h[1]  # climb along the heading: the heading vector lies in the plane
+    x = h / np.linalg.norm(h)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, np.cross(n, x), n
+    T[:3, 3] = [xy[0], xy[1], gx * xy[0] + gy * xy[1] + z0]
+    return T
 
 
 def planar_pose(xy, yaw: float, z: float = 0.0) -> np.ndarray:
@@ -645,8 +685,9 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
 
 
 def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_samples: int,
-                      scenarios: list, base_us: int = 1_533_151_603_547_590) -> list:
-    """All scenes of a world; scene k's location cycles through LOCATIONS."""
+                      scenarios: list, base_us: int = 1_533_151_603_547_590, grades: dict | None = None) -> list:
+    """All scenes of a world; scene k's location cycles through LOCATIONS; ``grades`` (location -> (gx, gy))
+    tilts each location's ground (the canvas centre stays at z = 0)."""
     scenes = []
     for k, (name, sc) in enumerate(zip(names, scenarios)):
         start_us = base_us + k * 3_600_000_000  # an hour apart
@@ -654,6 +695,8 @@ def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_sampl
             try:
                 scenes.append(make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc,
                                          start_us))
+                gx, gy = (grades or {}).get(scenes[-1].location, (0.0, 0.0))
+                scenes[-1].ground = (gx, gy, -(gx + gy) * city.size / 2)
                 break
             except RuntimeError:
                 if attempt == 19:

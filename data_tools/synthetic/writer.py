@@ -32,8 +32,11 @@ from .world import (
     PEDESTRIAN,
     SCENARIOS,
     TRUCK,
+    FLOAT_GAP,
     City,
     SceneWorld,
+    ground_grades,
+    ground_pose,
     make_city,
     make_world_scenes,
 )
@@ -42,6 +45,10 @@ log = logging.getLogger(__name__)
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 ANNOTATION_RANGE = 75.0  # m from the ego: covers the corners of a +-50 m BEV grid
+# annotated boxes are this much larger than the object on every side and on top (annotators draw them loose, and
+# LiDAR returns lie exactly on the object's faces); the bottom lies between the ground and the object (which stands
+# world.FLOAT_GAP above it), so that the devkit's points_in_box counts exactly the object's own returns
+ANNOTATION_MARGIN = 0.05
 VISIBILITY_LEVELS = (("1", "v0-40", "visibility of whole object is between 0 and 40%"),
                      ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
                      ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
@@ -248,7 +255,7 @@ def build_world(version: str = "v1.0-mini", n_scenes: int = 4, samples_per_scene
     city = make_city(np.random.default_rng([seed, 1]))
     renderer = Renderer(city, seed=seed)
     scenes_w = make_world_scenes(city, np.random.default_rng([seed, 2]), [n for n, _ in names], samples_per_scene,
-                                 scen)
+                                 scen, grades=ground_grades(np.random.default_rng([seed, 4])))
     tok = _Tokens(seed)
     az = lidar_azimuths if lidar_azimuths is not None else 1084
     scenes = []
@@ -445,6 +452,11 @@ class _Writer:
             frac = vis_px / proj if proj > 0 else 0.0
             yaw = float(boxes["yaw"][a_i])
             l_, w_, h_ = boxes["size"][a_i]
+            m = ANNOTATION_MARGIN
+            bottom = c[2] - h_ / 2 - FLOAT_GAP / 2
+            top = c[2] + h_ / 2 + m
+            c = np.array([c[0], c[1], (bottom + top) / 2])
+            l_, w_, h_ = l_ + 2 * m, w_ + 2 * m, top - bottom
             attr = agent.attribute(t)
             st.annotations.append(AnnotationTruth(
                 token=tok("sample_annotation", sc.name, agent.index, k),
@@ -490,8 +502,9 @@ class _Writer:
         poses = []
         for k in range(len(tt)):
             v, a, yw = float(st["speed"][k]), float(st["accel"][k]), float(st["yaw"][k])
-            poses.append({"utime": sw.timestamp(tt[k]), "pos": [float(st["xy"][k, 0]), float(st["xy"][k, 1]), 0.0],
-                          "orientation": [float(x) for x in _yaw_quat(yw)], "vel": [v, 0.0, 0.0],
+            P = ground_pose(st["xy"][k], yw, sw.ground)
+            poses.append({"utime": sw.timestamp(tt[k]), "pos": [float(x) for x in P[:3, 3]],
+                          "orientation": _quat(P[:3, :3]), "vel": [v, 0.0, 0.0],
                           "accel": [a, v * float(yaw_rate[k]), 9.81], "rotation_rate": [0.0, 0.0, float(yaw_rate[k])]})
         _dump(d / f"{sc.name}_pose.json", poses)
         tt, st = state(100)
@@ -501,7 +514,8 @@ class _Writer:
         yr = st["speed"] * st["curvature"]
         _dump(d / f"{sc.name}_ms_imu.json", [
             {"utime": sw.timestamp(tt[k]), "linear_accel": [float(st["accel"][k]), float(st["speed"][k] * yr[k]), 9.81],
-             "q": [float(x) for x in _yaw_quat(float(st["yaw"][k]))], "rotation_rate": [0.0, 0.0, float(yr[k])]}
+             "q": _quat(ground_pose(st["xy"][k], float(st["yaw"][k]), sw.ground)[:3, :3]),
+             "rotation_rate": [0.0, 0.0, float(yr[k])]}
             for k in range(len(tt))])
         tt, st = state(2)
         steer = STEERING_RATIO * np.arctan(WHEELBASE * st["curvature"])
