@@ -371,3 +371,52 @@ def test_determinism(tmp_path):
     assert (tmp_path / "a" / "v1.0-mini" / "sample.json").read_bytes() != \
         (tmp_path / "c" / "v1.0-mini" / "sample.json").read_bytes()
     assert not (tmp_path / "a.tmp-synth").exists()
+
+
+def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
+    """Lanes end at the stop lines; lane connectors run through every intersection; the devkit's lane API works
+    on them, and the ego drives on the lane graph: every keyframe pose lies on a lane or connector whose centre
+    line passes through it with the ego's heading."""
+    from nuscenes.map_expansion import arcline_path_utils
+    from nuscenes.map_expansion.utils import get_disconnected_lanes
+    from shapely.geometry import Point
+
+    n = len(synth_world.summary.city.road_coords)
+    nmap = NuScenesMap(str(synth_world.dataroot), "boston-seaport")
+    # by hand: 2 x n roads, each cut by n intersections into n + 1 segments, 4 lanes per segment; per intersection
+    # 4 approaches x (2 lanes x 3 movements + 2 lane-changing turns) connectors, one stop line and light each;
+    # a road block and a parking strip per segment and direction
+    segments = 2 * n * (n + 1)
+    assert len(nmap.lane) == 4 * segments and len(nmap.lane_connector) == n * n * 4 * 8
+    assert len(nmap.stop_line) == len(nmap.traffic_light) == 4 * n * n
+    assert len(nmap.road_block) == len(nmap.carpark_area) == 2 * segments
+    assert set(nmap.connectivity) == {r["token"] for r in nmap.lane + nmap.lane_connector}
+    assert get_disconnected_lanes(nmap) == []
+    for st in nmap.stop_line:
+        assert st["stop_line_type"] == "TRAFFIC_LIGHT" and len(st["cue"]) == 1
+    # every connector continues its incoming lane's end pose and ends where its outgoing lane starts
+    for rec in nmap.lane_connector[::7]:
+        poses = np.array(nmap.discretize_lanes([rec["token"]], 0.25)[rec["token"]])
+        (inc,), (out,) = nmap.get_incoming_lane_ids(rec["token"]), nmap.get_outgoing_lane_ids(rec["token"])
+        end = nmap.get_arcline_path(inc)[-1]["end_pose"]
+        start = nmap.get_arcline_path(out)[0]["start_pose"]
+        assert np.hypot(*(poses[0, :2] - end[:2])) < 1e-6 and np.hypot(*(poses[-1, :2] - start[:2])) < 0.05
+        assert abs((poses[-1, 2] - start[2] + np.pi) % (2 * np.pi) - np.pi) < 1e-6
+        assert rec["token"] in nmap.get_outgoing_lane_ids(inc)
+    checked = 0
+    for w in (synth_world, synth_world_scenarios):
+        for sc in w.summary.scenes:
+            for st in sc.samples:
+                x, y = st.ego_pose[:2, 3]
+                yaw = np.arctan2(st.ego_pose[1, 0], st.ego_pose[0, 0])
+                near = nmap.get_records_in_patch((x - 0.5, y - 0.5, x + 0.5, y + 0.5), ["lane", "lane_connector"])
+                polys = [nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]) for layer, toks in near.items()
+                         for t in toks]
+                assert any(p.covers(Point(x, y)) for p in polys), (sc.name, st.index, x, y)  # boundary: lane end
+                tok = nmap.get_closest_lane(x, y, radius=2.0)
+                poses = np.array(arcline_path_utils.discretize_lane(nmap.get_arcline_path(tok), 0.1))
+                k = np.argmin(np.hypot(poses[:, 0] - x, poses[:, 1] - y))
+                assert np.hypot(poses[k, 0] - x, poses[k, 1] - y) < 0.1
+                assert abs((poses[k, 2] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.03
+                checked += 1
+    assert checked == 4 * 16 + 3 * 12

@@ -6,6 +6,7 @@ geometries, so that map layers and images agree by construction.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -13,7 +14,13 @@ import numpy as np
 from shapely.geometry import LineString, MultiPolygon, Polygon, box
 from shapely.ops import unary_union
 
-from .world import CROSSWALK, HALF_WIDTH, LANE_WIDTH, N_LANES, PARKING, SIDEWALK, City
+from .world import CROSSWALK, DIRS, HALF_WIDTH, LANE_WIDTH, N_LANES, PARKING, SIDEWALK, City, _fillet_polyline
+
+STOP_LINE = HALF_WIDTH + CROSSWALK  # lanes end (and stop lines lie) this far from an intersection's centre
+# turn radii of the lane connectors per lane (offset right of the road's centre line): the world's routes
+# (world.lane_route: the ego in the outer lane, other traffic in the inner lane) drive exactly these arcs
+TURN_RADII = {(LANE_WIDTH * 1.5, "L"): 10.5, (LANE_WIDTH * 1.5, "R"): 6.0,
+              (LANE_WIDTH * 0.5, "L"): 7.0, (LANE_WIDTH * 0.5, "R"): 8.0}
 
 # ground materials (raster values)
 GRASS, SIDEWALK_MAT, ROAD, PARKING_MAT, CROSSING, MARKING_WHITE, MARKING_YELLOW = range(7)
@@ -42,7 +49,11 @@ class CityMap:
     walkway: list = field(default_factory=list)
     road_divider: list = field(default_factory=list)
     lane_divider: list = field(default_factory=list)
-    parking: list = field(default_factory=list)  # parking strips (drivable, not lanes); not a nuScenes layer
+    parking: list = field(default_factory=list)  # parking strips (drivable, not lanes): the carpark_area layer
+    lane_connector: list = field(default_factory=list)  # "geom", "pieces" (arcline), "from_lane", "to_lane"
+    road_block: list = field(default_factory=list)  # the lanes of one direction of a road segment
+    stop_line: list = field(default_factory=list)  # "geom", "lanes", "crossing" (ped_crossing index), "light"
+    traffic_light: list = field(default_factory=list)  # "geom" (LineString), "pose" (x, y, yaw)
 
     def polygons(self, layer: str) -> list:
         """Shapely geometries of a layer (polygon or line layers)."""
@@ -71,22 +82,37 @@ def build_map(city: City) -> CityMap:
     for x in c:
         for y in c:
             m.road_segment.append({"geom": box(x - hw, y - hw, x + hw, y + hw), "is_intersection": True})
-    # lanes, dividers and parking strips of each non-intersection segment
+    # lanes (ending at the stop lines, STOP_LINE from an intersection's centre: the zebra crossing and the
+    # intersection belong to the lane connectors), road blocks, dividers and parking strips of each segment
     lw = LANE_WIDTH
     for seg_id, seg in enumerate(m.road_segment):
         if seg["is_intersection"]:
             continue
         a, b = seg["span"]
+        a2 = a + CROSSWALK if a > 0 else a
+        b2 = b - CROSSWALK if b < S else b
         cc = seg["centre"]
         for side in (-1, 1):
+            # right-hand traffic: heading +x keeps y below the centre; heading +y keeps x above it
+            direction = (1 if side < 0 else -1) if seg["axis"] == 0 else (1 if side > 0 else -1)
             for k in range(N_LANES):
                 lo, hi = sorted((cc + side * k * lw, cc + side * (k + 1) * lw))
-                # right-hand traffic: heading +x keeps y below the centre; heading +y keeps x above it
-                direction = (1 if side < 0 else -1) if seg["axis"] == 0 else (1 if side > 0 else -1)
-                g = box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b)
-                m.lane.append({"geom": g, "segment": seg_id, "direction": direction, "axis": seg["axis"]})
+                g = box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2)
+                mid = cc + side * (k + 0.5) * lw
+                u0, u1 = (a2, b2) if direction > 0 else (b2, a2)
+                start, end = ((u0, mid), (u1, mid)) if seg["axis"] == 0 else ((mid, u0), (mid, u1))
+                yaw = math.atan2(end[1] - start[1], end[0] - start[0])
+                m.lane.append({"geom": g, "segment": seg_id, "direction": direction, "axis": seg["axis"],
+                               "start": start, "end": end, "yaw": yaw, "offset": (k + 0.5) * lw,
+                               "block": len(m.road_block)})
+            lo, hi = sorted((cc, cc + side * N_LANES * lw))
+            m.road_block.append({"geom": box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2),
+                                 "segment": seg_id, "axis": seg["axis"], "direction": direction,
+                                 "span": (a2, b2) if direction > 0 else (b2, a2)})
             lo, hi = sorted((cc + side * N_LANES * lw, cc + side * (N_LANES * lw + PARKING)))
-            m.parking.append({"geom": box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b)})
+            m.parking.append({"geom": box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b),
+                              "yaw": (0.0 if direction > 0 else math.pi) if seg["axis"] == 0 else
+                              (math.pi / 2 if direction > 0 else -math.pi / 2), "block": len(m.road_block) - 1})
             for k in range(1, N_LANES):
                 off = cc + side * k * lw
                 pts = [(a, off), (b, off)] if seg["axis"] == 0 else [(off, a), (off, b)]
@@ -99,7 +125,7 @@ def build_map(city: City) -> CityMap:
             inter = len(m.road_segment) - len(c) ** 2 + i * len(c) + j
             for g in (box(x + hw, y - hw, x + hw + CROSSWALK, y + hw), box(x - hw - CROSSWALK, y - hw, x - hw, y + hw),
                       box(x - hw, y + hw, x + hw, y + hw + CROSSWALK), box(x - hw, y - hw - CROSSWALK, x + hw, y - hw)):
-                m.ped_crossing.append({"geom": g, "segment": inter})
+                m.ped_crossing.append({"geom": g, "segment": inter, "node": (i, j)})
     # sidewalks: a ring of SIDEWALK metres inside every block (outer blocks included)
     blocks = box(0, 0, S, S).difference(drivable)
     for blk in (blocks.geoms if isinstance(blocks, MultiPolygon) else [blocks]):
@@ -107,7 +133,86 @@ def build_map(city: City) -> CityMap:
         for g in (ring.geoms if isinstance(ring, MultiPolygon) else [ring]):
             if isinstance(g, Polygon) and g.area > 1.0:
                 m.walkway.append({"geom": g})
+    _lane_graph(m, city)
     return m
+
+
+def _arc_pieces(entry, d_in, d_out, corner, R) -> list:
+    """A connector's centre line as arcline pieces: (kind, start (x, y, yaw), length, radius) with kind "S"
+    (straight), "L" or "R" (quarter circle of radius R around the ``corner`` of the two lane lines)."""
+    yaw_in, yaw_out = math.atan2(d_in[1], d_in[0]), math.atan2(d_out[1], d_out[0])
+    if corner is None:
+        return [("S", (entry[0], entry[1], yaw_in), None, None)]
+    p0 = corner - d_in * R
+    p1 = corner + d_out * R
+    turn = "L" if d_in[0] * d_out[1] - d_in[1] * d_out[0] > 0 else "R"
+    pieces = []
+    if np.linalg.norm(p0 - entry) > 1e-6:
+        pieces.append(("S", (entry[0], entry[1], yaw_in), float(np.linalg.norm(p0 - entry)), None))
+    pieces.append((turn, (p0[0], p0[1], yaw_in), R * math.pi / 2, R))
+    pieces.append(("S", (p1[0], p1[1], yaw_out), None, None))  # length filled in by the caller
+    return pieces
+
+
+def _lane_graph(m: CityMap, city: City) -> None:
+    """Lane connectors through every intersection (from each incoming lane straight on, left and right into the
+    outgoing lane of the same offset), stop lines across each approach, and a traffic light per approach."""
+    key = lambda p: (round(float(p[0]), 3), round(float(p[1]), 3))  # noqa: E731
+    ends = {key(r["end"]): k for k, r in enumerate(m.lane)}
+    starts = {key(r["start"]): k for k, r in enumerate(m.lane)}
+    crossings = {(r["node"], r["geom"].centroid.x, r["geom"].centroid.y): k for k, r in enumerate(m.ped_crossing)}
+    for i, x in enumerate(city.road_coords):
+        for j, y in enumerate(city.road_coords):
+            c = np.array([x, y])
+            for d in range(4):
+                d_in = DIRS[d].astype(np.float64)
+                r_in = np.array([d_in[1], -d_in[0]])
+                approach = []
+                inner, outer = LANE_WIDTH * 0.5, LANE_WIDTH * 1.5
+                for o in (inner, outer):
+                    entry = c - d_in * STOP_LINE + r_in * o
+                    approach.append(ends[key(entry)])
+                # each lane straight on and both turns into the lane of the same offset; besides, left from the
+                # inner lane into the outer one and right from the outer lane into the inner one (so that the two
+                # lanes of a road are one network)
+                moves = [(o, t, o) for o in (inner, outer) for t in "SLR"] + [(inner, "L", outer), (outer, "R", inner)]
+                for o, turn, o2 in moves:
+                    entry = c - d_in * STOP_LINE + r_in * o
+                    k_in = ends[key(entry)]
+                    d2 = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}[turn]
+                    d_out = DIRS[d2].astype(np.float64)
+                    r_out = np.array([d_out[1], -d_out[0]])
+                    exit_ = c + d_out * STOP_LINE + r_out * o2
+                    corner, R = None, None
+                    if turn != "S":
+                        # the lane lines meet at the corner: entry + d_in a = exit - d_out b
+                        ab = np.linalg.solve(np.stack([d_in, d_out], 1), exit_ - entry)
+                        corner = entry + d_in * ab[0]
+                        R = TURN_RADII[(o, turn)]
+                        assert ab[0] >= R - 1e-9 and ab[1] >= R - 1e-9, "turn radius does not fit the intersection"
+                        line = _fillet_polyline([entry, corner, exit_], [R], 0.2)
+                    else:
+                        line = np.stack([entry, exit_])
+                    pieces = _arc_pieces(entry, d_in, d_out, corner, R)
+                    last = pieces[-1]
+                    pieces[-1] = (last[0], last[1], float(np.linalg.norm(exit_ - np.array(last[1][:2]))), None)
+                    pieces = [p for p in pieces if p[2] > 1e-6]
+                    geom = LineString(line).buffer(LANE_WIDTH / 2, cap_style="flat")
+                    m.lane_connector.append({"geom": geom, "pieces": pieces, "from_lane": k_in,
+                                             "to_lane": starts[key(exit_)], "turn": turn, "node": (i, j)})
+                # stop line: 0.3 m across the incoming lanes, just before the zebra crossing
+                a = c - d_in * STOP_LINE
+                q = [a, a - d_in * 0.3, a - d_in * 0.3 + r_in * N_LANES * LANE_WIDTH, a + r_in * N_LANES * LANE_WIDTH]
+                zebra = c - d_in * (HALF_WIDTH + CROSSWALK / 2)
+                cross = next(k for (node, cx, cy), k in crossings.items()
+                             if node == (i, j) and abs(cx - zebra[0]) + abs(cy - zebra[1]) < 1e-6)
+                # the signal head stands at the far right corner of the intersection, facing the approach
+                pole = c + d_in * HALF_WIDTH + r_in * (HALF_WIDTH + 0.5)
+                m.traffic_light.append({"geom": LineString([pole, pole + r_in * 0.6]),
+                                        "pose": (float(pole[0]), float(pole[1]), math.atan2(-d_in[1], -d_in[0])),
+                                        "block": m.lane[approach[0]]["block"]})
+                m.stop_line.append({"geom": Polygon(q), "lanes": approach, "crossing": cross,
+                                    "light": len(m.traffic_light) - 1, "block": m.lane[approach[0]]["block"]})
 
 
 def _poly_px(geom: Polygon, res: float) -> list:

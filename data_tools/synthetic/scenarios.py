@@ -96,7 +96,7 @@ def _curve_limit(path: Path, p: IDMParams) -> tuple[np.ndarray, np.ndarray]:
     return sg, vlim
 
 
-def stop_decel(v: float, gap: float, b_start: float = 2.2, rest_gap: float = 1.0) -> float:
+def stop_decel(v: float, gap: float, b_start: float = 2.8, rest_gap: float = 1.0) -> float:
     """Braking for a stop line ``gap`` m ahead (inf = none): a driver brakes at the constant deceleration that
     stops the car ``rest_gap`` m before it, once that deceleration reaches ``b_start`` (m/s^2). Returns the
     acceleration (<= 0), or inf when there is nothing to brake for yet."""
@@ -370,7 +370,7 @@ def plan_intersection(city, rng, times, n_samples, turn: str, stop: bool) -> Pla
     # the event: the ego starts braking (for the stop line, or for the turn)
     vs = np.gradient(s, times)
     event = float(times[np.argmax(vs < v - 0.2)])
-    cands = _stream_candidates(city, rng, node, d, lo, hi, times, 60)
+    cands = _stream_candidates(city, rng, node, d, lo, hi, times, 80)
     return Plan(path, taken, s, [], event, {"candidates": cands, "node": node})
 
 
@@ -415,3 +415,14 @@ def cv_collisions(ego: Track, key_times: np.ndarray, agent_states: list, horizon
                 out[k] = True
                 break
     return out
+
+
+def event_cv_share(scene, before: float = 1.0, after: float = 2.0, horizon: int = 6) -> tuple[int, int]:
+    """(presents where constant velocity collides with an agent within ``horizon`` keyframes, presents) over the
+    keyframes from ``before`` s before to ``after`` s after a world.SceneWorld's event (those with a full horizon).
+    Uses the agents' truth (every agent, annotated or not)."""
+    kt = scene.key_times
+    states = [(st["xy"], st["yaw"], a.size[:2] / 2) for a in scene.agents for st in [a.state(kt)]]
+    hit = cv_collisions(scene.ego, kt, states, horizon)
+    around = (kt >= scene.event_time - before) & (kt <= scene.event_time + after) & (np.arange(len(kt)) < len(kt) - horizon)
+    return int(hit[around].sum()), int(around.sum())

@@ -593,12 +593,14 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         acts = agents[:]
         states = [(st["xy"], st["yaw"], a.size[:2] / 2) for a in acts for st in [a.state(kt)]]
         hit = cv_collisions(scene.ego, kt, states)
-        around = (kt >= plan.event_time - 0.5) & (kt <= plan.event_time + 3.0)
-        if hit[around].sum() < 3:
+        # (most presents within [-1, +2] s of the event, counting those with a full 3 s future)
+        around = (kt >= plan.event_time - 1.0) & (kt <= plan.event_time + 2.0) & (np.arange(len(kt)) < len(kt) - 6)
+        if hit[around].sum() <= around.sum() / 2:
             raise RuntimeError(f"scene {scene.name}: constant velocity hits nothing around the event")
 
-    # moving vehicles: inner lanes, random routes starting close to the ego's positions
-    for _ in range(14):
+    # moving vehicles: inner lanes, random routes starting close to the ego's positions; about a third of them
+    # stop for a while in traffic (vehicle.stopped), so that the moving / stopped / parked shares are nuScenes-like
+    for _ in range(26):
         p = near[int(rng.integers(len(near)))]
         i = int(np.clip(np.argmin(np.abs(city.road_coords - p[0])) + rng.integers(-1, 2), 0, n - 1))
         j = int(np.clip(np.argmin(np.abs(city.road_coords - p[1])) + rng.integers(-1, 2), 0, n - 1))
@@ -609,12 +611,16 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         path, _ = lane_route(city, (i, j), d, list(rng.choice(["S", "L", "R"], size=n)),
                              LANE_WIDTH * 0.5, 7.0, 8.0, lead_in=float(rng.uniform(0, 30)))
         v = rng.uniform(4, 10)
-        s = speed_profile(path, times, np.full(len(times), v), s0=float(rng.uniform(0, 20)), v0=v)
+        target = np.full(len(times), v)
+        if rng.random() < 0.35:
+            t_stop = rng.uniform(times[0], times[-1])
+            target[(times >= t_stop) & (times < t_stop + rng.uniform(2.0, 6.0))] = 0.0
+        s = speed_profile(path, times, target, s0=float(rng.uniform(0, 20)), v0=v)
         if s[-1] > path.length - 1:
             continue
         try_add(kind, sized(kind), colour(kind), track=Track(path, times, s))
     # parked vehicles along the parking strips of roads near the ego
-    for _ in range(24):
+    for _ in range(16):
         p = near[int(rng.integers(len(near)))]
         horizontal = rng.random() < 0.5
         side = rng.choice([-1.0, 1.0])

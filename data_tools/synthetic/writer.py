@@ -27,12 +27,14 @@ from .world import (
     BUS,
     CAR,
     CONE,
+    EVENT_SCENARIOS,
+    FLOAT_GAP,
     KEYFRAME_DT,
+    LANE_WIDTH,
     LOCATIONS,
     PEDESTRIAN,
     SCENARIOS,
     TRUCK,
-    FLOAT_GAP,
     City,
     SceneWorld,
     ground_grades,
@@ -250,6 +252,9 @@ def build_world(version: str = "v1.0-mini", n_scenes: int = 4, samples_per_scene
             raise UserError(f"unknown scenario {s!r}: use one of {', '.join(SCENARIOS)}")
     if len(scen) > n_scenes:
         raise UserError(f"{len(scen)} scenarios given for {n_scenes} scenes")
+    if samples_per_scene < 16 and any(s in EVENT_SCENARIOS for s in scen):
+        raise UserError(f"event scenarios need scenes of at least 16 samples (8 s) around their event, got "
+                        f"{samples_per_scene}")
     scen += ["random"] * (n_scenes - len(scen))
     rng = np.random.default_rng(seed)
     city = make_city(np.random.default_rng([seed, 1]))
@@ -591,29 +596,52 @@ def _map_expansion(m, tok) -> dict:
     road_segment = [{"token": seg_tokens[k], "polygon_token": polygon(r["geom"]),
                      "is_intersection": bool(r["is_intersection"]), "drivable_area_token": da_token}
                     for k, r in enumerate(m.road_segment)]
-    lanes, arcs, conn = [], {}, {}
+    lane_tokens = [tok("map-lane", k) for k in range(len(m.lane))]
+    conn_tokens = [tok("map-lane_connector", k) for k in range(len(m.lane_connector))]
+    block_tokens = [tok("map-road_block", k) for k in range(len(m.road_block))]
+    lanes, arcs, conn = [], {}, {t: {"incoming": [], "outgoing": []} for t in lane_tokens + conn_tokens}
     for k, r in enumerate(m.lane):
-        t = tok("map-lane", k)
-        x0, y0, x1, y1 = r["geom"].bounds
-        if r["axis"] == 0:
-            yc = (y0 + y1) / 2
-            a, b = ((x0, yc), (x1, yc)) if r["direction"] > 0 else ((x1, yc), (x0, yc))
-            ends = [((x0, y0), (x0, y1)), ((x1, y0), (x1, y1))]
-        else:
-            xc = (x0 + x1) / 2
-            a, b = ((xc, y0), (xc, y1)) if r["direction"] > 0 else ((xc, y1), (xc, y0))
-            ends = [((x0, y0), (x1, y0)), ((x0, y1), (x1, y1))]
-        if r["direction"] < 0:
-            ends = ends[::-1]
-        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        t = lane_tokens[k]
+        (xa, ya), (xb, yb) = r["start"], r["end"]
+        across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * LANE_WIDTH / 2
         lanes.append({"token": t, "polygon_token": polygon(r["geom"]), "lane_type": "CAR",
-                      "from_edge_line_token": line(ends[0]), "to_edge_line_token": line(ends[1]),
+                      "from_edge_line_token": line([np.array(r["start"]) - across, np.array(r["start"]) + across]),
+                      "to_edge_line_token": line([np.array(r["end"]) - across, np.array(r["end"]) + across]),
                       "left_lane_divider_segments": [], "right_lane_divider_segments": []})
-        length = math.hypot(b[0] - a[0], b[1] - a[1])
-        arcs[t] = [{"start_pose": [a[0], a[1], yaw], "end_pose": [b[0], b[1], yaw], "shape": "LSL",
-                    "radius": 999.999, "segment_length": [0.0, length, 0.0]}]
-        conn[t] = {"incoming": [], "outgoing": []}
-    ped = [{"token": tok("map-ped_crossing", k), "polygon_token": polygon(r["geom"]),
+        arcs[t] = [_arcline("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)]
+    connectors = []
+    for k, r in enumerate(m.lane_connector):
+        t = conn_tokens[k]
+        connectors.append({"token": t, "polygon_token": polygon(r["geom"])})
+        arcs[t] = [_arcline(*piece) for piece in r["pieces"]]
+        a_, b_ = lane_tokens[r["from_lane"]], lane_tokens[r["to_lane"]]
+        conn[a_]["outgoing"].append(t)
+        conn[t]["incoming"].append(a_)
+        conn[t]["outgoing"].append(b_)
+        conn[b_]["incoming"].append(t)
+    blocks = []
+    for k, r in enumerate(m.road_block):
+        (ua, ub), horiz = r["span"], r["axis"] == 0
+        x0, y0, x1, y1 = r["geom"].bounds
+        e_a, e_b = ([(ua, y0), (ua, y1)], [(ub, y0), (ub, y1)]) if horiz else ([(x0, ua), (x1, ua)], [(x0, ub), (x1, ub)])
+        blocks.append({"token": block_tokens[k], "polygon_token": polygon(r["geom"]),
+                       "from_edge_line_token": line(e_a), "to_edge_line_token": line(e_b),
+                       "road_segment_token": seg_tokens[r["segment"]]})
+    carparks = [{"token": tok("map-carpark_area", k), "polygon_token": polygon(r["geom"]),
+                 "orientation": float(r["yaw"]), "road_block_token": block_tokens[r["block"]]}
+                for k, r in enumerate(m.parking)]
+    lights = [{"token": tok("map-traffic_light", k), "line_token": line(r["geom"].coords),
+               "traffic_light_type": "VERTICAL", "from_road_block_token": block_tokens[r["block"]],
+               "items": [{"color": c, "shape": "CIRCLE", "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 3.0 - 0.3 * i,
+                                                                     "rx": 0.0, "ry": 0.0, "rz": 0.0},
+                          "to_road_block_tokens": []} for i, c in enumerate(("RED", "YELLOW", "GREEN"))],
+               "pose": {"tx": r["pose"][0], "ty": r["pose"][1], "tz": 3.0, "rx": 0.0, "ry": 0.0, "rz": r["pose"][2]}}
+              for k, r in enumerate(m.traffic_light)]
+    ped_tokens = [tok("map-ped_crossing", k) for k in range(len(m.ped_crossing))]
+    stops = [{"token": tok("map-stop_line", k), "polygon_token": polygon(r["geom"]), "stop_line_type": "TRAFFIC_LIGHT",
+              "ped_crossing_tokens": [ped_tokens[r["crossing"]]], "traffic_light_tokens": [lights[r["light"]]["token"]],
+              "road_block_token": block_tokens[r["block"]]} for k, r in enumerate(m.stop_line)]
+    ped = [{"token": ped_tokens[k], "polygon_token": polygon(r["geom"]),
             "road_segment_token": seg_tokens[r["segment"]]} for k, r in enumerate(m.ped_crossing)]
     walk = [{"token": tok("map-walkway", k), "polygon_token": polygon(r["geom"])} for k, r in enumerate(m.walkway)]
     road_div = [{"token": tok("map-road_divider", k), "line_token": line(r["geom"].coords),
@@ -626,10 +654,28 @@ def _map_expansion(m, tok) -> dict:
                          "lane_divider_segments": [{"node_token": n, "segment_type": "DOUBLE_DASHED_WHITE"}
                                                    for n in nts]})
     return {"version": "1.3", "canvas_edge": [float(m.size), float(m.size)], "node": nodes, "line": lines,
-            "polygon": polygons, "drivable_area": drivable, "road_segment": road_segment, "road_block": [],
-            "lane": lanes, "ped_crossing": ped, "walkway": walk, "stop_line": [], "carpark_area": [],
-            "road_divider": road_div, "lane_divider": lane_div, "traffic_light": [], "lane_connector": [],
-            "arcline_path_3": arcs, "connectivity": conn}
+            "polygon": polygons, "drivable_area": drivable, "road_segment": road_segment, "road_block": blocks,
+            "lane": lanes, "ped_crossing": ped, "walkway": walk, "stop_line": stops, "carpark_area": carparks,
+            "road_divider": road_div, "lane_divider": lane_div, "traffic_light": lights,
+            "lane_connector": connectors, "arcline_path_3": arcs, "connectivity": conn}
+
+
+def _arcline(kind: str, start: tuple, length: float, radius) -> dict:
+    """One devkit arcline path (map expansion v1.3 ``arcline_path_3``): a straight piece ("S", shape LSL with only
+    its middle segment) or a quarter circle ("L" / "R": shape LSL / RSR with only its first segment)."""
+    x, y, yaw = (float(v) for v in start)
+    if kind == "S":
+        end, shape, seg, rad = (x + length * math.cos(yaw), y + length * math.sin(yaw), yaw), "LSL", \
+            [0.0, float(length), 0.0], 999.999
+    else:
+        sgn = 1.0 if kind == "L" else -1.0
+        yaw2 = yaw + sgn * length / radius
+        cx, cy = x - sgn * radius * math.sin(yaw), y + sgn * radius * math.cos(yaw)  # the arc's centre
+        end = (cx + sgn * radius * math.sin(yaw2), cy - sgn * radius * math.cos(yaw2), yaw2)
+        shape, seg, rad = ("LSL" if kind == "L" else "RSR"), [float(length), 0.0, 0.0], float(radius)
+    wrap = lambda a: (a + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+    return {"start_pose": [x, y, wrap(yaw)], "end_pose": [float(end[0]), float(end[1]), wrap(end[2])],
+            "shape": shape, "radius": rad, "segment_length": seg}
 
 
 def _quat(R: np.ndarray) -> list:
