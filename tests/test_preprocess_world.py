@@ -293,3 +293,13 @@ def test_pseudo_depth_matches_rendered_surface(synth_cache, readers):
         n_ok += int((rel <= 0.02).sum())
         n_all += int(keep.sum())
     assert n_all > 500 and n_ok / n_all >= 0.97
+
+
+def test_scenario_label_survives_into_the_cache(synth_cache, readers):
+    """preprocess copies the scene description and its scenario label into each scene file's attrs."""
+    from stp3.metrics.breakdown import parse_description
+
+    for s in synth_cache.world.scenes:
+        attrs = readers[s.name].attrs
+        assert attrs["scenario"] == s.scenario
+        assert parse_description(attrs["description"])["scenario"] == s.scenario

@@ -189,8 +189,8 @@ def test_box_corners_land_on_the_object(synth_world, nusc):
             for box in boxes:
                 sc, st, ann = truth[box.token]
                 agent = agents[(sc.name, ann.agent_index)]
-                if np.linalg.norm(ann.velocity) > 0 or ann.visibility < 4:
-                    continue  # moving objects move between the LiDAR and camera timestamps
+                if np.linalg.norm(ann.velocity) > 0 or ann.visible_fraction < 0.97:
+                    continue  # moving objects move between the LiDAR and camera timestamps; occluded ones are hidden
                 corners = view_points(box.corners(), K, normalize=True)[:2].T  # (8, 2)
                 hull = cv2.convexHull(corners.astype(np.float32)).reshape(-1, 2)
                 if cv2.contourArea(hull) < 150:
@@ -250,6 +250,11 @@ def test_lidar_points_project_onto_the_same_surface(synth_world, nusc):
             static = np.array([hit_i <= 0 or not _moving(sc, hit_i) for hit_i in hit])
             ok = (cam[2] > 1.0) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & static
             frame = summary.render(sc.name, st.camera_times[ch], {ch: ego}, channels=[ch])
+            # points hidden from the camera's other viewpoint (a closer surface at their pixel) are not compared
+            seen = np.zeros_like(ok)
+            seen[ok] = frame.depth[0][v[ok], u[ok]] > 0.97 * cam[2, ok]
+            assert seen.sum() > 0.7 * ok.sum()
+            ok &= seen
             d_img = frame.depth[0][v[ok], u[ok]]
             id_img = frame.ids[0][v[ok], u[ok]]
             same = id_img == hit[ok]
@@ -410,13 +415,16 @@ def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
                 x, y = st.ego_pose[:2, 3]
                 yaw = np.arctan2(st.ego_pose[1, 0], st.ego_pose[0, 0])
                 near = nmap.get_records_in_patch((x - 0.5, y - 0.5, x + 0.5, y + 0.5), ["lane", "lane_connector"])
-                polys = [nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]) for layer, toks in near.items()
-                         for t in toks]
-                assert any(p.covers(Point(x, y)) for p in polys), (sc.name, st.index, x, y)  # boundary: lane end
-                tok = nmap.get_closest_lane(x, y, radius=2.0)
-                poses = np.array(arcline_path_utils.discretize_lane(nmap.get_arcline_path(tok), 0.1))
-                k = np.argmin(np.hypot(poses[:, 0] - x, poses[:, 1] - y))
-                assert np.hypot(poses[k, 0] - x, poses[k, 1] - y) < 0.1
-                assert abs((poses[k, 2] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.03
+                toks = [t for layer, ts in near.items() for t in ts
+                        if nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]).covers(Point(x, y))]
+                assert toks, (sc.name, st.index, x, y)  # on a lane or a connector (boundary: where a lane ends)
+                # ... whose centre line passes through the pose with the ego's heading
+                best = []
+                for tok in toks:
+                    poses = np.array(arcline_path_utils.discretize_lane(nmap.get_arcline_path(tok), 0.1))
+                    k = np.argmin(np.hypot(poses[:, 0] - x, poses[:, 1] - y))
+                    best.append((np.hypot(poses[k, 0] - x, poses[k, 1] - y),
+                                 abs((poses[k, 2] - yaw + np.pi) % (2 * np.pi) - np.pi)))
+                assert any(d < 0.1 and a < 0.03 for d, a in best), (sc.name, st.index, best)
                 checked += 1
     assert checked == 4 * 16 + 3 * 12

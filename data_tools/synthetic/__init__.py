@@ -11,7 +11,13 @@ Generate (files + truth)::
   names); with >= 2 scenes about a fifth (at least one) are val scenes (``SceneTruth.split``).
 - ``scenarios``: per-scene ego behaviour, in scene order: "straight" (constant 7 m/s, no turn, no stop),
   "left_turn" / "right_turn" (constant 4 m/s, the 90-degree turn in the middle of the scene), "random" (default:
-  random route with turns, stops and speed changes).
+  random route with turns, stops and speed changes), and the event scenarios (scenarios.py; >= 16 samples per
+  scene), where constant velocity collides around the event and the ego reacts: "lead_brake", "ped_crossing",
+  "cut_in", "intersection_yield", "intersection_left", "intersection_right". The scene table's description
+  starts with machine-readable fields: "scenario=NAME; event_t=SECONDS; ..." (stp3.metrics.breakdown reads it).
+- presets (presets.py, ``stp3 synth --preset``): ``preset_kwargs("benchmark")`` = 50 v1.0-trainval scenes x 40
+  samples (10 val scenes, 320 planning windows), ``preset_kwargs("demo")`` = the make-demo size with event scenes
+  in val.
 - ``lidar_sweeps``: K intermediate LIDAR_TOP sweeps (``sweeps/LIDAR_TOP``, is_key_frame False) in each 0.5 s
   interval before a keyframe (also before the first); they belong to the following sample.
 - ``lidar_azimuths`` (default 1084 columns x 32 rings), ``jpeg_quality`` (90), ``progress(done, total)``.
@@ -23,18 +29,23 @@ Truth (``WorldSummary``)::
     summary.dataroot, .version, .seed, .image_size, .lidar_sweeps, .seconds, .n_samples
     summary.scenes[i]            SceneTruth: .name, .token, .split, .location, .scenario, .decisions,
                                  .rig (SensorRig: cam_to_ego[name] 4x4, intrinsics[name] 3x3, lidar_to_ego 4x4),
-                                 .world (world.SceneWorld: ego_pose(t) 4x4, ego_state(t), boxes(t), agents),
+                                 .world (world.SceneWorld: ego_pose(t) 4x4, ego_state(t), boxes(t), agents,
+                                 event_time, ground (gx, gy, z0), ground_z(xy); per-step API for a closed loop:
+                                 ego.path (the route), agents[k].state(t), boxes(t); scenarios.idm_step for
+                                 reactive vehicles),
                                  .samples[k]
     SampleTruth                  .token, .index, .time (s from scene start), .timestamp (us),
                                  .ego_pose (4x4 rear axle -> world of the LIDAR_TOP keyframe),
                                  .camera_times / .camera_poses / .camera_tokens (per camera: own time and pose),
                                  .lidar_token, .annotations
     AnnotationTruth              .token, .instance_token, .agent_index (id in the id buffers), .category,
-                                 .attributes, .translation (3,) box centre, .size (3,) = (w, l, h), .yaw,
+                                 .attributes, .translation (3,) box centre, .size (3,) = (w, l, h) of the
+                                 annotated box (writer.ANNOTATION_MARGIN larger than the object), .yaw,
                                  .rotation wxyz, .velocity (2,) world m/s, .visibility 1..4, .visible_fraction,
                                  .num_lidar_pts
     summary.map_layer(name)      shapely geometries of a map layer (drivable_area, road_segment, lane,
-                                 ped_crossing, walkway, road_divider, lane_divider), world frame
+                                 ped_crossing, walkway, road_divider, lane_divider, lane_connector, road_block,
+                                 stop_line, traffic_light, parking = carpark_area), world frame
     summary.city                 world.City: road_coords, size, buildings
     summary.render(scene, t, ego_pose, channels=CAMERAS) -> render.CameraFrame
                                  images (N, H, W, 3) uint8 RGB, depth (N, H, W) float32 camera z (0 = sky),
@@ -43,12 +54,16 @@ Truth (``WorldSummary``)::
                                  channel (list, or dict keyed by channel name)
     summary.lidar(scene, t, ego_pose) -> points (P, 5) float32 LiDAR frame (x, y, z, intensity, ring), ids (P,)
 
-Frames (DESIGN.md): world x east, y north, z up, map origin at the canvas' south-west corner; ego_pose = rear
-axle, yaw only, z = 0; calibrated_sensor = sensor -> ego (cameras: z forward, x right, y down; LIDAR_TOP at 1.84 m
+Frames (DESIGN.md): world x east, y north, z up, map origin at the canvas' south-west corner; the ground of
+each location is a gentle grade (a plane, 1-3 % uphill in some direction, z = 0 at the canvas centre); ego_pose =
+rear axle standing on it (z = ground height, roll / pitch from the grade, yaw = heading); objects stand 2 cm
+above it (upright boxes); calibrated_sensor = sensor -> ego (cameras: z forward, x right, y down; LIDAR_TOP at 1.84 m
 with yaw -90 degrees like nuScenes, x to the ego's right). Camera sample_data fire 5-45 ms around the LiDAR
 keyframe (as the LiDAR sweeps past them), each with its own ego_pose. Annotations: agents within 75 m seen by
 the LiDAR or a camera; visibility from the fraction of the object's silhouette visible across the six cameras.
-Map expansion v1.3 (identical city for the four nuScenes locations; scene k is in location k mod 4) and
+Map expansion v1.3 (identical city for the four nuScenes locations; scene k is in location k mod 4; lanes end at
+the stop lines, lane connectors with arcline paths run through every intersection; the ego and the traffic drive
+exactly on them) and
 ``maps/<token>.png`` drivable-area masks at 0.1 m; CAN bus pose (50 Hz), ms_imu and steeranglefeedback (100 Hz),
 vehicle_monitor (2 Hz), route, meta.
 """
