@@ -12,6 +12,8 @@ Report (``evaluate`` return value and metrics.json)::
      "perception": {"drivable_area", "lane_divider", "vehicle", "pedestrian", "mean"}       IoU %
      "prediction": {"iou", "pq", "sq", "rq", "static_iou", "static_pq", ...} | null         (%; stage >= prediction)
      "planning": {protocol: {method: {"l2_1s", ..., "collision_box_3s", ..., "per_step": {...}}}}
+     "planning_breakdown": {"scenario" | "command": {group: {"windows", "planning": {protocol: {method: ...}}}}}
+                           (only when the scenes carry scenario labels: stp3/metrics/breakdown.py)
     }
 
 methods: "stp3" (the network; planning stage only), "constant_velocity", "constant_motion", "ego_mlp" (with an
