@@ -120,3 +120,16 @@ def test_presets():
 def test_event_scenes_need_long_enough_scenes(tmp_path):
     with pytest.raises(UserError, match="at least 16 samples"):
         generate_world(tmp_path / "w", n_scenes=1, samples_per_scene=8, scenarios=["cut_in"])
+
+
+def test_cli_preset_options_override(tmp_path, capsys):
+    """`stp3 synth --preset demo` takes the preset's scenario mix; an explicit --samples-per-scene overrides its
+    length, and too short scenes for event scenarios get one clear line."""
+    from stp3cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["synth", "--out", str(tmp_path / "w"), "--preset", "demo", "--samples-per-scene", "8"])
+    assert e.value.code != 0
+    err = capsys.readouterr().err
+    assert "event scenarios need scenes of at least 16 samples" in err and "Traceback" not in err
+    assert not (tmp_path / "w").exists()
