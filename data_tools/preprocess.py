@@ -31,6 +31,7 @@ from stp3.data.depth_bins import check_depth_bins_config, depth_bins_spec, sampl
 from stp3.data.images import encode_jpeg, read_image, resize_crop
 from stp3.errors import UserError, check_writable
 from stp3.geometry import BEVGrid, egomotion
+from stp3.metrics.breakdown import scenario_label
 
 log = logging.getLogger(__name__)
 
@@ -247,6 +248,8 @@ class SceneBuilder:
             "depth_bins": depth_bins_spec(cfg),
             "label_convention": cfg.data.label_convention,  # also in config_hash (data section)
             "skipped": skipped,
+            # the scene's own label (synthetic scenario scenes: "scenario=..." in the description), for breakdowns
+            "description": scene.get("description", ""), "scenario": scenario_label(scene.get("description")) or "",
         }
         arrays = {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in A.items()}
         return cache.SceneData(arrays=arrays, attrs=attrs, jpeg=jpeg), skipped

@@ -15,6 +15,8 @@ Report (``evaluate`` return value and metrics.json)::
      "evaluate_py": {"vehicle_iou", "pedestrian_iou", "frames"}   ST-P3 evaluate.py's IoU over the present and
                                                                   every output future frame (%)
      "planning": {protocol: {method: {"l2_1s", ..., "collision_box_3s", ..., "per_step": {...}}}},
+     "planning_breakdown": {"scenario" | "command": {group: {"windows", "planning": {protocol: {method: ...}}}}}
+                           (only when the scenes carry scenario labels: stp3/metrics/breakdown.py)
      "undefined": {dotted path: reason}   every metric that is null (undefined: an empty denominator) and why
     }
 
@@ -89,6 +91,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         baseline_trajectories,
         null_undefined,
     )
+    from stp3.metrics.breakdown import PlanningBreakdown
 
     if protocol not in PROTOCOL_CHOICES:
         raise UserError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOL_CHOICES)})")
@@ -121,6 +124,7 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     methods = (["stp3"] if stage == "planning" else []) + ["constant_velocity", "constant_motion"] + \
         (["ego_mlp"] if ego_model is not None else [])
     planning = {p: {m: PlanningMetrics.from_config(cfg, p) for m in methods} for p in protocols}
+    breakdown = PlanningBreakdown.from_dataset(ds, lambda p: PlanningMetrics.from_config(cfg, p), protocols, methods)
     n = 0
     for batch in tqdm(loader, desc=f"eval {split}", disable=not progress):
         batch = move_to_device(batch, dev)
@@ -137,6 +141,8 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         for p in protocols:
             for m in methods:
                 planning[p][m].update_from_batch(trajs[m], batch, R - 1)
+        if breakdown is not None:
+            breakdown.update(trajs, batch, R - 1)
         n += len(batch["sample_token"])
 
     skipped = skipped_samples(ds)
@@ -163,6 +169,8 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         "planning": planning_report,
         "undefined": undefined,
     }
+    if breakdown is not None:  # scenes labelled with a scenario (the synthetic world's event scenes)
+        report["planning_breakdown"] = breakdown.compute()
     return report
 
 

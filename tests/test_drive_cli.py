@@ -23,8 +23,8 @@ def _tiny_cfg():
 
 
 def _save(path, model, cfg, stage):
-    from stp3.config import config_to_dict
     from stp3.checkpoint import save_checkpoint
+    from stp3.config import config_to_dict
 
     save_checkpoint(path, {"model": model.state_dict(), "config": config_to_dict(cfg), "stage": stage, "step": 0})
     return path

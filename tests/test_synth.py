@@ -78,12 +78,20 @@ def test_devkit_loads_tables_and_links(nusc, synth_world):
     assert {a["name"] for a in nusc.attribute} <= OFFICIAL_ATTRIBUTES
     assert {v["token"] for v in nusc.visibility} == {"1", "2", "3", "4"}
     assert sum(len(st.annotations) for sc in summary.scenes for st in sc.samples) == len(nusc.sample_annotation)
-    # ego_pose tokens: every sample_data has its own pose at its own timestamp, on the z = 0 ground plane
+    # ego_pose tokens: every sample_data has its own pose at its own timestamp, standing on the scene's graded
+    # ground plane (z = gx x + gy y + z0): height on the plane, z axis along its normal, so roll / pitch follow it
+    truth = {sc.token: sc.world for sc in summary.scenes}
+    tilts = []
     for sd in nusc.sample_data:
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
-        assert ep["timestamp"] == sd["timestamp"] and abs(ep["translation"][2]) < 1e-9
-        q = ep["rotation"]
-        assert abs(q[1]) < 1e-9 and abs(q[2]) < 1e-9  # roll = pitch = 0
+        gx, gy, z0 = truth[nusc.get("sample", sd["sample_token"])["scene_token"]].ground
+        x, y, z = ep["translation"]
+        assert ep["timestamp"] == sd["timestamp"] and abs(z - (gx * x + gy * y + z0)) < 1e-9
+        R = Quaternion(ep["rotation"]).rotation_matrix
+        np.testing.assert_allclose(R[:, 2], np.array([-gx, -gy, 1.0]) / np.hypot(np.hypot(gx, gy), 1.0), atol=1e-9)
+        tilts.append(np.degrees(np.arccos(R[2, 2])))
+    # gentle grades (1-3 %), never flat
+    assert 0.5 < min(tilts) and max(tilts) < 1.8
 
 
 def test_calibration_frames(nusc):
@@ -181,8 +189,8 @@ def test_box_corners_land_on_the_object(synth_world, nusc):
             for box in boxes:
                 sc, st, ann = truth[box.token]
                 agent = agents[(sc.name, ann.agent_index)]
-                if np.linalg.norm(ann.velocity) > 0 or ann.visibility < 4:
-                    continue  # moving objects move between the LiDAR and camera timestamps
+                if np.linalg.norm(ann.velocity) > 0 or ann.visible_fraction < 0.97:
+                    continue  # moving objects move between the LiDAR and camera timestamps; occluded ones are hidden
                 corners = view_points(box.corners(), K, normalize=True)[:2].T  # (8, 2)
                 hull = cv2.convexHull(corners.astype(np.float32)).reshape(-1, 2)
                 if cv2.contourArea(hull) < 150:
@@ -228,7 +236,8 @@ def test_lidar_points_project_onto_the_same_surface(synth_world, nusc):
         l2w = _pose(nusc.get("ego_pose", lidar_sd["ego_pose_token"])) @ _pose(cs)
         world = l2w[:3, :3] @ pc.points[:3] + l2w[:3, 3:4]
         ground = hit == 0
-        assert np.abs(world[2, ground]).max() < 1e-3  # ground returns lie on z = 0
+        gx, gy, z0 = sc.world.ground
+        assert np.abs(world[2, ground] - (gx * world[0, ground] + gy * world[1, ground] + z0)).max() < 1e-3
         for ch in CAMERAS:
             sd = nusc.get("sample_data", st.camera_tokens[ch])
             ccs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
@@ -241,6 +250,11 @@ def test_lidar_points_project_onto_the_same_surface(synth_world, nusc):
             static = np.array([hit_i <= 0 or not _moving(sc, hit_i) for hit_i in hit])
             ok = (cam[2] > 1.0) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & static
             frame = summary.render(sc.name, st.camera_times[ch], {ch: ego}, channels=[ch])
+            # points hidden from the camera's other viewpoint (a closer surface at their pixel) are not compared
+            seen = np.zeros_like(ok)
+            seen[ok] = frame.depth[0][v[ok], u[ok]] > 0.97 * cam[2, ok]
+            assert seen.sum() > 0.7 * ok.sum()
+            ok &= seen
             d_img = frame.depth[0][v[ok], u[ok]]
             id_img = frame.ids[0][v[ok], u[ok]]
             same = id_img == hit[ok]
@@ -258,7 +272,7 @@ def _moving(sc, index: int) -> bool:
 
 def test_lidar_returns_inside_annotated_boxes(synth_world, nusc):
     summary = synth_world.summary
-    n_boxes = 0
+    n_boxes = n_points = 0
     for sc in summary.scenes:
         for st in sc.samples[::4]:
             sd = nusc.get("sample_data", st.lidar_token)
@@ -270,15 +284,13 @@ def test_lidar_returns_inside_annotated_boxes(synth_world, nusc):
             for box in boxes:
                 own = hit == index[box.token]
                 assert own.sum() == nbr[box.token]
-                if own.sum() == 0:
-                    continue
-                # every return from the object lies in its box (float32 points: 1 % tolerance) ...
-                assert points_in_box(box, pts[:, own], wlh_factor=1.01).all()
-                # ... and every point well inside the box is a return from it
-                assert (own[points_in_box(box, pts, wlh_factor=0.97)]).all()
+                # the devkit counts exactly the object's own returns in its (slightly larger) annotated box
+                inside = points_in_box(box, pts)
+                assert np.array_equal(inside, own), (int(inside.sum()), int(own.sum()))
                 n_boxes += 1
+                n_points += int(own.sum())
             del sd
-    assert n_boxes > 30
+    assert n_boxes > 30 and n_points > 1000
 
 
 def test_visibility_levels():
@@ -364,3 +376,55 @@ def test_determinism(tmp_path):
     assert (tmp_path / "a" / "v1.0-mini" / "sample.json").read_bytes() != \
         (tmp_path / "c" / "v1.0-mini" / "sample.json").read_bytes()
     assert not (tmp_path / "a.tmp-synth").exists()
+
+
+def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
+    """Lanes end at the stop lines; lane connectors run through every intersection; the devkit's lane API works
+    on them, and the ego drives on the lane graph: every keyframe pose lies on a lane or connector whose centre
+    line passes through it with the ego's heading."""
+    from nuscenes.map_expansion import arcline_path_utils
+    from nuscenes.map_expansion.utils import get_disconnected_lanes
+    from shapely.geometry import Point
+
+    n = len(synth_world.summary.city.road_coords)
+    nmap = NuScenesMap(str(synth_world.dataroot), "boston-seaport")
+    # by hand: 2 x n roads, each cut by n intersections into n + 1 segments, 4 lanes per segment; per intersection
+    # 4 approaches x (2 lanes x 3 movements + 2 lane-changing turns) connectors, one stop line and light each;
+    # a road block and a parking strip per segment and direction
+    segments = 2 * n * (n + 1)
+    assert len(nmap.lane) == 4 * segments and len(nmap.lane_connector) == n * n * 4 * 8
+    assert len(nmap.stop_line) == len(nmap.traffic_light) == 4 * n * n
+    assert len(nmap.road_block) == len(nmap.carpark_area) == 2 * segments
+    assert set(nmap.connectivity) == {r["token"] for r in nmap.lane + nmap.lane_connector}
+    assert get_disconnected_lanes(nmap) == []
+    for st in nmap.stop_line:
+        assert st["stop_line_type"] == "TRAFFIC_LIGHT" and len(st["cue"]) == 1
+    # every connector continues its incoming lane's end pose and ends where its outgoing lane starts
+    for rec in nmap.lane_connector[::7]:
+        poses = np.array(nmap.discretize_lanes([rec["token"]], 0.25)[rec["token"]])
+        (inc,), (out,) = nmap.get_incoming_lane_ids(rec["token"]), nmap.get_outgoing_lane_ids(rec["token"])
+        end = nmap.get_arcline_path(inc)[-1]["end_pose"]
+        start = nmap.get_arcline_path(out)[0]["start_pose"]
+        assert np.hypot(*(poses[0, :2] - end[:2])) < 1e-6 and np.hypot(*(poses[-1, :2] - start[:2])) < 0.05
+        assert abs((poses[-1, 2] - start[2] + np.pi) % (2 * np.pi) - np.pi) < 1e-6
+        assert rec["token"] in nmap.get_outgoing_lane_ids(inc)
+    checked = 0
+    for w in (synth_world, synth_world_scenarios):
+        for sc in w.summary.scenes:
+            for st in sc.samples:
+                x, y = st.ego_pose[:2, 3]
+                yaw = np.arctan2(st.ego_pose[1, 0], st.ego_pose[0, 0])
+                near = nmap.get_records_in_patch((x - 0.5, y - 0.5, x + 0.5, y + 0.5), ["lane", "lane_connector"])
+                toks = [t for layer, ts in near.items() for t in ts
+                        if nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]).covers(Point(x, y))]
+                assert toks, (sc.name, st.index, x, y)  # on a lane or a connector (boundary: where a lane ends)
+                # ... whose centre line passes through the pose with the ego's heading
+                best = []
+                for tok in toks:
+                    poses = np.array(arcline_path_utils.discretize_lane(nmap.get_arcline_path(tok), 0.1))
+                    k = np.argmin(np.hypot(poses[:, 0] - x, poses[:, 1] - y))
+                    best.append((np.hypot(poses[k, 0] - x, poses[k, 1] - y),
+                                 abs((poses[k, 2] - yaw + np.pi) % (2 * np.pi) - np.pi)))
+                assert any(d < 0.1 and a < 0.03 for d, a in best), (sc.name, st.index, best)
+                checked += 1
+    assert checked == 4 * 16 + 3 * 12

@@ -27,9 +27,14 @@ CROSSWALK = SIDEWALK  # crossing band width along the road
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT, EGO_CENTER_AHEAD = 4.084, 1.85, 1.56, 1.44
 DT = 0.05  # motion integration step (s)
+FLOAT_GAP = 0.02  # objects stand this far above the ground (m): the annotation box's bottom lies in between
 KEYFRAME_DT = 0.5
 
-SCENARIOS = ("straight", "left_turn", "right_turn", "random")
+BASIC_SCENARIOS = ("straight", "left_turn", "right_turn", "random")
+# scenes built around an event where the trivial planners are wrong (scenarios.py)
+EVENT_SCENARIOS = ("lead_brake", "ped_crossing", "cut_in", "intersection_yield", "intersection_left",
+                   "intersection_right")
+SCENARIOS = BASIC_SCENARIOS + EVENT_SCENARIOS
 
 
 # ---------------------------------------------------------------------------------------------- categories
@@ -358,15 +363,24 @@ class SceneWorld:
     key_times: np.ndarray  # (K,) seconds from scene start
     start_us: int
     decisions: list  # (i, j, "S"/"L"/"R") of the ego route
+    event_time: float | None = None  # event scenarios: s from scene start when the hazard begins
+    ground: tuple = (0.0, 0.0, 0.0)  # the road grade of the scene's location: z = gx x + gy y + z0 (Ground)
     _grid: tuple | None = field(default=None, repr=False)
 
     def ego_state(self, t) -> dict:
         return self.ego.state(t)
 
+    def ground_z(self, xy) -> np.ndarray:
+        """Ground height (...,) at world points xy (..., 2)."""
+        gx, gy, z0 = self.ground
+        xy = np.asarray(xy, np.float64)
+        return gx * xy[..., 0] + gy * xy[..., 1] + z0
+
     def ego_pose(self, t: float) -> np.ndarray:
-        """4x4 rear-axle ego -> world at time t (s): yaw only, z = 0."""
+        """4x4 rear-axle ego -> world at time t (s): on the graded ground (z = ground height, z axis = ground
+        normal, x axis = the heading projected onto the ground), so roll and pitch follow the grade."""
         st = self.ego.state([t])
-        return planar_pose(st["xy"][0], float(st["yaw"][0]))
+        return ground_pose(st["xy"][0], float(st["yaw"][0]), self.ground)
 
     def timestamp(self, t: float) -> int:
         """Absolute microseconds of scene time t (s)."""
@@ -397,9 +411,40 @@ class SceneWorld:
         size = np.array([a.size for a in self.agents]).reshape(-1, 3)
         yaw = lerp(YAW)
         speed = lerp(V)
-        center = np.stack([lerp(X), lerp(Y), size[:, 2] / 2], 1)
+        xy = np.stack([lerp(X), lerp(Y)], 1)
+        # upright boxes on the graded ground: the bottom just above the highest corner of the footprint
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        corners = xy[:, None] + np.stack([
+            np.outer(c * size[:, 0] / 2, [1, 1, -1, -1]) - np.outer(s_ * size[:, 1] / 2, [1, -1, -1, 1]),
+            np.outer(s_ * size[:, 0] / 2, [1, 1, -1, -1]) + np.outer(c * size[:, 1] / 2, [1, -1, -1, 1])], -1)
+        bottom = self.ground_z(corners).max(1) + FLOAT_GAP if len(xy) else np.zeros(0)
+        center = np.concatenate([xy, (bottom + size[:, 2] / 2)[:, None]], 1)
         return {"index": np.array([a.index for a in self.agents], dtype=int), "center": center, "size": size,
                 "yaw": yaw, "velocity": speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)}
+
+
+def ground_grades(rng: np.random.Generator) -> dict:
+    """Per location a gentle road grade: 1-3 % uphill in a random direction -> (gx, gy) slopes."""
+    out = {}
+    for loc in LOCATIONS:
+        g, a = rng.uniform(0.01, 0.03), rng.uniform(-math.pi, math.pi)
+        out[loc] = (float(g * math.cos(a)), float(g * math.sin(a)))
+    return out
+
+
+def ground_pose(xy, yaw: float, ground=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4 of a frame standing on the ground plane z = gx x + gy y + z0 at xy, heading ``yaw`` (world, seen from
+    above): z axis = the plane's normal, x axis = the heading direction lying in the plane."""
+    gx, gy, z0 = ground
+    n = np.array([-gx, -gy, 1.0])
+    n /= np.linalg.norm(n)
+    h = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    h[2] = gx * h[0] + gy * h[1]  # climb along the heading: the heading vector lies in the plane
+    x = h / np.linalg.norm(h)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, np.cross(n, x), n
+    T[:3, 3] = [xy[0], xy[1], gx * xy[0] + gy * xy[1] + z0]
+    return T
 
 
 def planar_pose(xy, yaw: float, z: float = 0.0) -> np.ndarray:
@@ -425,7 +470,13 @@ def make_scene(city: City, rng: np.random.Generator, index: int, name: str, loca
     duration = times[-1] - times[0]
     n = city.n_roads
     ego_offset = LANE_WIDTH * 1.5  # right (outer) lane
-    if scenario == "straight":
+    plan = None
+    if scenario in EVENT_SCENARIOS:
+        from .scenarios import make_plan
+
+        plan = make_plan(city, rng, scenario, times, n_samples)
+        path, taken, s = plan.path, plan.decisions, plan.s
+    elif scenario == "straight":
         v = 7.0
         d = int(rng.integers(4))
         start = _edge_start(n, d, rng)
@@ -470,8 +521,9 @@ def make_scene(city: City, rng: np.random.Generator, index: int, name: str, loca
         raise RuntimeError(f"scene {name}: route too short for {duration:.1f} s (city too small)")
     ego = Track(path, times, s)
     scene = SceneWorld(index=index, name=name, location=location, scenario=scenario, ego=ego, agents=[],
-                       key_times=np.arange(n_samples) * KEYFRAME_DT, start_us=start_us, decisions=taken)
-    _populate(scene, city, rng, times)
+                       key_times=np.arange(n_samples) * KEYFRAME_DT, start_us=start_us, decisions=taken,
+                       event_time=plan.event_time if plan else None)
+    _populate(scene, city, rng, times, plan)
     return scene
 
 
@@ -480,8 +532,10 @@ def _edge_start(n: int, d: int, rng: np.random.Generator) -> tuple:
     return {0: (0, k), 1: (k, 0), 2: (n - 1, k), 3: (k, n - 1)}[d]
 
 
-def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np.ndarray) -> None:
-    """Moving vehicles, parked vehicles, pedestrians and barriers near the ego's route, without collisions."""
+def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np.ndarray, plan=None) -> None:
+    """The scenario's actors (all of them, or RuntimeError), its candidate actors chosen greedily for the
+    keyframes where constant velocity would hit them, then moving vehicles, parked vehicles, pedestrians and
+    barriers near the ego's route; all without collisions against the ego's track and each other."""
     est = scene.ego.state(times)
     ego_c = est["xy"] + EGO_CENTER_AHEAD * np.stack([np.cos(est["yaw"]), np.sin(est["yaw"])], -1)
     placed = [(ego_c, est["yaw"], np.array([EGO_LENGTH / 2, EGO_WIDTH / 2]))]
@@ -510,8 +564,43 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
     def colour(kind):
         return tuple(int(c) for c in kind.colours[int(rng.integers(len(kind.colours)))])
 
-    # moving vehicles: inner lanes, random routes starting close to the ego's positions
-    for _ in range(14):
+    if plan is not None:
+        from .scenarios import cv_collisions
+
+        for act in plan.actors:
+            if not try_add(act.kind, act.size, colour(act.kind), track=act.track, xy=act.static_xy,
+                           yaw=act.static_yaw, margin=0.3):
+                raise RuntimeError(f"scene {scene.name}: scenario actor collides with the ego")
+        cands = plan.info.get("candidates", [])
+        kt = scene.key_times
+
+        def cv_hits(act):
+            st = act.track.state(kt)
+            return cv_collisions(scene.ego, kt, [(st["xy"], st["yaw"], act.size[:2] / 2)])
+
+        covered = np.zeros(len(kt), bool)
+        hits = [cv_hits(a) for a in cands]
+        for _ in range(8):  # greedy: the candidate that adds most newly covered keyframes, if it fits
+            gains = [int((h & ~covered).sum()) for h in hits]
+            if not gains or max(gains) == 0:
+                break
+            k = int(np.argmax(gains))
+            act = cands.pop(k)
+            h = hits.pop(k)
+            if try_add(act.kind, act.size, colour(act.kind), track=act.track, margin=0.6):
+                covered |= h
+        # the point of the scene: constant velocity must hit one of the actors somewhere around the event
+        acts = agents[:]
+        states = [(st["xy"], st["yaw"], a.size[:2] / 2) for a in acts for st in [a.state(kt)]]
+        hit = cv_collisions(scene.ego, kt, states)
+        # (most presents within [-1, +2] s of the event, counting those with a full 3 s future)
+        around = (kt >= plan.event_time - 1.0) & (kt <= plan.event_time + 2.0) & (np.arange(len(kt)) < len(kt) - 6)
+        if hit[around].sum() <= around.sum() / 2:
+            raise RuntimeError(f"scene {scene.name}: constant velocity hits nothing around the event")
+
+    # moving vehicles: inner lanes, random routes starting close to the ego's positions; about a third of them
+    # stop for a while in traffic (vehicle.stopped), so that the moving / stopped / parked shares are nuScenes-like
+    for _ in range(26):
         p = near[int(rng.integers(len(near)))]
         i = int(np.clip(np.argmin(np.abs(city.road_coords - p[0])) + rng.integers(-1, 2), 0, n - 1))
         j = int(np.clip(np.argmin(np.abs(city.road_coords - p[1])) + rng.integers(-1, 2), 0, n - 1))
@@ -522,12 +611,16 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         path, _ = lane_route(city, (i, j), d, list(rng.choice(["S", "L", "R"], size=n)),
                              LANE_WIDTH * 0.5, 7.0, 8.0, lead_in=float(rng.uniform(0, 30)))
         v = rng.uniform(4, 10)
-        s = speed_profile(path, times, np.full(len(times), v), s0=float(rng.uniform(0, 20)), v0=v)
+        target = np.full(len(times), v)
+        if rng.random() < 0.35:
+            t_stop = rng.uniform(times[0], times[-1])
+            target[(times >= t_stop) & (times < t_stop + rng.uniform(2.0, 6.0))] = 0.0
+        s = speed_profile(path, times, target, s0=float(rng.uniform(0, 20)), v0=v)
         if s[-1] > path.length - 1:
             continue
         try_add(kind, sized(kind), colour(kind), track=Track(path, times, s))
     # parked vehicles along the parking strips of roads near the ego
-    for _ in range(24):
+    for _ in range(16):
         p = near[int(rng.integers(len(near)))]
         horizontal = rng.random() < 0.5
         side = rng.choice([-1.0, 1.0])
@@ -598,8 +691,9 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
 
 
 def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_samples: int,
-                      scenarios: list, base_us: int = 1_533_151_603_547_590) -> list:
-    """All scenes of a world; scene k's location cycles through LOCATIONS."""
+                      scenarios: list, base_us: int = 1_533_151_603_547_590, grades: dict | None = None) -> list:
+    """All scenes of a world; scene k's location cycles through LOCATIONS; ``grades`` (location -> (gx, gy))
+    tilts each location's ground (the canvas centre stays at z = 0)."""
     scenes = []
     for k, (name, sc) in enumerate(zip(names, scenarios)):
         start_us = base_us + k * 3_600_000_000  # an hour apart
@@ -607,6 +701,8 @@ def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_sampl
             try:
                 scenes.append(make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc,
                                          start_us))
+                gx, gy = (grades or {}).get(scenes[-1].location, (0.0, 0.0))
+                scenes[-1].ground = (gx, gy, -(gx + gy) * city.size / 2)
                 break
             except RuntimeError:
                 if attempt == 19:

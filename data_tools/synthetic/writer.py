@@ -29,13 +29,18 @@ from .world import (
     BUS,
     CAR,
     CONE,
+    EVENT_SCENARIOS,
+    FLOAT_GAP,
     KEYFRAME_DT,
+    LANE_WIDTH,
     LOCATIONS,
     PEDESTRIAN,
     SCENARIOS,
     TRUCK,
     City,
     SceneWorld,
+    ground_grades,
+    ground_pose,
     make_city,
     make_world_scenes,
 )
@@ -44,6 +49,10 @@ log = logging.getLogger(__name__)
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 ANNOTATION_RANGE = 75.0  # m from the ego: covers the corners of a +-50 m BEV grid
+# annotated boxes are this much larger than the object on every side and on top (annotators draw them loose, and
+# LiDAR returns lie exactly on the object's faces); the bottom lies between the ground and the object (which stands
+# world.FLOAT_GAP above it), so that the devkit's points_in_box counts exactly the object's own returns
+ANNOTATION_MARGIN = 0.05
 VISIBILITY_LEVELS = (("1", "v0-40", "visibility of whole object is between 0 and 40%"),
                      ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
                      ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
@@ -173,6 +182,16 @@ class WorldSummary:
 
 # ---------------------------------------------------------------------------------------------- names, splits
 
+def scene_description(sc: "SceneTruth") -> str:
+    """The scene table's description: machine-readable ``key=value`` fields first, separated by "; ", then prose,
+    e.g. "scenario=lead_brake; event_t=8.75; synthetic lead_brake drive, boston-seaport" (event_t: seconds from
+    the first keyframe to the event, event scenarios only). stp3.metrics.breakdown.parse_description reads it."""
+    fields = [f"scenario={sc.scenario}"]
+    if sc.world.event_time is not None:
+        fields.append(f"event_t={sc.world.event_time:.2f}")
+    return "; ".join(fields + [f"synthetic {sc.scenario} drive, {sc.location}"])
+
+
 def scene_names(version: str, n_scenes: int) -> list[tuple[str, str]]:
     """(name, split) of each scene from the devkit's official split lists; about a fifth (at least one when there
     are two or more) are val scenes."""
@@ -235,12 +254,15 @@ def build_world(version: str = "v1.0-mini", n_scenes: int = 4, samples_per_scene
             raise UserError(f"unknown scenario {s!r}: use one of {', '.join(SCENARIOS)}")
     if len(scen) > n_scenes:
         raise UserError(f"{len(scen)} scenarios given for {n_scenes} scenes")
+    if samples_per_scene < 16 and any(s in EVENT_SCENARIOS for s in scen):
+        raise UserError(f"event scenarios need scenes of at least 16 samples (8 s) around their event, got "
+                        f"{samples_per_scene}")
     scen += ["random"] * (n_scenes - len(scen))
     rng = np.random.default_rng(seed)
     city = make_city(np.random.default_rng([seed, 1]))
     renderer = Renderer(city, seed=seed)
     scenes_w = make_world_scenes(city, np.random.default_rng([seed, 2]), [n for n, _ in names], samples_per_scene,
-                                 scen)
+                                 scen, grades=ground_grades(np.random.default_rng([seed, 4])))
     tok = _Tokens(seed)
     az = lidar_azimuths if lidar_azimuths is not None else 1084
     scenes = []
@@ -388,7 +410,7 @@ class _Writer:
                     "num_lidar_pts": int(ann.num_lidar_pts), "num_radar_pts": 0})
         T["scene"].append({"token": sc.token, "log_token": log_token, "nbr_samples": n,
                            "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
-                           "name": sc.name, "description": f"synthetic {sc.scenario} drive, {sc.location}"})
+                           "name": sc.name, "description": scene_description(sc)})
         self._can_bus(sc)
 
     def _sample(self, sc: SceneTruth, k: int, t: float, sample_tokens, logfile, cs_tok, sd_chain) -> SampleTruth:
@@ -437,6 +459,11 @@ class _Writer:
             frac = vis_px / proj if proj > 0 else 0.0
             yaw = float(boxes["yaw"][a_i])
             l_, w_, h_ = boxes["size"][a_i]
+            m = ANNOTATION_MARGIN
+            bottom = c[2] - h_ / 2 - FLOAT_GAP / 2
+            top = c[2] + h_ / 2 + m
+            c = np.array([c[0], c[1], (bottom + top) / 2])
+            l_, w_, h_ = l_ + 2 * m, w_ + 2 * m, top - bottom
             attr = agent.attribute(t)
             st.annotations.append(AnnotationTruth(
                 token=tok("sample_annotation", sc.name, agent.index, k),
@@ -482,8 +509,9 @@ class _Writer:
         poses = []
         for k in range(len(tt)):
             v, a, yw = float(st["speed"][k]), float(st["accel"][k]), float(st["yaw"][k])
-            poses.append({"utime": sw.timestamp(tt[k]), "pos": [float(st["xy"][k, 0]), float(st["xy"][k, 1]), 0.0],
-                          "orientation": [float(x) for x in yaw_quaternion(yw)], "vel": [v, 0.0, 0.0],
+            P = ground_pose(st["xy"][k], yw, sw.ground)
+            poses.append({"utime": sw.timestamp(tt[k]), "pos": [float(x) for x in P[:3, 3]],
+                          "orientation": matrix_to_quaternion(P[:3, :3]).tolist(), "vel": [v, 0.0, 0.0],
                           "accel": [a, v * float(yaw_rate[k]), 9.81], "rotation_rate": [0.0, 0.0, float(yaw_rate[k])]})
         _dump(d / f"{sc.name}_pose.json", poses)
         tt, st = state(100)
@@ -493,7 +521,8 @@ class _Writer:
         yr = st["speed"] * st["curvature"]
         _dump(d / f"{sc.name}_ms_imu.json", [
             {"utime": sw.timestamp(tt[k]), "linear_accel": [float(st["accel"][k]), float(st["speed"][k] * yr[k]), 9.81],
-             "q": [float(x) for x in yaw_quaternion(float(st["yaw"][k]))], "rotation_rate": [0.0, 0.0, float(yr[k])]}
+             "q": matrix_to_quaternion(ground_pose(st["xy"][k], float(st["yaw"][k]), sw.ground)[:3, :3]).tolist(),
+             "rotation_rate": [0.0, 0.0, float(yr[k])]}
             for k in range(len(tt))])
         tt, st = state(2)
         steer = STEERING_RATIO * np.arctan(WHEELBASE * st["curvature"])
@@ -569,29 +598,52 @@ def _map_expansion(m, tok) -> dict:
     road_segment = [{"token": seg_tokens[k], "polygon_token": polygon(r["geom"]),
                      "is_intersection": bool(r["is_intersection"]), "drivable_area_token": da_token}
                     for k, r in enumerate(m.road_segment)]
-    lanes, arcs, conn = [], {}, {}
+    lane_tokens = [tok("map-lane", k) for k in range(len(m.lane))]
+    conn_tokens = [tok("map-lane_connector", k) for k in range(len(m.lane_connector))]
+    block_tokens = [tok("map-road_block", k) for k in range(len(m.road_block))]
+    lanes, arcs, conn = [], {}, {t: {"incoming": [], "outgoing": []} for t in lane_tokens + conn_tokens}
     for k, r in enumerate(m.lane):
-        t = tok("map-lane", k)
-        x0, y0, x1, y1 = r["geom"].bounds
-        if r["axis"] == 0:
-            yc = (y0 + y1) / 2
-            a, b = ((x0, yc), (x1, yc)) if r["direction"] > 0 else ((x1, yc), (x0, yc))
-            ends = [((x0, y0), (x0, y1)), ((x1, y0), (x1, y1))]
-        else:
-            xc = (x0 + x1) / 2
-            a, b = ((xc, y0), (xc, y1)) if r["direction"] > 0 else ((xc, y1), (xc, y0))
-            ends = [((x0, y0), (x1, y0)), ((x0, y1), (x1, y1))]
-        if r["direction"] < 0:
-            ends = ends[::-1]
-        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        t = lane_tokens[k]
+        (xa, ya), (xb, yb) = r["start"], r["end"]
+        across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * LANE_WIDTH / 2
         lanes.append({"token": t, "polygon_token": polygon(r["geom"]), "lane_type": "CAR",
-                      "from_edge_line_token": line(ends[0]), "to_edge_line_token": line(ends[1]),
+                      "from_edge_line_token": line([np.array(r["start"]) - across, np.array(r["start"]) + across]),
+                      "to_edge_line_token": line([np.array(r["end"]) - across, np.array(r["end"]) + across]),
                       "left_lane_divider_segments": [], "right_lane_divider_segments": []})
-        length = math.hypot(b[0] - a[0], b[1] - a[1])
-        arcs[t] = [{"start_pose": [a[0], a[1], yaw], "end_pose": [b[0], b[1], yaw], "shape": "LSL",
-                    "radius": 999.999, "segment_length": [0.0, length, 0.0]}]
-        conn[t] = {"incoming": [], "outgoing": []}
-    ped = [{"token": tok("map-ped_crossing", k), "polygon_token": polygon(r["geom"]),
+        arcs[t] = [_arcline("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)]
+    connectors = []
+    for k, r in enumerate(m.lane_connector):
+        t = conn_tokens[k]
+        connectors.append({"token": t, "polygon_token": polygon(r["geom"])})
+        arcs[t] = [_arcline(*piece) for piece in r["pieces"]]
+        a_, b_ = lane_tokens[r["from_lane"]], lane_tokens[r["to_lane"]]
+        conn[a_]["outgoing"].append(t)
+        conn[t]["incoming"].append(a_)
+        conn[t]["outgoing"].append(b_)
+        conn[b_]["incoming"].append(t)
+    blocks = []
+    for k, r in enumerate(m.road_block):
+        (ua, ub), horiz = r["span"], r["axis"] == 0
+        x0, y0, x1, y1 = r["geom"].bounds
+        e_a, e_b = ([(ua, y0), (ua, y1)], [(ub, y0), (ub, y1)]) if horiz else ([(x0, ua), (x1, ua)], [(x0, ub), (x1, ub)])
+        blocks.append({"token": block_tokens[k], "polygon_token": polygon(r["geom"]),
+                       "from_edge_line_token": line(e_a), "to_edge_line_token": line(e_b),
+                       "road_segment_token": seg_tokens[r["segment"]]})
+    carparks = [{"token": tok("map-carpark_area", k), "polygon_token": polygon(r["geom"]),
+                 "orientation": float(r["yaw"]), "road_block_token": block_tokens[r["block"]]}
+                for k, r in enumerate(m.parking)]
+    lights = [{"token": tok("map-traffic_light", k), "line_token": line(r["geom"].coords),
+               "traffic_light_type": "VERTICAL", "from_road_block_token": block_tokens[r["block"]],
+               "items": [{"color": c, "shape": "CIRCLE", "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 3.0 - 0.3 * i,
+                                                                     "rx": 0.0, "ry": 0.0, "rz": 0.0},
+                          "to_road_block_tokens": []} for i, c in enumerate(("RED", "YELLOW", "GREEN"))],
+               "pose": {"tx": r["pose"][0], "ty": r["pose"][1], "tz": 3.0, "rx": 0.0, "ry": 0.0, "rz": r["pose"][2]}}
+              for k, r in enumerate(m.traffic_light)]
+    ped_tokens = [tok("map-ped_crossing", k) for k in range(len(m.ped_crossing))]
+    stops = [{"token": tok("map-stop_line", k), "polygon_token": polygon(r["geom"]), "stop_line_type": "TRAFFIC_LIGHT",
+              "ped_crossing_tokens": [ped_tokens[r["crossing"]]], "traffic_light_tokens": [lights[r["light"]]["token"]],
+              "road_block_token": block_tokens[r["block"]]} for k, r in enumerate(m.stop_line)]
+    ped = [{"token": ped_tokens[k], "polygon_token": polygon(r["geom"]),
             "road_segment_token": seg_tokens[r["segment"]]} for k, r in enumerate(m.ped_crossing)]
     walk = [{"token": tok("map-walkway", k), "polygon_token": polygon(r["geom"])} for k, r in enumerate(m.walkway)]
     road_div = [{"token": tok("map-road_divider", k), "line_token": line(r["geom"].coords),
@@ -604,10 +656,28 @@ def _map_expansion(m, tok) -> dict:
                          "lane_divider_segments": [{"node_token": n, "segment_type": "DOUBLE_DASHED_WHITE"}
                                                    for n in nts]})
     return {"version": "1.3", "canvas_edge": [float(m.size), float(m.size)], "node": nodes, "line": lines,
-            "polygon": polygons, "drivable_area": drivable, "road_segment": road_segment, "road_block": [],
-            "lane": lanes, "ped_crossing": ped, "walkway": walk, "stop_line": [], "carpark_area": [],
-            "road_divider": road_div, "lane_divider": lane_div, "traffic_light": [], "lane_connector": [],
-            "arcline_path_3": arcs, "connectivity": conn}
+            "polygon": polygons, "drivable_area": drivable, "road_segment": road_segment, "road_block": blocks,
+            "lane": lanes, "ped_crossing": ped, "walkway": walk, "stop_line": stops, "carpark_area": carparks,
+            "road_divider": road_div, "lane_divider": lane_div, "traffic_light": lights,
+            "lane_connector": connectors, "arcline_path_3": arcs, "connectivity": conn}
+
+
+def _arcline(kind: str, start: tuple, length: float, radius) -> dict:
+    """One devkit arcline path (map expansion v1.3 ``arcline_path_3``): a straight piece ("S", shape LSL with only
+    its middle segment) or a quarter circle ("L" / "R": shape LSL / RSR with only its first segment)."""
+    x, y, yaw = (float(v) for v in start)
+    if kind == "S":
+        end, shape, seg, rad = (x + length * math.cos(yaw), y + length * math.sin(yaw), yaw), "LSL", \
+            [0.0, float(length), 0.0], 999.999
+    else:
+        sgn = 1.0 if kind == "L" else -1.0
+        yaw2 = yaw + sgn * length / radius
+        cx, cy = x - sgn * radius * math.sin(yaw), y + sgn * radius * math.cos(yaw)  # the arc's centre
+        end = (cx + sgn * radius * math.sin(yaw2), cy - sgn * radius * math.cos(yaw2), yaw2)
+        shape, seg, rad = ("LSL" if kind == "L" else "RSR"), [float(length), 0.0, 0.0], float(radius)
+    wrap = lambda a: (a + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+    return {"start_pose": [x, y, wrap(yaw)], "end_pose": [float(end[0]), float(end[1]), wrap(end[2])],
+            "shape": shape, "radius": rad, "segment_length": seg}
 
 
 def _dump(path: FsPath, obj) -> None:
