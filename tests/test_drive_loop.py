@@ -32,11 +32,25 @@ def test_expert_completes_every_scenario_with_100(world, cfg):
         assert res["scores"] == {"route_completion": 100.0, "infraction_penalty": 1.0, "driving_score": 100.0}
         assert not [e for e in res["events"] if e["type"].startswith("collision")]
         assert res["infractions"]["outside_route_lanes"] == 0.0
-        assert res["infractions"]["stop_sign"] == "unavailable"  # today's map has no stop lines
-        # the expert reaches the goal at the script's end time (within one keyframe)
-        assert abs(res["time_s"] - (route.t_end - route.t0)) <= 0.5 + 1e-9
+        # the map's stop lines all stand at traffic lights, whose states the world does not simulate
+        assert res["infractions"]["stop_sign"] == "unavailable"
         # the route length is the sum of its waypoint chords, as the leaderboard measures routes
-        chords = float(np.linalg.norm(np.diff(route.waypoints, axis=0), axis=1).sum())
+        steps = np.linalg.norm(np.diff(route.waypoints, axis=0), axis=1)
+        chords = float(steps.sum())
+
+        def left_of_route(t):  # (distance still to drive along the waypoints, distance to the goal) of the script
+            xy = route.expert_pose(t)[:2, 3]
+            k = int(np.argmin(np.linalg.norm(route.waypoints - xy, axis=1)))
+            return float(steps[k:].sum()), float(np.linalg.norm(xy - route.goal))
+
+        # the expert completes (> 99 % of the route, within 10 m of the goal) when its script does: at the
+        # script's end for a drive that keeps moving, earlier when the script slows to a stop near the goal
+        # (lead_brake); never after the end, and one keyframe earlier the script was not there yet
+        assert res["time_s"] <= route.t_end - route.t0 + 0.5 + 1e-9
+        rest, gap = left_of_route(route.t0 + res["time_s"])
+        assert rest <= 0.01 * chords + 1.5 and gap < 10.0  # waypoints every ~1 m
+        rest, gap = left_of_route(route.t0 + res["time_s"] - 0.5)
+        assert rest > 0.01 * chords - 1.5 or gap >= 10.0
         assert res["length_m"] == pytest.approx(chords, abs=1e-5) and chords <= route.path.length + 1e-9
 
 

@@ -261,9 +261,9 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
     filt = CollisionFilter()
     stops = StopLineMonitor() if world.stop_lines is not None else None
     counts: dict = {k: 0 for k in tuple(PENALTIES) + COUNTED}
-    counts["red_light"] = "unavailable"  # the synthetic world has no traffic lights
+    counts["red_light"] = "unavailable"  # the world simulates no traffic-light states
     if stops is None:
-        counts["stop_sign"] = "unavailable"  # no stop-line layer in this world's map (no lane graph yet)
+        counts["stop_sign"] = "unavailable"  # no stop line of its own (stop sign) in this world's map
     events: list = []
     state = {"v": float(ego.rows[-1][3]), "k": float(ego.rows[-1][4]), "distance": 0.0, "blocked": 0.0,
              "n": n0, "step": 0}

@@ -215,14 +215,20 @@ _DIRS = {1: np.array([1.0, 0.0]), 2: np.array([-1.0, 0.0]), 3: np.array([0.0, 1.
 
 
 class SceneView:
-    """What the renderer needs of a scene (``boxes(t)``, ``agents`` with colours), with the actors where the
-    loop put them: ``state_at(t) -> (xy (A, 2), yaw (A,))``."""
+    """What the renderer needs of a scene (``boxes(t)``, ``agents`` with colours, the ground), with the actors
+    where the loop put them: ``state_at(t) -> (xy (A, 2), yaw (A,))``."""
+
+    ground = (0.0, 0.0, 0.0)  # flat: routes come from make_scene; make_world_scenes alone adds road grades
 
     def __init__(self, actors: list, state_at: Callable):
         self.agents = [_Colour(a.colour) for a in actors]
         self._ids = np.array([a.id for a in actors], dtype=int)
         self._size = np.array([a.size for a in actors], dtype=np.float64).reshape(-1, 3)
         self._state_at = state_at
+
+    def ground_z(self, xy) -> np.ndarray:
+        """Ground height (...,) at world points xy (..., 2) (flat: see ``ground``)."""
+        return np.zeros(np.shape(xy)[:-1])
 
     def boxes(self, t: float) -> dict:
         xy, yaw = self._state_at(float(t))
@@ -342,16 +348,29 @@ def _segments(lines: list) -> np.ndarray:
     return np.concatenate(segs, 0) if segs else np.zeros((0, 2, 2))
 
 
+def _stop_segment(geom) -> np.ndarray:
+    """A stop line's geometry -> its (2, 2) segment across the lane. The map stores stop lines as thin polygons
+    (as nuScenes does): their centre line along the long side; a LineString is taken as it is."""
+    if geom.geom_type != "Polygon":
+        return np.asarray(geom.coords)[:, :2]
+    r = np.asarray(geom.minimum_rotated_rectangle.exterior.coords)[:4, :2]
+    if np.linalg.norm(r[1] - r[0]) >= np.linalg.norm(r[2] - r[1]):
+        return np.stack([(r[0] + r[3]) / 2, (r[1] + r[2]) / 2])
+    return np.stack([(r[0] + r[1]) / 2, (r[3] + r[2]) / 2])
+
+
 def _stop_lines(m, lane_dir: np.ndarray):
     """Stop lines of the map's lane graph, when it has a ``stop_line`` layer: segments (L, 2, 2) and the travel
     heading of the lane each one stops (from the lane under its midpoint, 1.5 m back along either normal)."""
-    recs = getattr(m, "stop_line", None)
+    # a stop line at a traffic light is a red-light check in the leaderboard's terms, and the world simulates no
+    # signal states: only stop lines of their own (stop signs) count
+    recs = [r for r in getattr(m, "stop_line", None) or [] if r.get("light") is None]
     if not recs:
         return None, None
     segs, heads = [], []
     n = lane_dir.shape[0]
     for rec in recs:
-        c = np.asarray(rec["geom"].coords)[:, :2]
+        c = _stop_segment(rec["geom"])
         if "heading" in rec:
             h = float(rec["heading"])
         else:
