@@ -20,6 +20,7 @@ COMMANDS = {
     "eval": "stp3cli.eval:eval_cmd",
     "predict": "stp3cli.predict:predict",
     "demo": "stp3cli.demo:demo",
+    "import-checkpoint": "stp3cli.import_checkpoint:import_checkpoint",
 }
 
 
