@@ -25,6 +25,8 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 CAMERAS = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+DECODER_HEADS = ["segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset", "instance_flow",
+                 "costvolume"]
 
 
 class ConfigError(ValueError):
@@ -55,6 +57,14 @@ class ImageConfig:
 @dataclass
 class LiftConfig:
     d_bound: List[float] = field(default_factory=lambda: [2.0, 50.0, 1.0])  # [min, max, step] metres -> D bins
+    # frustum points: "centre" = feature-pixel centres (w s + (s-1)/2) and depth-bin centres; "reference" =
+    # pixels at linspace(0, W-1, W_e) and depths at the bin starts (OpenDriveLab/ST-P3 models/stp3.py)
+    frustum: str = "centre"
+    # BEV cell of a point: "floor" = floor((p - min) / res); "truncate" = the reference's .long(), which rounds
+    # toward zero, so points up to one cell below a lower bound land in cell 0 (a reference bug, for parity only)
+    cell_index: str = "floor"
+    # dtype of the point geometry (cell keys); "float64" makes the cells independent of float32 rounding order
+    geometry_dtype: str = "float32"
 
 
 @dataclass
@@ -67,17 +77,39 @@ class TimeConfig:
 @dataclass
 class EncoderConfig:
     name: str = "efficientnet_b4"  # any torchvision efficientnet_b0..b7
-    pretrained: bool = False  # ImageNet weights through torchvision's weights API
+    # start the trunk from ImageNet: torchvision's weights API (downloads into $TORCH_HOME/hub/checkpoints once)
+    pretrained: bool = False
+    # a local ImageNet state dict instead of the download (machines without internet): torchvision's file, or
+    # efficientnet_pytorch's (lukemelas, the reference's), whose names are translated; needs pretrained=true
+    weights: str = ""
     out_channels: int = 64  # C
     downsample: int = 8  # feature stride
+    # "shared": one pair of 3x3 convs on [stride 8, upsampled stride 16] gives features and depth together;
+    # "reference": two heads (features, depth), each an ASPP head on stride 16 + upsample-and-concat with stride 8
+    head: str = "shared"
+    # trunk convolution padding: "symmetric" (torchvision) or "tf_same": TensorFlow "SAME" computed for the
+    # network's native resolution (380 for B4), as efficientnet_pytorch does (asymmetric on stride-2 convs)
+    padding: str = "symmetric"
+    bn_eps: float = 1.0e-5  # trunk BatchNorm eps (torchvision 1e-5; efficientnet_pytorch 1e-3)
 
 
 @dataclass
 class TemporalConfig:
     accumulation_alpha: float = 0.5  # EAA discount
+    # "paper": eq. 2 literally, x~_t = b_t + sum_i alpha^i x~_{t-i} (weights 0.5, 0.5, 1 for alpha 0.5);
+    # "recursive": x~_t = b_t + alpha x~_{t-1} (the reference's; weights 0.25, 0.5, 1)
+    accumulation: str = "paper"
     start_out_channels: int = 64
     extra_in_channels: int = 6  # 6-DoF egomotion appended as channels
+    # rotation convention of those channels: "zyx" (ours, R = Rz Ry Rx) or "xyz" (reference mat2pose_vec,
+    # R = Rx Ry Rz); the same for a pure yaw
+    egomotion_euler: str = "zyx"
     pyramid_pooling: bool = True
+    # "ours": two causal 3D convs (replicate time padding) + pyramid pooling, 2 blocks; "reference": R-1 blocks
+    # with 1x1x1 reductions before the (2,3,3) / (1,3,3) convs, an extra 1x1x1 path, zero time padding and BN on
+    # the projection (the reference's layers/temporal.py TemporalBlock)
+    block: str = "ours"
+    final_head: bool = False  # a per-frame ASPP head after the blocks (reference: DeepLabHead, hidden 128)
 
 
 @dataclass
@@ -86,11 +118,32 @@ class DistributionConfig:
     latent_dim: int = 32
     min_log_sigma: float = -5.0
     max_log_sigma: float = 5.0
+    # "ours": 2 residual blocks (strided for gaussian); "reference": gaussian 4 strided bottleneck blocks to C/2
+    # channels, bernoulli one bottleneck block to the latent channels (reference models/distributions.py)
+    encoder: str = "ours"
+
+
+@dataclass
+class PredictionConfig:
+    # "ours": ConvGRUs with tanh candidates and a 3x3-conv gate; "reference": linear candidates, (1 - reset) on
+    # the state, a 3x3 decoder conv on pathway b, a bottleneck-block (LayerNorm, GELU) + 1x1 gate, warm-up
+    # feeding x_1 twice (reference layers/temporal.py Dual_GRU)
+    dual_gru: str = "ours"
+    # after the dual GRU: residual blocks on the future, then this many spatial GRUs over all frames, each
+    # followed by residual blocks (the last by an ASPP head); the reference has 2, ours 0
+    spatial_gru_blocks: int = 0
+    res_layers: int = 1  # ConvNeXt blocks per residual stage of that tail
 
 
 @dataclass
 class DecoderConfig:
     trunk_channels: int = 64
+    upsample_kernel: int = 3  # conv of each upsample-and-add step (reference 1)
+    # skip at full resolution: "conv" (1x1 conv to trunk_channels) or "identity" (the BEV input itself, the
+    # reference's; needs trunk_channels == model.bev_channels)
+    input_skip: str = "conv"
+    zero_init_residual: bool = False  # ResNet-18 blocks start as identities (reference true)
+    heads: List[str] = field(default_factory=lambda: list(DECODER_HEADS))  # the heads built
 
 
 @dataclass
@@ -99,7 +152,9 @@ class ModelConfig:
     temporal: TemporalConfig = field(default_factory=TemporalConfig)
     distribution: DistributionConfig = field(default_factory=DistributionConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    prediction: PredictionConfig = field(default_factory=PredictionConfig)
     bev_channels: int = 64  # channels of the BEV state after the temporal model
+    bn_momentum: float = 0.1  # of every BatchNorm in the network (reference 0.05)
 
 
 @dataclass
@@ -128,6 +183,9 @@ class InstanceConfig:
 
 @dataclass
 class CostWeights:
+    """Weights of the continuous cost (``planning.cost_style: area``, stp3/models/planning/cost.py): areas in m^2
+    read at sub-cell points of the rotated footprint, a soft lane distance, squared accelerations per step."""
+
     safety: float = 1.0
     safety_lambda: float = 1.0  # inflation (m) of the footprint for the speed-weighted safety term
     headway: float = 1.0
@@ -145,21 +203,90 @@ class CostWeights:
 
 
 @dataclass
+class CellCostWeights:
+    """Weights and rules of the cell-count cost (``planning.cost_style: cells``, stp3/models/planning/cells.py),
+    the formulation of the reference code (OpenDriveLab/ST-P3 stp3/cost.py; values of its Planning.yml).
+
+    Terms per step: counts of occupied / non-drivable BEV cells under the footprint, a point look-up of the lane
+    distance and of the learned cost volume, each capped at ``term_cap``; per trajectory: comfort and progress."""
+
+    safety: float = 1.0  # x (cells occupied under the footprint + v x cells under the inflated footprint)
+    safety_lambda: float = 1.0  # m added on every side of the footprint for the speed-weighted count
+    headway: float = 1.0  # x occupied drivable cells under the footprint moved L ahead
+    headway_distance: float = 10.0  # m: L = max(headway_distance, v * headway_time)
+    headway_time: float = 0.0  # s; 0 = the reference's fixed 10 m
+    lane: float = 10.0  # x (lane_distance - d)^2 for d <= lane_distance, d the distance to the nearest divider cell
+    lane_distance: float = 1.0  # m
+    drivable: float = 5.0  # x cells under the footprint whose drivable probability is below 0.5
+    learned: float = 100.0  # x the cost volume at the trajectory point, clipped to [0, learned_clip]
+    learned_clip: float = 1000.0
+    comfort: float = 0.1  # x sum of (max over time |a| - dead-band)^2 for lateral acc, longitudinal acc, jerk
+    comfort_deadbands: List[float] = field(default_factory=lambda: [3.0, 3.0, 1.0])  # m/s^2, m/s^2, m/s^3
+    comfort_clip: List[float] = field(default_factory=lambda: [30.0, 30.0, 20.0])  # bound on each excess
+    progress: float = 0.5  # x (|end - target|^2 when a target is given - max over time of x)
+    term_cap: float = 100.0  # every term clamped to [0, cap] ([-cap, cap] for progress); 0 = no cap
+    # footprint centre ahead of the trajectory point (m); null = ego.rear_axle_to_center (our poses are rear
+    # axles). The reference uses 0.5 m with LiDAR-frame points (the LiDAR sits ~0.94 m ahead of the rear axle).
+    box_offset: Optional[float] = None
+    # --- reference bugs, reproduced only when set (paper-reference); see docs/reference/planner.md
+    # the inflation lambda converted to cells (int(lambda / res_x)) and then used as metres (2 m at 0.5 m cells)
+    lambda_cells_as_metres: bool = False
+    # the footprint is never rotated: the box of cells at the origin is shifted by the truncated offset of the
+    # point (up to a cell behind), the headway box moves along the ego x axis, off-grid cells read the edge cell
+    reference_box_lookup: bool = False
+    # point look-ups (cost volume, lane) index floor((p - lower) / res - 0.5) (from the cell centre, half a cell
+    # low) and read the edge cell off the grid
+    reference_point_lookup: bool = False
+    # the progress target is compared with the trajectory mirrored laterally, and used for the whole batch as
+    # soon as the batch's target coordinates (reference axes) sum to >= 0.5
+    reference_target: bool = False
+
+
+@dataclass
 class PlanningConfig:
     enabled: bool = True
     horizon: int = 6  # future keyframes planned (3 s)
     n_samples: int = 1800  # trajectories sampled, split over LEFT / FORWARD / RIGHT
+    # toolkit: kinematic lines / circles / clothoids from the current speed and curvature, groups by the command
+    # rule; reference: the reference's sampler (stp3/utils/sampler.py: random speeds and accelerations,
+    # Fresnel clothoids, groups = thirds of the set sorted by final lateral offset)
+    sampler: str = "toolkit"
     max_acceleration: float = 3.0
     max_curvature: float = 0.25
     max_lateral_acceleration: float = 4.0  # m/s^2: bounds sampled curvature at speed (kappa <= a / v^2)
     gru_hidden: int = 256
+    # toolkit: pooled bottleneck features -> hidden state, offsets added to the selected points;
+    # reference: four residual bottlenecks flattened into the hidden state, absolute points decoded by an MLP
+    # (gru_hidden must then equal the flattened size)
+    refiner: str = "toolkit"
+    # the GRU's target-point input when the batch has none: selected_end (the selected trajectory's last point)
+    # or zero (the reference: its nuScenes loader always gives (0, 0))
+    target_point: str = "selected_end"
     front_camera: str = "CAM_FRONT"
+    # cells: the reference's cell-count cost (planning.cell_cost); area: continuous areas (planning.cost)
+    cost_style: str = "cells"
+    # what the hand-crafted costs read while training: gt (label occupancy of vehicles or pedestrians and the
+    # label map, as the reference trains) or predicted (the network's own outputs); evaluation always predicts
+    train_costs_from: str = "gt"
+    # predicted occupancy fed to the costs: probability (1 - (1 - p_veh)(1 - p_ped)) or binary (argmax of each
+    # head, or-ed: the reference's evaluation)
+    occupancy_input: str = "probability"
     # The prior-knowledge costs read the perceived occupancy and map as fixed inputs: letting the margin loss
     # reach them teaches the network to hallucinate occupancy off the expert's path (it wrecked vehicle IoU in
     # a few dozen steps on the synthetic world); the learned cost volume and the front features stay trainable.
     detach_perception: bool = True
+    # detach the front camera features before the refiner (the reference does: the GRU does not train the encoder)
+    detach_front_feature: bool = False
     command_threshold: float = 2.0  # m of lateral offset that makes LEFT / RIGHT
+    # smooth-L1 weights of the refined trajectory against the expert on (x longitudinal, y lateral); the
+    # reference weighs lateral errors 10x
+    loss_weights: List[float] = field(default_factory=lambda: [1.0, 10.0])
+    # toolkit: relu(f(expert) - f(tau) + L1 distance) and the weighted smooth L1 summed over x, y; reference:
+    # 0.5 x relu(sum_t relu(f_o(expert) - f_o(tau)) + f_c(expert) - f_c(tau) + mean_t squared L2), smooth L1
+    # averaged over x, y (stp3/models/planning_model.py)
+    loss_formulation: str = "toolkit"
     cost: CostWeights = field(default_factory=CostWeights)
+    cell_cost: CellCostWeights = field(default_factory=CellCostWeights)
     seed: int = 0
 
 
@@ -325,12 +452,103 @@ def validate(cfg: Config) -> None:
     if not cfg.model.encoder.name.startswith("efficientnet_b"):
         raise ConfigError(f"config key 'model.encoder.name': expected efficientnet_b0..b7, got "
                           f"'{cfg.model.encoder.name}'")
+    _validate_model(cfg)
     if cfg.time.receptive_field < 1 or cfg.time.n_future < 0:
         raise ConfigError("config key 'time': receptive_field >= 1 and n_future >= 0 required")
     if cfg.planning.n_samples < 3:
         raise ConfigError("config key 'planning.n_samples': need at least 3 (one per command)")
     if cfg.planning.front_camera not in cfg.image.cameras:
         raise ConfigError(f"config key 'planning.front_camera': '{cfg.planning.front_camera}' is not in image.cameras")
+    _validate_planning(cfg)
+
+
+def _validate_planning(cfg: Config) -> None:
+    """Choices and sizes of the planning section (stp3/models/planning)."""
+    pc = cfg.planning
+    choices = {"sampler": ("toolkit", "reference"), "refiner": ("toolkit", "reference"),
+               "target_point": ("selected_end", "zero"), "cost_style": ("cells", "area"),
+               "train_costs_from": ("gt", "predicted"), "occupancy_input": ("probability", "binary"),
+               "loss_formulation": ("toolkit", "reference")}
+    for key, allowed in choices.items():
+        if getattr(pc, key) not in allowed:
+            raise ConfigError(f"config key 'planning.{key}': must be one of {' | '.join(allowed)}, got "
+                              f"'{getattr(pc, key)}'")
+    if len(pc.loss_weights) != 2:
+        raise ConfigError(f"config key 'planning.loss_weights': need 2 weights (x longitudinal, y lateral), got "
+                          f"{pc.loss_weights}")
+    cc = pc.cell_cost
+    for key in ("comfort_deadbands", "comfort_clip"):
+        if len(getattr(cc, key)) != 3:
+            raise ConfigError(f"config key 'planning.cell_cost.{key}': need 3 values (lateral acc, longitudinal "
+                              f"acc, jerk), got {getattr(cc, key)}")
+    if pc.sampler == "reference":
+        m = pc.n_samples
+        # the reference splits M into int(0.4 M) left, int(0.2 M) straight, int(0.4 M) right and needs M % 3 == 0
+        if m % 3 or 2 * int(m * 0.4) + int(m * 0.2) != m:
+            raise ConfigError(f"config key 'planning.n_samples': the reference sampler needs a multiple of 3 that "
+                              f"splits exactly into 40/20/40 % (e.g. 300, 600, 1800), got {m}")
+    if pc.refiner == "reference":
+        c = cfg.model.encoder.out_channels
+        h, w = cfg.feature_size
+        for _ in range(3):  # three stride-2 bottlenecks
+            h, w = (h + 1) // 2, (w + 1) // 2
+        need = (c // 8) * h * w
+        if c < 8 or pc.gru_hidden != need:
+            raise ConfigError(f"config key 'planning.gru_hidden': the reference refiner flattens "
+                              f"{c // 8} x {h} x {w} bottleneck features into the hidden state, so it must be "
+                              f"{need} (model.encoder.out_channels={c}, features {cfg.feature_size}), got "
+                              f"{pc.gru_hidden}")
+
+
+def _validate_model(cfg: Config) -> None:
+    """The network's option values and the constraints between them."""
+    m = cfg.model
+    choices = {"lift.frustum": (cfg.lift.frustum, ("centre", "reference")),
+               "lift.cell_index": (cfg.lift.cell_index, ("floor", "truncate")),
+               "lift.geometry_dtype": (cfg.lift.geometry_dtype, ("float32", "float64")),
+               "model.encoder.head": (m.encoder.head, ("shared", "reference")),
+               "model.encoder.padding": (m.encoder.padding, ("symmetric", "tf_same")),
+               "model.temporal.accumulation": (m.temporal.accumulation, ("paper", "recursive")),
+               "model.temporal.egomotion_euler": (m.temporal.egomotion_euler, ("zyx", "xyz")),
+               "model.temporal.block": (m.temporal.block, ("ours", "reference")),
+               "model.distribution.encoder": (m.distribution.encoder, ("ours", "reference")),
+               "model.prediction.dual_gru": (m.prediction.dual_gru, ("ours", "reference")),
+               "model.decoder.input_skip": (m.decoder.input_skip, ("conv", "identity"))}
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise ConfigError(f"config key '{key}': must be one of {', '.join(allowed)}, got '{value}'")
+    if m.encoder.weights and not m.encoder.pretrained:
+        raise ConfigError("config key 'model.encoder.weights': set, but model.encoder.pretrained is false "
+                          "(set pretrained=true to load it)")
+    if m.encoder.head == "reference":
+        h, w = cfg.image.final_dim
+        if h % (2 * m.encoder.downsample) or w % (2 * m.encoder.downsample):
+            raise ConfigError(f"config key 'image.final_dim': {[h, w]} must be divisible by "
+                              f"{2 * m.encoder.downsample} for model.encoder.head=reference (stride-16 features "
+                              "are upsampled x2 onto the stride-8 ones)")
+    if not m.encoder.bn_eps > 0:
+        raise ConfigError(f"config key 'model.encoder.bn_eps': must be > 0, got {m.encoder.bn_eps}")
+    if m.temporal.block == "reference":
+        if cfg.time.receptive_field < 2:
+            raise ConfigError("config key 'model.temporal.block': reference blocks need time.receptive_field >= 2 "
+                              "(one block per past frame)")
+        if m.temporal.start_out_channels != m.bev_channels:
+            raise ConfigError(f"config key 'model.temporal.start_out_channels': must equal model.bev_channels "
+                              f"({m.bev_channels}) with model.temporal.block=reference, got "
+                              f"{m.temporal.start_out_channels}")
+    if m.prediction.spatial_gru_blocks < 0 or m.prediction.res_layers < 0:
+        raise ConfigError("config key 'model.prediction': spatial_gru_blocks and res_layers must be >= 0")
+    if m.decoder.upsample_kernel not in (1, 3):
+        raise ConfigError(f"config key 'model.decoder.upsample_kernel': must be 1 or 3, got {m.decoder.upsample_kernel}")
+    if m.decoder.input_skip == "identity" and m.decoder.trunk_channels != m.bev_channels:
+        raise ConfigError(f"config key 'model.decoder.trunk_channels': must equal model.bev_channels "
+                          f"({m.bev_channels}) with model.decoder.input_skip=identity, got {m.decoder.trunk_channels}")
+    unknown = [h for h in m.decoder.heads if h not in DECODER_HEADS]
+    if unknown or len(set(m.decoder.heads)) != len(m.decoder.heads):
+        raise ConfigError(f"config key 'model.decoder.heads': unknown or repeated heads {m.decoder.heads}; "
+                          f"known: {DECODER_HEADS}")
+    if not 0 <= m.bn_momentum <= 1:
+        raise ConfigError(f"config key 'model.bn_momentum': must be in [0, 1], got {m.bn_momentum}")
 
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:

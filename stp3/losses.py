@@ -151,7 +151,8 @@ class STP3Loss(nn.Module):
 
             if "gt_trajectory" not in batch:
                 raise UserError("batch has no 'gt_trajectory', needed by the planning loss")
-            terms.update(planning_loss(outputs, batch["gt_trajectory"], batch.get("gt_trajectory_mask")))
+            terms.update(planning_loss(outputs, batch["gt_trajectory"], batch.get("gt_trajectory_mask"),
+                                       cfg.planning.loss_weights, cfg.planning.loss_formulation))
         total = sum(0.5 * torch.exp(-self.log_variance[n]) * terms[n] + 0.5 * self.log_variance[n]
                     for n in self.weighted_terms)
         if cfg.depth.enabled and "depth" in batch:

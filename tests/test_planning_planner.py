@@ -102,7 +102,10 @@ def test_expert_cost_is_the_same_function(cfg, planner):
     assert out["expert_cost"][0].item() == pytest.approx(out["costs"][0, k].item(), rel=1e-5, abs=1e-4)
     mask = torch.tensor([[True, True, True, False, False, False]])
     out = planner(**inputs, gt_trajectory=gt, gt_mask=mask)
-    assert out["expert_cost"][0].item() == pytest.approx(out["cost_steps"][0, k, :3].sum().item(), rel=1e-5, abs=1e-4)
+    # per-step terms over the valid steps only; per-trajectory terms (cells style: comfort, progress) of the
+    # expert held at its last valid pose
+    steps = out["cost_steps"][0, k, :3].sum().item() + out["expert_cost_trajectory"][0].item()
+    assert out["expert_cost"][0].item() == pytest.approx(steps, rel=1e-5, abs=1e-4)
 
 
 def test_gradients_reach_the_gru_and_the_cost_volume(cfg):

@@ -182,6 +182,11 @@ class STP3(nn.Module):
             if key not in batch:
                 raise UserError(f"batch has no '{key}', needed by the planning stage")
         inp = self.planner_inputs(out, feat, batch)
+        # planning section's choices of what the costs read (GT maps in training, binary occupancy, detached
+        # front features): kept in stp3.models.planning.inputs
+        from stp3.models.planning.inputs import adjust_planner_inputs
+
+        inp = adjust_planner_inputs(inp, out, batch, self.cfg, self.training)
         # the expert is only scored (for the margin loss, also in validation); selection and refinement never see it
         gt = batch.get("gt_trajectory")
         gt_mask = batch.get("gt_trajectory_mask")

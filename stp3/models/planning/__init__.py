@@ -53,13 +53,21 @@ the refined yaw is the selected yaw rotated by the GRU's change of each step's d
 scored (expert_cost), never used for selection or refinement, so gt_trajectory may be passed in evaluation too.
 """
 
-from stp3.models.planning.cost import TERMS, TrajectoryCost, trajectory_kinematics
+from stp3.models.planning.cells import CELL_TERMS, CellCost
+from stp3.models.planning.cost import TERMS, TrajectoryCost, build_cost, trajectory_kinematics
 from stp3.models.planning.loss import planning_loss
 from stp3.models.planning.planner import Planner
-from stp3.models.planning.refine import TrajectoryRefiner
-from stp3.models.planning.sampler import command_groups, draw_sampler_params, sample_trajectories
+from stp3.models.planning.refine import ReferenceRefiner, TrajectoryRefiner, build_refiner
+from stp3.models.planning.sampler import (
+                                          command_groups,
+                                          draw_reference_draws,
+                                          draw_sampler_params,
+                                          sample_reference_trajectories,
+                                          sample_trajectories,
+)
 
 __all__ = [
     "Planner", "planning_loss", "sample_trajectories", "TrajectoryCost", "TrajectoryRefiner", "TERMS",
-    "trajectory_kinematics", "command_groups", "draw_sampler_params",
+    "trajectory_kinematics", "command_groups", "draw_sampler_params", "CellCost", "CELL_TERMS", "build_cost",
+    "ReferenceRefiner", "build_refiner", "draw_reference_draws", "sample_reference_trajectories",
 ]

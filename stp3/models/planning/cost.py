@@ -1,4 +1,6 @@
-"""The planning cost f = f_o + f_v + f_r of ST-P3, vectorized over batch x samples x time.
+"""The continuous planning cost (``planning.cost_style: area``) f = f_o + f_v + f_r, vectorized over batch x
+samples x time. (The cell-count formulation of the reference, the ``paper`` default, is in cells.py;
+:func:`build_cost` picks one from the config.)
 
 Every term is returned per step, weighted by ``cfg.planning.cost`` (CostWeights), as (B, K, T); a trajectory's
 cost is the sum over its (valid) steps. Maps are read at a fixed set of sample points per pose (a grid of cell
@@ -73,11 +75,24 @@ def trajectory_kinematics(trajectories: torch.Tensor, speed: torch.Tensor, dt: f
     return {"step": step, "v": v, "a_lon": a_lon, "a_lat": v * dyaw / dt, "jerk": jerk}
 
 
+def build_cost(cfg) -> nn.Module:
+    """The cost module of ``cfg.planning.cost_style``: CellCost (cells) or TrajectoryCost (area). Both have
+    ``step_terms`` (returned (B, K, T)) and ``trajectory_terms`` (returned (B, K)) and the same forward."""
+    if cfg.planning.cost_style == "cells":
+        from stp3.models.planning.cells import CellCost
+
+        return CellCost(cfg)
+    return TrajectoryCost(cfg)
+
+
 class TrajectoryCost(nn.Module):
     """f(tau) per step and per term; see the module docstring for every term's definition and sign.
 
     No learnable parameters: the weights come from ``cfg.planning.cost`` (the learned part is the cost volume).
     """
+
+    step_terms = TERMS
+    trajectory_terms = ()
 
     def __init__(self, cfg):
         super().__init__()
@@ -168,11 +183,13 @@ class TrajectoryCost(nn.Module):
     # ------------------------------------------------------------------------------------------- cost
 
     def forward(self, trajectories: torch.Tensor, occupancy: torch.Tensor, drivable: torch.Tensor,
-                lane_divider: torch.Tensor, cost_volume: torch.Tensor, speed: torch.Tensor) -> dict[str, torch.Tensor]:
+                lane_divider: torch.Tensor, cost_volume: torch.Tensor, speed: torch.Tensor,
+                target: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Weighted cost terms per step.
 
         trajectories: (B, K, T, 3) (x, y, yaw) rear-axle poses at dt..T dt; occupancy, cost_volume: (B, T, X, Y)
-        (frame t for step t); drivable, lane_divider: (B, X, Y) in [0, 1]; speed: (B,) m/s.
+        (frame t for step t); drivable, lane_divider: (B, X, Y) in [0, 1]; speed: (B,) m/s; target (B, 2): not
+        used by this formulation (accepted for a common interface with CellCost).
         Returns {term: (B, K, T)} float32 for every name in TERMS. Computed in float32 with autocast off: cell
         indices go through float matmuls, which half precision would round to the wrong cell.
         """

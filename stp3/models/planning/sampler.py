@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from stp3.geometry import FORWARD, LEFT, RIGHT
@@ -154,3 +155,108 @@ def sample_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg, gener
     valid = (count > 0).expand(B, 3, k)
     traj = torch.where(valid[..., None, None], traj, torch.zeros_like(traj))
     return traj.to(torch.float32), valid
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The reference's sampler (planning.sampler: reference), OpenDriveLab/ST-P3 stp3/utils/sampler.py, evaluated in
+# its own axes (x right, y forward) and returned in ours (x forward, y left).
+
+
+@dataclass
+class ReferenceDraws:
+    """The random numbers of one reference trajectory set of M trajectories (numpy arrays, float64 in [0, 1)).
+
+    accel (M,): acceleration 10 (u - 0.5) + 2 m/s^2; speed (M,): a random speed 15 u m/s, used where
+    speed_pick (M,) >= 0.2 (the current speed otherwise); alpha (C,): clothoid scale 74 u + 6, C = M - int(0.2 M)
+    curves; curve_kind (C,) int: 0 circle, 1 clothoid (1 with probability 0.8)."""
+
+    accel: "np.ndarray"
+    speed: "np.ndarray"
+    speed_pick: "np.ndarray"
+    alpha: "np.ndarray"
+    curve_kind: "np.ndarray"
+
+
+def draw_reference_draws(n_samples: int, generator: torch.Generator | None = None) -> ReferenceDraws:
+    """Random draws of a reference trajectory set, with the reference's distributions (torch's generator)."""
+    m = n_samples
+    n_curves = int(m * 0.4) + int(m * 0.4)
+
+    def u(n):
+        return torch.rand(n, generator=generator, dtype=torch.float64).numpy()
+
+    return ReferenceDraws(u(m), u(m), u(m), u(n_curves), (u(n_curves) >= 0.2).astype(np.int64))
+
+
+def reference_trajectory_set(v0: float, kappa: float, draws: ReferenceDraws, horizon: int, dt: float) -> np.ndarray:
+    """The reference's trajectory set for one sample: (M, horizon, 3) float64 (x, y, yaw) in our frame at
+    dt..horizon dt, ordered as the reference orders it (by final lateral offset, leftmost first).
+
+    v0: m/s; kappa: 1/m, left positive (the reference: 2 x steering angle / 2.588 m)."""
+    from scipy.special import fresnel
+
+    m = len(draws.accel)
+    straight_num, left_num, right_num = int(m * 0.2), int(m * 0.4), int(m * 0.4)
+    t_interval = dt / 10
+    tt = np.arange(0.0, horizon * dt + t_interval, t_interval)  # the reference's fine time stamps
+    T0 = np.array([0.0, 1.0])  # forward, in the reference's axes (x right, y forward)
+    N0 = np.array([1.0, 0.0]) if kappa <= 0 else np.array([-1.0, 0.0])
+    accelerations = 10 * (draws.accel - 0.5) + 2
+    v_options = np.stack((np.full(m, v0), 15 * draws.speed))
+    velocities = v_options[(draws.speed_pick >= 0.2).astype(int), np.arange(m)]
+    L = velocities[:, None] * tt[None, :] + accelerations[:, None] * (tt[None, :] ** 2) / 2
+    L_straight, L = L[:straight_num], L[straight_num:]
+    alphas = (80 - 6) * draws.alpha + 6
+    # straight lines
+    lines = np.concatenate((L_straight[:, :, None] * T0[None, None, :], np.zeros_like(L_straight)[:, :, None]), -1)
+    # circles of the current curvature (at least 0.01 1/m)
+    krappa = min(-0.01, kappa) if kappa <= 0 else max(0.01, kappa)
+    radius = np.abs(1 / krappa)
+    center = np.array([-1 / krappa, 0])
+    phis = L / radius if krappa >= 0 else np.pi - L / radius
+    circle_points = np.dstack([center[0] + radius * np.cos(phis), center[1] + radius * np.sin(phis)])
+    circle_thetas = L / radius if krappa >= 0 else -L / radius
+    circle_thetas = (circle_thetas + np.pi) % (2 * np.pi) - np.pi
+    circles = np.concatenate((circle_points, circle_thetas[:, :, None]), axis=-1)
+    # clothoids from the Fresnel integrals, rotated so that they start along the heading
+    xi0 = np.abs(kappa) / np.pi
+    xis = xi0 + L
+    ss, cs = fresnel(xis / alphas[:, None])
+    pts = alphas[:, None, None] * (cs[:, :, None] * T0[None, None, :] + ss[:, :, None] * N0[None, None, :])
+    xs = pts[:, :, 0] - pts[:, 0, 0, None]
+    ys = pts[:, :, 1] - pts[:, 0, 1, None]
+    theta0 = (0.5 * np.pi * ((kappa / np.pi / alphas) ** 2))[:, None]
+    s0 = theta0 * np.sign(kappa)
+    pts[:, :, 0] = np.cos(s0) * xs + np.sin(s0) * ys
+    pts[:, :, 1] = -np.sin(s0) * xs + np.cos(s0) * ys
+    thetas = (0.5 * np.pi * ((xis / alphas[:, None]) ** 2) - theta0) * np.sign(kappa)  # 0 when kappa = 0
+    thetas = (thetas + np.pi) % (2 * np.pi) - np.pi
+    clothoids = np.concatenate((pts, thetas[:, :, None]), axis=-1)
+    curves = np.stack((circles, clothoids))[draws.curve_kind, np.arange(left_num + right_num)]
+
+    def mirror(c):
+        return np.dstack((-c[:, :, 0], c[:, :, 1], -c[:, :, 2]))
+
+    if kappa > 0:
+        left_curve, right_curve = curves[:left_num], mirror(curves[left_num: left_num + right_num])
+    else:
+        right_curve, left_curve = curves[:left_num], mirror(curves[left_num: left_num + right_num])
+    trajs = np.concatenate([left_curve, lines, right_curve], axis=0)
+    trajs = trajs[np.argsort(trajs[:, -1, 0])]  # numpy's default sort, as the reference
+    trajs = trajs[:, ::10][:, 1: horizon + 1]  # keyframes dt..horizon dt
+    return np.stack([trajs[..., 1], -trajs[..., 0], trajs[..., 2]], -1)  # (x right, y fwd) -> (x fwd, y left)
+
+
+def sample_reference_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg,
+                                  draws: ReferenceDraws) -> tuple[torch.Tensor, torch.Tensor]:
+    """The reference's set per batch element, grouped as the reference groups it: LEFT / FORWARD / RIGHT are
+    the first / second / last third of the set ordered by final lateral offset.
+
+    speed, curvature: (B,). Returns trajectories (B, 3, K, T, 3) float32 and valid (B, 3, K) (all True),
+    K = n_samples // 3."""
+    pc = cfg.planning
+    k = pc.n_samples // 3
+    sets = [reference_trajectory_set(float(v), float(c), draws, pc.horizon, cfg.time.dt)
+            for v, c in zip(speed.tolist(), curvature.tolist())]
+    traj = torch.from_numpy(np.stack(sets)).to(torch.float32).view(len(sets), 3, k, pc.horizon, 3)
+    return traj.to(speed.device), torch.ones(len(sets), 3, k, dtype=torch.bool, device=speed.device)
