@@ -21,6 +21,7 @@ over, no parameter left unset, shapes checked) and written in this toolkit's che
 
 from __future__ import annotations
 
+import _compat_pickle
 import collections
 import hashlib
 import io
@@ -174,6 +175,10 @@ class RestrictedUnpickler(pickle.Unpickler):
         global _ALLOWED
         if _ALLOWED is None:
             _ALLOWED = _allowed_globals()
+        # protocol-2 pickles spell Python 2 names (__builtin__.set): translate them as pickle's fix_imports does
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         qualified = f"{module}.{name}"
         if qualified in _ALLOWED:
             return _ALLOWED[qualified]
@@ -604,11 +609,11 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
     The mapped tensors are loaded strictly into a freshly built network of the translated config, so a missing
     tensor, a left-over tensor or a wrong shape is an error here, before anything is written.
     """
+    cfg, stage, ignored = translate_config(ckpt["hyper_parameters"], base)
+    ref_state = network_state(ckpt, source)
     from stp3.compat.mapping import reference_to_ours
     from stp3.training import build_model, load_model_state
 
-    cfg, stage, ignored = translate_config(ckpt["hyper_parameters"], base)
-    ref_state = network_state(ckpt, source)
     try:
         state = reference_to_ours(ref_state, cfg)
     except UserError:
