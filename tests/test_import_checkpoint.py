@@ -231,12 +231,28 @@ def test_planning_config_translates_to_ours():
     assert cfg.model.distribution.kind == "gaussian" and cfg.model.distribution.latent_dim == 32
     assert cfg.planning.n_samples == 1800 and cfg.planning.gru_hidden == 256
     assert cfg.ego.length == 4.084 and cfg.ego.width == 1.85
-    c = cfg.planning.cost
-    assert (c.safety, c.safety_lambda, c.headway, c.lane, c.progress, c.learned) == (1.0, 1.0, 1.0, 10.0, 0.5, 100.0)
-    assert (c.lateral_acc, c.longitudinal_acc, c.jerk) == (0.1, 0.1, 0.1)
+    c = cfg.planning.cell_cost
+    assert (c.safety, c.safety_lambda, c.headway, c.lane, c.comfort, c.progress, c.learned) == \
+        (1.0, 1.0, 1.0, 10.0, 0.1, 0.5, 100.0)
+    assert cfg.model.bn_momentum == 0.05
+    assert cfg.model.prediction.spatial_gru_blocks == 2 and cfg.model.prediction.res_layers == 1
+    assert cfg.model.decoder.heads == ["segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset",
+                                       "instance_flow", "costvolume"]
     assert cfg.data.hdmap_layers == ["lane_divider", "drivable_area"] and cfg.optim.amp is True
     assert cfg.depth.enabled is False  # LIFT.GT_DEPTH false: no depth supervision
-    assert "DATASET.DATAROOT" in ignored and "MODEL.BN_MOMENTUM" in ignored and "GPUS" in ignored
+    assert "DATASET.DATAROOT" in ignored and "GPUS" in ignored and "SEMANTIC_SEG.HDMAP.WEIGHTS" in ignored
+
+
+def test_released_planning_config_builds_no_instance_heads():
+    """Planning.yml switches INSTANCE_SEG / INSTANCE_FLOW off: the reference's decoder then has no such heads."""
+    hp = _with(REFERENCE_PLANNING, INSTANCE_SEG__ENABLED=False, INSTANCE_FLOW__ENABLED=False)
+    cfg, _, _ = translate_config(hp, _preset())
+    assert cfg.model.decoder.heads == ["segmentation", "pedestrian", "hdmap", "costvolume"]
+    hp = _with(REFERENCE_PLANNING, PLANNING__ENABLED=False, SEMANTIC_SEG__PEDESTRIAN__ENABLED=False,
+               SEMANTIC_SEG__HDMAP__ENABLED=False)
+    cfg, _, _ = translate_config(hp, _preset())
+    assert cfg.model.decoder.heads == ["segmentation", "instance_center", "instance_offset", "instance_flow"]
+    assert cfg.semantic.use_pedestrian is False
 
 
 def test_stages_from_the_reference_switches():
@@ -265,6 +281,7 @@ FIERY["SEMANTIC_SEG"] = {"WEIGHTS": [1.0, 2.0], "USE_TOP_K": True, "TOP_K_RATIO"
     (_with(REFERENCE_PLANNING, PROBABILISTIC__METHOD="MIXGAUSSIAN"), "PROBABILISTIC.METHOD"),
     (_with(REFERENCE_PLANNING, MODEL__TEMPORAL_MODEL__NAME="identity"), "MODEL.TEMPORAL_MODEL.NAME"),
     (_with(REFERENCE_PLANNING, MODEL__TEMPORAL_MODEL__INBETWEEN_LAYERS=2), "MODEL.TEMPORAL_MODEL.INBETWEEN_LAYERS"),
+    (_with(REFERENCE_PLANNING, PROBABILISTIC__ENABLED=False), "PROBABILISTIC.ENABLED"),
     (_with(REFERENCE_PLANNING, PLANNING__COMMAND=["LEFT", "RIGHT"]), "PLANNING.COMMAND"),
     (_with(REFERENCE_PLANNING, LIFT__D_BOUND=None), "LIFT.D_BOUND"),
     (_with(REFERENCE_PLANNING, LIFT__X_BOUND=[-50.0, 50.0]), "LIFT.X_BOUND"),

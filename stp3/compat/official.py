@@ -378,15 +378,16 @@ _TRANSLATED: list[tuple[str, tuple[str, ...], Callable]] = [
     ("FUTURE_DISCOUNT", ("semantic.future_discount",), _num(float)),
     ("PLANNING.GRU_STATE_SIZE", ("planning.gru_hidden",), _num(int)),
     ("PLANNING.SAMPLE_NUM", ("planning.n_samples",), _num(int)),
-    ("COST_FUNCTION.SAFETY", ("planning.cost.safety",), _num(float)),
-    ("COST_FUNCTION.LAMBDA", ("planning.cost.safety_lambda",), _num(float)),
-    ("COST_FUNCTION.HEADWAY", ("planning.cost.headway",), _num(float)),
-    ("COST_FUNCTION.LRDIVIDER", ("planning.cost.lane",), _num(float)),
-    # one comfort weight there for every comfort term here
-    ("COST_FUNCTION.COMFORT", ("planning.cost.lateral_acc", "planning.cost.longitudinal_acc", "planning.cost.jerk"),
-     _num(float)),
-    ("COST_FUNCTION.PROGRESS", ("planning.cost.progress",), _num(float)),
-    ("COST_FUNCTION.VOLUME", ("planning.cost.learned",), _num(float)),
+    ("COST_FUNCTION.SAFETY", ("planning.cell_cost.safety",), _num(float)),
+    ("COST_FUNCTION.LAMBDA", ("planning.cell_cost.safety_lambda",), _num(float)),
+    ("COST_FUNCTION.HEADWAY", ("planning.cell_cost.headway",), _num(float)),
+    ("COST_FUNCTION.LRDIVIDER", ("planning.cell_cost.lane",), _num(float)),
+    ("COST_FUNCTION.COMFORT", ("planning.cell_cost.comfort",), _num(float)),
+    ("COST_FUNCTION.PROGRESS", ("planning.cell_cost.progress",), _num(float)),
+    ("COST_FUNCTION.VOLUME", ("planning.cell_cost.learned",), _num(float)),
+    ("MODEL.FUTURE_PRED.N_GRU_BLOCKS", ("model.prediction.spatial_gru_blocks",), _num(int)),
+    ("MODEL.FUTURE_PRED.N_RES_LAYERS", ("model.prediction.res_layers",), _num(int)),
+    ("MODEL.BN_MOMENTUM", ("model.bn_momentum",), _num(float)),
     ("DATASET.FILTER_INVISIBLE_VEHICLES", ("data.filter_invisible_vehicles",), _bool),
     ("DATASET.IGNORE_INDEX", ("instance.ignore_index",), _num(int)),
     ("OPTIMIZER.LR", ("optim.lr",), _num(float)),
@@ -408,27 +409,26 @@ _FIXED: list[tuple[str, Any, str]] = [
     ("MODEL.TEMPORAL_MODEL.EXTRA_IN_CHANNELS", 0, "the temporal blocks take no extra input channels"),
     ("MODEL.TEMPORAL_MODEL.INBETWEEN_LAYERS", 0, "the temporal model has no spatial layers between its blocks"),
     ("MODEL.TEMPORAL_MODEL.INPUT_EGOPOSE", True, "the network always appends the 6-DoF egomotion"),
-    ("MODEL.FUTURE_PRED.N_GRU_BLOCKS", 2, "the predictor has the reference's default structure"),
-    ("MODEL.FUTURE_PRED.N_RES_LAYERS", 1, "the predictor has the reference's default structure"),
-    ("MODEL.FUTURE_PRED.MIXTURE", True, "the predictor has the reference's default structure"),
-    ("SEMANTIC_SEG.HDMAP.ENABLED", True, "the network always has the map head"),
+    ("MODEL.FUTURE_PRED.MIXTURE", True, "the predictor mixes the sample as the reference's default does"),
     ("PLANNING.COMMAND", ["LEFT", "FORWARD", "RIGHT"], "commands are LEFT / FORWARD / RIGHT"),
 ]
 
 # Reference keys that steer only its training run or its tooling: not translated, listed in the output.
 _IGNORED_PREFIXES = ("LOG_DIR", "TAG", "GPUS", "N_WORKERS", "VIS_INTERVAL", "LOGGING_INTERVAL", "PRETRAINED",
                      "DATASET.DATAROOT", "DATASET.VERSION", "DATASET.MAP_FOLDER", "DATASET.SAVE_DIR",
-                     "MODEL.BN_MOMENTUM", "MODEL.DECODER", "SEMANTIC_SEG.VEHICLE.USE_TOP_K",
+                     "MODEL.DECODER", "SEMANTIC_SEG.VEHICLE.USE_TOP_K",
                      "SEMANTIC_SEG.PEDESTRIAN.USE_TOP_K", "SEMANTIC_SEG.PEDESTRIAN.TOP_K_RATIO",
                      "SEMANTIC_SEG.HDMAP.WEIGHTS", "SEMANTIC_SEG.HDMAP.TRAIN_WEIGHT", "SEMANTIC_SEG.HDMAP.USE_TOP_K",
                      "SEMANTIC_SEG.HDMAP.TOP_K_RATIO")
 
-# Head switches: (reference key, our key when the schema has one). Without our key, the reference must have the
-# head (our network always has it).
+# Reference switches of decoder heads -> the heads of ours (model.decoder.heads) they build (its models/decoder.py
+# builds the cost-volume head only when planning).
 _HEAD_SWITCHES = [
-    ("INSTANCE_SEG.ENABLED", "model.decoder.instance_heads"),
-    ("INSTANCE_FLOW.ENABLED", "model.decoder.flow_head"),
-    ("PROBABILISTIC.ENABLED", "model.distribution.enabled"),
+    ("SEMANTIC_SEG.PEDESTRIAN.ENABLED", ("pedestrian",)),
+    ("SEMANTIC_SEG.HDMAP.ENABLED", ("hdmap",)),
+    ("INSTANCE_SEG.ENABLED", ("instance_center", "instance_offset")),
+    ("INSTANCE_FLOW.ENABLED", ("instance_flow",)),
+    ("PLANNING.ENABLED", ("costvolume",)),
 ]
 
 
@@ -494,19 +494,23 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
             except KeyError:
                 raise OfficialCheckpointError(f"reference config '{ref_key}' has no equivalent in config "
                                               f"'{base}' (no key '{key}')") from None
-    for ref_key, our_key in _HEAD_SWITCHES:
-        on = _bool(_get(hp, ref_key), ref_key)
-        if ref_key == "PROBABILISTIC.ENABLED" and stage == "perception":
-            continue  # no future frames: the distribution is unused either way
-        if _has(data, our_key):
-            _set(data, our_key, on)
-        elif not on:
-            raise OfficialCheckpointError(f"reference config '{ref_key}' is false: this network always has that "
-                                          f"part (config '{base}' has no '{our_key}')")
+    heads = ["segmentation"]
+    for ref_key, names in _HEAD_SWITCHES:
+        if _bool(_get(hp, ref_key), ref_key):
+            heads += names
+    if _has(data, "model.decoder.heads"):
+        data["model"]["decoder"]["heads"] = heads
+    elif len(heads) < 1 + sum(len(n) for _, n in _HEAD_SWITCHES):
+        off = next(k for k, n in _HEAD_SWITCHES if n[0] not in heads)
+        raise OfficialCheckpointError(f"reference config '{off}' is false: config '{base}' always builds that "
+                                      "head (no 'model.decoder.heads')")
+    if not _bool(_get(hp, "PROBABILISTIC.ENABLED"), "PROBABILISTIC.ENABLED") and stage != "perception":
+        raise OfficialCheckpointError("reference config 'PROBABILISTIC.ENABLED' is false: the network always "
+                                      "samples its future from the present distribution")
     if stage == "planning":  # the reference plans over its N_FUTURE_FRAMES
         data["planning"]["horizon"] = data["time"]["n_future"]
     handled = {k for k, _, _ in _TRANSLATED} | {k for k, _, _ in _FIXED} | {k for k, _ in _HEAD_SWITCHES} | \
-        {"PLANNING.ENABLED"}
+        {"PROBABILISTIC.ENABLED"}
     ignored, unknown = [], []
     for key in _flat_keys(hp):
         if key in handled:
@@ -558,8 +562,10 @@ def config_to_reference(cfg: Config, stage: str) -> dict:
         elif ref_key == "IMAGE.FINAL_DIM":
             v = tuple(v)
         put(ref_key, v)
-    for ref_key, our_key in _HEAD_SWITCHES:
-        put(ref_key, bool(ours(our_key)) if _has(data, our_key) else True)
+    heads = data["model"]["decoder"].get("heads")
+    for ref_key, names in _HEAD_SWITCHES:
+        put(ref_key, heads is None or names[0] in heads)
+    put("PROBABILISTIC.ENABLED", True)
     put("PLANNING.ENABLED", stage == "planning")
     if stage == "perception":
         put("N_FUTURE_FRAMES", 0)
@@ -569,7 +575,7 @@ def config_to_reference(cfg: Config, stage: str) -> dict:
                        ("VIS_INTERVAL", 5000), ("LOGGING_INTERVAL", 500), ("PRETRAINED.LOAD_WEIGHTS", False),
                        ("PRETRAINED.PATH", ""), ("DATASET.DATAROOT", "/data/Nuscenes"), ("DATASET.VERSION", "trainval"),
                        ("DATASET.MAP_FOLDER", "/data/Nuscenes"), ("DATASET.SAVE_DIR", "datas"),
-                       ("MODEL.BN_MOMENTUM", 0.1), ("SEMANTIC_SEG.VEHICLE.USE_TOP_K", True),
+                       ("SEMANTIC_SEG.VEHICLE.USE_TOP_K", True),
                        ("SEMANTIC_SEG.PEDESTRIAN.USE_TOP_K", True), ("SEMANTIC_SEG.PEDESTRIAN.TOP_K_RATIO", 0.25),
                        ("SEMANTIC_SEG.HDMAP.WEIGHTS", [[1.0, 5.0], [1.0, 1.0]]),
                        ("SEMANTIC_SEG.HDMAP.TRAIN_WEIGHT", [1, 1]), ("SEMANTIC_SEG.HDMAP.USE_TOP_K", [True, False]),
