@@ -4,6 +4,11 @@ A shared trunk: ResNet-18's stem and first three stages (strides 2, 2, 4, 8; wid
 pool), then three x2 upsamplings, each added to the skip of the same resolution, back to full resolution with
 ``model.decoder.trunk_channels`` channels; then heads of two convolutions (3x3-BN-ReLU, 1x1) each. Every frame is
 decoded (past, present and future, batched as B x S'); the HD-map head runs on the present frame only.
+
+Reference-compatible options (OpenDriveLab/ST-P3 models/decoder.py): ``model.decoder.upsample_kernel=1`` (1x1
+convs in the upsampling path), ``model.decoder.input_skip=identity`` (the full-resolution skip is the input
+itself), ``model.decoder.zero_init_residual`` (ResNet blocks start as identities); ``model.decoder.heads``
+selects the heads built (the reference builds some only when enabled).
 """
 
 from __future__ import annotations
@@ -17,11 +22,11 @@ from stp3.config import Config
 
 
 class _UpAdd(nn.Module):
-    """x2 bilinear upsampling, 3x3 conv-BN to the skip's channels, plus the skip."""
+    """x2 bilinear upsampling, k x k conv-BN to the skip's channels, plus the skip."""
 
-    def __init__(self, cin: int, cout: int):
+    def __init__(self, cin: int, cout: int, k: int = 3):
         super().__init__()
-        self.conv = nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout))
+        self.conv = nn.Sequential(nn.Conv2d(cin, cout, k, padding=k // 2, bias=False), nn.BatchNorm2d(cout))
 
     def forward(self, x, skip):
         x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
@@ -37,24 +42,26 @@ class Decoder(nn.Module):
     """forward(x (B, S', C, X, Y), present_index) -> dict:
     'segmentation', 'pedestrian' (B, S', 2, X, Y) logits; 'hdmap' (B, 2L, X, Y) logits of the present frame
     (2 per layer of ``data.hdmap_layers``); 'instance_center' (B, S', 1, X, Y) in [0, 1]; 'instance_offset',
-    'instance_flow' (B, S', 2, X, Y); 'costvolume' (B, S', X, Y). C = ``model.bev_channels``.
+    'instance_flow' (B, S', 2, X, Y); 'costvolume' (B, S', X, Y). C = ``model.bev_channels``. Only the heads of
+    ``model.decoder.heads`` are built and returned.
     """
 
     def __init__(self, cfg: Config):
         super().__init__()
+        dcfg = cfg.model.decoder
         cin = cfg.model.bev_channels
-        c = cfg.model.decoder.trunk_channels
-        res = torchvision.models.resnet18(weights=None)
+        c = dcfg.trunk_channels
+        k = dcfg.upsample_kernel
+        res = torchvision.models.resnet18(weights=None, zero_init_residual=dcfg.zero_init_residual)
         self.stem = nn.Sequential(nn.Conv2d(cin, 64, 7, 2, 3, bias=False), res.bn1, res.relu)
         self.layer1, self.layer2, self.layer3 = res.layer1, res.layer2, res.layer3
-        self.up3 = _UpAdd(256, 128)
-        self.up2 = _UpAdd(128, 64)
-        self.up1 = _UpAdd(64, c)
-        self.skip0 = nn.Conv2d(cin, c, 1)
-        self.heads = nn.ModuleDict({
-            "segmentation": _head(c, 2), "pedestrian": _head(c, 2), "hdmap": _head(c, 2 * len(cfg.data.hdmap_layers)),
-            "instance_center": _head(c, 1), "instance_offset": _head(c, 2), "instance_flow": _head(c, 2),
-            "costvolume": _head(c, 1)})
+        self.up3 = _UpAdd(256, 128, k)
+        self.up2 = _UpAdd(128, 64, k)
+        self.up1 = _UpAdd(64, c, k)
+        self.skip0 = nn.Conv2d(cin, c, 1) if dcfg.input_skip == "conv" else nn.Identity()
+        n_out = {"segmentation": 2, "pedestrian": 2, "hdmap": 2 * len(cfg.data.hdmap_layers), "instance_center": 1,
+                 "instance_offset": 2, "instance_flow": 2, "costvolume": 1}
+        self.heads = nn.ModuleDict({name: _head(c, n_out[name]) for name in dcfg.heads})
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """x (B*, C, X, Y) -> (B*, trunk_channels, X, Y)."""

@@ -7,6 +7,10 @@
   cell. Training draws a {0, 1} sample with a straight-through gradient; evaluation uses the probability (the
   mean).
 
+``model.distribution.encoder=reference`` uses the reference's encoders (OpenDriveLab/ST-P3
+models/distributions.py): gaussian: four strided bottleneck blocks to C/2 channels before the pooling; bernoulli:
+one bottleneck block to the latent channels (then LogSigmoid).
+
 Both ``forward(x)`` return (sample (B, latent, X, Y), params dict); the params dict goes into the network's
 output: gaussian -> 'present_mu', 'present_log_sigma' (B, latent); bernoulli -> 'present_log_prob'
 (B, latent, X, Y).
@@ -19,6 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stp3.config import Config
+from stp3.models.layers import Bottleneck
 
 
 class ResBlock(nn.Module):
@@ -46,9 +51,15 @@ class GaussianDistribution(nn.Module):
         c = cfg.model.bev_channels
         self.latent_dim = dcfg.latent_dim
         self.min_log_sigma, self.max_log_sigma = dcfg.min_log_sigma, dcfg.max_log_sigma
-        # strided blocks shrink the grid before the global pooling (cheap at 200x200)
-        self.encoder = nn.Sequential(ResBlock(c, c, 2), ResBlock(c, c, 2))
-        self.head = nn.Conv2d(c, 2 * dcfg.latent_dim, 1)
+        if dcfg.encoder == "reference":
+            h = c // 2
+            self.encoder = nn.Sequential(Bottleneck(c, h, downsample=True),
+                                         *[Bottleneck(h, h, downsample=True) for _ in range(3)])
+        else:
+            # strided blocks shrink the grid before the global pooling (cheap at 200x200)
+            h = c
+            self.encoder = nn.Sequential(ResBlock(c, c, 2), ResBlock(c, c, 2))
+        self.head = nn.Conv2d(h, 2 * dcfg.latent_dim, 1)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """x (B, C, X, Y) present BEV state -> sample (B, L, X, Y), params."""
@@ -70,8 +81,12 @@ class BernoulliDistribution(nn.Module):
         super().__init__()
         dcfg = cfg.model.distribution
         c = cfg.model.bev_channels
-        self.encoder = nn.Sequential(ResBlock(c, c), ResBlock(c, c))
-        self.head = nn.Conv2d(c, dcfg.latent_dim, 1)
+        if dcfg.encoder == "reference":  # the block ends in L channels: no separate head
+            self.encoder = nn.Sequential(Bottleneck(c, dcfg.latent_dim))
+            self.head = nn.Identity()
+        else:
+            self.encoder = nn.Sequential(ResBlock(c, c), ResBlock(c, c))
+            self.head = nn.Conv2d(c, dcfg.latent_dim, 1)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """x (B, C, X, Y) -> sample (B, L, X, Y), params."""

@@ -5,6 +5,11 @@ Frustum: one point per (feature pixel, depth bin). Feature pixel (h, w) of strid
 convention (pixel k centred at coordinate k). Depth bin k of ``lift.d_bound`` = [d_min, d_max, step] covers
 [d_min + k step, d_min + (k+1) step) of depth along the optical axis (camera z); its point sits at the bin centre,
 so a depth d lands in bin floor((d - d_min) / step), the same rule as the pseudo-depth labels.
+``lift.frustum=reference`` places them as OpenDriveLab/ST-P3 does (models/stp3.py ``create_frustum``): pixel
+columns at linspace(0, W-1, W_e), rows at linspace(0, H-1, H_e), depths at the bin starts d_min + k step.
+
+BEV cells: floor((p - min) / res) per axis; ``lift.cell_index=truncate`` rounds toward zero instead (the
+reference's ``.long()``): points up to one cell below a lower bound (x, y or z) then land in cell 0.
 
 Egocentric alignment: every frame's points are carried into the present ego frame (index R-1) by the chained
 egomotion before pooling: T_{t -> R-1} = E_{R-2} ... E_{t}, with E_t = future_egomotion[:, t] mapping frame t into
@@ -43,9 +48,15 @@ def make_frustum(cfg: Config, dtype=torch.float32, device=None) -> torch.Tensor:
     s = cfg.model.encoder.downsample
     d_min, _, step = cfg.lift.d_bound
     D = cfg.depth_bins
-    u = torch.arange(We, dtype=dtype, device=device) * s + (s - 1) / 2
-    v = torch.arange(He, dtype=dtype, device=device) * s + (s - 1) / 2
-    d = d_min + (torch.arange(D, dtype=dtype, device=device) + 0.5) * step
+    if cfg.lift.frustum == "reference":
+        H, W = cfg.image.final_dim
+        u = torch.linspace(0, W - 1, We, dtype=dtype, device=device)
+        v = torch.linspace(0, H - 1, He, dtype=dtype, device=device)
+        d = d_min + torch.arange(D, dtype=dtype, device=device) * step
+    else:
+        u = torch.arange(We, dtype=dtype, device=device) * s + (s - 1) / 2
+        v = torch.arange(He, dtype=dtype, device=device) * s + (s - 1) / 2
+        d = d_min + (torch.arange(D, dtype=dtype, device=device) + 0.5) * step
     vv, uu, dd = torch.meshgrid(v, u, d, indexing="ij")
     return torch.stack([uu, vv, dd], -1)
 
@@ -85,7 +96,8 @@ def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.
 
     points (B, R, N, H_e, W_e, D, 3) -> cell (B, R, N, H_e, W_e, D) int32 index into (B, R, X, Y) flattened,
     valid (same shape) bool: inside the x, y and z bounds. Indices are floor((p - min) / res), so a point just
-    below a lower bound gets index -1 and falls outside (truncation toward zero would put it in row 0).
+    below a lower bound gets index -1 and falls outside (truncation toward zero, ``lift.cell_index=truncate``,
+    puts it in row 0).
     """
     B, R = points.shape[:2]
     X, Y = cfg.bev_size
@@ -94,7 +106,8 @@ def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.
     res = torch.as_tensor(grid.resolution, dtype=points.dtype, device=points.device)
     nz = grid.shape[2]
     # one coordinate at a time, in int32: keeps the temporaries small at the paper's size (1.45 M points)
-    ix, iy, iz = (torch.floor((points[..., a] - lo[a]) / res[a]).to(torch.int32) for a in range(3))
+    rounding = torch.trunc if cfg.lift.cell_index == "truncate" else torch.floor
+    ix, iy, iz = (rounding((points[..., a] - lo[a]) / res[a]).to(torch.int32) for a in range(3))
     valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (iz >= 0) & (iz < nz)
     del iz
     frame = (torch.arange(B, device=points.device)[:, None] * R + torch.arange(R, device=points.device)[None])
@@ -131,9 +144,12 @@ def ray_cells(frustum: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch
     sizes = (X, Y, int(round((bounds[2][1] - bounds[2][0]) / bounds[2][2])))
     fkey = coord = None
     valid = None
+    truncate = cfg.lift.cell_index == "truncate"
     for a in range(3):  # the three coordinates, one at a time
         coord = torch.addcmul(origin[:, a:a + 1], depth, rays[:, a:a + 1], out=coord)  # (B R N, D, H_e W_e)
-        coord.sub_(bounds[a][0]).div_(bounds[a][2]).floor_()  # floor((p - min) / res): -1 just below min
+        coord.sub_(bounds[a][0]).div_(bounds[a][2])
+        # floor((p - min) / res): -1 just below min; the reference's truncation puts (-1, 0) in cell 0
+        coord.trunc_() if truncate else coord.floor_()
         inside = (coord >= 0) & (coord < sizes[a])
         valid = inside if valid is None else valid.logical_and_(inside)
         del inside

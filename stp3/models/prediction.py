@@ -6,6 +6,14 @@ history x_2 .. x_{t-1} and then, at every future step, the previous mixture (x_t
 every frame once. A learned 2-channel gate (3x3 convolution over both predictions, softmax over the 2 channels)
 mixes them: x^_{k} = g_a * a_k + g_b * b_k; the mixture is pathway a's next hidden state and pathway b's next
 input. F future states are produced recursively.
+
+``model.prediction.dual_gru=reference`` is the reference's Dual_GRU (OpenDriveLab/ST-P3 layers/temporal.py):
+linear-candidate GRUs (:class:`stp3.models.layers.LinearConvGRU`), pathway b's warm-up starting from
+h = x_1 and reading x_1 .. x_{t-1} (x_1 twice), a 3x3 decoder conv on pathway b's hidden state at each future
+step (b's input is the previous mixture, its hidden state its own), and a gate of an LN bottleneck block + 1x1
+conv. ``model.prediction.spatial_gru_blocks`` > 0 adds the reference's tail (models/future_prediction.py):
+ConvNeXt blocks on the future states, then spatial GRUs over all frames (past, present, future; each starting
+from the first frame) with a 1x1 output conv, each followed by ConvNeXt blocks, the last by an ASPP head.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import torch
 from torch import nn
 
 from stp3.config import Config
+from stp3.models.layers import ASPPHead, ConvNeXtBlock, LinearConvGRU, LNBottleneck
 
 
 class ConvGRUCell(nn.Module):
@@ -31,7 +40,7 @@ class ConvGRUCell(nn.Module):
 
 
 class DualPathwayPredictor(nn.Module):
-    """forward(history (B, R, C, X, Y), latent (B, L, X, Y), n_future) -> future states (B, F, C, X, Y).
+    """Ours. forward(history (B, R, C, X, Y), latent (B, L, X, Y), n_future) -> future states (B, F, C, X, Y).
 
     C = ``model.bev_channels``, L = ``model.distribution.latent_dim``.
     """
@@ -60,3 +69,91 @@ class DualPathwayPredictor(nn.Module):
         if not out:
             return history.new_zeros(history.shape[0], 0, *history.shape[2:])
         return torch.stack(out, 1)
+
+
+class ReferenceDualGRU(nn.Module):
+    """The reference's dual pathway. forward(history (B, R, C, X, Y), latent (B, L, X, Y), n_future) ->
+    future states (B, F, C, X, Y)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        c = cfg.model.bev_channels
+        self.gru_a = LinearConvGRU(cfg.model.distribution.latent_dim, c)
+        self.gru_b = LinearConvGRU(c, c)
+        self.decode_b = nn.Conv2d(c, c, 3, padding=1)
+        self.gate = nn.Sequential(LNBottleneck(2 * c, c), nn.Conv2d(c, 2, 1, bias=False))
+
+    def forward(self, history: torch.Tensor, latent: torch.Tensor, n_future: int) -> torch.Tensor:
+        """history (B, R, C, X, Y) (present = R-1), latent (B, L, X, Y) -> (B, n_future, C, X, Y)."""
+        R = history.shape[1]
+        h_b = history[:, 0]
+        for t in range(R - 1):  # warm-up over the past frames (x_1 is both the start and the first input)
+            h_b = self.gru_b(history[:, t], h_b)
+        a = b = history[:, -1]
+        out = []
+        for _ in range(n_future):  # the future is recursive by definition
+            a = self.gru_a(latent, a)
+            h_b = self.gru_b(b, h_b)
+            b = self.decode_b(h_b)
+            g = torch.softmax(self.gate(torch.cat([a, b], 1)), 1)
+            a = b = g[:, :1] * b + g[:, 1:] * a
+            out.append(a)
+        if not out:
+            return history.new_zeros(history.shape[0], 0, *history.shape[2:])
+        return torch.stack(out, 1)
+
+
+class SpatialGRU(nn.Module):
+    """A LinearConvGRU run over a sequence from a given state, each step's output a 1x1 conv of the state.
+    forward(x (B, S, C, X, Y), h (B, C, X, Y)) -> (B, S, C, X, Y)."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.cell = LinearConvGRU(c, c)
+        self.decode = nn.Conv2d(c, c, 1, bias=False)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        out = []
+        for t in range(x.shape[1]):  # a recurrence over the frames
+            h = self.cell(x[:, t], h)
+            out.append(self.decode(h))
+        return torch.stack(out, 1)
+
+
+def _per_frame(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Apply a 2-D module to every frame: x (B, S, C, X, Y) -> (B, S, C', X, Y)."""
+    y = module(x.flatten(0, 1))
+    return y.view(*x.shape[:2], *y.shape[1:])
+
+
+class PredictionTail(nn.Module):
+    """The reference's refinement after the dual pathway (``model.prediction.spatial_gru_blocks`` = n > 0).
+
+    forward(history (B, R, C, X, Y), future (B, F, C, X, Y)) -> all states (B, R + F, C, X, Y): ConvNeXt blocks
+    on the future states; then n spatial GRUs over all frames, each starting from the first frame of the
+    concatenation, each followed by ConvNeXt blocks (the last by an ASPP head, hidden 128).
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        pcfg = cfg.model.prediction
+        c = cfg.model.bev_channels
+        n = pcfg.spatial_gru_blocks
+        self.future_blocks = nn.Sequential(*[ConvNeXtBlock(c) for _ in range(pcfg.res_layers)])
+        self.spatial_grus = nn.ModuleList([SpatialGRU(c) for _ in range(n)])
+        self.spatial_blocks = nn.ModuleList(
+            [nn.Sequential(*[ConvNeXtBlock(c) for _ in range(pcfg.res_layers)]) for _ in range(n - 1)] +
+            [ASPPHead(c, c, 128)])
+
+    def forward(self, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+        """history (B, R, C, X, Y), future (B, F, C, X, Y) -> (B, R + F, C, X, Y)."""
+        x = torch.cat([history, _per_frame(self.future_blocks, future)], 1)
+        h0 = x[:, 0]
+        for gru, block in zip(self.spatial_grus, self.spatial_blocks):
+            x = _per_frame(block, gru(x, h0))
+        return x
+
+
+def build_predictor(cfg: Config) -> nn.Module:
+    """The configured dual pathway (``model.prediction.dual_gru``)."""
+    return ReferenceDualGRU(cfg) if cfg.model.prediction.dual_gru == "reference" else DualPathwayPredictor(cfg)

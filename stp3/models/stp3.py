@@ -50,7 +50,7 @@ from stp3.models.decoder import Decoder
 from stp3.models.distributions import build_distribution
 from stp3.models.encoder import Encoder
 from stp3.models.lift import lift_splat, make_frustum
-from stp3.models.prediction import DualPathwayPredictor
+from stp3.models.prediction import PredictionTail, build_predictor
 from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
 
 log = logging.getLogger(__name__)
@@ -78,23 +78,37 @@ class STP3(nn.Module):
         self.encoder = Encoder(cfg)
         self.temporal = TemporalModel(cfg)
         self.distribution = build_distribution(cfg)
-        self.predictor = DualPathwayPredictor(cfg)
+        self.predictor = build_predictor(cfg)
+        # the reference's spatial-GRU refinement of all frames (model.prediction.spatial_gru_blocks > 0)
+        self.prediction_tail = PredictionTail(cfg) if cfg.model.prediction.spatial_gru_blocks > 0 else None
         self.decoder = Decoder(cfg)
         # the frustum depends on the config only: a buffer, but not in checkpoints
         self.register_buffer("frustum", make_frustum(cfg), persistent=False)
         if self.n_future == 0:
-            for p in list(self.distribution.parameters()) + list(self.predictor.parameters()):
+            for p in self.prediction_parameters():
                 p.requires_grad_(False)
         self.planner = None
         if stage == "planning":
             from stp3.models.planning import Planner
 
+            needed = ["segmentation", "hdmap", "costvolume"] + (["pedestrian"] if cfg.semantic.use_pedestrian else [])
+            lacking = [h for h in needed if h not in cfg.model.decoder.heads]
+            if lacking:
+                raise UserError(f"config key 'model.decoder.heads': the planning stage needs the heads {lacking}")
             self.planner = Planner(cfg)
             layers = cfg.data.hdmap_layers
             for name in ("drivable_area", "lane_divider"):
                 if name not in layers:
                     log.warning("hdmap layer '%s' is not in data.hdmap_layers: the planner gets zeros for it", name)
             self.front_camera = cfg.image.cameras.index(cfg.planning.front_camera)
+        for m in self.modules():  # after every module is built, the planner's included (as the reference does)
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.momentum = cfg.model.bn_momentum
+
+    def prediction_parameters(self) -> list[nn.Parameter]:
+        """Parameters used only when future frames are predicted (frozen in stage perception)."""
+        mods = [self.distribution, self.predictor] + ([self.prediction_tail] if self.prediction_tail else [])
+        return [p for m in mods for p in m.parameters()]
 
     # ------------------------------------------------------------------------------------------------ parts
 
@@ -124,10 +138,12 @@ class STP3(nn.Module):
         feat = feat.view(B, R, N, *feat.shape[1:])
         depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
         # geometry (no parameters) + pooling in one call: the points' cells are computed inside, never kept
-        bev = lift_splat(feat, depth_logits.softmax(3), self.frustum, batch["intrinsics"].float(),
-                         batch["extrinsics"].float(), batch["future_egomotion"].float(), self.cfg)
-        x = accumulate(bev, self.cfg.model.temporal.accumulation_alpha)
-        ego6 = past_egomotion_channels(batch["future_egomotion"].float(), R)
+        geo = torch.float64 if self.cfg.lift.geometry_dtype == "float64" else torch.float32
+        bev = lift_splat(feat, depth_logits.softmax(3), self.frustum, batch["intrinsics"].to(geo),
+                         batch["extrinsics"].to(geo), batch["future_egomotion"].to(geo), self.cfg)
+        tcfg = self.cfg.model.temporal
+        x = accumulate(bev, tcfg.accumulation_alpha, tcfg.accumulation)
+        ego6 = past_egomotion_channels(batch["future_egomotion"].to(geo), R, tcfg.egomotion_euler).float()
         return self.temporal(x, ego6), feat, depth_logits
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -140,7 +156,10 @@ class STP3(nn.Module):
             latent, params = self.distribution(states[:, -1])
             out.update(params)
             future = self.predictor(states, latent, self.n_future)
-            states = torch.cat([states, future], 1)
+            if self.prediction_tail is not None:
+                states = self.prediction_tail(states, future)
+            else:
+                states = torch.cat([states, future], 1)
         out.update(self.decoder(states, R - 1))
         out["depth"] = depth_logits
         if self.planner is not None:
