@@ -15,6 +15,17 @@ Tables (medians of several runs; --quick: fewer runs):
    geometry (frustum to the present ego frame, cell indices), the depth softmax and the (B, R, C, X, Y) output;
    the backward receives a precomputed upstream gradient of the BEV's shape. --pooling-only: table 2 only.
 
+3. With ``--reference-repo DIR`` (a checkout of OpenDriveLab/ST-P3; ``--reference-deps`` its extra packages,
+   default $STP3_REFERENCE_DEPS), instead: ours against the reference network, one table. Both networks come from
+   the reference's nuScenes Planning.yml (ours: its translation onto ``--reference-config``, default
+   paper-reference, as ``stp3 import-checkpoint`` makes it; stage prediction with its 6 future frames, i.e. the
+   reference's STP3.forward without the planner), random weights, batch 1, ``--size paper`` (224x480, 200x200;
+   default) or ``small`` (benchmarks/parity.py's small size). Every measurement is a fresh process (ours with
+   this repository, the reference with PYTHONPATH=DEPS:DIR) that builds the network, runs once to warm up, then
+   once timed; peak = that process's ru_maxrss (everything it ever held: weights, activations, the warm-up).
+   Rounds interleave ours and the reference (forward, then forward + backward); medians over ``--rounds``.
+   The reference at paper size peaks at ~22 GB for forward + backward: run it on a quiet machine.
+
 Times: medians after warm-up runs (oneDNN builds its kernels over the first calls), in a fresh subprocess.
 Peak memory: in another fresh subprocess (inputs and model built, one warm-up run); during one more run a thread
 samples the resident set size (/proc/self/statm) every 0.5 ms; peak = maximum sampled RSS minus
@@ -29,10 +40,14 @@ import json
 import math
 import multiprocessing as mp
 import os
+import resource
 import statistics
+import subprocess
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -198,13 +213,171 @@ def _fmt_mb(b: int) -> str:
     return f"{b / 2**20:,.0f}"
 
 
+# ------------------------------------------------------------------------------------ ours vs the reference
+
+def _child_measure(fn) -> dict:
+    """Warm-up call, timed call, then this process's peak RSS (ru_maxrss, KiB on Linux)."""
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    dt = time.perf_counter() - t0
+    return {"time_s": dt, "peak_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+
+
+def _grad_sum(outputs) -> torch.Tensor:
+    return sum(v.float().mean() for v in outputs.values() if isinstance(v, torch.Tensor) and v.requires_grad)
+
+
+def _ours_job(work: Path, config: str, backward: bool) -> dict:
+    """In a fresh process with this repository: our network of the translated reference config."""
+    from stp3.compat.official import translate_config
+    from stp3.models import STP3
+
+    hp = json.loads((work / "reference_config.json").read_text())
+    cfg, _, _ = translate_config(hp, config)
+    torch.manual_seed(0)
+    model = STP3(cfg, "prediction")  # 6 future frames of the planning config; the reference's forward has no planner
+    batch = torch.load(work / "batch_ours.pt", weights_only=True)
+
+    def fwd():
+        model.eval()
+        with torch.no_grad():
+            model(batch)
+
+    def fwd_bwd():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        _grad_sum(model(batch)).backward()
+
+    return _child_measure(fwd_bwd if backward else fwd)
+
+
+def _reference_job(work: Path, repo: Path, size: str, backward: bool) -> dict:
+    """In a fresh process with the reference's ``stp3`` on the path: its STP3 of Planning.yml at ``size``."""
+    import argparse as ap
+
+    import numpy as np
+
+    if not hasattr(np, "int"):  # its encoder calls np.int (removed in numpy 1.24)
+        np.int = int
+    from efficientnet_pytorch import EfficientNet
+
+    EfficientNet.from_pretrained = classmethod(lambda cls, name, **kw: cls.from_name(name))  # no download
+    from parity import COMMON, SIZES, _yacs_pairs
+
+    from stp3.config import get_cfg
+    from stp3.models.stp3 import STP3
+
+    cfg = get_cfg(ap.Namespace(config_file=str(repo / "stp3/configs/nuscenes/Planning.yml"), opts=[]))
+    cfg.merge_from_list(_yacs_pairs(SIZES[size] + COMMON))
+    torch.manual_seed(0)
+    model = STP3(cfg)
+    b = torch.load(work / "batch_reference.pt", weights_only=True)
+    args = (b["image"], b["intrinsics"], b["extrinsics"], b["future_egomotion"])
+
+    def fwd():
+        model.eval()
+        with torch.no_grad():
+            model(*args)
+
+    def fwd_bwd():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        _grad_sum(model(*args)).backward()
+
+    return _child_measure(fwd_bwd if backward else fwd)
+
+
+def _run_child(argv: list[str], pythonpath: str, threads: int, timeout: float = 3600) -> dict:
+    env = dict(os.environ, PYTHONPATH=pythonpath, OMP_NUM_THREADS=str(threads), STP3_BENCH_THREADS=str(threads))
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark child {' '.join(argv)} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def reference_table(repo: str, deps: str, size: str, config: str, threads: int, rounds: int) -> dict:
+    """Ours vs the reference network (docstring item 3); prints one table, returns the medians."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import parity
+
+    repo_p = Path(repo).resolve()
+    ours_path = str(Path(__file__).resolve().parent.parent)
+    ref_path = os.pathsep.join(p for p in (deps, str(repo_p)) if p)
+    with tempfile.TemporaryDirectory(prefix="stp3_bench_ref_") as tmp:
+        work = Path(tmp)
+        from stp3.compat.official import translate_config
+
+        hp = parity._probe_reference_config(repo_p, deps, size, work, timeout=600)
+        cfg, _, _ = translate_config(hp, config)
+        batch = parity.make_batch(cfg, cfg.planning.n_samples, B=1, seed=0)
+        torch.save({k: batch[k] for k in ("image", "intrinsics", "extrinsics", "future_egomotion")},
+                   work / "batch_ours.pt")
+        torch.save(parity.reference_batch(batch, cfg), work / "batch_reference.pt")
+        samples: dict = {(side, kind): [] for side in ("ours", "reference") for kind in ("forward", "fwd_bwd")}
+        for r in range(rounds):
+            for kind in ("forward", "fwd_bwd"):
+                bwd = ["--backward"] if kind == "fwd_bwd" else []
+                samples[("ours", kind)].append(_run_child(
+                    ["--_ours-job", "--work", str(work), "--reference-config", config, *bwd], ours_path, threads))
+                samples[("reference", kind)].append(_run_child(
+                    ["--_reference-job", "--work", str(work), "--reference-repo", str(repo_p), "--size", size,
+                     *bwd], ref_path, threads))
+                print(f"  round {r + 1}/{rounds} {kind}: ours {samples[('ours', kind)][-1]['time_s']:.2f} s, "
+                      f"reference {samples[('reference', kind)][-1]['time_s']:.2f} s", file=sys.stderr)
+    med = {f"{side}/{kind}": {m: statistics.median(x[m] for x in v) for m in ("time_s", "peak_bytes")}
+           for (side, kind), v in samples.items()}
+    H, W = cfg.image.final_dim
+    X, Y = cfg.bev_size
+    print(f"| network ({size}: {H}x{W}, {X}x{Y} BEV, batch 1, {threads} threads, median of {rounds}) | forward s | "
+          "forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
+    print("|---|---|---|---|---|")
+    for side, label in (("ours", f"ours ({config}, stage prediction)"), ("reference", "reference (OpenDriveLab/ST-P3)")):
+        f, fb = med[f"{side}/forward"], med[f"{side}/fwd_bwd"]
+        print(f"| {label} | {f['time_s']:.2f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.2f} | "
+              f"{_fmt_mb(fb['peak_bytes'])} |")
+
+    def ratio(key, m):
+        return med[f"ours/{key}"][m] / med[f"reference/{key}"][m]
+
+    print(f"| ours / reference | {ratio('forward', 'time_s'):.2f}x | {ratio('forward', 'peak_bytes'):.2f}x | "
+          f"{ratio('fwd_bwd', 'time_s'):.2f}x | {ratio('fwd_bwd', 'peak_bytes'):.2f}x |")
+    return {"size": size, "threads": threads, "rounds": rounds, "config": config, "medians": med,
+            "samples": {f"{s}/{k}": v for (s, k), v in samples.items()}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer runs (1 for paper-size models)")
     ap.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1))
     ap.add_argument("--json", help="also write the results to this JSON file")
     ap.add_argument("--pooling-only", action="store_true", help="only the lift + BEV pooling table")
+    ap.add_argument("--reference-repo", help="checkout of OpenDriveLab/ST-P3: the ours-vs-reference table only")
+    ap.add_argument("--reference-deps", default=os.environ.get("STP3_REFERENCE_DEPS", ""),
+                    help="the reference's extra packages (default: $STP3_REFERENCE_DEPS)")
+    ap.add_argument("--reference-config", default="paper-reference", help="our preset the reference config maps onto")
+    ap.add_argument("--size", choices=["small", "paper"], default="paper", help="size of the reference table")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the reference table")
+    ap.add_argument("--work", help=argparse.SUPPRESS)
+    ap.add_argument("--backward", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--_ours-job", dest="ours_job", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--_reference-job", dest="reference_job", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.ours_job or args.reference_job:  # a child of the reference table: one JSON line on stdout
+        torch.set_num_threads(int(os.environ.get("STP3_BENCH_THREADS", "2")))
+        res = (_ours_job(Path(args.work), args.reference_config, args.backward) if args.ours_job else
+               _reference_job(Path(args.work), Path(args.reference_repo), args.size, args.backward))
+        print(json.dumps(res))
+        return 0
+    if args.reference_repo:
+        print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        res = reference_table(args.reference_repo, args.reference_deps, args.size, args.reference_config,
+                              args.threads, 1 if args.quick else args.rounds)
+        print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
+        return 0
     os.environ["STP3_BENCH_THREADS"] = str(args.threads)  # read by the spawned workers
     runs_small, runs_big = (3, 1) if args.quick else (7, 2)
     results = {"threads": args.threads, "torch": torch.__version__, "model": [], "pool": []}

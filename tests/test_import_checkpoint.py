@@ -240,6 +240,7 @@ def test_planning_config_translates_to_ours():
                                        "instance_flow", "costvolume"]
     assert cfg.data.hdmap_layers == ["lane_divider", "drivable_area"] and cfg.optim.amp is True
     assert cfg.depth.enabled is False  # LIFT.GT_DEPTH false: no depth supervision
+    assert cfg.model.encoder.pretrained is False  # the checkpoint brings the weights: no ImageNet download
     assert "DATASET.DATAROOT" in ignored and "GPUS" in ignored and "SEMANTIC_SEG.HDMAP.WEIGHTS" in ignored
 
 
@@ -305,4 +306,96 @@ def test_other_architectures_exit_cleanly(tmp_path, capsys, name, hp):
     assert run_cli("import-checkpoint", "--official", src, "--out", out) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and ("DATASET.NAME" in err[0] if name == "carla" else "not an ST-P3" in err[0])
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+
+# paper-reference at the synthetic cache's sizes (the tiny preset's grid, images and depth bins); only keys the
+# reference config carries, so the import rebuilds this config from the reference file alone
+SMALL = ["bev.x_bound=[-32.0,32.0,1.0]", "bev.y_bound=[-32.0,32.0,1.0]", "image.final_dim=[64,128]",
+         "image.resize_scale=0.0", "image.top_crop=-1", "lift.d_bound=[2.0,34.0,2.0]",
+         "model.encoder.name=efficientnet_b0", "model.encoder.pretrained=false",
+         # the reference refiner's hidden state: 8 channels x (1 x 2) cells of the 8x16 front features
+         "planning.gru_hidden=16", "planning.n_samples=60"]
+
+
+@pytest.fixture(scope="module")
+def reference_file(tmp_path_factory):
+    """A checkpoint laid out as the reference writes it, made from our own paper-reference network (random
+    weights) through the tensor table: (path, our model, config)."""
+    from stp3.config import load_config, preset_names
+    from stp3.training import build_model
+
+    if "paper-reference" not in preset_names():
+        pytest.skip("no paper-reference preset yet (the NET helper's network options)")
+    mapping = pytest.importorskip("stp3.compat.mapping", reason="stp3.compat.mapping (tensor table) not there yet")
+    from stp3.compat.official import config_to_reference
+
+    cfg = load_config("paper-reference", SMALL)
+    torch.manual_seed(0)
+    model = build_model(cfg, "planning").eval()
+    with torch.no_grad():  # no BatchNorm left at its identity init, or a swapped one would pass unnoticed
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.running_mean.normal_(0, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+                if m.affine:
+                    m.weight.uniform_(0.5, 1.5)
+                    m.bias.normal_(0, 0.1)
+    ref_state = mapping.ours_to_reference(model.state_dict(), cfg, "planning")
+    for name in ("segmentation_weight", "pedestrian_weight", "hdmap_weight", "planning_weight"):
+        ref_state[name] = torch.tensor(0.25)  # the reference trainer's loss weights live in its network too
+    path = tmp_path_factory.mktemp("reference") / "stp3_plan.ckpt"
+    with fake_class("pytorch_lightning.utilities.parsing.AttributeDict") as attr_dict, \
+            fake_class("pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint", object) as mc:
+        write_reference_checkpoint(path, ref_state, config_to_reference(cfg, "planning"), attr_dict, mc)
+    return path, model, cfg, ref_state
+
+
+def test_import_then_eval_and_predict(reference_file, synth_cache, tmp_path):
+    from stp3.training import checkpoint_config, load_checkpoint
+
+    src, model, cfg, _ = reference_file
+    out = tmp_path / "imported.pt"
+    assert run_cli("import-checkpoint", "--official", src, "--out", out) == 0
+    ck = load_checkpoint(out)  # weights_only: our format
+    assert ck["stage"] == "planning" and ck["imported_from"]["loss_weights"]["planning_weight"] == 0.25
+    own = model.state_dict()
+    assert set(ck["model"]) == set(own)
+    assert all(torch.equal(ck["model"][k], own[k]) for k in own)
+    got = checkpoint_config(ck, out)
+    assert got.image.final_dim == cfg.image.final_dim and got.bev.x_bound == cfg.bev.x_bound
+    assert got.model == cfg.model and got.planning.cell_cost == cfg.planning.cell_cost
+    cache = synth_cache.cache_dir
+    assert run_cli("eval", "--checkpoint", out, "--cache", cache, "--split", "val", "--out", tmp_path / "eval",
+                   "--no-progress", "--protocol", "all") == 0
+    report = (tmp_path / "eval" / "metrics.json").read_text()
+    assert '"stp3"' in report and '"uniad"' in report
+    assert run_cli("predict", "--checkpoint", out, "--cache", cache, "--scene", "scene-0103", "--out",
+                   tmp_path / "pred", "--no-progress") == 0
+    assert (tmp_path / "pred" / "predictions.json").is_file()
+
+
+@pytest.mark.parametrize("damage", ["missing", "extra", "grid"])
+def test_damaged_reference_files_exit_cleanly(reference_file, tmp_path, capsys, damage):
+    from stp3.compat.official import config_to_reference
+
+    _, _, cfg, ref_state = reference_file
+    state = dict(ref_state)
+    hp = config_to_reference(cfg, "planning")
+    if damage == "missing":
+        gone = sorted(k for k in state if k.startswith("decoder.segmentation_head."))[0]
+        del state[gone]
+    elif damage == "extra":
+        state["decoder.unknown_head.weight"] = torch.ones(2)
+    else:  # the config says another grid than the tensors were made for
+        hp["LIFT"]["X_BOUND"] = [-16.0, 16.0, 0.5]
+    src, out = tmp_path / "bad.ckpt", tmp_path / "out.pt"
+    write_reference_checkpoint(src, state, hp)
+    assert run_cli("import-checkpoint", "--official", src, "--out", out) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ")
+    if damage != "grid":
+        assert (gone if damage == "missing" else "decoder.unknown_head.weight") in err[0]
     assert not out.exists()

@@ -507,6 +507,11 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
     if not _bool(_get(hp, "PROBABILISTIC.ENABLED"), "PROBABILISTIC.ENABLED") and stage != "perception":
         raise OfficialCheckpointError("reference config 'PROBABILISTIC.ENABLED' is false: the network always "
                                       "samples its future from the present distribution")
+    # the weights come from the checkpoint: building the network must not fetch ImageNet weights first
+    if _has(data, "model.encoder.pretrained"):
+        data["model"]["encoder"]["pretrained"] = False
+    if _has(data, "model.encoder.weights"):
+        data["model"]["encoder"]["weights"] = ""
     if stage == "planning":  # the reference plans over its N_FUTURE_FRAMES
         data["planning"]["horizon"] = data["time"]["n_future"]
     handled = {k for k, _, _ in _TRANSLATED} | {k for k, _, _ in _FIXED} | {k for k, _ in _HEAD_SWITCHES} | \
@@ -595,10 +600,19 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _is_trainer_weight(name: str) -> bool:
+    """The reference's TrainingModule adds its learned loss weights to the network as top-level parameters
+    (segmentation_weight, pedestrian_weight, hdmap_weight, depths_weight, centerness_weight, offset_weight,
+    flow_weight, planning_weight): they belong to its loss, not to the network."""
+    return "." not in name and name.endswith("_weight")
+
+
 def network_state(ckpt: dict, source: str) -> dict[str, torch.Tensor]:
-    """The reference network's tensors: ``state_dict`` entries under ``model.``, prefix stripped."""
+    """The reference network's tensors: ``state_dict`` entries under ``model.``, prefix stripped, without the
+    trainer's loss weights."""
     state = ckpt["state_dict"]
-    net = {k[len("model."):]: v for k, v in state.items() if isinstance(k, str) and k.startswith("model.")}
+    net = {k[len("model."):]: v for k, v in state.items() if isinstance(k, str) and k.startswith("model.")
+           and not _is_trainer_weight(k[len("model."):])}
     if not net:
         raise OfficialCheckpointError(f"{source}: its state_dict has no tensor under 'model.' (e.g. "
                                       f"'{next(iter(state), '')}'); not a checkpoint of the reference's "
@@ -621,17 +635,23 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
     from stp3.training import build_model, load_model_state
 
     try:
-        state = reference_to_ours(ref_state, cfg)
-    except UserError:
-        raise
-    except (KeyError, ValueError, RuntimeError) as e:
-        msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        state = reference_to_ours(ref_state, cfg, stage)
+    except (UserError, KeyError, ValueError, RuntimeError) as e:
+        msg = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
         raise OfficialCheckpointError(f"{source}: its tensors do not map onto this network ({msg})") from None
+    torch.manual_seed(0)  # the parts a perception checkpoint lacks (unused, frozen) get a reproducible init
     model = build_model(cfg, stage)
+    # perception: the reference has no distribution / predictor; ours has them, frozen and unused
+    unused = ("distribution.", "predictor.") if stage == "perception" else ()
     try:
-        load_model_state(model, state, strict=True, source=source)
+        missing, _ = load_model_state(model, state, strict=not unused, source=source)
     except UserError as e:
         raise OfficialCheckpointError(f"{e} (tensors of the reference mapped by stp3.compat.mapping)") from None
+    if unused:
+        bad = [k for k in missing if not k.startswith(unused)] + [k for k in state if k not in model.state_dict()]
+        if bad:
+            raise OfficialCheckpointError(f"{source}: tensor '{bad[0]}' of this network is not set by the "
+                                          f"reference's ({len(bad)} such)")
     return {
         "model": {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()},
         "config": config_to_dict(cfg),
@@ -643,6 +663,10 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
             "pytorch_lightning_version": str(ckpt.get("pytorch-lightning_version", "")),
             "ignored_keys": ignored,
             "base_config": base,
+            # the reference trainer's learned loss weights, for the record (our loss has its own)
+            "loss_weights": {k[len("model."):]: float(v) for k, v in ckpt["state_dict"].items()
+                             if isinstance(k, str) and k.startswith("model.") and _is_trainer_weight(k[6:])
+                             and isinstance(v, torch.Tensor) and v.numel() == 1},
         },
     }
 
