@@ -150,7 +150,9 @@ def test_gradients_reach_every_trainable_parameter(stage):
 
 @pytest.mark.skipif(not _planner_available(), reason="planner not available")
 def test_planning_stage_shapes_gradients_and_loss_terms():
-    cfg = load_config("tiny")
+    # the area cost reads the cost volume over the whole footprint: every batch gives it a gradient (the default
+    # cells cost reads one cell per step, clipped to [0, 1], so a random batch may not; see test_planning_planner)
+    cfg = load_config("tiny", ["planning.cost_style=area"])
     torch.manual_seed(0)
     model = STP3(cfg, "planning").train()
     loss_fn = STP3Loss(cfg, "planning")
@@ -226,11 +228,15 @@ def test_paper_forward_batch_1():
     assert out["depth"].shape[-2:] == (28, 60) and out["segmentation"].shape[-2:] == (200, 200)
 
 
-@pytest.mark.parametrize("detach", [True, False])
-def test_planning_margin_reaches_perception_heads_only_when_not_detached(detach):
+@pytest.mark.parametrize("detach,source", [(True, "predicted"), (False, "predicted"), (False, "gt")])
+def test_planning_margin_reaches_perception_heads_only_when_not_detached(detach, source):
     # the margin loss alone: with planning.detach_perception the segmentation / map heads get no gradient from it
-    # (the prior-knowledge costs read them as fixed inputs), the learned cost volume always does
-    cfg = load_config("tiny", [f"planning.detach_perception={str(detach).lower()}"])
+    # (the prior-knowledge costs read them as fixed inputs), the learned cost volume always does; with
+    # planning.train_costs_from=gt (the default) the costs read the labels, so the heads get none either
+    # (area cost: it reads the soft maps everywhere under the footprint; the cells cost thresholds them)
+    cfg = load_config("tiny", [f"planning.detach_perception={str(detach).lower()}",
+                               f"planning.train_costs_from={source}", "planning.cost_style=area"])
+    detach = detach or source == "gt"
     torch.manual_seed(0)
     model = STP3(cfg, "planning").train()
     batch = make_batch(cfg, "planning", B=1)

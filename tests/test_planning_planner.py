@@ -14,9 +14,10 @@ from stp3.models.planning import Planner, planning_loss
 from stp3.models.planning.refine import refined_yaw
 
 
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config("tiny")
+@pytest.fixture(scope="module", params=["cells", "area"])
+def cfg(request):
+    # both cost formulations: cells (the reference's, the default) and area (the continuous one)
+    return load_config("tiny", [f"planning.cost_style={request.param}"])
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ Public interface (others code against it)::
     from stp3.models.planning import Planner, planning_loss, sample_trajectories, TrajectoryCost
 
 ``Planner(cfg)`` (nn.Module). ``forward(occupancy, drivable, lane_divider, cost_volume, speed, curvature, command,
-front_feature, gt_trajectory=None, gt_mask=None) -> dict``. Inputs, all in the present ego frame (DESIGN.md:
+front_feature, gt_trajectory=None, gt_mask=None, candidates=None, target_point=None) -> dict``. Inputs, all in the present ego frame (DESIGN.md:
 x forward, y left, BEV axis -2 = x, axis -1 = y, cell i = floor((x - x_min) / res)), T = cfg.planning.horizon,
 (X, Y) = cfg.bev_size:
 
@@ -14,10 +14,13 @@ occupancy       (B, T, X, Y)        occupancy probability in [0, 1] (vehicles or
                                     1..T (frame t scores step t)
 drivable        (B, X, Y)           drivable-area probability in [0, 1]
 lane_divider    (B, X, Y)           lane-divider probability in [0, 1]
-cost_volume     (B, T, X, Y)        learned cost (raw head output; clipped to [0, cost.learned_clip] here)
+cost_volume     (B, T, X, Y)        learned cost (raw head output; clipped by the cost formulation)
 speed           (B,)                m/s; curvature (B,) 1/m, left positive
 command         (B,) long           LEFT 0 / FORWARD 1 / RIGHT 2 (stp3.geometry)
 front_feature   (B, C, H_e, W_e)    encoder features of the front camera, C = cfg.model.encoder.out_channels
+candidates      (B, N, T, 3)        optional given set (N = n_samples) instead of sampling; its thirds are the
+                                    LEFT / FORWARD / RIGHT groups (the reference's grouping)
+target_point    (B, 2)              optional target (m): the cells style's progress term and the GRU's input
 gt_trajectory   (B, T, 3)           expert (x, y, yaw), optional; gt_mask (B, T) bool valid steps
 ==============  ==================  ==========================================================================
 
@@ -36,19 +39,29 @@ expert_cost          (B,)          with gt_trajectory: f of the expert over its 
 expert_cost_steps    (B, T)        with gt_trajectory: the expert's total cost per step
 ===================  ============  ===================================================================
 
-``planning_loss(outputs, gt_trajectory, gt_mask) -> {'planning_margin', 'planning_l1'}`` (scalars, mean over
-the batch): max over samples of relu(f(expert) - f(tau) + L1(expert, tau)) over valid steps, and smooth L1
-between the refined trajectory and the expert over valid steps.
+Also cost_trajectory (B, K) (per-trajectory terms: comfort, progress of the cells style; 0 for area),
+cost_step_terms {term: (B, K, T)}, and with gt_trajectory expert_cost_trajectory (B,), expert_step_terms. The
+expert is scored held at its last valid pose after its scene ends (hold_last_valid).
+
+``planning_loss(outputs, gt_trajectory, gt_mask, weights, formulation) -> {'planning_margin', 'planning_l1'}``
+(scalars, mean over the batch): toolkit: max over samples of relu(f(expert) - f(tau) + L1(expert, tau)) over
+valid steps, and the (x, y)-weighted smooth L1 between the refined trajectory and the expert; reference: the
+reference's formulation (loss.py).
 
 ``sample_trajectories(speed, curvature, cfg, generator=None, params=None) -> (trajectories (B, 3, K, T, 3),
 valid (B, 3, K))``: the trajectory set of every command group (see sampler.py).
 
-``TrajectoryCost(cfg)(trajectories (B, K, T, 3), occupancy, drivable, lane_divider, cost_volume, speed)
--> {term: (B, K, T)}``: every weighted term per step (see cost.py for definitions and signs).
+``build_cost(cfg)``: ``CellCost`` (``planning.cost_style: cells``, the reference's cell counts, cells.py; the
+default) or ``TrajectoryCost`` (``area``, cost.py); both ``(trajectories (B, K, T, 3), occupancy, drivable,
+lane_divider, cost_volume, speed, target=None) -> {term: (B, K, T) for .step_terms, (B, K) for
+.trajectory_terms}``. ``sample_reference_trajectories`` / ``ReferenceRefiner``: the reference's sampler and
+refiner (``planning.sampler`` / ``planning.refiner: reference``); stp3.models.planning.inputs: what the costs
+read in training (``planning.train_costs_from``).
 
 Decisions: the sampled set is a deterministic function of (speed, curvature) for a given cfg.planning.seed (the
-random draws are fixed at construction); costs use fixed CostWeights, not learned weights (the learned part is the
-cost volume); the GRU's target point is the selected trajectory's last point in training and evaluation alike;
+random draws are fixed at construction, for the reference sampler too); costs use fixed weights, not learned
+weights (the learned part is the cost volume); the GRU's target point is the selected trajectory's last point in
+training and evaluation alike (``planning.target_point: selected_end``);
 the refined yaw is the selected yaw rotated by the GRU's change of each step's direction. The expert is only
 scored (expert_cost), never used for selection or refinement, so gt_trajectory may be passed in evaluation too.
 """
