@@ -556,8 +556,19 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+def _legacy_planning(data: dict[str, Any]) -> dict[str, Any]:
+    """Configs saved before ``planning.cost_style`` existed (checkpoints, run folders) keep the planner they were
+    trained with: the area cost, predicted costs in training, an unweighted smooth L1."""
+    pc = data.get("planning")
+    if isinstance(pc, dict) and "cost" in pc and "cost_style" not in pc:
+        data = copy.deepcopy(data)
+        data["planning"].update(cost_style="area", train_costs_from="predicted", loss_weights=[1.0, 1.0])
+    return data
+
+
 def config_from_dict(data: dict[str, Any]) -> Config:
     """Inverse of :func:`config_to_dict`, validated like a file."""
+    data = _legacy_planning(data)
     try:
         cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(copy.deepcopy(data))))
     except OmegaConfBaseException as e:

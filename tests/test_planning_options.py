@@ -164,3 +164,15 @@ def test_paper_and_paper_reference_presets():
     assert rc.lambda_cells_as_metres and rc.reference_box_lookup and rc.reference_point_lookup and rc.reference_target
     assert (ref.planning.sampler, ref.planning.refiner, rc.box_offset) == ("reference", "reference", 0.5)
     assert math.isclose(ref.planning.gru_hidden, 256)
+
+
+def test_configs_saved_before_the_cost_styles_keep_their_planner():
+    from stp3.config import config_from_dict, config_to_dict
+
+    data = config_to_dict(load_config("tiny"))
+    for key in ("cost_style", "cell_cost", "train_costs_from", "loss_weights", "sampler", "refiner"):
+        del data["planning"][key]
+    old = config_from_dict(data)
+    assert (old.planning.cost_style, old.planning.train_costs_from, old.planning.loss_weights) == (
+        "area", "predicted", [1.0, 1.0])
+    assert config_from_dict(config_to_dict(load_config("tiny"))).planning.cost_style == "cells"
