@@ -110,8 +110,9 @@ def _load_weights_file(path: str, net: nn.Module, name: str) -> None:
     if any(k.startswith("_blocks.") for k in state):
         state = efficientnet_pytorch_to_torchvision(state, net)
     missing, unexpected = net.load_state_dict(state, strict=False)
-    # the classifier is not used; anything else missing means another architecture
-    missing = [k for k in missing if not k.startswith("classifier")]
+    # only the stages the encoder keeps (up to stride 16) must be there; anything else means another architecture
+    kept = tuple(f"features.{s}." for s in range(_STRIDE16_STAGE + 1))
+    missing = [k for k in missing if k.startswith(kept)]
     unexpected = [k for k in unexpected if not k.startswith("classifier")]
     if missing or unexpected:
         what = missing[:3] if missing else unexpected[:3]

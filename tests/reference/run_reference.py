@@ -5,19 +5,23 @@ package is also called ``stp3``: it must never share a process with ours). It
 
 1. builds the reference ``stp3.models.stp3.STP3`` from its own config (``stp3/config.py``) with the sizes of a
    JSON spec, random weights (efficientnet_pytorch's ``from_pretrained`` is replaced by ``from_name``: no
-   download; BN / LayerNorm affine parameters, running statistics and ConvNeXt layer scales are drawn at random so
-   that no block is an identity by its init),
+   download; BN / LayerNorm affine parameters and ConvNeXt layer scales are drawn at random so that no block is an
+   identity by its init, and the BN running statistics are those of the batch itself, so that activations keep
+   their scale through the network),
 2. draws a batch: uint8 images (normalised as its dataset does), a 6-camera rig with per-frame jitter, and 6-DoF
    egomotion vectors with turns (plus the 4x4 matrices its ``pose_vec2mat`` makes of them, for our side),
-3. runs it in eval mode twice: as built (float32) and converted to float64 (the float64 run is the precise value
-   of the same function: the reference sums BEV points with a float32 cumulative sum, which alone is ~1e-5
-   relative off, and float32 rounding moves a few points across cell boundaries),
-4. saves ``{spec, state_dict, inputs, outputs32, outputs64, intermediate64}`` (tensors and plain containers
-   only) with ``torch.save``.
+3. runs it in eval mode: "float32" as built; "geometry64": the network in float32, the points' geometry in
+   float64 (float32 rounding in a different order moves the odd point across a cell boundary, so the cells are
+   only comparable when both sides compute them precisely); "float64": all of it converted to float64 (the
+   precise value of the same function; its float32 cumulative-sum pooling alone is ~1e-6 relative off here),
+4. saves ``{spec, state_dict, inputs, outputs_<run>, intermediate_<run>}`` (tensors and plain containers only)
+   with ``torch.save``.
 
-Usage: ``python run_reference.py --spec '{...}' --out FILE``; spec keys: final_dim, x_bound, y_bound, z_bound,
+Usage: ``python run_reference.py --spec '{...}' --out FILE`` (or a JSON list of specs: one process, one file
+holding the list of results); spec keys: final_dim, x_bound, y_bound, z_bound,
 d_bound, receptive_field, n_future, encoder ('efficientnet-b4'), out_channels, latent_dim, method ('GAUSSIAN' |
-'BERNOULLI'), planning (bool: builds the cost-volume head and the planner), batch, seed.
+'BERNOULLI'), planning (bool: builds the cost-volume head and the planner), gru_state (its PLANNING.GRU_STATE_SIZE),
+batch, seed, runs (a subset of ["float32", "geometry64", "float64"], all by default).
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ def build_config(spec: dict):
     cfg.INSTANCE_SEG.ENABLED = True
     cfg.INSTANCE_FLOW.ENABLED = True
     cfg.PLANNING.ENABLED = bool(spec["planning"])
+    cfg.PLANNING.GRU_STATE_SIZE = spec.get("gru_state", 256)
     return cfg
 
 
@@ -72,6 +77,23 @@ def randomize(model: nn.Module, gen: torch.Generator) -> None:
                 m.bias.copy_(0.1 * torch.randn(m.bias.shape, generator=gen))
             if isinstance(m, Block) and m.gamma is not None:
                 m.gamma.copy_(0.5 + 0.5 * torch.rand(m.gamma.shape, generator=gen))
+
+
+def calibrate_batchnorm(model: nn.Module, inputs: dict) -> None:
+    """Running statistics of every BN := the statistics of its input on this batch (one training-mode pass), so
+    that random weights keep unit-scale activations through the whole network (with drawn statistics the
+    signal fades in the deep trunk and the outputs barely depend on the images)."""
+    bns = [m for m in model.modules() if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d))]
+    momentum = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average: exactly this batch's statistics
+    model.train()
+    with torch.no_grad():
+        model(inputs["image_norm"], inputs["intrinsics"], inputs["extrinsics"], inputs["egomotion_vec"])
+    for m, mom in zip(bns, momentum):
+        m.momentum = mom
+    model.eval()
 
 
 def make_inputs(spec: dict, n_cams: int, gen: torch.Generator) -> dict:
@@ -117,8 +139,9 @@ def make_inputs(spec: dict, n_cams: int, gen: torch.Generator) -> dict:
             "egomotion_vec": vec, "egomotion_matrix": pose_vec2mat(vec.double())}
 
 
-def run(model: nn.Module, inputs: dict, dtype: torch.dtype) -> tuple[dict, dict]:
-    """One eval forward in ``dtype``; returns (outputs, intermediate tensors caught by hooks)."""
+def run(model: nn.Module, inputs: dict, dtype: torch.dtype, geometry64: bool = False) -> tuple[dict, dict]:
+    """One eval forward in ``dtype``; returns (outputs, intermediate tensors caught by hooks). ``geometry64``:
+    the points' geometry (frustum -> ego frame -> present frame -> cell) in float64, the network in ``dtype``."""
     inter: dict = {}
 
     def keep(name):
@@ -134,13 +157,24 @@ def run(model: nn.Module, inputs: dict, dtype: torch.dtype) -> tuple[dict, dict]
         handles.append(model.future_prediction.register_forward_hook(keep("future_prediction")))
         handles.append(model.future_prediction.dual_grus.register_forward_hook(keep("dual_gru")))
     projection = model.projection_to_birds_eye_view
+    get_geometry = model.get_geometry
 
-    def projection_kept(*args):
-        out = projection(*args)
+    def projection_kept(x, geometry, future_egomotion):
+        out = projection(x, geometry, future_egomotion.double() if geometry64 else future_egomotion)
         inter["bev"] = out
         return out
 
+    def geometry_double(intrinsics, extrinsics):
+        frustum = model.frustum.data
+        model.frustum.data = frustum.double()
+        try:
+            return get_geometry(intrinsics.double(), extrinsics.double())
+        finally:
+            model.frustum.data = frustum
+
     model.projection_to_birds_eye_view = projection_kept
+    if geometry64:
+        model.get_geometry = geometry_double
     default = torch.get_default_dtype()
     torch.set_default_dtype(dtype)  # the reference allocates its BEV buffers in the default dtype
     try:
@@ -150,6 +184,7 @@ def run(model: nn.Module, inputs: dict, dtype: torch.dtype) -> tuple[dict, dict]
     finally:
         torch.set_default_dtype(default)
         model.projection_to_birds_eye_view = projection
+        model.get_geometry = get_geometry
         for h in handles:
             h.remove()
     feat, depth = inter.pop("encoder")
@@ -160,10 +195,10 @@ def run(model: nn.Module, inputs: dict, dtype: torch.dtype) -> tuple[dict, dict]
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--spec", required=True, help="JSON object (see the module docstring)")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--spec", required=True, help="JSON object (see the module docstring) or a list of them")
+    ap.add_argument("--out", required=True, help="file: one result, or a list of results for a list of specs")
     args = ap.parse_args(argv)
-    spec = json.loads(args.spec)
+    specs = json.loads(args.spec)
 
     import efficientnet_pytorch
     import numpy as np
@@ -174,6 +209,13 @@ def main(argv=None) -> int:
     # random weights, no download: from_pretrained = from_name + a weight file, the same padding (native size)
     efficientnet_pytorch.EfficientNet.from_pretrained = classmethod(
         lambda cls, name, **kw: cls.from_name(name))
+    results = [run_case(s) for s in (specs if isinstance(specs, list) else [specs])]
+    torch.save(results if isinstance(specs, list) else results[0], args.out)
+    return 0
+
+
+def run_case(spec: dict) -> dict:
+    """Build, randomise and run the reference for one spec -> the saved result dict."""
     from stp3.models.stp3 import STP3 as ReferenceSTP3
 
     torch.manual_seed(spec["seed"])
@@ -181,15 +223,19 @@ def main(argv=None) -> int:
     model = ReferenceSTP3(cfg)
     gen = torch.Generator().manual_seed(spec["seed"] + 1)
     randomize(model, gen)
-    model.eval()
-    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     inputs = make_inputs(spec, len(cfg.IMAGE.NAMES), gen)
-    out32, _ = run(model, inputs, torch.float32)
-    model.double()
-    out64, inter64 = run(model, inputs, torch.float64)
-    torch.save({"spec": spec, "state_dict": state, "inputs": inputs, "outputs32": out32, "outputs64": out64,
-                "intermediate64": inter64}, args.out)
-    return 0
+    calibrate_batchnorm(model, inputs)
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    result = {"spec": spec, "state_dict": state, "inputs": inputs}
+    runs = spec.get("runs", ["float32", "geometry64", "float64"])
+    for name in ("float32", "geometry64", "float64"):  # float64 last: it converts the model
+        if name in runs:
+            if name == "float64":
+                model.double()
+            out, inter = run(model, inputs, torch.float64 if name == "float64" else torch.float32,
+                             geometry64=name == "geometry64")
+            result[f"outputs_{name}"], result[f"intermediate_{name}"] = out, inter
+    return result
 
 
 if __name__ == "__main__":
