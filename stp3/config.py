@@ -265,9 +265,10 @@ class PlanningConfig:
     front_camera: str = "CAM_FRONT"
     # cells: the reference's cell-count cost (planning.cell_cost); area: continuous areas (planning.cost)
     cost_style: str = "cells"
-    # what the hand-crafted costs read while training: gt (label occupancy of vehicles or pedestrians and the
-    # label map, as the reference trains) or predicted (the network's own outputs); evaluation always predicts
-    train_costs_from: str = "gt"
+    # what the hand-crafted costs read while training: predicted (the network's own outputs, as in evaluation)
+    # or gt (label occupancy of vehicles or pedestrians and the label map, as the reference trains; measured worse
+    # on the synthetic world, docs/reference/planner.md); evaluation always reads predictions
+    train_costs_from: str = "predicted"
     # predicted occupancy fed to the costs: probability (1 - (1 - p_veh)(1 - p_ped)) or binary (argmax of each
     # head, or-ed: the reference's evaluation)
     occupancy_input: str = "probability"

@@ -232,7 +232,7 @@ def test_paper_forward_batch_1():
 def test_planning_margin_reaches_perception_heads_only_when_not_detached(detach, source):
     # the margin loss alone: with planning.detach_perception the segmentation / map heads get no gradient from it
     # (the prior-knowledge costs read them as fixed inputs), the learned cost volume always does; with
-    # planning.train_costs_from=gt (the default) the costs read the labels, so the heads get none either
+    # planning.train_costs_from=gt (the reference's) the costs read the labels, so the heads get none either
     # (area cost: it reads the soft maps everywhere under the footprint; the cells cost thresholds them)
     cfg = load_config("tiny", [f"planning.detach_perception={str(detach).lower()}",
                                f"planning.train_costs_from={source}", "planning.cost_style=area"])

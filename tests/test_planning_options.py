@@ -83,13 +83,15 @@ def test_binary_occupancy_and_ground_truth_maps_in_training():
     ev = adjust_planner_inputs(soft, out, batch, cfg, training=False)
     assert ev["occupancy"].sum() == 2 and ev["occupancy"][0, 0, 3, 4] == 1 and ev["occupancy"][0, 1, 7, 7] == 1
     assert torch.equal(ev["drivable"], soft["drivable"])  # the map stays a probability (the costs threshold it)
-    tr = adjust_planner_inputs(soft, out, batch, cfg, training=True)  # train_costs_from: gt (paper)
+    gt = load_config("tiny", ["planning.occupancy_input=binary", "planning.train_costs_from=gt"])
+    tr = adjust_planner_inputs(soft, out, batch, gt, training=True)
     assert tr["occupancy"].sum() == 1 and tr["occupancy"][0, 2, 9, 9] == 1
     assert tr["drivable"].sum() == 5 * Y and tr["lane_divider"].sum() == 0
     assert tr["front_feature"].requires_grad
-    pred = load_config("tiny", ["planning.train_costs_from=predicted", "planning.detach_front_feature=true"])
+    pred = load_config("tiny", ["planning.detach_front_feature=true"])  # train_costs_from: predicted (paper)
     tr = adjust_planner_inputs(soft, out, batch, pred, training=True)
     assert torch.equal(tr["occupancy"], soft["occupancy"]) and not tr["front_feature"].requires_grad
+    assert torch.equal(adjust_planner_inputs(soft, out, batch, cfg, training=True)["occupancy"], ev["occupancy"])
 
 
 def test_reference_refiner_works_in_the_reference_axes():
@@ -154,7 +156,8 @@ def test_planning_map_covers_our_parameters_and_the_reference_names():
 
 def test_paper_and_paper_reference_presets():
     paper, ref = load_config("paper"), load_config("paper-reference")
-    assert paper.planning.cost_style == "cells" and paper.planning.train_costs_from == "gt"
+    assert paper.planning.cost_style == "cells" and paper.planning.train_costs_from == "predicted"
+    assert ref.planning.train_costs_from == "gt"
     assert paper.planning.loss_weights == [1.0, 10.0]
     c = paper.planning.cell_cost
     assert (c.lane, c.drivable, c.learned, c.term_cap, c.comfort_deadbands) == (10.0, 5.0, 100.0, 100.0,

@@ -1,8 +1,6 @@
 # The official ST-P3 (OpenDriveLab/ST-P3, configs/nuscenes/*.yml) as our modules compute it: every setting
 # below reproduces the reference, bugs included, so that its weights (stp3 import-checkpoint --official) give its
 # outputs. docs/reference.md lists each difference to `paper` (network rows: docs/reference/net.md).
-# NOTE from the planner helper (14:06 UTC): the NET helper created this file at 14:04 and I overwrote it by
-# mistake with only the planning block below; the network sections (model, lift, ...) must be added again.
 preset: paper-reference
 bev:
   x_bound: [-50.0, 50.0, 0.5]

@@ -30,7 +30,7 @@ planning:
   n_samples: 1800
   gru_hidden: 256
   cost_style: cells            # the reference's cell-count cost and weights (planning.cell_cost)
-  train_costs_from: gt         # label occupancy and map for the costs while training, as the reference
+  train_costs_from: predicted  # the costs read the network's outputs in training as in evaluation
   loss_weights: [1.0, 10.0]    # smooth L1 on (x longitudinal, y lateral)
 optim:
   lr: 2.0e-4
