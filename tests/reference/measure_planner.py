@@ -6,9 +6,9 @@
    with the ground-truth occupancy and map (zero cost volume) and we score its *selected* trajectory against the
    expert (L2, collisions; stp3 protocol), for the cost formulations ``area`` (the old default), ``cells`` (the
    new default) and ``cells`` with the reference's look-up bugs.
-2. Training: the planning stage trained from scratch for N steps with the old planning defaults, the new ones,
-   and the new ones with ``train_costs_from=predicted``; the refined trajectory on the val split (same steps,
-   same seed).
+2. Training: the planning stage trained from scratch for N steps with the old planning defaults, with the old
+   ones plus the new loss weights, with the new defaults and with the new ones plus ``train_costs_from=gt``; the
+   refined trajectory on the val split (same steps, same seed).
 Writes WORKDIR/planner_measure.json and prints a Markdown table.
 """
 
@@ -88,7 +88,7 @@ def trained(cache: Path, work: Path, name: str, overrides: list[str], steps: int
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("work", type=Path)
-    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--skip-training", action="store_true")
     ap.add_argument("--skip-costs", action="store_true")
     args = ap.parse_args()
@@ -105,9 +105,11 @@ def main():
     if not args.skip_training:
         res["training"] = {
             "old defaults": trained(cache, args.work, "old", OLD, args.steps),
+            "old + loss_weights [1, 10]": trained(cache, args.work, "old_w110",
+                                                  OLD[:2] + ["planning.loss_weights=[1.0,10.0]"], args.steps),
             "new defaults": trained(cache, args.work, "new", [], args.steps),
-            "new, train_costs_from=predicted": trained(cache, args.work, "new_pred",
-                                                       ["planning.train_costs_from=predicted"], args.steps),
+            "new + train_costs_from=gt": trained(cache, args.work, "new_gt", ["planning.train_costs_from=gt"],
+                                                 args.steps),
         }
     name = "planner_measure.json" if not (args.skip_costs or args.skip_training) else "planner_measure_part.json"
     (args.work / name).write_text(json.dumps(res, indent=1))
