@@ -6,9 +6,10 @@ The reference is built and run by tests/reference/run_reference.py in a subproce
 of OpenDriveLab/ST-P3) and, for its dependencies (efficientnet_pytorch, timm, fvcore, scikit-image),
 STP3_REFERENCE_DEPS (os.pathsep-separated paths put before it on PYTHONPATH).
 
-The truth is the reference's float64 run (its weights are float32 values): as built, in float32, its own outputs
-are up to ~3e-4 (relative) off that value here, mostly from its float32 cumulative-sum BEV pooling (1e-5 there)
-amplified by the random network; ours, in float32, stays within 1e-4 of it. Our point geometry is float64 in
+The truth is the reference run in float64 after its image encoder (the "mixed64" run; its weights are float32
+values; its encoder stays float32, where float32 and float64 agree to 2e-6 and float64 convolutions are slow): as
+built, in float32, its outputs are up to ~3e-4 (relative) off that value, mostly from its float32 cumulative-sum
+BEV pooling (1e-5 there) amplified by the random network; ours, in float32, stays within 1e-4 of it. Our point geometry is float64 in
 this test (lift.geometry_dtype=float64): two float32 computations in different orders can put the odd point on
 the other side of a cell boundary.
 """
@@ -39,14 +40,14 @@ pytestmark = pytest.mark.skipif(
 TOL = 1e-4  # max |ours - reference| / max |reference|, float32, eval mode
 BASE = {"x_bound": [-20.0, 20.0, 1.0], "y_bound": [-16.0, 16.0, 1.0], "z_bound": [-10.0, 10.0, 20.0],
         "d_bound": [2.0, 26.0, 2.0], "receptive_field": 3, "encoder": "efficientnet-b4", "out_channels": 64,
-        "latent_dim": 32, "runs": ["float32", "float64"]}
+        "latent_dim": 32, "runs": ["float32", "mixed64"]}
 CASES = {
     # 2 samples, 3 frames, 6 cameras, 4 future frames, the planner's tensors too (40 x 32 grid: odd sizes in the
     # distribution's strided blocks); gru_state: what planning.gru_hidden must be for the image size
     "prediction": {**BASE, "final_dim": [32, 64], "n_future": 4, "method": "GAUSSIAN", "planning": True,
                    "gru_state": 8, "batch": 2, "seed": 0},
-    "perception": {**BASE, "final_dim": [64, 128], "n_future": 0, "method": "GAUSSIAN", "planning": False,
-                   "gru_state": 16, "batch": 1, "seed": 1},
+    "perception": {**BASE, "final_dim": [32, 64], "n_future": 0, "method": "GAUSSIAN", "planning": False,
+                   "gru_state": 8, "batch": 1, "seed": 1},
     "bernoulli": {**BASE, "final_dim": [32, 64], "n_future": 2, "method": "BERNOULLI", "planning": False,
                   "gru_state": 8, "batch": 1, "seed": 2},
 }
@@ -110,7 +111,7 @@ def rel(ours: torch.Tensor, ref: torch.Tensor) -> float:
     return float((ours.float() - ref.float()).abs().max() / ref.float().abs().max().clamp_min(1e-12))
 
 
-def reference_outputs(result: dict, run: str = "float64") -> dict:
+def reference_outputs(result: dict, run: str = "mixed64") -> dict:
     """The reference's outputs of ``run`` under our names."""
     spec, out, inter = result["spec"], result[f"outputs_{run}"], result[f"intermediate_{run}"]
     ref = {k: out[k] for k in HEADS if k in out}
@@ -148,11 +149,10 @@ def test_every_output_matches_the_reference(reference, case):
         assert rel(ours[k], ref32[k]) <= rel(ref32[k], ref[k]) + TOL, k
 
 
-# each reference option matters: switched back to ours, the outputs leave the tolerance (a control that the
-# comparison above can fail); the egomotion Euler convention only matters beyond a yaw (unit-tested elsewhere)
-@pytest.mark.parametrize("override", ["lift.frustum=centre", "lift.cell_index=floor",
-                                      "model.temporal.accumulation=paper", "model.encoder.padding=symmetric",
-                                      "model.encoder.bn_eps=1e-5"])
+# controls that the comparison above can fail: a reference option switched back to ours leaves the tolerance
+# (the truncation bug, the trunk's padding, the accumulation; the others are unit-tested against hand values)
+@pytest.mark.parametrize("override", ["lift.cell_index=floor", "model.encoder.padding=symmetric",
+                                      "model.temporal.accumulation=paper"])
 def test_switching_a_reference_option_back_breaks_parity(reference, override):
     result = reference["perception"]
     ours, _ = run_ours(result, [override])

@@ -13,7 +13,8 @@ package is also called ``stp3``: it must never share a process with ours). It
 3. runs it in eval mode: "float32" as built; "geometry64": the network in float32, the points' geometry in
    float64 (float32 rounding in a different order moves the odd point across a cell boundary, so the cells are
    only comparable when both sides compute them precisely); "float64": all of it converted to float64 (the
-   precise value of the same function; its float32 cumulative-sum pooling alone is ~1e-6 relative off here),
+   precise value of the same function; its float32 cumulative-sum pooling alone is ~1e-5 relative off);
+   "mixed64": the image encoder in float32 (float64 convolutions are slow on a CPU), the rest in float64,
 4. saves ``{spec, state_dict, inputs, outputs_<run>, intermediate_<run>}`` (tensors and plain containers only)
    with ``torch.save``.
 
@@ -227,14 +228,21 @@ def run_case(spec: dict) -> dict:
     calibrate_batchnorm(model, inputs)
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     result = {"spec": spec, "state_dict": state, "inputs": inputs}
-    runs = spec.get("runs", ["float32", "geometry64", "float64"])
-    for name in ("float32", "geometry64", "float64"):  # float64 last: it converts the model
-        if name in runs:
-            if name == "float64":
-                model.double()
-            out, inter = run(model, inputs, torch.float64 if name == "float64" else torch.float32,
-                             geometry64=name == "geometry64")
-            result[f"outputs_{name}"], result[f"intermediate_{name}"] = out, inter
+    runs = spec.get("runs", ["float32", "geometry64", "mixed64", "float64"])
+    for name in ("float32", "geometry64", "mixed64", "float64"):  # the float64 ones last: they convert the model
+        if name not in runs:
+            continue
+        if name == "mixed64":
+            model.double()
+            encoder_forward = model.encoder.forward
+            model.encoder.float()
+            model.encoder.forward = lambda x, f=encoder_forward: tuple(y.double() for y in f(x.float()))
+        if name == "float64":
+            model.encoder.forward = type(model.encoder).forward.__get__(model.encoder)
+            model.double()
+        out, inter = run(model, inputs, torch.float32 if name in ("float32", "geometry64") else torch.float64,
+                         geometry64=name == "geometry64")
+        result[f"outputs_{name}"], result[f"intermediate_{name}"] = out, inter
     return result
 
 
