@@ -56,8 +56,7 @@ COMMON = ["INSTANCE_SEG.ENABLED", True, "INSTANCE_FLOW.ENABLED", True, "PRECISIO
 
 # reference cost term -> our cost terms (summed)
 TERM_MAP = {"safety": ("safety",), "headway": ("headway",), "lrdivider": ("lane",), "rule": ("drivable",),
-            "costvolume": ("learned",), "comfort": ("lateral_acc", "longitudinal_acc", "jerk"),
-            "progress": ("progress",)}
+            "costvolume": ("learned",), "comfort": ("comfort",), "progress": ("progress",)}
 # fraction of cells above 0.5 after the reference side shifts its random heads' biases (occupied, map layers)
 HEAD_FRACTIONS = {"vehicle": 0.08, "pedestrian": 0.01, "lane_divider": 0.1, "drivable_area": 0.7}
 REF_LOSS_WEIGHTS = ("segmentation_weight", "pedestrian_weight", "hdmap_weight", "centerness_weight",
@@ -280,10 +279,27 @@ def reference_batch(batch: dict, cfg) -> dict:
 
 
 def our_batch(batch: dict) -> dict:
-    """The model's batch: our keys plus the candidates and the target point under the reference's names."""
-    b = {k: v for k, v in batch.items() if k != "candidates"}
-    b["sample_trajectory"] = batch["candidates"]
-    return b
+    """The model's batch: our keys (the candidates and target point go to the planner, see run_ours)."""
+    return {k: v for k, v in batch.items() if k not in ("candidates", "target_point")}
+
+
+def run_ours(model, batch: dict) -> dict:
+    """Our model's forward with the planner given the batch's candidate set and target point (its ``candidates``
+    / ``target_point`` arguments) instead of sampling its own: STP3.plan does not read them from the batch, so
+    the planner's forward is wrapped for this call."""
+    planner = model.planner
+    plain = planner.forward
+
+    def with_candidates(*args, **kwargs):
+        kwargs.update(candidates=batch["candidates"], target_point=batch["target_point"])
+        return plain(*args, **kwargs)
+
+    planner.forward = with_candidates
+    try:
+        with torch.no_grad():
+            return model(our_batch(batch))
+    finally:
+        del planner.forward  # back to the class's forward
 
 
 def _diff(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
@@ -385,8 +401,7 @@ def run_parity(reference_repo: str | Path, reference_deps: str = "", size: str =
             raise SystemExit(f"the reference side failed:\n{proc.stderr[-3000:]}")
         summary = import_checkpoint(work / "reference.ckpt", work / "imported.pt", config)
         model, cfg, _ = load_trained_model(work / "imported.pt")
-        with torch.no_grad():
-            ours = model(our_batch(batch))
+        ours = run_ours(model, batch)
         ref = torch.load(work / "reference_outputs.pt", weights_only=True)
         rows = compare(ours, ref["out"], ref["cost"], ref["num"], batch, cfg.planning.horizon)
         return {"rows": rows, "ok": all(r["ok"] for r in rows), "import": summary, "size": size}

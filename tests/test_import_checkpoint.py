@@ -354,11 +354,17 @@ def reference_file(tmp_path_factory):
 
 
 def test_import_then_eval_and_predict(reference_file, synth_cache, tmp_path):
+    from stp3.config import load_config, save_config
     from stp3.training import checkpoint_config, load_checkpoint
 
     src, model, cfg, _ = reference_file
     out = tmp_path / "imported.pt"
-    assert run_cli("import-checkpoint", "--official", src, "--out", out) == 0
+    # the base config as a file (the --config FILE path); no loader workers: forked workers hang in cv2 once this
+    # process has used cv2's thread pool (the session's synthetic cache)
+    base = tmp_path / "base.yaml"
+    save_config(load_config("paper-reference", ["data.num_workers=0", "data.persistent_workers=false",
+                                                "data.pin_memory=false"]), base)
+    assert run_cli("import-checkpoint", "--official", src, "--out", out, "--config", base) == 0
     ck = load_checkpoint(out)  # weights_only: our format
     assert ck["stage"] == "planning" and ck["imported_from"]["loss_weights"]["planning_weight"] == 0.25
     own = model.state_dict()
