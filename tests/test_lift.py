@@ -220,3 +220,46 @@ def test_lift_splat_equals_pointwise_sum_forward_and_backward():
     up = torch.randn_like(ref)
     for a, b in zip(torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_ray_cells_match_the_points_cells_with_truncation():
+    cfg = load_config("tiny", ["lift.cell_index=truncate", "lift.frustum=reference"])
+    intr, ext, ego = _surround_rig(cfg)
+    frustum = make_frustum(cfg, torch.float64)
+    cell, valid = point_cells(frustum_to_present_ego(frustum, intr, ext, ego), cfg)
+    key = lift_module.ray_cells(frustum, intr, ext, ego, cfg)
+    n_cells = 2 * cfg.bev_size[0] * cfg.bev_size[1]
+    assert torch.equal(key, torch.where(valid, cell, n_cells).permute(0, 1, 2, 5, 3, 4).to(torch.int32))
+
+
+@pytest.mark.parametrize("mode", ["floor", "truncate"])
+def test_cell_index_just_below_the_bounds(mode):
+    # tiny grid: x, y in [-32, 32) at 1 m, z in [-10, 10) (one 20 m cell); X = Y = 64
+    cfg = load_config("tiny", [f"lift.cell_index={mode}"])
+    pts = torch.tensor([[-32.4, 5.2, 0.0],    # 0.4 m below x_min: cell x -0.4 -> floor -1 (out), trunc 0 (in)
+                        [-33.2, 5.2, 0.0],    # 1.2 m below: out either way
+                        [3.5, -32.9, 0.0],    # 0.9 m below y_min: like the first
+                        [3.5, 5.2, -10.5],    # 0.5 m below z_min (1/40 of a z cell)
+                        [3.5, 5.2, 9.9],      # inside
+                        [31.99, 31.99, 0.0]], dtype=torch.float64).view(1, 1, 1, 1, 1, 6, 3)
+    cell, valid = point_cells(pts, cfg)
+    truncate = mode == "truncate"
+    assert valid.flatten().tolist() == [truncate, False, truncate, truncate, True, True]
+    Y = cfg.bev_size[1]
+    expected = [0 * Y + 37, None, 35 * Y + 0, 35 * Y + 37, 35 * Y + 37, 63 * Y + 63]
+    for i, e in enumerate(expected):
+        if valid.flatten()[i]:
+            assert int(cell.flatten()[i]) == e, i
+
+
+def test_reference_frustum_points():
+    # 64 x 128 image, stride 8 -> 8 x 16 features; depths [2, 34, 2] -> 16 bins
+    cfg = load_config("tiny", ["lift.frustum=reference"])
+    f = make_frustum(cfg, torch.float64)
+    assert f.shape == (8, 16, 16, 3)
+    torch.testing.assert_close(f[0, :, 0, 0], torch.arange(16, dtype=torch.float64) * 127 / 15)  # linspace(0, 127, 16)
+    torch.testing.assert_close(f[:, 0, 0, 1], torch.arange(8, dtype=torch.float64) * 63 / 7)
+    torch.testing.assert_close(f[0, 0, :, 2], 2.0 + 2.0 * torch.arange(16, dtype=torch.float64))  # bin starts
+    ours = make_frustum(load_config("tiny"), torch.float64)
+    torch.testing.assert_close(ours[0, :, 0, 0], torch.arange(16, dtype=torch.float64) * 8 + 3.5)  # pixel centres
+    torch.testing.assert_close(ours[0, 0, :, 2], 3.0 + 2.0 * torch.arange(16, dtype=torch.float64))  # bin centres

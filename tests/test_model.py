@@ -209,6 +209,11 @@ def test_unknown_stage_and_bad_batch_are_user_errors():
 
 def test_pretrained_without_cached_weights_says_where(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+
+    def offline(url, *a, **k):  # the test must not need (or use) the internet
+        raise OSError(f"<urlopen error [Errno -3] Temporary failure in name resolution> ({url})")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", offline)
     cfg = load_config("tiny", ["model.encoder.pretrained=true"])
     path = pretrained_weights_path(cfg.model.encoder.name)
     assert path.startswith(str(tmp_path / "hub" / "checkpoints"))

@@ -5,7 +5,7 @@ import torch
 
 from stp3.config import load_config
 from stp3.geometry import pose_vec_to_matrix
-from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
+from stp3.models.temporal import TemporalModel, accumulate, accumulation_matrix, past_egomotion_channels
 
 
 def test_accumulation_hand_computed():
@@ -47,3 +47,49 @@ def test_temporal_model_shape_and_causality():
     assert torch.equal(y[:, :2], y2[:, :2])
     assert not torch.allclose(y[:, 2], y2[:, 2])
     assert np.isfinite(y.detach().numpy()).all()
+
+
+def test_recursive_accumulation_hand_computed():
+    # the reference's x~_t = b_t + alpha x~_{t-1}: weights 0.25, 0.5, 1 on b1, b2, b3 (the paper's: 0.5, 0.5, 1)
+    b = torch.tensor([1.0, 10.0, 100.0]).view(1, 3, 1, 1, 1)
+    x = accumulate(b, 0.5, "recursive")
+    assert x.flatten().tolist() == [1.0, 10.5, 105.25]
+    assert accumulate(b, 0.5).flatten().tolist() == [1.0, 10.5, 105.5]
+    assert accumulation_matrix(3, 0.5, mode="recursive").tolist() == [[1, 0, 0], [0.5, 1, 0], [0.25, 0.5, 1]]
+
+
+def _rot(axis, a):
+    c, s = np.cos(a), np.sin(a)
+    m = {"x": [[1, 0, 0], [0, c, -s], [0, s, c]], "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
+         "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]]}[axis]
+    return torch.tensor(m, dtype=torch.float64)
+
+
+def test_egomotion_channels_in_the_reference_euler_convention():
+    rx, ry, rz = 0.03, -0.02, 0.4
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = _rot("x", rx) @ _rot("y", ry) @ _rot("z", rz)  # the reference's R = Rx Ry Rz
+    T[:3, 3] = torch.tensor([1.0, -0.5, 0.1])
+    ego = T.expand(1, 3, 4, 4)
+    ch = past_egomotion_channels(ego, 3, "xyz")
+    torch.testing.assert_close(ch[0, 1], torch.tensor([1.0, -0.5, 0.1, rx, ry, rz], dtype=torch.float64))
+    assert not torch.allclose(past_egomotion_channels(ego, 3, "zyx")[0, 1, 3:], ch[0, 1, 3:])
+    Tz = torch.eye(4, dtype=torch.float64)
+    Tz[:3, :3] = _rot("z", rz)  # a pure yaw: both conventions agree
+    Tz = Tz.expand(1, 3, 4, 4)
+    torch.testing.assert_close(past_egomotion_channels(Tz, 3, "xyz"), past_egomotion_channels(Tz, 3, "zyx"))
+
+
+def test_reference_temporal_blocks_shape_and_causality():
+    cfg = load_config("tiny", ["model.temporal.block=reference", "model.temporal.final_head=true"])
+    torch.manual_seed(0)
+    m = TemporalModel(cfg).eval()
+    assert len(m.blocks) == cfg.time.receptive_field - 1
+    x = torch.randn(2, 3, cfg.model.encoder.out_channels, 16, 16)
+    e = torch.randn(2, 3, 6)
+    y = m(x, e)
+    assert y.shape == (2, 3, cfg.model.bev_channels, 16, 16)
+    x2 = x.clone()
+    x2[:, 2] += 1.0
+    y2 = m(x2, e)
+    assert torch.equal(y[:, :2], y2[:, :2]) and not torch.allclose(y[:, 2], y2[:, 2])
