@@ -143,7 +143,8 @@ def build_efficientnet(name: str, pretrained: bool, weights: str = "") -> nn.Mod
 
 
 class _StaticPadConv2d(nn.Conv2d):
-    """Conv2d with a fixed (left, right, top, bottom) zero padding applied before an unpadded convolution."""
+    """Conv2d with a fixed (left, right, top, bottom) zero padding applied before an unpadded convolution:
+    (B, Cin, H, W) -> (B, Cout, (H + top + bottom - k) // s + 1, (W + left + right - k) // s + 1) for dilation 1."""
 
     def __init__(self, conv: nn.Conv2d, pad: tuple[int, int, int, int]):
         super().__init__(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, 0, conv.dilation,
