@@ -353,18 +353,26 @@ def reference_file(tmp_path_factory):
     return path, model, cfg, ref_state
 
 
-def test_import_then_eval_and_predict(reference_file, synth_cache, tmp_path):
+def _import(reference_file, tmp_path):
+    """Import through the CLI onto a base config file (the --config FILE path) without loader workers: forked
+    workers hang in cv2 once this process has used cv2's thread pool (the session's synthetic cache)."""
     from stp3.config import load_config, save_config
-    from stp3.training import checkpoint_config, load_checkpoint
 
-    src, model, cfg, _ = reference_file
+    src = reference_file[0]
     out = tmp_path / "imported.pt"
-    # the base config as a file (the --config FILE path); no loader workers: forked workers hang in cv2 once this
-    # process has used cv2's thread pool (the session's synthetic cache)
     base = tmp_path / "base.yaml"
     save_config(load_config("paper-reference", ["data.num_workers=0", "data.persistent_workers=false",
                                                 "data.pin_memory=false"]), base)
     assert run_cli("import-checkpoint", "--official", src, "--out", out, "--config", base) == 0
+    return out
+
+
+def test_import_restores_our_network_and_config(reference_file, tmp_path):
+    from stp3.inference import load_trained_model
+    from stp3.training import checkpoint_config, load_checkpoint
+
+    _, model, cfg, _ = reference_file
+    out = _import(reference_file, tmp_path)
     ck = load_checkpoint(out)  # weights_only: our format
     assert ck["stage"] == "planning" and ck["imported_from"]["loss_weights"]["planning_weight"] == 0.25
     own = model.state_dict()
@@ -373,6 +381,13 @@ def test_import_then_eval_and_predict(reference_file, synth_cache, tmp_path):
     got = checkpoint_config(ck, out)
     assert got.image.final_dim == cfg.image.final_dim and got.bev.x_bound == cfg.bev.x_bound
     assert got.model == cfg.model and got.planning.cell_cost == cfg.planning.cell_cost
+    loaded, _, _ = load_trained_model(out)  # what stp3 eval / predict call
+    assert all(torch.equal(v, own[k]) for k, v in loaded.state_dict().items())
+
+
+@pytest.mark.slow  # ~3 min on 2 busy cores: eval over the val split and predict one scene
+def test_imported_checkpoint_runs_eval_and_predict(reference_file, synth_cache, tmp_path):
+    out = _import(reference_file, tmp_path)
     cache = synth_cache.cache_dir
     assert run_cli("eval", "--checkpoint", out, "--cache", cache, "--split", "val", "--out", tmp_path / "eval",
                    "--no-progress", "--protocol", "all") == 0
