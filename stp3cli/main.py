@@ -21,6 +21,7 @@ COMMANDS = {
     "predict": "stp3cli.predict:predict",
     "demo": "stp3cli.demo:demo",
     "drive": "stp3cli.drive:drive",
+    "import-checkpoint": "stp3cli.import_checkpoint:import_checkpoint",
 }
 
 

@@ -38,7 +38,7 @@ def test_expert_completes_every_scenario_with_100(world, cfg):
         steps = np.linalg.norm(np.diff(route.waypoints, axis=0), axis=1)
         chords = float(steps.sum())
 
-        def left_of_route(t):  # (distance still to drive along the waypoints, distance to the goal) of the script
+        def left_of_route(t, route=route, steps=steps):  # (distance still to drive, distance to the goal)
             xy = route.expert_pose(t)[:2, 3]
             k = int(np.argmin(np.linalg.norm(route.waypoints - xy, axis=1)))
             return float(steps[k:].sum()), float(np.linalg.norm(xy - route.goal))
