@@ -370,8 +370,8 @@ def run_parity(reference_repo: str | Path, reference_deps: str = "", size: str =
                config: str = "paper-reference", seed: int = 0, work: str | Path | None = None,
                timeout: float = 1800) -> dict:
     """The whole comparison; returns {"rows": [...], "ok": bool, "import": summary}. See the module docstring."""
+    from stp3.checkpoint import load_trained_model
     from stp3.compat.official import import_checkpoint
-    from stp3.inference import load_trained_model
 
     repo = Path(reference_repo).resolve()
     if not (repo / "stp3" / "models" / "stp3.py").is_file():

@@ -238,7 +238,7 @@ def test_planning_config_translates_to_ours():
     assert cfg.model.prediction.spatial_gru_blocks == 2 and cfg.model.prediction.res_layers == 1
     assert cfg.model.decoder.heads == ["segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset",
                                        "instance_flow", "costvolume"]
-    assert cfg.data.hdmap_layers == ["lane_divider", "drivable_area"] and cfg.optim.amp is True
+    assert cfg.data.hdmap_layers == ["lane_divider", "drivable_area"] and cfg.optim.precision == "16"
     assert cfg.depth.enabled is False  # LIFT.GT_DEPTH false: no depth supervision
     assert cfg.model.encoder.pretrained is False  # the checkpoint brings the weights: no ImageNet download
     assert "DATASET.DATAROOT" in ignored and "GPUS" in ignored and "SEMANTIC_SEG.HDMAP.WEIGHTS" in ignored
@@ -325,7 +325,7 @@ def reference_file(tmp_path_factory):
     """A checkpoint laid out as the reference writes it, made from our own paper-reference network (random
     weights) through the tensor table: (path, our model, config)."""
     from stp3.config import load_config, preset_names
-    from stp3.training import build_model
+    from stp3.stages import build_model
 
     if "paper-reference" not in preset_names():
         pytest.skip("no paper-reference preset yet (the NET helper's network options)")
@@ -368,8 +368,7 @@ def _import(reference_file, tmp_path):
 
 
 def test_import_restores_our_network_and_config(reference_file, tmp_path):
-    from stp3.inference import load_trained_model
-    from stp3.training import checkpoint_config, load_checkpoint
+    from stp3.checkpoint import checkpoint_config, load_checkpoint, load_trained_model
 
     _, model, cfg, _ = reference_file
     out = _import(reference_file, tmp_path)

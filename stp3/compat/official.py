@@ -338,7 +338,7 @@ def _distribution(v, key):
 def _precision(v, key):
     if v not in (16, 32, "16", "32"):
         raise OfficialCheckpointError(f"reference config '{key}' = {v!r}: expected 16 or 32")
-    return int(v) == 16
+    return str(int(v))  # optim.precision: "16" (mixed precision) | "32"
 
 
 def _hdmap_layers(v, key):
@@ -395,7 +395,7 @@ _TRANSLATED: list[tuple[str, tuple[str, ...], Callable]] = [
     ("GRAD_NORM_CLIP", ("optim.grad_clip",), _num(float)),
     ("BATCHSIZE", ("optim.batch_size",), _num(int)),
     ("EPOCHS", ("optim.epochs",), _num(int)),
-    ("PRECISION", ("optim.amp",), _precision),
+    ("PRECISION", ("optim.precision",), _precision),
 ]
 
 # Reference switches for parts our network always has (or never has): the value it must hold, and why.
@@ -563,7 +563,7 @@ def config_to_reference(cfg: Config, stage: str) -> dict:
         elif ref_key == "PROBABILISTIC.METHOD":
             v = v.upper()
         elif ref_key == "PRECISION":
-            v = 16 if v else 32
+            v = 16 if v == "16" else 32  # bf16 has no Lightning 1.x equivalent: written as 32
         elif ref_key == "IMAGE.FINAL_DIM":
             v = tuple(v)
         put(ref_key, v)
@@ -631,8 +631,9 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
     """
     cfg, stage, ignored = translate_config(ckpt["hyper_parameters"], base)
     ref_state = network_state(ckpt, source)
+    from stp3.checkpoint import load_model_state
     from stp3.compat.mapping import reference_to_ours
-    from stp3.training import build_model, load_model_state
+    from stp3.stages import build_model
 
     try:
         state = reference_to_ours(ref_state, cfg, stage)
@@ -674,7 +675,7 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
 def import_checkpoint(src: str | Path, out: str | Path, base: str = DEFAULT_CONFIG) -> dict:
     """``stp3 import-checkpoint``: read ``src`` safely, convert, write ``out`` atomically. Returns a summary dict
     (stage, n_tensors, preset, ignored_keys, out). Nothing is written when anything fails."""
-    from stp3.training import save_checkpoint
+    from stp3.checkpoint import save_checkpoint
 
     src, out = Path(src), Path(out)
     if out.exists() and out.resolve() == src.resolve():
