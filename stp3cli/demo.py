@@ -2,17 +2,88 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
 
 import click
 
+from stp3.errors import UserError
 from stp3.stages import STAGES
 
 # share of the training budget per stage (perception learns the BEV that everything else builds on)
 STAGE_SHARE = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
 VAL_SCENE = "scene-0103"
+VERSION = "v1.0-mini"
+# written by the demo into --out: lists what it wrote there, so that a rerun replaces only that
+MARKER = ".stp3-demo.json"
+TOP = ("world", "cache", "runs", "eval", "predict")  # what the demo writes into --out
+
+
+def _own_entries() -> list[str]:
+    return list(TOP) + [f"runs/{s}" for s in STAGES]
+
+
+def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
+    """Check that the demo may write into ``out_dir``, remove its own earlier stage runs, write the marker.
+
+    Refused (UserError, before anything is removed): a non-empty folder without the demo's marker, unless
+    ``overwrite``; an entry the demo must write into (``TOP``, ``runs/<stage>``) that an earlier demo run did not
+    write (never, whatever the flag); other entries in ``runs/`` (other runs) unless ``overwrite``, and then they
+    stay; scene files in ``cache/`` of another config hash than ``cache_hash`` unless ``overwrite``. Only the
+    ``runs/<stage>`` folders an earlier demo run wrote are removed; user files are never touched.
+    """
+    from stp3.data import cache as cache_mod
+
+    marker = out_dir / MARKER
+    own: set[str] = set()
+    if marker.is_file():
+        try:
+            data = json.loads(marker.read_text())
+            own = set(data["wrote"]) if data.get("tool") == "stp3 demo" else set()
+        except (ValueError, KeyError, TypeError):
+            raise UserError(f"{marker} is not a stp3 demo marker (unreadable); choose another --out") from None
+    others = sorted(p.name for p in out_dir.iterdir() if p.name != MARKER) if out_dir.is_dir() else []
+    if others and not marker.is_file() and not overwrite:
+        raise UserError(f"{out_dir} is not empty ({len(others)} entries, e.g. {others[0]}) and was not made by "
+                        f"stp3 demo; choose another --out, or pass --overwrite to write the demo's "
+                        f"{', '.join(TOP)} beside them (nothing of yours is removed)")
+    for rel in _own_entries():
+        if (out_dir / rel).exists() and rel not in own:
+            raise UserError(f"{out_dir / rel} exists and was not written by stp3 demo; the demo would have to "
+                            f"replace it: move it away or choose another --out")
+    runs = out_dir / "runs"
+    foreign_runs = sorted(p.name for p in runs.iterdir() if f"runs/{p.name}" not in own) if runs.is_dir() else []
+    if foreign_runs and not overwrite:
+        raise UserError(f"{runs} holds runs that stp3 demo did not write ({', '.join(foreign_runs[:3])}); choose "
+                        f"another --out, or pass --overwrite to replace only the demo's own runs (yours stay)")
+    cache_dir = out_dir / "cache"
+    if cache_dir.is_dir() and not overwrite:
+        other = []
+        for f in sorted(cache_dir.glob("*.h5")):
+            try:
+                h = cache_mod.read_attrs(f).get("config_hash")
+            except UserError:  # unreadable: preprocess redoes it like a partial file
+                continue
+            if h != cache_hash:
+                other.append(f.name)
+        if other:
+            raise UserError(f"{cache_dir} holds scene files made with another config ({len(other)}, e.g. "
+                            f"{other[0]}); pass --overwrite to redo them with this config, or choose another --out")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from stp3.files import atomic_write
+
+    with atomic_write(marker) as tmp:  # claimed before anything is written, so that a killed run is still ours
+        tmp.write_text(json.dumps({"tool": "stp3 demo", "wrote": sorted(own | set(_own_entries()))}, indent=1))
+    for s in STAGES:  # the demo's own previous runs (train refuses a folder that holds a run)
+        d = runs / s
+        if f"runs/{s}" not in own:
+            continue
+        if d.is_symlink():
+            d.unlink()  # the link, never what it points to
+        elif d.is_dir():
+            shutil.rmtree(d)
 
 
 @click.command("demo")
@@ -22,9 +93,12 @@ VAL_SCENE = "scene-0103"
 @click.option("--samples-per-scene", default=20, show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config overrides for training.")
-def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides):
+@click.option("--overwrite", is_flag=True,
+              help="Write into a non-empty --out that holds other files or runs (they stay), or redo a cache of "
+                   "another config in --out/cache. Only what a demo run wrote is ever removed.")
+def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite):
     """The whole workflow on the synthetic world, bounded to about --minutes of training on the CPU."""
-    from data_tools.preprocess import PreprocessOptions, run_preprocess
+    import data_tools.preprocess as prep
     from data_tools.synthetic import generate_world
     from stp3.config import load_config
     from stp3.evaluation import evaluate, format_report, write_report
@@ -32,19 +106,19 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides):
     from stp3.training import check_writable, train
 
     t0 = time.time()
-    check_writable(out_dir)
-    world, cache, runs = out_dir / "world", out_dir / "cache", out_dir / "runs"
-    if not (world / "v1.0-mini").is_dir():
-        click.echo(f"[demo] synthetic world: {scenes} scenes x {samples_per_scene} samples -> {world}")
-        generate_world(world, version="v1.0-mini", n_scenes=scenes, samples_per_scene=samples_per_scene,
-                       image_size=(400, 225), seed=seed)
     cfg = load_config("tiny", ["optim.epochs=1000", "logging.log_every=10", "logging.ckpt_every=200",
                                "logging.val_every=0", *overrides])
+    world, cache, runs = out_dir / "world", out_dir / "cache", out_dir / "runs"
+    popts = prep.PreprocessOptions(dataroot=str(world), version=VERSION, out=str(cache), splits=("train", "val"),
+                                   cache_images=True, progress=False)
+    claim_folder(out_dir, overwrite, prep.cache_config_hash(prep.effective_config(cfg, popts), VERSION))
+    check_writable(out_dir)
+    if not (world / VERSION).is_dir():
+        click.echo(f"[demo] synthetic world: {scenes} scenes x {samples_per_scene} samples -> {world}")
+        generate_world(world, version=VERSION, n_scenes=scenes, samples_per_scene=samples_per_scene,
+                       image_size=(400, 225), seed=seed)
     click.echo(f"[demo] preprocess -> {cache}")
-    run_preprocess(cfg, PreprocessOptions(dataroot=str(world), version="v1.0-mini", out=str(cache),
-                                          splits=("train", "val"), cache_images=True, progress=False))
-    if runs.exists():
-        shutil.rmtree(runs)  # the demo's own previous runs
+    prep.run_preprocess(cfg, popts)
     budget = minutes * 60.0
     t_train = time.time()
     ckpt = {}
