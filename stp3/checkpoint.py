@@ -10,7 +10,9 @@ it; evaluation and inference read it through this module only.
 
 from __future__ import annotations
 
+import errno
 import random
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +28,82 @@ CHECKPOINT_NAME = "last.pt"
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
-    """Write ``payload`` atomically (stp3.files.atomic_write). It must hold only tensors / plain data."""
+    """Write ``payload`` atomically (stp3.files.atomic_write). It must hold only tensors / plain data.
+
+    A write that fails (full disk, quota, file-size limit) is one UserError naming the disk and the checkpoint;
+    the temporary is removed and an existing ``path`` is left as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path) as tmp:
-        torch.save(payload, tmp)
+    existed = path.is_file()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(path) as tmp:
+            torch.save(payload, tmp)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise _write_failed(path, payload, existed, e.strerror or str(e), e.errno) from None
+        raise UserError(f"cannot write checkpoint {path}: {e.strerror or e}") from None
+    except RuntimeError as e:
+        # torch's zip writer reports a short write as "[enforce fail at inline_container.cc:N] . unexpected pos"
+        # or "PytorchStreamWriter failed writing file ...", without the errno
+        text = str(e)
+        if "inline_container" in text or "PytorchStreamWriter" in text:
+            # "unexpected pos 768 vs 662" says only that fewer bytes reached the file than were written
+            reason = "short write" if "enforce fail" in text else text.strip().splitlines()[0]
+            raise _write_failed(path, payload, existed, reason, None) from None
+        raise
     return path
+
+
+def _nbytes(x) -> int:
+    """Bytes of the tensors in a nested payload (what torch.save needs at least)."""
+    if isinstance(x, torch.Tensor):
+        return x.numel() * x.element_size()
+    if isinstance(x, dict):
+        return sum(_nbytes(v) for v in x.values())
+    if isinstance(x, (list, tuple)):
+        return sum(_nbytes(v) for v in x)
+    return 0
+
+
+def _mount_point(path: Path) -> Path:
+    """The mount point of the file system holding ``path`` (the longest parent on the same device)."""
+    path = path.resolve()
+    dev = path.stat().st_dev
+    while path != path.parent and path.parent.stat().st_dev == dev:
+        path = path.parent
+    return path
+
+
+def _device_of(mount: Path) -> str:
+    try:
+        for line in Path("/proc/self/mounts").read_text().splitlines():
+            fields = line.split()
+            if len(fields) > 1 and fields[1] == str(mount):
+                return fields[0]
+    except OSError:
+        pass
+    return "?"
+
+
+def _write_failed(path: Path, payload: dict, existed: bool, reason: str, code: int | None) -> UserError:
+    """The one line for a checkpoint write that failed for want of space (worded from the free space)."""
+    try:
+        mount = _mount_point(path.parent)
+        free = shutil.disk_usage(path.parent).free
+        where = f"{_device_of(mount)} (mounted at {mount})"
+    except OSError:
+        mount, free, where = path.parent, None, str(path.parent)
+    need = _nbytes(payload)
+    kept = f"the previous {path.name} is unchanged" if existed else "nothing was written"
+    if code == errno.EDQUOT:
+        return UserError(f"disk quota exceeded on {where} while writing checkpoint {path}; {kept}; free some space "
+                         f"and rerun (train: --resume)")
+    if code == errno.ENOSPC or (free is not None and free < need + (1 << 20)):
+        return UserError(f"no space left on {where} while writing checkpoint {path} "
+                         f"({(free or 0) / 1e6:.1f} MB free, about {need / 1e6:.1f} MB needed); {kept}; free some "
+                         f"space and rerun (train: --resume)")
+    return UserError(f"cannot write checkpoint {path}: the write failed ({reason}) although {where} has "
+                     f"{free / 1e6:.0f} MB free (a file-size limit, `ulimit -f`, or a quota?); {kept}")
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:

@@ -158,3 +158,78 @@ def tiny_scene_file(tmp_path_factory):
     f = cache.scene_file(d, "scene-0001")
     assert cache.read_attrs(f)["config_hash"]
     return f
+
+
+# ------------------------------------------------------------------------------------------ 4: full disk
+
+_FULL_DISK = r"""
+import resource, shutil, signal, sys
+from collections import namedtuple
+from pathlib import Path
+
+import torch
+
+from stp3 import checkpoint
+from stp3.errors import UserError
+
+path = Path(sys.argv[1])
+checkpoint.save_checkpoint(path, {"model": {"w": torch.ones(10)}, "config": {}, "step": 1})
+if sys.argv[2] == "full":  # the disk reports no free space: the limit below plays the full disk
+    Usage = namedtuple("Usage", "total used free")
+    checkpoint.shutil.disk_usage = lambda p: Usage(10**9, 10**9, 0)
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing the process
+resource.setrlimit(resource.RLIMIT_FSIZE, (65536, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+try:
+    checkpoint.save_checkpoint(path, {"model": {"w": torch.zeros(200_000)}, "config": {}, "step": 2})
+except UserError as e:
+    print("USERERROR", e)
+"""
+
+
+@pytest.mark.parametrize("disk", ["full", "limit"])
+def test_checkpoint_write_failure_names_the_disk_and_keeps_last(tmp_path, disk):
+    """torch.save failing mid-file (torch's "[enforce fail at inline_container.cc] unexpected pos"): one line
+    naming the checkpoint, the temporary removed, the previous last.pt intact."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    path = tmp_path / "checkpoints" / "last.pt"
+    env = os.environ | {"PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    r = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path), disk], capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("USERERROR")]
+    assert len(lines) == 1, r.stdout + r.stderr
+    msg = lines[0]
+    assert str(path) in msg and "inline_container" not in msg, msg
+    if disk == "full":
+        assert "no space left on" in msg and "0.0 MB free" in msg, msg
+    else:
+        assert "write failed" in msg and "free" in msg, msg
+    assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]  # no temporary left
+    assert torch.load(path, weights_only=True)["step"] == 1
+
+
+def test_checkpoint_enospc_is_one_line(tmp_path, monkeypatch):
+    import errno
+
+    import torch
+
+    from stp3 import checkpoint
+    from stp3.errors import UserError
+
+    def full(obj, f):
+        with open(f, "wb") as fh:
+            fh.write(b"part")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(checkpoint.torch, "save", full)
+    path = tmp_path / "last.pt"
+    with pytest.raises(UserError) as e:
+        checkpoint.save_checkpoint(path, {"model": {"w": torch.zeros(3)}, "config": {}})
+    assert "no space left on" in str(e.value) and str(path) in str(e.value) and "\n" not in str(e.value)
+    assert list(tmp_path.iterdir()) == []
