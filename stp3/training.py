@@ -271,8 +271,8 @@ class Trainer:
         path = self.out_dir / "metrics.jsonl"
         if not self.info.is_main or not path.exists():
             return
-        rows = [ln for ln in path.read_text().splitlines() if ln.strip()]
-        keep = [ln for ln in rows if json.loads(ln).get("step", 0) <= self.step]
+        # a torn last line (full disk mid-append) is dropped here with a warning; one in the middle is an error
+        keep = [ln for ln, row in _jsonl_lines(path) if row.get("step", 0) <= self.step]
         with atomic_write(path) as tmp:
             tmp.write_text("".join(ln + "\n" for ln in keep))
 
@@ -538,6 +538,34 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
             cleanup_distributed()
 
 
+def _jsonl_lines(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """(line, row) of each non-empty line of an append-only JSON-lines log.
+
+    A last line without its newline that is not valid JSON is an append that was cut (full disk, kill): it is
+    dropped with a warning naming the file. Any other line that is not a JSON object is a UserError naming the
+    file and the line."""
+    text = Path(path).read_text(errors="replace")
+    lines = text.split("\n")
+    torn_allowed = not text.endswith("\n")  # the last piece is a partial append only when no newline ended it
+    out = []
+    for i, ln in enumerate(lines, start=1):
+        if not ln.strip():
+            continue
+        try:
+            row = json.loads(ln)
+            if not isinstance(row, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as e:
+            if torn_allowed and i == len(lines):
+                log.warning("%s: the last line (line %d) is torn (an append that was cut, e.g. by a full disk): "
+                            "dropped", path, i)
+                continue
+            raise UserError(f"{path} line {i} is not a JSON row ({str(e).splitlines()[0]}); the log is damaged "
+                            f"in the middle: remove that line (or the file) and rerun") from None
+        out.append((ln, row))
+    return out
+
+
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
-    """Rows of a metrics.jsonl file."""
-    return [json.loads(ln) for ln in Path(path).read_text().splitlines() if ln.strip()]
+    """Rows of a metrics.jsonl file (a torn last line is dropped with a warning, see :func:`_jsonl_lines`)."""
+    return [row for _, row in _jsonl_lines(Path(path))]

@@ -233,3 +233,73 @@ def test_checkpoint_enospc_is_one_line(tmp_path, monkeypatch):
         checkpoint.save_checkpoint(path, {"model": {"w": torch.zeros(3)}, "config": {}})
     assert "no space left on" in str(e.value) and str(path) in str(e.value) and "\n" not in str(e.value)
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------------ 5: torn metrics.jsonl
+
+def test_torn_last_line_is_dropped_with_a_warning(tmp_path, caplog):
+    from stp3.training import read_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"split": "train", "step": 1, "loss": 2.5}\n{"split": "train", "step": 2, "loss": 2.25}\n'
+                    '{"split": "train", "st')  # a full disk cut the append mid-line
+    with caplog.at_level("WARNING"):
+        rows = read_metrics(path)
+    assert [r["step"] for r in rows] == [1, 2] and rows[1]["loss"] == 2.25
+    assert any(str(path) in r.getMessage() and "torn" in r.getMessage() for r in caplog.records), caplog.text
+
+
+def test_torn_line_in_the_middle_is_an_error_naming_file_and_line(tmp_path):
+    from stp3.errors import UserError
+    from stp3.training import read_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 1}\n{"step": 2, "lo\n{"step": 3}\n')
+    with pytest.raises(UserError) as e:
+        read_metrics(path)
+    msg = str(e.value)
+    assert str(path) in msg and "line 2" in msg and "\n" not in msg, msg
+    # a complete (newline-ended) last line that is not JSON is not a torn append either
+    path.write_text('{"step": 1}\nnot json\n')
+    with pytest.raises(UserError, match="line 2"):
+        read_metrics(path)
+
+
+OVR = ["optim.batch_size=1", "logging.log_every=1", "logging.ckpt_every=0", "logging.val_every=0"]
+
+
+@pytest.mark.slow
+def test_resume_after_a_torn_metrics_line(synth_cache, tmp_path, caplog):
+    """train 2 steps, the last append torn, then --resume to 3: the run continues, the log is whole again."""
+    from stp3.config import load_config
+    from stp3.training import read_metrics, train
+
+    cfg = load_config("tiny", OVR)
+    out = tmp_path / "run"
+    train(synth_cache.cache_dir, cfg, "perception", out, max_steps=2, progress=False)
+    log = out / "metrics.jsonl"
+    log.write_text(log.read_text() + '{"split": "train", "step": 3, "lo')
+    with caplog.at_level("WARNING"):
+        res = train(synth_cache.cache_dir, cfg, "perception", out, resume=True, max_steps=3, progress=False)
+    assert res.step == 3
+    assert any("torn" in r.getMessage() and str(log) in r.getMessage() for r in caplog.records)
+    assert log.read_text().endswith("\n")
+    assert [r["step"] for r in read_metrics(log) if r["split"] == "train"] == [1, 2, 3]
+
+
+def test_resume_log_truncation_drops_a_torn_line(tmp_path, caplog):
+    """What --resume does to the log (Trainer._truncate_log), without training: rows after the checkpoint's
+    step and a torn last line go, the rest stays, the file ends with a newline."""
+    from types import SimpleNamespace
+
+    from stp3.distributed import DistInfo
+    from stp3.training import Trainer, read_metrics
+
+    log = tmp_path / "metrics.jsonl"
+    log.write_text('{"split": "train", "step": 1}\n{"split": "train", "step": 2}\n{"split": "train", "step": 3}\n'
+                   '{"split": "train", "step": 4, "lo')
+    with caplog.at_level("WARNING"):
+        Trainer._truncate_log(SimpleNamespace(out_dir=tmp_path, info=DistInfo(), step=2))
+    assert log.read_text() == '{"split": "train", "step": 1}\n{"split": "train", "step": 2}\n'
+    assert any("torn" in r.getMessage() for r in caplog.records)
+    assert [r["step"] for r in read_metrics(log)] == [1, 2]
