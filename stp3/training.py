@@ -47,7 +47,7 @@ from stp3.config import Config, config_to_dict, save_config
 from stp3.data import cache as cache_mod
 from stp3.data.dataset import collate, make_dataloader, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
-from stp3.errors import UserError, check_writable
+from stp3.errors import CacheError, UserError, check_writable
 from stp3.files import atomic_write
 from stp3.metrics import dumps_strict
 from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
@@ -300,7 +300,7 @@ class Trainer:
             from stp3.metrics.segmentation import PerceptionMetrics
 
             iou = PerceptionMetrics.from_config(self.cfg)
-        with torch.no_grad():
+        try:  # restored also when a CacheError stops the run here: the checkpoint then saved is the training state
             for batch in loader:
                 batch = move_to_device(batch, self.info.device)
                 with torch.autocast("cuda", dtype=self.amp_dtype, enabled=self.amp):
@@ -314,8 +314,9 @@ class Trainer:
                     if isinstance(v, torch.Tensor) and v.numel() == 1:
                         sums[k] = sums.get(k, 0.0) + _scalar(v) * n
                 count += n
-        self.module.train()
-        set_rng_state(saved, self.info.device)
+        finally:
+            self.module.train()
+            set_rng_state(saved, self.info.device)
         keys = sorted(sums)
         t = torch.tensor([sums[k] for k in keys] + [float(count)], dtype=torch.float64)
         t = all_reduce(t, self.info)
@@ -339,8 +340,6 @@ class Trainer:
             self._truncate_log()
         self._open_tb()
         result = TrainResult(self.out_dir, self.ckpt_path, self.step, 0)
-        B = cfg.optim.batch_size
-        val_every = cfg.logging.val_every
         # with a time budget the bar counts seconds of the budget (the step total would be an epoch count that the
         # budget cuts short); otherwise steps
         timed = bool(self.time_budget_s)
@@ -348,59 +347,13 @@ class Trainer:
                    initial=0 if timed else self.step, unit="s" if timed else "it",
                    disable=not (info.is_main and self.progress), dynamic_ncols=True,
                    desc=f"train {self.stage}" + (f" ({self.time_budget_s:.0f} s budget)" if timed else ""))
-        window: list[float] = []
-        last_log = time.time()
         self.module.train()
         with _StopFlag() as stop:
-            while self.step < self.total_steps:
-                epoch, in_epoch = divmod(self.step, self.steps_per_epoch)
-                self.sampler.set_epoch(epoch, skip=in_epoch * B)
-                # the loader's own generator keeps it off the global RNG: worker seeds from (seed, epoch) (from the
-                # run's first epoch with persistent workers; the dataset draws no random numbers)
-                self.train_loader.generator.manual_seed(cfg.optim.seed * 1_000_003 + epoch)
-                for batch in self.train_loader:
-                    loss_value, grad_norm, terms = self._train_step(batch)
-                    self.step += 1
-                    result.losses.append(loss_value)
-                    if timed:
-                        bar.n = min(int(time.time() - t0), bar.total)
-                        bar.set_postfix(step=self.step, refresh=False)
-                    bar.update(0 if timed else 1)
-                    if math.isfinite(loss_value):
-                        window.append(loss_value)
-                        bar.set_postfix(step=self.step, loss=f"{loss_value:.4f}", skipped=self.nan_skipped)
-                    if self.step % cfg.logging.log_every == 0 or self.step == self.total_steps:
-                        now = time.time()
-                        row = {"split": "train", "step": self.step, "epoch": epoch, "loss": loss_value,
-                               "loss_avg": float(np.mean(window)) if window else float("nan"),
-                               "grad_norm": grad_norm, "lr": self.optimizer.param_groups[0]["lr"],
-                               "nan_skipped": self.nan_skipped,
-                               "it_s": len(window) / max(now - last_log, 1e-9)} | terms
-                        self._log_row(row)
-                        window, last_log = [], now
-                    end_of_epoch = self.step % self.steps_per_epoch == 0
-                    if (val_every and self.step % val_every == 0) or (not val_every and end_of_epoch):
-                        v = self.validate()
-                        if v:
-                            v = {"split": "val", "step": self.step, "epoch": epoch} | v
-                            result.val.append(v)
-                            self._log_row(v)
-                    if cfg.logging.ckpt_every and self.step % cfg.logging.ckpt_every == 0:
-                        self.save()
-                    if self._stop_requested(stop):
-                        self.save()
-                        bar.close()
-                        name = signal.Signals(stop.signum or signal.SIGTERM).name
-                        raise TrainingInterrupted(
-                            f"{name} at step {self.step}: checkpoint saved to {self.ckpt_path}; rerun with --resume "
-                            f"to continue", stop.signum or signal.SIGTERM)
-                    if self.step >= self.total_steps:
-                        break
-                    if self._over_budget(t0):
-                        log.warning("time budget of %.0f s reached at step %d: stopping", self.time_budget_s,
-                                    self.step)
-                        self.total_steps = self.step
-                        break
+            try:
+                self._loop(stop, result, bar, t0)
+            except CacheError as e:  # the cache was replaced under the run: keep what it learnt, then stop
+                bar.close()
+                raise self._stopped_by_cache(e) from None
         bar.close()
         self.save()
         if info.is_main:
@@ -413,6 +366,81 @@ class Trainer:
         result.nan_skipped = self.nan_skipped
         result.seconds = time.time() - t0
         return result
+
+    def _stopped_by_cache(self, e: CacheError) -> CacheError:
+        """Save last.pt after a CacheError (step boundary: the failed batch was not trained on) and return the
+        error with where the checkpoint went. Under torchrun the other ranks cannot join the save (they wait in
+        the next all-reduce), so only the periodic checkpoints exist there."""
+        if self.info.distributed:
+            note = f"training stopped at step {self.step}; under torchrun no checkpoint could be saved now"
+        else:
+            try:
+                self.save()
+                note = f"training stopped at step {self.step}, checkpoint saved to {self.ckpt_path}: continue with " \
+                       f"--resume"
+            except UserError as save_err:
+                note = f"training stopped at step {self.step}; saving the checkpoint failed too: {save_err}"
+        err = CacheError(f"{e} ({note})")
+        err.worker_traceback = e.worker_traceback
+        return err
+
+    def _loop(self, stop: _StopFlag, result: TrainResult, bar, t0: float) -> None:
+        """The epochs until ``total_steps`` (or the time budget, or a stop signal)."""
+        cfg = self.cfg
+        window: list[float] = []
+        last_log = time.time()
+        B = cfg.optim.batch_size
+        val_every = cfg.logging.val_every
+        timed = bool(self.time_budget_s)
+        while self.step < self.total_steps:
+            epoch, in_epoch = divmod(self.step, self.steps_per_epoch)
+            self.sampler.set_epoch(epoch, skip=in_epoch * B)
+            # the loader's own generator keeps it off the global RNG: worker seeds from (seed, epoch) (from the
+            # run's first epoch with persistent workers; the dataset draws no random numbers)
+            self.train_loader.generator.manual_seed(cfg.optim.seed * 1_000_003 + epoch)
+            for batch in self.train_loader:
+                loss_value, grad_norm, terms = self._train_step(batch)
+                self.step += 1
+                result.losses.append(loss_value)
+                if timed:
+                    bar.n = min(int(time.time() - t0), bar.total)
+                    bar.set_postfix(step=self.step, refresh=False)
+                bar.update(0 if timed else 1)
+                if math.isfinite(loss_value):
+                    window.append(loss_value)
+                    bar.set_postfix(step=self.step, loss=f"{loss_value:.4f}", skipped=self.nan_skipped)
+                if self.step % cfg.logging.log_every == 0 or self.step == self.total_steps:
+                    now = time.time()
+                    row = {"split": "train", "step": self.step, "epoch": epoch, "loss": loss_value,
+                           "loss_avg": float(np.mean(window)) if window else float("nan"),
+                           "grad_norm": grad_norm, "lr": self.optimizer.param_groups[0]["lr"],
+                           "nan_skipped": self.nan_skipped,
+                           "it_s": len(window) / max(now - last_log, 1e-9)} | terms
+                    self._log_row(row)
+                    window, last_log = [], now
+                end_of_epoch = self.step % self.steps_per_epoch == 0
+                if (val_every and self.step % val_every == 0) or (not val_every and end_of_epoch):
+                    v = self.validate()
+                    if v:
+                        v = {"split": "val", "step": self.step, "epoch": epoch} | v
+                        result.val.append(v)
+                        self._log_row(v)
+                if cfg.logging.ckpt_every and self.step % cfg.logging.ckpt_every == 0:
+                    self.save()
+                if self._stop_requested(stop):
+                    self.save()
+                    bar.close()
+                    name = signal.Signals(stop.signum or signal.SIGTERM).name
+                    raise TrainingInterrupted(
+                        f"{name} at step {self.step}: checkpoint saved to {self.ckpt_path}; rerun with --resume "
+                        f"to continue", stop.signum or signal.SIGTERM)
+                if self.step >= self.total_steps:
+                    break
+                if self._over_budget(t0):
+                    log.warning("time budget of %.0f s reached at step %d: stopping", self.time_budget_s,
+                                self.step)
+                    self.total_steps = self.step
+                    return
 
     def _over_budget(self, t0: float) -> bool:
         if not self.time_budget_s:

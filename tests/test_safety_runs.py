@@ -303,3 +303,69 @@ def test_resume_log_truncation_drops_a_torn_line(tmp_path, caplog):
     assert log.read_text() == '{"split": "train", "step": 1}\n{"split": "train", "step": 2}\n'
     assert any("torn" in r.getMessage() for r in caplog.records)
     assert [r["step"] for r in read_metrics(log)] == [1, 2]
+
+
+# ------------------------------------------------------------------------------------------ 3: cache changed
+
+
+
+def _toy_trainer(tmp_path, workers, fail_after):
+    """A Trainer over a dataset whose reads fail with a CacheError after ``fail_after`` samples (the reader's
+    "cache file ... changed while reading" error), with a one-parameter model."""
+    import torch
+    from torch.utils.data import default_collate
+
+    from stp3.config import load_config
+    from stp3.errors import CacheError
+    from stp3.training import Trainer
+
+    class Reads(torch.utils.data.Dataset):
+        def __init__(self):
+            self.n = 0
+
+        def __len__(self):
+            return 8
+
+        def __getitem__(self, i):
+            self.n += 1  # per process: a worker counts its own reads
+            if self.n > fail_after:
+                raise CacheError("cache file C/scene-0001.h5 changed while reading (replaced, e.g. by another stp3 "
+                                 "preprocess, after this run read its index); rerun once preprocessing has finished")
+            return {"x": torch.tensor([float(i), 1.0])}
+
+    class Model(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(2, 1)
+
+        def forward(self, batch):
+            return {"y": self.lin(batch["x"])}
+
+    class Loss(torch.nn.Module):
+        def forward(self, out, batch):
+            return {"total": (out["y"] ** 2).mean()}
+
+    cfg = load_config("tiny", ["optim.batch_size=1", "logging.log_every=1", "logging.ckpt_every=0",
+                               "logging.val_every=0", f"data.num_workers={workers}",
+                               "data.persistent_workers=false"])
+    torch.manual_seed(0)
+    return Trainer(cfg, "perception", tmp_path / "run", Model(), Loss(), Reads(), None, default_collate,
+                   max_steps=6, progress=False)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_training_stopped_by_a_changed_cache_saves_first(tmp_path, workers):
+    import torch
+
+    from stp3.checkpoint import load_checkpoint
+    from stp3.errors import CacheError
+
+    trainer = _toy_trainer(tmp_path, workers, fail_after=3)
+    with pytest.raises(CacheError) as e:
+        trainer.fit()
+    msg = str(e.value)
+    ckpt = tmp_path / "run" / "checkpoints" / "last.pt"
+    assert "changed while reading" in msg and str(ckpt) in msg and "--resume" in msg and "\n" not in msg, msg
+    saved = load_checkpoint(ckpt)
+    assert saved["step"] == 3 and not saved["finished"]
+    assert torch.equal(saved["model"]["lin.weight"], trainer.module.model.lin.weight.detach())
