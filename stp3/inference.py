@@ -17,6 +17,7 @@ IoUs of a frame are in percent (NaN when the frame has neither predicted nor tru
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 from typing import Optional
 
@@ -34,17 +35,36 @@ from stp3.metrics import dumps_strict
 log = logging.getLogger(__name__)
 
 
+# a scene name as nuScenes writes them (scene-0103); it becomes part of file names, so nothing that builds a path
+_SCENE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def check_scene_name(scene: str) -> str:
+    """``scene`` if it is a plain name (letters, digits, ``_.-``; no separator, no ``..``), else a UserError."""
+    if not _SCENE_NAME.fullmatch(scene or "") or ".." in scene:
+        raise UserError(f"scene name '{scene}' is not a scene name (letters, digits, '-', '_', '.'; e.g. "
+                        f"scene-0103); it is used in file names, so paths are refused")
+    return scene
+
+
+def check_scene_in_cache(cache_dir: str | Path, scene: str) -> dict:
+    """The manifest of ``cache_dir`` after checking that it holds ``scene`` (a UserError naming it otherwise)."""
+    check_scene_name(scene)
+    manifest = check_manifest(cache_dir)
+    if scene not in manifest["scenes"]:
+        names = sorted(manifest["scenes"])
+        raise UserError(f"scene '{scene}' is not in the cache {cache_dir} (it has {len(names)} scenes, e.g. "
+                        f"{', '.join(names[:5])})")
+    return manifest
+
+
 def scene_dataset(cache_dir: str | Path, cfg, scene: str, dataroot=None, planning: bool = True):
     """SequenceDataset restricted to the windows of one scene (whatever split holds it)."""
     from torch.utils.data import Subset
 
     from stp3.data.dataset import SequenceDataset
 
-    manifest = check_manifest(cache_dir)
-    if scene not in manifest["scenes"]:
-        names = sorted(manifest["scenes"])
-        raise UserError(f"scene '{scene}' is not in the cache {cache_dir} (it has {len(names)} scenes, e.g. "
-                        f"{', '.join(names[:5])})")
+    manifest = check_scene_in_cache(cache_dir, scene)
     split = manifest["scenes"][scene]["split"]
     ds = SequenceDataset(cache_dir, cfg, split, planning=planning, dataroot=dataroot)
     names = [r.attrs["scene_name"] for r in ds.scenes]
@@ -157,14 +177,17 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
 
     from stp3.data.dataset import make_dataloader
 
-    out_dir = check_writable(out_dir)
-    frames_dir = check_writable(out_dir / "frames")
+    # every input is checked before anything is created: the scene (its name builds file names), the checkpoint,
+    # the windows of the scene
+    check_scene_in_cache(cache_dir, scene)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model, cfg, ckpt = load_trained_model(checkpoint, dev)
     stage = ckpt.get("stage")
     if stage == "ego-mlp":
         raise UserError(f"{checkpoint} is an ego-MLP baseline checkpoint; predict needs an ST-P3 checkpoint")
     subset, _ = scene_dataset(cache_dir, cfg, scene, dataroot=dataroot, planning=True)
+    out_dir = check_writable(out_dir)
+    frames_dir = check_writable(out_dir / "frames")
     loader = make_dataloader(subset, cfg, shuffle=False, device=dev)
     records, pngs = [], []
     for batch in tqdm(loader, desc=f"predict {scene}", disable=not progress):

@@ -19,9 +19,9 @@ import click
 def predict(checkpoint, cache_dir, dataroot, version, scene, out_dir, video, device, no_progress):
     """Per frame: six cameras with the plan drawn into CAM_FRONT, BEV panels, cost map; predictions.json."""
     from stp3.errors import UserError
-    from stp3.inference import predict_scene
+    from stp3.inference import check_scene_name, predict_scene
 
-    out_dir = out_dir or f"predict_{scene}"
+    out_dir = out_dir or f"predict_{check_scene_name(scene)}"  # never a path built from an unchecked name
     if cache_dir is not None:
         result = predict_scene(checkpoint, cache_dir, scene, out_dir, video=video, dataroot=dataroot, device=device,
                                progress=not no_progress)

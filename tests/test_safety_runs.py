@@ -369,3 +369,30 @@ def test_training_stopped_by_a_changed_cache_saves_first(tmp_path, workers):
     saved = load_checkpoint(ckpt)
     assert saved["step"] == 3 and not saved["finished"]
     assert torch.equal(saved["model"]["lin.weight"], trainer.module.model.lin.weight.detach())
+
+
+# ------------------------------------------------------------------------------------------ 11: predict --scene
+
+@pytest.fixture
+def one_scene_cache(tmp_path_factory):
+    from test_dataset import make_scene
+
+    from stp3.config import load_config
+    from stp3.data import cache
+
+    d = tmp_path_factory.mktemp("cache1")
+    make_scene(load_config("tiny"), d)
+    cache.write_manifest(d)
+    return d
+
+
+@pytest.mark.parametrize("scene", ["../../../escaped", "scene-9999", "/abs/x", "a/../../b"])
+def test_predict_checks_the_scene_before_creating_anything(tmp_path, capsys, monkeypatch, one_scene_cache, scene):
+    cwd = tmp_path / "a" / "b" / "c"
+    cwd.mkdir(parents=True)
+    monkeypatch.chdir(cwd)
+    ck = tmp_path / "missing.pt"  # never reached: the scene is checked first
+    before = _tree(tmp_path)
+    code, err = run_cli(capsys, "predict", "--checkpoint", ck, "--cache", one_scene_cache, "--scene", scene)
+    one_error(code, err, scene)
+    assert _tree(tmp_path) == before  # (the default --out predict_<scene> of "../../../escaped" lands in tmp_path)
