@@ -11,6 +11,7 @@ it; evaluation and inference read it through this module only.
 from __future__ import annotations
 
 import errno
+import pickle
 import random
 import shutil
 from pathlib import Path
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stp3.config import Config, config_from_dict
+from stp3.config import Config, ConfigError, config_from_dict
 from stp3.errors import UserError
 from stp3.files import atomic_write
 from stp3.stages import build_model
@@ -106,18 +107,65 @@ def _write_failed(path: Path, payload: dict, existed: bool, reason: str, code: i
                      f"{free / 1e6:.0f} MB free (a file-size limit, `ulimit -f`, or a quota?); {kept}")
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Read a checkpoint with ``torch.load(weights_only=True)``; any failure is a one-line UserError."""
+def _file_kind(path: Path) -> str:
+    """"zip" (torch's format), "pickle" (torch's legacy format), "empty", "text" or "binary", from its first bytes."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head:
+        return "empty"
+    if head.startswith(b"PK\x03\x04"):
+        return "zip"
+    if head[0] == 0x80:  # pickle protocol >= 2
+        return "pickle"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        # a cut multi-byte character at the end of the sniffed block still counts as text
+        try:
+            text = head[:-3].decode("utf-8")
+        except UnicodeDecodeError:
+            return "binary"
+    return "text" if all(c.isprintable() or c in "\t\r\n" for c in text) else "binary"
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", check_config: bool = True) -> dict:
+    """Read a checkpoint with ``torch.load(weights_only=True)``; any failure is a one-line UserError saying what
+    the file is and why it is refused. With ``check_config`` the stored config is validated too (ranges,
+    resolvers: stp3.config.config_from_dict), so that a bad one is refused naming the checkpoint and the key."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"checkpoint not found: {path}")
+    kind = _file_kind(path)
+    size = path.stat().st_size
+    if kind == "empty":
+        raise UserError(f"checkpoint {path} is empty (0 bytes), not a PyTorch checkpoint")
+    if kind == "text":
+        first = path.read_text(errors="replace").strip().splitlines()[:1] or [""]
+        raise UserError(f"checkpoint {path} is a text file (first line: {first[0][:60]!r}), not a PyTorch "
+                        f"checkpoint; pass the .pt file written by stp3 train (RUN/checkpoints/last.pt)")
+    if kind == "binary":
+        raise UserError(f"checkpoint {path} is not a PyTorch checkpoint (neither torch's zip format nor a pickle: "
+                        f"{size} bytes starting {path.read_bytes()[:8].hex(' ')})")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # corrupt file, pickled objects, wrong format
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise UserError(f"checkpoint {path} cannot be read as a stp3 checkpoint ({first[:200]})") from None
+    except pickle.UnpicklingError as e:
+        reason = " ".join(str(e).split())  # torch's whole reason and warning, on one line
+        if "Weights only load failed" in reason:
+            raise UserError(f"checkpoint {path} is refused: it holds pickled Python objects, which could run code "
+                            f"when loaded; stp3 checkpoints hold tensors and plain data only (torch.load with "
+                            f"weights_only=True: {reason})") from None
+        raise UserError(f"checkpoint {path} ({kind} file, {size} bytes) is truncated or corrupt: {reason}") from None
+    except Exception as e:  # a cut zip, a damaged record
+        reason = " ".join(str(e).split()) or "no message"
+        raise UserError(f"checkpoint {path} ({'zip' if kind == 'zip' else 'pickle'} file, {size} bytes) is "
+                        f"truncated or corrupt: torch.load failed with {type(e).__name__}: {reason}") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise UserError(f"checkpoint {path} is not a stp3 checkpoint (no 'model' / 'config' entries)")
+        what = f"a dict with keys {sorted(map(str, ckpt))[:5]}" if isinstance(ckpt, dict) else \
+            f"a {type(ckpt).__name__}"
+        raise UserError(f"checkpoint {path} is a PyTorch file but not a stp3 checkpoint ({what}; a stp3 checkpoint "
+                        f"has 'model' and 'config' entries)")
+    if check_config:
+        checkpoint_config(ckpt, path)
     return ckpt
 
 
@@ -131,8 +179,9 @@ def checkpoint_config(ckpt: dict, path: str | Path = "checkpoint") -> Config:
         data = data | {"optim": optim}
     try:
         return config_from_dict(data)
-    except Exception as e:
-        raise UserError(f"checkpoint {path} holds an invalid config: {e}") from None
+    except (ConfigError, ValueError, TypeError) as e:  # ConfigError names the key
+        why = " ".join(str(e).split())
+        raise UserError(f"checkpoint {path} holds an invalid config: {why}") from None
 
 
 def load_model_state(model: nn.Module, state: dict, strict: bool, source: str) -> tuple[list[str], list[str]]:

@@ -396,3 +396,78 @@ def test_predict_checks_the_scene_before_creating_anything(tmp_path, capsys, mon
     code, err = run_cli(capsys, "predict", "--checkpoint", ck, "--cache", one_scene_cache, "--scene", scene)
     one_error(code, err, scene)
     assert _tree(tmp_path) == before  # (the default --out predict_<scene> of "../../../escaped" lands in tmp_path)
+
+
+# ------------------------------------------------------------------------------------------ 13: checkpoint refusals
+
+class _RunsCode:
+    """Unpickling this calls os.system: what a hostile checkpoint does."""
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("echo PWNED > /dev/null",))
+
+
+def _refusal(path) -> str:
+    from stp3.checkpoint import load_checkpoint
+    from stp3.errors import UserError
+
+    with pytest.raises(UserError) as e:
+        load_checkpoint(path)
+    msg = str(e.value)
+    assert str(path) in msg and "\n" not in msg, msg
+    return msg
+
+
+def test_code_executing_checkpoint_refusal_keeps_torchs_reason(tmp_path):
+    import torch
+
+    path = tmp_path / "evil.pt"
+    torch.save({"model": {"w": torch.zeros(1)}, "config": {}, "x": _RunsCode()}, path)
+    msg = _refusal(path)
+    assert "could run code" in msg, msg
+    # torch's reason, whole: the blocked global and its warning about weights_only=False
+    assert "posix.system" in msg and "arbitrary code execution" in msg, msg
+
+
+def test_text_file_as_checkpoint(tmp_path):
+    path = tmp_path / "notes.pt"
+    path.write_text("model: tiny\nsteps: 100\n")
+    msg = _refusal(path)
+    assert "text file" in msg and "not a PyTorch checkpoint" in msg and "(101)" not in msg, msg
+
+
+@pytest.mark.parametrize("content,what", [(b"", "empty"), (b"\x00\x01\x02garbage\xff\xfe" * 10, "not a PyTorch")])
+def test_empty_or_binary_file_as_checkpoint(tmp_path, content, what):
+    path = tmp_path / "x.pt"
+    path.write_bytes(content)
+    assert what in _refusal(path)
+
+
+def test_truncated_checkpoint(tmp_path):
+    import torch
+
+    path = tmp_path / "cut.pt"
+    torch.save({"model": {"w": torch.zeros(1000)}, "config": {}}, path)
+    path.write_bytes(path.read_bytes()[:2000])
+    assert "truncated or corrupt" in _refusal(path)
+
+
+@pytest.mark.parametrize("key,value,needle", [("time.dt", 0.0, "time.dt"),
+                                              ("model.encoder.name", "${oc.env:HOME}", "model.encoder.name")])
+def test_stored_config_out_of_range_names_checkpoint_and_key(tmp_path, key, value, needle):
+    import torch
+
+    from stp3.config import config_to_dict, load_config
+
+    cfg = config_to_dict(load_config("tiny"))
+    *parents, name = key.split(".")
+    d = cfg
+    for p in parents:
+        d = d[p]
+    d[name] = value
+    path = tmp_path / "bad_config.pt"
+    torch.save({"model": {"w": torch.zeros(1)}, "config": cfg, "stage": "perception", "step": 1}, path)
+    msg = _refusal(path)
+    assert needle in msg and "config" in msg, msg
