@@ -1,0 +1,426 @@
+"""Does it learn? Train every stage on a synthetic world within a time budget and score it against the baselines.
+
+    PYTHONPATH=. .venv/bin/python benchmarks/learning.py --out DIR --minutes N [--world benchmark|demo]
+        [--config tiny] [--set KEY=VALUE ...] [--eval-every S] [--seed 0]
+
+Steps (each one reused when DIR already holds its result, so a rerun with the same DIR continues):
+
+1. the world: ``stp3 synth --preset <world>`` (data_tools/synthetic/presets.py) into DIR/world;
+2. the cache: ``stp3 preprocess`` into DIR/cache (complete scenes are skipped, so an interrupted one resumes);
+3. training: perception -> prediction -> planning (each initialised from the previous stage) and the ego-MLP
+   baseline, with the shares of the budget that ``stp3 demo`` uses (stp3cli/demo.py STAGE_SHARE; unused time of a
+   stage carries over to the later ones). A stage trains in chunks of --eval-every seconds; after each chunk its
+   checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval`` reports), which
+   gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its last.pt
+   (stp3.training's exact resume); the budget counts the wall time of the training calls, evaluation excluded;
+4. the final report: the planning checkpoint with the ego-MLP beside it (``stp3 eval --protocol all``), written
+   to DIR/eval/metrics.json + metrics.md, with the planning breakdown by scenario and command.
+
+Outputs (written atomically: a killed run leaves the previous file or none, never a part):
+
+- DIR/learning.json  strict JSON: {"benchmark": settings and timings, "curves": {stage: [point]}, "final":
+  the table's numbers, "baselines", "targets": [{"name", "value", "reference", "op", "passed", ...}]};
+- DIR/learning.md    the eval table next to the baselines, the targets of issue 10 with pass / fail, the
+  breakdown by scenario;
+- DIR/learning.png   one panel per metric: val metric vs training step per stage, baselines as horizontal lines;
+- DIR/learning_state.json  progress of the run (what a rerun continues from).
+
+The targets (issue 10, on the val split): vehicle IoU >= 40 %, drivable area IoU >= 85 %, future vehicle IoU and
+PQ above Static, planning collision rate at 3 s (protocol stp3, box) below constant velocity's and below the
+ego-MLP's, L2 at 3 s at most 1.5x constant velocity's. A target whose number is undefined (null) fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+if __package__ in (None, ""):  # run as a script: the project root (this file's parent's parent) on the path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from stp3.errors import UserError  # noqa: E402
+from stp3.files import atomic_write  # noqa: E402
+
+log = logging.getLogger("stp3.benchmarks.learning")
+
+STATE_NAME = "learning_state.json"
+MIN_CHUNK_S = 1.0  # a chunk shorter than this is not started (the trainer always does one step)
+# training defaults of the benchmark (the same as stp3 demo's); the trainer's own loss-only validation is off
+# (val_every beyond any run) because the benchmark scores the checkpoints itself, outside the budget
+BASE_OVERRIDES = ["optim.epochs=100000", "logging.log_every=10", "logging.ckpt_every=200",
+                  "logging.val_every=1000000000"]
+
+# (key in a curve point, panel title, unit): the metrics plotted and tabled
+METRICS = [
+    ("vehicle_iou", "vehicle IoU (present)", "%"),
+    ("drivable_iou", "drivable area IoU", "%"),
+    ("future_iou", "future vehicle IoU", "%"),
+    ("future_pq", "future vehicle PQ", "%"),
+    ("l2_3s", "planning L2 at 3 s (stp3)", "m"),
+    ("collision_3s", "collision rate at 3 s (stp3, box)", "%"),
+]
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+def _write_json(path: Path, obj) -> None:
+    from stp3.metrics import json_safe
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
+
+
+def _get(d: Optional[dict], *keys):
+    """d[k0][k1]... or None where a level is missing / None."""
+    for k in keys:
+        if not isinstance(d, dict) or d.get(k) is None:
+            return None
+        d = d[k]
+    return float(d) if isinstance(d, (int, float)) else d
+
+
+def point_from_report(report: dict) -> dict:
+    """The curve metrics of one evaluation report (stp3.evaluation.evaluate): None where the checkpoint's stage
+    does not produce them (a perception checkpoint has no future, only a planning one plans)."""
+    pl = report["planning"]["stp3"]
+    return {
+        "vehicle_iou": _get(report, "perception", "vehicle"),
+        "drivable_iou": _get(report, "perception", "drivable_area"),
+        "future_iou": _get(report, "prediction", "iou"),
+        "future_pq": _get(report, "prediction", "pq"),
+        "l2_3s": _get(pl, "stp3", "l2_3s"),
+        "collision_3s": _get(pl, "stp3", "collision_box_3s"),
+        "ego_l2_3s": _get(pl, "ego_mlp", "l2_3s"),
+        "ego_collision_3s": _get(pl, "ego_mlp", "collision_box_3s"),
+    }
+
+
+def baselines_from_report(report: dict) -> dict:
+    """Static (prediction) and constant velocity / constant motion / ego-MLP (planning, protocol stp3) numbers."""
+    pl = report["planning"]["stp3"]
+    out = {"static_iou": _get(report, "prediction", "static_iou"),
+           "static_pq": _get(report, "prediction", "static_pq")}
+    for m in ("constant_velocity", "constant_motion", "ego_mlp"):
+        out[f"{m}_l2_3s"] = _get(pl, m, "l2_3s")
+        out[f"{m}_collision_3s"] = _get(pl, m, "collision_box_3s")
+    return out
+
+
+def targets(final: dict, base: dict) -> list[dict]:
+    """The issue-10 targets from the final numbers (``point_from_report``) and the baselines
+    (``baselines_from_report``). A target whose value or reference is None (undefined) fails."""
+    rows = [
+        ("vehicle IoU >= 40 %", final["vehicle_iou"], ">=", 40.0, "40 %"),
+        ("drivable area IoU >= 85 %", final["drivable_iou"], ">=", 85.0, "85 %"),
+        ("future vehicle IoU > Static", final["future_iou"], ">", base["static_iou"], "Static"),
+        ("future vehicle PQ > Static", final["future_pq"], ">", base["static_pq"], "Static"),
+        ("collision 3 s (stp3, box) < constant velocity", final["collision_3s"], "<",
+         base["constant_velocity_collision_3s"], "constant velocity"),
+        ("collision 3 s (stp3, box) < ego-MLP", final["collision_3s"], "<", base["ego_mlp_collision_3s"], "ego-MLP"),
+        ("L2 3 s <= 1.5 x constant velocity", final["l2_3s"], "<=",
+         None if base["constant_velocity_l2_3s"] is None else 1.5 * base["constant_velocity_l2_3s"],
+         "1.5 x constant velocity"),
+    ]
+    ops = {">=": lambda a, b: a >= b, ">": lambda a, b: a > b, "<": lambda a, b: a < b, "<=": lambda a, b: a <= b}
+    out = []
+    for name, value, op, ref, ref_name in rows:
+        defined = value is not None and ref is not None and math.isfinite(value) and math.isfinite(ref)
+        out.append({"name": name, "value": value, "op": op, "reference": ref, "reference_name": ref_name,
+                    "passed": bool(defined and ops[op](value, ref)),
+                    **({} if defined else {"note": "undefined (null): counted as failed"})})
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- stages
+def _stage_shares() -> dict:
+    from stp3cli.demo import STAGE_SHARE  # the benchmark follows the demo's split of the budget
+
+    return dict(STAGE_SHARE)
+
+
+def prepare_world(out: Path, world: str, seed: int, world_overrides: Optional[dict] = None) -> tuple[Path, dict]:
+    """DIR/world from the preset (generated once; a DIR made with other world settings is an error)."""
+    from data_tools.synthetic import generate_world
+    from data_tools.synthetic.presets import preset_kwargs
+
+    kw = preset_kwargs(world, **(world_overrides or {}))
+    spec = {"preset": world, "seed": seed, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()}}
+    root, spec_path = out / "world", out / "world.json"
+    if spec_path.is_file() and (root / kw["version"]).is_dir():
+        old = json.loads(spec_path.read_text())
+        if old != spec:
+            raise UserError(f"{out} holds a world made with other settings ({spec_path}: preset {old.get('preset')}, "
+                            f"{old.get('n_scenes')} scenes, seed {old.get('seed')}); use another --out")
+        log.info("world: reusing %s", root)
+        return root, spec
+    if root.exists():  # a world without its spec file: not ours, or written by a run killed in between
+        raise UserError(f"{root} exists but {spec_path} does not: remove {root} or use another --out")
+    log.info("world: preset %s (%d scenes x %d samples) -> %s", world, kw["n_scenes"], kw["samples_per_scene"], root)
+    generate_world(root, seed=seed, **kw)  # writes <root>.tmp-synth and renames it at the end
+    _write_json(spec_path, spec)
+    return root, spec
+
+
+def prepare_cache(cfg, world_root: Path, version: str, cache: Path) -> None:
+    from data_tools.preprocess import PreprocessOptions, run_preprocess
+
+    t = time.time()
+    s = run_preprocess(cfg, PreprocessOptions(dataroot=str(world_root), version=version, out=str(cache),
+                                              splits=("train", "val"), cache_images=True, progress=False))
+    log.info("cache: %d scenes preprocessed, %d already complete (%.0f s)", s.scenes_done,
+             s.scenes_skipped_complete, time.time() - t)
+
+
+def _ckpt(runs: Path, stage: str) -> Path:
+    from stp3.checkpoint import CHECKPOINT_NAME
+
+    return runs / stage / "checkpoints" / CHECKPOINT_NAME
+
+
+def _evaluate_point(runs: Path, cache: Path, stage: str) -> tuple[dict, float]:
+    """Score the stage's current checkpoint on val (protocol stp3); the ego-MLP is scored beside the planning
+    checkpoint (evaluate needs a network checkpoint). Returns (curve metrics, seconds)."""
+    from stp3.evaluation import evaluate
+
+    t = time.time()
+    if stage == "ego-mlp":
+        rep = evaluate(_ckpt(runs, "planning"), cache, "val", "stp3", ego_mlp=_ckpt(runs, stage), progress=False)
+    else:
+        rep = evaluate(_ckpt(runs, stage), cache, "val", "stp3", progress=False)
+    return point_from_report(rep), time.time() - t
+
+
+def train_stages(cfg, cache: Path, runs: Path, budget_s: float, eval_every: float, state: dict,
+                 state_path: Path, progress: bool) -> None:
+    """Train every stage within ``budget_s`` seconds (see the module docstring), recording the curves in
+    ``state`` (saved to ``state_path`` after every chunk)."""
+    from stp3.stages import STAGES
+    from stp3.training import train
+
+    shares = _stage_shares()
+    order = [s for s in STAGES if s in shares]
+    stages = state.setdefault("stages", {})
+    for i, stage in enumerate(order):
+        st = stages.get(stage)
+        if st is not None and st["done"]:
+            continue
+        if st is None:
+            used = sum(s["train_s"] for s in stages.values())
+            left = budget_s - used
+            share = shares[stage] / sum(shares[s] for s in order[i:])
+            st = stages[stage] = {"budget_s": max(left * share, 5.0), "train_s": 0.0, "eval_s": 0.0, "step": 0,
+                                  "chunks": 0, "done": False, "curve": []}
+        init_from = STAGES[stage].init_from
+        init = _ckpt(runs, init_from) if init_from else None
+        while st["budget_s"] - st["train_s"] >= MIN_CHUNK_S:
+            chunk = st["budget_s"] - st["train_s"]
+            if eval_every > 0:
+                chunk = min(chunk, eval_every)
+            resume = _ckpt(runs, stage).is_file()
+            log.info("train %s: %.0f s of %.0f s left, chunk %.0f s%s", stage, st["budget_s"] - st["train_s"],
+                     st["budget_s"], chunk, " (resumed)" if resume else (f" from {init}" if init else ""))
+            t = time.time()
+            res = train(cache, cfg, stage, runs / stage, init=None if resume else init, resume=resume,
+                        time_budget_s=chunk, progress=progress)
+            st["train_s"] += time.time() - t
+            st["step"], st["chunks"] = int(res.step), st["chunks"] + 1
+            point, eval_s = _evaluate_point(runs, cache, stage)
+            st["eval_s"] += eval_s
+            st["curve"].append({"step": st["step"], "train_s": st["train_s"]} | point)
+            log.info("  %s step %d: %s (eval %.0f s)", stage, st["step"],
+                     ", ".join(f"{k} {v:.2f}" for k, v in point.items() if v is not None), eval_s)
+            _write_json(state_path, state)
+        st["done"] = True
+        _write_json(state_path, state)
+
+
+# ---------------------------------------------------------------------------------------------------- outputs
+def _fmt(x, digits: int = 1) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+
+def format_markdown(result: dict, breakdown_md: str) -> str:
+    """learning.md: settings, the eval table next to the baselines, the targets with pass / fail, the breakdown."""
+    b, f, base = result["benchmark"], result["final"], result["baselines"]
+    steps = ", ".join(f"{s} {n}" for s, n in b["steps"].items())
+    lines = [f"# Learning benchmark: world `{b['world']}`, config `{b['config']}`", "",
+             f"Budget {b['minutes']:g} min of training ({b['train_seconds'] / 60:.1f} min used; evaluation "
+             f"{b['eval_seconds'] / 60:.1f} min on top; this invocation {b['total_seconds'] / 60:.1f} min in all); steps: {steps}. "
+             f"Val split: {b['val_windows']} windows. Overrides: {', '.join(b['overrides']) or 'none'}.", "",
+             "## Perception and prediction (val, %)", "",
+             "| method | vehicle IoU | drivable IoU | future vehicle IoU | future PQ |", "|---|---|---|---|---|",
+             f"| ST-P3 (planning checkpoint) | {_fmt(f['vehicle_iou'])} | {_fmt(f['drivable_iou'])} | "
+             f"{_fmt(f['future_iou'])} | {_fmt(f['future_pq'])} |",
+             f"| Static (present copied) | - | - | {_fmt(base['static_iou'])} | {_fmt(base['static_pq'])} |", "",
+             "## Planning (val, protocol stp3, box collisions)", "",
+             "| method | L2 3 s (m) | collision 3 s (%) |", "|---|---|---|",
+             f"| ST-P3 | {_fmt(f['l2_3s'], 2)} | {_fmt(f['collision_3s'], 2)} |"]
+    for m, name in (("constant_velocity", "constant velocity"), ("constant_motion", "constant motion"),
+                    ("ego_mlp", "ego-status MLP")):
+        lines.append(f"| {name} | {_fmt(base[f'{m}_l2_3s'], 2)} | {_fmt(base[f'{m}_collision_3s'], 2)} |")
+    lines += ["", "## Targets (issue 10)", "", "| target | value | reference | result |", "|---|---|---|---|"]
+    for t in result["targets"]:
+        lines.append(f"| {t['name']} | {_fmt(t['value'], 2)} | {t['reference_name']} = {_fmt(t['reference'], 2)} | "
+                     f"{'pass' if t['passed'] else 'FAIL'}{' (undefined)' if t.get('note') else ''} |")
+    n_pass = sum(t["passed"] for t in result["targets"])
+    lines += ["", f"{n_pass} of {len(result['targets'])} targets met.", ""]
+    if breakdown_md:
+        lines += ["## Planning by scenario and command", "", breakdown_md, ""]
+    lines += [f"Full report: `{b['report']}`; curves: `learning.png`, numbers: `learning.json`.", ""]
+    return "\n".join(lines)
+
+
+def plot_curves(result: dict, path: Path) -> None:
+    """learning.png: one panel per metric (METRICS), val metric vs training step. The network stages share one
+    step axis (prediction continues from perception's last step, planning from prediction's); the ego-MLP, an
+    independent model, is plotted over its own steps. Baselines and targets are horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves, base, b = result["curves"], result["baselines"], result["benchmark"]
+    offsets, off = {}, 0
+    for s in ("perception", "prediction", "planning"):
+        offsets[s] = off
+        off += int(b["steps"].get(s, 0))
+    lines = {"vehicle_iou": [("target 40 %", 40.0, "k", ":")],
+             "drivable_iou": [("target 85 %", 85.0, "k", ":")],
+             "future_iou": [("Static", base["static_iou"], "tab:gray", "--")],
+             "future_pq": [("Static", base["static_pq"], "tab:gray", "--")],
+             "l2_3s": [("constant velocity", base["constant_velocity_l2_3s"], "tab:gray", "--"),
+                       ("1.5 x constant velocity", None if base["constant_velocity_l2_3s"] is None
+                        else 1.5 * base["constant_velocity_l2_3s"], "k", ":"),
+                       ("ego-MLP (final)", base["ego_mlp_l2_3s"], "tab:purple", "-.")],
+             "collision_3s": [("constant velocity", base["constant_velocity_collision_3s"], "tab:gray", "--"),
+                              ("ego-MLP (final)", base["ego_mlp_collision_3s"], "tab:purple", "-.")]}
+    colors = {"perception": "tab:blue", "prediction": "tab:orange", "planning": "tab:green", "ego-mlp": "tab:purple"}
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8), squeeze=False)
+    for ax, (key, title, unit) in zip(axes.flat, METRICS):
+        for stage, pts in curves.items():
+            k = {"l2_3s": "ego_l2_3s", "collision_3s": "ego_collision_3s"}.get(key) if stage == "ego-mlp" else key
+            if k is None:
+                continue
+            xy = [(p["step"] + offsets.get(stage, 0), p[k]) for p in pts if p.get(k) is not None]
+            if xy:
+                ax.plot(*zip(*xy), "o-", color=colors.get(stage), ms=3,
+                        label=stage + (" (own steps)" if stage == "ego-mlp" else ""))
+        for name, y, c, ls in lines.get(key, []):
+            if y is not None and math.isfinite(y):
+                ax.axhline(y, color=c, ls=ls, lw=1, label=name)
+        ax.set_title(title)
+        ax.set_xlabel("training step (network stages chained)")
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"val metrics vs training steps: world {b['world']}, {b['minutes']:g} min budget "
+                 f"({b['train_seconds'] / 60:.1f} min trained)")
+    fig.tight_layout()
+    with atomic_write(path, keep_suffix=True) as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------- entry
+def run(out: str | Path, minutes: float, world: str = "demo", config: str = "tiny", overrides=(),
+        eval_every: float = 60.0, seed: int = 0, world_overrides: Optional[dict] = None,
+        progress: bool = False) -> dict:
+    """The whole benchmark into ``out`` (see the module docstring); returns the learning.json object.
+
+    ``world_overrides``: generate_world arguments replacing the preset's (e.g. {"n_scenes": 4} for a test)."""
+    from stp3.config import load_config
+    from stp3.errors import check_writable
+    from stp3.evaluation import evaluate, write_report
+    from stp3.metrics.breakdown import format_breakdown
+
+    if not minutes > 0:
+        raise UserError(f"--minutes must be > 0, got {minutes}")
+    if eval_every < 0:
+        raise UserError(f"--eval-every must be >= 0 seconds (0: at each stage's end only), got {eval_every}")
+    t0 = time.time()
+    out = Path(out)
+    check_writable(out)
+    state_path = out / STATE_NAME
+    settings = {"world": world, "config": config, "overrides": list(overrides), "seed": seed,
+                "world_overrides": world_overrides or {}}
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    if state and state.get("settings") != settings:
+        raise UserError(f"{out} holds a benchmark run with other settings ({state_path}: {state.get('settings')}); "
+                        f"use another --out")
+    state["settings"] = settings
+    state["minutes"] = minutes  # a rerun may raise the budget of the stages that have not started yet
+    cfg = load_config(config, [*BASE_OVERRIDES, *overrides])  # a bad override fails before any work
+    world_root, spec = prepare_world(out, world, seed, world_overrides)
+    cache, runs = out / "cache", out / "runs"
+    prepare_cache(cfg, world_root, spec["version"], cache)
+    _write_json(state_path, state)
+    train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress)
+
+    t = time.time()
+    report = evaluate(_ckpt(runs, "planning"), cache, "val", "all", ego_mlp=_ckpt(runs, "ego-mlp"), progress=False)
+    report_path = write_report(report, out / "eval")
+    final_eval_s = time.time() - t
+    final, base = point_from_report(report), baselines_from_report(report)
+    stages = state["stages"]
+    result = {
+        "benchmark": {"world": world, "config": config, "overrides": list(overrides), "seed": seed,
+                      "world_settings": spec, "minutes": minutes, "eval_every_s": eval_every,
+                      "train_seconds": sum(s["train_s"] for s in stages.values()),
+                      "eval_seconds": sum(s["eval_s"] for s in stages.values()) + final_eval_s,
+                      "total_seconds": time.time() - t0,  # this invocation (a resumed run: since the rerun)
+                      "steps": {s: v["step"] for s, v in stages.items()},
+                      "stage_budget_s": {s: v["budget_s"] for s, v in stages.items()},
+                      "stage_train_s": {s: v["train_s"] for s, v in stages.items()},
+                      "val_windows": report["samples"]["evaluated"], "report": str(report_path)},
+        "curves": {s: v["curve"] for s, v in stages.items()},
+        "final": final,
+        "baselines": base,
+        "targets": targets(final, base),
+        "breakdown": report.get("planning_breakdown"),
+    }
+    from stp3.evaluation import METHOD_NAMES
+
+    breakdown_md = format_breakdown(report.get("planning_breakdown"), METHOD_NAMES)
+    _write_json(out / "learning.json", result)
+    with atomic_write(out / "learning.md") as tmp:
+        tmp.write_text(format_markdown(result, breakdown_md))
+    plot_curves(result, out / "learning.png")
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="run folder (a rerun with the same folder continues)")
+    ap.add_argument("--minutes", type=float, required=True, help="training budget over all stages")
+    ap.add_argument("--world", choices=["benchmark", "demo"], default="demo", help="synth preset")
+    ap.add_argument("--config", default="tiny", help="config preset or YAML file")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override (repeat)")
+    ap.add_argument("--eval-every", type=float, default=60.0,
+                    help="seconds of training between val evaluations (0: at each stage's end only)")
+    ap.add_argument("--seed", type=int, default=0, help="world seed")
+    ap.add_argument("--progress", action="store_true", help="tqdm bars while training")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[learning] %(message)s")
+    for name in ("stp3.training", "stp3.evaluation", "data_tools"):
+        logging.getLogger(name).setLevel(logging.WARNING)  # the trainer's per-chunk notes would drown the curve
+    try:
+        res = run(args.out, args.minutes, args.world, args.config, args.overrides, args.eval_every, args.seed,
+                  progress=args.progress)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "learning.md").read_text())
+    print(f"wrote {Path(args.out) / 'learning.json'}, {Path(args.out) / 'learning.png'}; "
+          f"{sum(t['passed'] for t in res['targets'])} of {len(res['targets'])} targets met")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
