@@ -275,10 +275,11 @@ def format_markdown(result: dict, breakdown_md: str) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(result: dict, path: Path) -> None:
+def plot_curves(result: dict, path: Path) -> list[str]:
     """learning.png: one panel per metric (METRICS), val metric vs training step. The network stages share one
     step axis (prediction continues from perception's last step, planning from prediction's); the ego-MLP, an
-    independent model, is plotted over its own steps. Baselines and targets are horizontal lines."""
+    independent model, is plotted over its own steps (top axis). Baselines and targets are horizontal lines.
+    Returns the panel titles."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -301,30 +302,38 @@ def plot_curves(result: dict, path: Path) -> None:
                               ("ego-MLP (final)", base["ego_mlp_collision_3s"], "tab:purple", "-.")]}
     colors = {"perception": "tab:blue", "prediction": "tab:orange", "planning": "tab:green", "ego-mlp": "tab:purple"}
     fig, axes = plt.subplots(2, 3, figsize=(15, 8), squeeze=False)
+    titles = []
     for ax, (key, title, unit) in zip(axes.flat, METRICS):
+        handles = []
         for stage, pts in curves.items():
             k = {"l2_3s": "ego_l2_3s", "collision_3s": "ego_collision_3s"}.get(key) if stage == "ego-mlp" else key
             if k is None:
                 continue
             xy = [(p["step"] + offsets.get(stage, 0), p[k]) for p in pts if p.get(k) is not None]
-            if xy:
-                ax.plot(*zip(*xy), "o-", color=colors.get(stage), ms=3,
-                        label=stage + (" (own steps)" if stage == "ego-mlp" else ""))
+            if not xy:
+                continue
+            target = ax
+            if stage == "ego-mlp":  # its own step count (usually far more, cheaper steps): the top axis
+                target = ax.twiny()
+                target.set_xlabel("ego-MLP step", color=colors[stage], fontsize=8)
+            handles += target.plot(*zip(*xy), "o-", color=colors.get(stage), ms=3, label=stage)
         for name, y, c, ls in lines.get(key, []):
             if y is not None and math.isfinite(y):
-                ax.axhline(y, color=c, ls=ls, lw=1, label=name)
-        ax.set_title(title)
-        ax.set_xlabel("training step (network stages chained)")
+                handles.append(ax.axhline(y, color=c, ls=ls, lw=1, label=name))
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("training step (perception -> prediction -> planning, chained)", fontsize=8)
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
+        if handles:
+            ax.legend(handles=handles, fontsize=7)
+        titles.append(title)
     fig.suptitle(f"val metrics vs training steps: world {b['world']}, {b['minutes']:g} min budget "
                  f"({b['train_seconds'] / 60:.1f} min trained)")
     fig.tight_layout()
     with atomic_write(path, keep_suffix=True) as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)
+    return titles
 
 
 # ---------------------------------------------------------------------------------------------------- entry
@@ -387,10 +396,10 @@ def run(out: str | Path, minutes: float, world: str = "demo", config: str = "tin
     from stp3.evaluation import METHOD_NAMES
 
     breakdown_md = format_breakdown(report.get("planning_breakdown"), METHOD_NAMES)
-    _write_json(out / "learning.json", result)
+    result["benchmark"]["panels"] = plot_curves(result, out / "learning.png")
     with atomic_write(out / "learning.md") as tmp:
         tmp.write_text(format_markdown(result, breakdown_md))
-    plot_curves(result, out / "learning.png")
+    _write_json(out / "learning.json", result)
     return result
 
 

@@ -1,0 +1,164 @@
+"""benchmarks/learning.py at a minimal size: a 4-scene demo-preset world, a few seconds per stage.
+
+The outputs are checked against independent truth: learning.json's final numbers against the evaluation report
+the run wrote (eval/metrics.json, the `stp3 eval` path), and every target's pass / fail against the issue's
+thresholds recomputed here from those numbers, in learning.json and in learning.md's table alike.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from stp3.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("learning_bench", ROOT / "benchmarks" / "learning.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# 16 samples: the shortest scene an event scenario accepts; 4 scenes: 3 train, 1 val (scene-0103)
+WORLD = {"n_scenes": 4, "samples_per_scene": 16}
+OVERRIDES = ["planning.n_samples=30"]  # the planner's sampled trajectories dominate an evaluation on 2 cores
+
+
+def _strict(text: str):
+    def bad(c):
+        raise ValueError(f"non-strict JSON constant {c}")
+
+    return json.loads(text, parse_constant=bad)
+
+
+def _expected_pass(name: str, value, ref) -> bool:
+    """The issue-10 rule of target ``name`` (written out independently of the script's table)."""
+    if value is None:
+        return False
+    if name.startswith("vehicle IoU"):
+        return value >= 40.0
+    if name.startswith("drivable"):
+        return value >= 85.0
+    if ref is None:
+        return False
+    if name.startswith("future"):
+        return value > ref
+    if name.startswith("collision"):
+        return value < ref
+    if name.startswith("L2"):
+        return value <= ref
+    raise AssertionError(f"unknown target {name}")
+
+
+@pytest.mark.slow
+def test_learning_benchmark_outputs(tmp_path):
+    bench = _bench()
+    out = tmp_path / "bench"
+    res = bench.run(out, minutes=0.3, world="demo", overrides=OVERRIDES, eval_every=0, world_overrides=WORLD)
+
+    data = _strict((out / "learning.json").read_text())
+    assert data["benchmark"]["world"] == "demo"
+    assert set(data["curves"]) == {"perception", "prediction", "planning", "ego-mlp"}
+    for stage, pts in data["curves"].items():
+        assert pts, stage  # at least the stage-end evaluation
+        steps = [p["step"] for p in pts]
+        assert steps == sorted(steps) and steps[-1] == data["benchmark"]["steps"][stage] >= 1
+    # only the stages that produce a metric have it on their curve
+    assert data["curves"]["perception"][-1]["future_iou"] is None
+    assert data["curves"]["perception"][-1]["vehicle_iou"] is not None
+    assert data["curves"]["prediction"][-1]["future_pq"] is not None
+    assert data["curves"]["planning"][-1]["l2_3s"] is not None
+    assert data["curves"]["ego-mlp"][-1]["ego_l2_3s"] is not None
+
+    # the final numbers are those of the evaluation report (stp3 eval's metrics.json)
+    rep = _strict((out / "eval" / "metrics.json").read_text())
+    f, b = data["final"], data["baselines"]
+    st = rep["planning"]["stp3"]
+    assert f["vehicle_iou"] == rep["perception"]["vehicle"]
+    assert f["drivable_iou"] == rep["perception"]["drivable_area"]
+    assert f["future_iou"] == rep["prediction"]["iou"] and f["future_pq"] == rep["prediction"]["pq"]
+    assert b["static_iou"] == rep["prediction"]["static_iou"] and b["static_pq"] == rep["prediction"]["static_pq"]
+    assert f["l2_3s"] == st["stp3"]["l2_3s"] and f["collision_3s"] == st["stp3"]["collision_box_3s"]
+    assert b["constant_velocity_l2_3s"] == st["constant_velocity"]["l2_3s"]
+    assert b["constant_velocity_collision_3s"] == st["constant_velocity"]["collision_box_3s"]
+    assert b["ego_mlp_collision_3s"] == st["ego_mlp"]["collision_box_3s"]
+    assert "planning_breakdown" in rep and data["breakdown"] == rep["planning_breakdown"]
+
+    # one target per issue-10 target, pass / fail by the issue's rule on the numbers above
+    refs = {"vehicle IoU": None, "drivable": None,
+            "future vehicle IoU": b["static_iou"], "future vehicle PQ": b["static_pq"],
+            "collision 3 s (stp3, box) < constant velocity": b["constant_velocity_collision_3s"],
+            "collision 3 s (stp3, box) < ego-MLP": b["ego_mlp_collision_3s"],
+            "L2": None if b["constant_velocity_l2_3s"] is None else 1.5 * b["constant_velocity_l2_3s"]}
+    vals = [f["vehicle_iou"], f["drivable_iou"], f["future_iou"], f["future_pq"], f["collision_3s"],
+            f["collision_3s"], f["l2_3s"]]
+    tg = data["targets"]
+    assert len(tg) == 7
+    for t, (prefix, ref), v in zip(tg, refs.items(), vals):
+        assert t["name"].startswith(prefix)
+        assert t["value"] == v
+        assert t["passed"] == _expected_pass(t["name"], v, ref), t
+
+    # learning.md: a targets row per target, its pass / FAIL as in learning.json
+    md = (out / "learning.md").read_text()
+    table = md.split("## Targets (issue 10)")[1].split("\n\n")[1]
+    rows = [r for r in table.splitlines() if r.startswith("| ") and not r.startswith("| target")]
+    assert len(rows) == len(tg)
+    for r, t in zip(rows, tg):
+        cells = [c.strip() for c in r.strip("|").split("|")]
+        assert cells[0] == t["name"]
+        assert cells[3].split()[0] == ("pass" if t["passed"] else "FAIL")
+    assert "## Planning by scenario and command" in md  # the demo preset's scenes carry scenario labels
+
+    # learning.png: a PNG of the six panels
+    png = out / "learning.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image as mpimg
+
+    h, w = mpimg.imread(png).shape[:2]
+    assert w > h > 300
+    assert data["benchmark"]["panels"] == [t for _, t, _ in bench.METRICS] and len(bench.METRICS) == 6
+    assert not list(out.glob("*.tmp-*")) and not list(out.glob("**/*.tmp-*"))  # nothing half-written left
+
+    # a rerun with the same folder continues: every stage is done, so nothing is trained again
+    res2 = bench.run(out, minutes=0.3, world="demo", overrides=OVERRIDES, eval_every=0, world_overrides=WORLD)
+    assert res2["benchmark"]["steps"] == res["benchmark"]["steps"]
+    assert res2["curves"] == res["curves"]
+    # ... and one with other settings is refused before any work
+    with pytest.raises(UserError, match="other settings"):
+        bench.run(out, minutes=0.3, world="demo", overrides=["planning.n_samples=60"], eval_every=0,
+                  world_overrides=WORLD)
+
+
+def test_learning_benchmark_bad_arguments(tmp_path, capsys):
+    bench = _bench()
+    assert bench.main(["--out", str(tmp_path / "x"), "--minutes", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(r"--minutes must be > 0", err[0])
+    assert bench.main(["--out", str(tmp_path / "x"), "--minutes", "1", "--eval-every", "-1"]) == 2
+    assert "--eval-every" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # nothing written for a bad command line
+
+
+def test_targets_rule_hand_cases():
+    """Hand-made numbers: the boundary cases of each rule and undefined numbers."""
+    bench = _bench()
+    final = {"vehicle_iou": 40.0, "drivable_iou": 84.9, "future_iou": 30.0, "future_pq": 20.0, "l2_3s": 1.5,
+             "collision_3s": 0.0}
+    base = {"static_iou": 30.0, "static_pq": 19.0, "constant_velocity_l2_3s": 1.0,
+            "constant_velocity_collision_3s": 0.0, "ego_mlp_collision_3s": 2.0}
+    got = [t["passed"] for t in bench.targets(final, base)]
+    # 40 >= 40; 84.9 < 85; 30 not > 30; 20 > 19; 0 not < 0; 0 < 2; 1.5 <= 1.5 x 1.0
+    assert got == [True, False, False, True, False, True, True]
+    final["l2_3s"] = 1.51
+    base["ego_mlp_collision_3s"] = None
+    t = bench.targets(final, base)
+    assert [x["passed"] for x in t][5:] == [False, False]
+    assert "note" in t[5] and "note" not in t[6]
