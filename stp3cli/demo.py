@@ -100,6 +100,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     """The whole workflow on the synthetic world, bounded to about --minutes of training on the CPU."""
     import data_tools.preprocess as prep
     from data_tools.synthetic import generate_world
+    from data_tools.synthetic.presets import preset_kwargs
     from stp3.config import load_config
     from stp3.evaluation import evaluate, format_report, write_report
     from stp3.inference import predict_scene
@@ -115,8 +116,9 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     check_writable(out_dir)
     if not (world / VERSION).is_dir():
         click.echo(f"[demo] synthetic world: {scenes} scenes x {samples_per_scene} samples -> {world}")
-        generate_world(world, version=VERSION, n_scenes=scenes, samples_per_scene=samples_per_scene,
-                       image_size=(400, 225), seed=seed)
+        # the demo preset's event scenes (its val scenes too), so that the val split tells planners apart
+        generate_world(world, **preset_kwargs("demo", n_scenes=scenes, samples_per_scene=samples_per_scene),
+                       seed=seed)
     click.echo(f"[demo] preprocess -> {cache}")
     prep.run_preprocess(cfg, popts)
     budget = minutes * 60.0

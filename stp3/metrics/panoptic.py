@@ -136,10 +136,12 @@ class PredictionMetrics(CounterMetric):
         seg_pred = logits_to_mask(outputs["segmentation"][:, ro:ro + 1 + n], dim=2)  # (B, 1+n, X, Y)
         seg_gt = batch["segmentation"][:, rt:rt + 1 + n].bool()
         gt_inst = batch["instance"][:, rt:rt + 1 + n].long()
-        if pred_instance is None:
+        # a model without instance heads (e.g. the released ST-P3 planning checkpoint) is scored on IoU only:
+        # its PQ/SQ/RQ stay undefined (null in metrics.json)
+        self.has_instances = pred_instance is not None or "instance_center" in outputs
+        if pred_instance is None and self.has_instances:
             pred_instance = predict_instances(outputs, start=ro, stop=ro + 1 + n, **self.postprocess)
         static_seg = seg_pred[:, :1].expand_as(seg_pred)
-        static_inst = static_instances(pred_instance[:, 0], 1 + n)
 
         self.child("iou").update(seg_pred[:, first:], seg_gt[:, first:])
         if self.use_pedestrian:
@@ -147,8 +149,10 @@ class PredictionMetrics(CounterMetric):
             self.child("pedestrian_iou").update(ped_pred, batch["pedestrian"][:, rt + first:rt + 1 + n].bool())
         self.child("static_iou").update(static_seg[:, first:], seg_gt[:, first:])
         # ids were linked from the present on; the scored frames are [first:]
-        self.child("pq").update(pred_instance[:, first:], gt_inst[:, first:])
-        self.child("static_pq").update(static_inst[:, first:], gt_inst[:, first:])
+        if self.has_instances:
+            static_inst = static_instances(pred_instance[:, 0], 1 + n)
+            self.child("pq").update(pred_instance[:, first:], gt_inst[:, first:])
+            self.child("static_pq").update(static_inst[:, first:], gt_inst[:, first:])
 
     def compute(self) -> Dict[str, float]:
         res = {"iou": self.child("iou").iou(), **self.child("pq").compute(),
@@ -165,5 +169,7 @@ class PredictionMetrics(CounterMetric):
             out[f"{pre}pq"] = out[f"{pre}rq"] = ("no instance in the labels or the predictions of the scored frames "
                                                  "(TP + FP/2 + FN/2 = 0)")
             out[f"{pre}sq"] = "no matched instance in the scored frames (TP = 0)"
+            if not getattr(self, "has_instances", True):
+                out[f"{pre}pq"] = out[f"{pre}sq"] = out[f"{pre}rq"] = "the model has no instance heads"
         out["pedestrian_iou"] = "no pedestrian cell in the labels or the predictions of the scored frames"
         return out
