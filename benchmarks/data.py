@@ -44,7 +44,7 @@ def onthefly_window(nusc, maps, cfg, samples, p, R, F, dataroot):
     pose_p = nu.sample_ego_pose(nusc, present)
     yaw_p = np.arctan2(pose_p[1, 0], pose_p[0, 0])
     seg = np.zeros((R + F, X, Y), np.uint8)
-    for t, s in enumerate(samples[p - R + 1:p + F + 1]):
+    for t, s in enumerate(samples[p - R + 1 : p + F + 1]):
         for box in nusc.get_boxes(s["data"]["LIDAR_TOP"]):
             if not box.name.startswith(("vehicle.", "human.pedestrian.")):
                 continue
@@ -56,7 +56,7 @@ def onthefly_window(nusc, maps, cfg, samples, p, R, F, dataroot):
     log = nusc.get("log", nusc.get("scene", present["scene_token"])["log_token"])
     hd = map_layers(maps[log["location"]], pose_p, grid, cfg.data.hdmap_layers)
     imgs = []
-    for s in samples[p - R + 1:p + 1]:
+    for s in samples[p - R + 1 : p + 1]:
         for cam in cfg.image.cameras:
             sd = nusc.get("sample_data", s["data"][cam])
             imgs.append(resize_crop(read_image(Path(dataroot) / sd["filename"]), cfg.image))
@@ -94,8 +94,17 @@ def main():
     t_world = time.perf_counter() - t0
     cfg = load_config("paper")
     cache_dir = work / "cache"
-    summ = run_preprocess(cfg, PreprocessOptions(dataroot=str(root), version="v1.0-mini", out=str(cache_dir),
-                                                 splits=("train", "val"), cache_images=True, progress=False))
+    summ = run_preprocess(
+        cfg,
+        PreprocessOptions(
+            dataroot=str(root),
+            version="v1.0-mini",
+            out=str(cache_dir),
+            splits=("train", "val"),
+            cache_images=True,
+            progress=False,
+        ),
+    )
     split = "train"
     ds_c = SequenceDataset(cache_dir, cfg, split, images="cache")
     ds_d = SequenceDataset(cache_dir, cfg, split, images="dataroot", dataroot=root)
@@ -104,18 +113,25 @@ def main():
     R, F, N = ds_c.R, ds_c.F, len(cfg.image.cameras)
     nusc = nu.open_dataset(root, "v1.0-mini")
     scenes = nu.select_scenes(nusc, [split])
-    maps = {loc: nu.open_map(root, loc) for loc in {nusc.get("log", s["log_token"])["location"] for s, _ in scenes}}
+    maps = {
+        loc: nu.open_map(root, loc)
+        for loc in {nusc.get("log", s["log_token"])["location"] for s, _ in scenes}
+    }
     scene_samples = {s["name"]: nu.scene_samples(nusc, s) for s, _ in scenes}
     windows = [(ds_c.scenes[si].attrs["scene_name"], p) for si, p in ds_c.windows]
     jpegs = [b for si, p in ds_c.windows for f in range(p - R + 1, p + 1) for b in ds_c.scenes[si].jpeg(f)]
-    raw_paths = [root / ds_c.scenes[si].arrays["camera/path"][f, c] for si, p in ds_c.windows
-                 for f in range(p - R + 1, p + 1) for c in range(N)]
+    raw_paths = [
+        root / ds_c.scenes[si].arrays["camera/path"][f, c]
+        for si, p in ds_c.windows
+        for f in range(p - R + 1, p + 1)
+        for c in range(N)
+    ]
     per_window = R * N
     h, w = cfg.image.final_dim
     uint8_window = ds_c[0]["image"]  # (R, N, 3, H, W) uint8
 
     def decode(i):
-        for b in jpegs[(i % n) * per_window:(i % n + 1) * per_window]:
+        for b in jpegs[(i % n) * per_window : (i % n + 1) * per_window]:
             cv2.imdecode(b, cv2.IMREAD_COLOR)
 
     limit = f"JPEG decode alone, {per_window} x {w}x{h}"
@@ -123,13 +139,16 @@ def main():
         "cache, cached images": lambda i: ds_c[i % n],
         "cache, images from dataroot": lambda i: ds_d[i % n],
         "cache, no images": lambda i: ds_n[i % n],
-        "on the fly (devkit)": lambda i: onthefly_window(nusc, maps, cfg, scene_samples[windows[i % n][0]],
-                                                         windows[i % n][1], R, F, root),
+        "on the fly (devkit)": lambda i: onthefly_window(
+            nusc, maps, cfg, scene_samples[windows[i % n][0]], windows[i % n][1], R, F, root
+        ),
         limit: decode,
-        f"JPEG decode alone, {per_window} x 1600x900": lambda i: [read_image(p) for p in
-                                                                  raw_paths[(i % n) * per_window:(i % n + 1) * per_window]],
-        "(normalize_images of a window on the CPU)": lambda i: normalize_images(uint8_window, cfg.image.mean,
-                                                                                cfg.image.std),
+        f"JPEG decode alone, {per_window} x 1600x900": lambda i: [
+            read_image(p) for p in raw_paths[(i % n) * per_window : (i % n + 1) * per_window]
+        ],
+        "(normalize_images of a window on the CPU)": lambda i: normalize_images(
+            uint8_window, cfg.image.mean, cfg.image.std
+        ),
     }
     for fn in runs.values():
         fn(0)  # warm-up: file handles, caches
@@ -142,16 +161,20 @@ def main():
     rows = {name: statistics.median(v) for name, v in samples.items()}
     dev = rows["on the fly (devkit)"]
     lim = rows[limit]
-    print(f"world: {n_scenes} scene(s) x {n_samples} samples at 1600x900 ({t_world:.0f} s); preprocess "
-          f"{summ.samples} samples in {summ.seconds:.1f} s ({summ.samples_per_s:.2f} samples/s, "
-          f"{summ.bytes_on_disk / 2**20:.1f} MiB); windows R={R} F={F}, {n} windows, BEV {cfg.bev_size}, "
-          f"images {cfg.image.final_dim}, median of {repeats} runs, 1 process")
+    print(
+        f"world: {n_scenes} scene(s) x {n_samples} samples at 1600x900 ({t_world:.0f} s); preprocess "
+        f"{summ.samples} samples in {summ.seconds:.1f} s ({summ.samples_per_s:.2f} samples/s, "
+        f"{summ.bytes_on_disk / 2**20:.1f} MiB); windows R={R} F={F}, {n} windows, BEV {cfg.bev_size}, "
+        f"images {cfg.image.final_dim}, median of {repeats} runs, 1 process"
+    )
     print(f"{'path':44s} {'windows/s':>10s} {'ms/window':>10s} {'vs devkit':>10s} {'vs decode':>10s}")
     for name, v in rows.items():
         print(f"{name:44s} {v:10.2f} {1000 / v:10.1f} {v / dev:9.1f}x {v / lim:9.2f}x")
     c = rows["cache, cached images"]
-    print(f"goals: cache / devkit = {c / dev:.1f}x (>= 10x: {'met' if c / dev >= 10 else 'NOT met'}); "
-          f"cache / decode limit = {c / lim:.2f}x (>= 0.5x: {'met' if c / lim >= 0.5 else 'NOT met'})")
+    print(
+        f"goals: cache / devkit = {c / dev:.1f}x (>= 10x: {'met' if c / dev >= 10 else 'NOT met'}); "
+        f"cache / decode limit = {c / lim:.2f}x (>= 0.5x: {'met' if c / lim >= 0.5 else 'NOT met'})"
+    )
 
 
 if __name__ == "__main__":

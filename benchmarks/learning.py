@@ -53,8 +53,12 @@ STATE_NAME = "learning_state.json"
 MIN_CHUNK_S = 1.0  # a chunk shorter than this is not started (the trainer always does one step)
 # training defaults of the benchmark (the same as stp3 demo's); the trainer's own loss-only validation is off
 # (val_every beyond any run) because the benchmark scores the checkpoints itself, outside the budget
-BASE_OVERRIDES = ["optim.epochs=100000", "logging.log_every=10", "logging.ckpt_every=200",
-                  "logging.val_every=1000000000"]
+BASE_OVERRIDES = [
+    "optim.epochs=100000",
+    "logging.log_every=10",
+    "logging.ckpt_every=200",
+    "logging.val_every=1000000000",
+]
 
 # (key in a curve point, panel title, unit): the metrics plotted and tabled
 METRICS = [
@@ -103,8 +107,10 @@ def point_from_report(report: dict) -> dict:
 def baselines_from_report(report: dict) -> dict:
     """Static (prediction) and constant velocity / constant motion / ego-MLP (planning, protocol stp3) numbers."""
     pl = report["planning"]["stp3"]
-    out = {"static_iou": _get(report, "prediction", "static_iou"),
-           "static_pq": _get(report, "prediction", "static_pq")}
+    out = {
+        "static_iou": _get(report, "prediction", "static_iou"),
+        "static_pq": _get(report, "prediction", "static_pq"),
+    }
     for m in ("constant_velocity", "constant_motion", "ego_mlp"):
         out[f"{m}_l2_3s"] = _get(pl, m, "l2_3s")
         out[f"{m}_collision_3s"] = _get(pl, m, "collision_box_3s")
@@ -119,20 +125,48 @@ def targets(final: dict, base: dict) -> list[dict]:
         ("drivable area IoU >= 85 %", final["drivable_iou"], ">=", 85.0, "85 %"),
         ("future vehicle IoU > Static", final["future_iou"], ">", base["static_iou"], "Static"),
         ("future vehicle PQ > Static", final["future_pq"], ">", base["static_pq"], "Static"),
-        ("collision 3 s (stp3, box) < constant velocity", final["collision_3s"], "<",
-         base["constant_velocity_collision_3s"], "constant velocity"),
-        ("collision 3 s (stp3, box) < ego-MLP", final["collision_3s"], "<", base["ego_mlp_collision_3s"], "ego-MLP"),
-        ("L2 3 s <= 1.5 x constant velocity", final["l2_3s"], "<=",
-         None if base["constant_velocity_l2_3s"] is None else 1.5 * base["constant_velocity_l2_3s"],
-         "1.5 x constant velocity"),
+        (
+            "collision 3 s (stp3, box) < constant velocity",
+            final["collision_3s"],
+            "<",
+            base["constant_velocity_collision_3s"],
+            "constant velocity",
+        ),
+        (
+            "collision 3 s (stp3, box) < ego-MLP",
+            final["collision_3s"],
+            "<",
+            base["ego_mlp_collision_3s"],
+            "ego-MLP",
+        ),
+        (
+            "L2 3 s <= 1.5 x constant velocity",
+            final["l2_3s"],
+            "<=",
+            None if base["constant_velocity_l2_3s"] is None else 1.5 * base["constant_velocity_l2_3s"],
+            "1.5 x constant velocity",
+        ),
     ]
-    ops = {">=": lambda a, b: a >= b, ">": lambda a, b: a > b, "<": lambda a, b: a < b, "<=": lambda a, b: a <= b}
+    ops = {
+        ">=": lambda a, b: a >= b,
+        ">": lambda a, b: a > b,
+        "<": lambda a, b: a < b,
+        "<=": lambda a, b: a <= b,
+    }
     out = []
     for name, value, op, ref, ref_name in rows:
         defined = value is not None and ref is not None and math.isfinite(value) and math.isfinite(ref)
-        out.append({"name": name, "value": value, "op": op, "reference": ref, "reference_name": ref_name,
-                    "passed": bool(defined and ops[op](value, ref)),
-                    **({} if defined else {"note": "undefined (null): counted as failed"})})
+        out.append(
+            {
+                "name": name,
+                "value": value,
+                "op": op,
+                "reference": ref,
+                "reference_name": ref_name,
+                "passed": bool(defined and ops[op](value, ref)),
+                **({} if defined else {"note": "undefined (null): counted as failed"}),
+            }
+        )
     return out
 
 
@@ -143,24 +177,38 @@ def _stage_shares() -> dict:
     return dict(STAGE_SHARE)
 
 
-def prepare_world(out: Path, world: str, seed: int, world_overrides: Optional[dict] = None) -> tuple[Path, dict]:
+def prepare_world(
+    out: Path, world: str, seed: int, world_overrides: Optional[dict] = None
+) -> tuple[Path, dict]:
     """DIR/world from the preset (generated once; a DIR made with other world settings is an error)."""
     from data_tools.synthetic import generate_world
     from data_tools.synthetic.presets import preset_kwargs
 
     kw = preset_kwargs(world, **(world_overrides or {}))
-    spec = {"preset": world, "seed": seed, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()}}
+    spec = {
+        "preset": world,
+        "seed": seed,
+        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()},
+    }
     root, spec_path = out / "world", out / "world.json"
     if spec_path.is_file() and (root / kw["version"]).is_dir():
         old = json.loads(spec_path.read_text())
         if old != spec:
-            raise UserError(f"{out} holds a world made with other settings ({spec_path}: preset {old.get('preset')}, "
-                            f"{old.get('n_scenes')} scenes, seed {old.get('seed')}); use another --out")
+            raise UserError(
+                f"{out} holds a world made with other settings ({spec_path}: preset {old.get('preset')}, "
+                f"{old.get('n_scenes')} scenes, seed {old.get('seed')}); use another --out"
+            )
         log.info("world: reusing %s", root)
         return root, spec
     if root.exists():  # a world without its spec file: not ours, or written by a run killed in between
         raise UserError(f"{root} exists but {spec_path} does not: remove {root} or use another --out")
-    log.info("world: preset %s (%d scenes x %d samples) -> %s", world, kw["n_scenes"], kw["samples_per_scene"], root)
+    log.info(
+        "world: preset %s (%d scenes x %d samples) -> %s",
+        world,
+        kw["n_scenes"],
+        kw["samples_per_scene"],
+        root,
+    )
     generate_world(root, seed=seed, **kw)  # writes <root>.tmp-synth and renames it at the end
     _write_json(spec_path, spec)
     return root, spec
@@ -170,10 +218,23 @@ def prepare_cache(cfg, world_root: Path, version: str, cache: Path) -> None:
     from data_tools.preprocess import PreprocessOptions, run_preprocess
 
     t = time.time()
-    s = run_preprocess(cfg, PreprocessOptions(dataroot=str(world_root), version=version, out=str(cache),
-                                              splits=("train", "val"), cache_images=True, progress=False))
-    log.info("cache: %d scenes preprocessed, %d already complete (%.0f s)", s.scenes_done,
-             s.scenes_skipped_complete, time.time() - t)
+    s = run_preprocess(
+        cfg,
+        PreprocessOptions(
+            dataroot=str(world_root),
+            version=version,
+            out=str(cache),
+            splits=("train", "val"),
+            cache_images=True,
+            progress=False,
+        ),
+    )
+    log.info(
+        "cache: %d scenes preprocessed, %d already complete (%.0f s)",
+        s.scenes_done,
+        s.scenes_skipped_complete,
+        time.time() - t,
+    )
 
 
 def _ckpt(runs: Path, stage: str) -> Path:
@@ -189,14 +250,24 @@ def _evaluate_point(runs: Path, cache: Path, stage: str) -> tuple[dict, float]:
 
     t = time.time()
     if stage == "ego-mlp":
-        rep = evaluate(_ckpt(runs, "planning"), cache, "val", "stp3", ego_mlp=_ckpt(runs, stage), progress=False)
+        rep = evaluate(
+            _ckpt(runs, "planning"), cache, "val", "stp3", ego_mlp=_ckpt(runs, stage), progress=False
+        )
     else:
         rep = evaluate(_ckpt(runs, stage), cache, "val", "stp3", progress=False)
     return point_from_report(rep), time.time() - t
 
 
-def train_stages(cfg, cache: Path, runs: Path, budget_s: float, eval_every: float, state: dict,
-                 state_path: Path, progress: bool) -> None:
+def train_stages(
+    cfg,
+    cache: Path,
+    runs: Path,
+    budget_s: float,
+    eval_every: float,
+    state: dict,
+    state_path: Path,
+    progress: bool,
+) -> None:
     """Train every stage within ``budget_s`` seconds (see the module docstring), recording the curves in
     ``state`` (saved to ``state_path`` after every chunk)."""
     from stp3.stages import STAGES
@@ -213,8 +284,15 @@ def train_stages(cfg, cache: Path, runs: Path, budget_s: float, eval_every: floa
             used = sum(s["train_s"] for s in stages.values())
             left = budget_s - used
             share = shares[stage] / sum(shares[s] for s in order[i:])
-            st = stages[stage] = {"budget_s": max(left * share, 5.0), "train_s": 0.0, "eval_s": 0.0, "step": 0,
-                                  "chunks": 0, "done": False, "curve": []}
+            st = stages[stage] = {
+                "budget_s": max(left * share, 5.0),
+                "train_s": 0.0,
+                "eval_s": 0.0,
+                "step": 0,
+                "chunks": 0,
+                "done": False,
+                "curve": [],
+            }
         init_from = STAGES[stage].init_from
         init = _ckpt(runs, init_from) if init_from else None
         while st["budget_s"] - st["train_s"] >= MIN_CHUNK_S:
@@ -222,18 +300,37 @@ def train_stages(cfg, cache: Path, runs: Path, budget_s: float, eval_every: floa
             if eval_every > 0:
                 chunk = min(chunk, eval_every)
             resume = _ckpt(runs, stage).is_file()
-            log.info("train %s: %.0f s of %.0f s left, chunk %.0f s%s", stage, st["budget_s"] - st["train_s"],
-                     st["budget_s"], chunk, " (resumed)" if resume else (f" from {init}" if init else ""))
+            log.info(
+                "train %s: %.0f s of %.0f s left, chunk %.0f s%s",
+                stage,
+                st["budget_s"] - st["train_s"],
+                st["budget_s"],
+                chunk,
+                " (resumed)" if resume else (f" from {init}" if init else ""),
+            )
             t = time.time()
-            res = train(cache, cfg, stage, runs / stage, init=None if resume else init, resume=resume,
-                        time_budget_s=chunk, progress=progress)
+            res = train(
+                cache,
+                cfg,
+                stage,
+                runs / stage,
+                init=None if resume else init,
+                resume=resume,
+                time_budget_s=chunk,
+                progress=progress,
+            )
             st["train_s"] += time.time() - t
             st["step"], st["chunks"] = int(res.step), st["chunks"] + 1
             point, eval_s = _evaluate_point(runs, cache, stage)
             st["eval_s"] += eval_s
             st["curve"].append({"step": st["step"], "train_s": st["train_s"]} | point)
-            log.info("  %s step %d: %s (eval %.0f s)", stage, st["step"],
-                     ", ".join(f"{k} {v:.2f}" for k, v in point.items() if v is not None), eval_s)
+            log.info(
+                "  %s step %d: %s (eval %.0f s)",
+                stage,
+                st["step"],
+                ", ".join(f"{k} {v:.2f}" for k, v in point.items() if v is not None),
+                eval_s,
+            )
             _write_json(state_path, state)
         st["done"] = True
         _write_json(state_path, state)
@@ -248,25 +345,39 @@ def format_markdown(result: dict, breakdown_md: str) -> str:
     """learning.md: settings, the eval table next to the baselines, the targets with pass / fail, the breakdown."""
     b, f, base = result["benchmark"], result["final"], result["baselines"]
     steps = ", ".join(f"{s} {n}" for s, n in b["steps"].items())
-    lines = [f"# Learning benchmark: world `{b['world']}`, config `{b['config']}`", "",
-             f"Budget {b['minutes']:g} min of training ({b['train_seconds'] / 60:.1f} min used; evaluation "
-             f"{b['eval_seconds'] / 60:.1f} min on top; this invocation {b['total_seconds'] / 60:.1f} min in all); steps: {steps}. "
-             f"Val split: {b['val_windows']} windows. Overrides: {', '.join(b['overrides']) or 'none'}.", "",
-             "## Perception and prediction (val, %)", "",
-             "| method | vehicle IoU | drivable IoU | future vehicle IoU | future PQ |", "|---|---|---|---|---|",
-             f"| ST-P3 (planning checkpoint) | {_fmt(f['vehicle_iou'])} | {_fmt(f['drivable_iou'])} | "
-             f"{_fmt(f['future_iou'])} | {_fmt(f['future_pq'])} |",
-             f"| Static (present copied) | - | - | {_fmt(base['static_iou'])} | {_fmt(base['static_pq'])} |", "",
-             "## Planning (val, protocol stp3, box collisions)", "",
-             "| method | L2 3 s (m) | collision 3 s (%) |", "|---|---|---|",
-             f"| ST-P3 | {_fmt(f['l2_3s'], 2)} | {_fmt(f['collision_3s'], 2)} |"]
-    for m, name in (("constant_velocity", "constant velocity"), ("constant_motion", "constant motion"),
-                    ("ego_mlp", "ego-status MLP")):
+    lines = [
+        f"# Learning benchmark: world `{b['world']}`, config `{b['config']}`",
+        "",
+        f"Budget {b['minutes']:g} min of training ({b['train_seconds'] / 60:.1f} min used; evaluation "
+        f"{b['eval_seconds'] / 60:.1f} min on top; this invocation {b['total_seconds'] / 60:.1f} min in all); steps: {steps}. "
+        f"Val split: {b['val_windows']} windows. Overrides: {', '.join(b['overrides']) or 'none'}.",
+        "",
+        "## Perception and prediction (val, %)",
+        "",
+        "| method | vehicle IoU | drivable IoU | future vehicle IoU | future PQ |",
+        "|---|---|---|---|---|",
+        f"| ST-P3 (planning checkpoint) | {_fmt(f['vehicle_iou'])} | {_fmt(f['drivable_iou'])} | "
+        f"{_fmt(f['future_iou'])} | {_fmt(f['future_pq'])} |",
+        f"| Static (present copied) | - | - | {_fmt(base['static_iou'])} | {_fmt(base['static_pq'])} |",
+        "",
+        "## Planning (val, protocol stp3, box collisions)",
+        "",
+        "| method | L2 3 s (m) | collision 3 s (%) |",
+        "|---|---|---|",
+        f"| ST-P3 | {_fmt(f['l2_3s'], 2)} | {_fmt(f['collision_3s'], 2)} |",
+    ]
+    for m, name in (
+        ("constant_velocity", "constant velocity"),
+        ("constant_motion", "constant motion"),
+        ("ego_mlp", "ego-status MLP"),
+    ):
         lines.append(f"| {name} | {_fmt(base[f'{m}_l2_3s'], 2)} | {_fmt(base[f'{m}_collision_3s'], 2)} |")
     lines += ["", "## Targets (issue 10)", "", "| target | value | reference | result |", "|---|---|---|---|"]
     for t in result["targets"]:
-        lines.append(f"| {t['name']} | {_fmt(t['value'], 2)} | {t['reference_name']} = {_fmt(t['reference'], 2)} | "
-                     f"{'pass' if t['passed'] else 'FAIL'}{' (undefined)' if t.get('note') else ''} |")
+        lines.append(
+            f"| {t['name']} | {_fmt(t['value'], 2)} | {t['reference_name']} = {_fmt(t['reference'], 2)} | "
+            f"{'pass' if t['passed'] else 'FAIL'}{' (undefined)' if t.get('note') else ''} |"
+        )
     n_pass = sum(t["passed"] for t in result["targets"])
     lines += ["", f"{n_pass} of {len(result['targets'])} targets met.", ""]
     if breakdown_md:
@@ -290,23 +401,42 @@ def plot_curves(result: dict, path: Path) -> list[str]:
     for s in ("perception", "prediction", "planning"):
         offsets[s] = off
         off += int(b["steps"].get(s, 0))
-    lines = {"vehicle_iou": [("target 40 %", 40.0, "k", ":")],
-             "drivable_iou": [("target 85 %", 85.0, "k", ":")],
-             "future_iou": [("Static", base["static_iou"], "tab:gray", "--")],
-             "future_pq": [("Static", base["static_pq"], "tab:gray", "--")],
-             "l2_3s": [("constant velocity", base["constant_velocity_l2_3s"], "tab:gray", "--"),
-                       ("1.5 x constant velocity", None if base["constant_velocity_l2_3s"] is None
-                        else 1.5 * base["constant_velocity_l2_3s"], "k", ":"),
-                       ("ego-MLP (final)", base["ego_mlp_l2_3s"], "tab:purple", "-.")],
-             "collision_3s": [("constant velocity", base["constant_velocity_collision_3s"], "tab:gray", "--"),
-                              ("ego-MLP (final)", base["ego_mlp_collision_3s"], "tab:purple", "-.")]}
-    colors = {"perception": "tab:blue", "prediction": "tab:orange", "planning": "tab:green", "ego-mlp": "tab:purple"}
+    lines = {
+        "vehicle_iou": [("target 40 %", 40.0, "k", ":")],
+        "drivable_iou": [("target 85 %", 85.0, "k", ":")],
+        "future_iou": [("Static", base["static_iou"], "tab:gray", "--")],
+        "future_pq": [("Static", base["static_pq"], "tab:gray", "--")],
+        "l2_3s": [
+            ("constant velocity", base["constant_velocity_l2_3s"], "tab:gray", "--"),
+            (
+                "1.5 x constant velocity",
+                None if base["constant_velocity_l2_3s"] is None else 1.5 * base["constant_velocity_l2_3s"],
+                "k",
+                ":",
+            ),
+            ("ego-MLP (final)", base["ego_mlp_l2_3s"], "tab:purple", "-."),
+        ],
+        "collision_3s": [
+            ("constant velocity", base["constant_velocity_collision_3s"], "tab:gray", "--"),
+            ("ego-MLP (final)", base["ego_mlp_collision_3s"], "tab:purple", "-."),
+        ],
+    }
+    colors = {
+        "perception": "tab:blue",
+        "prediction": "tab:orange",
+        "planning": "tab:green",
+        "ego-mlp": "tab:purple",
+    }
     fig, axes = plt.subplots(2, 3, figsize=(15, 8), squeeze=False)
     titles = []
     for ax, (key, title, unit) in zip(axes.flat, METRICS):
         handles = []
         for stage, pts in curves.items():
-            k = {"l2_3s": "ego_l2_3s", "collision_3s": "ego_collision_3s"}.get(key) if stage == "ego-mlp" else key
+            k = (
+                {"l2_3s": "ego_l2_3s", "collision_3s": "ego_collision_3s"}.get(key)
+                if stage == "ego-mlp"
+                else key
+            )
             if k is None:
                 continue
             xy = [(p["step"] + offsets.get(stage, 0), p[k]) for p in pts if p.get(k) is not None]
@@ -327,8 +457,10 @@ def plot_curves(result: dict, path: Path) -> list[str]:
         if handles:
             ax.legend(handles=handles, fontsize=7)
         titles.append(title)
-    fig.suptitle(f"val metrics vs training steps: world {b['world']}, {b['minutes']:g} min budget "
-                 f"({b['train_seconds'] / 60:.1f} min trained)")
+    fig.suptitle(
+        f"val metrics vs training steps: world {b['world']}, {b['minutes']:g} min budget "
+        f"({b['train_seconds'] / 60:.1f} min trained)"
+    )
     fig.tight_layout()
     with atomic_write(path, keep_suffix=True) as tmp:
         fig.savefig(tmp, dpi=90)
@@ -337,9 +469,17 @@ def plot_curves(result: dict, path: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------------- entry
-def run(out: str | Path, minutes: float, world: str = "demo", config: str = "tiny", overrides=(),
-        eval_every: float = 60.0, seed: int = 0, world_overrides: Optional[dict] = None,
-        progress: bool = False) -> dict:
+def run(
+    out: str | Path,
+    minutes: float,
+    world: str = "demo",
+    config: str = "tiny",
+    overrides=(),
+    eval_every: float = 60.0,
+    seed: int = 0,
+    world_overrides: Optional[dict] = None,
+    progress: bool = False,
+) -> dict:
     """The whole benchmark into ``out`` (see the module docstring); returns the learning.json object.
 
     ``world_overrides``: generate_world arguments replacing the preset's (e.g. {"n_scenes": 4} for a test)."""
@@ -356,12 +496,19 @@ def run(out: str | Path, minutes: float, world: str = "demo", config: str = "tin
     out = Path(out)
     check_writable(out)
     state_path = out / STATE_NAME
-    settings = {"world": world, "config": config, "overrides": list(overrides), "seed": seed,
-                "world_overrides": world_overrides or {}}
+    settings = {
+        "world": world,
+        "config": config,
+        "overrides": list(overrides),
+        "seed": seed,
+        "world_overrides": world_overrides or {},
+    }
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
     if state and state.get("settings") != settings:
-        raise UserError(f"{out} holds a benchmark run with other settings ({state_path}: {state.get('settings')}); "
-                        f"use another --out")
+        raise UserError(
+            f"{out} holds a benchmark run with other settings ({state_path}: {state.get('settings')}); "
+            f"use another --out"
+        )
     state["settings"] = settings
     state["minutes"] = minutes  # a rerun may raise the budget of the stages that have not started yet
     cfg = load_config(config, [*BASE_OVERRIDES, *overrides])  # a bad override fails before any work
@@ -372,21 +519,31 @@ def run(out: str | Path, minutes: float, world: str = "demo", config: str = "tin
     train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress)
 
     t = time.time()
-    report = evaluate(_ckpt(runs, "planning"), cache, "val", "all", ego_mlp=_ckpt(runs, "ego-mlp"), progress=False)
+    report = evaluate(
+        _ckpt(runs, "planning"), cache, "val", "all", ego_mlp=_ckpt(runs, "ego-mlp"), progress=False
+    )
     report_path = write_report(report, out / "eval")
     final_eval_s = time.time() - t
     final, base = point_from_report(report), baselines_from_report(report)
     stages = state["stages"]
     result = {
-        "benchmark": {"world": world, "config": config, "overrides": list(overrides), "seed": seed,
-                      "world_settings": spec, "minutes": minutes, "eval_every_s": eval_every,
-                      "train_seconds": sum(s["train_s"] for s in stages.values()),
-                      "eval_seconds": sum(s["eval_s"] for s in stages.values()) + final_eval_s,
-                      "total_seconds": time.time() - t0,  # this invocation (a resumed run: since the rerun)
-                      "steps": {s: v["step"] for s, v in stages.items()},
-                      "stage_budget_s": {s: v["budget_s"] for s, v in stages.items()},
-                      "stage_train_s": {s: v["train_s"] for s, v in stages.items()},
-                      "val_windows": report["samples"]["evaluated"], "report": str(report_path)},
+        "benchmark": {
+            "world": world,
+            "config": config,
+            "overrides": list(overrides),
+            "seed": seed,
+            "world_settings": spec,
+            "minutes": minutes,
+            "eval_every_s": eval_every,
+            "train_seconds": sum(s["train_s"] for s in stages.values()),
+            "eval_seconds": sum(s["eval_s"] for s in stages.values()) + final_eval_s,
+            "total_seconds": time.time() - t0,  # this invocation (a resumed run: since the rerun)
+            "steps": {s: v["step"] for s, v in stages.items()},
+            "stage_budget_s": {s: v["budget_s"] for s, v in stages.items()},
+            "stage_train_s": {s: v["train_s"] for s, v in stages.items()},
+            "val_windows": report["samples"]["evaluated"],
+            "report": str(report_path),
+        },
         "curves": {s: v["curve"] for s, v in stages.items()},
         "final": final,
         "baselines": base,
@@ -409,25 +566,47 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, required=True, help="training budget over all stages")
     ap.add_argument("--world", choices=["benchmark", "demo"], default="demo", help="synth preset")
     ap.add_argument("--config", default="tiny", help="config preset or YAML file")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override (repeat)")
-    ap.add_argument("--eval-every", type=float, default=60.0,
-                    help="seconds of training between val evaluations (0: at each stage's end only)")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override (repeat)",
+    )
+    ap.add_argument(
+        "--eval-every",
+        type=float,
+        default=60.0,
+        help="seconds of training between val evaluations (0: at each stage's end only)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="world seed")
     ap.add_argument("--progress", action="store_true", help="tqdm bars while training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[learning] %(message)s")
     for name in ("stp3.training", "stp3.evaluation", "data_tools"):
-        logging.getLogger(name).setLevel(logging.WARNING)  # the trainer's per-chunk notes would drown the curve
+        logging.getLogger(name).setLevel(
+            logging.WARNING
+        )  # the trainer's per-chunk notes would drown the curve
     try:
-        res = run(args.out, args.minutes, args.world, args.config, args.overrides, args.eval_every, args.seed,
-                  progress=args.progress)
+        res = run(
+            args.out,
+            args.minutes,
+            args.world,
+            args.config,
+            args.overrides,
+            args.eval_every,
+            args.seed,
+            progress=args.progress,
+        )
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print((Path(args.out) / "learning.md").read_text())
-    print(f"wrote {Path(args.out) / 'learning.json'}, {Path(args.out) / 'learning.png'}; "
-          f"{sum(t['passed'] for t in res['targets'])} of {len(res['targets'])} targets met")
+    print(
+        f"wrote {Path(args.out) / 'learning.json'}, {Path(args.out) / 'learning.png'}; "
+        f"{sum(t['passed'] for t in res['targets'])} of {len(res['targets'])} targets met"
+    )
     return 0
 
 

@@ -126,7 +126,12 @@ def _job_model(preset: str, B: int, backward: bool, runs: int) -> dict:
     R, N = cfg.time.receptive_field, cfg.n_cameras
     H, W = cfg.image.final_dim
     intr, ext, ego = _rig(cfg, B)
-    batch = {"image": torch.randint(0, 256, (B, R, N, 3, H, W), dtype=torch.uint8), "intrinsics": intr, "extrinsics": ext, "future_egomotion": ego}
+    batch = {
+        "image": torch.randint(0, 256, (B, R, N, 3, H, W), dtype=torch.uint8),
+        "intrinsics": intr,
+        "extrinsics": ext,
+        "future_egomotion": ego,
+    }
 
     def fwd():
         model.eval()
@@ -165,7 +170,9 @@ def _job_pool(method: str, backward: bool, runs: int) -> dict:
     frustum = make_frustum(cfg)
     pool = bev_pool if method == "sparse_cells" else bev_pool_cumsum_baseline
     X, Y = cfg.bev_size
-    upstream = torch.randn(B, R, C, X, Y, generator=g)  # the gradient arriving from the temporal model: an input
+    upstream = torch.randn(
+        B, R, C, X, Y, generator=g
+    )  # the gradient arriving from the temporal model: an input
 
     def run():
         with torch.set_grad_enabled(backward):
@@ -215,6 +222,7 @@ def _fmt_mb(b: int) -> str:
 
 # ------------------------------------------------------------------------------------ ours vs the reference
 
+
 def _child_measure(fn) -> dict:
     """Warm-up call, timed call, then this process's peak RSS (ru_maxrss, KiB on Linux)."""
     fn()
@@ -236,7 +244,9 @@ def _ours_job(work: Path, config: str, backward: bool) -> dict:
     hp = json.loads((work / "reference_config.json").read_text())
     cfg, _, _ = translate_config(hp, config)
     torch.manual_seed(0)
-    model = STP3(cfg, "prediction")  # 6 future frames of the planning config; the reference's forward has no planner
+    model = STP3(
+        cfg, "prediction"
+    )  # 6 future frames of the planning config; the reference's forward has no planner
     batch = torch.load(work / "batch_ours.pt", weights_only=True)
 
     def fwd():
@@ -289,9 +299,16 @@ def _reference_job(work: Path, repo: Path, size: str, backward: bool) -> dict:
 
 
 def _run_child(argv: list[str], pythonpath: str, threads: int, timeout: float = 3600) -> dict:
-    env = dict(os.environ, PYTHONPATH=pythonpath, OMP_NUM_THREADS=str(threads), STP3_BENCH_THREADS=str(threads))
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv], env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    env = dict(
+        os.environ, PYTHONPATH=pythonpath, OMP_NUM_THREADS=str(threads), STP3_BENCH_THREADS=str(threads)
+    )
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), *argv],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     if proc.returncode != 0:
         raise SystemExit(f"benchmark child {' '.join(argv)} failed:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -312,39 +329,81 @@ def reference_table(repo: str, deps: str, size: str, config: str, threads: int, 
         hp = parity._probe_reference_config(repo_p, deps, size, work, timeout=600)
         cfg, _, _ = translate_config(hp, config)
         batch = parity.make_batch(cfg, cfg.planning.n_samples, B=1, seed=0)
-        torch.save({k: batch[k] for k in ("image", "intrinsics", "extrinsics", "future_egomotion")},
-                   work / "batch_ours.pt")
+        torch.save(
+            {k: batch[k] for k in ("image", "intrinsics", "extrinsics", "future_egomotion")},
+            work / "batch_ours.pt",
+        )
         torch.save(parity.reference_batch(batch, cfg), work / "batch_reference.pt")
-        samples: dict = {(side, kind): [] for side in ("ours", "reference") for kind in ("forward", "fwd_bwd")}
+        samples: dict = {
+            (side, kind): [] for side in ("ours", "reference") for kind in ("forward", "fwd_bwd")
+        }
         for r in range(rounds):
             for kind in ("forward", "fwd_bwd"):
                 bwd = ["--backward"] if kind == "fwd_bwd" else []
-                samples[("ours", kind)].append(_run_child(
-                    ["--_ours-job", "--work", str(work), "--reference-config", config, *bwd], ours_path, threads))
-                samples[("reference", kind)].append(_run_child(
-                    ["--_reference-job", "--work", str(work), "--reference-repo", str(repo_p), "--size", size,
-                     *bwd], ref_path, threads))
-                print(f"  round {r + 1}/{rounds} {kind}: ours {samples[('ours', kind)][-1]['time_s']:.2f} s, "
-                      f"reference {samples[('reference', kind)][-1]['time_s']:.2f} s", file=sys.stderr)
-    med = {f"{side}/{kind}": {m: statistics.median(x[m] for x in v) for m in ("time_s", "peak_bytes")}
-           for (side, kind), v in samples.items()}
+                samples[("ours", kind)].append(
+                    _run_child(
+                        ["--_ours-job", "--work", str(work), "--reference-config", config, *bwd],
+                        ours_path,
+                        threads,
+                    )
+                )
+                samples[("reference", kind)].append(
+                    _run_child(
+                        [
+                            "--_reference-job",
+                            "--work",
+                            str(work),
+                            "--reference-repo",
+                            str(repo_p),
+                            "--size",
+                            size,
+                            *bwd,
+                        ],
+                        ref_path,
+                        threads,
+                    )
+                )
+                print(
+                    f"  round {r + 1}/{rounds} {kind}: ours {samples[('ours', kind)][-1]['time_s']:.2f} s, "
+                    f"reference {samples[('reference', kind)][-1]['time_s']:.2f} s",
+                    file=sys.stderr,
+                )
+    med = {
+        f"{side}/{kind}": {m: statistics.median(x[m] for x in v) for m in ("time_s", "peak_bytes")}
+        for (side, kind), v in samples.items()
+    }
     H, W = cfg.image.final_dim
     X, Y = cfg.bev_size
-    print(f"| network ({size}: {H}x{W}, {X}x{Y} BEV, batch 1, {threads} threads, median of {rounds}) | forward s | "
-          "forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
+    print(
+        f"| network ({size}: {H}x{W}, {X}x{Y} BEV, batch 1, {threads} threads, median of {rounds}) | forward s | "
+        "forward peak MB | fwd+bwd s | fwd+bwd peak MB |"
+    )
     print("|---|---|---|---|---|")
-    for side, label in (("ours", f"ours ({config}, stage prediction)"), ("reference", "reference (OpenDriveLab/ST-P3)")):
+    for side, label in (
+        ("ours", f"ours ({config}, stage prediction)"),
+        ("reference", "reference (OpenDriveLab/ST-P3)"),
+    ):
         f, fb = med[f"{side}/forward"], med[f"{side}/fwd_bwd"]
-        print(f"| {label} | {f['time_s']:.2f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.2f} | "
-              f"{_fmt_mb(fb['peak_bytes'])} |")
+        print(
+            f"| {label} | {f['time_s']:.2f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.2f} | "
+            f"{_fmt_mb(fb['peak_bytes'])} |"
+        )
 
     def ratio(key, m):
         return med[f"ours/{key}"][m] / med[f"reference/{key}"][m]
 
-    print(f"| ours / reference | {ratio('forward', 'time_s'):.2f}x | {ratio('forward', 'peak_bytes'):.2f}x | "
-          f"{ratio('fwd_bwd', 'time_s'):.2f}x | {ratio('fwd_bwd', 'peak_bytes'):.2f}x |")
-    return {"size": size, "threads": threads, "rounds": rounds, "config": config, "medians": med,
-            "samples": {f"{s}/{k}": v for (s, k), v in samples.items()}}
+    print(
+        f"| ours / reference | {ratio('forward', 'time_s'):.2f}x | {ratio('forward', 'peak_bytes'):.2f}x | "
+        f"{ratio('fwd_bwd', 'time_s'):.2f}x | {ratio('fwd_bwd', 'peak_bytes'):.2f}x |"
+    )
+    return {
+        "size": size,
+        "threads": threads,
+        "rounds": rounds,
+        "config": config,
+        "medians": med,
+        "samples": {f"{s}/{k}": v for (s, k), v in samples.items()},
+    }
 
 
 def main(argv=None) -> int:
@@ -353,10 +412,17 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1))
     ap.add_argument("--json", help="also write the results to this JSON file")
     ap.add_argument("--pooling-only", action="store_true", help="only the lift + BEV pooling table")
-    ap.add_argument("--reference-repo", help="checkout of OpenDriveLab/ST-P3: the ours-vs-reference table only")
-    ap.add_argument("--reference-deps", default=os.environ.get("STP3_REFERENCE_DEPS", ""),
-                    help="the reference's extra packages (default: $STP3_REFERENCE_DEPS)")
-    ap.add_argument("--reference-config", default="paper-reference", help="our preset the reference config maps onto")
+    ap.add_argument(
+        "--reference-repo", help="checkout of OpenDriveLab/ST-P3: the ours-vs-reference table only"
+    )
+    ap.add_argument(
+        "--reference-deps",
+        default=os.environ.get("STP3_REFERENCE_DEPS", ""),
+        help="the reference's extra packages (default: $STP3_REFERENCE_DEPS)",
+    )
+    ap.add_argument(
+        "--reference-config", default="paper-reference", help="our preset the reference config maps onto"
+    )
     ap.add_argument("--size", choices=["small", "paper"], default="paper", help="size of the reference table")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the reference table")
     ap.add_argument("--work", help=argparse.SUPPRESS)
@@ -366,14 +432,23 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.ours_job or args.reference_job:  # a child of the reference table: one JSON line on stdout
         torch.set_num_threads(int(os.environ.get("STP3_BENCH_THREADS", "2")))
-        res = (_ours_job(Path(args.work), args.reference_config, args.backward) if args.ours_job else
-               _reference_job(Path(args.work), Path(args.reference_repo), args.size, args.backward))
+        res = (
+            _ours_job(Path(args.work), args.reference_config, args.backward)
+            if args.ours_job
+            else _reference_job(Path(args.work), Path(args.reference_repo), args.size, args.backward)
+        )
         print(json.dumps(res))
         return 0
     if args.reference_repo:
         print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-        res = reference_table(args.reference_repo, args.reference_deps, args.size, args.reference_config,
-                              args.threads, 1 if args.quick else args.rounds)
+        res = reference_table(
+            args.reference_repo,
+            args.reference_deps,
+            args.size,
+            args.reference_config,
+            args.threads,
+            1 if args.quick else args.rounds,
+        )
         print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
         if args.json:
             Path(args.json).write_text(json.dumps(res, indent=1))
@@ -383,40 +458,52 @@ def main(argv=None) -> int:
     results = {"threads": args.threads, "torch": torch.__version__, "model": [], "pool": []}
 
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"torch {torch.__version__}, {args.threads} threads, medians "
-          f"({runs_small} runs tiny / {runs_big} runs paper); peak = extra resident memory (MB)\n")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, medians "
+        f"({runs_small} runs tiny / {runs_big} runs paper); peak = extra resident memory (MB)\n"
+    )
     if not args.pooling_only:
-        print("| model (stage prediction) | batch | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
+        print(
+            "| model (stage prediction) | batch | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |"
+        )
         print("|---|---|---|---|---|---|")
     for preset, B, runs in () if args.pooling_only else (("tiny", 2, runs_small), ("paper", 1, runs_big)):
         f = _time_and_peak(_job_model, preset, B, False, runs=runs)
         fb = _time_and_peak(_job_model, preset, B, True, runs=runs)
         results["model"].append({"preset": preset, "batch": B, "forward": f, "forward_backward": fb})
-        print(f"| {preset} | {B} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
-              f"{_fmt_mb(fb['peak_bytes'])} |")
+        print(
+            f"| {preset} | {B} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
+            f"{_fmt_mb(fb['peak_bytes'])} |"
+        )
         sys.stdout.flush()
 
     print("\n| lift + BEV pooling, paper size | forward s | forward peak MB | fwd+bwd s | fwd+bwd peak MB |")
     print("|---|---|---|---|---|")
     rows = {}
-    for method, label in (("sparse", "ours: lift_splat (sparse product, cells from the rays)"),
-                          ("sparse_cells", "ours: bev_pool on precomputed cells"),
-                          ("baseline", "baseline: outer product + cumsum")):
+    for method, label in (
+        ("sparse", "ours: lift_splat (sparse product, cells from the rays)"),
+        ("sparse_cells", "ours: bev_pool on precomputed cells"),
+        ("baseline", "baseline: outer product + cumsum"),
+    ):
         f = _time_and_peak(_job_pool, method, False, runs=runs_small)
         fb = _time_and_peak(_job_pool, method, True, runs=runs_small)
         rows[method] = (f, fb)
         results["pool"].append({"method": method, "forward": f, "forward_backward": fb})
-        print(f"| {label} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
-              f"{_fmt_mb(fb['peak_bytes'])} |")
+        print(
+            f"| {label} | {f['time_s']:.3f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.3f} | "
+            f"{_fmt_mb(fb['peak_bytes'])} |"
+        )
         sys.stdout.flush()
     (sf, sfb), (bf, bfb) = rows["sparse"], rows["baseline"]
 
     def ratio(a, b):
         return f"{a / b:.1f}x" if b > 0 else "inf"
 
-    print(f"| baseline / lift_splat | {ratio(bf['time_s'], sf['time_s'])} | "
-          f"{ratio(bf['peak_bytes'], sf['peak_bytes'])} | {ratio(bfb['time_s'], sfb['time_s'])} | "
-          f"{ratio(bfb['peak_bytes'], sfb['peak_bytes'])} |")
+    print(
+        f"| baseline / lift_splat | {ratio(bf['time_s'], sf['time_s'])} | "
+        f"{ratio(bf['peak_bytes'], sf['peak_bytes'])} | {ratio(bfb['time_s'], sfb['time_s'])} | "
+        f"{ratio(bfb['peak_bytes'], sfb['peak_bytes'])} |"
+    )
     print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
     if args.json:
         from stp3.files import atomic_write

@@ -45,25 +45,53 @@ TOLERANCE = 1e-4
 
 # The reference config of each size: Planning.yml plus these overrides (yacs merge_from_list pairs).
 SIZES = {
-    "small": ["IMAGE.FINAL_DIM", (64, 128), "IMAGE.TOP_CROP", 0, "LIFT.X_BOUND", [-16.0, 16.0, 0.5],
-              "LIFT.Y_BOUND", [-16.0, 16.0, 0.5], "LIFT.D_BOUND", [2.0, 34.0, 1.0], "PLANNING.SAMPLE_NUM", 300,
-              # reduce_channel of the front features: 8 channels x (1 x 2) cells after three stride-2 blocks
-              "PLANNING.GRU_STATE_SIZE", 16],
+    "small": [
+        "IMAGE.FINAL_DIM",
+        (64, 128),
+        "IMAGE.TOP_CROP",
+        0,
+        "LIFT.X_BOUND",
+        [-16.0, 16.0, 0.5],
+        "LIFT.Y_BOUND",
+        [-16.0, 16.0, 0.5],
+        "LIFT.D_BOUND",
+        [2.0, 34.0, 1.0],
+        "PLANNING.SAMPLE_NUM",
+        300,
+        # reduce_channel of the front features: 8 channels x (1 x 2) cells after three stride-2 blocks
+        "PLANNING.GRU_STATE_SIZE",
+        16,
+    ],
     "paper": [],
 }
 # Shared by both sizes: compare the instance heads too (the released Planning.yml switches them off).
 COMMON = ["INSTANCE_SEG.ENABLED", True, "INSTANCE_FLOW.ENABLED", True, "PRECISION", 32]
 
 # reference cost term -> our cost terms (summed)
-TERM_MAP = {"safety": ("safety",), "headway": ("headway",), "lrdivider": ("lane",), "rule": ("drivable",),
-            "costvolume": ("learned",), "comfort": ("comfort",), "progress": ("progress",)}
+TERM_MAP = {
+    "safety": ("safety",),
+    "headway": ("headway",),
+    "lrdivider": ("lane",),
+    "rule": ("drivable",),
+    "costvolume": ("learned",),
+    "comfort": ("comfort",),
+    "progress": ("progress",),
+}
 # fraction of cells above 0.5 after the reference side shifts its random heads' biases (occupied, map layers)
 HEAD_FRACTIONS = {"vehicle": 0.08, "pedestrian": 0.01, "lane_divider": 0.1, "drivable_area": 0.7}
-REF_LOSS_WEIGHTS = ("segmentation_weight", "pedestrian_weight", "hdmap_weight", "centerness_weight",
-                    "offset_weight", "flow_weight", "planning_weight")
+REF_LOSS_WEIGHTS = (
+    "segmentation_weight",
+    "pedestrian_weight",
+    "hdmap_weight",
+    "centerness_weight",
+    "offset_weight",
+    "flow_weight",
+    "planning_weight",
+)
 
 
 # ================================================================================= reference side (subprocess)
+
 
 def _reference_side(work: Path, repo: Path, size: str, seed: int) -> None:
     """Runs with the reference's ``stp3`` on sys.path: build, save the .ckpt, run the batch, save the outputs."""
@@ -104,10 +132,15 @@ def _reference_side(work: Path, repo: Path, size: str, seed: int) -> None:
         o = model(batch["image"], batch["intrinsics"], batch["extrinsics"], batch["future_egomotion"])
         R = model.receptive_field
         dec = model.decoder
-        for head, logits, pairs in ((dec.segmentation_head, o["segmentation"][:, R:], [(0, HEAD_FRACTIONS["vehicle"])]),
-                                    (dec.pedestrian_head, o["pedestrian"][:, R:], [(0, HEAD_FRACTIONS["pedestrian"])]),
-                                    (dec.hdmap_head, o["hdmap"][:, None], [(0, HEAD_FRACTIONS["lane_divider"]),
-                                                                          (2, HEAD_FRACTIONS["drivable_area"])])):
+        for head, logits, pairs in (
+            (dec.segmentation_head, o["segmentation"][:, R:], [(0, HEAD_FRACTIONS["vehicle"])]),
+            (dec.pedestrian_head, o["pedestrian"][:, R:], [(0, HEAD_FRACTIONS["pedestrian"])]),
+            (
+                dec.hdmap_head,
+                o["hdmap"][:, None],
+                [(0, HEAD_FRACTIONS["lane_divider"]), (2, HEAD_FRACTIONS["drivable_area"])],
+            ),
+        ):
             last = head[-1]
             for c0, frac in pairs:
                 diff = (logits[:, :, c0 + 1] - logits[:, :, c0]).flatten()
@@ -116,15 +149,29 @@ def _reference_side(work: Path, repo: Path, size: str, seed: int) -> None:
         dec.costvolume_head[-1].bias -= torch.quantile(o["costvolume"][:, R:].flatten(), 0.5)
 
     # Lightning 1.2 keys `callbacks` by the callback class: a module of that name makes the pickle name it
-    for mod in ("pytorch_lightning", "pytorch_lightning.callbacks", "pytorch_lightning.callbacks.model_checkpoint"):
+    for mod in (
+        "pytorch_lightning",
+        "pytorch_lightning.callbacks",
+        "pytorch_lightning.callbacks.model_checkpoint",
+    ):
         sys.modules.setdefault(mod, types.ModuleType(mod))
     mc = type("ModelCheckpoint", (), {"__module__": "pytorch_lightning.callbacks.model_checkpoint"})
     sys.modules["pytorch_lightning.callbacks.model_checkpoint"].ModelCheckpoint = mc
     ckpt = {
-        "epoch": 19, "global_step": 1000, "pytorch-lightning_version": "1.2.5",
-        "callbacks": {mc: {"monitor": "step_val_loss", "best_model_score": torch.tensor(1.0),
-                           "best_model_path": "", "current_score": torch.tensor(1.0), "dirpath": "."}},
-        "optimizer_states": [], "lr_schedulers": [],
+        "epoch": 19,
+        "global_step": 1000,
+        "pytorch-lightning_version": "1.2.5",
+        "callbacks": {
+            mc: {
+                "monitor": "step_val_loss",
+                "best_model_score": torch.tensor(1.0),
+                "best_model_path": "",
+                "current_score": torch.tensor(1.0),
+                "dirpath": ".",
+            }
+        },
+        "optimizer_states": [],
+        "lr_schedulers": [],
         "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
         "hparams_name": "hparams",
         "hyper_parameters": cfg.convert_to_dict(),
@@ -143,22 +190,32 @@ def _reference_side(work: Path, repo: Path, size: str, seed: int) -> None:
         L = cfg.MODEL.DISTRIBUTION.LATENT_DIM
         mls = captured["mls"]  # (B, 1, 2L): mu, log_sigma (clamped as in STP3.distribution_forward)
         out["present_mu"] = mls[:, 0, :L]
-        out["present_log_sigma"] = mls[:, 0, L:2 * L].clamp(cfg.MODEL.DISTRIBUTION.MIN_LOG_SIGMA,
-                                                          cfg.MODEL.DISTRIBUTION.MAX_LOG_SIGMA)
+        out["present_log_sigma"] = mls[:, 0, L : 2 * L].clamp(
+            cfg.MODEL.DISTRIBUTION.MIN_LOG_SIGMA, cfg.MODEL.DISTRIBUTION.MAX_LOG_SIGMA
+        )
         R = model.receptive_field
         # evaluate.py's planning inputs
         seg = o["segmentation"].argmax(2, keepdim=True)
         ped = o["pedestrian"].argmax(2, keepdim=True)
         occupancy = torch.logical_or(seg, ped)[:, R:].squeeze(2)
         commands = [["LEFT", "FORWARD", "RIGHT"][int(c)] for c in batch["command"]]
-        _, final = model.planning(cam_front=o["cam_front"], trajs=batch["trajs"], gt_trajs=batch["gt_traj"],
-                                  cost_volume=o["costvolume"][:, R:], semantic_pred=occupancy, hd_map=o["hdmap"],
-                                  commands=commands, target_points=batch["target_point"])
+        _, final = model.planning(
+            cam_front=o["cam_front"],
+            trajs=batch["trajs"],
+            gt_trajs=batch["gt_traj"],
+            cost_volume=o["costvolume"][:, R:],
+            semantic_pred=occupancy,
+            hd_map=o["hdmap"],
+            commands=commands,
+            target_points=batch["target_point"],
+        )
         out["refined_trajectory"] = final
         # per-term costs of the command's candidates, as Cost_Function.forward computes them
         planning = model.planning
         num = planning.num
-        cand = torch.stack([batch["trajs"][b, int(c) * num:(int(c) + 1) * num] for b, c in enumerate(batch["command"])])
+        cand = torch.stack(
+            [batch["trajs"][b, int(c) * num : (int(c) + 1) * num] for b, c in enumerate(batch["command"])]
+        )
         hd = o["hdmap"]
         lane, drivable = (hd[:, 0:1], hd[:, 1:2]) if hd.shape[1] == 2 else (hd[:, 0:2], hd[:, 2:4])
         cf = planning.cost_function
@@ -188,6 +245,7 @@ def _yacs_pairs(items: list) -> list:
 
 
 # ================================================================================= our side
+
 
 def _rotz(yaw: torch.Tensor) -> torch.Tensor:
     """yaw (...,) -> (..., 3, 3) rotation about z."""
@@ -236,18 +294,28 @@ def make_batch(cfg, n_candidates: int, B: int = 1, seed: int = 0) -> dict:
     k = torch.stack([u(0.005, 0.08, B, third), u(-0.01, 0.01, B, third), u(-0.08, -0.005, B, third)], 1)
     acc = u(-4.0, 4.0, B, 3, third)  # some candidates past the reference's comfort dead-bands
     t = 0.5 * torch.arange(1, T + 1, dtype=torch.float32)
-    s = (v[..., None] * t + 0.5 * acc[..., None] * t**2).clamp_min(0).cummax(-1).values  # arc length (B, 3, third, T)
+    s = (
+        (v[..., None] * t + 0.5 * acc[..., None] * t**2).clamp_min(0).cummax(-1).values
+    )  # arc length (B, 3, third, T)
     heading = k[..., None] * s
     kk = torch.where(k.abs() < 1e-6, torch.full_like(k, 1e-6), k)[..., None]
     x, y = torch.sin(heading) / kk, (1 - torch.cos(heading)) / kk
     cand = torch.stack([x, y, heading], -1).reshape(B, 3 * third, T, 3)
     command = torch.randint(0, 3, (B,), generator=g)
     gt = cand[torch.arange(B), command * third + torch.randint(0, third, (B,), generator=g)]
-    return {"image": image, "intrinsics": K[:, None].expand(B, R, N, 3, 3).contiguous(),
-            "extrinsics": E[:, None].expand(B, R, N, 4, 4).contiguous(), "future_egomotion": ego,
-            "speed": speed, "curvature": k[:, 1, 0], "command": command, "candidates": cand,
-            "target_point": gt[:, -1, :2].clone(), "gt_trajectory": gt, "gt_trajectory_mask": torch.ones(B, T,
-                                                                                                        dtype=torch.bool)}
+    return {
+        "image": image,
+        "intrinsics": K[:, None].expand(B, R, N, 3, 3).contiguous(),
+        "extrinsics": E[:, None].expand(B, R, N, 4, 4).contiguous(),
+        "future_egomotion": ego,
+        "speed": speed,
+        "curvature": k[:, 1, 0],
+        "command": command,
+        "candidates": cand,
+        "target_point": gt[:, -1, :2].clone(),
+        "gt_trajectory": gt,
+        "gt_trajectory_mask": torch.ones(B, T, dtype=torch.bool),
+    }
 
 
 def to_reference_xy(xy: torch.Tensor) -> torch.Tensor:
@@ -270,11 +338,14 @@ def reference_batch(batch: dict, cfg) -> dict:
     gt = batch["gt_trajectory"]
     return {
         "image": normalize_images(batch["image"], cfg.image.mean, cfg.image.std),
-        "intrinsics": batch["intrinsics"], "extrinsics": batch["extrinsics"],
+        "intrinsics": batch["intrinsics"],
+        "extrinsics": batch["extrinsics"],
         # yaw-only motion: our R = Rz Ry Rx and the reference's Rx Ry Rz give the same 6-vector
         "future_egomotion": matrix_to_pose_vec(batch["future_egomotion"]),
-        "trajs": trajs, "gt_traj": torch.cat([to_reference_xy(gt[..., :2]), gt[..., 2:]], -1),
-        "command": batch["command"], "target_point": to_reference_xy(batch["target_point"]),
+        "trajs": trajs,
+        "gt_traj": torch.cat([to_reference_xy(gt[..., :2]), gt[..., 2:]], -1),
+        "command": batch["command"],
+        "target_point": to_reference_xy(batch["target_point"]),
     }
 
 
@@ -316,20 +387,38 @@ def compare(ours: dict, ref: dict, ref_cost: dict, num: int, batch: dict, horizo
 
     def row(name, a, b, note=""):
         if a is None:
-            rows.append({"name": name, "abs": None, "rel": None, "ok": False, "note": note or "missing in ours"})
+            rows.append(
+                {"name": name, "abs": None, "rel": None, "ok": False, "note": note or "missing in ours"}
+            )
             return
         if tuple(a.shape) != tuple(b.shape):
             if a.numel() == b.numel():
                 a = a.reshape(b.shape)
             else:
-                rows.append({"name": name, "abs": None, "rel": None, "ok": False,
-                             "note": f"shape ours {tuple(a.shape)} vs reference {tuple(b.shape)}"})
+                rows.append(
+                    {
+                        "name": name,
+                        "abs": None,
+                        "rel": None,
+                        "ok": False,
+                        "note": f"shape ours {tuple(a.shape)} vs reference {tuple(b.shape)}",
+                    }
+                )
                 return
         d, r = _diff(a, b)
         rows.append({"name": name, "abs": d, "rel": r, "ok": r <= TOLERANCE, "note": note})
 
-    for key in ("segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset", "instance_flow",
-                "costvolume", "present_mu", "present_log_sigma"):
+    for key in (
+        "segmentation",
+        "pedestrian",
+        "hdmap",
+        "instance_center",
+        "instance_offset",
+        "instance_flow",
+        "costvolume",
+        "present_mu",
+        "present_log_sigma",
+    ):
         row(key, ours.get(key), ref[key])
     row("depth", ours.get("depth"), ref["depth_prediction"], "logits (B, R, N, D, H_e, W_e)")
     terms = ours.get("cost_terms") or {}
@@ -340,16 +429,29 @@ def compare(ours: dict, ref: dict, ref_cost: dict, num: int, batch: dict, horizo
         if a is not None and a.shape[-1] != num:
             a = None
         row(f"cost.{name}", a, ref_cost[name], "command's candidates, summed over time")
-    row("cost.total", ours.get("costs") if ours.get("costs") is not None and ours["costs"].shape[-1] == num
-        else None, ref_cost["total"])
+    row(
+        "cost.total",
+        ours.get("costs") if ours.get("costs") is not None and ours["costs"].shape[-1] == num else None,
+        ref_cost["total"],
+    )
     idx = ours.get("selected_index")
     same = idx is not None and bool((idx.cpu() % num == ref_cost["selected_index"] % num).all())
-    rows.append({"name": "selected index", "abs": None, "rel": None, "ok": same,
-                 "note": f"ours {None if idx is None else idx.tolist()} vs reference "
-                         f"{(ref_cost['selected_index'] % num).tolist()} (modulo the command's {num})"})
+    rows.append(
+        {
+            "name": "selected index",
+            "abs": None,
+            "rel": None,
+            "ok": same,
+            "note": f"ours {None if idx is None else idx.tolist()} vs reference "
+            f"{(ref_cost['selected_index'] % num).tolist()} (modulo the command's {num})",
+        }
+    )
     sel = ours.get("selected_trajectory")
-    row("selected trajectory", None if sel is None else sel[..., :2],
-        from_reference_xy(ref_cost["selected_trajectory"][..., :2]))
+    row(
+        "selected trajectory",
+        None if sel is None else sel[..., :2],
+        from_reference_xy(ref_cost["selected_trajectory"][..., :2]),
+    )
     ref_traj = from_reference_xy(ref["refined_trajectory"][..., :2])
     got = ours.get("refined_trajectory")
     row("refined trajectory", None if got is None else got[..., :2], ref_traj, "(x, y) in metres")
@@ -366,16 +468,24 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_parity(reference_repo: str | Path, reference_deps: str = "", size: str = "small",
-               config: str = "paper-reference", seed: int = 0, work: str | Path | None = None,
-               timeout: float = 1800) -> dict:
+def run_parity(
+    reference_repo: str | Path,
+    reference_deps: str = "",
+    size: str = "small",
+    config: str = "paper-reference",
+    seed: int = 0,
+    work: str | Path | None = None,
+    timeout: float = 1800,
+) -> dict:
     """The whole comparison; returns {"rows": [...], "ok": bool, "import": summary}. See the module docstring."""
     from stp3.checkpoint import load_trained_model
     from stp3.compat.official import import_checkpoint
 
     repo = Path(reference_repo).resolve()
     if not (repo / "stp3" / "models" / "stp3.py").is_file():
-        raise SystemExit(f"--reference-repo {repo}: not a checkout of OpenDriveLab/ST-P3 (no stp3/models/stp3.py)")
+        raise SystemExit(
+            f"--reference-repo {repo}: not a checkout of OpenDriveLab/ST-P3 (no stp3/models/stp3.py)"
+        )
     tmp = None
     if work is None:
         tmp = tempfile.TemporaryDirectory(prefix="stp3_parity_")
@@ -392,10 +502,24 @@ def run_parity(reference_repo: str | Path, reference_deps: str = "", size: str =
         n_cand = cfg_probe.planning.n_samples
         batch = make_batch(cfg_probe, n_cand, B=1, seed=seed)
         torch.save(reference_batch(batch, cfg_probe), work / "batch_reference.pt")
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (reference_deps, str(repo)) if p),
-                   OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "2"))
-        cmd = [sys.executable, str(HERE), "--reference-side", "--work", str(work), "--reference-repo", str(repo),
-               "--size", size, "--seed", str(seed)]
+        env = dict(
+            os.environ,
+            PYTHONPATH=os.pathsep.join(p for p in (reference_deps, str(repo)) if p),
+            OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "2"),
+        )
+        cmd = [
+            sys.executable,
+            str(HERE),
+            "--reference-side",
+            "--work",
+            str(work),
+            "--reference-repo",
+            str(repo),
+            "--size",
+            size,
+            "--seed",
+            str(seed),
+        ]
         proc = subprocess.run(cmd, env=env, cwd=str(work), capture_output=True, text=True, timeout=timeout)
         if proc.returncode != 0:
             raise SystemExit(f"the reference side failed:\n{proc.stderr[-3000:]}")
@@ -413,8 +537,17 @@ def run_parity(reference_repo: str | Path, reference_deps: str = "", size: str =
 def _probe_reference_config(repo: Path, deps: str, size: str, work: Path, timeout: float) -> dict:
     """The reference's config dict of a size (its get_cfg on Planning.yml + overrides), from a subprocess."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (deps, str(repo)) if p))
-    cmd = [sys.executable, str(HERE), "--reference-config", "--work", str(work), "--reference-repo", str(repo),
-           "--size", size]
+    cmd = [
+        sys.executable,
+        str(HERE),
+        "--reference-config",
+        "--work",
+        str(work),
+        "--reference-repo",
+        str(repo),
+        "--size",
+        size,
+    ]
     proc = subprocess.run(cmd, env=env, cwd=str(work), capture_output=True, text=True, timeout=timeout)
     if proc.returncode != 0:
         raise SystemExit(f"reading the reference config failed:\n{proc.stderr[-3000:]}")
@@ -434,9 +567,12 @@ def _reference_config_side(work: Path, repo: Path, size: str) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reference-repo", required=True, help="checkout of OpenDriveLab/ST-P3")
-    ap.add_argument("--reference-deps", default=os.environ.get("STP3_REFERENCE_DEPS", ""),
-                    help="folder with the reference's extra packages (efficientnet_pytorch, timm, fvcore, yacs, "
-                         "scikit-image), put before it on PYTHONPATH (default: $STP3_REFERENCE_DEPS)")
+    ap.add_argument(
+        "--reference-deps",
+        default=os.environ.get("STP3_REFERENCE_DEPS", ""),
+        help="folder with the reference's extra packages (efficientnet_pytorch, timm, fvcore, yacs, "
+        "scikit-image), put before it on PYTHONPATH (default: $STP3_REFERENCE_DEPS)",
+    )
     ap.add_argument("--size", choices=sorted(SIZES), default="small")
     ap.add_argument("--config", default="paper-reference", help="preset the import translates onto")
     ap.add_argument("--seed", type=int, default=0)

@@ -16,12 +16,46 @@ from stp3.errors import UserError
 
 log = logging.getLogger(__name__)
 
-TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+TABLES = (
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
+)
 CAN_REQUIRED = ("pose", "steeranglefeedback", "vehicle_monitor")
 # scenes the devkit itself lists as having no CAN bus data (NuScenesCanBus.can_blacklist)
-CAN_BLACKLIST = {161, 162, 163, 164, 165, 166, 167, 168, 170, 171, 172, 173, 174, 175, 176, 309, 310, 311, 312,
-                 313, 314}
+CAN_BLACKLIST = {
+    161,
+    162,
+    163,
+    164,
+    165,
+    166,
+    167,
+    168,
+    170,
+    171,
+    172,
+    173,
+    174,
+    175,
+    176,
+    309,
+    310,
+    311,
+    312,
+    313,
+    314,
+}
 
 
 JPEG_TAIL = 1024  # bytes searched for the end-of-image marker (tolerates padding or metadata after it)
@@ -66,17 +100,19 @@ class DatasetReport:
     def lines(self) -> list[str]:
         """Human-readable summary, one item per line."""
         t = self.tables
-        out = [f"dataroot   {self.dataroot}  version {self.version}",
-               f"tables     {len(t)}/{len(TABLES)} present: {t.get('scene', 0)} scenes, {t.get('sample', 0)} samples, "
-               f"{t.get('sample_data', 0)} sample_data, {t.get('sample_annotation', 0)} annotations",
-               f"images     {self.images['present']} present, {self.images['missing']} missing, "
-               f"{self.images['broken']} broken",
-               f"lidar      {self.lidar['keyframes']} keyframes + {self.lidar['sweeps']} sweeps present, "
-               f"{self.lidar['missing']} missing, {self.lidar['broken']} broken",
-               "map exp.   " + (", ".join(f"{k} {v}" for k, v in sorted(self.maps.items())) or "no locations"),
-               f"map masks  {self.map_masks['present']} present, {self.map_masks['missing']} missing",
-               f"can bus    {self.can_bus['complete']} scenes complete ({', '.join(CAN_REQUIRED)}), "
-               f"{self.can_bus['incomplete']} incomplete, {self.can_bus['no_data']} without CAN data (devkit list)"]
+        out = [
+            f"dataroot   {self.dataroot}  version {self.version}",
+            f"tables     {len(t)}/{len(TABLES)} present: {t.get('scene', 0)} scenes, {t.get('sample', 0)} samples, "
+            f"{t.get('sample_data', 0)} sample_data, {t.get('sample_annotation', 0)} annotations",
+            f"images     {self.images['present']} present, {self.images['missing']} missing, "
+            f"{self.images['broken']} broken",
+            f"lidar      {self.lidar['keyframes']} keyframes + {self.lidar['sweeps']} sweeps present, "
+            f"{self.lidar['missing']} missing, {self.lidar['broken']} broken",
+            "map exp.   " + (", ".join(f"{k} {v}" for k, v in sorted(self.maps.items())) or "no locations"),
+            f"map masks  {self.map_masks['present']} present, {self.map_masks['missing']} missing",
+            f"can bus    {self.can_bus['complete']} scenes complete ({', '.join(CAN_REQUIRED)}), "
+            f"{self.can_bus['incomplete']} incomplete, {self.can_bus['no_data']} without CAN data (devkit list)",
+        ]
         return out
 
 
@@ -87,20 +123,28 @@ def check_dataset(dataroot, version: str, verify_images: bool = False) -> Datase
     Raises UserError when nothing can be loaded."""
     root = Path(dataroot)
     if not root.is_dir():
-        raise UserError(f"dataroot {root} does not exist or is not a folder: pass --dataroot of a nuScenes dataset")
+        raise UserError(
+            f"dataroot {root} does not exist or is not a folder: pass --dataroot of a nuScenes dataset"
+        )
     if not (root / version).is_dir():
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
-        raise UserError(f"version {version} not found in {root} (found: {', '.join(found) or 'none'}): "
-                        "pass --version of one of those")
+        raise UserError(
+            f"version {version} not found in {root} (found: {', '.join(found) or 'none'}): "
+            "pass --version of one of those"
+        )
     missing = [t for t in TABLES if not (root / version / f"{t}.json").is_file()]
     if missing:
-        raise UserError(f"{version} in {root} lacks table(s) {', '.join(missing)}: the metadata download is incomplete")
+        raise UserError(
+            f"{version} in {root} lacks table(s) {', '.join(missing)}: the metadata download is incomplete"
+        )
     from nuscenes.nuscenes import NuScenes
 
     try:
         nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
     except Exception as e:  # the devkit asserts / raises on broken tables or map masks
-        raise UserError(f"the nuScenes devkit cannot load {version} in {root}: {type(e).__name__}: {e}") from None
+        raise UserError(
+            f"the nuScenes devkit cannot load {version} in {root}: {type(e).__name__}: {e}"
+        ) from None
     rep = DatasetReport(dataroot=root, version=version, tables={t: len(getattr(nusc, t)) for t in TABLES})
     _check_sensor_files(nusc, root, rep, verify_images)
     _check_maps(nusc, root, rep)
@@ -127,8 +171,10 @@ def _check_sensor_files(nusc, root: Path, rep: DatasetReport, verify_images: boo
                 import cv2
                 import numpy as np
 
-                broken = jpeg_problem(path) is not None or \
-                    cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR) is None
+                broken = (
+                    jpeg_problem(path) is not None
+                    or cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR) is None
+                )
         else:
             broken = size == 0 or size % 20  # 5 float32 per point
         if broken:
@@ -142,8 +188,9 @@ def _check_sensor_files(nusc, root: Path, rep: DatasetReport, verify_images: boo
         if d["missing"]:
             rep.problems.append(f"{d['missing']} {name} missing (first: {first[modality]['missing']})")
         if d["broken"]:
-            rep.problems.append(f"{d['broken']} {name} broken (empty or truncated; first: "
-                                f"{first[modality]['broken']})")
+            rep.problems.append(
+                f"{d['broken']} {name} broken (empty or truncated; first: {first[modality]['broken']})"
+            )
 
 
 def _check_maps(nusc, root: Path, rep: DatasetReport) -> None:
@@ -157,7 +204,9 @@ def _check_maps(nusc, root: Path, rep: DatasetReport) -> None:
         path = root / "maps" / "expansion" / f"{loc}.json"
         if not path.is_file():
             rep.maps[loc] = "missing"
-            rep.problems.append(f"map expansion {path.relative_to(root)} missing: download the map expansion pack")
+            rep.problems.append(
+                f"map expansion {path.relative_to(root)} missing: download the map expansion pack"
+            )
             continue
         try:
             NuScenesMap(dataroot=str(root), map_name=loc)
@@ -199,5 +248,6 @@ def _check_can(nusc, root: Path, rep: DatasetReport) -> None:
         if not ok:
             bad.append(name)
     if bad:
-        rep.problems.append(f"CAN bus incomplete for {len(bad)} scene(s) (first: {bad[0]}; needs "
-                            f"{', '.join(CAN_REQUIRED)})")
+        rep.problems.append(
+            f"CAN bus incomplete for {len(bad)} scene(s) (first: {bad[0]}; needs {', '.join(CAN_REQUIRED)})"
+        )

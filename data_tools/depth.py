@@ -13,8 +13,9 @@ from stp3.geometry import invert_pose, project_points, transform_points
 MIN_DEPTH = 0.1  # m in front of the camera; closer points are behind / on the lens
 
 
-def project_to_camera(points_world: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray,
-                      size_hw: tuple[int, int]) -> np.ndarray:
+def project_to_camera(
+    points_world: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray, size_hw: tuple[int, int]
+) -> np.ndarray:
     """World points (P, 3) -> (Q, 3) float32 (u, v, d) of those in front of the camera and inside the image.
 
     cam_to_world: (4, 4), K: (3, 3) original intrinsics, size_hw: original (H, W)."""
@@ -48,7 +49,7 @@ def dense_to_sparse(depth: np.ndarray, size_hw: tuple[int, int], target_px: int 
     H, W = size_hw
     b = max(1, int(round(target_px * w / W)))
     hb, wb = h // b, w // b
-    d = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf)[:hb * b, :wb * b]
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf)[: hb * b, : wb * b]
     blocks = d.reshape(hb, b, wb, b).transpose(0, 2, 1, 3).reshape(hb, wb, b * b)
     best = blocks.min(-1)
     k = blocks.argmin(-1)

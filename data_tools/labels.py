@@ -10,8 +10,16 @@ from stp3.data.targets import rasterize_boxes
 from stp3.errors import UserError
 from stp3.geometry import BEVGrid, invert_pose, matrix_yaw, transform_points
 
-POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway", "stop_line",
-                  "carpark_area")
+POLYGON_LAYERS = (
+    "drivable_area",
+    "road_segment",
+    "road_block",
+    "lane",
+    "ped_crossing",
+    "walkway",
+    "stop_line",
+    "carpark_area",
+)
 LINE_LAYERS = ("road_divider", "lane_divider")
 
 
@@ -32,8 +40,15 @@ def boxes_to_ego(translation: np.ndarray, yaw: np.ndarray, ego_to_world: np.ndar
     return center, np.angle(np.exp(1j * (yaw - ego_yaw)))
 
 
-def label_rasters(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray, category: np.ndarray,
-                  instance_id: np.ndarray, convention: str = "centre") -> dict[str, np.ndarray]:
+def label_rasters(
+    grid: BEVGrid,
+    center: np.ndarray,
+    size: np.ndarray,
+    yaw: np.ndarray,
+    category: np.ndarray,
+    instance_id: np.ndarray,
+    convention: str = "centre",
+) -> dict[str, np.ndarray]:
     """Own-frame rasters without any visibility filter, under ``data.label_convention`` (targets.rasterize_boxes).
 
     center (M, 3), size (M, 3), yaw (M,), category (M,), instance_id (M,). Returns segmentation (X, Y) uint8,
@@ -41,17 +56,23 @@ def label_rasters(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.n
     veh = category == VEHICLE
     ped = category == PEDESTRIAN
     inst = rasterize_boxes(grid, center[veh], size[veh], yaw[veh], instance_id[veh], convention=convention)
-    pmask = rasterize_boxes(grid, center[ped], size[ped], yaw[ped], np.ones(int(ped.sum()), np.int64),
-                            convention=convention)
-    return {"segmentation": (inst > 0).astype(np.uint8), "pedestrian": pmask.astype(np.uint8),
-            "instance": inst.astype(np.int32)}
+    pmask = rasterize_boxes(
+        grid, center[ped], size[ped], yaw[ped], np.ones(int(ped.sum()), np.int64), convention=convention
+    )
+    return {
+        "segmentation": (inst > 0).astype(np.uint8),
+        "pedestrian": pmask.astype(np.uint8),
+        "instance": inst.astype(np.int32),
+    }
 
 
 def check_layers(layers: list[str]) -> None:
     bad = [x for x in layers if x not in POLYGON_LAYERS + LINE_LAYERS]
     if bad:
-        raise UserError(f"config key 'data.hdmap_layers': unknown map layer(s) {bad}; "
-                        f"choose from {POLYGON_LAYERS + LINE_LAYERS}")
+        raise UserError(
+            f"config key 'data.hdmap_layers': unknown map layer(s) {bad}; "
+            f"choose from {POLYGON_LAYERS + LINE_LAYERS}"
+        )
 
 
 def _robust_get_map_mask(nusc_map, patch_box, patch_angle, layers, canvas_size):
@@ -67,8 +88,9 @@ def _robust_get_map_mask(nusc_map, patch_box, patch_angle, layers, canvas_size):
     raise AssertionError  # unreachable
 
 
-def _mask_at_cell_centres(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str],
-                          supersample: int) -> np.ndarray:
+def _mask_at_cell_centres(
+    nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str], supersample: int
+) -> np.ndarray:
     """get_map_mask on a canvas ``supersample`` times finer than the grid, read at the cell centres.
 
     The devkit rounds polygon vertices to integer pixels and puts pixel k at patch coordinate k; so with the patch
@@ -80,15 +102,25 @@ def _mask_at_cell_centres(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, lay
     get = _robust_get_map_mask
     yaw = np.degrees(matrix_yaw(ego_to_world))
     if s == 1:
-        mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2 + rx / 2,
-                        (grid.y_bound[0] + grid.y_bound[1]) / 2 + ry / 2, 0.0, 1.0])
+        mid = np.array(
+            [
+                (grid.x_bound[0] + grid.x_bound[1]) / 2 + rx / 2,
+                (grid.y_bound[0] + grid.y_bound[1]) / 2 + ry / 2,
+                0.0,
+                1.0,
+            ]
+        )
         centre = ego_to_world @ mid
-        mask = get(nusc_map, (centre[0], centre[1], (Y + 2) * ry, (X + 2) * rx), yaw, list(layers), (Y + 2, X + 2))
+        mask = get(
+            nusc_map, (centre[0], centre[1], (Y + 2) * ry, (X + 2) * rx), yaw, list(layers), (Y + 2, X + 2)
+        )
         return mask[:, 1:-1, 1:-1]
-    mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2, (grid.y_bound[0] + grid.y_bound[1]) / 2, 0.0, 1.0])
+    mid = np.array(
+        [(grid.x_bound[0] + grid.x_bound[1]) / 2, (grid.y_bound[0] + grid.y_bound[1]) / 2, 0.0, 1.0]
+    )
     centre = ego_to_world @ mid
     mask = get(nusc_map, (centre[0], centre[1], Y * ry, X * rx), yaw, list(layers), (Y * s, X * s))
-    return mask[:, s // 2::s, s // 2::s]
+    return mask[:, s // 2 :: s, s // 2 :: s]
 
 
 def _reference_map_mask(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str]) -> np.ndarray:
@@ -97,15 +129,20 @@ def _reference_map_mask(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layer
     pixel k sits at x_min + k res. ego_to_world: (4, 4) flat. Returns (L, X, Y) uint8."""
     X, Y = grid.size
     rx, ry = grid.resolution[:2]
-    mid = np.array([(grid.x_bound[0] + grid.x_bound[1]) / 2, (grid.y_bound[0] + grid.y_bound[1]) / 2, 0.0, 1.0])
+    mid = np.array(
+        [(grid.x_bound[0] + grid.x_bound[1]) / 2, (grid.y_bound[0] + grid.y_bound[1]) / 2, 0.0, 1.0]
+    )
     centre = ego_to_world @ mid
     yaw = np.degrees(matrix_yaw(ego_to_world))
     mask = _robust_get_map_mask(nusc_map, (centre[0], centre[1], Y * ry, X * rx), yaw, list(layers), (Y, X))
-    return np.ascontiguousarray(mask.transpose(0, 2, 1)).astype(np.uint8)  # (L, rows = y, cols = x) -> (L, X, Y)
+    return np.ascontiguousarray(mask.transpose(0, 2, 1)).astype(
+        np.uint8
+    )  # (L, rows = y, cols = x) -> (L, X, Y)
 
 
-def map_layers(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str],
-               convention: str = "centre") -> np.ndarray:
+def map_layers(
+    nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[str], convention: str = "centre"
+) -> np.ndarray:
     """HD-map layers on the BEV grid of the flat ego frame, from ``get_map_mask``.
 
     convention "centre" (ours): polygon layers (drivable_area, ped_crossing, ...) are rasterized on a canvas
@@ -116,8 +153,11 @@ def map_layers(nusc_map, ego_to_world: np.ndarray, grid: BEVGrid, layers: list[s
     ego_to_world: (4, 4) flat. Returns (L, X, Y) uint8."""
     X, Y = grid.size
     if convention == "reference":
-        return _reference_map_mask(nusc_map, ego_to_world, grid, layers) if layers else \
-            np.zeros((0, X, Y), np.uint8)
+        return (
+            _reference_map_mask(nusc_map, ego_to_world, grid, layers)
+            if layers
+            else np.zeros((0, X, Y), np.uint8)
+        )
     out = np.zeros((len(layers), X, Y), np.uint8)
     poly = [k for k, name in enumerate(layers) if name in POLYGON_LAYERS]
     line = [k for k, name in enumerate(layers) if name not in POLYGON_LAYERS]

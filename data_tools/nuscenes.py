@@ -47,12 +47,16 @@ def open_dataset(dataroot: str | Path, version: str):
 
     dataroot = Path(dataroot)
     if not dataroot.is_dir():
-        raise UserError(f"nuScenes dataroot {dataroot} does not exist; pass --dataroot pointing at the folder "
-                        f"that holds {version}/, samples/, sweeps/ and maps/")
+        raise UserError(
+            f"nuScenes dataroot {dataroot} does not exist; pass --dataroot pointing at the folder "
+            f"that holds {version}/, samples/, sweeps/ and maps/"
+        )
     if not (dataroot / version).is_dir():
         found = sorted(p.name for p in dataroot.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
-        raise UserError(f"version folder {dataroot / version} not found (found: {found or 'none'}); "
-                        f"pass --version with one of them")
+        raise UserError(
+            f"version folder {dataroot / version} not found (found: {found or 'none'}); "
+            f"pass --version with one of them"
+        )
     with contextlib.redirect_stdout(io.StringIO()):  # the devkit prints its loading log
         try:
             return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
@@ -98,11 +102,15 @@ def open_map(dataroot: str | Path, location: str):
 
     p = map_path(dataroot, location)
     if not p.is_file():
-        raise UserError(f"map expansion {p.name} not found: put the nuScenes map expansion (v1.3) file at {p}")
+        raise UserError(
+            f"map expansion {p.name} not found: put the nuScenes map expansion (v1.3) file at {p}"
+        )
     try:
         return NuScenesMap(dataroot=str(dataroot), map_name=location)
     except Exception as e:  # the devkit raises bare Exceptions / JSON errors here
-        raise UserError(f"map expansion {p} cannot be read ({type(e).__name__}: {e}); re-download it") from None
+        raise UserError(
+            f"map expansion {p} cannot be read ({type(e).__name__}: {e}); re-download it"
+        ) from None
 
 
 def open_can_bus(dataroot: str | Path):
@@ -193,10 +201,18 @@ def sample_cameras(nusc, sample: dict, cameras: list[str], ego_to_world: np.ndar
         sd = nusc.get("sample_data", sample["data"][cam])
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
-        cam_to_world = sensor_to_world(pose_matrix(cs["rotation"], cs["translation"]),
-                                       pose_matrix(ep["rotation"], ep["translation"]))
-        out.append(CameraInfo(np.asarray(cs["camera_intrinsic"], dtype=np.float64), world_to_ego @ cam_to_world,
-                              cam_to_world, sd["filename"], (int(sd["height"]), int(sd["width"]))))
+        cam_to_world = sensor_to_world(
+            pose_matrix(cs["rotation"], cs["translation"]), pose_matrix(ep["rotation"], ep["translation"])
+        )
+        out.append(
+            CameraInfo(
+                np.asarray(cs["camera_intrinsic"], dtype=np.float64),
+                world_to_ego @ cam_to_world,
+                cam_to_world,
+                sd["filename"],
+                (int(sd["height"]), int(sd["width"])),
+            )
+        )
     return out
 
 
@@ -217,9 +233,16 @@ def sample_annotations(nusc, sample: dict) -> list[Annotation]:
     for tok in sample["anns"]:
         a = nusc.get("sample_annotation", tok)
         vis = nusc.get("visibility", a["visibility_token"])["level"] if a["visibility_token"] else "v0-40"
-        out.append(Annotation(a["instance_token"], a["category_name"], visibility_level(a["visibility_token"], vis),
-                              np.asarray(a["translation"], float), np.asarray(a["size"], float),
-                              quaternion_yaw(a["rotation"])))
+        out.append(
+            Annotation(
+                a["instance_token"],
+                a["category_name"],
+                visibility_level(a["visibility_token"], vis),
+                np.asarray(a["translation"], float),
+                np.asarray(a["size"], float),
+                quaternion_yaw(a["rotation"]),
+            )
+        )
     return out
 
 
@@ -251,8 +274,9 @@ def lidar_sweeps(nusc, sample: dict, n_sweeps: int) -> list[tuple[np.ndarray, np
             raise UserError(f"LiDAR file {path} is missing or corrupt ({e})") from None
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
-        l2w = sensor_to_world(pose_matrix(cs["rotation"], cs["translation"]),
-                              pose_matrix(ep["rotation"], ep["translation"]))
+        l2w = sensor_to_world(
+            pose_matrix(cs["rotation"], cs["translation"]), pose_matrix(ep["rotation"], ep["translation"])
+        )
         out.append((pts, l2w, path))
         tok = sd["prev"]
         if not tok:

@@ -98,6 +98,7 @@ def cache_config_hash(cfg: Config, version: str) -> str:
 
 # ---------------------------------------------------------------------------------------------- one scene
 
+
 class SceneBuilder:
     """Everything needed to turn scenes into cache files; built once, shared by forked workers."""
 
@@ -118,15 +119,23 @@ class SceneBuilder:
                 raise UserError(f"image {p} is unusable: {why}")
             img = read_image(p)  # full decode: missing or undecodable files
             if img.shape[:2] != cam.size:
-                raise UserError(f"image {p} is {img.shape[1]}x{img.shape[0]}, sample_data says "
-                                f"{cam.size[1]}x{cam.size[0]}")
-            jpegs.append(encode_jpeg(resize_crop(img, cfg.image), cfg.image.jpeg_quality)
-                         if cfg.data.cache_images else None)
+                raise UserError(
+                    f"image {p} is {img.shape[1]}x{img.shape[0]}, sample_data says "
+                    f"{cam.size[1]}x{cam.size[0]}"
+                )
+            jpegs.append(
+                encode_jpeg(resize_crop(img, cfg.image), cfg.image.jpeg_quality)
+                if cfg.data.cache_images
+                else None
+            )
         pts_world = None
         uvd = []
         for name, cam in zip(self.cameras, cams):
-            dense = depth_mod.released_dense_path(self.dataroot, name, cam.path) if cfg.depth.use_released_dense \
+            dense = (
+                depth_mod.released_dense_path(self.dataroot, name, cam.path)
+                if cfg.depth.use_released_dense
                 else None
+            )
             if dense is not None and dense.is_file():
                 try:
                     uvd.append(depth_mod.dense_to_sparse(np.load(dense), cam.size))
@@ -164,8 +173,9 @@ class SceneBuilder:
             "depth/bins": np.full((n, N, *cfg.feature_size), cfg.depth.ignore_index, np.uint8),
         }
         inst_ids: dict[str, int] = {}
-        box_cols: dict[str, list] = {k: [] for k in ("sample_index", "instance_id", "category", "visibility",
-                                                       "center", "size", "yaw")}
+        box_cols: dict[str, list] = {
+            k: [] for k in ("sample_index", "instance_id", "category", "visibility", "center", "size", "yaw")
+        }
         uvd_all: list[np.ndarray] = []
         n_pts = 0
         jpeg = [[b""] * N for _ in range(n)] if cfg.data.cache_images else None
@@ -184,24 +194,33 @@ class SceneBuilder:
             for a in anns:  # scene instance ids in order of first appearance
                 inst_ids.setdefault(a.instance_token, len(inst_ids) + 1)
             if anns:
-                center, yaw = labels_mod.boxes_to_ego(np.stack([a.translation for a in anns]),
-                                                      np.array([a.yaw for a in anns]), pose)
+                center, yaw = labels_mod.boxes_to_ego(
+                    np.stack([a.translation for a in anns]), np.array([a.yaw for a in anns]), pose
+                )
                 size = np.stack([a.size for a in anns])
                 cat = np.array([labels_mod.category_class(a.category) for a in anns], np.uint8)
                 ids = np.array([inst_ids[a.instance_token] for a in anns], np.int32)
                 vis = np.array([a.visibility for a in anns], np.uint8)
             else:
                 center, size = np.zeros((0, 3)), np.zeros((0, 3))
-                yaw, cat, ids, vis = np.zeros(0), np.zeros(0, np.uint8), np.zeros(0, np.int32), np.zeros(0, np.uint8)
-            for k, v in zip(("sample_index", "instance_id", "category", "visibility", "center", "size", "yaw"),
-                            (np.full(len(anns), i, np.int32), ids, cat, vis, center, size, yaw)):
+                yaw, cat, ids, vis = (
+                    np.zeros(0),
+                    np.zeros(0, np.uint8),
+                    np.zeros(0, np.int32),
+                    np.zeros(0, np.uint8),
+                )
+            for k, v in zip(
+                ("sample_index", "instance_id", "category", "visibility", "center", "size", "yaw"),
+                (np.full(len(anns), i, np.int32), ids, cat, vis, center, size, yaw),
+            ):
                 box_cols[k].append(v)
             r = labels_mod.label_rasters(grid, center, size, yaw, cat, ids, cfg.data.label_convention)
             for k in ("segmentation", "pedestrian", "instance"):
                 A[f"labels/{k}"][i] = r[k]
             if L:
-                A["hdmap"][i] = labels_mod.map_layers(nmap, pose, grid, cfg.data.hdmap_layers,
-                                                        cfg.data.label_convention)
+                A["hdmap"][i] = labels_mod.map_layers(
+                    nmap, pose, grid, cfg.data.hdmap_layers, cfg.data.label_convention
+                )
             try:
                 jp, uvd, src = self._sample_inputs(s, cams)
                 depth_sources.add(src)
@@ -233,23 +252,39 @@ class SceneBuilder:
         A["curvature"] = np.asarray(can[1], np.float32)
         A["boxes/center"] = np.concatenate(box_cols["center"]).astype(np.float32).reshape(-1, 3)
         A["boxes/size"] = np.concatenate(box_cols["size"]).astype(np.float32).reshape(-1, 3)
-        for k, dt in (("sample_index", np.int32), ("instance_id", np.int32), ("category", np.uint8),
-                      ("visibility", np.uint8), ("yaw", np.float32)):
+        for k, dt in (
+            ("sample_index", np.int32),
+            ("instance_id", np.int32),
+            ("category", np.uint8),
+            ("visibility", np.uint8),
+            ("yaw", np.float32),
+        ):
             A[f"boxes/{k}"] = np.concatenate(box_cols[k]).astype(dt)
         A["instance_token"] = list(inst_ids)
         attrs = {
-            "scene_name": scene["name"], "scene_token": scene["token"], "split": split,
-            "location": log_rec["location"], "config": config_to_dict(cfg), "config_hash": self.chash,
-            "devkit_version": nu.devkit_version(), "version": self.opts.version, "speed_source": speed_source,
-            "hdmap_layers": list(cfg.data.hdmap_layers), "cameras": self.cameras,
-            "images_cached": bool(cfg.data.cache_images), "image_final_dim": list(cfg.image.final_dim),
-            "image_resize_scale": float(cfg.image.resize_scale), "image_top_crop": int(cfg.image.top_crop),
-            "sweeps": int(cfg.depth.sweeps), "depth_source": ",".join(sorted(depth_sources)) or "none",
+            "scene_name": scene["name"],
+            "scene_token": scene["token"],
+            "split": split,
+            "location": log_rec["location"],
+            "config": config_to_dict(cfg),
+            "config_hash": self.chash,
+            "devkit_version": nu.devkit_version(),
+            "version": self.opts.version,
+            "speed_source": speed_source,
+            "hdmap_layers": list(cfg.data.hdmap_layers),
+            "cameras": self.cameras,
+            "images_cached": bool(cfg.data.cache_images),
+            "image_final_dim": list(cfg.image.final_dim),
+            "image_resize_scale": float(cfg.image.resize_scale),
+            "image_top_crop": int(cfg.image.top_crop),
+            "sweeps": int(cfg.depth.sweeps),
+            "depth_source": ",".join(sorted(depth_sources)) or "none",
             "depth_bins": depth_bins_spec(cfg),
             "label_convention": cfg.data.label_convention,  # also in config_hash (data section)
             "skipped": skipped,
             # the scene's own label (synthetic scenario scenes: "scenario=..." in the description), for breakdowns
-            "description": scene.get("description", ""), "scenario": scenario_label(scene.get("description")) or "",
+            "description": scene.get("description", ""),
+            "scenario": scenario_label(scene.get("description")) or "",
         }
         arrays = {k: (np.asarray(v) if not isinstance(v, list) else v) for k, v in A.items()}
         return cache.SceneData(arrays=arrays, attrs=attrs, jpeg=jpeg), skipped
@@ -260,11 +295,16 @@ class SceneBuilder:
         remove_stale_temps(final)  # left by a killed run of this scene
         data, skipped = self.build(scene, split, on_sample)
         cache.write_scene(final, data)
-        return {"scene": scene["name"], "n": len(data.arrays["sample_token"]), "skipped": len(skipped),
-                "speed_source": data.attrs["speed_source"]}
+        return {
+            "scene": scene["name"],
+            "n": len(data.arrays["sample_token"]),
+            "skipped": len(skipped),
+            "speed_source": data.attrs["speed_source"],
+        }
 
 
 # ---------------------------------------------------------------------------------------------- concurrency
+
 
 def _pid_alive(pid: int) -> bool:
     try:
@@ -315,8 +355,10 @@ def _lock(path: Path, mode: int, out: Path):
         fh.close()
         if mode == fcntl.LOCK_EX and path.name == ".preprocess.lock":  # held shared: by shard runs
             owner = ", ".join(_held_shards(out)) or owner
-        raise UserError(f"another stp3 preprocess (pid {owner or 'unknown'}) is writing {out}; wait for it to finish "
-                        "or choose another --out") from None
+        raise UserError(
+            f"another stp3 preprocess (pid {owner or 'unknown'}) is writing {out}; wait for it to finish "
+            "or choose another --out"
+        ) from None
     if mode == fcntl.LOCK_EX:  # the holder's pid, for the message above
         fh.seek(0)
         fh.truncate()
@@ -376,8 +418,11 @@ def run_preprocess(cfg: Config, opts: PreprocessOptions) -> Summary:
 def _run_locked(cfg: Config, opts: PreprocessOptions, nusc, scenes, out: Path, t0: float) -> Summary:
     global _BUILDER
     locations = sorted({nusc.get("log", s["log_token"])["location"] for s, _ in scenes})
-    maps = {loc: nu.open_map(opts.dataroot, loc) for loc in locations} if cfg.data.hdmap_layers else \
-        {loc: None for loc in locations}
+    maps = (
+        {loc: nu.open_map(opts.dataroot, loc) for loc in locations}
+        if cfg.data.hdmap_layers
+        else {loc: None for loc in locations}
+    )
     can = nu.open_can_bus(opts.dataroot)
     chash = cache_config_hash(cfg, opts.version)
     summary = Summary(scenes_total=len(scenes))
@@ -405,8 +450,15 @@ def _run_locked(cfg: Config, opts: PreprocessOptions, nusc, scenes, out: Path, t
     finally:
         bar.close()
         _BUILDER = None
-    cache.write_manifest(out, extra={"version": opts.version, "dataroot": str(Path(opts.dataroot).resolve()),
-                                     "devkit_version": nu.devkit_version(), "config": config_to_dict(cfg)})
+    cache.write_manifest(
+        out,
+        extra={
+            "version": opts.version,
+            "dataroot": str(Path(opts.dataroot).resolve()),
+            "devkit_version": nu.devkit_version(),
+            "config": config_to_dict(cfg),
+        },
+    )
     summary.scenes_done = len(results)
     summary.samples = sum(r["n"] for r in results)
     summary.samples_skipped = sum(r["skipped"] for r in results)
@@ -428,7 +480,9 @@ def check(cache_dir: str | Path) -> list[cache.CheckResult]:
     return res
 
 
-def preprocess_one_scene(cfg: Config, dataroot: str | Path, version: str, scene: str, out: str | Path) -> Path:
+def preprocess_one_scene(
+    cfg: Config, dataroot: str | Path, version: str, scene: str, out: str | Path
+) -> Path:
     """Preprocess the scene named ``scene`` of a dataroot into the cache folder ``out`` (images not cached: they
     are read from the dataroot), with ``cfg`` (e.g. a checkpoint's config). Returns ``out``; UserError when the
     dataroot has no such scene."""
@@ -443,8 +497,12 @@ def preprocess_one_scene(cfg: Config, dataroot: str | Path, version: str, scene:
     split = next((sp for s, sp in nu.select_scenes(nusc, list(nu.SPLITS)) if s["name"] == scene), "unknown")
     location = nusc.get("log", record["log_token"])["location"]
     maps = {location: nu.open_map(opts.dataroot, location) if cfg.data.hdmap_layers else None}
-    builder = SceneBuilder(nusc, cfg, opts, maps, nu.open_can_bus(opts.dataroot), cache_config_hash(cfg, version))
+    builder = SceneBuilder(
+        nusc, cfg, opts, maps, nu.open_can_bus(opts.dataroot), cache_config_hash(cfg, version)
+    )
     builder.run_scene(record, split)
-    cache.write_manifest(Path(out), extra={"version": version, "dataroot": str(Path(dataroot).resolve()),
-                                           "config": config_to_dict(cfg)})
+    cache.write_manifest(
+        Path(out),
+        extra={"version": version, "dataroot": str(Path(dataroot).resolve()), "config": config_to_dict(cfg)},
+    )
     return Path(out)

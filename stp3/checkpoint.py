@@ -97,18 +97,24 @@ def _write_failed(path: Path, payload: dict, existed: bool, reason: str, code: i
     need = _nbytes(payload)
     kept = f"the previous {path.name} is unchanged" if existed else "nothing was written"
     if code == errno.EDQUOT:
-        return UserError(f"disk quota exceeded on {where} while writing checkpoint {path}; {kept}; free some space "
-                         f"and rerun (train: --resume)")
+        return UserError(
+            f"disk quota exceeded on {where} while writing checkpoint {path}; {kept}; free some space "
+            f"and rerun (train: --resume)"
+        )
     if code == errno.ENOSPC or (free is not None and free < need + (1 << 20)):
-        return UserError(f"no space left on {where} while writing checkpoint {path} "
-                         f"({(free or 0) / 1e6:.1f} MB free, about {need / 1e6:.1f} MB needed); {kept}; free some "
-                         f"space and rerun (train: --resume)")
-    return UserError(f"cannot write checkpoint {path}: the write failed ({reason}) although {where} has "
-                     f"{free / 1e6:.0f} MB free (a file-size limit, `ulimit -f`, or a quota?); {kept}")
+        return UserError(
+            f"no space left on {where} while writing checkpoint {path} "
+            f"({(free or 0) / 1e6:.1f} MB free, about {need / 1e6:.1f} MB needed); {kept}; free some "
+            f"space and rerun (train: --resume)"
+        )
+    return UserError(
+        f"cannot write checkpoint {path}: the write failed ({reason}) although {where} has "
+        f"{free / 1e6:.0f} MB free (a file-size limit, `ulimit -f`, or a quota?); {kept}"
+    )
 
 
 def _file_kind(path: Path) -> str:
-    """"zip" (torch's format), "pickle" (torch's legacy format), "empty", "text" or "binary", from its first bytes."""
+    """ "zip" (torch's format), "pickle" (torch's legacy format), "empty", "text" or "binary", from its first bytes."""
     with open(path, "rb") as f:
         head = f.read(512)
     if not head:
@@ -128,7 +134,9 @@ def _file_kind(path: Path) -> str:
     return "text" if all(c.isprintable() or c in "\t\r\n" for c in text) else "binary"
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", check_config: bool = True) -> dict:
+def load_checkpoint(
+    path: str | Path, map_location: str | torch.device = "cpu", check_config: bool = True
+) -> dict:
     """Read a checkpoint with ``torch.load(weights_only=True)``; any failure is a one-line UserError saying what
     the file is and why it is refused. With ``check_config`` the stored config is validated too (ranges,
     resolvers: stp3.config.config_from_dict), so that a bad one is refused naming the checkpoint and the key."""
@@ -141,29 +149,44 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
         raise UserError(f"checkpoint {path} is empty (0 bytes), not a PyTorch checkpoint")
     if kind == "text":
         first = path.read_text(errors="replace").strip().splitlines()[:1] or [""]
-        raise UserError(f"checkpoint {path} is a text file (first line: {first[0][:60]!r}), not a PyTorch "
-                        f"checkpoint; pass the .pt file written by stp3 train (RUN/checkpoints/last.pt)")
+        raise UserError(
+            f"checkpoint {path} is a text file (first line: {first[0][:60]!r}), not a PyTorch "
+            f"checkpoint; pass the .pt file written by stp3 train (RUN/checkpoints/last.pt)"
+        )
     if kind == "binary":
-        raise UserError(f"checkpoint {path} is not a PyTorch checkpoint (neither torch's zip format nor a pickle: "
-                        f"{size} bytes starting {path.read_bytes()[:8].hex(' ')})")
+        raise UserError(
+            f"checkpoint {path} is not a PyTorch checkpoint (neither torch's zip format nor a pickle: "
+            f"{size} bytes starting {path.read_bytes()[:8].hex(' ')})"
+        )
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         reason = " ".join(str(e).split())  # torch's whole reason and warning, on one line
         if "Weights only load failed" in reason:
-            raise UserError(f"checkpoint {path} is refused: it holds pickled Python objects, which could run code "
-                            f"when loaded; stp3 checkpoints hold tensors and plain data only (torch.load with "
-                            f"weights_only=True: {reason})") from None
-        raise UserError(f"checkpoint {path} ({kind} file, {size} bytes) is truncated or corrupt: {reason}") from None
+            raise UserError(
+                f"checkpoint {path} is refused: it holds pickled Python objects, which could run code "
+                f"when loaded; stp3 checkpoints hold tensors and plain data only (torch.load with "
+                f"weights_only=True: {reason})"
+            ) from None
+        raise UserError(
+            f"checkpoint {path} ({kind} file, {size} bytes) is truncated or corrupt: {reason}"
+        ) from None
     except Exception as e:  # a cut zip, a damaged record
         reason = " ".join(str(e).split()) or "no message"
-        raise UserError(f"checkpoint {path} ({'zip' if kind == 'zip' else 'pickle'} file, {size} bytes) is "
-                        f"truncated or corrupt: torch.load failed with {type(e).__name__}: {reason}") from None
+        raise UserError(
+            f"checkpoint {path} ({'zip' if kind == 'zip' else 'pickle'} file, {size} bytes) is "
+            f"truncated or corrupt: torch.load failed with {type(e).__name__}: {reason}"
+        ) from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        what = f"a dict with keys {sorted(map(str, ckpt))[:5]}" if isinstance(ckpt, dict) else \
-            f"a {type(ckpt).__name__}"
-        raise UserError(f"checkpoint {path} is a PyTorch file but not a stp3 checkpoint ({what}; a stp3 checkpoint "
-                        f"has 'model' and 'config' entries)")
+        what = (
+            f"a dict with keys {sorted(map(str, ckpt))[:5]}"
+            if isinstance(ckpt, dict)
+            else f"a {type(ckpt).__name__}"
+        )
+        raise UserError(
+            f"checkpoint {path} is a PyTorch file but not a stp3 checkpoint ({what}; a stp3 checkpoint "
+            f"has 'model' and 'config' entries)"
+        )
     if check_config:
         checkpoint_config(ckpt, path)
     return ckpt
@@ -194,18 +217,24 @@ def load_model_state(model: nn.Module, state: dict, strict: bool, source: str) -
     bad = [k for k, v in state.items() if k in own and tuple(own[k].shape) != tuple(v.shape)]
     if bad:
         k = bad[0]
-        raise UserError(f"checkpoint {source} does not fit the config: '{k}' has shape {tuple(state[k].shape)} in "
-                        f"the checkpoint but {tuple(own[k].shape)} in the model ({len(bad)} such tensors); "
-                        f"use the config the checkpoint was trained with")
+        raise UserError(
+            f"checkpoint {source} does not fit the config: '{k}' has shape {tuple(state[k].shape)} in "
+            f"the checkpoint but {tuple(own[k].shape)} in the model ({len(bad)} such tensors); "
+            f"use the config the checkpoint was trained with"
+        )
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
     if own and len(missing) == len(own):
-        raise UserError(f"checkpoint {source} does not fit the model: none of its {len(state)} tensors has a name "
-                        f"of this model (e.g. '{next(iter(state), '')}'); check --stage and the checkpoint")
+        raise UserError(
+            f"checkpoint {source} does not fit the model: none of its {len(state)} tensors has a name "
+            f"of this model (e.g. '{next(iter(state), '')}'); check --stage and the checkpoint"
+        )
     if strict and (missing or unexpected):
         what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
-        raise UserError(f"checkpoint {source} does not fit the model: {len(missing)} missing and "
-                        f"{len(unexpected)} unexpected keys ({what}); check --stage and --config")
+        raise UserError(
+            f"checkpoint {source} does not fit the model: {len(missing)} missing and "
+            f"{len(unexpected)} unexpected keys ({what}); check --stage and --config"
+        )
     model.load_state_dict(state, strict=False)
     return missing, unexpected
 
@@ -216,8 +245,12 @@ def rng_state(device: torch.device) -> dict:
     state = {
         "torch": torch.get_rng_state(),
         # numpy arrays are not allowed under weights_only: store the MT19937 key as a tensor
-        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "numpy": {
+            "key": torch.from_numpy(np_state[1].astype(np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
         "python": _to_lists(random.getstate()),
     }
     if device.type == "cuda":
@@ -237,8 +270,9 @@ def set_rng_state(state: dict, device: torch.device) -> None:
     """Restore what :func:`rng_state` returned."""
     torch.set_rng_state(state["torch"].cpu())
     n = state["numpy"]
-    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-                         n["cached_gaussian"]))
+    np.random.set_state(
+        ("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
     random.setstate(_to_tuples(state["python"]))
     if device.type == "cuda" and "cuda" in state:
         torch.cuda.set_rng_state(state["cuda"].cpu(), device)

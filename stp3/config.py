@@ -35,8 +35,15 @@ CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "C
 PRECISIONS = ("32", "16", "bf16")  # optim.precision
 LABEL_CONVENTIONS = ("centre", "reference")  # data.label_convention
 OPEN_MAPPINGS = ("semantic.hdmap.",)  # mappings whose new entries an override may add (one per map layer)
-DECODER_HEADS = ["segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset", "instance_flow",
-                 "costvolume"]
+DECODER_HEADS = [
+    "segmentation",
+    "pedestrian",
+    "hdmap",
+    "instance_center",
+    "instance_offset",
+    "instance_flow",
+    "costvolume",
+]
 
 
 class ConfigError(ValueError):
@@ -66,7 +73,9 @@ class ImageConfig:
 
 @dataclass
 class LiftConfig:
-    d_bound: List[float] = field(default_factory=lambda: [2.0, 50.0, 1.0])  # [min, max, step] metres -> D bins
+    d_bound: List[float] = field(
+        default_factory=lambda: [2.0, 50.0, 1.0]
+    )  # [min, max, step] metres -> D bins
     # frustum points: "centre" = feature-pixel centres (w s + (s-1)/2) and depth-bin centres; "reference" =
     # pixels at linspace(0, W-1, W_e) and depths at the bin starts (OpenDriveLab/ST-P3 models/stp3.py)
     frustum: str = "centre"
@@ -184,7 +193,10 @@ class HDMapLayerLoss:
 
 def _reference_hdmap_losses() -> Dict[str, HDMapLayerLoss]:
     # ST-P3 stp3/config.py SEMANTIC_SEG.HDMAP: WEIGHTS [[1, 5], [1, 1]], USE_TOP_K [True, False], TOP_K_RATIO 0.25
-    return {"lane_divider": HDMapLayerLoss([1.0, 5.0], 0.25), "drivable_area": HDMapLayerLoss([1.0, 1.0], 1.0)}
+    return {
+        "lane_divider": HDMapLayerLoss([1.0, 5.0], 0.25),
+        "drivable_area": HDMapLayerLoss([1.0, 1.0], 1.0),
+    }
 
 
 @dataclass
@@ -240,7 +252,9 @@ class CellCostWeights:
     headway: float = 1.0  # x occupied drivable cells under the footprint moved L ahead
     headway_distance: float = 10.0  # m: L = max(headway_distance, v * headway_time)
     headway_time: float = 0.0  # s; 0 = the reference's fixed 10 m
-    lane: float = 10.0  # x (lane_distance - d)^2 for d <= lane_distance, d the distance to the nearest divider cell
+    lane: float = (
+        10.0  # x (lane_distance - d)^2 for d <= lane_distance, d the distance to the nearest divider cell
+    )
     lane_distance: float = 1.0  # m
     drivable: float = 5.0  # x cells under the footprint whose drivable probability is below 0.5
     learned: float = 100.0  # x the cost volume at the trajectory point, clipped to [0, learned_clip]
@@ -358,13 +372,19 @@ class OptimConfig:
     # per stage: the stage's learning rate is optim.lr * lr_factor[stage]; the planning
     # stage fine-tunes a trained network, at a tenth of the rate so that the new planning losses do not undo the
     # perception learnt before (at the full rate the demo's vehicle IoU fell from 25 % to 13 %)
-    lr_factor: Dict[str, float] = field(default_factory=lambda: {"perception": 1.0, "prediction": 1.0,
-                                                                   "planning": 0.1, "ego-mlp": 1.0})
+    lr_factor: Dict[str, float] = field(
+        default_factory=lambda: {"perception": 1.0, "prediction": 1.0, "planning": 0.1, "ego-mlp": 1.0}
+    )
     # per stage: weighted loss terms (stp3.losses.STP3Loss names) left out of the stage's total, so that their
     # heads get no gradient; the reference trains no instance heads in its planning stage
-    skip_losses: Dict[str, List[str]] = field(default_factory=lambda: {
-        "perception": [], "prediction": [], "planning": ["instance_center", "instance_offset", "instance_flow"],
-        "ego-mlp": []})
+    skip_losses: Dict[str, List[str]] = field(
+        default_factory=lambda: {
+            "perception": [],
+            "prediction": [],
+            "planning": ["instance_center", "instance_offset", "instance_flow"],
+            "ego-mlp": [],
+        }
+    )
 
 
 @dataclass
@@ -446,8 +466,10 @@ def _refuse_resolvers(data, where: str, prefix: str = "") -> None:
         for v in data:
             _refuse_resolvers(v, where, prefix)
     elif isinstance(data, str) and _RESOLVER.search(data):
-        raise ConfigError(f"config key '{prefix or '?'}' in {where}: interpolation with a resolver (e.g. "
-                          "${oc.env:VAR}) is not allowed; write the value itself")
+        raise ConfigError(
+            f"config key '{prefix or '?'}' in {where}: interpolation with a resolver (e.g. "
+            "${oc.env:VAR}) is not allowed; write the value itself"
+        )
 
 
 def _looks_like_path(arg: str) -> bool:
@@ -461,7 +483,9 @@ _YAML_KINDS = {yaml.SequenceNode: "a list", yaml.ScalarNode: "text"}
 def _load_file(path: Path):
     """One YAML file -> DictConfig; ConfigError naming the file when it is not a YAML mapping of sections."""
     if path.is_dir():
-        raise ConfigError(f"config {path} is a folder; pass a YAML file or a preset name ({', '.join(preset_names())})")
+        raise ConfigError(
+            f"config {path} is a folder; pass a YAML file or a preset name ({', '.join(preset_names())})"
+        )
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
@@ -474,9 +498,13 @@ def _load_file(path: Path):
         raise ConfigError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
     if root is not None and not isinstance(root, yaml.MappingNode):
         kind = _YAML_KINDS.get(type(root), "not a mapping")
-        if isinstance(root, yaml.ScalarNode) and re.fullmatch(r"[-+0-9.eE_]+|\.inf|\.nan", root.value.strip()):
+        if isinstance(root, yaml.ScalarNode) and re.fullmatch(
+            r"[-+0-9.eE_]+|\.inf|\.nan", root.value.strip()
+        ):
             kind = "a number"
-        raise ConfigError(f"config file {path} is {kind}, not a YAML mapping of sections (bev:, image:, optim:, ...)")
+        raise ConfigError(
+            f"config file {path} is {kind}, not a YAML mapping of sections (bev:, image:, optim:, ...)"
+        )
     try:
         src = OmegaConf.load(path)
     except Exception as e:
@@ -494,7 +522,9 @@ def _read_source(name_or_file: str):
     path = Path(name_or_file)
     if _looks_like_path(name_or_file) or path.exists():
         return _load_file(path)
-    raise ConfigError(f"unknown config preset '{name_or_file}' (presets: {', '.join(names)}; or pass a YAML file)")
+    raise ConfigError(
+        f"unknown config preset '{name_or_file}' (presets: {', '.join(names)}; or pass a YAML file)"
+    )
 
 
 def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = None) -> Config:
@@ -510,8 +540,9 @@ def load_config(name_or_file: str = "paper", overrides: Optional[List[str]] = No
                 raise ConfigError(f"override '{item}' is not of the form key=value")
             key, value = (x.strip() for x in item.split("=", 1))
             _refuse_resolvers(value, "--set", key)
-            if OmegaConf.select(merged, key, default="__missing__") == "__missing__" and \
-                    not key.startswith(OPEN_MAPPINGS):
+            if OmegaConf.select(merged, key, default="__missing__") == "__missing__" and not key.startswith(
+                OPEN_MAPPINGS
+            ):
                 raise ConfigError(f"config key '{key}': unknown key")
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
         cfg = OmegaConf.to_object(merged)
@@ -556,8 +587,11 @@ RANGES = [
     ("image.mean", _n(3, lambda x: True), "three values (RGB)"),
     ("image.std", _n(3, _pos), "three values (RGB) > 0"),
     ("image.jpeg_quality", lambda v: 1 <= v <= 100, "in [1, 100]"),
-    ("lift.d_bound", lambda v: len(v) == 3 and v[1] > v[0] > 0 and v[2] > 0, "[min, max, step] with max > min > 0 "
-     "and step > 0"),
+    (
+        "lift.d_bound",
+        lambda v: len(v) == 3 and v[1] > v[0] > 0 and v[2] > 0,
+        "[min, max, step] with max > min > 0 and step > 0",
+    ),
     ("time.receptive_field", lambda v: v >= 1, ">= 1"),
     ("time.n_future", _nonneg, ">= 0"),
     ("time.dt", _pos, "> 0 (seconds)"),
@@ -585,8 +619,11 @@ RANGES = [
     ("planning.max_lateral_acceleration", _pos, "> 0"),
     ("planning.gru_hidden", _pos, "> 0"),
     ("planning.command_threshold", _nonneg, ">= 0"),
-    *[(f"planning.cost.{f.name}", _nonneg, ">= 0") for f in dataclasses.fields(CostWeights)
-      if f.name not in ("lane_sigma", "learned_clip")],
+    *[
+        (f"planning.cost.{f.name}", _nonneg, ">= 0")
+        for f in dataclasses.fields(CostWeights)
+        if f.name not in ("lane_sigma", "learned_clip")
+    ],
     ("planning.cost.lane_sigma", _pos, "> 0 (m)"),
     ("planning.cost.learned_clip", _pos, "> 0"),
     ("depth.sweeps", lambda v: v >= 1, ">= 1"),
@@ -634,8 +671,10 @@ def _check_ranges(cfg: Config) -> None:
             raise ConfigError(f"config key '{key}': must be {need}, got {v}")
     d = cfg.model.distribution
     if d.min_log_sigma >= d.max_log_sigma:
-        raise ConfigError(f"config key 'model.distribution.min_log_sigma': must be < model.distribution.max_log_sigma "
-                          f"({d.max_log_sigma}), got {d.min_log_sigma}")
+        raise ConfigError(
+            f"config key 'model.distribution.min_log_sigma': must be < model.distribution.max_log_sigma "
+            f"({d.max_log_sigma}), got {d.min_log_sigma}"
+        )
 
 
 def validate(cfg: Config) -> None:
@@ -644,20 +683,28 @@ def validate(cfg: Config) -> None:
     for name in ("x_bound", "y_bound", "z_bound"):
         lo, hi, res = getattr(cfg.bev, name)
         if not (hi > lo and res > 0):
-            raise ConfigError(f"config key 'bev.{name}': need max > min and resolution > 0, got {[lo, hi, res]}")
+            raise ConfigError(
+                f"config key 'bev.{name}': need max > min and resolution > 0, got {[lo, hi, res]}"
+            )
         n = (hi - lo) / res
         if abs(n - round(n)) > 1e-6:
-            raise ConfigError(f"config key 'bev.{name}': (max - min) / resolution must be an integer, got {n}")
+            raise ConfigError(
+                f"config key 'bev.{name}': (max - min) / resolution must be an integer, got {n}"
+            )
         if name != "z_bound" and round(n) > MAX_BEV_CELLS:
-            raise ConfigError(f"config key 'bev.{name}': {round(n)} cells, at most {MAX_BEV_CELLS} per axis "
-                              "(raise the resolution value or shrink the range)")
+            raise ConfigError(
+                f"config key 'bev.{name}': {round(n)} cells, at most {MAX_BEV_CELLS} per axis "
+                "(raise the resolution value or shrink the range)"
+            )
     lo, hi, step = cfg.lift.d_bound
     if not (hi > lo > 0 and step > 0):
         raise ConfigError(f"config key 'lift.d_bound': need max > min > 0 and step > 0, got {[lo, hi, step]}")
     h, w = cfg.image.final_dim
     ds = cfg.model.encoder.downsample
     if h % ds or w % ds:
-        raise ConfigError(f"config key 'image.final_dim': {[h, w]} must be divisible by model.encoder.downsample={ds}")
+        raise ConfigError(
+            f"config key 'image.final_dim': {[h, w]} must be divisible by model.encoder.downsample={ds}"
+        )
     unknown = [c for c in cfg.image.cameras if c not in CAMERAS]
     if unknown:
         raise ConfigError(f"config key 'image.cameras': unknown camera(s) {unknown}; known: {list(CAMERAS)}")
@@ -665,28 +712,38 @@ def validate(cfg: Config) -> None:
     if X % 8 or Y % 8:
         raise ConfigError(f"config key 'bev': grid {X}x{Y} must be divisible by 8 (decoder strides)")
     if cfg.model.distribution.kind not in ("gaussian", "bernoulli"):
-        raise ConfigError(f"config key 'model.distribution.kind': must be gaussian or bernoulli, got "
-                          f"'{cfg.model.distribution.kind}'")
+        raise ConfigError(
+            f"config key 'model.distribution.kind': must be gaussian or bernoulli, got "
+            f"'{cfg.model.distribution.kind}'"
+        )
     if not cfg.model.encoder.name.startswith("efficientnet_b"):
-        raise ConfigError(f"config key 'model.encoder.name': expected efficientnet_b0..b7, got "
-                          f"'{cfg.model.encoder.name}'")
+        raise ConfigError(
+            f"config key 'model.encoder.name': expected efficientnet_b0..b7, got '{cfg.model.encoder.name}'"
+        )
     _validate_model(cfg)
     if cfg.time.receptive_field < 1 or cfg.time.n_future < 0:
         raise ConfigError("config key 'time': receptive_field >= 1 and n_future >= 0 required")
     if cfg.planning.n_samples < 3:
         raise ConfigError("config key 'planning.n_samples': need at least 3 (one per command)")
     if cfg.data.label_convention not in LABEL_CONVENTIONS:
-        raise ConfigError(f"config key 'data.label_convention': must be one of {', '.join(LABEL_CONVENTIONS)}, got "
-                          f"'{cfg.data.label_convention}'")
+        raise ConfigError(
+            f"config key 'data.label_convention': must be one of {', '.join(LABEL_CONVENTIONS)}, got "
+            f"'{cfg.data.label_convention}'"
+        )
     for layer, h in cfg.semantic.hdmap.items():
         if len(h.weights) != 2 or min(h.weights) < 0:
-            raise ConfigError(f"config key 'semantic.hdmap.{layer}.weights': need 2 non-negative class weights, "
-                              f"got {list(h.weights)}")
+            raise ConfigError(
+                f"config key 'semantic.hdmap.{layer}.weights': need 2 non-negative class weights, "
+                f"got {list(h.weights)}"
+            )
         if not 0.0 < h.top_k_ratio <= 1.0:
-            raise ConfigError(f"config key 'semantic.hdmap.{layer}.top_k_ratio': must be in (0, 1], got "
-                              f"{h.top_k_ratio}")
+            raise ConfigError(
+                f"config key 'semantic.hdmap.{layer}.top_k_ratio': must be in (0, 1], got {h.top_k_ratio}"
+            )
     if cfg.planning.front_camera not in cfg.image.cameras:
-        raise ConfigError(f"config key 'planning.front_camera': '{cfg.planning.front_camera}' is not in image.cameras")
+        raise ConfigError(
+            f"config key 'planning.front_camera': '{cfg.planning.front_camera}' is not in image.cameras"
+        )
     _validate_training_recipe(cfg)
     _validate_planning(cfg)
 
@@ -696,12 +753,16 @@ def _validate_training_recipe(cfg: Config) -> None:
     from stp3.stages import STAGE_NAMES
 
     if cfg.optim.precision not in PRECISIONS:
-        raise ConfigError(f"config key 'optim.precision': must be one of {', '.join(PRECISIONS)}, got "
-                          f"'{cfg.optim.precision}'")
+        raise ConfigError(
+            f"config key 'optim.precision': must be one of {', '.join(PRECISIONS)}, got "
+            f"'{cfg.optim.precision}'"
+        )
     for key in ("lr_factor", "skip_losses"):
         unknown = sorted(set(getattr(cfg.optim, key)) - set(STAGE_NAMES))
         if unknown:
-            raise ConfigError(f"config key 'optim.{key}': unknown stage(s) {unknown}; stages: {list(STAGE_NAMES)}")
+            raise ConfigError(
+                f"config key 'optim.{key}': unknown stage(s) {unknown}; stages: {list(STAGE_NAMES)}"
+            )
     bad = {k: v for k, v in cfg.optim.lr_factor.items() if not v > 0}
     if bad:
         raise ConfigError(f"config key 'optim.lr_factor': factors must be > 0, got {bad}")
@@ -712,28 +773,40 @@ def _validate_training_recipe(cfg: Config) -> None:
 def _validate_planning(cfg: Config) -> None:
     """Choices and sizes of the planning section (stp3/models/planning)."""
     pc = cfg.planning
-    choices = {"sampler": ("toolkit", "reference"), "refiner": ("toolkit", "reference"),
-               "target_point": ("selected_end", "zero"), "cost_style": ("cells", "area"),
-               "train_costs_from": ("gt", "predicted"), "occupancy_input": ("probability", "binary"),
-               "loss_formulation": ("toolkit", "reference")}
+    choices = {
+        "sampler": ("toolkit", "reference"),
+        "refiner": ("toolkit", "reference"),
+        "target_point": ("selected_end", "zero"),
+        "cost_style": ("cells", "area"),
+        "train_costs_from": ("gt", "predicted"),
+        "occupancy_input": ("probability", "binary"),
+        "loss_formulation": ("toolkit", "reference"),
+    }
     for key, allowed in choices.items():
         if getattr(pc, key) not in allowed:
-            raise ConfigError(f"config key 'planning.{key}': must be one of {' | '.join(allowed)}, got "
-                              f"'{getattr(pc, key)}'")
+            raise ConfigError(
+                f"config key 'planning.{key}': must be one of {' | '.join(allowed)}, got '{getattr(pc, key)}'"
+            )
     if len(pc.loss_weights) != 2:
-        raise ConfigError(f"config key 'planning.loss_weights': need 2 weights (x longitudinal, y lateral), got "
-                          f"{pc.loss_weights}")
+        raise ConfigError(
+            f"config key 'planning.loss_weights': need 2 weights (x longitudinal, y lateral), got "
+            f"{pc.loss_weights}"
+        )
     cc = pc.cell_cost
     for key in ("comfort_deadbands", "comfort_clip"):
         if len(getattr(cc, key)) != 3:
-            raise ConfigError(f"config key 'planning.cell_cost.{key}': need 3 values (lateral acc, longitudinal "
-                              f"acc, jerk), got {getattr(cc, key)}")
+            raise ConfigError(
+                f"config key 'planning.cell_cost.{key}': need 3 values (lateral acc, longitudinal "
+                f"acc, jerk), got {getattr(cc, key)}"
+            )
     if pc.sampler == "reference":
         m = pc.n_samples
         # the reference splits M into int(0.4 M) left, int(0.2 M) straight, int(0.4 M) right and needs M % 3 == 0
         if m % 3 or 2 * int(m * 0.4) + int(m * 0.2) != m:
-            raise ConfigError(f"config key 'planning.n_samples': the reference sampler needs a multiple of 3 that "
-                              f"splits exactly into 40/20/40 % (e.g. 300, 600, 1800), got {m}")
+            raise ConfigError(
+                f"config key 'planning.n_samples': the reference sampler needs a multiple of 3 that "
+                f"splits exactly into 40/20/40 % (e.g. 300, 600, 1800), got {m}"
+            )
     if pc.refiner == "reference":
         c = cfg.model.encoder.out_channels
         h, w = cfg.feature_size
@@ -741,59 +814,77 @@ def _validate_planning(cfg: Config) -> None:
             h, w = (h + 1) // 2, (w + 1) // 2
         need = (c // 8) * h * w
         if c < 8 or pc.gru_hidden != need:
-            raise ConfigError(f"config key 'planning.gru_hidden': the reference refiner flattens "
-                              f"{c // 8} x {h} x {w} bottleneck features into the hidden state, so it must be "
-                              f"{need} (model.encoder.out_channels={c}, features {cfg.feature_size}), got "
-                              f"{pc.gru_hidden}")
+            raise ConfigError(
+                f"config key 'planning.gru_hidden': the reference refiner flattens "
+                f"{c // 8} x {h} x {w} bottleneck features into the hidden state, so it must be "
+                f"{need} (model.encoder.out_channels={c}, features {cfg.feature_size}), got "
+                f"{pc.gru_hidden}"
+            )
 
 
 def _validate_model(cfg: Config) -> None:
     """The network's option values and the constraints between them."""
     m = cfg.model
-    choices = {"lift.frustum": (cfg.lift.frustum, ("centre", "reference")),
-               "lift.cell_index": (cfg.lift.cell_index, ("floor", "truncate")),
-               "lift.geometry_dtype": (cfg.lift.geometry_dtype, ("float32", "float64")),
-               "model.encoder.head": (m.encoder.head, ("shared", "reference")),
-               "model.encoder.padding": (m.encoder.padding, ("symmetric", "tf_same")),
-               "model.temporal.accumulation": (m.temporal.accumulation, ("paper", "recursive")),
-               "model.temporal.egomotion_euler": (m.temporal.egomotion_euler, ("zyx", "xyz")),
-               "model.temporal.block": (m.temporal.block, ("ours", "reference")),
-               "model.distribution.encoder": (m.distribution.encoder, ("ours", "reference")),
-               "model.prediction.dual_gru": (m.prediction.dual_gru, ("ours", "reference")),
-               "model.decoder.input_skip": (m.decoder.input_skip, ("conv", "identity"))}
+    choices = {
+        "lift.frustum": (cfg.lift.frustum, ("centre", "reference")),
+        "lift.cell_index": (cfg.lift.cell_index, ("floor", "truncate")),
+        "lift.geometry_dtype": (cfg.lift.geometry_dtype, ("float32", "float64")),
+        "model.encoder.head": (m.encoder.head, ("shared", "reference")),
+        "model.encoder.padding": (m.encoder.padding, ("symmetric", "tf_same")),
+        "model.temporal.accumulation": (m.temporal.accumulation, ("paper", "recursive")),
+        "model.temporal.egomotion_euler": (m.temporal.egomotion_euler, ("zyx", "xyz")),
+        "model.temporal.block": (m.temporal.block, ("ours", "reference")),
+        "model.distribution.encoder": (m.distribution.encoder, ("ours", "reference")),
+        "model.prediction.dual_gru": (m.prediction.dual_gru, ("ours", "reference")),
+        "model.decoder.input_skip": (m.decoder.input_skip, ("conv", "identity")),
+    }
     for key, (value, allowed) in choices.items():
         if value not in allowed:
             raise ConfigError(f"config key '{key}': must be one of {', '.join(allowed)}, got '{value}'")
     if m.encoder.weights and not m.encoder.pretrained:
-        raise ConfigError("config key 'model.encoder.weights': set, but model.encoder.pretrained is false "
-                          "(set pretrained=true to load it)")
+        raise ConfigError(
+            "config key 'model.encoder.weights': set, but model.encoder.pretrained is false "
+            "(set pretrained=true to load it)"
+        )
     if m.encoder.head == "reference":
         h, w = cfg.image.final_dim
         if h % (2 * m.encoder.downsample) or w % (2 * m.encoder.downsample):
-            raise ConfigError(f"config key 'image.final_dim': {[h, w]} must be divisible by "
-                              f"{2 * m.encoder.downsample} for model.encoder.head=reference (stride-16 features "
-                              "are upsampled x2 onto the stride-8 ones)")
+            raise ConfigError(
+                f"config key 'image.final_dim': {[h, w]} must be divisible by "
+                f"{2 * m.encoder.downsample} for model.encoder.head=reference (stride-16 features "
+                "are upsampled x2 onto the stride-8 ones)"
+            )
     if not m.encoder.bn_eps > 0:
         raise ConfigError(f"config key 'model.encoder.bn_eps': must be > 0, got {m.encoder.bn_eps}")
     if m.temporal.block == "reference":
         if cfg.time.receptive_field < 2:
-            raise ConfigError("config key 'model.temporal.block': reference blocks need time.receptive_field >= 2 "
-                              "(one block per past frame)")
+            raise ConfigError(
+                "config key 'model.temporal.block': reference blocks need time.receptive_field >= 2 "
+                "(one block per past frame)"
+            )
         if m.temporal.start_out_channels != m.bev_channels:
-            raise ConfigError(f"config key 'model.temporal.start_out_channels': must equal model.bev_channels "
-                              f"({m.bev_channels}) with model.temporal.block=reference, got "
-                              f"{m.temporal.start_out_channels}")
+            raise ConfigError(
+                f"config key 'model.temporal.start_out_channels': must equal model.bev_channels "
+                f"({m.bev_channels}) with model.temporal.block=reference, got "
+                f"{m.temporal.start_out_channels}"
+            )
     if m.prediction.spatial_gru_blocks < 0 or m.prediction.res_layers < 0:
         raise ConfigError("config key 'model.prediction': spatial_gru_blocks and res_layers must be >= 0")
     if m.decoder.upsample_kernel not in (1, 3):
-        raise ConfigError(f"config key 'model.decoder.upsample_kernel': must be 1 or 3, got {m.decoder.upsample_kernel}")
+        raise ConfigError(
+            f"config key 'model.decoder.upsample_kernel': must be 1 or 3, got {m.decoder.upsample_kernel}"
+        )
     if m.decoder.input_skip == "identity" and m.decoder.trunk_channels != m.bev_channels:
-        raise ConfigError(f"config key 'model.decoder.trunk_channels': must equal model.bev_channels "
-                          f"({m.bev_channels}) with model.decoder.input_skip=identity, got {m.decoder.trunk_channels}")
+        raise ConfigError(
+            f"config key 'model.decoder.trunk_channels': must equal model.bev_channels "
+            f"({m.bev_channels}) with model.decoder.input_skip=identity, got {m.decoder.trunk_channels}"
+        )
     unknown = [h for h in m.decoder.heads if h not in DECODER_HEADS]
     if unknown or len(set(m.decoder.heads)) != len(m.decoder.heads):
-        raise ConfigError(f"config key 'model.decoder.heads': unknown or repeated heads {m.decoder.heads}; "
-                          f"known: {DECODER_HEADS}")
+        raise ConfigError(
+            f"config key 'model.decoder.heads': unknown or repeated heads {m.decoder.heads}; "
+            f"known: {DECODER_HEADS}"
+        )
 
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:
@@ -816,7 +907,9 @@ def config_from_dict(data: dict[str, Any]) -> Config:
     _refuse_resolvers(data, "the stored config")
     data = _legacy_planning(data)
     try:
-        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(copy.deepcopy(data))))
+        cfg = OmegaConf.to_object(
+            OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(copy.deepcopy(data)))
+        )
     except OmegaConfBaseException as e:
         raise ConfigError(_format_error(e)) from None
     validate(cfg)

@@ -46,7 +46,11 @@ def setup_distributed(device: Optional[str] = None) -> DistInfo:
     use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
     if use_cuda and not torch.cuda.is_available():
         raise UserError("--device cuda was asked for but no CUDA device is visible; use --device cpu")
-    dev = torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1)) if use_cuda else torch.device("cpu")
+    dev = (
+        torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1))
+        if use_cuda
+        else torch.device("cpu")
+    )
     if use_cuda:
         torch.cuda.set_device(dev)
     if world_size > 1 and not dist.is_initialized():
@@ -67,6 +71,7 @@ def all_reduce(t: torch.Tensor, info: DistInfo, op=None) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------- data order
+
 
 class EpochSampler(Sampler):
     """This rank's sample indices for one epoch; the order is a pure function of (seed, epoch).
@@ -92,7 +97,7 @@ class EpochSampler(Sampler):
             order = list(range(self.n))
         total = self.per_rank * self.world_size
         order = (order * (total // max(self.n, 1) + 1))[:total]  # wrap-around padding
-        return order[self.rank::self.world_size][self.skip:]
+        return order[self.rank :: self.world_size][self.skip :]
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.indices())

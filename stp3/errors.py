@@ -15,8 +15,12 @@ class UserError(Exception):
         # torch re-raises a DataLoader worker's exception as type(e)("Caught <type> in DataLoader worker ...
         # Original Traceback ...\n<module>.<type>: <message>"): keep the worker's one-line message (the CLI prints
         # it as it is) and the traceback aside for --debug
-        if len(args) == 1 and isinstance(args[0], str) and args[0].startswith("Caught ") \
-                and "\nOriginal Traceback" in args[0]:
+        if (
+            len(args) == 1
+            and isinstance(args[0], str)
+            and args[0].startswith("Caught ")
+            and "\nOriginal Traceback" in args[0]
+        ):
             self.worker_traceback = args[0]
             last = args[0].rstrip().splitlines()[-1]
             args = (last.split(": ", 1)[1] if ": " in last else last,)

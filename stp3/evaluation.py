@@ -51,8 +51,13 @@ PROTOCOL_CHOICES = ("stp3", "uniad", "all")
 
 
 def _provenance(path, ckpt: dict, cfg) -> dict:
-    return {"path": str(path), "stage": ckpt.get("stage"), "step": int(ckpt.get("step", 0)),
-            "config_hash": config_hash(cfg), "preset": cfg.preset}
+    return {
+        "path": str(path),
+        "stage": ckpt.get("stage"),
+        "step": int(ckpt.get("step", 0)),
+        "config_hash": config_hash(cfg),
+        "preset": cfg.preset,
+    }
 
 
 def skipped_samples(dataset) -> dict:
@@ -63,22 +68,36 @@ def skipped_samples(dataset) -> dict:
     reasons: dict[str, int] = {}
     for si, r in enumerate(dataset.scenes):
         for item in r.attrs.get("skipped", []) or []:
-            why = f"preprocessing: {item.get('reason', 'unknown')}" if isinstance(item, dict) else "preprocessing"
+            why = (
+                f"preprocessing: {item.get('reason', 'unknown')}"
+                if isinstance(item, dict)
+                else "preprocessing"
+            )
             reasons[why] = reasons.get(why, 0) + 1
         n_valid = int(np.asarray(r.arrays["valid"]).sum())
         n_windows = sum(1 for s, _ in dataset.windows if s == si)
         incomplete = n_valid - n_windows
         if incomplete > 0:
-            key = (f"window does not fit: needs {dataset.R - 1} past and {dataset.F} future valid samples "
-                   f"in the scene")
+            key = (
+                f"window does not fit: needs {dataset.R - 1} past and {dataset.F} future valid samples "
+                f"in the scene"
+            )
             reasons[key] = reasons.get(key, 0) + incomplete
     return reasons
 
 
 @torch.no_grad()
-def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", protocol: str = "all",
-             ego_mlp: Optional[str | Path] = None, dataroot: Optional[str | Path] = None,
-             device: Optional[str] = None, batch_size: Optional[int] = None, progress: bool = True) -> dict:
+def evaluate(
+    checkpoint: str | Path,
+    cache_dir: str | Path,
+    split: str = "val",
+    protocol: str = "all",
+    ego_mlp: Optional[str | Path] = None,
+    dataroot: Optional[str | Path] = None,
+    device: Optional[str] = None,
+    batch_size: Optional[int] = None,
+    progress: bool = True,
+) -> dict:
     """Score a checkpoint (any ST-P3 stage) and the baselines on ``split`` of a cache. Returns the report."""
     from tqdm.auto import tqdm
 
@@ -100,31 +119,44 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
     model, cfg, ckpt = load_trained_model(checkpoint, dev)
     stage = ckpt.get("stage")
     if stage == "ego-mlp":
-        raise UserError(f"{checkpoint} is an ego-MLP checkpoint: pass it as --ego-mlp next to an ST-P3 checkpoint")
+        raise UserError(
+            f"{checkpoint} is an ego-MLP checkpoint: pass it as --ego-mlp next to an ST-P3 checkpoint"
+        )
     ego_model = ego_prov = None
     if ego_mlp is not None:
         ego_model, ego_cfg, ego_ck = load_trained_model(ego_mlp, dev)
         if ego_ck.get("stage") != "ego-mlp":
-            raise UserError(f"--ego-mlp {ego_mlp} is a '{ego_ck.get('stage')}' checkpoint, not an ego-mlp one")
+            raise UserError(
+                f"--ego-mlp {ego_mlp} is a '{ego_ck.get('stage')}' checkpoint, not an ego-mlp one"
+            )
         if ego_cfg.planning.horizon != cfg.planning.horizon:
-            raise UserError(f"--ego-mlp {ego_mlp} plans {ego_cfg.planning.horizon} steps, the model "
-                            f"{cfg.planning.horizon}; train it with the same planning.horizon")
+            raise UserError(
+                f"--ego-mlp {ego_mlp} plans {ego_cfg.planning.horizon} steps, the model "
+                f"{cfg.planning.horizon}; train it with the same planning.horizon"
+            )
         ego_prov = _provenance(ego_mlp, ego_ck, ego_cfg)
 
     check_manifest(cache_dir)
     ds = SequenceDataset(cache_dir, cfg, split, planning=True, dataroot=dataroot)
     if len(ds) == 0:
-        raise UserError(f"split '{split}' of {cache_dir} has no sample to evaluate (no window of "
-                        f"{ds.S} valid frames); check the split or the cache")
+        raise UserError(
+            f"split '{split}' of {cache_dir} has no sample to evaluate (no window of "
+            f"{ds.S} valid frames); check the split or the cache"
+        )
     loader = make_dataloader(ds, cfg, shuffle=False, batch_size=batch_size, device=dev)
     R = cfg.time.receptive_field
     perception = PerceptionMetrics.from_config(cfg)
     prediction = PredictionMetrics.from_config(cfg) if stage in ("prediction", "planning") else None
     evaluate_py = SequenceIoU.from_config(cfg)
-    methods = (["stp3"] if stage == "planning" else []) + ["constant_velocity", "constant_motion"] + \
-        (["ego_mlp"] if ego_model is not None else [])
+    methods = (
+        (["stp3"] if stage == "planning" else [])
+        + ["constant_velocity", "constant_motion"]
+        + (["ego_mlp"] if ego_model is not None else [])
+    )
     planning = {p: {m: PlanningMetrics.from_config(cfg, p) for m in methods} for p in protocols}
-    breakdown = PlanningBreakdown.from_dataset(ds, lambda p: PlanningMetrics.from_config(cfg, p), protocols, methods)
+    breakdown = PlanningBreakdown.from_dataset(
+        ds, lambda p: PlanningMetrics.from_config(cfg, p), protocols, methods
+    )
     n = 0
     for batch in tqdm(loader, desc=f"eval {split}", disable=not progress):
         batch = move_to_device(batch, dev)
@@ -152,8 +184,12 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         planning_report[p] = {}
         for m in methods:
             metric = planning[p][m]
-            planning_report[p][m] = null_undefined(metric.compute() | {"per_step": metric.per_step()},
-                                                   metric.undefined_reasons(), f"planning.{p}.{m}", undefined)
+            planning_report[p][m] = null_undefined(
+                metric.compute() | {"per_step": metric.per_step()},
+                metric.undefined_reasons(),
+                f"planning.{p}.{m}",
+                undefined,
+            )
     report = {
         "split": split,
         "cache": str(cache_dir),
@@ -161,11 +197,17 @@ def evaluate(checkpoint: str | Path, cache_dir: str | Path, split: str = "val", 
         "checkpoint": _provenance(checkpoint, ckpt, cfg),
         "ego_mlp_checkpoint": ego_prov,
         "samples": {"evaluated": n, "skipped": int(sum(skipped.values())), "skipped_reasons": skipped},
-        "perception": null_undefined(perception.compute(), perception.undefined_reasons(), "perception", undefined),
-        "prediction": null_undefined(prediction.compute(), prediction.undefined_reasons(), "prediction", undefined)
-        if prediction is not None else None,
-        "evaluate_py": null_undefined(evaluate_py.compute(), evaluate_py.undefined_reasons(), "evaluate_py",
-                                      undefined),
+        "perception": null_undefined(
+            perception.compute(), perception.undefined_reasons(), "perception", undefined
+        ),
+        "prediction": null_undefined(
+            prediction.compute(), prediction.undefined_reasons(), "prediction", undefined
+        )
+        if prediction is not None
+        else None,
+        "evaluate_py": null_undefined(
+            evaluate_py.compute(), evaluate_py.undefined_reasons(), "evaluate_py", undefined
+        ),
         "planning": planning_report,
         "undefined": undefined,
     }
@@ -194,8 +236,12 @@ def _f(x, digits: int = 1) -> str:
     return f"{x:.{digits}f}"
 
 
-METHOD_NAMES = {"stp3": "ST-P3 (this checkpoint)", "constant_velocity": "constant velocity",
-                "constant_motion": "constant motion (speed + yaw rate)", "ego_mlp": "ego-status MLP"}
+METHOD_NAMES = {
+    "stp3": "ST-P3 (this checkpoint)",
+    "constant_velocity": "constant velocity",
+    "constant_motion": "constant motion (speed + yaw rate)",
+    "ego_mlp": "ego-status MLP",
+}
 
 
 def format_report(report: dict) -> str:
@@ -204,36 +250,61 @@ def format_report(report: dict) -> str:
     ck = report["checkpoint"]
     lines += [f"## Evaluation on split `{report['split']}`", ""]
     p = report["perception"]
-    lines += ["### Perception: IoU (%) of the present frame", "",
-              "| method | drivable area | lane | vehicle | pedestrian | mean |", "|---|---|---|---|---|---|",
-              f"| ST-P3 | {_f(p.get('drivable_area'))} | {_f(p.get('lane_divider'))} | {_f(p.get('vehicle'))} | "
-              f"{_f(p.get('pedestrian'))} | {_f(p.get('mean'))} |", ""]
+    lines += [
+        "### Perception: IoU (%) of the present frame",
+        "",
+        "| method | drivable area | lane | vehicle | pedestrian | mean |",
+        "|---|---|---|---|---|---|",
+        f"| ST-P3 | {_f(p.get('drivable_area'))} | {_f(p.get('lane_divider'))} | {_f(p.get('vehicle'))} | "
+        f"{_f(p.get('pedestrian'))} | {_f(p.get('mean'))} |",
+        "",
+    ]
     q = report.get("prediction")
     if q:
-        lines += ["### Prediction: vehicles, present + future frames (%)", "",
-                  "| method | future IoU | PQ | SQ | RQ | future pedestrian IoU |", "|---|---|---|---|---|---|",
-                  f"| ST-P3 | {_f(q['iou'])} | {_f(q['pq'])} | {_f(q['sq'])} | {_f(q['rq'])} | "
-                  f"{_f(q.get('pedestrian_iou'))} |",
-                  f"| Static (present copied) | {_f(q['static_iou'])} | {_f(q['static_pq'])} | "
-                  f"{_f(q['static_sq'])} | {_f(q['static_rq'])} | - |", ""]
+        lines += [
+            "### Prediction: vehicles, present + future frames (%)",
+            "",
+            "| method | future IoU | PQ | SQ | RQ | future pedestrian IoU |",
+            "|---|---|---|---|---|---|",
+            f"| ST-P3 | {_f(q['iou'])} | {_f(q['pq'])} | {_f(q['sq'])} | {_f(q['rq'])} | "
+            f"{_f(q.get('pedestrian_iou'))} |",
+            f"| Static (present copied) | {_f(q['static_iou'])} | {_f(q['static_pq'])} | "
+            f"{_f(q['static_sq'])} | {_f(q['static_rq'])} | - |",
+            "",
+        ]
     else:
-        lines += ["### Prediction", "", f"(not evaluated: a '{ck['stage']}' checkpoint predicts no future)", ""]
+        lines += [
+            "### Prediction",
+            "",
+            f"(not evaluated: a '{ck['stage']}' checkpoint predicts no future)",
+            "",
+        ]
     e = report.get("evaluate_py")
     if e:
         n = int(e["frames"]) if e.get("frames") is not None else 0
-        lines += [f"### ST-P3 evaluate.py IoU (%): present + {max(n - 1, 0)} future frames (every output frame)", "",
-                  "| method | vehicle | pedestrian |", "|---|---|---|",
-                  f"| ST-P3 | {_f(e.get('vehicle_iou'))} | {_f(e.get('pedestrian_iou'))} |", ""]
+        lines += [
+            f"### ST-P3 evaluate.py IoU (%): present + {max(n - 1, 0)} future frames (every output frame)",
+            "",
+            "| method | vehicle | pedestrian |",
+            "|---|---|---|",
+            f"| ST-P3 | {_f(e.get('vehicle_iou'))} | {_f(e.get('pedestrian_iou'))} |",
+            "",
+        ]
     for proto, methods in report["planning"].items():
         secs = [k[3:] for k in next(iter(methods.values())) if k.startswith("l2_")]
         head = " | ".join(f"L2 {s}" for s in secs) + " | " + " | ".join(f"col. {s}" for s in secs)
-        lines += [f"### Planning, protocol `{proto}`: L2 (m), collision rate (%), box collision of the reference "
-                  "code; [our heading-aware footprint collision]", "",
-                  f"| method | {head} |", "|---|" + "---|" * (2 * len(secs))]
+        lines += [
+            f"### Planning, protocol `{proto}`: L2 (m), collision rate (%), box collision of the reference "
+            "code; [our heading-aware footprint collision]",
+            "",
+            f"| method | {head} |",
+            "|---|" + "---|" * (2 * len(secs)),
+        ]
         for m, r in methods.items():
             l2 = " | ".join(_f(r[f"l2_{s}"], 2) for s in secs)
-            col = " | ".join(f"{_f(r[f'collision_box_{s}'], 2)} [{_f(r[f'collision_footprint_{s}'], 2)}]"
-                             for s in secs)
+            col = " | ".join(
+                f"{_f(r[f'collision_box_{s}'], 2)} [{_f(r[f'collision_footprint_{s}'], 2)}]" for s in secs
+            )
             lines.append(f"| {METHOD_NAMES.get(m, m)} | {l2} | {col} |")
         lines.append("")
     if report.get("undefined"):
@@ -244,8 +315,11 @@ def format_report(report: dict) -> str:
     lines += [f"Samples evaluated: {s['evaluated']}; skipped: {s['skipped']}"]
     for why, k in s["skipped_reasons"].items():
         lines.append(f"- {k} skipped: {why}")
-    lines += ["", f"Checkpoint: `{ck['path']}` (stage {ck['stage']}, step {ck['step']}, config "
-                  f"{ck['preset']} #{ck['config_hash']}); cache `{report['cache']}`"]
+    lines += [
+        "",
+        f"Checkpoint: `{ck['path']}` (stage {ck['stage']}, step {ck['step']}, config "
+        f"{ck['preset']} #{ck['config_hash']}); cache `{report['cache']}`",
+    ]
     if report.get("ego_mlp_checkpoint"):
         e = report["ego_mlp_checkpoint"]
         lines.append(f"Ego-MLP: `{e['path']}` (step {e['step']}, config #{e['config_hash']})")

@@ -18,7 +18,9 @@ def _fsync(path: Path) -> None:
 
 
 @contextmanager
-def atomic_write(path: str | Path, keep_suffix: bool = False, tmp: str | Path | None = None) -> Iterator[Path]:
+def atomic_write(
+    path: str | Path, keep_suffix: bool = False, tmp: str | Path | None = None
+) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` to write to; when the block ends without an error the temporary is
     fsynced and renamed onto ``path`` (os.replace: readers see the old file or the new one, never a part). On
     an error it is removed and the error propagates, leaving ``path`` as it was.

@@ -30,14 +30,17 @@ def _xp(a):
 
 # ---------------------------------------------------------------------------------------------- rotations, poses
 
+
 def quaternion_to_matrix(q: Sequence[float]) -> np.ndarray:
     """Unit quaternion (w, x, y, z) -> 3x3 rotation matrix."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -100,8 +103,9 @@ def sensor_to_world(sensor_to_ego: np.ndarray, ego_to_world: np.ndarray) -> np.n
     return ego_to_world @ sensor_to_ego
 
 
-def sensor_to_present_ego(sensor_to_ego: np.ndarray, ego_to_world: np.ndarray,
-                          present_ego_to_world: np.ndarray) -> np.ndarray:
+def sensor_to_present_ego(
+    sensor_to_ego: np.ndarray, ego_to_world: np.ndarray, present_ego_to_world: np.ndarray
+) -> np.ndarray:
     """4x4 from a sensor at one time into the (flat) ego frame of another sample."""
     return invert_pose(present_ego_to_world) @ ego_to_world @ sensor_to_ego
 
@@ -112,6 +116,7 @@ def egomotion(pose_t: np.ndarray, pose_t1: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- 6-DoF vectors
+
 
 def matrix_to_pose_vec(T):
     """Rigid 4x4 -> (tx, ty, tz, rx, ry, rz), R = Rz(rz) Ry(ry) Rx(rx). *array-generic*; (..., 4, 4) -> (..., 6)."""
@@ -140,6 +145,7 @@ def pose_vec_to_matrix(v):
 
 
 # ---------------------------------------------------------------------------------------------- BEV grid
+
 
 @dataclass(frozen=True)
 class BEVGrid:
@@ -181,8 +187,10 @@ class BEVGrid:
         import torch
 
         dtype = dtype or like.dtype
-        return (torch.as_tensor(lo, dtype=dtype, device=like.device),
-                torch.as_tensor(res, dtype=dtype, device=like.device))
+        return (
+            torch.as_tensor(lo, dtype=dtype, device=like.device),
+            torch.as_tensor(res, dtype=dtype, device=like.device),
+        )
 
     def metric_to_cell(self, xy):
         """Metric (..., 2) -> integer cell indices (..., 2) by floor (points below the grid get negative ids).
@@ -224,8 +232,10 @@ class BEVGrid:
 
 # ---------------------------------------------------------------------------------------------- images
 
-def resize_crop_params(orig_hw: Sequence[int], final_hw: Sequence[int], resize_scale: float = 0.0,
-                       top_crop: int = -1) -> tuple[float, int, int]:
+
+def resize_crop_params(
+    orig_hw: Sequence[int], final_hw: Sequence[int], resize_scale: float = 0.0, top_crop: int = -1
+) -> tuple[float, int, int]:
     """(scale, crop_top, crop_left) that turn an image of ``orig_hw`` into ``final_hw``: resize by ``scale``,
     then crop ``crop_top`` rows from the top and centre horizontally.
 
@@ -239,7 +249,9 @@ def resize_crop_params(orig_hw: Sequence[int], final_hw: Sequence[int], resize_s
     crop_top = top_crop if top_crop >= 0 else new_h - h
     crop_left = (new_w - w) // 2
     if crop_top < 0 or crop_left < 0 or crop_top + h > new_h:
-        raise ValueError(f"cannot make a {h}x{w} image from {H}x{W} with resize {scale} and top crop {crop_top}")
+        raise ValueError(
+            f"cannot make a {h}x{w} image from {H}x{W} with resize {scale} and top crop {crop_top}"
+        )
     return scale, crop_top, crop_left
 
 

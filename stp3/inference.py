@@ -42,8 +42,10 @@ _SCENE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 def check_scene_name(scene: str) -> str:
     """``scene`` if it is a plain name (letters, digits, ``_.-``; no separator, no ``..``), else a UserError."""
     if not _SCENE_NAME.fullmatch(scene or "") or ".." in scene:
-        raise UserError(f"scene name '{scene}' is not a scene name (letters, digits, '-', '_', '.'; e.g. "
-                        f"scene-0103); it is used in file names, so paths are refused")
+        raise UserError(
+            f"scene name '{scene}' is not a scene name (letters, digits, '-', '_', '.'; e.g. "
+            f"scene-0103); it is used in file names, so paths are refused"
+        )
     return scene
 
 
@@ -53,8 +55,10 @@ def check_scene_in_cache(cache_dir: str | Path, scene: str) -> dict:
     manifest = check_manifest(cache_dir)
     if scene not in manifest["scenes"]:
         names = sorted(manifest["scenes"])
-        raise UserError(f"scene '{scene}' is not in the cache {cache_dir} (it has {len(names)} scenes, e.g. "
-                        f"{', '.join(names[:5])})")
+        raise UserError(
+            f"scene '{scene}' is not in the cache {cache_dir} (it has {len(names)} scenes, e.g. "
+            f"{', '.join(names[:5])})"
+        )
     return manifest
 
 
@@ -70,7 +74,9 @@ def scene_dataset(cache_dir: str | Path, cfg, scene: str, dataroot=None, plannin
     names = [r.attrs["scene_name"] for r in ds.scenes]
     idx = [k for k, (si, _) in enumerate(ds.windows) if names[si] == scene]
     if not idx:
-        raise UserError(f"scene '{scene}' has no complete window of {ds.S} frames (too short for this config)")
+        raise UserError(
+            f"scene '{scene}' has no complete window of {ds.S} frames (too short for this config)"
+        )
     return Subset(ds, idx), ds
 
 
@@ -97,8 +103,9 @@ def frame_picture(batch: dict, out: dict, b: int, cfg, n_sampled: int = 60) -> n
     for n, name in enumerate(cfg.image.cameras):
         img = np.ascontiguousarray(imgs[n].transpose(1, 2, 0))  # batch images are uint8 RGB (3, H, W)
         if name == cfg.planning.front_camera:
-            img = viz.draw_trajectory_on_camera(img, batch["gt_trajectory"][b].cpu().numpy(), K[n], E[n],
-                                                viz.COLORS["gt"])
+            img = viz.draw_trajectory_on_camera(
+                img, batch["gt_trajectory"][b].cpu().numpy(), K[n], E[n], viz.COLORS["gt"]
+            )
             if traj_pred is not None:
                 img = viz.draw_trajectory_on_camera(img, traj_pred[b].detach().cpu().numpy(), K[n], E[n])
         cams.append(img)
@@ -109,34 +116,67 @@ def frame_picture(batch: dict, out: dict, b: int, cfg, n_sampled: int = 60) -> n
 
     gt_map = batch["hdmap"][b].cpu().numpy()
     gt_traj = batch["gt_trajectory"][b].cpu().numpy()[batch["gt_trajectory_mask"][b].cpu().numpy()]
-    gt_panel = viz.render_bev(xb, yb, drivable=layer(gt_map, "drivable_area"), lane=layer(gt_map, "lane_divider"),
-                              vehicles=batch["segmentation"][b, R - 1:].cpu().numpy(),
-                              pedestrians=batch["pedestrian"][b, R - 1:].cpu().numpy(),
-                              trajectories={"gt": gt_traj}, ego_size=ego, title="ground truth")
+    gt_panel = viz.render_bev(
+        xb,
+        yb,
+        drivable=layer(gt_map, "drivable_area"),
+        lane=layer(gt_map, "lane_divider"),
+        vehicles=batch["segmentation"][b, R - 1 :].cpu().numpy(),
+        pedestrians=batch["pedestrian"][b, R - 1 :].cpu().numpy(),
+        trajectories={"gt": gt_traj},
+        ego_size=ego,
+        title="ground truth",
+    )
     hd = out["hdmap"][b].detach()
     pred_map = np.stack([(hd[2 * i + 1] > hd[2 * i]).cpu().numpy() for i in range(len(layers))])
-    veh = (out["segmentation"][b, R - 1:].detach().argmax(1) == 1).cpu().numpy()
-    ped = (out["pedestrian"][b, R - 1:].detach().argmax(1) == 1).cpu().numpy()
+    veh = (out["segmentation"][b, R - 1 :].detach().argmax(1) == 1).cpu().numpy()
+    ped = (out["pedestrian"][b, R - 1 :].detach().argmax(1) == 1).cpu().numpy()
     trajs = {"gt": gt_traj}
     if "trajectories" in out:
         k = out["trajectories"][b].detach().cpu().numpy()
         step = max(1, len(k) // n_sampled)  # a readable subset of the sampled set
-        trajs = {"sampled": k[::step], "gt": gt_traj,
-                 "selected": out["selected_trajectory"][b].detach().cpu().numpy(),
-                 "refined": out["refined_trajectory"][b].detach().cpu().numpy()}
-    pred_panel = viz.render_bev(xb, yb, drivable=layer(pred_map, "drivable_area"),
-                                lane=layer(pred_map, "lane_divider"), vehicles=veh, pedestrians=ped,
-                                trajectories=trajs, ego_size=ego, title="prediction")
+        trajs = {
+            "sampled": k[::step],
+            "gt": gt_traj,
+            "selected": out["selected_trajectory"][b].detach().cpu().numpy(),
+            "refined": out["refined_trajectory"][b].detach().cpu().numpy(),
+        }
+    pred_panel = viz.render_bev(
+        xb,
+        yb,
+        drivable=layer(pred_map, "drivable_area"),
+        lane=layer(pred_map, "lane_divider"),
+        vehicles=veh,
+        pedestrians=ped,
+        trajectories=trajs,
+        ego_size=ego,
+        title="prediction",
+    )
     panels = [gt_panel, pred_panel]
     if "costvolume" in out:
         S_out = out["costvolume"].shape[1]
         t = min(R, S_out - 1)  # first future frame (present when the stage predicts none)
-        panels.append(viz.overlay_cost(out["costvolume"][b, t].detach().float().cpu().numpy(),
-                                       title=f"learned cost t+{t - R + 1}", x_bound=xb, y_bound=yb, ego_size=ego))
+        panels.append(
+            viz.overlay_cost(
+                out["costvolume"][b, t].detach().float().cpu().numpy(),
+                title=f"learned cost t+{t - R + 1}",
+                x_bound=xb,
+                y_bound=yb,
+                ego_size=ego,
+            )
+        )
     H = gt_panel.shape[0]
     top = viz.hstack_panels([viz.fit_height(mosaic, H)] + panels)
-    names = ["drivable", "lane", "vehicle_now", "vehicle_future", "pedestrian_now", "pedestrian_future", "ego",
-             "gt"] + [n for n in ("sampled", "selected", "refined") if n in trajs]
+    names = [
+        "drivable",
+        "lane",
+        "vehicle_now",
+        "vehicle_future",
+        "pedestrian_now",
+        "pedestrian_future",
+        "ego",
+        "gt",
+    ] + [n for n in ("sampled", "selected", "refined") if n in trajs]
     return np.concatenate([top, viz.legend(top.shape[1], names)], 0)
 
 
@@ -149,13 +189,19 @@ def frame_record(batch: dict, out: dict, b: int, cfg) -> dict:
     if "drivable_area" in layers:
         i = layers.index("drivable_area")
         hd = out["hdmap"][b].detach()
-        metrics["drivable_area_iou"] = _iou((hd[2 * i + 1] > hd[2 * i]).cpu().numpy(),
-                                            batch["hdmap"][b, i].cpu().numpy() > 0)
+        metrics["drivable_area_iou"] = _iou(
+            (hd[2 * i + 1] > hd[2 * i]).cpu().numpy(), batch["hdmap"][b, i].cpu().numpy() > 0
+        )
     gt = batch["gt_trajectory"][b].cpu()
     mask = batch["gt_trajectory_mask"][b].cpu()
-    rec = {"sample_token": batch["sample_token"][b], "command": int(batch["command"][b]),
-           "speed": float(batch["speed"][b]), "curvature": float(batch["curvature"][b]),
-           "gt_trajectory": gt.tolist(), "gt_trajectory_mask": mask.tolist()}
+    rec = {
+        "sample_token": batch["sample_token"][b],
+        "command": int(batch["command"][b]),
+        "speed": float(batch["speed"][b]),
+        "curvature": float(batch["curvature"][b]),
+        "gt_trajectory": gt.tolist(),
+        "gt_trajectory_mask": mask.tolist(),
+    }
     if "refined_trajectory" in out:
         ref = out["refined_trajectory"][b].detach().float().cpu()
         rec["selected_trajectory"] = out["selected_trajectory"][b].detach().float().cpu().tolist()
@@ -167,9 +213,16 @@ def frame_record(batch: dict, out: dict, b: int, cfg) -> dict:
 
 
 @torch.no_grad()
-def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out_dir: str | Path,
-                  video: bool = False, dataroot: Optional[str | Path] = None, device: Optional[str] = None,
-                  progress: bool = True) -> dict:
+def predict_scene(
+    checkpoint: str | Path,
+    cache_dir: str | Path,
+    scene: str,
+    out_dir: str | Path,
+    video: bool = False,
+    dataroot: Optional[str | Path] = None,
+    device: Optional[str] = None,
+    progress: bool = True,
+) -> dict:
     """Run a checkpoint over every complete window of ``scene`` and write the outputs described above.
 
     Returns the predictions.json content (plus "video" when written)."""
@@ -199,11 +252,17 @@ def predict_scene(checkpoint: str | Path, cache_dir: str | Path, scene: str, out
             rec = {"index": k} | frame_record(batch, out, b, cfg) | {"png": str(png.relative_to(out_dir))}
             records.append(rec)
             pngs.append(png)
-    result = {"scene": scene, "checkpoint": str(checkpoint), "stage": stage, "step": int(ckpt.get("step", 0)),
-              "frames": records}
+    result = {
+        "scene": scene,
+        "checkpoint": str(checkpoint),
+        "stage": stage,
+        "step": int(ckpt.get("step", 0)),
+        "frames": records,
+    }
     if video:
-        result["video"] = str(viz.write_video(pngs, out_dir / f"{scene}.mp4", fps=1.0 / cfg.time.dt)
-                              .relative_to(out_dir))
+        result["video"] = str(
+            viz.write_video(pngs, out_dir / f"{scene}.mp4", fps=1.0 / cfg.time.dt).relative_to(out_dir)
+        )
     with atomic_write(out_dir / "predictions.json") as tmp:
         tmp.write_text(dumps_strict(result, indent=1))  # strict JSON: non-finite numbers as null
     log.info("wrote %d frames of %s to %s", len(records), scene, out_dir)

@@ -46,9 +46,14 @@ def frame_weights(n_frames: int, present_index: int, discount: float, dtype=torc
     return torch.as_tensor(discount, dtype=dtype, device=device) ** k
 
 
-def topk_cross_entropy(logits: torch.Tensor, target: torch.Tensor, class_weights: torch.Tensor | None,
-                       top_k_ratio: float, weights: torch.Tensor | None = None,
-                       ignore_index: int = -100) -> torch.Tensor:
+def topk_cross_entropy(
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    class_weights: torch.Tensor | None,
+    top_k_ratio: float,
+    weights: torch.Tensor | None = None,
+    ignore_index: int = -100,
+) -> torch.Tensor:
     """Top-k cross-entropy, scalar.
 
     logits (B, S, K, X, Y); target (B, S, X, Y) int64 class ids; class_weights (K,) or None; weights (S,)
@@ -56,8 +61,13 @@ def topk_cross_entropy(logits: torch.Tensor, target: torch.Tensor, class_weights
     int(top_k_ratio X Y)) largest weighted per-pixel losses are averaged; then the mean over samples and frames.
     """
     B, S, K, X, Y = logits.shape
-    loss = F.cross_entropy(logits.reshape(B * S, K, X, Y).float(), target.reshape(B * S, X, Y),
-                           weight=class_weights, reduction="none", ignore_index=ignore_index).view(B, S, X * Y)
+    loss = F.cross_entropy(
+        logits.reshape(B * S, K, X, Y).float(),
+        target.reshape(B * S, X, Y),
+        weight=class_weights,
+        reduction="none",
+        ignore_index=ignore_index,
+    ).view(B, S, X * Y)
     if weights is not None:
         loss = loss * weights.view(1, S, 1)
     k = max(1, int(top_k_ratio * X * Y))
@@ -66,7 +76,9 @@ def topk_cross_entropy(logits: torch.Tensor, target: torch.Tensor, class_weights
     return loss.topk(k, dim=-1, sorted=False).values.mean()
 
 
-def masked_l1(pred: torch.Tensor, target: torch.Tensor, ignore_value: float, weights: torch.Tensor) -> torch.Tensor:
+def masked_l1(
+    pred: torch.Tensor, target: torch.Tensor, ignore_value: float, weights: torch.Tensor
+) -> torch.Tensor:
     """pred, target (B, S, C, X, Y); weights (S,) -> sum(|pred - target| w_t over the elements whose target is
     not ``ignore_value``) / their count (0 when there are none)."""
     valid = target != ignore_value
@@ -112,7 +124,9 @@ class STP3Loss(nn.Module):
         for layer in cfg.data.hdmap_layers:
             h = sem.hdmap.get(layer)
             w, k = (h.weights, h.top_k_ratio) if h is not None else (sem.hdmap_weights, sem.top_k_ratio)
-            self.register_buffer(f"hdmap_weights_{layer}", torch.tensor(w, dtype=torch.float32), persistent=False)
+            self.register_buffer(
+                f"hdmap_weights_{layer}", torch.tensor(w, dtype=torch.float32), persistent=False
+            )
             self.hdmap_top_k[layer] = float(k)
         names = ["segmentation"] + (["pedestrian"] if sem.use_pedestrian else [])
         names += [f"hdmap_{layer}" for layer in cfg.data.hdmap_layers]
@@ -132,7 +146,9 @@ class STP3Loss(nn.Module):
             raise UserError(f"batch has no '{key}', needed by the {self.stage} loss")
         t = batch[key]
         if t.shape[1] < n_frames:
-            raise UserError(f"batch '{key}' has {t.shape[1]} frames, the {self.stage} outputs have {n_frames}")
+            raise UserError(
+                f"batch '{key}' has {t.shape[1]} frames, the {self.stage} outputs have {n_frames}"
+            )
         return t[:, :n_frames]
 
     def forward(self, outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
@@ -140,32 +156,58 @@ class STP3Loss(nn.Module):
         S = outputs["segmentation"].shape[1]
         fw = frame_weights(S, self.present, sem.future_discount, device=outputs["segmentation"].device)
         terms: dict[str, torch.Tensor] = {}
-        terms["segmentation"] = topk_cross_entropy(outputs["segmentation"], self._target(batch, "segmentation", S),
-                                                   self.vehicle_weights, sem.top_k_ratio, fw)
+        terms["segmentation"] = topk_cross_entropy(
+            outputs["segmentation"],
+            self._target(batch, "segmentation", S),
+            self.vehicle_weights,
+            sem.top_k_ratio,
+            fw,
+        )
         if sem.use_pedestrian:
-            terms["pedestrian"] = topk_cross_entropy(outputs["pedestrian"], self._target(batch, "pedestrian", S),
-                                                     self.pedestrian_weights, sem.top_k_ratio, fw)
+            terms["pedestrian"] = topk_cross_entropy(
+                outputs["pedestrian"],
+                self._target(batch, "pedestrian", S),
+                self.pedestrian_weights,
+                sem.top_k_ratio,
+                fw,
+            )
         if "hdmap" not in batch:
             raise UserError(f"batch has no 'hdmap', needed by the {self.stage} loss")
         for i, layer in enumerate(cfg.data.hdmap_layers):
-            logits = outputs["hdmap"][:, 2 * i: 2 * i + 2].float()
+            logits = outputs["hdmap"][:, 2 * i : 2 * i + 2].float()
             target = batch["hdmap"][:, i]
-            terms[f"hdmap_{layer}"] = topk_cross_entropy(logits[:, None], target[:, None],
-                                                         getattr(self, f"hdmap_weights_{layer}"),
-                                                         self.hdmap_top_k[layer])
+            terms[f"hdmap_{layer}"] = topk_cross_entropy(
+                logits[:, None],
+                target[:, None],
+                getattr(self, f"hdmap_weights_{layer}"),
+                self.hdmap_top_k[layer],
+            )
         ign = float(cfg.instance.ignore_index)
-        terms["instance_center"] = weighted_l2(outputs["instance_center"], self._target(batch, "centerness", S), fw)
-        terms["instance_offset"] = masked_l1(outputs["instance_offset"], self._target(batch, "offset", S), ign, fw)
+        terms["instance_center"] = weighted_l2(
+            outputs["instance_center"], self._target(batch, "centerness", S), fw
+        )
+        terms["instance_offset"] = masked_l1(
+            outputs["instance_offset"], self._target(batch, "offset", S), ign, fw
+        )
         terms["instance_flow"] = masked_l1(outputs["instance_flow"], self._target(batch, "flow", S), ign, fw)
         if self.stage == "planning":
             from stp3.models.planning import planning_loss
 
             if "gt_trajectory" not in batch:
                 raise UserError("batch has no 'gt_trajectory', needed by the planning loss")
-            terms.update(planning_loss(outputs, batch["gt_trajectory"], batch.get("gt_trajectory_mask"),
-                                       cfg.planning.loss_weights, cfg.planning.loss_formulation))
-        total = sum(0.5 * torch.exp(-self.log_variance[n]) * terms[n] + 0.5 * self.log_variance[n]
-                    for n in self.weighted_terms)
+            terms.update(
+                planning_loss(
+                    outputs,
+                    batch["gt_trajectory"],
+                    batch.get("gt_trajectory_mask"),
+                    cfg.planning.loss_weights,
+                    cfg.planning.loss_formulation,
+                )
+            )
+        total = sum(
+            0.5 * torch.exp(-self.log_variance[n]) * terms[n] + 0.5 * self.log_variance[n]
+            for n in self.weighted_terms
+        )
         if cfg.depth.enabled and "depth" in batch:
             terms["depth"] = depth_cross_entropy(outputs["depth"], batch["depth"], cfg.depth.ignore_index)
             total = total + cfg.depth.loss_weight * terms["depth"]

@@ -25,8 +25,9 @@ from scipy.optimize import linear_sum_assignment
 from stp3.errors import UserError
 
 
-def find_instance_centers(center: torch.Tensor, threshold: float = 0.1, nms_kernel: int = 3,
-                          max_instances: int = 100) -> torch.Tensor:
+def find_instance_centers(
+    center: torch.Tensor, threshold: float = 0.1, nms_kernel: int = 3, max_instances: int = 100
+) -> torch.Tensor:
     """Instance centres of one frame by thresholding + max-pool NMS.
 
     center: (X, Y) centerness in [0, 1]. Returns (K, 2) int64 cell indices (i along x, j along y), highest score
@@ -85,16 +86,24 @@ def _consecutive(ids: torch.Tensor) -> torch.Tensor:
     return inv + 1 if (len(u) == 0 or int(u[0]) != 0) else inv
 
 
-def instance_segmentation(center: torch.Tensor, offset: torch.Tensor, foreground: torch.Tensor,
-                          threshold: float = 0.1, nms_kernel: int = 3, max_instances: int = 100) -> torch.Tensor:
+def instance_segmentation(
+    center: torch.Tensor,
+    offset: torch.Tensor,
+    foreground: torch.Tensor,
+    threshold: float = 0.1,
+    nms_kernel: int = 3,
+    max_instances: int = 100,
+) -> torch.Tensor:
     """Per-frame instance ids (not yet consistent over time).
 
     center: (B, S, 1, X, Y) centerness; offset: (B, S, 2, X, Y); foreground: (B, S, X, Y) bool.
     Returns (B, S, X, Y) int64, ids 1..K_bs per frame, 0 = background."""
     B, S = foreground.shape[:2]
     if center.shape[:2] != (B, S) or offset.shape[:2] != (B, S):
-        raise UserError(f"instance_segmentation: center {tuple(center.shape)}, offset {tuple(offset.shape)} and "
-                        f"foreground {tuple(foreground.shape)} must share (B, S)")
+        raise UserError(
+            f"instance_segmentation: center {tuple(center.shape)}, offset {tuple(offset.shape)} and "
+            f"foreground {tuple(foreground.shape)} must share (B, S)"
+        )
     out = torch.zeros(foreground.shape, dtype=torch.int64, device=foreground.device)
     for b in range(B):  # per frame: K is data-dependent
         for s in range(S):
@@ -108,19 +117,25 @@ def instance_means(ids: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tenso
 
     ids: (X, Y) int64. Returns (n, 2) float64 means (NaN for absent ids) and (n,) cell counts."""
     X, Y = ids.shape
-    ii, jj = torch.meshgrid(torch.arange(X, dtype=torch.float64, device=ids.device),
-                            torch.arange(Y, dtype=torch.float64, device=ids.device), indexing="ij")
+    ii, jj = torch.meshgrid(
+        torch.arange(X, dtype=torch.float64, device=ids.device),
+        torch.arange(Y, dtype=torch.float64, device=ids.device),
+        indexing="ij",
+    )
     return _weighted_means(ids.reshape(-1), torch.stack([ii.reshape(-1), jj.reshape(-1)], 1), n)
 
 
 def _weighted_means(flat_ids: torch.Tensor, pos: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-    count = torch.bincount(flat_ids, minlength=n + 1)[1:n + 1].double()
-    sums = torch.stack([torch.bincount(flat_ids, weights=pos[:, k], minlength=n + 1)[1:n + 1] for k in range(2)], 1)
+    count = torch.bincount(flat_ids, minlength=n + 1)[1 : n + 1].double()
+    sums = torch.stack(
+        [torch.bincount(flat_ids, weights=pos[:, k], minlength=n + 1)[1 : n + 1] for k in range(2)], 1
+    )
     return sums / count[:, None], count
 
 
-def make_temporally_consistent(instance: torch.Tensor, flow: torch.Tensor,
-                               matching_threshold: float = 3.0) -> torch.Tensor:
+def make_temporally_consistent(
+    instance: torch.Tensor, flow: torch.Tensor, matching_threshold: float = 3.0
+) -> torch.Tensor:
     """Relabel per-frame ids so that one object keeps one id over the sequence, following the predicted flow.
 
     instance: (B, S, X, Y) int64 per-frame ids (0 = background); flow: (B, S, 2, X, Y) cells from the centre at t
@@ -129,8 +144,11 @@ def make_temporally_consistent(instance: torch.Tensor, flow: torch.Tensor,
     if flow.shape != (B, S, 2, X, Y):
         raise UserError(f"make_temporally_consistent: flow shape {tuple(flow.shape)} != {(B, S, 2, X, Y)}")
     out = instance.clone()
-    ii, jj = torch.meshgrid(torch.arange(X, dtype=torch.float64, device=instance.device),
-                            torch.arange(Y, dtype=torch.float64, device=instance.device), indexing="ij")
+    ii, jj = torch.meshgrid(
+        torch.arange(X, dtype=torch.float64, device=instance.device),
+        torch.arange(Y, dtype=torch.float64, device=instance.device),
+        indexing="ij",
+    )
     grid = torch.stack([ii, jj], 0)  # (2, X, Y)
     for b in range(B):
         largest = int(out[b, 0].max())
@@ -168,9 +186,16 @@ def make_temporally_consistent(instance: torch.Tensor, flow: torch.Tensor,
     return out
 
 
-def predict_instances(outputs: Dict[str, torch.Tensor], start: int = 0, stop: Optional[int] = None,
-                      threshold: float = 0.1, nms_kernel: int = 3, max_instances: int = 100,
-                      matching_threshold: float = 3.0, consistent: bool = True) -> torch.Tensor:
+def predict_instances(
+    outputs: Dict[str, torch.Tensor],
+    start: int = 0,
+    stop: Optional[int] = None,
+    threshold: float = 0.1,
+    nms_kernel: int = 3,
+    max_instances: int = 100,
+    matching_threshold: float = 3.0,
+    consistent: bool = True,
+) -> torch.Tensor:
     """Temporally consistent vehicle instances of frames start..stop-1 of the model outputs.
 
     outputs: 'segmentation' (B, S', 2, X, Y) logits, 'instance_center' (B, S', 1, X, Y), 'instance_offset' and
@@ -178,8 +203,14 @@ def predict_instances(outputs: Dict[str, torch.Tensor], start: int = 0, stop: Op
     Returns (B, stop - start, X, Y) int64."""
     sl = slice(start, stop)
     foreground = outputs["segmentation"][:, sl].argmax(dim=2) == 1
-    inst = instance_segmentation(outputs["instance_center"][:, sl], outputs["instance_offset"][:, sl], foreground,
-                                 threshold, nms_kernel, max_instances)
+    inst = instance_segmentation(
+        outputs["instance_center"][:, sl],
+        outputs["instance_offset"][:, sl],
+        foreground,
+        threshold,
+        nms_kernel,
+        max_instances,
+    )
     if not consistent:
         return inst
     flow = outputs.get("instance_flow")
@@ -192,5 +223,13 @@ def static_instances(present: torch.Tensor, n_frames: int) -> torch.Tensor:
     return present[:, None].expand(-1, n_frames, -1, -1).clone()
 
 
-__all__: List[str] = ["unique_ids", "find_instance_centers", "group_pixels", "instance_segmentation", "instance_means",
-                      "make_temporally_consistent", "predict_instances", "static_instances"]
+__all__: List[str] = [
+    "unique_ids",
+    "find_instance_centers",
+    "group_pixels",
+    "instance_segmentation",
+    "instance_means",
+    "make_temporally_consistent",
+    "predict_instances",
+    "static_instances",
+]

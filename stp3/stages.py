@@ -69,20 +69,55 @@ class Stage:
     loss: Callable[[Config, str], nn.Module]
 
 
-STAGES: dict[str, Stage] = {s.name: s for s in (
-    Stage("perception", "BEV segmentation, map and depth of the present (no future)", lambda cfg: 0,
-          planning_window=False, reads_images=True, network=True, init_from=None, model=_stp3_model,
-          loss=_stp3_loss),
-    Stage("prediction", "adds the future: dual-pathway prediction of time.n_future frames",
-          lambda cfg: cfg.time.n_future, planning_window=False, reads_images=True, network=True,
-          init_from="perception", model=_stp3_model, loss=_stp3_loss),
-    Stage("planning", "adds the planner: sampled trajectories, costs, GRU refinement",
-          lambda cfg: cfg.future_frames(True), planning_window=True, reads_images=True, network=True,
-          init_from="prediction", model=_stp3_model, loss=_stp3_loss),
-    Stage("ego-mlp", "the ego-status-only baseline (speed, curvature, command -> trajectory)", lambda cfg: 0,
-          planning_window=True, reads_images=False, network=False, init_from=None, model=_ego_mlp_model,
-          loss=_ego_mlp_loss),
-)}
+STAGES: dict[str, Stage] = {
+    s.name: s
+    for s in (
+        Stage(
+            "perception",
+            "BEV segmentation, map and depth of the present (no future)",
+            lambda cfg: 0,
+            planning_window=False,
+            reads_images=True,
+            network=True,
+            init_from=None,
+            model=_stp3_model,
+            loss=_stp3_loss,
+        ),
+        Stage(
+            "prediction",
+            "adds the future: dual-pathway prediction of time.n_future frames",
+            lambda cfg: cfg.time.n_future,
+            planning_window=False,
+            reads_images=True,
+            network=True,
+            init_from="perception",
+            model=_stp3_model,
+            loss=_stp3_loss,
+        ),
+        Stage(
+            "planning",
+            "adds the planner: sampled trajectories, costs, GRU refinement",
+            lambda cfg: cfg.future_frames(True),
+            planning_window=True,
+            reads_images=True,
+            network=True,
+            init_from="prediction",
+            model=_stp3_model,
+            loss=_stp3_loss,
+        ),
+        Stage(
+            "ego-mlp",
+            "the ego-status-only baseline (speed, curvature, command -> trajectory)",
+            lambda cfg: 0,
+            planning_window=True,
+            reads_images=False,
+            network=False,
+            init_from=None,
+            model=_ego_mlp_model,
+            loss=_ego_mlp_loss,
+        ),
+    )
+}
 STAGE_NAMES: tuple[str, ...] = tuple(STAGES)
 NETWORK_STAGES: tuple[str, ...] = tuple(n for n, s in STAGES.items() if s.network)
 
@@ -138,7 +173,9 @@ def build_loss(cfg: Config, stage: str) -> nn.Module:
         if unknown:
             from stp3.config import ConfigError
 
-            raise ConfigError(f"config key 'optim.skip_losses.{stage}': {unknown} are not weighted terms of the "
-                              f"{stage} loss (terms: {terms})")
+            raise ConfigError(
+                f"config key 'optim.skip_losses.{stage}': {unknown} are not weighted terms of the "
+                f"{stage} loss (terms: {terms})"
+            )
         loss.weighted_terms = [t for t in terms if t not in skip]  # STP3Loss sums its total over these
     return loss

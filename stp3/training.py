@@ -55,7 +55,6 @@ from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
 log = logging.getLogger(__name__)
 
 
-
 class TrainingDiverged(UserError):
     """Too many non-finite losses in a row."""
 
@@ -72,16 +71,24 @@ class TrainingInterrupted(UserError):
 
 # ---------------------------------------------------------------------------------------------- builders
 
+
 def build_dataset(cache_dir: str | Path, cfg: Config, split: str, stage: str, dataroot=None):
     """SequenceDataset of a split for ``stage``: planning windows and images as the stage registry says."""
     from stp3.data.dataset import SequenceDataset
 
     st = get_stage(stage)
-    return SequenceDataset(cache_dir, cfg, split, planning=st.planning_window, dataroot=dataroot,
-                           images="auto" if st.reads_images else "none")
+    return SequenceDataset(
+        cache_dir,
+        cfg,
+        split,
+        planning=st.planning_window,
+        dataroot=dataroot,
+        images="auto" if st.reads_images else "none",
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the loop
+
 
 class _TrainModule(nn.Module):
     """Model + loss as one module, so that DDP reduces the gradients of the learnable loss weights too."""
@@ -145,9 +152,21 @@ class Trainer:
     ``collate`` batches them.
     """
 
-    def __init__(self, cfg: Config, stage: str, out_dir: str | Path, model: nn.Module, loss: nn.Module,
-                 train_set, val_set=None, collate: Optional[Callable] = None, info: Optional[DistInfo] = None,
-                 max_steps: Optional[int] = None, progress: bool = True, time_budget_s: Optional[float] = None):
+    def __init__(
+        self,
+        cfg: Config,
+        stage: str,
+        out_dir: str | Path,
+        model: nn.Module,
+        loss: nn.Module,
+        train_set,
+        val_set=None,
+        collate: Optional[Callable] = None,
+        info: Optional[DistInfo] = None,
+        max_steps: Optional[int] = None,
+        progress: bool = True,
+        time_budget_s: Optional[float] = None,
+    ):
         self.cfg, self.stage = cfg, stage
         self.time_budget_s = time_budget_s
         self.out_dir = Path(out_dir)
@@ -168,17 +187,21 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.scaled)
         if self.info.distributed:
             self.ddp = nn.parallel.DistributedDataParallel(
-                self.module, device_ids=[dev.index] if dev.type == "cuda" else None,
-                find_unused_parameters=True)  # stage heads that a stage does not use
+                self.module,
+                device_ids=[dev.index] if dev.type == "cuda" else None,
+                find_unused_parameters=True,
+            )  # stage heads that a stage does not use
         else:
             self.ddp = self.module
         B = cfg.optim.batch_size
-        self.sampler = EpochSampler(len(train_set), self.info.world_size, self.info.rank, shuffle=True,
-                                    seed=cfg.optim.seed)
+        self.sampler = EpochSampler(
+            len(train_set), self.info.world_size, self.info.rank, shuffle=True, seed=cfg.optim.seed
+        )
         self.steps_per_epoch = math.ceil(self.sampler.per_rank / B)
         # one loader for the whole run, so that persistent workers persist; fit() reseeds its generator per epoch
-        self.train_loader = make_dataloader(train_set, cfg, sampler=self.sampler, batch_size=B,
-                                            collate_fn=self.collate, device=dev)
+        self.train_loader = make_dataloader(
+            train_set, cfg, sampler=self.sampler, batch_size=B, collate_fn=self.collate, device=dev
+        )
         self._val_loader = None
         steps = max_steps if max_steps else cfg.optim.max_steps
         self.total_steps = int(steps) if steps else cfg.optim.epochs * self.steps_per_epoch
@@ -223,15 +246,19 @@ class Trainer:
     def load_state(self, ckpt: dict, source: str) -> None:
         """Continue a run exactly from ``ckpt`` (same stage; model must fit)."""
         if ckpt.get("stage") != self.stage:
-            raise UserError(f"checkpoint {source} is from stage '{ckpt.get('stage')}', not '{self.stage}'; "
-                            f"use --init to start a new stage from it")
+            raise UserError(
+                f"checkpoint {source} is from stage '{ckpt.get('stage')}', not '{self.stage}'; "
+                f"use --init to start a new stage from it"
+            )
         load_model_state(self.module.model, ckpt["model"], strict=True, source=source)
         try:
             self.module.loss.load_state_dict(ckpt["loss"])
             self.optimizer.load_state_dict(ckpt["optimizer"])
         except (RuntimeError, ValueError, KeyError) as e:
-            raise UserError(f"checkpoint {source} does not fit the config (loss/optimizer state: "
-                            f"{str(e).splitlines()[0][:160]})") from None
+            raise UserError(
+                f"checkpoint {source} does not fit the config (loss/optimizer state: "
+                f"{str(e).splitlines()[0][:160]})"
+            ) from None
         if self.scaled and ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
         self.step = int(ckpt["step"])
@@ -241,8 +268,12 @@ class Trainer:
         if len(rngs) == self.info.world_size:
             set_rng_state(rngs[self.info.rank], self.info.device)
         else:
-            log.warning("checkpoint has RNG states for %d processes, this run has %d: reseeding; the resumed run "
-                        "will not repeat the uninterrupted one exactly", len(rngs), self.info.world_size)
+            log.warning(
+                "checkpoint has RNG states for %d processes, this run has %d: reseeding; the resumed run "
+                "will not repeat the uninterrupted one exactly",
+                len(rngs),
+                self.info.world_size,
+            )
             seed_everything(self.cfg.optim.seed + 7919 * self.step + self.info.rank)
 
     # ------------------------------------------------------------------ logging
@@ -286,10 +317,14 @@ class Trainer:
         sampler = EpochSampler(len(self.val_set), self.info.world_size, self.info.rank, shuffle=False)
         if self._val_loader is None:
             # padding repeats samples when n % W != 0; drop them so every sample counts once
-            idx = [i for j, i in enumerate(sampler.indices()) if j * self.info.world_size + self.info.rank
-                   < len(self.val_set)]
-            self._val_loader = make_dataloader(self.val_set, self.cfg, sampler=idx, collate_fn=self.collate,
-                                               device=self.info.device)
+            idx = [
+                i
+                for j, i in enumerate(sampler.indices())
+                if j * self.info.world_size + self.info.rank < len(self.val_set)
+            ]
+            self._val_loader = make_dataloader(
+                self.val_set, self.cfg, sampler=idx, collate_fn=self.collate, device=self.info.device
+            )
         loader = self._val_loader
         self.module.eval()
         sums: dict[str, float] = {}
@@ -343,10 +378,14 @@ class Trainer:
         # with a time budget the bar counts seconds of the budget (the step total would be an epoch count that the
         # budget cuts short); otherwise steps
         timed = bool(self.time_budget_s)
-        bar = tqdm(total=int(math.ceil(self.time_budget_s)) if timed else self.total_steps,
-                   initial=0 if timed else self.step, unit="s" if timed else "it",
-                   disable=not (info.is_main and self.progress), dynamic_ncols=True,
-                   desc=f"train {self.stage}" + (f" ({self.time_budget_s:.0f} s budget)" if timed else ""))
+        bar = tqdm(
+            total=int(math.ceil(self.time_budget_s)) if timed else self.total_steps,
+            initial=0 if timed else self.step,
+            unit="s" if timed else "it",
+            disable=not (info.is_main and self.progress),
+            dynamic_ncols=True,
+            desc=f"train {self.stage}" + (f" ({self.time_budget_s:.0f} s budget)" if timed else ""),
+        )
         self.module.train()
         with _StopFlag() as stop:
             try:
@@ -376,8 +415,10 @@ class Trainer:
         else:
             try:
                 self.save()
-                note = f"training stopped at step {self.step}, checkpoint saved to {self.ckpt_path}: continue with " \
-                       f"--resume"
+                note = (
+                    f"training stopped at step {self.step}, checkpoint saved to {self.ckpt_path}: continue with "
+                    f"--resume"
+                )
             except UserError as save_err:
                 note = f"training stopped at step {self.step}; saving the checkpoint failed too: {save_err}"
         err = CacheError(f"{e} ({note})")
@@ -411,11 +452,17 @@ class Trainer:
                     bar.set_postfix(step=self.step, loss=f"{loss_value:.4f}", skipped=self.nan_skipped)
                 if self.step % cfg.logging.log_every == 0 or self.step == self.total_steps:
                     now = time.time()
-                    row = {"split": "train", "step": self.step, "epoch": epoch, "loss": loss_value,
-                           "loss_avg": float(np.mean(window)) if window else float("nan"),
-                           "grad_norm": grad_norm, "lr": self.optimizer.param_groups[0]["lr"],
-                           "nan_skipped": self.nan_skipped,
-                           "it_s": len(window) / max(now - last_log, 1e-9)} | terms
+                    row = {
+                        "split": "train",
+                        "step": self.step,
+                        "epoch": epoch,
+                        "loss": loss_value,
+                        "loss_avg": float(np.mean(window)) if window else float("nan"),
+                        "grad_norm": grad_norm,
+                        "lr": self.optimizer.param_groups[0]["lr"],
+                        "nan_skipped": self.nan_skipped,
+                        "it_s": len(window) / max(now - last_log, 1e-9),
+                    } | terms
                     self._log_row(row)
                     window, last_log = [], now
                 end_of_epoch = self.step % self.steps_per_epoch == 0
@@ -433,12 +480,15 @@ class Trainer:
                     name = signal.Signals(stop.signum or signal.SIGTERM).name
                     raise TrainingInterrupted(
                         f"{name} at step {self.step}: checkpoint saved to {self.ckpt_path}; rerun with --resume "
-                        f"to continue", stop.signum or signal.SIGTERM)
+                        f"to continue",
+                        stop.signum or signal.SIGTERM,
+                    )
                 if self.step >= self.total_steps:
                     break
                 if self._over_budget(t0):
-                    log.warning("time budget of %.0f s reached at step %d: stopping", self.time_budget_s,
-                                self.step)
+                    log.warning(
+                        "time budget of %.0f s reached at step %d: stopping", self.time_budget_s, self.step
+                    )
                     self.total_steps = self.step
                     return
 
@@ -446,8 +496,11 @@ class Trainer:
         if not self.time_budget_s:
             return False
         flag = torch.tensor([float(time.time() - t0 > self.time_budget_s)])
-        return bool(all_reduce(flag, self.info, dist.ReduceOp.MAX).item()) if self.info.distributed else \
-            bool(flag.item())
+        return (
+            bool(all_reduce(flag, self.info, dist.ReduceOp.MAX).item())
+            if self.info.distributed
+            else bool(flag.item())
+        )
 
     def _stop_requested(self, stop: _StopFlag) -> bool:
         flag = torch.tensor([float(stop.signum)])
@@ -470,7 +523,9 @@ class Trainer:
         self.scaler.unscale_(self.optimizer)
         params = [p for p in self.module.parameters() if p.grad is not None]
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip) if params else torch.zeros(())
-        stats = torch.tensor([_scalar(total), float(torch.isfinite(total.detach()).all())], dtype=torch.float64)
+        stats = torch.tensor(
+            [_scalar(total), float(torch.isfinite(total.detach()).all())], dtype=torch.float64
+        )
         if info.distributed:
             dist.all_reduce(stats)
             stats[0] /= info.world_size
@@ -485,20 +540,36 @@ class Trainer:
                 self.scaler.update()
             self.nan_skipped += 1
             self.nan_streak += 1
-            log.warning("non-finite loss at step %d: step skipped (%d in a row)", self.step + 1, self.nan_streak)
+            log.warning(
+                "non-finite loss at step %d: step skipped (%d in a row)", self.step + 1, self.nan_streak
+            )
             if self.nan_streak >= cfg.logging.nan_patience:
                 raise TrainingDiverged(
                     f"training diverged: {self.nan_streak} non-finite losses in a row at step {self.step + 1} "
-                    f"(logging.nan_patience={cfg.logging.nan_patience}); lower optim.lr or check the data")
-        terms = {f"loss/{k}": _scalar(v) for k, v in losses.items()
-                 if k != "total" and isinstance(v, torch.Tensor) and v.numel() == 1}
+                    f"(logging.nan_patience={cfg.logging.nan_patience}); lower optim.lr or check the data"
+                )
+        terms = {
+            f"loss/{k}": _scalar(v)
+            for k, v in losses.items()
+            if k != "total" and isinstance(v, torch.Tensor) and v.numel() == 1
+        }
         return (stats[0].item() if finite else float("nan")), _scalar(grad_norm), terms
 
 
-def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, init: Optional[str | Path] = None,
-          resume: bool = False, max_steps: Optional[int] = None, device: Optional[str] = None,
-          progress: bool = True, info: Optional[DistInfo] = None, time_budget_s: Optional[float] = None,
-          dataroot: Optional[str | Path] = None) -> TrainResult:
+def train(
+    cache_dir: str | Path,
+    cfg: Config,
+    stage: str,
+    out_dir: str | Path,
+    init: Optional[str | Path] = None,
+    resume: bool = False,
+    max_steps: Optional[int] = None,
+    device: Optional[str] = None,
+    progress: bool = True,
+    info: Optional[DistInfo] = None,
+    time_budget_s: Optional[float] = None,
+    dataroot: Optional[str | Path] = None,
+) -> TrainResult:
     """Train one stage from a cache into ``out_dir`` (see the module docstring for what lands there).
 
     ``init``: a checkpoint of an earlier stage (or any compatible one) whose matching tensors initialise the model
@@ -518,8 +589,10 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
         if resume and not ckpt_path.is_file():
             raise UserError(f"--resume: no checkpoint at {ckpt_path}; drop --resume to start a new run")
         if not resume and ckpt_path.is_file():
-            raise UserError(f"{out_dir} already holds a run ({ckpt_path}); pass --resume to continue it or choose "
-                            f"another --out")
+            raise UserError(
+                f"{out_dir} already holds a run ({ckpt_path}); pass --resume to continue it or choose "
+                f"another --out"
+            )
         cache_dir = Path(cache_dir)
         manifest = cache_mod.check_manifest(cache_dir)
         stored = manifest.get("dataroot")
@@ -527,8 +600,11 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
             dataroot = stored  # used only when the images are not cached (logged below)
         train_set = build_dataset(cache_dir, cfg, "train", stage, dataroot)
         if getattr(train_set, "images", None) == "dataroot" and str(dataroot) == str(stored):
-            log.info("images are not cached in %s: reading them from the dataroot it was made from, %s", cache_dir,
-                     stored)
+            log.info(
+                "images are not cached in %s: reading them from the dataroot it was made from, %s",
+                cache_dir,
+                stored,
+            )
         if len(train_set) == 0:
             raise UserError(f"the train split of {cache_dir} has no samples; check the cache or the split")
         try:
@@ -542,8 +618,13 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
         if init is not None and not resume:
             ck = load_checkpoint(init)
             missing, unexpected = load_model_state(model, ck["model"], strict=False, source=str(init))
-            log.info("initialised from %s (stage %s): %d missing keys, %d unexpected keys", init, ck.get("stage"),
-                     len(missing), len(unexpected))
+            log.info(
+                "initialised from %s (stage %s): %d missing keys, %d unexpected keys",
+                init,
+                ck.get("stage"),
+                len(missing),
+                len(unexpected),
+            )
             if missing:
                 log.info("missing (trained from scratch): %s", ", ".join(missing[:20]))
             if unexpected:
@@ -553,8 +634,20 @@ def train(cache_dir: str | Path, cfg: Config, stage: str, out_dir: str | Path, i
                     loss.load_state_dict(ck["loss"])
                 except RuntimeError:
                     pass
-        trainer = Trainer(cfg, stage, out_dir, model, loss, train_set, val_set, collate, info, max_steps,
-                          progress=progress, time_budget_s=time_budget_s)
+        trainer = Trainer(
+            cfg,
+            stage,
+            out_dir,
+            model,
+            loss,
+            train_set,
+            val_set,
+            collate,
+            info,
+            max_steps,
+            progress=progress,
+            time_budget_s=time_budget_s,
+        )
         seed_everything(cfg.optim.seed + 1 + info.rank)  # per-rank streams for stochastic layers
         if resume:
             ck = load_checkpoint(ckpt_path, map_location=info.device)
@@ -585,11 +678,17 @@ def _jsonl_lines(path: Path) -> list[tuple[str, dict[str, Any]]]:
                 raise ValueError("not a JSON object")
         except ValueError as e:
             if torn_allowed and i == len(lines):
-                log.warning("%s: the last line (line %d) is torn (an append that was cut, e.g. by a full disk): "
-                            "dropped", path, i)
+                log.warning(
+                    "%s: the last line (line %d) is torn (an append that was cut, e.g. by a full disk): "
+                    "dropped",
+                    path,
+                    i,
+                )
                 continue
-            raise UserError(f"{path} line {i} is not a JSON row ({str(e).splitlines()[0]}); the log is damaged "
-                            f"in the middle: remove that line (or the file) and rerun") from None
+            raise UserError(
+                f"{path} line {i} is not a JSON row ({str(e).splitlines()[0]}); the log is damaged "
+                f"in the middle: remove that line (or the file) and rerun"
+            ) from None
         out.append((ln, row))
     return out
 

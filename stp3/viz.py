@@ -32,10 +32,17 @@ COLORS = {
     "gt": (0, 170, 0),
 }
 LABELS = {  # legend text of each colour
-    "drivable": "drivable area", "lane": "lane divider", "vehicle_now": "vehicle (now)",
-    "vehicle_future": "vehicle (future)", "pedestrian_now": "pedestrian (now)",
-    "pedestrian_future": "pedestrian (future)", "ego": "ego car (arrow: heading)", "gt": "expert (GT) trajectory",
-    "sampled": "sampled trajectories", "selected": "selected (lowest cost)", "refined": "refined (planned)",
+    "drivable": "drivable area",
+    "lane": "lane divider",
+    "vehicle_now": "vehicle (now)",
+    "vehicle_future": "vehicle (future)",
+    "pedestrian_now": "pedestrian (now)",
+    "pedestrian_future": "pedestrian (future)",
+    "ego": "ego car (arrow: heading)",
+    "gt": "expert (GT) trajectory",
+    "sampled": "sampled trajectories",
+    "selected": "selected (lowest cost)",
+    "refined": "refined (planned)",
 }
 BEV_PANEL_PX = 512  # BEV panels are upscaled to about this many pixels on their long side
 FONT = 0.5  # cv2.FONT_HERSHEY_SIMPLEX scale of titles and labels
@@ -43,13 +50,15 @@ FONT = 0.5  # cv2.FONT_HERSHEY_SIMPLEX scale of titles and labels
 
 # ---------------------------------------------------------------------------------------------- BEV
 
+
 def bev_to_display(grid: np.ndarray) -> np.ndarray:
     """(X, Y, ...) array in the BEV convention -> (X, Y, ...) display array (forward up, left on the left)."""
     return grid[::-1, ::-1]
 
 
-def metric_to_display(xy: np.ndarray, x_bound: Sequence[float], y_bound: Sequence[float],
-                      scale: float = 1.0) -> np.ndarray:
+def metric_to_display(
+    xy: np.ndarray, x_bound: Sequence[float], y_bound: Sequence[float], scale: float = 1.0
+) -> np.ndarray:
     """Metric points (..., 2) in the ego frame -> continuous display pixel coordinates (..., 2) = (col, row) of a
     panel of :func:`bev_to_display` upscaled by ``scale`` (cell (i, j) spans [i, i+1) x [j, j+1) cells)."""
     xy = np.asarray(xy, dtype=np.float64)
@@ -83,8 +92,13 @@ def panel_scale(X: int, Y: int) -> int:
     return max(1, int(round(BEV_PANEL_PX / max(X, Y))))
 
 
-def draw_ego(img: np.ndarray, x_bound: Sequence[float], y_bound: Sequence[float], scale: float,
-             ego_size: tuple[float, float, float]) -> None:
+def draw_ego(
+    img: np.ndarray,
+    x_bound: Sequence[float],
+    y_bound: Sequence[float],
+    scale: float,
+    ego_size: tuple[float, float, float],
+) -> None:
     """The ego footprint (filled, outlined) at the origin with a heading arrow, into a BEV panel (H, W, 3).
 
     ego_size: (length, width, rear_axle_to_center) m; the frame origin is the rear axle."""
@@ -98,8 +112,15 @@ def draw_ego(img: np.ndarray, x_bound: Sequence[float], y_bound: Sequence[float]
     cv2.polylines(img, [pts], True, (0, 0, 0), 1, cv2.LINE_AA)
     # heading: an arrow from the footprint centre to a car length ahead of its front
     a, b = metric_to_display(np.array([[ahead, 0.0], [front + length, 0.0]]), x_bound, y_bound, scale)
-    cv2.arrowedLine(img, tuple(int(v) for v in np.round(a)), tuple(int(v) for v in np.round(b)), (0, 0, 0), 2,
-                    cv2.LINE_AA, tipLength=0.35)
+    cv2.arrowedLine(
+        img,
+        tuple(int(v) for v in np.round(a)),
+        tuple(int(v) for v in np.round(b)),
+        (0, 0, 0),
+        2,
+        cv2.LINE_AA,
+        tipLength=0.35,
+    )
 
 
 def draw_scale_bar(img: np.ndarray, metres_per_pixel: float) -> None:
@@ -118,11 +139,19 @@ def draw_scale_bar(img: np.ndarray, metres_per_pixel: float) -> None:
     cv2.putText(img, f"{length} m", (x0, y0 - 8), cv2.FONT_HERSHEY_SIMPLEX, FONT, (0, 0, 0), 1, cv2.LINE_AA)
 
 
-def render_bev(x_bound: Sequence[float], y_bound: Sequence[float], *, drivable: Optional[np.ndarray] = None,
-               lane: Optional[np.ndarray] = None, vehicles: Optional[np.ndarray] = None,
-               pedestrians: Optional[np.ndarray] = None, trajectories: Optional[dict] = None,
-               ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44), scale: Optional[int] = None,
-               title: Optional[str] = None) -> np.ndarray:
+def render_bev(
+    x_bound: Sequence[float],
+    y_bound: Sequence[float],
+    *,
+    drivable: Optional[np.ndarray] = None,
+    lane: Optional[np.ndarray] = None,
+    vehicles: Optional[np.ndarray] = None,
+    pedestrians: Optional[np.ndarray] = None,
+    trajectories: Optional[dict] = None,
+    ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44),
+    scale: Optional[int] = None,
+    title: Optional[str] = None,
+) -> np.ndarray:
     """One BEV panel, RGB uint8 (X * scale, Y * scale, 3), forward up, with the ego car and a scale bar.
 
     drivable, lane: (X, Y) {0, 1}. vehicles, pedestrians: (S', X, Y) {0, 1} with index 0 = now and the rest the
@@ -140,8 +169,10 @@ def render_bev(x_bound: Sequence[float], y_bound: Sequence[float], *, drivable: 
         _paint(img, bev_to_display(drivable > 0), COLORS["drivable"])
     if lane is not None:
         _paint(img, bev_to_display(lane > 0), COLORS["lane"])
-    for arr, now_c, fut_c in ((vehicles, "vehicle_now", "vehicle_future"),
-                              (pedestrians, "pedestrian_now", "pedestrian_future")):
+    for arr, now_c, fut_c in (
+        (vehicles, "vehicle_now", "vehicle_future"),
+        (pedestrians, "pedestrian_now", "pedestrian_future"),
+    ):
         if arr is None:
             continue
         arr = np.asarray(arr)
@@ -168,15 +199,22 @@ def render_bev(x_bound: Sequence[float], y_bound: Sequence[float], *, drivable: 
             for p in px.reshape(-1, 2)[1:]:
                 cv2.circle(img, (int(p[0]), int(p[1])), 3, color, -1)
     draw_scale_bar(img, x_bound[2] / scale)
-    cv2.rectangle(img, (0, 0), (img.shape[1] - 1, img.shape[0] - 1), (160, 160, 160), 1)  # panel edge on white
+    cv2.rectangle(
+        img, (0, 0), (img.shape[1] - 1, img.shape[0] - 1), (160, 160, 160), 1
+    )  # panel edge on white
     if title:
         _put_title(img, title)
     return img
 
 
-def overlay_cost(cost: np.ndarray, scale: Optional[int] = None, title: Optional[str] = None,
-                 x_bound: Optional[Sequence[float]] = None, y_bound: Optional[Sequence[float]] = None,
-                 ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44)) -> np.ndarray:
+def overlay_cost(
+    cost: np.ndarray,
+    scale: Optional[int] = None,
+    title: Optional[str] = None,
+    x_bound: Optional[Sequence[float]] = None,
+    y_bound: Optional[Sequence[float]] = None,
+    ego_size: tuple[float, float, float] = (4.084, 1.85, 1.44),
+) -> np.ndarray:
     """Learned cost map (X, Y) -> RGB uint8 (X * scale, Y * scale, 3) panel, forward up, with a low -> high colour
     key; with the grid's ``x_bound`` / ``y_bound`` also the ego car and a scale bar."""
     import cv2
@@ -193,7 +231,7 @@ def overlay_cost(cost: np.ndarray, scale: Optional[int] = None, title: Optional[
     W = img.shape[1]
     x0, y0 = W - 128 - 12, img.shape[0] - 34
     cv2.rectangle(img, (x0 - 6, y0 - 20), (W - 6, y0 + 16), (255, 255, 255), -1)
-    img[y0:y0 + 10, x0:x0 + 128] = ramp
+    img[y0 : y0 + 10, x0 : x0 + 128] = ramp
     cv2.putText(img, "low", (x0, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "high cost", (x0 + 60, y0 - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
@@ -239,7 +277,9 @@ def legend(width: int, names: Sequence[str]) -> np.ndarray:
                 cv2.rectangle(img, (x, yc - 8), (x + 22, yc + 8), c, -1)
                 cv2.rectangle(img, (x, yc - 8), (x + 22, yc + 8), (90, 90, 90), 1)
             label = LABELS.get(n, n)
-            cv2.putText(img, label, (x + 30, yc + 5), cv2.FONT_HERSHEY_SIMPLEX, FONT, (0, 0, 0), 1, cv2.LINE_AA)
+            cv2.putText(
+                img, label, (x + 30, yc + 5), cv2.FONT_HERSHEY_SIMPLEX, FONT, (0, 0, 0), 1, cv2.LINE_AA
+            )
             (tw, _), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, FONT, 1)
             x += 30 + tw + 24
     return img
@@ -247,8 +287,10 @@ def legend(width: int, names: Sequence[str]) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------- cameras
 
-def project_ego_points(points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
-                       min_depth: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+
+def project_ego_points(
+    points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray, min_depth: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
     """Points (P, 3) in the ego frame -> pixels (P, 2) (u, v) and a visibility mask (P,) (in front of the camera).
 
     intrinsics (3, 3) after resize/crop; extrinsics (4, 4) camera -> ego.
@@ -262,8 +304,13 @@ def project_ego_points(points: np.ndarray, intrinsics: np.ndarray, extrinsics: n
     return uv, ok
 
 
-def draw_trajectory_on_camera(image: np.ndarray, trajectory: np.ndarray, intrinsics: np.ndarray,
-                              extrinsics: np.ndarray, color=COLORS["refined"]) -> np.ndarray:
+def draw_trajectory_on_camera(
+    image: np.ndarray,
+    trajectory: np.ndarray,
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    color=COLORS["refined"],
+) -> np.ndarray:
     """Draw a trajectory (T, 3) (x, y, yaw in the ego frame, on the ground z = 0) into image (H, W, 3) uint8.
 
     The path starts at the ego origin; points behind the camera are dropped. Returns a new image.
@@ -274,8 +321,9 @@ def draw_trajectory_on_camera(image: np.ndarray, trajectory: np.ndarray, intrins
     traj = np.asarray(trajectory, dtype=np.float64)
     pts = np.concatenate([np.zeros((1, 3)), np.c_[traj[:, :2], np.zeros(len(traj))]], 0)
     # densify so that a segment partly behind the camera still draws its visible part
-    dense = np.concatenate([np.linspace(pts[k], pts[k + 1], 8, endpoint=False) for k in range(len(pts) - 1)]
-                           + [pts[-1:]], 0)
+    dense = np.concatenate(
+        [np.linspace(pts[k], pts[k + 1], 8, endpoint=False) for k in range(len(pts) - 1)] + [pts[-1:]], 0
+    )
     uv, ok = project_ego_points(dense, intrinsics, extrinsics)
     uv = np.round(uv).astype(np.int32)
     for a in range(len(uv) - 1):
@@ -292,12 +340,20 @@ def camera_grid(images: Sequence[np.ndarray], names: Sequence[str]) -> np.ndarra
     tiles = []
     for img, name in zip(images, names):
         tile = np.ascontiguousarray(img[:, ::-1] if name.startswith("CAM_BACK") else img)
-        cv2.putText(tile, name.replace("CAM_", ""), (3, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 0), 1,
-                    cv2.LINE_AA)  # drawn at the tile's own resolution; the mosaic is scaled up afterwards
+        cv2.putText(
+            tile,
+            name.replace("CAM_", ""),
+            (3, 11),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.35,
+            (255, 255, 0),
+            1,
+            cv2.LINE_AA,
+        )  # drawn at the tile's own resolution; the mosaic is scaled up afterwards
         tiles.append(tile)
     while len(tiles) % 3:
         tiles.append(np.zeros_like(tiles[0]))
-    rows = [np.concatenate(tiles[r:r + 3], 1) for r in range(0, len(tiles), 3)]
+    rows = [np.concatenate(tiles[r : r + 3], 1) for r in range(0, len(tiles), 3)]
     return np.concatenate(rows, 0)
 
 
@@ -308,7 +364,7 @@ def hstack_panels(panels: Sequence[np.ndarray], pad: int = 4) -> np.ndarray:
     for p in panels:
         top = (H - p.shape[0]) // 2
         canvas = np.full((H, p.shape[1] + pad, 3), 255, dtype=np.uint8)
-        canvas[top:top + p.shape[0], :p.shape[1]] = p
+        canvas[top : top + p.shape[0], : p.shape[1]] = p
         out.append(canvas)
     return np.concatenate(out, 1)
 
@@ -322,6 +378,7 @@ def fit_height(img: np.ndarray, height: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- files
+
 
 def save_png(img: np.ndarray, path: str | Path) -> Path:
     """Write RGB uint8 (H, W, 3) as PNG, atomically."""

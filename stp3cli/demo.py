@@ -43,21 +43,31 @@ def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
             data = json.loads(marker.read_text())
             own = set(data["wrote"]) if data.get("tool") == "stp3 demo" else set()
         except (ValueError, KeyError, TypeError):
-            raise UserError(f"{marker} is not a stp3 demo marker (unreadable); choose another --out") from None
+            raise UserError(
+                f"{marker} is not a stp3 demo marker (unreadable); choose another --out"
+            ) from None
     others = sorted(p.name for p in out_dir.iterdir() if p.name != MARKER) if out_dir.is_dir() else []
     if others and not marker.is_file() and not overwrite:
-        raise UserError(f"{out_dir} is not empty ({len(others)} entries, e.g. {others[0]}) and was not made by "
-                        f"stp3 demo; choose another --out, or pass --overwrite to write the demo's "
-                        f"{', '.join(TOP)} beside them (nothing of yours is removed)")
+        raise UserError(
+            f"{out_dir} is not empty ({len(others)} entries, e.g. {others[0]}) and was not made by "
+            f"stp3 demo; choose another --out, or pass --overwrite to write the demo's "
+            f"{', '.join(TOP)} beside them (nothing of yours is removed)"
+        )
     for rel in _own_entries():
         if (out_dir / rel).exists() and rel not in own:
-            raise UserError(f"{out_dir / rel} exists and was not written by stp3 demo; the demo would have to "
-                            f"replace it: move it away or choose another --out")
+            raise UserError(
+                f"{out_dir / rel} exists and was not written by stp3 demo; the demo would have to "
+                f"replace it: move it away or choose another --out"
+            )
     runs = out_dir / "runs"
-    foreign_runs = sorted(p.name for p in runs.iterdir() if f"runs/{p.name}" not in own) if runs.is_dir() else []
+    foreign_runs = (
+        sorted(p.name for p in runs.iterdir() if f"runs/{p.name}" not in own) if runs.is_dir() else []
+    )
     if foreign_runs and not overwrite:
-        raise UserError(f"{runs} holds runs that stp3 demo did not write ({', '.join(foreign_runs[:3])}); choose "
-                        f"another --out, or pass --overwrite to replace only the demo's own runs (yours stay)")
+        raise UserError(
+            f"{runs} holds runs that stp3 demo did not write ({', '.join(foreign_runs[:3])}); choose "
+            f"another --out, or pass --overwrite to replace only the demo's own runs (yours stay)"
+        )
     cache_dir = out_dir / "cache"
     if cache_dir.is_dir() and not overwrite:
         other = []
@@ -69,13 +79,19 @@ def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
             if h != cache_hash:
                 other.append(f.name)
         if other:
-            raise UserError(f"{cache_dir} holds scene files made with another config ({len(other)}, e.g. "
-                            f"{other[0]}); pass --overwrite to redo them with this config, or choose another --out")
+            raise UserError(
+                f"{cache_dir} holds scene files made with another config ({len(other)}, e.g. "
+                f"{other[0]}); pass --overwrite to redo them with this config, or choose another --out"
+            )
     out_dir.mkdir(parents=True, exist_ok=True)
     from stp3.files import atomic_write
 
-    with atomic_write(marker) as tmp:  # claimed before anything is written, so that a killed run is still ours
-        tmp.write_text(json.dumps({"tool": "stp3 demo", "wrote": sorted(own | set(_own_entries()))}, indent=1))
+    with atomic_write(
+        marker
+    ) as tmp:  # claimed before anything is written, so that a killed run is still ours
+        tmp.write_text(
+            json.dumps({"tool": "stp3 demo", "wrote": sorted(own | set(_own_entries()))}, indent=1)
+        )
     for s in STAGES:  # the demo's own previous runs (train refuses a folder that holds a run)
         d = runs / s
         if f"runs/{s}" not in own:
@@ -93,9 +109,12 @@ def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
 @click.option("--samples-per-scene", default=20, show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config overrides for training.")
-@click.option("--overwrite", is_flag=True,
-              help="Write into a non-empty --out that holds other files or runs (they stay), or redo a cache of "
-                   "another config in --out/cache. Only what a demo run wrote is ever removed.")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Write into a non-empty --out that holds other files or runs (they stay), or redo a cache of "
+    "another config in --out/cache. Only what a demo run wrote is ever removed.",
+)
 def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite):
     """The whole workflow on the synthetic world, bounded to about --minutes of training on the CPU."""
     import data_tools.preprocess as prep
@@ -107,18 +126,33 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     from stp3.training import check_writable, train
 
     t0 = time.time()
-    cfg = load_config("tiny", ["optim.epochs=1000", "logging.log_every=10", "logging.ckpt_every=200",
-                               "logging.val_every=0", *overrides])
+    cfg = load_config(
+        "tiny",
+        [
+            "optim.epochs=1000",
+            "logging.log_every=10",
+            "logging.ckpt_every=200",
+            "logging.val_every=0",
+            *overrides,
+        ],
+    )
     world, cache, runs = out_dir / "world", out_dir / "cache", out_dir / "runs"
-    popts = prep.PreprocessOptions(dataroot=str(world), version=VERSION, out=str(cache), splits=("train", "val"),
-                                   cache_images=True, progress=False)
+    popts = prep.PreprocessOptions(
+        dataroot=str(world),
+        version=VERSION,
+        out=str(cache),
+        splits=("train", "val"),
+        cache_images=True,
+        progress=False,
+    )
     claim_folder(out_dir, overwrite, prep.cache_config_hash(prep.effective_config(cfg, popts), VERSION))
     check_writable(out_dir)
     if not (world / VERSION).is_dir():
         click.echo(f"[demo] synthetic world: {scenes} scenes x {samples_per_scene} samples -> {world}")
         # the demo preset's event scenes (its val scenes too), so that the val split tells planners apart
-        generate_world(world, **preset_kwargs("demo", n_scenes=scenes, samples_per_scene=samples_per_scene),
-                       seed=seed)
+        generate_world(
+            world, **preset_kwargs("demo", n_scenes=scenes, samples_per_scene=samples_per_scene), seed=seed
+        )
     click.echo(f"[demo] preprocess -> {cache}")
     prep.run_preprocess(cfg, popts)
     budget = minutes * 60.0
@@ -128,30 +162,42 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
         init = ckpt.get(st.init_from) if st.init_from else None
         # unused time of earlier stages carries over to later ones
         left = budget - (time.time() - t_train)
-        share = STAGE_SHARE[stage] / sum(v for k, v in STAGE_SHARE.items()
-                                         if list(STAGE_SHARE).index(k) >= list(STAGE_SHARE).index(stage))
+        share = STAGE_SHARE[stage] / sum(
+            v for k, v in STAGE_SHARE.items() if list(STAGE_SHARE).index(k) >= list(STAGE_SHARE).index(stage)
+        )
         click.echo(f"[demo] train {stage} for up to {left * share:.0f} s" + (f" from {init}" if init else ""))
         # the stage's learning rate factor (optim.lr_factor) is applied by train itself
-        res = train(cache, cfg, stage, runs / stage, init=init, time_budget_s=max(left * share, 5.0), progress=True)
+        res = train(
+            cache, cfg, stage, runs / stage, init=init, time_budget_s=max(left * share, 5.0), progress=True
+        )
         ckpt[stage] = res.checkpoint
-        click.echo(f"[demo]   {res.step} steps in {res.seconds:.0f} s, last loss "
-                   f"{next((x for x in reversed(res.losses) if x == x), float('nan')):.4f}")
+        click.echo(
+            f"[demo]   {res.step} steps in {res.seconds:.0f} s, last loss "
+            f"{next((x for x in reversed(res.losses) if x == x), float('nan')):.4f}"
+        )
     train_s = time.time() - t_train
     click.echo("[demo] evaluate on val")
     report = evaluate(ckpt["planning"], cache, "val", "all", ego_mlp=ckpt["ego-mlp"])
-    report["demo"] = {"train_seconds": train_s, "total_seconds": time.time() - t0,
-                      "steps": {s: int(_step(p)) for s, p in ckpt.items()}}
+    report["demo"] = {
+        "train_seconds": train_s,
+        "total_seconds": time.time() - t0,
+        "steps": {s: int(_step(p)) for s, p in ckpt.items()},
+    }
     write_report(report, out_dir / "eval")
     click.echo(f"[demo] predict {VAL_SCENE}")
     pred = predict_scene(ckpt["planning"], cache, VAL_SCENE, out_dir / "predict", video=True)
     click.echo("")
     click.echo(format_report(report))
     click.echo("")
-    click.echo(f"training {train_s / 60:.1f} min, total {(time.time() - t0) / 60:.1f} min; steps "
-               + ", ".join(f"{s} {n}" for s, n in report["demo"]["steps"].items()))
+    click.echo(
+        f"training {train_s / 60:.1f} min, total {(time.time() - t0) / 60:.1f} min; steps "
+        + ", ".join(f"{s} {n}" for s, n in report["demo"]["steps"].items())
+    )
     click.echo(f"metrics: {out_dir / 'eval' / 'metrics.json'}")
-    click.echo(f"pictures: {out_dir / 'predict' / 'frames'} ({len(pred['frames'])} PNG), video "
-               f"{out_dir / 'predict' / pred['video']}, loss curves {runs}/<stage>/loss_curve.png")
+    click.echo(
+        f"pictures: {out_dir / 'predict' / 'frames'} ({len(pred['frames'])} PNG), video "
+        f"{out_dir / 'predict' / pred['video']}, loss curves {runs}/<stage>/loss_curve.png"
+    )
 
 
 def _step(path) -> int:

@@ -9,40 +9,91 @@ from stp3cli.synth import _parse_size
 
 @click.command("drive")
 @click.option("--world", required=True, help="synthetic[:SEED] or a dataroot written by stp3 synth.")
-@click.option("--checkpoint", default=None, help="Checkpoint of the planning stage (--agent model) or of the "
-              "ego-mlp stage (--agent ego-mlp).")
+@click.option(
+    "--checkpoint",
+    default=None,
+    help="Checkpoint of the planning stage (--agent model) or of the ego-mlp stage (--agent ego-mlp).",
+)
 @click.option("--routes", default=4, show_default=True, type=int, help="Number of routes.")
 @click.option("--out", default="drive_out", show_default=True, help="Output folder (a rerun resumes it).")
-@click.option("--agent", default="model", show_default=True,
-              help="Who drives: model, constant-velocity, ego-mlp or expert.")
-@click.option("--video", is_flag=True, help="Write an MP4 per route (BEV + front camera) and its middle frame.")
+@click.option(
+    "--agent",
+    default="model",
+    show_default=True,
+    help="Who drives: model, constant-velocity, ego-mlp or expert.",
+)
+@click.option(
+    "--video", is_flag=True, help="Write an MP4 per route (BEV + front camera) and its middle frame."
+)
 @click.option("--workers", default=1, show_default=True, type=int, help="Routes run in parallel processes.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Route seed (same seed, same routes).")
 @click.option("--reactive", is_flag=True, help="Vehicles follow IDM on their lane w.r.t. the ego.")
 @click.option("--seconds", default=20.0, show_default=True, type=float, help="Expert driving time per route.")
-@click.option("--image-size", default=None, help="Camera WIDTHxHEIGHT for synthetic[:SEED] (default 400x225; a "
-              "dataroot's own size otherwise).")
-@click.option("--config", "config_name", default=None, help="Config preset / YAML; must agree with the "
-              "checkpoint's (default: the checkpoint's own, tiny for checkpoint-free agents).")
+@click.option(
+    "--image-size",
+    default=None,
+    help="Camera WIDTHxHEIGHT for synthetic[:SEED] (default 400x225; a dataroot's own size otherwise).",
+)
+@click.option(
+    "--config",
+    "config_name",
+    default=None,
+    help="Config preset / YAML; must agree with the "
+    "checkpoint's (default: the checkpoint's own, tiny for checkpoint-free agents).",
+)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override (repeatable).")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
-@click.option("--step-limit", default=None, type=int, help="End each route after this many 2 Hz steps (a quick "
-              "look; the scores then cover a partial route).")
-def drive(world, checkpoint, routes, out, agent, video, workers, seed, reactive, seconds, image_size, config_name,
-          overrides, device, step_limit):
+@click.option(
+    "--step-limit",
+    default=None,
+    type=int,
+    help="End each route after this many 2 Hz steps (a quick look; the scores then cover a partial route).",
+)
+def drive(
+    world,
+    checkpoint,
+    routes,
+    out,
+    agent,
+    video,
+    workers,
+    seed,
+    reactive,
+    seconds,
+    image_size,
+    config_name,
+    overrides,
+    device,
+    step_limit,
+):
     """Drive N routes of the synthetic world in closed loop; print the score table and write results.json."""
     from data_tools.closed_loop.runner import DriveOptions, run_drive
 
-    opts = DriveOptions(world=world, out=out, routes=routes, agent=agent, checkpoint=checkpoint, seed=seed,
-                        workers=workers, reactive=reactive, video=video, seconds=seconds,
-                        image_size=_parse_size(image_size) if image_size else None, config=config_name,
-                        overrides=list(overrides), device=device, step_limit=step_limit)
+    opts = DriveOptions(
+        world=world,
+        out=out,
+        routes=routes,
+        agent=agent,
+        checkpoint=checkpoint,
+        seed=seed,
+        workers=workers,
+        reactive=reactive,
+        video=video,
+        seconds=seconds,
+        image_size=_parse_size(image_size) if image_size else None,
+        config=config_name,
+        overrides=list(overrides),
+        device=device,
+        step_limit=step_limit,
+    )
     res = run_drive(opts)
     click.echo(res["table"])
     t = res["timing"]
     if t["routes_run"] and t["wall_s"] > 0:
-        click.echo(f"{t['routes_run']} route(s) driven: {t['steps']} steps in {t['wall_s']:.1f} s "
-                   f"({t['steps'] / t['wall_s']:.2f} steps/s)")
+        click.echo(
+            f"{t['routes_run']} route(s) driven: {t['steps']} steps in {t['wall_s']:.1f} s "
+            f"({t['steps'] / t['wall_s']:.2f} steps/s)"
+        )
     else:
         click.echo("all routes were already finished (resumed run)")
     click.echo(f"results: {out}/results.json")

@@ -47,7 +47,9 @@ def cli(ctx, debug, verbose):
     """ST-P3 toolkit: synthetic nuScenes world, preprocessing, training, evaluation and prediction."""
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
 
 
 def main(argv=None):

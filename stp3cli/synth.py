@@ -18,22 +18,46 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 @click.command("synth")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataroot (must not exist or be empty).")
-@click.option("--preset", type=click.Choice(["benchmark", "demo"]), default=None,
-              help="A named world (data_tools/synthetic/presets.py): benchmark = 50 v1.0-trainval scenes x 40 "
-                   "samples with the event scenarios (320 val windows); demo = the make-demo size. Options given "
-                   "explicitly override the preset's values.")
-@click.option("--version", default="v1.0-mini", show_default=True,
-              help="v1.0-mini (at most 10 scenes) or v1.0-trainval.")
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Output dataroot (must not exist or be empty).",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(["benchmark", "demo"]),
+    default=None,
+    help="A named world (data_tools/synthetic/presets.py): benchmark = 50 v1.0-trainval scenes x 40 "
+    "samples with the event scenarios (320 val windows); demo = the make-demo size. Options given "
+    "explicitly override the preset's values.",
+)
+@click.option(
+    "--version",
+    default="v1.0-mini",
+    show_default=True,
+    help="v1.0-mini (at most 10 scenes) or v1.0-trainval.",
+)
 @click.option("--scenes", default=4, show_default=True, type=int, help="Number of scenes.")
-@click.option("--samples-per-scene", default=16, show_default=True, type=int, help="Keyframes (2 Hz) per scene.")
+@click.option(
+    "--samples-per-scene", default=16, show_default=True, type=int, help="Keyframes (2 Hz) per scene."
+)
 @click.option("--image-size", default="1600x900", show_default=True, help="Camera image WIDTHxHEIGHT.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same bytes).")
-@click.option("--lidar-sweeps", default=0, show_default=True, type=int,
-              help="Intermediate LIDAR_TOP sweeps per keyframe interval.")
-@click.option("--scenario", "scenarios", multiple=True,
-              help="Force scene k's scenario (repeat, in scene order): straight, left_turn, right_turn, random, "
-                   "lead_brake, ped_crossing, cut_in, intersection_yield, intersection_left, intersection_right.")
+@click.option(
+    "--lidar-sweeps",
+    default=0,
+    show_default=True,
+    type=int,
+    help="Intermediate LIDAR_TOP sweeps per keyframe interval.",
+)
+@click.option(
+    "--scenario",
+    "scenarios",
+    multiple=True,
+    help="Force scene k's scenario (repeat, in scene order): straight, left_turn, right_turn, random, "
+    "lead_brake, ped_crossing, cut_in, intersection_yield, intersection_left, intersection_right.",
+)
 @click.pass_context
 def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios):
     """Generate a synthetic city drive in the nuScenes on-disk format (tables, cameras, LiDAR, maps, CAN bus)."""
@@ -45,14 +69,20 @@ def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed
     if preset is not None:
         from data_tools.synthetic.presets import preset_kwargs
 
-        given = {k for k in ("version", "scenes", "samples_per_scene", "image_size", "lidar_sweeps", "scenarios")
-                 if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE}
-        kw = preset_kwargs(preset, version=version if "version" in given else None,
-                           n_scenes=scenes if "scenes" in given else None,
-                           samples_per_scene=samples_per_scene if "samples_per_scene" in given else None,
-                           image_size=size if "image_size" in given else None,
-                           lidar_sweeps=lidar_sweeps if "lidar_sweeps" in given else None,
-                           scenarios=list(scenarios) if "scenarios" in given else None)
+        given = {
+            k
+            for k in ("version", "scenes", "samples_per_scene", "image_size", "lidar_sweeps", "scenarios")
+            if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE
+        }
+        kw = preset_kwargs(
+            preset,
+            version=version if "version" in given else None,
+            n_scenes=scenes if "scenes" in given else None,
+            samples_per_scene=samples_per_scene if "samples_per_scene" in given else None,
+            image_size=size if "image_size" in given else None,
+            lidar_sweeps=lidar_sweeps if "lidar_sweeps" in given else None,
+            scenarios=list(scenarios) if "scenarios" in given else None,
+        )
         version, scenes, samples_per_scene = kw["version"], kw["n_scenes"], kw["samples_per_scene"]
         size, lidar_sweeps, scenarios = kw["image_size"], kw["lidar_sweeps"], kw["scenarios"]
     bars = []  # created on the first progress call, so that bad arguments print only their error line
@@ -64,13 +94,23 @@ def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed
         bars[0].refresh()
 
     try:
-        summary = generate_world(out, version=version, n_scenes=scenes, samples_per_scene=samples_per_scene,
-                                 image_size=size, seed=seed, lidar_sweeps=lidar_sweeps,
-                                 scenarios=list(scenarios) or None, progress=progress)
+        summary = generate_world(
+            out,
+            version=version,
+            n_scenes=scenes,
+            samples_per_scene=samples_per_scene,
+            image_size=size,
+            seed=seed,
+            lidar_sweeps=lidar_sweeps,
+            scenarios=list(scenarios) or None,
+            progress=progress,
+        )
     finally:
         for b in bars:
             b.close()
     n_val = sum(s.split == "val" for s in summary.scenes)
-    click.echo(f"wrote {len(summary.scenes)} scenes ({n_val} val), {summary.n_samples} samples, "
-               f"{size[0]}x{size[1]} images, {lidar_sweeps} LiDAR sweeps per interval, {version}, to {out} "
-               f"in {summary.seconds:.1f} s")
+    click.echo(
+        f"wrote {len(summary.scenes)} scenes ({n_val} val), {summary.n_samples} samples, "
+        f"{size[0]}x{size[1]} images, {lidar_sweeps} LiDAR sweeps per interval, {version}, to {out} "
+        f"in {summary.seconds:.1f} s"
+    )

@@ -11,21 +11,48 @@ from stp3cli.common import config_options, resolve_config
 
 
 @click.command("train")
-@click.option("--cache", "cache_dir", required=True, type=click.Path(), help="Cache folder (stp3 preprocess).")
+@click.option(
+    "--cache", "cache_dir", required=True, type=click.Path(), help="Cache folder (stp3 preprocess)."
+)
 @config_options
-@click.option("--stage", type=click.Choice(STAGE_NAMES), required=True,
-              help="Training stage, in schedule order: " + "; ".join(f"{s.name}: {s.help}" for s in STAGES.values()))
+@click.option(
+    "--stage",
+    type=click.Choice(STAGE_NAMES),
+    required=True,
+    help="Training stage, in schedule order: " + "; ".join(f"{s.name}: {s.help}" for s in STAGES.values()),
+)
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Run folder (checkpoints, logs).")
-@click.option("--init", "init", type=click.Path(), default=None,
-              help="Initialise from a checkpoint of an earlier stage (matching tensors only).")
+@click.option(
+    "--init",
+    "init",
+    type=click.Path(),
+    default=None,
+    help="Initialise from a checkpoint of an earlier stage (matching tensors only).",
+)
 @click.option("--resume", is_flag=True, help="Continue OUT/checkpoints/last.pt exactly.")
 @click.option("--max-steps", type=int, default=None, help="Stop after N steps (overrides optim.max_steps).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None, help="Default: CUDA when available.")
-@click.option("--dataroot", type=click.Path(), default=None, help="nuScenes dataroot when images are not cached.")
+@click.option(
+    "--device", type=click.Choice(["cpu", "cuda"]), default=None, help="Default: CUDA when available."
+)
+@click.option(
+    "--dataroot", type=click.Path(), default=None, help="nuScenes dataroot when images are not cached."
+)
 @click.option("--time-budget", type=float, default=None, help="Stop (and save) after this many seconds.")
 @click.option("--no-progress", is_flag=True, help="No tqdm bar.")
-def train(cache_dir, config_name, overrides, stage, out_dir, init, resume, max_steps, device, dataroot, time_budget,
-          no_progress):
+def train(
+    cache_dir,
+    config_name,
+    overrides,
+    stage,
+    out_dir,
+    init,
+    resume,
+    max_steps,
+    device,
+    dataroot,
+    time_budget,
+    no_progress,
+):
     """Train a stage: Adam, gradient clipping, AMP on CUDA, DDP under torchrun (rank 0 logs and saves).
 
     Multi-GPU / multi-process: torchrun --nproc_per_node=G -m stp3cli train ...
@@ -34,11 +61,24 @@ def train(cache_dir, config_name, overrides, stage, out_dir, init, resume, max_s
 
     logging.getLogger("stp3").setLevel(logging.INFO)
     cfg = resolve_config(config_name, overrides)
-    result = run_training(cache_dir, cfg, stage, out_dir, init=init, resume=resume, max_steps=max_steps,
-                          device=device, progress=not no_progress, dataroot=dataroot, time_budget_s=time_budget)
+    result = run_training(
+        cache_dir,
+        cfg,
+        stage,
+        out_dir,
+        init=init,
+        resume=resume,
+        max_steps=max_steps,
+        device=device,
+        progress=not no_progress,
+        dataroot=dataroot,
+        time_budget_s=time_budget,
+    )
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
         last = next((x for x in reversed(result.losses) if x == x), float("nan"))
-        click.echo(f"{stage}: {result.step} steps in {result.seconds:.0f} s, last loss {last:.4f}, "
-                   f"{result.nan_skipped} skipped; checkpoint {result.checkpoint}")
+        click.echo(
+            f"{stage}: {result.step} steps in {result.seconds:.0f} s, last loss {last:.4f}, "
+            f"{result.nan_skipped} skipped; checkpoint {result.checkpoint}"
+        )

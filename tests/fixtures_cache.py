@@ -17,8 +17,21 @@ def synth_cache(synth_world, tmp_path_factory):
 
     cfg = load_config("tiny")
     out = tmp_path_factory.mktemp("synth_cache")
-    summary = run_preprocess(cfg, PreprocessOptions(dataroot=str(synth_world.dataroot), version=synth_world.version,
-                                                    out=str(out), splits=("train", "val"), cache_images=True,
-                                                    progress=False))
-    return SimpleNamespace(cache_dir=out, cfg=cfg, world=getattr(synth_world, "summary", synth_world), synth=synth_world,
-                           summary=summary)
+    summary = run_preprocess(
+        cfg,
+        PreprocessOptions(
+            dataroot=str(synth_world.dataroot),
+            version=synth_world.version,
+            out=str(out),
+            splits=("train", "val"),
+            cache_images=True,
+            progress=False,
+        ),
+    )
+    return SimpleNamespace(
+        cache_dir=out,
+        cfg=cfg,
+        world=getattr(synth_world, "summary", synth_world),
+        synth=synth_world,
+        summary=summary,
+    )

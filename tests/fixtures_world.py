@@ -33,14 +33,23 @@ class SynthWorld:
 @pytest.fixture(scope="session")
 def synth_world(tmp_path_factory) -> SynthWorld:
     root = tmp_path_factory.mktemp("synth") / "world"
-    summary = generate_world(root, version="v1.0-mini", n_scenes=4, samples_per_scene=16, image_size=(400, 225),
-                             seed=0)
+    summary = generate_world(
+        root, version="v1.0-mini", n_scenes=4, samples_per_scene=16, image_size=(400, 225), seed=0
+    )
     return SynthWorld(root, "v1.0-mini", summary)
 
 
 @pytest.fixture(scope="session")
 def synth_world_scenarios(tmp_path_factory) -> SynthWorld:
     root = tmp_path_factory.mktemp("synth_scenarios") / "world"
-    summary = generate_world(root, version="v1.0-mini", n_scenes=3, samples_per_scene=12, image_size=(400, 225),
-                             seed=1, lidar_sweeps=1, scenarios=["straight", "left_turn", "right_turn"])
+    summary = generate_world(
+        root,
+        version="v1.0-mini",
+        n_scenes=3,
+        samples_per_scene=12,
+        image_size=(400, 225),
+        seed=1,
+        lidar_sweeps=1,
+        scenarios=["straight", "left_turn", "right_turn"],
+    )
     return SynthWorld(root, "v1.0-mini", summary)

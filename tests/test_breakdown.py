@@ -31,15 +31,22 @@ def batch_of(windows):
     occ = torch.zeros(B, 1 + T, *GRID.size)
     ys = -10 + 0.5 + torch.arange(GRID.size[1])
     occ[..., ys > 2.0] = 1
-    batch = {"scene": [w[0] for w in windows], "command": torch.tensor([w[1] for w in windows]),
-             "gt_trajectory": gt, "gt_trajectory_mask": torch.ones(B, T, dtype=torch.bool),
-             "segmentation": occ, "pedestrian": torch.zeros_like(occ)}
+    batch = {
+        "scene": [w[0] for w in windows],
+        "command": torch.tensor([w[1] for w in windows]),
+        "gt_trajectory": gt,
+        "gt_trajectory_mask": torch.ones(B, T, dtype=torch.bool),
+        "segmentation": occ,
+        "pedestrian": torch.zeros_like(occ),
+    }
     return {"model": pred}, batch
 
 
 def test_parse_description():
-    assert parse_description("scenario=cut_in; event_t=8.50; synthetic cut_in drive, boston-seaport") == \
-        {"scenario": "cut_in", "event_t": "8.50"}
+    assert parse_description("scenario=cut_in; event_t=8.50; synthetic cut_in drive, boston-seaport") == {
+        "scenario": "cut_in",
+        "event_t": "8.50",
+    }
     assert scenario_label("Night, big street, bus stop, high speed") is None  # a real nuScenes description
     assert scenario_label("") is None and scenario_label(None) is None
     assert scenario_label("wait at intersection, peds; scenario=intersection_yield") == "intersection_yield"
@@ -71,12 +78,17 @@ def test_groups_by_scenario_and_command(protocol):
         assert r["collision_box_1s"] == pytest.approx(col)
         assert r["gt_collision_box_steps"] == 0
     md = format_breakdown(res, {"model": "My model"})
-    assert f"### Planning by scenario, protocol `{protocol}`" in md and "| lead_brake | 2 | My model | 2.00 |" in md
+    assert (
+        f"### Planning by scenario, protocol `{protocol}`" in md
+        and "| lead_brake | 2 | My model | 2.00 |" in md
+    )
     assert "| RIGHT | 1 | My model | 3.00 | 100.00 |" in md
 
 
 def test_no_labels_no_breakdown():
-    ds = SimpleNamespace(scenes=[SimpleNamespace(attrs={"scene_name": "scene-0001", "description": "Rain, parked"})])
+    ds = SimpleNamespace(
+        scenes=[SimpleNamespace(attrs={"scene_name": "scene-0001", "description": "Rain, parked"})]
+    )
     assert PlanningBreakdown.from_dataset(ds, make_metric, ["stp3"], ["model"]) is None
     assert format_breakdown(None) == ""
     ds.scenes.append(SimpleNamespace(attrs={"scene_name": "scene-0002", "scenario": "cut_in"}))

@@ -14,8 +14,9 @@ from stp3.errors import UserError
 
 
 def _stp3(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "stp3cli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "stp3cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
 
 
 def _one_error_line(proc):
@@ -65,8 +66,9 @@ def test_absent_or_wrong_version(synth_world, tmp_path):
     (root / "v1.0-mini" / "sample.json").unlink()
     with pytest.raises(UserError, match="lacks table.*sample"):
         check_dataset(root, "v1.0-mini")
-    assert "does not exist" in _one_error_line(_stp3("check-dataset", "--dataroot", str(tmp_path / "x"),
-                                                     "--version", "v1.0-mini"))
+    assert "does not exist" in _one_error_line(
+        _stp3("check-dataset", "--dataroot", str(tmp_path / "x"), "--version", "v1.0-mini")
+    )
 
 
 def test_check_dataset_cli_ok(synth_world):
@@ -81,17 +83,23 @@ def test_subcommand_help():
         assert proc.returncode == 0 and "--version" in proc.stdout
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--scenes", "-1"], "at least 1"),
-    (["--version", "v9.9"], "unknown version"),
-    (["--scenes", "11"], "at most 10 scenes"),
-    (["--image-size", "big"], "WIDTHxHEIGHT"),
-    (["--lidar-sweeps", "-2"], "lidar sweeps"),
-    (["--scenario", "loop"], "unknown scenario"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--scenes", "-1"], "at least 1"),
+        (["--version", "v9.9"], "unknown version"),
+        (["--scenes", "11"], "at most 10 scenes"),
+        (["--image-size", "big"], "WIDTHxHEIGHT"),
+        (["--lidar-sweeps", "-2"], "lidar sweeps"),
+        (["--scenario", "loop"], "unknown scenario"),
+    ],
+)
 def test_synth_bad_arguments(tmp_path, args, needle):
-    line = _one_error_line(_stp3("synth", "--out", str(tmp_path / "w"), "--image-size", "160x90", *args)
-                           if "--image-size" not in args else _stp3("synth", "--out", str(tmp_path / "w"), *args))
+    line = _one_error_line(
+        _stp3("synth", "--out", str(tmp_path / "w"), "--image-size", "160x90", *args)
+        if "--image-size" not in args
+        else _stp3("synth", "--out", str(tmp_path / "w"), *args)
+    )
     assert needle in line
     assert not (tmp_path / "w").exists()
 
@@ -108,8 +116,23 @@ def test_synth_unwritable_output(tmp_path):
 
 def test_synth_cli_writes_a_checkable_world(tmp_path):
     out = tmp_path / "tv"
-    proc = _stp3("synth", "--out", str(out), "--version", "v1.0-trainval", "--scenes", "2", "--samples-per-scene",
-                 "2", "--image-size", "160x90", "--lidar-sweeps", "1", "--seed", "5")
+    proc = _stp3(
+        "synth",
+        "--out",
+        str(out),
+        "--version",
+        "v1.0-trainval",
+        "--scenes",
+        "2",
+        "--samples-per-scene",
+        "2",
+        "--image-size",
+        "160x90",
+        "--lidar-sweeps",
+        "1",
+        "--seed",
+        "5",
+    )
     assert proc.returncode == 0, proc.stderr
     assert "wrote 2 scenes (1 val), 4 samples" in proc.stdout
     rep = check_dataset(out, "v1.0-trainval")

@@ -9,7 +9,9 @@ from stp3cli.main import COMMANDS
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "stp3cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "stp3cli", *args], capture_output=True, text=True, timeout=120
+    )
 
 
 def test_top_level_help_lists_every_subcommand():
@@ -35,8 +37,19 @@ def test_unknown_subcommand_is_one_line():
 
 def test_bad_config_key_is_one_line(tmp_path):
     # any subcommand that takes --config: preprocess fails on the config before touching the dataroot
-    r = run("preprocess", "--dataroot", str(tmp_path), "--version", "v1.0-mini", "--out", str(tmp_path / "c"),
-            "--config", "tiny", "--set", "optim.nosuchkey=1")
+    r = run(
+        "preprocess",
+        "--dataroot",
+        str(tmp_path),
+        "--version",
+        "v1.0-mini",
+        "--out",
+        str(tmp_path / "c"),
+        "--config",
+        "tiny",
+        "--set",
+        "optim.nosuchkey=1",
+    )
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
     assert "optim.nosuchkey" in r.stderr

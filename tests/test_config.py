@@ -45,21 +45,26 @@ def test_tiny_is_small():
 
 
 def test_overrides_apply_with_types():
-    cfg = load_config("tiny", ["optim.lr=0.01", "lift.d_bound=[2,50,1]", "model.encoder.name=efficientnet_b1"])
+    cfg = load_config(
+        "tiny", ["optim.lr=0.01", "lift.d_bound=[2,50,1]", "model.encoder.name=efficientnet_b1"]
+    )
     assert cfg.optim.lr == 0.01
     assert cfg.lift.d_bound == [2.0, 50.0, 1.0]
     assert cfg.depth_bins == 48
     assert cfg.model.encoder.name == "efficientnet_b1"
 
 
-@pytest.mark.parametrize("override,key", [
-    ("model.encoder.nmae=efficientnet_b0", "model.encoder.nmae"),
-    ("nosuchsection.x=1", "nosuchsection.x"),
-    ("optim.lr=fast", "optim.lr"),
-    ("time.receptive_field=2.5", "time.receptive_field"),
-    ("bev.x_bound=[0,10,3]", "bev.x_bound"),
-    ("model.distribution.kind=laplace", "model.distribution.kind"),
-])
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("model.encoder.nmae=efficientnet_b0", "model.encoder.nmae"),
+        ("nosuchsection.x=1", "nosuchsection.x"),
+        ("optim.lr=fast", "optim.lr"),
+        ("time.receptive_field=2.5", "time.receptive_field"),
+        ("bev.x_bound=[0,10,3]", "bev.x_bound"),
+        ("model.distribution.kind=laplace", "model.distribution.kind"),
+    ],
+)
 def test_bad_keys_and_types_name_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         load_config("tiny", [override])
@@ -88,7 +93,12 @@ def test_file_overrides_schema_defaults(tmp_path):
 
 
 @settings(max_examples=25, deadline=None)
-@given(lr=st.floats(1e-6, 1.0), rf=st.integers(1, 5), nf=st.integers(0, 8), preset=st.sampled_from(["tiny", "paper"]))
+@given(
+    lr=st.floats(1e-6, 1.0),
+    rf=st.integers(1, 5),
+    nf=st.integers(0, 8),
+    preset=st.sampled_from(["tiny", "paper"]),
+)
 def test_yaml_and_dict_round_trip(tmp_path_factory, lr, rf, nf, preset):
     cfg = load_config(preset, [f"optim.lr={lr!r}", f"time.receptive_field={rf}", f"time.n_future={nf}"])
     path = tmp_path_factory.mktemp("cfg") / "config.yaml"

@@ -25,11 +25,14 @@ def ego_pose_world(k, turn_radius=None):
     if turn_radius is None:
         return flat_pose_matrix(yaw_quaternion(math.pi / 2), [100.0, 200.0 + EGO_STEP * k, 0.0])
     a = EGO_STEP * k / turn_radius  # on a left circle of the given radius, starting heading +x
-    return flat_pose_matrix(yaw_quaternion(a), [turn_radius * math.sin(a), turn_radius * (1 - math.cos(a)), 0.0])
+    return flat_pose_matrix(
+        yaw_quaternion(a), [turn_radius * math.sin(a), turn_radius * (1 - math.cos(a)), 0.0]
+    )
 
 
-def make_scene(cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_box=True, split="train",
-               depth_bins=True):
+def make_scene(
+    cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_box=True, split="train", depth_bins=True
+):
     n, N = N_SAMPLES, len(cfg.image.cameras)
     X, Y = cfg.bev_size
     poses = np.stack([ego_pose_world(k, turn_radius) for k in range(n)])
@@ -60,41 +63,70 @@ def make_scene(cfg, path, name="scene-0001", turn_radius=None, jpeg=True, extra_
     for k in range(n - 1):
         fe[k] = egomotion(poses[k], poses[k + 1])
     arrays = {
-        "sample_token": [f"tok{k}" for k in range(n)], "timestamp": np.arange(n, dtype=np.int64) * 500000,
-        "valid": np.ones(n, bool), "ego_pose": poses, "future_egomotion": fe,
-        "speed": np.full(n, 5.0, np.float32), "curvature": np.zeros(n, np.float32),
+        "sample_token": [f"tok{k}" for k in range(n)],
+        "timestamp": np.arange(n, dtype=np.int64) * 500000,
+        "valid": np.ones(n, bool),
+        "ego_pose": poses,
+        "future_egomotion": fe,
+        "speed": np.full(n, 5.0, np.float32),
+        "curvature": np.zeros(n, np.float32),
         "camera/intrinsics": np.tile(K, (n, N, 1, 1)).astype(np.float32),
         "camera/extrinsics": np.tile(np.eye(4), (n, N, 1, 1)).astype(np.float32),
         "camera/size": np.tile([225, 400], (n, N, 1)).astype(np.int32),
         "camera/path": [[f"samples/{c}/{k}.jpg" for c in cfg.image.cameras] for k in range(n)],
-        "labels/segmentation": np.zeros((n, X, Y), np.uint8), "labels/pedestrian": np.zeros((n, X, Y), np.uint8),
+        "labels/segmentation": np.zeros((n, X, Y), np.uint8),
+        "labels/pedestrian": np.zeros((n, X, Y), np.uint8),
         "labels/instance": np.zeros((n, X, Y), np.int32),
         "hdmap": np.zeros((n, len(cfg.data.hdmap_layers), X, Y), np.uint8),
         "boxes/sample_index": np.array(rows["sample_index"], np.int32),
         "boxes/instance_id": np.array(rows["instance_id"], np.int32),
         "boxes/category": np.array(rows["category"], np.uint8),
         "boxes/visibility": np.array(rows["visibility"], np.uint8),
-        "boxes/center": np.array(rows["center"], np.float32), "boxes/size": np.array(rows["size"], np.float32),
-        "boxes/yaw": np.array(rows["yaw"], np.float32), "instance_token": ["inst-a", "inst-b"],
-        "depth/index": index, "depth/uvd": np.tile(uvd, (n, 1)),
+        "boxes/center": np.array(rows["center"], np.float32),
+        "boxes/size": np.array(rows["size"], np.float32),
+        "boxes/yaw": np.array(rows["yaw"], np.float32),
+        "instance_token": ["inst-a", "inst-b"],
+        "depth/index": index,
+        "depth/uvd": np.tile(uvd, (n, 1)),
     }
     arrays["hdmap"][:, 0, 5, 7] = 1
     # stored depth bins as preprocessing computes them (checked against hand-computed bins below)
-    arrays["depth/bins"] = np.stack([sample_depth_bins([arrays["depth/uvd"][s:s + c] for s, c in index[k]],
-                                                       arrays["camera/size"][k], cfg) for k in range(n)])
+    arrays["depth/bins"] = np.stack(
+        [
+            sample_depth_bins(
+                [arrays["depth/uvd"][s : s + c] for s, c in index[k]], arrays["camera/size"][k], cfg
+            )
+            for k in range(n)
+        ]
+    )
     h, w = cfg.image.final_dim
     img = np.zeros((h, w, 3), np.uint8)
     img[..., 0] = 200
     img[..., 1] = 50
     jp = [[encode_jpeg(img, 100)] * N for _ in range(n)] if jpeg else None
-    attrs = {"scene_name": name, "scene_token": name, "split": split, "location": "boston-seaport",
-             "config": config_to_dict(cfg), "config_hash": "x", "devkit_version": "1.2.0", "speed_source": "can_bus",
-             "hdmap_layers": list(cfg.data.hdmap_layers), "cameras": list(cfg.image.cameras),
-             "images_cached": jpeg, "image_final_dim": list(cfg.image.final_dim),
-             "image_resize_scale": float(cfg.image.resize_scale), "image_top_crop": int(cfg.image.top_crop),
-             "sweeps": 1, "depth_source": "lidar", "skipped": [],
-             # depth_bins=False: bins made for another d_bound, so the dataset must bin the sparse points itself
-             "depth_bins": depth_bins_spec(cfg) if depth_bins else dict(depth_bins_spec(cfg), d_bound=[1.0, 9.0, 4.0])}
+    attrs = {
+        "scene_name": name,
+        "scene_token": name,
+        "split": split,
+        "location": "boston-seaport",
+        "config": config_to_dict(cfg),
+        "config_hash": "x",
+        "devkit_version": "1.2.0",
+        "speed_source": "can_bus",
+        "hdmap_layers": list(cfg.data.hdmap_layers),
+        "cameras": list(cfg.image.cameras),
+        "images_cached": jpeg,
+        "image_final_dim": list(cfg.image.final_dim),
+        "image_resize_scale": float(cfg.image.resize_scale),
+        "image_top_crop": int(cfg.image.top_crop),
+        "sweeps": 1,
+        "depth_source": "lidar",
+        "skipped": [],
+        # depth_bins=False: bins made for another d_bound, so the dataset must bin the sparse points itself
+        "depth_bins": depth_bins_spec(cfg)
+        if depth_bins
+        else dict(depth_bins_spec(cfg), d_bound=[1.0, 9.0, 4.0]),
+    }
     cache.write_scene(cache.scene_file(path, name), cache.SceneData(arrays, attrs, jp))
 
 
@@ -206,8 +238,9 @@ def test_images_intrinsics_depth(tmp_path, tiny, stored_bins):
     assert img.dtype == torch.uint8
     np.testing.assert_allclose(img.double().mean((1, 2)).numpy(), [200, 50, 0], atol=3)
     # 400x225 -> scale 0.32 -> 128x72, 8 rows cropped from the top
-    np.testing.assert_allclose(b["intrinsics"][0, 0].numpy(),
-                               [[101.12, 0, 64.0], [0, 101.12, 36.0 - 8], [0, 0, 1]], atol=1e-3)
+    np.testing.assert_allclose(
+        b["intrinsics"][0, 0].numpy(), [[101.12, 0, 64.0], [0, 101.12, 36.0 - 8], [0, 0, 1]], atol=1e-3
+    )
     d = b["depth"][0, 0].numpy()  # (8, 16)
     assert b["depth"].dtype == torch.int64
     # (200, 112.5) -> (64, 28) final -> feature cell (3, 8); 11 m -> bin floor((11 - 2) / 2) = 4
@@ -282,7 +315,7 @@ def test_check_reports_bad_depth_bins_and_jpeg_index(hand_cache, tiny):
     with h5py.File(p, "r+") as f:
         f["depth/bins"][0, 0, 0, 0] = 16  # tiny: 16 bins (0..15), ignore 255 -> 16 is neither
         idx = f["camera/jpeg_index"][()]
-        idx[3, 2, 1] += 10 ** 6  # beyond the byte array
+        idx[3, 2, 1] += 10**6  # beyond the byte array
         f["camera/jpeg_index"][...] = idx
     (res,) = check(hand_cache)
     assert not res.ok

@@ -17,15 +17,60 @@ def losses(run):
 
 
 def single_vs_ddp(cache_dir, tmp_path, stage, steps):
-    common = ["train", "--cache", str(cache_dir), "--config", "tiny", "--stage", stage, "--max-steps", str(steps),
-              "--no-progress", "--device", "cpu", "--set", "logging.log_every=1", "--set", "logging.val_every=1000"]
+    common = [
+        "train",
+        "--cache",
+        str(cache_dir),
+        "--config",
+        "tiny",
+        "--stage",
+        stage,
+        "--max-steps",
+        str(steps),
+        "--no-progress",
+        "--device",
+        "cpu",
+        "--set",
+        "logging.log_every=1",
+        "--set",
+        "logging.val_every=1000",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    single = subprocess.run([sys.executable, "-m", "stp3cli", *common, "--out", str(tmp_path / "single"),
-                             "--set", "optim.batch_size=2"], capture_output=True, text=True, timeout=900, env=env)
+    single = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "stp3cli",
+            *common,
+            "--out",
+            str(tmp_path / "single"),
+            "--set",
+            "optim.batch_size=2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+    )
     assert single.returncode == 0, single.stderr[-2000:]
-    ddp = subprocess.run([str(TORCHRUN), "--standalone", "--nproc_per_node=2", "-m", "stp3cli", *common,
-                          "--out", str(tmp_path / "ddp"), "--set", "optim.batch_size=1"],
-                         capture_output=True, text=True, timeout=900, env=env)
+    ddp = subprocess.run(
+        [
+            str(TORCHRUN),
+            "--standalone",
+            "--nproc_per_node=2",
+            "-m",
+            "stp3cli",
+            *common,
+            "--out",
+            str(tmp_path / "ddp"),
+            "--set",
+            "optim.batch_size=1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+    )
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     a, b = losses(tmp_path / "single"), losses(tmp_path / "ddp")
     assert len(a) == len(b) == steps

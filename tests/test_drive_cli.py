@@ -7,6 +7,7 @@ import pytest
 
 # ---------------------------------------------------------------------------------------------- CLI
 
+
 def _cli(argv, capsys):
     from stp3cli.main import main
 
@@ -26,7 +27,9 @@ def _save(path, model, cfg, stage):
     from stp3.checkpoint import save_checkpoint
     from stp3.config import config_to_dict
 
-    save_checkpoint(path, {"model": model.state_dict(), "config": config_to_dict(cfg), "stage": stage, "step": 0})
+    save_checkpoint(
+        path, {"model": model.state_dict(), "config": config_to_dict(cfg), "stage": stage, "step": 0}
+    )
     return path
 
 
@@ -37,11 +40,35 @@ def test_bad_inputs_give_one_line(tmp_path, capsys):
     assert code == 2 and err.strip().count("\n") == 0 and "unknown agent 'foo'" in err
     cfg = _tiny_cfg()
     ckpt = _save(tmp_path / "tiny.pt", build_model(cfg, "ego-mlp"), cfg, "ego-mlp")
-    code, _, err = _cli(["--world", "synthetic:0", "--agent", "ego-mlp", "--checkpoint", str(ckpt),
-                         "--config", "paper", "--out", str(tmp_path / "o")], capsys)
+    code, _, err = _cli(
+        [
+            "--world",
+            "synthetic:0",
+            "--agent",
+            "ego-mlp",
+            "--checkpoint",
+            str(ckpt),
+            "--config",
+            "paper",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capsys,
+    )
     assert code == 2 and err.strip().count("\n") == 0 and "trained with another config" in err
-    code, _, err = _cli(["--world", "synthetic:0", "--agent", "model", "--checkpoint", str(ckpt),
-                         "--out", str(tmp_path / "o")], capsys)
+    code, _, err = _cli(
+        [
+            "--world",
+            "synthetic:0",
+            "--agent",
+            "model",
+            "--checkpoint",
+            str(ckpt),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capsys,
+    )
     assert code == 2 and "stage 'ego-mlp'" in err and err.strip().count("\n") == 0
     code, _, err = _cli(["--world", str(tmp_path), "--agent", "expert", "--out", str(tmp_path / "o")], capsys)
     assert code == 2 and "not a nuScenes dataroot" in err
@@ -71,13 +98,34 @@ def test_model_and_ego_mlp_agents_drive_from_checkpoints(tmp_path, capsys):
     for stage, agent in (("planning", "model"), ("ego-mlp", "ego-mlp")):
         ckpt = _save(tmp_path / f"{stage}.pt", build_model(cfg, stage), cfg, stage)
         out = tmp_path / agent
-        code, stdout, err = _cli(["--world", "synthetic:0", "--image-size", "160x90", "--agent", agent,
-                                  "--checkpoint", str(ckpt), "--routes", "1", "--seconds", "2", "--step-limit", "2",
-                                  "--out", str(out)] + (["--video"] if agent == "model" else []), capsys)
+        code, stdout, err = _cli(
+            [
+                "--world",
+                "synthetic:0",
+                "--image-size",
+                "160x90",
+                "--agent",
+                agent,
+                "--checkpoint",
+                str(ckpt),
+                "--routes",
+                "1",
+                "--seconds",
+                "2",
+                "--step-limit",
+                "2",
+                "--out",
+                str(out),
+            ]
+            + (["--video"] if agent == "model" else []),
+            capsys,
+        )
         assert code == 0, err
         assert f"mean ({agent})" in stdout and "steps/s" in stdout
-        res = json.loads((out / "results.json").read_text(),
-                         parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+        res = json.loads(
+            (out / "results.json").read_text(),
+            parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"),
+        )
         r = res["routes"][0]
         assert r["agent"] == agent and r["steps"] <= 2
         assert 0.0 <= r["scores"]["driving_score"] <= 100.0

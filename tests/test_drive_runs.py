@@ -9,8 +9,15 @@ from stp3.errors import UserError
 
 
 def test_runs_are_deterministic_across_workers_and_resume(tmp_path):
-    common = dict(world="synthetic:0", routes=2, agent="constant-velocity", seed=3, seconds=3.0,
-                  image_size=(64, 36), progress=False)
+    common = dict(
+        world="synthetic:0",
+        routes=2,
+        agent="constant-velocity",
+        seed=3,
+        seconds=3.0,
+        image_size=(64, 36),
+        progress=False,
+    )
     a = run_drive(DriveOptions(out=str(tmp_path / "a"), workers=1, **common))
     b = run_drive(DriveOptions(out=str(tmp_path / "b"), workers=2, **common))
     ja, jb = (tmp_path / "a" / "results.json").read_bytes(), (tmp_path / "b" / "results.json").read_bytes()

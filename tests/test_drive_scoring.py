@@ -20,8 +20,14 @@ from stp3.metrics.closed_loop import (
 
 def test_penalty_is_the_leaderboard_product():
     # 0.5 (pedestrian) * 0.6^2 (two vehicles) * 0.8 (stop) = 0.144, then 25 % outside the route lanes -> * 0.75
-    counts = {"collision_pedestrian": 1, "collision_vehicle": 2, "collision_static": 0, "stop_sign": 1,
-              "red_light": "unavailable", "lane_divider_crossing": 7}
+    counts = {
+        "collision_pedestrian": 1,
+        "collision_vehicle": 2,
+        "collision_static": 0,
+        "stop_sign": 1,
+        "red_light": "unavailable",
+        "lane_divider_crossing": 7,
+    }
     assert infraction_penalty(counts) == pytest.approx(0.144)
     assert infraction_penalty(counts, 25.0) == pytest.approx(0.108)
     s = route_scores(counts, 40.0, completed=False, outside_percentage=25.0)
@@ -30,12 +36,28 @@ def test_penalty_is_the_leaderboard_product():
 
 
 def test_aggregate_means_the_per_route_products():
-    routes = [{"scores": route_scores({"collision_pedestrian": 1}, 100, True, 0), "distance_m": 500.0,
-               "infractions": {"collision_pedestrian": 1, "stop_sign": "unavailable", "outside_route_lanes": 0.0},
-               "completed": True},
-              {"scores": route_scores({}, 50, False, 0), "distance_m": 1500.0,
-               "infractions": {"collision_pedestrian": 0, "stop_sign": "unavailable", "outside_route_lanes": 10.0},
-               "completed": False}]
+    routes = [
+        {
+            "scores": route_scores({"collision_pedestrian": 1}, 100, True, 0),
+            "distance_m": 500.0,
+            "infractions": {
+                "collision_pedestrian": 1,
+                "stop_sign": "unavailable",
+                "outside_route_lanes": 0.0,
+            },
+            "completed": True,
+        },
+        {
+            "scores": route_scores({}, 50, False, 0),
+            "distance_m": 1500.0,
+            "infractions": {
+                "collision_pedestrian": 0,
+                "stop_sign": "unavailable",
+                "outside_route_lanes": 10.0,
+            },
+            "completed": False,
+        },
+    ]
     agg = aggregate(routes)
     assert agg["driving_score"] == pytest.approx(50.0)  # (100 * 0.5 + 50 * 1) / 2, not 75 * 0.75
     assert agg["route_completion"] == pytest.approx(75.0) and agg["infraction_penalty"] == pytest.approx(0.75)
@@ -119,7 +141,7 @@ def test_follow_plan_reaches_the_first_waypoint():
     assert (x, y, yaw) == pytest.approx((p[0, 0], p[0, 1], a))
     # the same arc asked at 15 m/s: curvature limited to 6 m/s^2 / v^2 (and speed to +4 m/s^2 * 0.5 s)
     v, k = follow_plan(p, I, I, 15.0, R * a / 15.0)
-    assert v == pytest.approx(15.0) and k == pytest.approx(6.0 / 15.0 ** 2)
+    assert v == pytest.approx(15.0) and k == pytest.approx(6.0 / 15.0**2)
     # limits: from 2 m/s the ego gains at most 4 m/s^2 * 0.5 s; a waypoint behind means stop (within braking)
     assert follow_plan(np.array([[10.0, 0.0, 0.0]]), I, I, 2.0, 0.5)[0] == pytest.approx(4.0)
     assert follow_plan(np.array([[-1.0, 0.0, 0.0]]), I, I, 10.0, 0.5)[0] == pytest.approx(6.0)

@@ -17,8 +17,16 @@ from stp3cli.main import main
 
 VAL_SCENE = "scene-0103"
 SAMPLES_PER_SCENE = 16
-FAST = ["--set", "optim.batch_size=1", "--set", "logging.log_every=1", "--set", "planning.n_samples=60",
-        "--set", "logging.val_every=2"]
+FAST = [
+    "--set",
+    "optim.batch_size=1",
+    "--set",
+    "logging.log_every=1",
+    "--set",
+    "planning.n_samples=60",
+    "--set",
+    "logging.val_every=2",
+]
 
 
 def run_cli(*args):
@@ -33,17 +41,74 @@ def pipeline(synth_cache, tmp_path_factory):
     cache = synth_cache.cache_dir
     runs = {s: root / s for s in ("perception", "prediction", "planning", "ego-mlp")}
     common = ["--cache", cache, "--config", "tiny", "--no-progress", *FAST]
-    assert run_cli("train", *common, "--stage", "perception", "--out", runs["perception"], "--max-steps", 2) == 0
-    assert run_cli("train", *common, "--stage", "prediction", "--out", runs["prediction"], "--max-steps", 2,
-                   "--init", runs["perception"] / "checkpoints" / "last.pt") == 0
-    assert run_cli("train", *common, "--stage", "planning", "--out", runs["planning"], "--max-steps", 2,
-                   "--init", runs["prediction"] / "checkpoints" / "last.pt") == 0
+    assert (
+        run_cli("train", *common, "--stage", "perception", "--out", runs["perception"], "--max-steps", 2) == 0
+    )
+    assert (
+        run_cli(
+            "train",
+            *common,
+            "--stage",
+            "prediction",
+            "--out",
+            runs["prediction"],
+            "--max-steps",
+            2,
+            "--init",
+            runs["perception"] / "checkpoints" / "last.pt",
+        )
+        == 0
+    )
+    assert (
+        run_cli(
+            "train",
+            *common,
+            "--stage",
+            "planning",
+            "--out",
+            runs["planning"],
+            "--max-steps",
+            2,
+            "--init",
+            runs["prediction"] / "checkpoints" / "last.pt",
+        )
+        == 0
+    )
     assert run_cli("train", *common, "--stage", "ego-mlp", "--out", runs["ego-mlp"], "--max-steps", 8) == 0
     ckpt = runs["planning"] / "checkpoints" / "last.pt"
-    assert run_cli("eval", "--checkpoint", ckpt, "--cache", cache, "--split", "val", "--out", root / "eval",
-                   "--ego-mlp", runs["ego-mlp"] / "checkpoints" / "last.pt", "--no-progress") == 0
-    assert run_cli("predict", "--checkpoint", ckpt, "--cache", cache, "--scene", VAL_SCENE, "--out",
-                   root / "pred", "--video", "--no-progress") == 0
+    assert (
+        run_cli(
+            "eval",
+            "--checkpoint",
+            ckpt,
+            "--cache",
+            cache,
+            "--split",
+            "val",
+            "--out",
+            root / "eval",
+            "--ego-mlp",
+            runs["ego-mlp"] / "checkpoints" / "last.pt",
+            "--no-progress",
+        )
+        == 0
+    )
+    assert (
+        run_cli(
+            "predict",
+            "--checkpoint",
+            ckpt,
+            "--cache",
+            cache,
+            "--scene",
+            VAL_SCENE,
+            "--out",
+            root / "pred",
+            "--video",
+            "--no-progress",
+        )
+        == 0
+    )
     return root, runs, synth_cache
 
 
@@ -70,6 +135,7 @@ def test_each_stage_writes_its_run_folder(pipeline):
 
 def test_eval_report_counts_and_ranges(pipeline):
     root, _, _ = pipeline
+
     def refuse(name):
         raise ValueError(f"metrics.json holds {name}: not strict JSON")
 
@@ -129,8 +195,23 @@ def test_predict_from_dataroot_matches_the_cache_run(pipeline, tmp_path):
     root, runs, cache = pipeline
     ckpt = runs["planning"] / "checkpoints" / "last.pt"
     out = tmp_path / "pred_dataroot"
-    assert run_cli("predict", "--checkpoint", ckpt, "--dataroot", cache.synth.dataroot, "--version",
-                   cache.synth.version, "--scene", VAL_SCENE, "--out", out, "--no-progress") == 0
+    assert (
+        run_cli(
+            "predict",
+            "--checkpoint",
+            ckpt,
+            "--dataroot",
+            cache.synth.dataroot,
+            "--version",
+            cache.synth.version,
+            "--scene",
+            VAL_SCENE,
+            "--out",
+            out,
+            "--no-progress",
+        )
+        == 0
+    )
     a = json.loads((out / "predictions.json").read_text())
     b = json.loads((root / "pred" / "predictions.json").read_text())
     assert [f["sample_token"] for f in a["frames"]] == [f["sample_token"] for f in b["frames"]]
@@ -138,4 +219,3 @@ def test_predict_from_dataroot_matches_the_cache_run(pipeline, tmp_path):
         assert np.allclose(fa["gt_trajectory"], fb["gt_trajectory"], atol=1e-4)
         assert fa["command"] == fb["command"]
     assert len(list((out / "frames").glob("*.png"))) == len(a["frames"])
-

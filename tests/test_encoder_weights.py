@@ -36,7 +36,7 @@ def _trunk_equal(enc, state):
     names = [k for k in state if k.startswith(tuple(f"features.{s}." for s in range(6)))]
     assert names
     for k in names:
-        ours = ("stem." if int(k.split(".")[1]) <= 3 else "deep.") + k[len("features."):]
+        ours = ("stem." if int(k.split(".")[1]) <= 3 else "deep.") + k[len("features.") :]
         assert torch.equal(got[ours], state[k]), k
 
 
@@ -67,13 +67,17 @@ def test_local_weights_file(tmp_path, monkeypatch):
     _offline(monkeypatch)
     state = _random_b0_state(2)
     torch.save(state, tmp_path / "b0.pth")
-    cfg = load_config("tiny", ["model.encoder.pretrained=true", f"model.encoder.weights={tmp_path / 'b0.pth'}"])
+    cfg = load_config(
+        "tiny", ["model.encoder.pretrained=true", f"model.encoder.weights={tmp_path / 'b0.pth'}"]
+    )
     _trunk_equal(Encoder(cfg), state)
 
 
 def test_local_weights_file_errors(tmp_path):
     def enc(path):
-        return Encoder(load_config("tiny", ["model.encoder.pretrained=true", f"model.encoder.weights={path}"]))
+        return Encoder(
+            load_config("tiny", ["model.encoder.pretrained=true", f"model.encoder.weights={path}"])
+        )
 
     with pytest.raises(UserError, match="no file"):
         enc(tmp_path / "missing.pth")
@@ -92,19 +96,45 @@ def test_efficientnet_pytorch_names_are_translated():
     # efficientnet_pytorch's names for the first blocks of B0 (stage 1: no expand conv; stage 2: expand conv)
     net = torchvision.models.efficientnet_b0(weights=None)
     t = torch.zeros(1)
-    state = {"_conv_stem.weight": t, "_bn0.running_var": t, "_blocks.0._depthwise_conv.weight": t,
-             "_blocks.0._bn1.bias": t, "_blocks.0._se_reduce.weight": t, "_blocks.0._se_expand.bias": t,
-             "_blocks.0._project_conv.weight": t, "_blocks.0._bn2.weight": t, "_blocks.1._expand_conv.weight": t,
-             "_blocks.1._bn0.weight": t, "_blocks.1._depthwise_conv.weight": t, "_blocks.1._se_reduce.bias": t,
-             "_blocks.2._project_conv.weight": t, "_blocks.2._expand_conv.weight": t, "_conv_head.weight": t,
-             "_bn1.num_batches_tracked": t, "_fc.bias": t}
+    state = {
+        "_conv_stem.weight": t,
+        "_bn0.running_var": t,
+        "_blocks.0._depthwise_conv.weight": t,
+        "_blocks.0._bn1.bias": t,
+        "_blocks.0._se_reduce.weight": t,
+        "_blocks.0._se_expand.bias": t,
+        "_blocks.0._project_conv.weight": t,
+        "_blocks.0._bn2.weight": t,
+        "_blocks.1._expand_conv.weight": t,
+        "_blocks.1._bn0.weight": t,
+        "_blocks.1._depthwise_conv.weight": t,
+        "_blocks.1._se_reduce.bias": t,
+        "_blocks.2._project_conv.weight": t,
+        "_blocks.2._expand_conv.weight": t,
+        "_conv_head.weight": t,
+        "_bn1.num_batches_tracked": t,
+        "_fc.bias": t,
+    }
     out = set(efficientnet_pytorch_to_torchvision(state, net))
-    assert out == {"features.0.0.weight", "features.0.1.running_var", "features.1.0.block.0.0.weight",
-                   "features.1.0.block.0.1.bias", "features.1.0.block.1.fc1.weight", "features.1.0.block.1.fc2.bias",
-                   "features.1.0.block.2.0.weight", "features.1.0.block.2.1.weight", "features.2.0.block.0.0.weight",
-                   "features.2.0.block.0.1.weight", "features.2.0.block.1.0.weight", "features.2.0.block.2.fc1.bias",
-                   "features.2.1.block.3.0.weight", "features.2.1.block.0.0.weight", "features.8.0.weight",
-                   "features.8.1.num_batches_tracked", "classifier.1.bias"}
+    assert out == {
+        "features.0.0.weight",
+        "features.0.1.running_var",
+        "features.1.0.block.0.0.weight",
+        "features.1.0.block.0.1.bias",
+        "features.1.0.block.1.fc1.weight",
+        "features.1.0.block.1.fc2.bias",
+        "features.1.0.block.2.0.weight",
+        "features.1.0.block.2.1.weight",
+        "features.2.0.block.0.0.weight",
+        "features.2.0.block.0.1.weight",
+        "features.2.0.block.1.0.weight",
+        "features.2.0.block.2.fc1.bias",
+        "features.2.1.block.3.0.weight",
+        "features.2.1.block.0.0.weight",
+        "features.8.0.weight",
+        "features.8.1.num_batches_tracked",
+        "classifier.1.bias",
+    }
     assert out <= set(net.state_dict())
     with pytest.raises(UserError, match="unknown tensor"):
         efficientnet_pytorch_to_torchvision({"_blocks.0._weird.weight": t}, net)
@@ -114,11 +144,27 @@ def test_efficientnet_pytorch_names_are_translated():
 # B0 at 224: stem k3 s2 at 224 -> 1 -> (0, 1); stage 2 k3 s2 at 112 -> (0, 1); stage 3 k5 s2 at 56 -> 3 -> (1, 2);
 # stage 4 k3 s2 at 28 -> (0, 1); stage 6 k5 s2 at 14 -> 3 -> (1, 2). B4 at 380: stem (0, 1); stage 2 at 190
 # (0, 1); stage 3 k5 s2 at 95 -> 4 -> (2, 2), torchvision's own; stage 4 at 48 (0, 1); stage 6 k5 s2 at 24 (1, 2).
-@pytest.mark.parametrize("name,native,expected", [
-    ("efficientnet_b0", 224, {"0.0": (0, 1), "2.0.block.1.0": (0, 1), "3.0.block.1.0": (1, 2),
-                              "4.0.block.1.0": (0, 1), "6.0.block.1.0": (1, 2)}),
-    ("efficientnet_b4", 380, {"0.0": (0, 1), "2.0.block.1.0": (0, 1), "4.0.block.1.0": (0, 1),
-                              "6.0.block.1.0": (1, 2)})])
+@pytest.mark.parametrize(
+    "name,native,expected",
+    [
+        (
+            "efficientnet_b0",
+            224,
+            {
+                "0.0": (0, 1),
+                "2.0.block.1.0": (0, 1),
+                "3.0.block.1.0": (1, 2),
+                "4.0.block.1.0": (0, 1),
+                "6.0.block.1.0": (1, 2),
+            },
+        ),
+        (
+            "efficientnet_b4",
+            380,
+            {"0.0": (0, 1), "2.0.block.1.0": (0, 1), "4.0.block.1.0": (0, 1), "6.0.block.1.0": (1, 2)},
+        ),
+    ],
+)
 def test_tf_same_padding_of_the_native_resolution(name, native, expected):
     net = torchvision.models.get_model(name, weights=None)
     apply_tf_same_padding(net.features, native)
@@ -128,5 +174,9 @@ def test_tf_same_padding_of_the_native_resolution(name, native, expected):
         m = padded[n]
         assert m.static_pad == (before, after, before, after), n
         x = torch.randn(1, m.in_channels, 14, 18)
-        torch.testing.assert_close(m(x), F.conv2d(F.pad(x, (before, after, before, after)), m.weight, m.bias,
-                                                  m.stride, 0, m.dilation, m.groups))
+        torch.testing.assert_close(
+            m(x),
+            F.conv2d(
+                F.pad(x, (before, after, before, after)), m.weight, m.bias, m.stride, 0, m.dilation, m.groups
+            ),
+        )

@@ -91,7 +91,9 @@ def test_composed_egomotion_equals_pose_difference(poses):
 
 
 def test_invert_pose_torch_batch():
-    T = g.pose_vec_to_matrix(torch.tensor([[1.0, 2, 3, 0.1, 0.2, 0.3], [0, 0, 0, 0, 0, 1.0]], dtype=torch.float64))
+    T = g.pose_vec_to_matrix(
+        torch.tensor([[1.0, 2, 3, 0.1, 0.2, 0.3], [0, 0, 0, 0, 0, 1.0]], dtype=torch.float64)
+    )
     I = g.invert_pose(T) @ T
     np.testing.assert_allclose(I.numpy(), np.broadcast_to(np.eye(4), (2, 4, 4)), atol=1e-12)
 
@@ -158,8 +160,10 @@ def test_fit_width_resize_crop():
         g.resize_crop_params((100, 400), (64, 128))
 
 
-@pytest.mark.parametrize("y,cmd", [(2.0, g.LEFT), (5.0, g.LEFT), (1.99, g.FORWARD), (-1.99, g.FORWARD),
-                                   (-2.0, g.RIGHT), (-7.0, g.RIGHT)])
+@pytest.mark.parametrize(
+    "y,cmd",
+    [(2.0, g.LEFT), (5.0, g.LEFT), (1.99, g.FORWARD), (-1.99, g.FORWARD), (-2.0, g.RIGHT), (-7.0, g.RIGHT)],
+)
 def test_command_rule(y, cmd):
     assert g.command_from_trajectory(y) == cmd
 

@@ -55,45 +55,112 @@ def fake_class(qualified: str, base=dict, attrs=None):
 
 def _cfgnode_init(self, d=None):
     dict.__init__(self, d or {})
-    self.__dict__["__immutable__"] = False  # yacs keeps such flags in the instance dict: pickled as BUILD state
+    self.__dict__["__immutable__"] = (
+        False  # yacs keeps such flags in the instance dict: pickled as BUILD state
+    )
 
 
 # The reference's full config for nuscenes/Planning.yml (config.py defaults merged with the file), with the instance
 # heads on (our network has them whatever the preset).
 REFERENCE_PLANNING = {
-    "LOG_DIR": "tensorboard_logs", "TAG": "Planning", "GPUS": [0, 1, 2, 3], "PRECISION": 16, "BATCHSIZE": 2,
-    "EPOCHS": 20, "N_WORKERS": 8, "VIS_INTERVAL": 5000, "LOGGING_INTERVAL": 500,
+    "LOG_DIR": "tensorboard_logs",
+    "TAG": "Planning",
+    "GPUS": [0, 1, 2, 3],
+    "PRECISION": 16,
+    "BATCHSIZE": 2,
+    "EPOCHS": 20,
+    "N_WORKERS": 8,
+    "VIS_INTERVAL": 5000,
+    "LOGGING_INTERVAL": 500,
     "PRETRAINED": {"LOAD_WEIGHTS": True, "PATH": ""},
-    "DATASET": {"DATAROOT": "/data/Nuscenes", "VERSION": "trainval", "NAME": "nuscenes",
-                "MAP_FOLDER": "/data/Nuscenes", "IGNORE_INDEX": 255, "FILTER_INVISIBLE_VEHICLES": True,
-                "SAVE_DIR": "datas"},
-    "TIME_RECEPTIVE_FIELD": 3, "N_FUTURE_FRAMES": 6,
-    "IMAGE": {"FINAL_DIM": (224, 480), "RESIZE_SCALE": 0.3, "TOP_CROP": 46, "ORIGINAL_HEIGHT": 900,
-              "ORIGINAL_WIDTH": 1600,
-              "NAMES": ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK",
-                        "CAM_BACK_RIGHT"]},
-    "LIFT": {"X_BOUND": [-50.0, 50.0, 0.5], "Y_BOUND": [-50.0, 50.0, 0.5], "Z_BOUND": [-10.0, 10.0, 20.0],
-             "D_BOUND": [2.0, 50.0, 1.0], "GT_DEPTH": False, "DISCOUNT": 0.5},
+    "DATASET": {
+        "DATAROOT": "/data/Nuscenes",
+        "VERSION": "trainval",
+        "NAME": "nuscenes",
+        "MAP_FOLDER": "/data/Nuscenes",
+        "IGNORE_INDEX": 255,
+        "FILTER_INVISIBLE_VEHICLES": True,
+        "SAVE_DIR": "datas",
+    },
+    "TIME_RECEPTIVE_FIELD": 3,
+    "N_FUTURE_FRAMES": 6,
+    "IMAGE": {
+        "FINAL_DIM": (224, 480),
+        "RESIZE_SCALE": 0.3,
+        "TOP_CROP": 46,
+        "ORIGINAL_HEIGHT": 900,
+        "ORIGINAL_WIDTH": 1600,
+        "NAMES": [
+            "CAM_FRONT_LEFT",
+            "CAM_FRONT",
+            "CAM_FRONT_RIGHT",
+            "CAM_BACK_LEFT",
+            "CAM_BACK",
+            "CAM_BACK_RIGHT",
+        ],
+    },
+    "LIFT": {
+        "X_BOUND": [-50.0, 50.0, 0.5],
+        "Y_BOUND": [-50.0, 50.0, 0.5],
+        "Z_BOUND": [-10.0, 10.0, 20.0],
+        "D_BOUND": [2.0, 50.0, 1.0],
+        "GT_DEPTH": False,
+        "DISCOUNT": 0.5,
+    },
     "EGO": {"WIDTH": 1.85, "HEIGHT": 4.084},
     "MODEL": {
-        "ENCODER": {"DOWNSAMPLE": 8, "NAME": "efficientnet-b4", "OUT_CHANNELS": 64, "USE_DEPTH_DISTRIBUTION": True},
-        "TEMPORAL_MODEL": {"NAME": "temporal_block", "START_OUT_CHANNELS": 64, "EXTRA_IN_CHANNELS": 0,
-                           "INBETWEEN_LAYERS": 0, "PYRAMID_POOLING": True, "INPUT_EGOPOSE": True},
+        "ENCODER": {
+            "DOWNSAMPLE": 8,
+            "NAME": "efficientnet-b4",
+            "OUT_CHANNELS": 64,
+            "USE_DEPTH_DISTRIBUTION": True,
+        },
+        "TEMPORAL_MODEL": {
+            "NAME": "temporal_block",
+            "START_OUT_CHANNELS": 64,
+            "EXTRA_IN_CHANNELS": 0,
+            "INBETWEEN_LAYERS": 0,
+            "PYRAMID_POOLING": True,
+            "INPUT_EGOPOSE": True,
+        },
         "DISTRIBUTION": {"LATENT_DIM": 32, "MIN_LOG_SIGMA": -5.0, "MAX_LOG_SIGMA": 5.0},
         "FUTURE_PRED": {"N_GRU_BLOCKS": 2, "N_RES_LAYERS": 1, "MIXTURE": True},
-        "DECODER": {}, "BN_MOMENTUM": 0.05},
+        "DECODER": {},
+        "BN_MOMENTUM": 0.05,
+    },
     "SEMANTIC_SEG": {
         "VEHICLE": {"WEIGHTS": [1.0, 2.0], "USE_TOP_K": True, "TOP_K_RATIO": 0.25},
         "PEDESTRIAN": {"ENABLED": True, "WEIGHTS": [1.0, 10.0], "USE_TOP_K": True, "TOP_K_RATIO": 0.25},
-        "HDMAP": {"ENABLED": True, "ELEMENTS": ["lane_divider", "drivable_area"], "WEIGHTS": [[1.0, 5.0], [1.0, 1.0]],
-                  "TRAIN_WEIGHT": [1, 1], "USE_TOP_K": [True, False], "TOP_K_RATIO": [0.25, 0.25]}},
-    "INSTANCE_SEG": {"ENABLED": True}, "INSTANCE_FLOW": {"ENABLED": True},
+        "HDMAP": {
+            "ENABLED": True,
+            "ELEMENTS": ["lane_divider", "drivable_area"],
+            "WEIGHTS": [[1.0, 5.0], [1.0, 1.0]],
+            "TRAIN_WEIGHT": [1, 1],
+            "USE_TOP_K": [True, False],
+            "TOP_K_RATIO": [0.25, 0.25],
+        },
+    },
+    "INSTANCE_SEG": {"ENABLED": True},
+    "INSTANCE_FLOW": {"ENABLED": True},
     "PROBABILISTIC": {"ENABLED": True, "METHOD": "GAUSSIAN"},
-    "PLANNING": {"ENABLED": True, "GRU_STATE_SIZE": 256, "SAMPLE_NUM": 1800, "COMMAND": ["LEFT", "FORWARD", "RIGHT"]},
+    "PLANNING": {
+        "ENABLED": True,
+        "GRU_STATE_SIZE": 256,
+        "SAMPLE_NUM": 1800,
+        "COMMAND": ["LEFT", "FORWARD", "RIGHT"],
+    },
     "FUTURE_DISCOUNT": 0.95,
-    "OPTIMIZER": {"LR": 2e-4, "WEIGHT_DECAY": 1e-7}, "GRAD_NORM_CLIP": 5,
-    "COST_FUNCTION": {"SAFETY": 1.0, "LAMBDA": 1.0, "HEADWAY": 1.0, "LRDIVIDER": 10.0, "COMFORT": 0.1,
-                      "PROGRESS": 0.5, "VOLUME": 100.0},
+    "OPTIMIZER": {"LR": 2e-4, "WEIGHT_DECAY": 1e-7},
+    "GRAD_NORM_CLIP": 5,
+    "COST_FUNCTION": {
+        "SAFETY": 1.0,
+        "LAMBDA": 1.0,
+        "HEADWAY": 1.0,
+        "LRDIVIDER": 10.0,
+        "COMFORT": 0.1,
+        "PROGRESS": 0.5,
+        "VOLUME": 100.0,
+    },
 }
 
 
@@ -120,11 +187,14 @@ def _preset():
 
 # ---------------------------------------------------------------------------------------------- reading
 
+
 def test_lightning_file_with_attributedict_and_callback_class_keys(tmp_path):
     state = {"encoder.w": torch.randn(3, 2), "decoder.b": torch.arange(4)}
     hp = {"LIFT": {"X_BOUND": [-50.0, 50.0, 0.5]}, "IMAGE": {"FINAL_DIM": (224, 480)}}
-    with fake_class("pytorch_lightning.utilities.parsing.AttributeDict") as attr_dict, \
-            fake_class("pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint", object) as mc:
+    with (
+        fake_class("pytorch_lightning.utilities.parsing.AttributeDict") as attr_dict,
+        fake_class("pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint", object) as mc,
+    ):
         write_reference_checkpoint(tmp_path / "a.ckpt", state, hp, attr_dict, mc)
     # torch's own weights-only loader refuses it (the class key), which is why the importer has its own unpickler
     with pytest.raises(Exception, match="ModelCheckpoint|AttributeDict"):
@@ -147,8 +217,11 @@ def test_cfgnode_hyper_parameters_are_read_as_dicts(tmp_path, qualified):
 
 
 def test_legacy_torch_format_is_read(tmp_path):
-    torch.save({"state_dict": {"model.w": torch.ones(2)}, "hyper_parameters": {"A": 1}}, tmp_path / "l.ckpt",
-               _use_new_zipfile_serialization=False)
+    torch.save(
+        {"state_dict": {"model.w": torch.ones(2)}, "hyper_parameters": {"A": 1}},
+        tmp_path / "l.ckpt",
+        _use_new_zipfile_serialization=False,
+    )
     assert read_reference_checkpoint(tmp_path / "l.ckpt")["hyper_parameters"] == {"A": 1}
 
 
@@ -218,6 +291,7 @@ def test_not_a_checkpoint(tmp_path, capsys, kind):
 
 # ---------------------------------------------------------------------------------------------- config
 
+
 def test_planning_config_translates_to_ours():
     cfg, stage, ignored = translate_config(REFERENCE_PLANNING, _preset())
     assert stage == "planning"
@@ -232,12 +306,26 @@ def test_planning_config_translates_to_ours():
     assert cfg.planning.n_samples == 1800 and cfg.planning.gru_hidden == 256
     assert cfg.ego.length == 4.084 and cfg.ego.width == 1.85
     c = cfg.planning.cell_cost
-    assert (c.safety, c.safety_lambda, c.headway, c.lane, c.comfort, c.progress, c.learned) == \
-        (1.0, 1.0, 1.0, 10.0, 0.1, 0.5, 100.0)
+    assert (c.safety, c.safety_lambda, c.headway, c.lane, c.comfort, c.progress, c.learned) == (
+        1.0,
+        1.0,
+        1.0,
+        10.0,
+        0.1,
+        0.5,
+        100.0,
+    )
     assert cfg.model.bn_momentum == 0.05
     assert cfg.model.prediction.spatial_gru_blocks == 2 and cfg.model.prediction.res_layers == 1
-    assert cfg.model.decoder.heads == ["segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset",
-                                       "instance_flow", "costvolume"]
+    assert cfg.model.decoder.heads == [
+        "segmentation",
+        "pedestrian",
+        "hdmap",
+        "instance_center",
+        "instance_offset",
+        "instance_flow",
+        "costvolume",
+    ]
     assert cfg.data.hdmap_layers == ["lane_divider", "drivable_area"] and cfg.optim.precision == "16"
     assert cfg.depth.enabled is False  # LIFT.GT_DEPTH false: no depth supervision
     assert cfg.model.encoder.pretrained is False  # the checkpoint brings the weights: no ImageNet download
@@ -249,8 +337,12 @@ def test_released_planning_config_builds_no_instance_heads():
     hp = _with(REFERENCE_PLANNING, INSTANCE_SEG__ENABLED=False, INSTANCE_FLOW__ENABLED=False)
     cfg, _, _ = translate_config(hp, _preset())
     assert cfg.model.decoder.heads == ["segmentation", "pedestrian", "hdmap", "costvolume"]
-    hp = _with(REFERENCE_PLANNING, PLANNING__ENABLED=False, SEMANTIC_SEG__PEDESTRIAN__ENABLED=False,
-               SEMANTIC_SEG__HDMAP__ENABLED=False)
+    hp = _with(
+        REFERENCE_PLANNING,
+        PLANNING__ENABLED=False,
+        SEMANTIC_SEG__PEDESTRIAN__ENABLED=False,
+        SEMANTIC_SEG__HDMAP__ENABLED=False,
+    )
     cfg, _, _ = translate_config(hp, _preset())
     assert cfg.model.decoder.heads == ["segmentation", "instance_center", "instance_offset", "instance_flow"]
     assert cfg.semantic.use_pedestrian is False
@@ -264,30 +356,43 @@ def test_stages_from_the_reference_switches():
     assert stage == "prediction" and cfg.time.n_future == 4
 
 
-CARLA = _with(REFERENCE_PLANNING, DATASET__NAME="carla", IMAGE__FINAL_DIM="(256, 256)", IMAGE__ORIGINAL_HEIGHT=300,
-              IMAGE__ORIGINAL_WIDTH=400, LIFT__X_BOUND=[-20.0, 20.0, 0.2], LIFT__Y_BOUND=[-20.0, 20.0, 0.2])
+CARLA = _with(
+    REFERENCE_PLANNING,
+    DATASET__NAME="carla",
+    IMAGE__FINAL_DIM="(256, 256)",
+    IMAGE__ORIGINAL_HEIGHT=300,
+    IMAGE__ORIGINAL_WIDTH=400,
+    LIFT__X_BOUND=[-20.0, 20.0, 0.2],
+    LIFT__Y_BOUND=[-20.0, 20.0, 0.2],
+)
 # FIERY's config: what it shares with ST-P3 and none of ST-P3's own sections
 FIERY = {k: copy.deepcopy(v) for k, v in REFERENCE_PLANNING.items() if k not in ("PLANNING", "COST_FUNCTION")}
 FIERY["LIFT"].pop("DISCOUNT")
 FIERY["SEMANTIC_SEG"] = {"WEIGHTS": [1.0, 2.0], "USE_TOP_K": True, "TOP_K_RATIO": 0.25}
 
 
-@pytest.mark.parametrize("hp, key", [
-    (CARLA, "DATASET.NAME"),
-    (_with(CARLA, DATASET__NAME="nuscenes"), "IMAGE.ORIGINAL_HEIGHT"),
-    (FIERY, "PLANNING"),
-    (_with(REFERENCE_PLANNING, IMAGE__NAMES=["CAM_FRONT", "CAM_FRONT_LEFT"]), "IMAGE.NAMES"),
-    (_with(REFERENCE_PLANNING, IMAGE__NAMES=["CAM_LEFT", "CAM_FRONT"]), "IMAGE.NAMES"),
-    (_with(REFERENCE_PLANNING, MODEL__ENCODER__NAME="efficientnet-b7"), "MODEL.ENCODER.NAME"),
-    (_with(REFERENCE_PLANNING, PROBABILISTIC__METHOD="MIXGAUSSIAN"), "PROBABILISTIC.METHOD"),
-    (_with(REFERENCE_PLANNING, MODEL__TEMPORAL_MODEL__NAME="identity"), "MODEL.TEMPORAL_MODEL.NAME"),
-    (_with(REFERENCE_PLANNING, MODEL__TEMPORAL_MODEL__INBETWEEN_LAYERS=2), "MODEL.TEMPORAL_MODEL.INBETWEEN_LAYERS"),
-    (_with(REFERENCE_PLANNING, PROBABILISTIC__ENABLED=False), "PROBABILISTIC.ENABLED"),
-    (_with(REFERENCE_PLANNING, PLANNING__COMMAND=["LEFT", "RIGHT"]), "PLANNING.COMMAND"),
-    (_with(REFERENCE_PLANNING, LIFT__D_BOUND=None), "LIFT.D_BOUND"),
-    (_with(REFERENCE_PLANNING, LIFT__X_BOUND=[-50.0, 50.0]), "LIFT.X_BOUND"),
-    (_with(REFERENCE_PLANNING, MODEL__NEW_THING={"SIZE": 3}), "MODEL.NEW_THING.SIZE"),
-])
+@pytest.mark.parametrize(
+    "hp, key",
+    [
+        (CARLA, "DATASET.NAME"),
+        (_with(CARLA, DATASET__NAME="nuscenes"), "IMAGE.ORIGINAL_HEIGHT"),
+        (FIERY, "PLANNING"),
+        (_with(REFERENCE_PLANNING, IMAGE__NAMES=["CAM_FRONT", "CAM_FRONT_LEFT"]), "IMAGE.NAMES"),
+        (_with(REFERENCE_PLANNING, IMAGE__NAMES=["CAM_LEFT", "CAM_FRONT"]), "IMAGE.NAMES"),
+        (_with(REFERENCE_PLANNING, MODEL__ENCODER__NAME="efficientnet-b7"), "MODEL.ENCODER.NAME"),
+        (_with(REFERENCE_PLANNING, PROBABILISTIC__METHOD="MIXGAUSSIAN"), "PROBABILISTIC.METHOD"),
+        (_with(REFERENCE_PLANNING, MODEL__TEMPORAL_MODEL__NAME="identity"), "MODEL.TEMPORAL_MODEL.NAME"),
+        (
+            _with(REFERENCE_PLANNING, MODEL__TEMPORAL_MODEL__INBETWEEN_LAYERS=2),
+            "MODEL.TEMPORAL_MODEL.INBETWEEN_LAYERS",
+        ),
+        (_with(REFERENCE_PLANNING, PROBABILISTIC__ENABLED=False), "PROBABILISTIC.ENABLED"),
+        (_with(REFERENCE_PLANNING, PLANNING__COMMAND=["LEFT", "RIGHT"]), "PLANNING.COMMAND"),
+        (_with(REFERENCE_PLANNING, LIFT__D_BOUND=None), "LIFT.D_BOUND"),
+        (_with(REFERENCE_PLANNING, LIFT__X_BOUND=[-50.0, 50.0]), "LIFT.X_BOUND"),
+        (_with(REFERENCE_PLANNING, MODEL__NEW_THING={"SIZE": 3}), "MODEL.NEW_THING.SIZE"),
+    ],
+)
 def test_untranslatable_configs_name_the_key(hp, key):
     with pytest.raises(OfficialCheckpointError) as e:
         translate_config(hp, _preset())
@@ -299,10 +404,16 @@ def test_other_architectures_exit_cleanly(tmp_path, capsys, name, hp):
     src, out = tmp_path / f"{name}.ckpt", tmp_path / "o.pt"
     with fake_class("pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint", object) as mc:
         # tensor names of FIERY's network (fiery/models/fiery.py: encoder, temporal_model, future_prediction...)
-        write_reference_checkpoint(src, {"encoder.backbone._conv_stem.weight": torch.randn(8, 3, 3, 3),
-                                         "temporal_model.model.0.conv.weight": torch.randn(4, 4, 1, 1, 1),
-                                         "future_prediction.spatial_grus.0.conv_update.weight": torch.randn(2, 2)},
-                                   hp, callback_class=mc)
+        write_reference_checkpoint(
+            src,
+            {
+                "encoder.backbone._conv_stem.weight": torch.randn(8, 3, 3, 3),
+                "temporal_model.model.0.conv.weight": torch.randn(4, 4, 1, 1, 1),
+                "future_prediction.spatial_grus.0.conv_update.weight": torch.randn(2, 2),
+            },
+            hp,
+            callback_class=mc,
+        )
     assert run_cli("import-checkpoint", "--official", src, "--out", out) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and ("DATASET.NAME" in err[0] if name == "carla" else "not an ST-P3" in err[0])
@@ -313,11 +424,19 @@ def test_other_architectures_exit_cleanly(tmp_path, capsys, name, hp):
 
 # paper-reference at the synthetic cache's sizes (the tiny preset's grid, images and depth bins); only keys the
 # reference config carries, so the import rebuilds this config from the reference file alone
-SMALL = ["bev.x_bound=[-32.0,32.0,1.0]", "bev.y_bound=[-32.0,32.0,1.0]", "image.final_dim=[64,128]",
-         "image.resize_scale=0.0", "image.top_crop=-1", "lift.d_bound=[2.0,34.0,2.0]",
-         "model.encoder.name=efficientnet_b0", "model.encoder.pretrained=false",
-         # the reference refiner's hidden state: 8 channels x (1 x 2) cells of the 8x16 front features
-         "planning.gru_hidden=16", "planning.n_samples=60"]
+SMALL = [
+    "bev.x_bound=[-32.0,32.0,1.0]",
+    "bev.y_bound=[-32.0,32.0,1.0]",
+    "image.final_dim=[64,128]",
+    "image.resize_scale=0.0",
+    "image.top_crop=-1",
+    "lift.d_bound=[2.0,34.0,2.0]",
+    "model.encoder.name=efficientnet_b0",
+    "model.encoder.pretrained=false",
+    # the reference refiner's hidden state: 8 channels x (1 x 2) cells of the 8x16 front features
+    "planning.gru_hidden=16",
+    "planning.n_samples=60",
+]
 
 
 @pytest.fixture(scope="module")
@@ -329,7 +448,9 @@ def reference_file(tmp_path_factory):
 
     if "paper-reference" not in preset_names():
         pytest.skip("no paper-reference preset yet (the NET helper's network options)")
-    mapping = pytest.importorskip("stp3.compat.mapping", reason="stp3.compat.mapping (tensor table) not there yet")
+    mapping = pytest.importorskip(
+        "stp3.compat.mapping", reason="stp3.compat.mapping (tensor table) not there yet"
+    )
     from stp3.compat.official import config_to_reference
 
     cfg = load_config("paper-reference", SMALL)
@@ -347,8 +468,10 @@ def reference_file(tmp_path_factory):
     for name in ("segmentation_weight", "pedestrian_weight", "hdmap_weight", "planning_weight"):
         ref_state[name] = torch.tensor(0.25)  # the reference trainer's loss weights live in its network too
     path = tmp_path_factory.mktemp("reference") / "stp3_plan.ckpt"
-    with fake_class("pytorch_lightning.utilities.parsing.AttributeDict") as attr_dict, \
-            fake_class("pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint", object) as mc:
+    with (
+        fake_class("pytorch_lightning.utilities.parsing.AttributeDict") as attr_dict,
+        fake_class("pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint", object) as mc,
+    ):
         write_reference_checkpoint(path, ref_state, config_to_reference(cfg, "planning"), attr_dict, mc)
     return path, model, cfg, ref_state
 
@@ -361,8 +484,13 @@ def _import(reference_file, tmp_path):
     src = reference_file[0]
     out = tmp_path / "imported.pt"
     base = tmp_path / "base.yaml"
-    save_config(load_config("paper-reference", ["data.num_workers=0", "data.persistent_workers=false",
-                                                "data.pin_memory=false"]), base)
+    save_config(
+        load_config(
+            "paper-reference",
+            ["data.num_workers=0", "data.persistent_workers=false", "data.pin_memory=false"],
+        ),
+        base,
+    )
     assert run_cli("import-checkpoint", "--official", src, "--out", out, "--config", base) == 0
     return out
 
@@ -388,12 +516,40 @@ def test_import_restores_our_network_and_config(reference_file, tmp_path):
 def test_imported_checkpoint_runs_eval_and_predict(reference_file, synth_cache, tmp_path):
     out = _import(reference_file, tmp_path)
     cache = synth_cache.cache_dir
-    assert run_cli("eval", "--checkpoint", out, "--cache", cache, "--split", "val", "--out", tmp_path / "eval",
-                   "--no-progress", "--protocol", "all") == 0
+    assert (
+        run_cli(
+            "eval",
+            "--checkpoint",
+            out,
+            "--cache",
+            cache,
+            "--split",
+            "val",
+            "--out",
+            tmp_path / "eval",
+            "--no-progress",
+            "--protocol",
+            "all",
+        )
+        == 0
+    )
     report = (tmp_path / "eval" / "metrics.json").read_text()
     assert '"stp3"' in report and '"uniad"' in report
-    assert run_cli("predict", "--checkpoint", out, "--cache", cache, "--scene", "scene-0103", "--out",
-                   tmp_path / "pred", "--no-progress") == 0
+    assert (
+        run_cli(
+            "predict",
+            "--checkpoint",
+            out,
+            "--cache",
+            cache,
+            "--scene",
+            "scene-0103",
+            "--out",
+            tmp_path / "pred",
+            "--no-progress",
+        )
+        == 0
+    )
     assert (tmp_path / "pred" / "predictions.json").is_file()
 
 

@@ -16,8 +16,14 @@ GRID = BEVGrid((-4.0, 4.0, 1.0), (-4.0, 4.0, 1.0), (-10.0, 10.0, 20.0))  # 8 x 8
 
 
 def cells(centre, width, length, yaw, convention):
-    out = rasterize_boxes(GRID, np.array([centre], float), np.array([[width, length]], float), np.array([yaw]),
-                          np.array([1]), convention=convention)
+    out = rasterize_boxes(
+        GRID,
+        np.array([centre], float),
+        np.array([[width, length]], float),
+        np.array([yaw]),
+        np.array([1]),
+        convention=convention,
+    )
     return {tuple(c) for c in np.argwhere(out == 1).tolist()}
 
 
@@ -47,7 +53,9 @@ CASES = [
 
 
 @pytest.mark.parametrize("centre,width,length,yaw,want_centre,want_reference", CASES)
-def test_boxes_near_cell_edges_under_both_conventions(centre, width, length, yaw, want_centre, want_reference):
+def test_boxes_near_cell_edges_under_both_conventions(
+    centre, width, length, yaw, want_centre, want_reference
+):
     assert cells(centre, width, length, yaw, "centre") == want_centre
     assert cells(centre, width, length, yaw, "reference") == want_reference
 
@@ -57,8 +65,16 @@ def test_reference_convention_frames_and_overwrite_order():
     out = np.zeros((2, 8, 8), np.int64)
     centre = np.array([[0.0, 0.0], [0.5, 0.5], [0.0, 0.0]])
     size = np.array([[1.2, 2.2], [0.9, 1.9], [0.9, 1.9]])
-    rasterize_boxes(GRID, centre, size, np.zeros(3), np.array([1, 2, 3]), out=out, frame=np.array([0, 0, 1]),
-                    convention="reference")
+    rasterize_boxes(
+        GRID,
+        centre,
+        size,
+        np.zeros(3),
+        np.array([1, 2, 3]),
+        out=out,
+        frame=np.array([0, 0, 1]),
+        convention="reference",
+    )
     expect0 = np.zeros((8, 8), np.int64)
     expect0[3:6, 3:6] = 1
     expect0[4:6, 4:6] = 2
@@ -100,7 +116,7 @@ def test_reference_map_layers_are_one_get_map_mask_at_grid_resolution():
     pose[:3, 3] = [10.0, 20.0, 0.0]
     m = RecordingMap()
     out = map_layers(m, pose, grid, ["drivable_area", "lane_divider"], convention="reference")
-    (box, angle, layers, canvas), = m.calls
+    ((box, angle, layers, canvas),) = m.calls
     centre = pose @ np.array([0.0, 2.0, 0.0, 1.0])  # the grid centre in the world
     np.testing.assert_allclose(box, (centre[0], centre[1], 8.0, 8.0))
     assert angle == pytest.approx(30.0) and layers == ["drivable_area", "lane_divider"] and canvas == (8, 8)
@@ -143,8 +159,17 @@ def reference_cache(synth_world, tmp_path_factory):
 
     cfg = load_config("tiny", ["data.label_convention=reference"])
     out = tmp_path_factory.mktemp("cache_reference")
-    run_preprocess(cfg, PreprocessOptions(dataroot=str(synth_world.dataroot), version=synth_world.version,
-                                          out=str(out), splits=("val",), cache_images=False, progress=False))
+    run_preprocess(
+        cfg,
+        PreprocessOptions(
+            dataroot=str(synth_world.dataroot),
+            version=synth_world.version,
+            out=str(out),
+            splits=("val",),
+            cache_images=False,
+            progress=False,
+        ),
+    )
     return out, cfg
 
 
@@ -185,7 +210,9 @@ def test_reference_cache_labels_follow_the_reference_rasterization(reference_cac
     b = r.boxes(p)
     veh = b["category"] == VEHICLE
     expect = np.zeros(grid.size, np.float64)
-    for c, s, y in zip(b["center"][veh].astype(float), b["size"][veh].astype(float), b["yaw"][veh].astype(float)):
+    for c, s, y in zip(
+        b["center"][veh].astype(float), b["size"][veh].astype(float), b["yaw"][veh].astype(float)
+    ):
         hl, hw = s[1] / 2, s[0] / 2
         loc = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
         rot = np.array([[np.cos(y), -np.sin(y)], [np.sin(y), np.cos(y)]])

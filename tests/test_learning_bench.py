@@ -84,7 +84,10 @@ def test_learning_benchmark_outputs(tmp_path):
     assert f["vehicle_iou"] == rep["perception"]["vehicle"]
     assert f["drivable_iou"] == rep["perception"]["drivable_area"]
     assert f["future_iou"] == rep["prediction"]["iou"] and f["future_pq"] == rep["prediction"]["pq"]
-    assert b["static_iou"] == rep["prediction"]["static_iou"] and b["static_pq"] == rep["prediction"]["static_pq"]
+    assert (
+        b["static_iou"] == rep["prediction"]["static_iou"]
+        and b["static_pq"] == rep["prediction"]["static_pq"]
+    )
     assert f["l2_3s"] == st["stp3"]["l2_3s"] and f["collision_3s"] == st["stp3"]["collision_box_3s"]
     assert b["constant_velocity_l2_3s"] == st["constant_velocity"]["l2_3s"]
     assert b["constant_velocity_collision_3s"] == st["constant_velocity"]["collision_box_3s"]
@@ -92,13 +95,24 @@ def test_learning_benchmark_outputs(tmp_path):
     assert "planning_breakdown" in rep and data["breakdown"] == rep["planning_breakdown"]
 
     # one target per issue-10 target, pass / fail by the issue's rule on the numbers above
-    refs = {"vehicle IoU": None, "drivable": None,
-            "future vehicle IoU": b["static_iou"], "future vehicle PQ": b["static_pq"],
-            "collision 3 s (stp3, box) < constant velocity": b["constant_velocity_collision_3s"],
-            "collision 3 s (stp3, box) < ego-MLP": b["ego_mlp_collision_3s"],
-            "L2": None if b["constant_velocity_l2_3s"] is None else 1.5 * b["constant_velocity_l2_3s"]}
-    vals = [f["vehicle_iou"], f["drivable_iou"], f["future_iou"], f["future_pq"], f["collision_3s"],
-            f["collision_3s"], f["l2_3s"]]
+    refs = {
+        "vehicle IoU": None,
+        "drivable": None,
+        "future vehicle IoU": b["static_iou"],
+        "future vehicle PQ": b["static_pq"],
+        "collision 3 s (stp3, box) < constant velocity": b["constant_velocity_collision_3s"],
+        "collision 3 s (stp3, box) < ego-MLP": b["ego_mlp_collision_3s"],
+        "L2": None if b["constant_velocity_l2_3s"] is None else 1.5 * b["constant_velocity_l2_3s"],
+    }
+    vals = [
+        f["vehicle_iou"],
+        f["drivable_iou"],
+        f["future_iou"],
+        f["future_pq"],
+        f["collision_3s"],
+        f["collision_3s"],
+        f["l2_3s"],
+    ]
     tg = data["targets"]
     assert len(tg) == 7
     for t, (prefix, ref), v in zip(tg, refs.items(), vals):
@@ -133,8 +147,14 @@ def test_learning_benchmark_outputs(tmp_path):
     assert res2["curves"] == res["curves"]
     # ... and one with other settings is refused before any work
     with pytest.raises(UserError, match="other settings"):
-        bench.run(out, minutes=0.3, world="demo", overrides=["planning.n_samples=60"], eval_every=0,
-                  world_overrides=WORLD)
+        bench.run(
+            out,
+            minutes=0.3,
+            world="demo",
+            overrides=["planning.n_samples=60"],
+            eval_every=0,
+            world_overrides=WORLD,
+        )
 
 
 def test_learning_benchmark_bad_arguments(tmp_path, capsys):
@@ -150,10 +170,21 @@ def test_learning_benchmark_bad_arguments(tmp_path, capsys):
 def test_targets_rule_hand_cases():
     """Hand-made numbers: the boundary cases of each rule and undefined numbers."""
     bench = _bench()
-    final = {"vehicle_iou": 40.0, "drivable_iou": 84.9, "future_iou": 30.0, "future_pq": 20.0, "l2_3s": 1.5,
-             "collision_3s": 0.0}
-    base = {"static_iou": 30.0, "static_pq": 19.0, "constant_velocity_l2_3s": 1.0,
-            "constant_velocity_collision_3s": 0.0, "ego_mlp_collision_3s": 2.0}
+    final = {
+        "vehicle_iou": 40.0,
+        "drivable_iou": 84.9,
+        "future_iou": 30.0,
+        "future_pq": 20.0,
+        "l2_3s": 1.5,
+        "collision_3s": 0.0,
+    }
+    base = {
+        "static_iou": 30.0,
+        "static_pq": 19.0,
+        "constant_velocity_l2_3s": 1.0,
+        "constant_velocity_collision_3s": 0.0,
+        "ego_mlp_collision_3s": 2.0,
+    }
     got = [t["passed"] for t in bench.targets(final, base)]
     # 40 >= 40; 84.9 < 85; 30 not > 30; 20 > 19; 0 not < 0; 0 < 2; 1.5 <= 1.5 x 1.0
     assert got == [True, False, False, True, False, True, True]

@@ -58,14 +58,27 @@ def test_bev_pool_equals_naive_loop_forward_and_backward():
 
 def test_cumsum_baseline_equals_naive_loop():
     f, dp, cell, valid, size = _random_case(1)
-    torch.testing.assert_close(bev_pool_cumsum_baseline(f, dp, cell, valid, size),
-                               bev_pool_naive(f, dp, cell, valid, size), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(
+        bev_pool_cumsum_baseline(f, dp, cell, valid, size),
+        bev_pool_naive(f, dp, cell, valid, size),
+        rtol=1e-10,
+        atol=1e-10,
+    )
 
 
 def test_point_cells_floor_indexing():
     cfg = load_config("tiny")  # x, y in [-32, 32) at 1 m, z in [-10, 10)
-    pts = torch.tensor([[-32.01, 0.2, 0.0], [-31.99, 0.2, 0.0], [31.99, -32.0, 0.0], [32.0, 0.0, 0.0],
-                        [0.5, 0.5, 10.5], [0.5, -0.5, -9.9]], dtype=torch.float64).view(1, 1, 1, 1, 1, 6, 3)
+    pts = torch.tensor(
+        [
+            [-32.01, 0.2, 0.0],
+            [-31.99, 0.2, 0.0],
+            [31.99, -32.0, 0.0],
+            [32.0, 0.0, 0.0],
+            [0.5, 0.5, 10.5],
+            [0.5, -0.5, -9.9],
+        ],
+        dtype=torch.float64,
+    ).view(1, 1, 1, 1, 1, 6, 3)
     cell, valid = point_cells(pts, cfg)
     assert valid.flatten().tolist() == [False, True, True, False, False, True]
     X, Y = cfg.bev_size
@@ -77,8 +90,11 @@ def _one_camera_batch(cfg, K, cam_to_ego, n_frames=1, egomotions=None):
     R = n_frames
     intr = torch.as_tensor(K, dtype=torch.float64).expand(1, R, 1, 3, 3)
     ext = torch.as_tensor(np.stack(cam_to_ego), dtype=torch.float64).view(1, R, 1, 4, 4)
-    ego = torch.eye(4, dtype=torch.float64).expand(1, R, 4, 4) if egomotions is None else \
-        torch.as_tensor(np.stack(egomotions), dtype=torch.float64)[None]
+    ego = (
+        torch.eye(4, dtype=torch.float64).expand(1, R, 4, 4)
+        if egomotions is None
+        else torch.as_tensor(np.stack(egomotions), dtype=torch.float64)[None]
+    )
     return intr, ext, ego
 
 
@@ -95,7 +111,9 @@ def _splat_one(cfg, intr, ext, ego, h, w, k, fused=False):
     prob = torch.zeros(1, R, 1, D, He, We, dtype=torch.float64)
     prob[:, :, :, k] = 1.0
     if fused:
-        return lift_module.lift_splat(feat, prob, make_frustum(cfg, torch.float64), intr, ext, ego, cfg)[0, :, 0]
+        return lift_module.lift_splat(feat, prob, make_frustum(cfg, torch.float64), intr, ext, ego, cfg)[
+            0, :, 0
+        ]
     return bev_pool(feat, prob, cell, valid, cfg.bev_size)[0, :, 0]
 
 
@@ -121,8 +139,10 @@ def test_eaa_static_point_lands_in_same_present_cell_for_every_frame(fused):
     cfg = load_config("tiny")
     R = 3
     # ego poses (ego -> world) while driving forward and turning; the present is frame 2
-    poses = [pose_matrix(yaw_quaternion(y), [x, yy, 0.0]) for x, yy, y in
-             [(100.0, 50.0, 0.3), (103.0, 51.2, 0.45), (106.0, 53.0, 0.6)]]
+    poses = [
+        pose_matrix(yaw_quaternion(y), [x, yy, 0.0])
+        for x, yy, y in [(100.0, 50.0, 0.3), (103.0, 51.2, 0.45), (106.0, 53.0, 0.6)]
+    ]
     p_world = np.array([118.3, 58.6, 0.7, 1.0])
     d_k = 2 + 5.5 * 2  # bin 5 centre
     K = np.array([[40.0, 0.0, 83.5], [0.0, 40.0, 35.5], [0.0, 0.0, 1.0]])  # principal point = pixel (4, 10)
@@ -153,13 +173,15 @@ def test_bev_pool_backward_channel_chunks_equal_naive_loop():
     ix = torch.randint(-1, X + 1, (B, R, N, He, We, D), generator=g)
     iy = torch.randint(-1, Y + 1, (B, R, N, He, We, D), generator=g)
     valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y)
-    cell = ((torch.arange(R).view(1, R, 1, 1, 1, 1) * X + ix) * Y + iy)
+    cell = (torch.arange(R).view(1, R, 1, 1, 1, 1) * X + ix) * Y + iy
     f1, dp1 = f.clone().requires_grad_(), dp.clone().requires_grad_()
     f2, dp2 = f.clone().requires_grad_(), dp.clone().requires_grad_()
     out, ref = bev_pool(f1, dp1, cell, valid, (X, Y)), bev_pool_naive(f2, dp2, cell, valid, (X, Y))
     torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
     up = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])):
+    for a, b in zip(
+        torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])
+    ):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
@@ -170,13 +192,17 @@ def _surround_rig(cfg, R=2, seed=0):
     K = torch.tensor([[40.0, 0.0, 63.5], [0.0, 40.0, 35.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
     exts = []
     for yaw in [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]:
-        T = pose_matrix(yaw_quaternion(math.radians(yaw) + rng.normal(0, 0.05)),
-                        [rng.normal(1, 0.3), rng.normal(0, 0.3), rng.normal(1.6, 0.05)])
+        T = pose_matrix(
+            yaw_quaternion(math.radians(yaw) + rng.normal(0, 0.05)),
+            [rng.normal(1, 0.3), rng.normal(0, 0.3), rng.normal(1.6, 0.05)],
+        )
         T[:3, :3] = T[:3, :3] @ CAM_TO_EGO_ROT
         exts.append(T)
     ext = torch.tensor(np.stack(exts), dtype=torch.float64).expand(1, R, 6, 4, 4).clone()
-    ego = torch.tensor(np.stack([pose_matrix(yaw_quaternion(0.05 * (t + 1)), [2.0 + t, 0.3, 0.0])
-                                 for t in range(R)]), dtype=torch.float64)[None]
+    ego = torch.tensor(
+        np.stack([pose_matrix(yaw_quaternion(0.05 * (t + 1)), [2.0 + t, 0.3, 0.0]) for t in range(R)]),
+        dtype=torch.float64,
+    )[None]
     return K.expand(1, R, 6, 3, 3).clone(), ext, ego
 
 
@@ -218,7 +244,9 @@ def test_lift_splat_equals_pointwise_sum_forward_and_backward():
     ref = _index_add_reference(f2, dp2, cell, valid, cfg.bev_size)
     torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
     up = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])):
+    for a, b in zip(
+        torch.autograd.grad((out * up).sum(), [f1, dp1]), torch.autograd.grad((ref * up).sum(), [f2, dp2])
+    ):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
@@ -236,12 +264,17 @@ def test_ray_cells_match_the_points_cells_with_truncation():
 def test_cell_index_just_below_the_bounds(mode):
     # tiny grid: x, y in [-32, 32) at 1 m, z in [-10, 10) (one 20 m cell); X = Y = 64
     cfg = load_config("tiny", [f"lift.cell_index={mode}"])
-    pts = torch.tensor([[-32.4, 5.2, 0.0],    # 0.4 m below x_min: cell x -0.4 -> floor -1 (out), trunc 0 (in)
-                        [-33.2, 5.2, 0.0],    # 1.2 m below: out either way
-                        [3.5, -32.9, 0.0],    # 0.9 m below y_min: like the first
-                        [3.5, 5.2, -10.5],    # 0.5 m below z_min (1/40 of a z cell)
-                        [3.5, 5.2, 9.9],      # inside
-                        [31.99, 31.99, 0.0]], dtype=torch.float64).view(1, 1, 1, 1, 1, 6, 3)
+    pts = torch.tensor(
+        [
+            [-32.4, 5.2, 0.0],  # 0.4 m below x_min: cell x -0.4 -> floor -1 (out), trunc 0 (in)
+            [-33.2, 5.2, 0.0],  # 1.2 m below: out either way
+            [3.5, -32.9, 0.0],  # 0.9 m below y_min: like the first
+            [3.5, 5.2, -10.5],  # 0.5 m below z_min (1/40 of a z cell)
+            [3.5, 5.2, 9.9],  # inside
+            [31.99, 31.99, 0.0],
+        ],
+        dtype=torch.float64,
+    ).view(1, 1, 1, 1, 1, 6, 3)
     cell, valid = point_cells(pts, cfg)
     truncate = mode == "truncate"
     assert valid.flatten().tolist() == [truncate, False, truncate, truncate, True, True]
@@ -257,9 +290,15 @@ def test_reference_frustum_points():
     cfg = load_config("tiny", ["lift.frustum=reference"])
     f = make_frustum(cfg, torch.float64)
     assert f.shape == (8, 16, 16, 3)
-    torch.testing.assert_close(f[0, :, 0, 0], torch.arange(16, dtype=torch.float64) * 127 / 15)  # linspace(0, 127, 16)
+    torch.testing.assert_close(
+        f[0, :, 0, 0], torch.arange(16, dtype=torch.float64) * 127 / 15
+    )  # linspace(0, 127, 16)
     torch.testing.assert_close(f[:, 0, 0, 1], torch.arange(8, dtype=torch.float64) * 63 / 7)
     torch.testing.assert_close(f[0, 0, :, 2], 2.0 + 2.0 * torch.arange(16, dtype=torch.float64))  # bin starts
     ours = make_frustum(load_config("tiny"), torch.float64)
-    torch.testing.assert_close(ours[0, :, 0, 0], torch.arange(16, dtype=torch.float64) * 8 + 3.5)  # pixel centres
-    torch.testing.assert_close(ours[0, 0, :, 2], 3.0 + 2.0 * torch.arange(16, dtype=torch.float64))  # bin centres
+    torch.testing.assert_close(
+        ours[0, :, 0, 0], torch.arange(16, dtype=torch.float64) * 8 + 3.5
+    )  # pixel centres
+    torch.testing.assert_close(
+        ours[0, 0, :, 2], 3.0 + 2.0 * torch.arange(16, dtype=torch.float64)
+    )  # bin centres

@@ -31,8 +31,9 @@ def test_topk_cross_entropy_hand_computed():
     loss2 = topk_cross_entropy(logits2, target, torch.tensor([1.0, 2.0]), 0.5)
     assert math.isclose(loss2.item(), LN2, rel_tol=1e-6)
     # top 25 % of 4 pixels = the single worst one
-    assert math.isclose(topk_cross_entropy(logits, target, torch.tensor([1.0, 2.0]), 0.25).item(), 2 * LN2,
-                        rel_tol=1e-6)
+    assert math.isclose(
+        topk_cross_entropy(logits, target, torch.tensor([1.0, 2.0]), 0.25).item(), 2 * LN2, rel_tol=1e-6
+    )
 
 
 def test_topk_future_discount():
@@ -77,16 +78,25 @@ def test_depth_cross_entropy_ignores_pixels_without_depth():
 
 def _outputs_and_batch(cfg, S, B=1, X=8, Y=8):
     L = len(cfg.data.hdmap_layers)
-    outputs = {"segmentation": torch.zeros(B, S, 2, X, Y), "pedestrian": torch.zeros(B, S, 2, X, Y),
-               "hdmap": torch.zeros(B, 2 * L, X, Y), "instance_center": torch.full((B, S, 1, X, Y), 0.5),
-               "instance_offset": torch.zeros(B, S, 2, X, Y), "instance_flow": torch.zeros(B, S, 2, X, Y),
-               "depth": torch.zeros(B, 3, 1, 4, 2, 2)}
+    outputs = {
+        "segmentation": torch.zeros(B, S, 2, X, Y),
+        "pedestrian": torch.zeros(B, S, 2, X, Y),
+        "hdmap": torch.zeros(B, 2 * L, X, Y),
+        "instance_center": torch.full((B, S, 1, X, Y), 0.5),
+        "instance_offset": torch.zeros(B, S, 2, X, Y),
+        "instance_flow": torch.zeros(B, S, 2, X, Y),
+        "depth": torch.zeros(B, 3, 1, 4, 2, 2),
+    }
     Sb = S + 2  # the dataset window may be longer than the outputs: cut to S'
-    batch = {"segmentation": torch.zeros(B, Sb, X, Y, dtype=torch.long),
-             "pedestrian": torch.zeros(B, Sb, X, Y, dtype=torch.long),
-             "hdmap": torch.zeros(B, L, X, Y, dtype=torch.long), "centerness": torch.zeros(B, Sb, 1, X, Y),
-             "offset": torch.full((B, Sb, 2, X, Y), 255.0), "flow": torch.full((B, Sb, 2, X, Y), 255.0),
-             "depth": torch.full((B, 3, 1, 2, 2), 255, dtype=torch.long)}
+    batch = {
+        "segmentation": torch.zeros(B, Sb, X, Y, dtype=torch.long),
+        "pedestrian": torch.zeros(B, Sb, X, Y, dtype=torch.long),
+        "hdmap": torch.zeros(B, L, X, Y, dtype=torch.long),
+        "centerness": torch.zeros(B, Sb, 1, X, Y),
+        "offset": torch.full((B, Sb, 2, X, Y), 255.0),
+        "flow": torch.full((B, Sb, 2, X, Y), 255.0),
+        "depth": torch.full((B, 3, 1, 2, 2), 255, dtype=torch.long),
+    }
     batch["depth"][0, 0, 0, 0, 0] = 1
     return outputs, batch
 
@@ -97,8 +107,17 @@ def test_stp3_loss_terms_and_uncertainty_total():
     outputs, batch = _outputs_and_batch(cfg, S=3)
     batch["hdmap"][0, 1, :4] = 1  # half the drivable area: weights [1, 1], uniform logits -> ln2 anyway
     terms = loss(outputs, batch)
-    assert set(terms) == {"segmentation", "pedestrian", "hdmap_lane_divider", "hdmap_drivable_area",
-                          "instance_center", "instance_offset", "instance_flow", "depth", "total"}
+    assert set(terms) == {
+        "segmentation",
+        "pedestrian",
+        "hdmap_lane_divider",
+        "hdmap_drivable_area",
+        "instance_center",
+        "instance_offset",
+        "instance_flow",
+        "depth",
+        "total",
+    }
     for k in ("segmentation", "pedestrian", "hdmap_lane_divider", "hdmap_drivable_area"):
         assert math.isclose(terms[k].item(), LN2, rel_tol=1e-6), k
     assert math.isclose(terms["instance_center"].item(), 0.25, rel_tol=1e-6)
@@ -118,7 +137,9 @@ def test_stp3_loss_terms_and_uncertainty_total():
 
 
 def test_drivable_area_is_plain_ce_and_lanes_topk():
-    cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]", "semantic.hdmap_weights=[1,1]"])
+    cfg = load_config(
+        "tiny", ["data.hdmap_layers=[lane_divider,drivable_area]", "semantic.hdmap_weights=[1,1]"]
+    )
     loss = STP3Loss(cfg, "perception")
     outputs, batch = _outputs_and_batch(cfg, S=3)
     # one badly wrong pixel (loss ~ 10) among 64 correct-ish ones in both layers
@@ -135,8 +156,10 @@ def test_hdmap_layer_weights_and_top_k_are_the_references():
     """lane_divider: class weights [1, 5] on its hardest 25 % of pixels; drivable_area: [1, 1] on every pixel
     (ST-P3 stp3/config.py SEMANTIC_SEG.HDMAP), the weighted per-pixel losses averaged as in its HDmapLoss."""
     cfg = load_config("paper")
-    assert {k: (list(v.weights), v.top_k_ratio) for k, v in cfg.semantic.hdmap.items()} == \
-        {"lane_divider": ([1.0, 5.0], 0.25), "drivable_area": ([1.0, 1.0], 1.0)}
+    assert {k: (list(v.weights), v.top_k_ratio) for k, v in cfg.semantic.hdmap.items()} == {
+        "lane_divider": ([1.0, 5.0], 0.25),
+        "drivable_area": ([1.0, 1.0], 1.0),
+    }
     cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]"])
     loss = STP3Loss(cfg, "perception")
     outputs, batch = _outputs_and_batch(cfg, S=3)  # 8 x 8 cells, uniform logits: ln2 per pixel before weights
@@ -147,8 +170,10 @@ def test_hdmap_layer_weights_and_top_k_are_the_references():
     assert math.isclose(terms["hdmap_drivable_area"].item(), LN2, rel_tol=1e-6)
     # weights [1, 3] on drivable: the mean of the weighted losses (4 * 3 + 60) ln2 / 64, not F.cross_entropy's
     # weight-normalized mean (which would stay ln2)
-    cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]",
-                               "semantic.hdmap.drivable_area.weights=[1,3]"])
+    cfg = load_config(
+        "tiny",
+        ["data.hdmap_layers=[lane_divider,drivable_area]", "semantic.hdmap.drivable_area.weights=[1,3]"],
+    )
     terms = STP3Loss(cfg, "perception")(outputs, batch)
     assert math.isclose(terms["hdmap_drivable_area"].item(), (4 * 3 + 60) * LN2 / 64, rel_tol=1e-6)
 
@@ -173,7 +198,9 @@ def test_bad_hdmap_loss_config_is_one_clear_error():
 def test_an_override_may_add_a_map_layer_entry_but_typos_are_errors():
     from stp3.config import ConfigError
 
-    cfg = load_config("tiny", ["data.hdmap_layers=[ped_crossing]", "semantic.hdmap.ped_crossing.weights=[1,3]"])
+    cfg = load_config(
+        "tiny", ["data.hdmap_layers=[ped_crossing]", "semantic.hdmap.ped_crossing.weights=[1,3]"]
+    )
     assert list(cfg.semantic.hdmap["ped_crossing"].weights) == [1.0, 3.0]
     assert cfg.semantic.hdmap["ped_crossing"].top_k_ratio == 1.0  # the entry's default: every pixel
     loss = STP3Loss(cfg, "perception")

@@ -17,10 +17,12 @@ def _worker(rank, world, init_file, out_file):
 
     pred, gt, veh, ped = _two_sample_world()
     m = PlanningMetrics(GRID, T, 0.5, "stp3")
-    m.update(pred[rank:rank + 1], gt[rank:rank + 1], None, veh[rank:rank + 1], ped[rank:rank + 1])
+    m.update(pred[rank : rank + 1], gt[rank : rank + 1], None, veh[rank : rank + 1], ped[rank : rank + 1])
     iou = BinaryIoU()
-    iou.update(torch.tensor([1, 1]) if rank == 0 else torch.tensor([0, 1]),
-               torch.tensor([1, 0]) if rank == 0 else torch.tensor([1, 1]))
+    iou.update(
+        torch.tensor([1, 1]) if rank == 0 else torch.tensor([0, 1]),
+        torch.tensor([1, 0]) if rank == 0 else torch.tensor([1, 1]),
+    )
     m.all_reduce()
     iou.all_reduce()
     if rank == 0:
@@ -31,7 +33,9 @@ def _worker(rank, world, init_file, out_file):
 def test_all_reduce_over_two_gloo_ranks():
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "res.pt")
-        os.environ["PYTHONPATH"] = os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")])
+        os.environ["PYTHONPATH"] = os.pathsep.join(
+            [os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]
+        )
         mp.spawn(_worker, args=(2, os.path.join(tmp, "init"), out), nprocs=2, join=True)
         res = torch.load(out, weights_only=True)
     p = res["planning"]

@@ -20,6 +20,7 @@ from stp3.metrics import (
 
 def strict_loads(text: str):
     """json.loads that rejects NaN / Infinity / -Infinity, as strict parsers (RFC 8259) do."""
+
     def refuse(name):
         raise ValueError(f"non-standard JSON constant {name}")
 
@@ -29,8 +30,9 @@ def strict_loads(text: str):
 def test_strict_parser_rejects_what_python_writes_by_default():
     with pytest.raises(ValueError, match="NaN"):
         strict_loads(json.dumps({"x": float("nan")}))
-    assert strict_loads(dumps_strict({"x": float("nan"), "y": [1.0, float("inf")], "z": {"w": -float("inf")}})) == \
-        {"x": None, "y": [1.0, None], "z": {"w": None}}
+    assert strict_loads(
+        dumps_strict({"x": float("nan"), "y": [1.0, float("inf")], "z": {"w": -float("inf")}})
+    ) == {"x": None, "y": [1.0, None], "z": {"w": None}}
 
 
 def test_undefined_metrics_are_null_with_the_metrics_reason():
@@ -38,7 +40,13 @@ def test_undefined_metrics_are_null_with_the_metrics_reason():
     perc = PerceptionMetrics(["drivable_area", "lane_divider"], output_present=0)
     undefined = {}
     vals = null_undefined(perc.compute(), perc.undefined_reasons(), "perception", undefined)
-    assert vals == {"drivable_area": None, "lane_divider": None, "vehicle": None, "pedestrian": None, "mean": None}
+    assert vals == {
+        "drivable_area": None,
+        "lane_divider": None,
+        "vehicle": None,
+        "pedestrian": None,
+        "mean": None,
+    }
     assert set(undefined) == {f"perception.{k}" for k in vals}
     assert "IoU = 0 / 0" in undefined["perception.vehicle"] and "reports 0" in undefined["perception.vehicle"]
     assert "reports 1" in undefined["perception.lane_divider"]
@@ -62,26 +70,38 @@ def test_write_report_is_strict_json(tmp_path):
     mask[0, :2] = True  # only steps 1, 2 are valid: 2 s and 3 s are undefined
     m.update(torch.zeros(1, 6, 3), torch.zeros(1, 6, 3), mask, torch.zeros(1, 6, 20, 20))
     undefined = {}
-    plan = null_undefined(m.compute() | {"per_step": m.per_step()}, m.undefined_reasons(), "planning.uniad.cv",
-                          undefined)
+    plan = null_undefined(
+        m.compute() | {"per_step": m.per_step()}, m.undefined_reasons(), "planning.uniad.cv", undefined
+    )
     perc = PerceptionMetrics([], output_present=0, use_pedestrian=False)
-    report = {"split": "val", "cache": "c", "protocols": ["uniad"],
-              "checkpoint": {"path": "x.pt", "stage": "planning", "step": 1, "config_hash": "h", "preset": "tiny"},
-              "ego_mlp_checkpoint": None, "samples": {"evaluated": 1, "skipped": 0, "skipped_reasons": {}},
-              "perception": null_undefined(perc.compute(), perc.undefined_reasons(), "perception", undefined),
-              "prediction": None, "evaluate_py": {"vehicle_iou": float("nan"), "frames": 7.0},
-              "planning": {"uniad": {"cv": plan}}, "undefined": undefined}
+    report = {
+        "split": "val",
+        "cache": "c",
+        "protocols": ["uniad"],
+        "checkpoint": {"path": "x.pt", "stage": "planning", "step": 1, "config_hash": "h", "preset": "tiny"},
+        "ego_mlp_checkpoint": None,
+        "samples": {"evaluated": 1, "skipped": 0, "skipped_reasons": {}},
+        "perception": null_undefined(perc.compute(), perc.undefined_reasons(), "perception", undefined),
+        "prediction": None,
+        "evaluate_py": {"vehicle_iou": float("nan"), "frames": 7.0},
+        "planning": {"uniad": {"cv": plan}},
+        "undefined": undefined,
+    }
     path = write_report(report, tmp_path / "eval")
     data = strict_loads(path.read_text())
     assert data["planning"]["uniad"]["cv"]["l2_1s"] == 0.0
-    assert data["planning"]["uniad"]["cv"]["l2_2s"] is None and data["planning"]["uniad"]["cv"]["l2_3s"] is None
+    assert (
+        data["planning"]["uniad"]["cv"]["l2_2s"] is None and data["planning"]["uniad"]["cv"]["l2_3s"] is None
+    )
     assert data["planning"]["uniad"]["cv"]["per_step"]["l2"] == [0.0, 0.0, None, None, None, None]
     why = data["undefined"]
     assert why["planning.uniad.cv.l2_3s"] == "no sample has a valid ground-truth step at 3 s"
     assert "steps without any valid ground-truth step" in why["planning.uniad.cv.per_step"]
     assert data["perception"]["vehicle"] is None and "perception.vehicle" in why
     # a NaN nobody explained is still written as null, with the generic reason
-    assert data["evaluate_py"]["vehicle_iou"] is None and why["evaluate_py.vehicle_iou"] == "not a finite number"
+    assert (
+        data["evaluate_py"]["vehicle_iou"] is None and why["evaluate_py.vehicle_iou"] == "not a finite number"
+    )
     nulls = []  # every null in the file (list entries by the list's path) is explained by a reason on its path
 
     def walk(x, path):
@@ -167,5 +187,6 @@ def test_future_pedestrian_iou_on_the_prediction_frames():
     assert res["pedestrian_iou"] == pytest.approx(100 * 2 / (2 + 1 + 1))
     assert res["iou"] == pytest.approx(100.0)
     assert "pedestrian_iou" not in PredictionMetrics(n_future=2, output_present=0).compute()
-    assert math.isnan(PredictionMetrics(n_future=2, output_present=0, use_pedestrian=True)
-                      .compute()["pedestrian_iou"])
+    assert math.isnan(
+        PredictionMetrics(n_future=2, output_present=0, use_pedestrian=True).compute()["pedestrian_iou"]
+    )

@@ -70,13 +70,18 @@ def _moving_square_world(n_future=2, step=4, X=20, Y=12):
     offset = torch.zeros(1, S, 2, X, Y)
     for t in range(S):
         ci, cj = 2 + step * t, 5
-        seg[0, t, ci - 1:ci + 2, cj - 1:cj + 2] = 1
+        seg[0, t, ci - 1 : ci + 2, cj - 1 : cj + 2] = 1
         center[0, t, 0] = torch.exp(-((ii - ci) ** 2 + (jj - cj) ** 2) / 4)
         offset[0, t, 0], offset[0, t, 1] = ci - ii, cj - jj
     flow = torch.zeros(1, S, 2, X, Y)
     flow[:, :, 0] = step
     logits = torch.stack([1 - seg.float(), seg.float()], dim=2)
-    outputs = {"segmentation": logits, "instance_center": center, "instance_offset": offset, "instance_flow": flow}
+    outputs = {
+        "segmentation": logits,
+        "instance_center": center,
+        "instance_offset": offset,
+        "instance_flow": flow,
+    }
     batch = {"segmentation": seg, "instance": seg.clone()}
     return outputs, batch
 

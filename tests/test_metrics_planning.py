@@ -107,7 +107,9 @@ def test_gt_collision_steps_are_excluded_but_still_counted():
     veh = torch.zeros(1, T, 20, 20, dtype=torch.long)
     # uniad: UniAD's layout, so at y = 0.6 the box covers our columns 10..11 and the point reads column 11
     veh[0, 1, 11, 10] = 1  # step 2: hit by the GT box (cells 10..14 x 10..11) and by the planned box
-    veh[0, 2, 12, 11] = 1  # step 3: hit by the plan only (point (trunc 12.5, 19 - trunc 8.9) = (12, 11), and box)
+    veh[0, 2, 12, 11] = (
+        1  # step 3: hit by the plan only (point (trunc 12.5, 19 - trunc 8.9) = (12, 11), and box)
+    )
     m = PlanningMetrics(GRID, T, 0.5, "uniad")
     m.update(pred, gt, None, veh)
     steps = m.per_step()
@@ -116,8 +118,12 @@ def test_gt_collision_steps_are_excluded_but_still_counted():
     assert steps["gt_box"] == pytest.approx([0, 100, 0, 0, 0, 0])
     assert m.compute()["gt_collision_box_steps"] == 1
     # the same step counts once the exclusion is off
-    keep = PlanningMetrics(GRID, T, 0.5, PlanningProtocol("raw", False, ("vehicle",), exclude_gt_collisions=False,
-                                                          orientation="uniad"))
+    keep = PlanningMetrics(
+        GRID,
+        T,
+        0.5,
+        PlanningProtocol("raw", False, ("vehicle",), exclude_gt_collisions=False, orientation="uniad"),
+    )
     keep.update(pred, gt, None, veh)
     assert keep.per_step()["box"] == pytest.approx([0, 100, 100, 0, 0, 0])
     # excluded steps stay in the denominator (as in both reference codes): two samples, one excluded
@@ -145,14 +151,18 @@ def test_heading_aware_footprint_at_90_degrees():
     # centre (0, 1.44); x in [-0.925, 0.925] -> centres -0.5, 0.5; y in [-0.602, 3.482] -> -0.5 .. 2.5
     assert got == {(i, j) for i in (9, 10) for j in (9, 10, 11, 12)}
     cells0, inside0 = footprint_cells(torch.tensor([[0.0, 0.0, 0.0]]), GRID, 4.084, 1.85, 1.44)
-    assert {tuple(c) for c in cells0[0][inside0[0]].tolist()} == {(i, j) for i in (9, 10, 11, 12) for j in (9, 10)}
+    assert {tuple(c) for c in cells0[0][inside0[0]].tolist()} == {
+        (i, j) for i in (9, 10, 11, 12) for j in (9, 10)
+    }
     # a vehicle at cell (10, 12) = centre (0.5, 2.5) is hit when turned 90 degrees, by neither the straight
     # footprint nor the reference's axis-aligned box
     occ = torch.zeros(1, 1, 20, 20, dtype=torch.bool)
     occ[0, 0, 10, 12] = True
     assert footprint_collision(pose[None], occ, GRID, 4.084, 1.85, 1.44).item()
     assert not footprint_collision(torch.zeros(1, 1, 3), occ, GRID, 4.084, 1.85, 1.44).item()
-    assert not box_collision_reference(pose[None], occ, reference_footprint_cells(GRID, 4.084, 1.85), GRID).item()
+    assert not box_collision_reference(
+        pose[None], occ, reference_footprint_cells(GRID, 4.084, 1.85), GRID
+    ).item()
 
 
 def test_footprint_metric_reported_beside_the_reference_ones():

@@ -91,7 +91,7 @@ def random_cases(n: int, seed: int):
     return pred, gt, occ
 
 
-UNIAD_RUNNER = textwrap.dedent('''
+UNIAD_RUNNER = textwrap.dedent("""
     import importlib.util, json, sys, types
     from pathlib import Path
     import torch
@@ -130,24 +130,36 @@ UNIAD_RUNNER = textwrap.dedent('''
         metric.update(d["pred"][b:b + 1].clone(), d["gt"][b:b + 1].clone(), mask[b:b + 1], d["seg"][b:b + 1])
     json.dump({"obj_col": metric.obj_col.tolist(), "obj_box_col": metric.obj_box_col.tolist(),
                "L2": metric.L2.tolist(), "total": int(metric.total)}, open(out, "w"))
-''')
+""")
 
 
 def test_uniad_protocol_equals_uniads_code_on_random_cases(tmp_path):
     repo = os.environ.get("UNIAD_REFERENCE_REPO")
-    target = Path(repo or "") / "projects/mmdet3d_plugin/uniad/dense_heads/planning_head_plugin/planning_metrics.py"
+    target = (
+        Path(repo or "")
+        / "projects/mmdet3d_plugin/uniad/dense_heads/planning_head_plugin/planning_metrics.py"
+    )
     if not repo or not target.is_file():
-        pytest.skip("UniAD reference checkout not available: set UNIAD_REFERENCE_REPO to an OpenDriveLab/UniAD "
-                    "work tree (and skimage on PYTHONPATH via STP3_REFERENCE_DEPS, default /work/scratch/refdeps)")
+        pytest.skip(
+            "UniAD reference checkout not available: set UNIAD_REFERENCE_REPO to an OpenDriveLab/UniAD "
+            "work tree (and skimage on PYTHONPATH via STP3_REFERENCE_DEPS, default /work/scratch/refdeps)"
+        )
     grid = BEVGrid((-50.0, 50.0, 0.5), (-50.0, 50.0, 0.5), (-10.0, 10.0, 20.0))  # UniAD hard-codes this grid
     pred, gt, occ = random_cases(48, seed=3)
     # UniAD's inputs: LiDAR-frame (x right, y forward) = (-y, x) of ours; its segmentation columns run right
     to_lidar = lambda tr: torch.stack([-tr[..., 1], tr[..., 0]], -1)  # noqa: E731
-    torch.save({"pred": to_lidar(pred), "gt": to_lidar(gt), "seg": occ.flip(-1).long()}, tmp_path / "cases.pt")
+    torch.save(
+        {"pred": to_lidar(pred), "gt": to_lidar(gt), "seg": occ.flip(-1).long()}, tmp_path / "cases.pt"
+    )
     env = dict(os.environ, PYTHONPATH=os.environ.get("STP3_REFERENCE_DEPS", "/work/scratch/refdeps"))
-    proc = subprocess.run([sys.executable, "-c", UNIAD_RUNNER, repo, str(tmp_path / "cases.pt"),
-                           str(tmp_path / "out.json")], capture_output=True, text=True, env=env, cwd=tmp_path,
-                          timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", UNIAD_RUNNER, repo, str(tmp_path / "cases.pt"), str(tmp_path / "out.json")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     ref = json.loads((tmp_path / "out.json").read_text())
     m = PlanningMetrics(grid, T, 0.5, "uniad")
@@ -160,4 +172,6 @@ def test_uniad_protocol_equals_uniads_code_on_random_cases(tmp_path):
     # the former protocol (UniAD's formula in ST-P3's layout) differs on the same cases
     old = PlanningMetrics(grid, T, 0.5, STP3_LAYOUT)
     old.update(pred, gt, None, occ)
-    assert old.counter("box").tolist() != ref["obj_box_col"] or old.counter("point").tolist() != ref["obj_col"]
+    assert (
+        old.counter("box").tolist() != ref["obj_box_col"] or old.counter("point").tolist() != ref["obj_col"]
+    )

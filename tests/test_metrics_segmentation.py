@@ -55,8 +55,11 @@ def test_perception_metrics_present_frame_and_mean():
     hd_pred = torch.zeros(B, 2, X, Y, dtype=torch.long)
     hd_pred[0, 0, 1, :2] = 1  # lane tp 2, fn 2 -> 50 %
     hd_pred[0, 1, 0, :] = 1  # drivable tp 4, fn 4 -> 50 %
-    outputs = {"segmentation": _logits(veh_pred), "pedestrian": _logits(ped_pred),
-               "hdmap": torch.cat([_logits(hd_pred[:, 0]), _logits(hd_pred[:, 1])], dim=1)}
+    outputs = {
+        "segmentation": _logits(veh_pred),
+        "pedestrian": _logits(ped_pred),
+        "hdmap": torch.cat([_logits(hd_pred[:, 0]), _logits(hd_pred[:, 1])], dim=1),
+    }
     batch = {"segmentation": veh_gt, "pedestrian": ped_gt, "hdmap": hd_gt}
     m = PerceptionMetrics(["lane_divider", "drivable_area"], output_present=R - 1)
     m.update(outputs, batch)

@@ -36,7 +36,9 @@ def make_batch(cfg, stage, B=2, seed=0):
         T4[:3, :3] = T4[:3, :3] @ CAM_TO_EGO_ROT
         ext.append(T4)
     ext = torch.tensor(np.stack(ext), dtype=torch.float32)
-    ego = pose_vec_to_matrix(torch.tensor([-2.0, 0.1, 0, 0, 0, 0.02])).float()  # frame t -> t+1: moved 2 m ahead
+    ego = pose_vec_to_matrix(
+        torch.tensor([-2.0, 0.1, 0, 0, 0, 0.02])
+    ).float()  # frame t -> t+1: moved 2 m ahead
     offset = torch.randint(0, 3, (B, S, 2, X, Y), generator=g).float()
     offset[offset == 2] = float(cfg.instance.ignore_index)
     batch = {
@@ -47,14 +49,16 @@ def make_batch(cfg, stage, B=2, seed=0):
         "segmentation": torch.randint(0, 2, (B, S, X, Y), generator=g),
         "pedestrian": torch.randint(0, 2, (B, S, X, Y), generator=g),
         "centerness": torch.rand(B, S, 1, X, Y, generator=g),
-        "offset": offset, "flow": offset.flip(2).clone(),
+        "offset": offset,
+        "flow": offset.flip(2).clone(),
         "hdmap": torch.randint(0, 2, (B, len(cfg.data.hdmap_layers), X, Y), generator=g),
         "depth": torch.randint(0, cfg.depth_bins, (B, R, N, He, We), generator=g),
         "command": torch.randint(0, 3, (B,), generator=g),
         "speed": torch.rand(B, generator=g) * 8,
         "curvature": (torch.rand(B, generator=g) - 0.5) * 0.05,
-        "gt_trajectory": torch.stack([torch.arange(1, T + 1).float().expand(B, T) * 2, torch.zeros(B, T),
-                                      torch.zeros(B, T)], -1),
+        "gt_trajectory": torch.stack(
+            [torch.arange(1, T + 1).float().expand(B, T) * 2, torch.zeros(B, T), torch.zeros(B, T)], -1
+        ),
         "gt_trajectory_mask": torch.ones(B, T, dtype=torch.bool),
     }
     return batch
@@ -74,9 +78,16 @@ def expected_shapes(cfg, stage, B):
     X, Y = cfg.bev_size
     He, We = cfg.feature_size
     L = len(cfg.data.hdmap_layers)
-    return {"segmentation": (B, S, 2, X, Y), "pedestrian": (B, S, 2, X, Y), "hdmap": (B, 2 * L, X, Y),
-            "instance_center": (B, S, 1, X, Y), "instance_offset": (B, S, 2, X, Y),
-            "instance_flow": (B, S, 2, X, Y), "costvolume": (B, S, X, Y), "depth": (B, R, N, D, He, We)}
+    return {
+        "segmentation": (B, S, 2, X, Y),
+        "pedestrian": (B, S, 2, X, Y),
+        "hdmap": (B, 2 * L, X, Y),
+        "instance_center": (B, S, 1, X, Y),
+        "instance_offset": (B, S, 2, X, Y),
+        "instance_flow": (B, S, 2, X, Y),
+        "costvolume": (B, S, X, Y),
+        "depth": (B, R, N, D, He, We),
+    }
 
 
 STAGES = ["perception", "prediction"] + (["planning"] if _planner_available() else [])
@@ -137,7 +148,11 @@ def test_gradients_reach_every_trainable_parameter(stage):
     terms = loss_fn(model(batch), batch)
     assert torch.isfinite(terms["total"])
     terms["total"].backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
+    missing = [
+        n
+        for n, p in model.named_parameters()
+        if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)
+    ]
     # the cost-volume head is trained by the planning loss only
     missing = [n for n in missing if not n.startswith("decoder.heads.costvolume")]
     assert missing == []
@@ -166,8 +181,11 @@ def test_planning_stage_shapes_gradients_and_loss_terms():
     terms = loss_fn(out, batch)
     assert {"planning_margin", "planning_l1"} <= set(terms)
     terms["total"].backward()
-    no_grad = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None
-               and not n.startswith("planner.")]
+    no_grad = [
+        n
+        for n, p in model.named_parameters()
+        if p.requires_grad and p.grad is None and not n.startswith("planner.")
+    ]
     assert no_grad == []
     cv = [p for n, p in model.named_parameters() if n.startswith("decoder.heads.costvolume")]
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in cv)
@@ -239,8 +257,14 @@ def test_planning_margin_reaches_perception_heads_only_when_not_detached(detach,
     # (the prior-knowledge costs read them as fixed inputs), the learned cost volume always does; with
     # planning.train_costs_from=gt (the reference's) the costs read the labels, so the heads get none either
     # (area cost: it reads the soft maps everywhere under the footprint; the cells cost thresholds them)
-    cfg = load_config("tiny", [f"planning.detach_perception={str(detach).lower()}",
-                               f"planning.train_costs_from={source}", "planning.cost_style=area"])
+    cfg = load_config(
+        "tiny",
+        [
+            f"planning.detach_perception={str(detach).lower()}",
+            f"planning.train_costs_from={source}",
+            "planning.cost_style=area",
+        ],
+    )
     detach = detach or source == "gt"
     torch.manual_seed(0)
     model = STP3(cfg, "planning").train()
@@ -249,8 +273,11 @@ def test_planning_margin_reaches_perception_heads_only_when_not_detached(detach,
     planning_loss(out, batch["gt_trajectory"], batch["gt_trajectory_mask"])["planning_margin"].backward()
 
     def grad_sum(prefix):
-        return sum(float(p.grad.abs().sum()) for n, p in model.named_parameters()
-                   if n.startswith(prefix) and p.grad is not None)
+        return sum(
+            float(p.grad.abs().sum())
+            for n, p in model.named_parameters()
+            if n.startswith(prefix) and p.grad is not None
+        )
 
     assert grad_sum("decoder.heads.costvolume") > 0
     for head in ("segmentation", "hdmap"):

@@ -40,8 +40,14 @@ def test_batch_has_the_documented_content():
 
     from stp3.compat.official import translate_config
 
-    hp = _with(REFERENCE_PLANNING, IMAGE__FINAL_DIM=(64, 128), LIFT__X_BOUND=[-16.0, 16.0, 0.5],
-               LIFT__Y_BOUND=[-16.0, 16.0, 0.5], PLANNING__SAMPLE_NUM=300, PLANNING__GRU_STATE_SIZE=16)
+    hp = _with(
+        REFERENCE_PLANNING,
+        IMAGE__FINAL_DIM=(64, 128),
+        LIFT__X_BOUND=[-16.0, 16.0, 0.5],
+        LIFT__Y_BOUND=[-16.0, 16.0, 0.5],
+        PLANNING__SAMPLE_NUM=300,
+        PLANNING__GRU_STATE_SIZE=16,
+    )
     cfg, _, _ = translate_config(hp, _preset())
     b = parity.make_batch(cfg, 300, B=2, seed=1)
     assert b["image"].dtype == torch.uint8 and tuple(b["image"].shape) == (2, 3, 6, 3, 64, 128)
@@ -56,17 +62,20 @@ def test_batch_has_the_documented_content():
     assert straight[..., -1, 1].abs().max() < left[..., -1, 1].max()
     ref = parity.reference_batch(b, cfg)
     assert tuple(ref["future_egomotion"].shape) == (2, 9, 6)
-    assert torch.allclose(ref["future_egomotion"][..., 5], yaw) and torch.allclose(ref["future_egomotion"][..., 0],
-                                                                                 ego[..., 0, 3])
+    assert torch.allclose(ref["future_egomotion"][..., 5], yaw) and torch.allclose(
+        ref["future_egomotion"][..., 0], ego[..., 0, 3]
+    )
     # normalised images: (x / 255 - mean) / std of the first pixel, by hand
     x = b["image"][0, 0, 0, 0, 0, 0].item()
     assert ref["image"][0, 0, 0, 0, 0, 0].item() == pytest.approx((x / 255 - 0.485) / 0.229, abs=1e-5)
     assert math.isclose(float(ref["trajs"][0, 0, -1, 1]), float(cand[0, 0, -1, 0]))
 
 
-@pytest.mark.skipif(not REPO or not Path(REPO, "stp3", "models", "stp3.py").is_file(),
-                    reason="needs a checkout of OpenDriveLab/ST-P3: set STP3_REFERENCE_REPO (and STP3_REFERENCE_DEPS "
-                           "for its packages: efficientnet_pytorch, timm, yacs, fvcore, iopath, scikit-image)")
+@pytest.mark.skipif(
+    not REPO or not Path(REPO, "stp3", "models", "stp3.py").is_file(),
+    reason="needs a checkout of OpenDriveLab/ST-P3: set STP3_REFERENCE_REPO (and STP3_REFERENCE_DEPS "
+    "for its packages: efficientnet_pytorch, timm, yacs, fvcore, iopath, scikit-image)",
+)
 def test_imported_reference_network_computes_what_the_reference_computes(tmp_path):
     res = parity.run_parity(REPO, DEPS, size="small", config="paper-reference", seed=0, work=tmp_path)
     bad = [r for r in res["rows"] if not r["ok"]]

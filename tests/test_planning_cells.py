@@ -9,7 +9,10 @@ import torch
 from stp3.config import ConfigError, load_config
 from stp3.models.planning import CellCost
 
-GRID = ["bev.x_bound=[-16.0,16.0,0.5]", "bev.y_bound=[-16.0,16.0,0.5]"]  # 64 x 64 cells, centres at +-0.25 + k/2
+GRID = [
+    "bev.x_bound=[-16.0,16.0,0.5]",
+    "bev.y_bound=[-16.0,16.0,0.5]",
+]  # 64 x 64 cells, centres at +-0.25 + k/2
 
 
 def _cost(*over):
@@ -17,8 +20,12 @@ def _cost(*over):
 
 
 def _maps(B=1, T=6, occ=0.0):
-    return dict(occupancy=torch.full((B, T, 64, 64), occ), drivable=torch.ones(B, 64, 64),
-                lane_divider=torch.zeros(B, 64, 64), cost_volume=torch.zeros(B, T, 64, 64))
+    return dict(
+        occupancy=torch.full((B, T, 64, 64), occ),
+        drivable=torch.ones(B, 64, 64),
+        lane_divider=torch.zeros(B, 64, 64),
+        cost_volume=torch.zeros(B, T, 64, 64),
+    )
 
 
 def _pose(x=0.0, y=0.0, yaw=0.0, T=6):
@@ -51,15 +58,19 @@ def test_the_footprint_turns_with_the_pose():
     # occupied: the cells the footprint covers when it points along +y (x centres +-0.25, +-0.75; y 0.75..3.25
     # plus -0.25, 0.25), i.e. the rectangle x in [-0.925, 0.925], y in [-0.602, 3.482]
     (i0, j0), (i1, j1) = _cell(-0.9, -0.4), _cell(0.9, 3.4)
-    maps["occupancy"][:, :, i0: i1 + 1, j0: j1 + 1] = 1.0
+    maps["occupancy"][:, :, i0 : i1 + 1, j0 : j1 + 1] = 1.0
     turned = _run(_cost(), _pose(yaw=math.pi / 2), maps)["safety"][0, 0, 0].item()
     straight = _run(_cost(), _pose(), maps)["safety"][0, 0, 0].item()
     assert turned == 32.0
     # unrotated, the footprint only meets the 3 x 3 centres with x in {-0.25, 0.25, 0.75}, y in {-0.25, 0.25, 0.75}
     assert straight == 9.0
     # the reference never rotates the box
-    assert _run(_cost("reference_box_lookup=true", "box_offset=1.44"), _pose(yaw=math.pi / 2), maps)[
-        "safety"][0, 0, 0].item() == 9.0
+    assert (
+        _run(_cost("reference_box_lookup=true", "box_offset=1.44"), _pose(yaw=math.pi / 2), maps)["safety"][
+            0, 0, 0
+        ].item()
+        == 9.0
+    )
 
 
 def test_reference_box_lookup_shifts_by_whole_cells_behind():
@@ -77,7 +88,9 @@ def test_lambda_bug_grows_the_box_by_two_metres_at_half_metre_cells():
     traj = torch.zeros(1, 1, 6, 3)
     traj[..., 0] = 0.5 * torch.arange(1, 7).float()  # v = 1 m/s
     fixed = _run(_cost("term_cap=0"), traj, _maps(occ=1.0))["safety"][0, 0, 0].item()
-    bug = _run(_cost("term_cap=0", "lambda_cells_as_metres=true"), traj, _maps(occ=1.0))["safety"][0, 0, 0].item()
+    bug = _run(_cost("term_cap=0", "lambda_cells_as_metres=true"), traj, _maps(occ=1.0))["safety"][
+        0, 0, 0
+    ].item()
     assert fixed == 32.0 + 96.0
     # int(1 m / 0.5 m) = 2 used as metres: x in [-2.602, 5.482] -> 16 centres, y in +-2.925 -> 12
     assert bug == 32.0 + 16 * 12

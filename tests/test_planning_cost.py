@@ -29,14 +29,18 @@ def cost(cfg):
 def _maps(cfg, B=1):
     T = cfg.planning.horizon
     X, Y = cfg.bev_size
-    return dict(occupancy=torch.zeros(B, T, X, Y), drivable=torch.ones(B, X, Y), lane_divider=torch.zeros(B, X, Y),
-                cost_volume=torch.zeros(B, T, X, Y))
+    return dict(
+        occupancy=torch.zeros(B, T, X, Y),
+        drivable=torch.ones(B, X, Y),
+        lane_divider=torch.zeros(B, X, Y),
+        cost_volume=torch.zeros(B, T, X, Y),
+    )
 
 
 def _straight(cfg, v, a=0.0):
     t = cfg.time.dt * torch.arange(1, cfg.planning.horizon + 1)
     traj = torch.zeros(1, 1, len(t), 3)
-    traj[..., 0] = v * t + 0.5 * a * t ** 2
+    traj[..., 0] = v * t + 0.5 * a * t**2
     return traj
 
 
@@ -87,12 +91,20 @@ def test_safety_area_matches_polygon_overlap(cfg, cost, pose):
     for i, j in cells:
         maps["occupancy"][0, 1, i, j] = 1.0  # frame 2: the pose is held, so the step speed there is 0
     lo, res = grid.lower, grid.resolution
-    occupied = unary_union([box(lo[0] + i * res[0], lo[1] + j * res[1], lo[0] + (i + 1) * res[0],
-                                lo[1] + (j + 1) * res[1]) for i, j in cells])
+    occupied = unary_union(
+        [
+            box(lo[0] + i * res[0], lo[1] + j * res[1], lo[0] + (i + 1) * res[0], lo[1] + (j + 1) * res[1])
+            for i, j in cells
+        ]
+    )
     x, y, yaw = pose
     e = cfg.ego
-    corners = np.array([[e.rear_axle_to_center + sx * e.length / 2, sy * e.width / 2]
-                        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))])
+    corners = np.array(
+        [
+            [e.rear_axle_to_center + sx * e.length / 2, sy * e.width / 2]
+            for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+        ]
+    )
     R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
     exact = Polygon(corners @ R.T + [x, y]).intersection(occupied).area
     traj = torch.tensor(pose, dtype=torch.float32).expand(1, 1, cfg.planning.horizon, 3).clone()
@@ -108,7 +120,9 @@ def test_drivable_rule_charges_the_area_outside(cfg, cost):
     maps["drivable"].zero_()
     out = _run(cost, _straight(cfg, 2.0), maps, 2.0)
     area = cfg.ego.length * cfg.ego.width
-    assert torch.allclose(out["drivable"], torch.full_like(out["drivable"], cfg.planning.cost.drivable * area))
+    assert torch.allclose(
+        out["drivable"], torch.full_like(out["drivable"], cfg.planning.cost.drivable * area)
+    )
 
 
 def test_lane_map_is_exp_of_the_exact_distance_transform(cfg, cost):
@@ -150,15 +164,17 @@ def test_learned_cost_volume_is_clipped(cfg, cost):
 def test_comfort_on_a_circle_by_hand(cfg, cost):
     v, k, dt, T = 4.0, 0.1, cfg.time.dt, cfg.planning.horizon
     th = v * k * dt * np.arange(1, T + 1)
-    traj = torch.tensor(np.stack([np.sin(th) / k, (1 - np.cos(th)) / k, th], -1), dtype=torch.float32)[None, None]
+    traj = torch.tensor(np.stack([np.sin(th) / k, (1 - np.cos(th)) / k, th], -1), dtype=torch.float32)[
+        None, None
+    ]
     out = _run(cost, traj, _maps(cfg), v)
     w = cfg.planning.cost
     chord = 2 / k * math.sin(v * k * dt / 2)  # step length on the circle
     a_lat = chord / dt * v * k
     a_first = (chord / dt - v) / (dt / 2)
-    np.testing.assert_allclose(out["lateral_acc"][0, 0].numpy(), w.lateral_acc * a_lat ** 2, rtol=1e-4)
+    np.testing.assert_allclose(out["lateral_acc"][0, 0].numpy(), w.lateral_acc * a_lat**2, rtol=1e-4)
     lon = np.zeros(T)
-    lon[0] = w.longitudinal_acc * a_first ** 2
+    lon[0] = w.longitudinal_acc * a_first**2
     np.testing.assert_allclose(out["longitudinal_acc"][0, 0].numpy(), lon, atol=1e-5)
     jerk = np.zeros(T)
     jerk[1] = w.jerk * (a_first / dt) ** 2
@@ -168,7 +184,7 @@ def test_comfort_on_a_circle_by_hand(cfg, cost):
 def test_constant_acceleration_has_no_jerk(cfg, cost):
     out = _run(cost, _straight(cfg, 2.0, a=1.5), _maps(cfg), 2.0)
     w = cfg.planning.cost
-    np.testing.assert_allclose(out["longitudinal_acc"][0, 0].numpy(), w.longitudinal_acc * 1.5 ** 2, rtol=1e-4)
+    np.testing.assert_allclose(out["longitudinal_acc"][0, 0].numpy(), w.longitudinal_acc * 1.5**2, rtol=1e-4)
     assert out["jerk"].abs().max() < 1e-4
     assert out["lateral_acc"].abs().max() < 1e-8
 
@@ -208,8 +224,12 @@ _SMALL = (_SMALL_CFG, TrajectoryCost(_SMALL_CFG))
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1), speed=st.floats(0.0, 12.0), which=st.sampled_from(sorted(MONOTONE)),
-       scale=st.floats(0.05, 1.0))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    speed=st.floats(0.0, 12.0),
+    which=st.sampled_from(sorted(MONOTONE)),
+    scale=st.floats(0.05, 1.0),
+)
 def test_terms_are_monotone_and_signed(seed, speed, which, scale):
     cfg, cost = _SMALL
     g = torch.Generator().manual_seed(seed)

@@ -13,14 +13,21 @@ from stp3.models.planning.inputs import adjust_planner_inputs
 from stp3.models.planning.planner import hold_last_valid
 from stp3.models.planning.sampler import draw_reference_draws, reference_trajectory_set
 
-TRAJ = torch.tensor([[[[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], [[1.0, 1.0, 0.0], [2.0, 2.0, 0.0]]]])  # (1, 2, 2, 3)
+TRAJ = torch.tensor(
+    [[[[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], [[1.0, 1.0, 0.0], [2.0, 2.0, 0.0]]]]
+)  # (1, 2, 2, 3)
 GT = torch.tensor([[[1.0, 0.0, 0.0], [2.5, 0.0, 0.0]]])
 
 
 def _outputs(refined):
-    return {"trajectories": TRAJ, "refined_trajectory": torch.tensor(refined),
-            "cost_steps": torch.tensor([[[1.0, 2.0], [0.5, 0.5]]]), "cost_trajectory": torch.tensor([[1.0, 3.0]]),
-            "expert_cost_steps": torch.tensor([[2.0, 1.0]]), "expert_cost_trajectory": torch.tensor([2.0])}
+    return {
+        "trajectories": TRAJ,
+        "refined_trajectory": torch.tensor(refined),
+        "cost_steps": torch.tensor([[[1.0, 2.0], [0.5, 0.5]]]),
+        "cost_trajectory": torch.tensor([[1.0, 3.0]]),
+        "expert_cost_steps": torch.tensor([[2.0, 1.0]]),
+        "expert_cost_trajectory": torch.tensor([2.0]),
+    }
 
 
 def test_loss_weights_scale_the_lateral_error():
@@ -42,10 +49,14 @@ def test_reference_margin_by_hand():
     assert planning_loss(out, GT, None)["planning_margin"].item() == pytest.approx(4.5)
     # masked second step: tau_1: relu(2 - 0.5) + (2 - 3) + 1 / 1 = 1.5, tau_0: 1 + 1 + 0 = 2
     mask = torch.tensor([[True, False]])
-    assert planning_loss(out, GT, mask, (1.0, 1.0), "reference")["planning_margin"].item() == pytest.approx(1.0)
+    assert planning_loss(out, GT, mask, (1.0, 1.0), "reference")["planning_margin"].item() == pytest.approx(
+        1.0
+    )
     # reference smooth L1: mean over valid steps and over x, y
     out = _outputs([[[1.0, 0.5, 0.0], [2.5, 0.0, 0.0]]])
-    assert planning_loss(out, GT, None, (1.0, 10.0), "reference")["planning_l1"].item() == pytest.approx(1.25 / 4)
+    assert planning_loss(out, GT, None, (1.0, 10.0), "reference")["planning_l1"].item() == pytest.approx(
+        1.25 / 4
+    )
 
 
 def test_expert_is_held_at_its_last_valid_pose():
@@ -71,18 +82,28 @@ def test_binary_occupancy_and_ground_truth_maps_in_training():
     cfg = load_config("tiny", ["planning.occupancy_input=binary"])
     R, T = cfg.time.receptive_field, cfg.planning.horizon
     X, Y = cfg.bev_size
-    soft = {"occupancy": torch.full((1, T, X, Y), 0.3), "drivable": torch.full((1, X, Y), 0.7),
-            "lane_divider": torch.full((1, X, Y), 0.2), "front_feature": torch.randn(1, 4, 2, 2, requires_grad=True)}
+    soft = {
+        "occupancy": torch.full((1, T, X, Y), 0.3),
+        "drivable": torch.full((1, X, Y), 0.7),
+        "lane_divider": torch.full((1, X, Y), 0.2),
+        "front_feature": torch.randn(1, 4, 2, 2, requires_grad=True),
+    }
     out = _net_outputs(cfg)
-    batch = {"segmentation": torch.zeros(1, R + T, X, Y, dtype=torch.long),
-             "pedestrian": torch.zeros(1, R + T, X, Y, dtype=torch.long),
-             "hdmap": torch.zeros(1, 2, X, Y, dtype=torch.long)}
+    batch = {
+        "segmentation": torch.zeros(1, R + T, X, Y, dtype=torch.long),
+        "pedestrian": torch.zeros(1, R + T, X, Y, dtype=torch.long),
+        "hdmap": torch.zeros(1, 2, X, Y, dtype=torch.long),
+    }
     batch["segmentation"][0, R + 2, 9, 9] = 1
     batch["pedestrian"][0, R - 1, 1, 1] = 1  # the present frame: not a future frame the costs read
     batch["hdmap"][0, cfg.data.hdmap_layers.index("drivable_area"), :5] = 1
     ev = adjust_planner_inputs(soft, out, batch, cfg, training=False)
-    assert ev["occupancy"].sum() == 2 and ev["occupancy"][0, 0, 3, 4] == 1 and ev["occupancy"][0, 1, 7, 7] == 1
-    assert torch.equal(ev["drivable"], soft["drivable"])  # the map stays a probability (the costs threshold it)
+    assert (
+        ev["occupancy"].sum() == 2 and ev["occupancy"][0, 0, 3, 4] == 1 and ev["occupancy"][0, 1, 7, 7] == 1
+    )
+    assert torch.equal(
+        ev["drivable"], soft["drivable"]
+    )  # the map stays a probability (the costs threshold it)
     gt = load_config("tiny", ["planning.occupancy_input=binary", "planning.train_costs_from=gt"])
     tr = adjust_planner_inputs(soft, out, batch, gt, training=True)
     assert tr["occupancy"].sum() == 1 and tr["occupancy"][0, 2, 9, 9] == 1
@@ -91,7 +112,9 @@ def test_binary_occupancy_and_ground_truth_maps_in_training():
     pred = load_config("tiny", ["planning.detach_front_feature=true"])  # train_costs_from: predicted (paper)
     tr = adjust_planner_inputs(soft, out, batch, pred, training=True)
     assert torch.equal(tr["occupancy"], soft["occupancy"]) and not tr["front_feature"].requires_grad
-    assert torch.equal(adjust_planner_inputs(soft, out, batch, cfg, training=True)["occupancy"], ev["occupancy"])
+    assert torch.equal(
+        adjust_planner_inputs(soft, out, batch, cfg, training=True)["occupancy"], ev["occupancy"]
+    )
 
 
 def test_reference_refiner_works_in_the_reference_axes():
@@ -126,8 +149,16 @@ def test_reference_sampler_set_is_ordered_and_grouped_in_thirds(kappa):
     p = Planner(cfg).eval()
     X, Y = cfg.bev_size
     H, W = cfg.feature_size
-    out = p(torch.zeros(1, 6, X, Y), torch.ones(1, X, Y), torch.zeros(1, X, Y), torch.zeros(1, 6, X, Y),
-            torch.tensor([5.0]), torch.tensor([kappa]), torch.tensor([2]), torch.zeros(1, 16, H, W))
+    out = p(
+        torch.zeros(1, 6, X, Y),
+        torch.ones(1, X, Y),
+        torch.zeros(1, X, Y),
+        torch.zeros(1, 6, X, Y),
+        torch.tensor([5.0]),
+        torch.tensor([kappa]),
+        torch.tensor([2]),
+        torch.zeros(1, 16, H, W),
+    )
     k32 = float(torch.tensor(kappa))  # the batch's curvature is float32
     full = torch.from_numpy(reference_trajectory_set(5.0, k32, p.reference_draws, 6, 0.5)).float()
     assert torch.equal(out["trajectories"][0], full[200:])  # RIGHT = the last third
@@ -139,12 +170,15 @@ def test_planning_map_covers_our_parameters_and_the_reference_names():
     ours = {OUR_PREFIX + k for k in Planner(cfg).state_dict()}
     assert sorted(mapping.values()) == sorted(ours)  # every parameter and buffer set, each once
     # names as the reference's state dict spells them (Bottleneck: layers.* / projection.*, GRU, decoder)
-    for name in ("planning.reduce_channel.0.layers.conv_down_project.weight",
-                 "planning.reduce_channel.0.layers.abn_down_project.0.running_var",
-                 "planning.reduce_channel.2.layers.conv.weight",
-                 "planning.reduce_channel.3.projection.conv_skip_proj.weight",
-                 "planning.reduce_channel.1.projection.bn_skip_proj.num_batches_tracked",
-                 "planning.GRU.weight_hh", "planning.decoder.2.bias"):
+    for name in (
+        "planning.reduce_channel.0.layers.conv_down_project.weight",
+        "planning.reduce_channel.0.layers.abn_down_project.0.running_var",
+        "planning.reduce_channel.2.layers.conv.weight",
+        "planning.reduce_channel.3.projection.conv_skip_proj.weight",
+        "planning.reduce_channel.1.projection.bn_skip_proj.num_batches_tracked",
+        "planning.GRU.weight_hh",
+        "planning.decoder.2.bias",
+    ):
         assert name in mapping, name
     assert len(mapping) == 4 * (3 + 3 * 5 + 1 + 5) + 4 + 4
     consts = planning_reference_constants(cfg)
@@ -160,11 +194,23 @@ def test_paper_and_paper_reference_presets():
     assert ref.planning.train_costs_from == "gt"
     assert paper.planning.loss_weights == [1.0, 10.0]
     c = paper.planning.cell_cost
-    assert (c.lane, c.drivable, c.learned, c.term_cap, c.comfort_deadbands) == (10.0, 5.0, 100.0, 100.0,
-                                                                                [3.0, 3.0, 1.0])
-    assert not (c.lambda_cells_as_metres or c.reference_box_lookup or c.reference_point_lookup or c.reference_target)
+    assert (c.lane, c.drivable, c.learned, c.term_cap, c.comfort_deadbands) == (
+        10.0,
+        5.0,
+        100.0,
+        100.0,
+        [3.0, 3.0, 1.0],
+    )
+    assert not (
+        c.lambda_cells_as_metres or c.reference_box_lookup or c.reference_point_lookup or c.reference_target
+    )
     rc = ref.planning.cell_cost
-    assert rc.lambda_cells_as_metres and rc.reference_box_lookup and rc.reference_point_lookup and rc.reference_target
+    assert (
+        rc.lambda_cells_as_metres
+        and rc.reference_box_lookup
+        and rc.reference_point_lookup
+        and rc.reference_target
+    )
     assert (ref.planning.sampler, ref.planning.refiner, rc.box_offset) == ("reference", "reference", 0.5)
     assert math.isclose(ref.planning.gru_hidden, 256)
 
@@ -177,5 +223,8 @@ def test_configs_saved_before_the_cost_styles_keep_their_planner():
         del data["planning"][key]
     old = config_from_dict(data)
     assert (old.planning.cost_style, old.planning.train_costs_from, old.planning.loss_weights) == (
-        "area", "predicted", [1.0, 1.0])
+        "area",
+        "predicted",
+        [1.0, 1.0],
+    )
     assert config_from_dict(config_to_dict(load_config("tiny"))).planning.cost_style == "cells"

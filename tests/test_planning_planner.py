@@ -30,11 +30,18 @@ def _inputs(cfg, B=1, speed=5.0, command=FORWARD):
     T = cfg.planning.horizon
     X, Y = cfg.bev_size
     H, W = cfg.feature_size
-    return dict(occupancy=torch.zeros(B, T, X, Y), drivable=torch.ones(B, X, Y), lane_divider=torch.zeros(B, X, Y),
-                cost_volume=torch.zeros(B, T, X, Y), speed=torch.full((B,), speed), curvature=torch.zeros(B),
-                command=torch.full((B,), command, dtype=torch.long),
-                front_feature=torch.randn(B, cfg.model.encoder.out_channels, H, W,
-                                          generator=torch.Generator().manual_seed(1)))
+    return dict(
+        occupancy=torch.zeros(B, T, X, Y),
+        drivable=torch.ones(B, X, Y),
+        lane_divider=torch.zeros(B, X, Y),
+        cost_volume=torch.zeros(B, T, X, Y),
+        speed=torch.full((B,), speed),
+        curvature=torch.zeros(B),
+        command=torch.full((B,), command, dtype=torch.long),
+        front_feature=torch.randn(
+            B, cfg.model.encoder.out_channels, H, W, generator=torch.Generator().manual_seed(1)
+        ),
+    )
 
 
 BLOB = (10.0, 16.0, -2.0, 2.0)  # x0, x1, y0, y1 (m): an obstacle on the straight path
@@ -44,14 +51,18 @@ def _with_blob(cfg, inputs):
     grid = BEVGrid.from_config(cfg.bev)
     i0, j0 = grid.metric_to_cell(np.array([BLOB[0], BLOB[2]]))
     i1, j1 = grid.metric_to_cell(np.array([BLOB[1] - 1e-6, BLOB[3] - 1e-6]))
-    inputs["occupancy"][:, :, i0:i1 + 1, j0:j1 + 1] = 1.0
+    inputs["occupancy"][:, :, i0 : i1 + 1, j0 : j1 + 1] = 1.0
     return inputs
 
 
 def _footprints(cfg, traj):
     e = cfg.ego
-    corners = np.array([[e.rear_axle_to_center + sx * e.length / 2, sy * e.width / 2]
-                        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))])
+    corners = np.array(
+        [
+            [e.rear_axle_to_center + sx * e.length / 2, sy * e.width / 2]
+            for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+        ]
+    )
     for x, y, yaw in traj.tolist():
         R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
         yield Polygon(corners @ R.T + [x, y])
@@ -169,9 +180,14 @@ def test_refined_yaw_keeps_the_selected_poses_when_nothing_moves():
 
 # ------------------------------------------------------------------------------------ loss by hand
 
+
 def _loss_outputs(costs, expert, traj, refined):
-    return {"trajectories": torch.tensor(traj), "costs": torch.tensor(costs), "expert_cost": torch.tensor(expert),
-            "refined_trajectory": torch.tensor(refined)}
+    return {
+        "trajectories": torch.tensor(traj),
+        "costs": torch.tensor(costs),
+        "expert_cost": torch.tensor(expert),
+        "refined_trajectory": torch.tensor(refined),
+    }
 
 
 TRAJ = [[[[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], [[1.0, 1.0, 0.0], [2.0, 2.0, 0.0]]]]  # (1, 2, 2, 3)
@@ -209,7 +225,9 @@ def test_masked_steps_leave_the_loss():
     out["valid"] = torch.tensor([[True, False]])
     out["expert_cost_steps"] = torch.tensor([[1.5, 0.0]])
     out["cost_steps"] = torch.tensor([[[1.0, 10.0], [0.0, 10.0]]])
-    assert planning_loss(out, GT, torch.tensor([[True, False]]))["planning_margin"].item() == pytest.approx(0.5)
+    assert planning_loss(out, GT, torch.tensor([[True, False]]))["planning_margin"].item() == pytest.approx(
+        0.5
+    )
 
 
 def test_margin_is_a_batch_mean():

@@ -49,7 +49,7 @@ def test_standstill_without_reach_fills_side_groups_with_stops():
 def test_trajectories_start_at_the_rear_axle(cfg, v):
     traj, _ = _sample(cfg, v, 0.05)
     dt, a_max = cfg.time.dt, cfg.planning.max_acceleration
-    reach = v * dt + 0.5 * a_max * dt ** 2  # longest first step from (0, 0) at speed v
+    reach = v * dt + 0.5 * a_max * dt**2  # longest first step from (0, 0) at speed v
     first = traj[0, :, :, 0]
     assert (first[..., :2].norm(dim=-1) <= reach + 1e-4).all()
     assert (first[..., 0] >= -1e-6).all()  # nothing starts behind the rear axle
@@ -83,7 +83,7 @@ def test_full_brake_sample_stops_as_computed_by_hand(cfg):
     traj, _ = _sample(cfg, v, 0.0)
     t = cfg.time.dt * np.arange(1, cfg.planning.horizon + 1)
     t_stop = v / a
-    x = np.where(t < t_stop, v * t - 0.5 * a * t ** 2, v * t_stop - 0.5 * a * t_stop ** 2)
+    x = np.where(t < t_stop, v * t - 0.5 * a * t**2, v * t_stop - 0.5 * a * t_stop**2)
     expected = torch.zeros(cfg.planning.horizon, 3)
     expected[:, 0] = torch.tensor(x, dtype=torch.float32)
     err = (traj[0, FORWARD] - expected).abs().amax(dim=(-1, -2))

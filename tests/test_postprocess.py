@@ -47,8 +47,13 @@ def test_linked_across_frames_by_exact_flow():
     move_a, move_b = (2, 1), (-1, 2)
     f0 = _frame([(5, 5, 2, 2, 1.0), (15, 12, 3, 2, 0.8)])  # frame 0: A is id 1, B id 2
     # frame 1: both moved; B now has the higher peak so per-frame ids are swapped; C appears
-    f1 = _frame([(5 + move_a[0], 5 + move_a[1], 2, 2, 0.7), (15 + move_b[0], 12 + move_b[1], 3, 2, 0.9),
-                 (20, 3, 1, 1, 0.5)])
+    f1 = _frame(
+        [
+            (5 + move_a[0], 5 + move_a[1], 2, 2, 0.7),
+            (15 + move_b[0], 12 + move_b[1], 3, 2, 0.9),
+            (20, 3, 1, 1, 0.5),
+        ]
+    )
     center = torch.stack([f0[0], f1[0]])[None]
     offset = torch.stack([f0[1], f1[1]])[None]
     fg = torch.stack([f0[2], f1[2]])[None]

@@ -25,8 +25,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def cli(*args, timeout=300):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "stp3cli", *args], capture_output=True, text=True, env=env,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "stp3cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=timeout,
+        cwd=ROOT,
+    )
 
 
 @pytest.fixture
@@ -41,18 +47,37 @@ def val_scene(synth_world):
 
 
 def opts(dataroot, out, version, **kw):
-    return PreprocessOptions(dataroot=str(dataroot), version=version, out=str(out), splits=("val",),
-                             progress=False, **kw)
+    return PreprocessOptions(
+        dataroot=str(dataroot), version=version, out=str(out), splits=("val",), progress=False, **kw
+    )
 
 
 def test_sigkill_then_rerun_equals_uninterrupted(synth_cache, tmp_path):
     world = synth_cache.synth
     out = tmp_path / "cache"
-    args = ["preprocess", "--dataroot", str(world.dataroot), "--version", world.version, "--out", str(out),
-            "--config", "tiny", "--cache-images", "--splits", "train,val", "--no-progress"]
+    args = [
+        "preprocess",
+        "--dataroot",
+        str(world.dataroot),
+        "--version",
+        world.version,
+        "--out",
+        str(out),
+        "--config",
+        "tiny",
+        "--cache-images",
+        "--splits",
+        "train,val",
+        "--no-progress",
+    ]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "stp3cli", *args], env=env, cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stp3cli", *args],
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     t0 = time.time()
     while time.time() - t0 < 120 and proc.poll() is None:
         if list(out.glob("*.h5")):  # one scene done, the next one half written
@@ -103,8 +128,20 @@ def test_missing_map_expansion_names_the_file(synth_world, world_copy, tmp_path)
     (world_copy / "maps" / "expansion" / f"{sc.location}.json").unlink()
     with pytest.raises(UserError, match=f"{sc.location}.json.*maps/expansion"):
         run_preprocess(load_config("tiny"), opts(world_copy, tmp_path / "c", synth_world.version))
-    r = cli("preprocess", "--dataroot", str(world_copy), "--version", synth_world.version, "--out",
-            str(tmp_path / "c2"), "--config", "tiny", "--splits", "val", "--no-progress")
+    r = cli(
+        "preprocess",
+        "--dataroot",
+        str(world_copy),
+        "--version",
+        synth_world.version,
+        "--out",
+        str(tmp_path / "c2"),
+        "--config",
+        "tiny",
+        "--splits",
+        "val",
+        "--no-progress",
+    )
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and f"{sc.location}.json" in r.stderr
 
@@ -137,8 +174,18 @@ def test_can_bus_speed_matches_truth(synth_cache):
 
 
 def test_unknown_split_and_bad_arguments(synth_world, tmp_path):
-    r = cli("preprocess", "--dataroot", str(synth_world.dataroot), "--version", synth_world.version, "--out",
-            str(tmp_path / "c"), "--splits", "trian", "--no-progress")
+    r = cli(
+        "preprocess",
+        "--dataroot",
+        str(synth_world.dataroot),
+        "--version",
+        synth_world.version,
+        "--out",
+        str(tmp_path / "c"),
+        "--splits",
+        "trian",
+        "--no-progress",
+    )
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "trian" in r.stderr
     with pytest.raises(UserError, match="does not exist"):
@@ -170,11 +217,22 @@ def test_shards_partition_the_scenes(synth_cache, tmp_path):
     names = []
     for k in range(2):
         out = tmp_path / f"s{k}"
-        run_preprocess(cfg, PreprocessOptions(dataroot=str(world.dataroot), version=world.version, out=str(out),
-                                              splits=("train", "val"), shard=(k, 2), progress=False,
-                                              cache_images=True))
+        run_preprocess(
+            cfg,
+            PreprocessOptions(
+                dataroot=str(world.dataroot),
+                version=world.version,
+                out=str(out),
+                splits=("train", "val"),
+                shard=(k, 2),
+                progress=False,
+                cache_images=True,
+            ),
+        )
         names.append({p.name for p in out.glob("*.h5")})
-    assert not (names[0] & names[1]) and names[0] | names[1] == {p.name for p in synth_cache.cache_dir.glob("*.h5")}
+    assert not (names[0] & names[1]) and names[0] | names[1] == {
+        p.name for p in synth_cache.cache_dir.glob("*.h5")
+    }
     # shard output equals the single run's files
     for p in (tmp_path / "s0").glob("*.h5"):
         assert cache.hash_scene(p) == cache.hash_scene(synth_cache.cache_dir / p.name)

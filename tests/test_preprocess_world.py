@@ -43,8 +43,12 @@ def is_vehicle(ann):
 
 def fully_inside(grid, poly, margin=1.0):
     x0, y0, x1, y1 = poly.bounds
-    return (x0 > grid.x_bound[0] + margin and x1 < grid.x_bound[1] - margin and y0 > grid.y_bound[0] + margin
-            and y1 < grid.y_bound[1] - margin)
+    return (
+        x0 > grid.x_bound[0] + margin
+        and x1 < grid.x_bound[1] - margin
+        and y0 > grid.y_bound[0] + margin
+        and y1 < grid.y_bound[1] - margin
+    )
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +146,9 @@ def test_instance_ids_stable_and_centre_flow(synth_cache):
         for t, st in enumerate(frames):
             polys = [(a, truth_footprint(a, w2p)) for a in st.annotations if is_vehicle(a)]
             for a, poly in polys:
-                if fully_inside(grid, poly, 2.0) and not any(q.intersects(poly) for c, q in polys if c is not a):
+                if fully_inside(grid, poly, 2.0) and not any(
+                    q.intersects(poly) for c, q in polys if c is not a
+                ):
                     by_inst.setdefault(a.instance_token, {})[t] = poly
         for tok, seen in by_inst.items():
             ids = set()
@@ -230,8 +236,16 @@ def test_trajectory_and_command_scenarios(synth_world_scenarios, tmp_path_factor
     cfg = load_config("tiny")
     out = tmp_path_factory.mktemp("scen_cache")
     world = synth_world_scenarios.summary
-    run_preprocess(cfg, PreprocessOptions(dataroot=str(world.dataroot), version=world.version, out=str(out),
-                                          splits=("train", "val"), progress=False))
+    run_preprocess(
+        cfg,
+        PreprocessOptions(
+            dataroot=str(world.dataroot),
+            version=world.version,
+            out=str(out),
+            splits=("train", "val"),
+            progress=False,
+        ),
+    )
     seen = {}
     for split in ("train", "val"):
         try:
@@ -285,8 +299,13 @@ def test_pseudo_depth_matches_rendered_surface(synth_cache, readers):
         u, v = np.floor(uvd[:, 0]).astype(int), np.floor(uvd[:, 1]).astype(int)
         # skip depth edges (silhouettes), where a pixel mixes two surfaces
         pad = np.pad(truth, 1, mode="edge")
-        nb = np.stack([pad[1 + dy:1 + dy + truth.shape[0], 1 + dx:1 + dx + truth.shape[1]]
-                       for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+        nb = np.stack(
+            [
+                pad[1 + dy : 1 + dy + truth.shape[0], 1 + dx : 1 + dx + truth.shape[1]]
+                for dy in (-1, 0, 1)
+                for dx in (-1, 0, 1)
+            ]
+        )
         smooth = (nb.max(0) - nb.min(0)) <= 0.05 * np.maximum(truth, 1e-3)
         keep = smooth[v, u] & (truth[v, u] > 0)
         rel = np.abs(uvd[keep, 2] - truth[v[keep], u[keep]]) / truth[v[keep], u[keep]]

@@ -13,10 +13,21 @@ from stp3.errors import UserError
 from stp3.losses import STP3Loss
 from stp3.models import STP3
 
-SMALL = ["image.final_dim=[32,64]", "bev.x_bound=[-32,32,2]", "bev.y_bound=[-24,24,2]", "lift.d_bound=[2,34,4]",
-         "model.encoder.name=efficientnet_b0", "model.encoder.pretrained=false", "model.encoder.out_channels=16",
-         "model.bev_channels=16", "model.temporal.start_out_channels=16", "model.decoder.trunk_channels=16",
-         "model.distribution.latent_dim=8", "planning.gru_hidden=2", "planning.n_samples=30"]
+SMALL = [
+    "image.final_dim=[32,64]",
+    "bev.x_bound=[-32,32,2]",
+    "bev.y_bound=[-24,24,2]",
+    "lift.d_bound=[2,34,4]",
+    "model.encoder.name=efficientnet_b0",
+    "model.encoder.pretrained=false",
+    "model.encoder.out_channels=16",
+    "model.bev_channels=16",
+    "model.temporal.start_out_channels=16",
+    "model.decoder.trunk_channels=16",
+    "model.distribution.latent_dim=8",
+    "planning.gru_hidden=2",
+    "planning.n_samples=30",
+]
 
 
 def small(extra=()):
@@ -35,8 +46,13 @@ def test_shapes_and_gradients_reach_every_trainable_parameter(stage):
         assert tuple(out[k].shape) == shape, k
     terms = STP3Loss(cfg, stage)(out, batch)
     terms["total"].backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)
-               and not n.startswith("decoder.heads.costvolume")]  # trained by the planning loss only
+    missing = [
+        n
+        for n, p in model.named_parameters()
+        if p.requires_grad
+        and (p.grad is None or not p.grad.abs().sum() > 0)
+        and not n.startswith("decoder.heads.costvolume")
+    ]  # trained by the planning loss only
     assert missing == []
     frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
     if stage == "perception":  # the distribution, the dual GRU and its tail wait for the prediction stage
@@ -66,12 +82,22 @@ def test_decoder_heads_option():
         small(["model.decoder.heads=[segmentation,lanes]"])
 
 
-@pytest.mark.parametrize("override,key", [
-    ("model.decoder.trunk_channels=32", "model.decoder.trunk_channels"),  # identity skip needs the BEV width
-    ("model.temporal.start_out_channels=32", "model.temporal.start_out_channels"),
-    ("image.final_dim=[40,64]", "image.final_dim"),  # stride 16 must be exact for the upsample-concat head
-    ("lift.cell_index=round", "lift.cell_index"),
-    ("model.encoder.padding=same", "model.encoder.padding")])
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        (
+            "model.decoder.trunk_channels=32",
+            "model.decoder.trunk_channels",
+        ),  # identity skip needs the BEV width
+        ("model.temporal.start_out_channels=32", "model.temporal.start_out_channels"),
+        (
+            "image.final_dim=[40,64]",
+            "image.final_dim",
+        ),  # stride 16 must be exact for the upsample-concat head
+        ("lift.cell_index=round", "lift.cell_index"),
+        ("model.encoder.padding=same", "model.encoder.padding"),
+    ],
+)
 def test_inconsistent_reference_options_are_config_errors(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         small([override])
@@ -107,13 +133,24 @@ def test_mapping_errors_are_one_line():
         assert "\n" not in str(e.value)
 
     fails({**ref, "decoder.extra_head.0.weight": torch.zeros(1)}, "no counterpart.*decoder.extra_head")
-    fails({k: v for k, v in ref.items() if k != "decoder.layer1.0.conv1.weight"}, "lacks 1 tensor.*layer1.0.conv1")
+    fails(
+        {k: v for k, v in ref.items() if k != "decoder.layer1.0.conv1.weight"},
+        "lacks 1 tensor.*layer1.0.conv1",
+    )
     bad = dict(ref)
     bad["decoder.segmentation_head.3.weight"] = torch.zeros(3, 16, 1, 1)
     fails(bad, "shape")
     other = small(["image.final_dim=[64,64]"])  # another image size: its frustum does not fit
     with pytest.raises(MappingError, match="frustum"):
-        reference_to_ours({**ref, "frustum": ours_to_reference(STP3(other, "prediction").state_dict(), other,
-                                                               "prediction")["frustum"]}, cfg, "prediction")
+        reference_to_ours(
+            {
+                **ref,
+                "frustum": ours_to_reference(STP3(other, "prediction").state_dict(), other, "prediction")[
+                    "frustum"
+                ],
+            },
+            cfg,
+            "prediction",
+        )
     with pytest.raises(MappingError, match="paper-reference"):
         reference_to_ours(ref, load_config("tiny"), "prediction")

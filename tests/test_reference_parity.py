@@ -35,24 +35,64 @@ REPO = os.environ.get("STP3_REFERENCE_REPO", "")
 pytestmark = pytest.mark.skipif(
     not REPO or not Path(REPO, "stp3", "models", "stp3.py").is_file(),
     reason="needs a checkout of OpenDriveLab/ST-P3: set STP3_REFERENCE_REPO (and STP3_REFERENCE_DEPS for its "
-           "dependencies); the official network runs in a subprocess")
+    "dependencies); the official network runs in a subprocess",
+)
 
 TOL = 1e-4  # max |ours - reference| / max |reference|, float32, eval mode
-BASE = {"x_bound": [-20.0, 20.0, 1.0], "y_bound": [-16.0, 16.0, 1.0], "z_bound": [-10.0, 10.0, 20.0],
-        "d_bound": [2.0, 26.0, 2.0], "receptive_field": 3, "encoder": "efficientnet-b4", "out_channels": 64,
-        "latent_dim": 32, "runs": ["float32", "mixed64"]}
+BASE = {
+    "x_bound": [-20.0, 20.0, 1.0],
+    "y_bound": [-16.0, 16.0, 1.0],
+    "z_bound": [-10.0, 10.0, 20.0],
+    "d_bound": [2.0, 26.0, 2.0],
+    "receptive_field": 3,
+    "encoder": "efficientnet-b4",
+    "out_channels": 64,
+    "latent_dim": 32,
+    "runs": ["float32", "mixed64"],
+}
 CASES = {
     # 2 samples, 3 frames, 6 cameras, 4 future frames, the planner's tensors too (40 x 32 grid: odd sizes in the
     # distribution's strided blocks); gru_state: what planning.gru_hidden must be for the image size
-    "prediction": {**BASE, "final_dim": [32, 64], "n_future": 4, "method": "GAUSSIAN", "planning": True,
-                   "gru_state": 8, "batch": 2, "seed": 0},
-    "perception": {**BASE, "final_dim": [32, 64], "n_future": 0, "method": "GAUSSIAN", "planning": False,
-                   "gru_state": 8, "batch": 1, "seed": 1},
-    "bernoulli": {**BASE, "final_dim": [32, 64], "n_future": 2, "method": "BERNOULLI", "planning": False,
-                  "gru_state": 8, "batch": 1, "seed": 2},
+    "prediction": {
+        **BASE,
+        "final_dim": [32, 64],
+        "n_future": 4,
+        "method": "GAUSSIAN",
+        "planning": True,
+        "gru_state": 8,
+        "batch": 2,
+        "seed": 0,
+    },
+    "perception": {
+        **BASE,
+        "final_dim": [32, 64],
+        "n_future": 0,
+        "method": "GAUSSIAN",
+        "planning": False,
+        "gru_state": 8,
+        "batch": 1,
+        "seed": 1,
+    },
+    "bernoulli": {
+        **BASE,
+        "final_dim": [32, 64],
+        "n_future": 2,
+        "method": "BERNOULLI",
+        "planning": False,
+        "gru_state": 8,
+        "batch": 1,
+        "seed": 2,
+    },
 }
-HEADS = ("segmentation", "pedestrian", "hdmap", "instance_center", "instance_offset", "instance_flow",
-         "costvolume")
+HEADS = (
+    "segmentation",
+    "pedestrian",
+    "hdmap",
+    "instance_center",
+    "instance_offset",
+    "instance_flow",
+    "costvolume",
+)
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +102,22 @@ def reference(tmp_path_factory):
     paths = [p for p in os.environ.get("STP3_REFERENCE_DEPS", "").split(os.pathsep) if p] + [REPO]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
     script = Path(__file__).parent / "reference" / "run_reference.py"
-    proc = subprocess.run([sys.executable, "-W", "ignore", str(script), "--spec", json.dumps(list(CASES.values())),
-                           "--out", str(out)], env=env, cwd=str(out.parent), capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-W",
+            "ignore",
+            str(script),
+            "--spec",
+            json.dumps(list(CASES.values())),
+            "--out",
+            str(out),
+        ],
+        env=env,
+        cwd=str(out.parent),
+        capture_output=True,
+        text=True,
+    )
     if proc.returncode:
         pytest.fail(f"the reference run failed:\n{proc.stderr[-3000:]}")
     return dict(zip(CASES, torch.load(out, weights_only=True)))
@@ -74,13 +128,23 @@ def stage_of(spec: dict) -> str:
 
 
 def our_config(spec: dict, extra=()):
-    ov = [f"image.final_dim={spec['final_dim']}", f"bev.x_bound={spec['x_bound']}", f"bev.y_bound={spec['y_bound']}",
-          f"bev.z_bound={spec['z_bound']}", f"lift.d_bound={spec['d_bound']}",
-          f"time.receptive_field={spec['receptive_field']}", f"time.n_future={spec['n_future']}",
-          f"planning.horizon={max(spec['n_future'], 1)}", f"planning.gru_hidden={spec.get('gru_state', 256)}",
-          "model.encoder.pretrained=false", f"model.encoder.out_channels={spec['out_channels']}",
-          f"model.distribution.latent_dim={spec['latent_dim']}",
-          f"model.distribution.kind={spec['method'].lower()}", "lift.geometry_dtype=float64", *extra]
+    ov = [
+        f"image.final_dim={spec['final_dim']}",
+        f"bev.x_bound={spec['x_bound']}",
+        f"bev.y_bound={spec['y_bound']}",
+        f"bev.z_bound={spec['z_bound']}",
+        f"lift.d_bound={spec['d_bound']}",
+        f"time.receptive_field={spec['receptive_field']}",
+        f"time.n_future={spec['n_future']}",
+        f"planning.horizon={max(spec['n_future'], 1)}",
+        f"planning.gru_hidden={spec.get('gru_state', 256)}",
+        "model.encoder.pretrained=false",
+        f"model.encoder.out_channels={spec['out_channels']}",
+        f"model.distribution.latent_dim={spec['latent_dim']}",
+        f"model.distribution.kind={spec['method'].lower()}",
+        "lift.geometry_dtype=float64",
+        *extra,
+    ]
     if not spec["planning"]:  # the reference builds its cost-volume head with the planner only
         ov.append("model.decoder.heads=[" + ",".join(h for h in HEADS if h != "costvolume") + "]")
     return load_config("paper-reference", ov)
@@ -99,10 +163,18 @@ def run_ours(result: dict, extra=(), stage: str | None = None):
     feats = {}
     model.encoder.register_forward_hook(lambda m, i, o: feats.update(f=o[0]))
     with torch.no_grad():
-        out = model({"image": inp["image"], "intrinsics": inp["intrinsics"], "extrinsics": inp["extrinsics"],
-                     "future_egomotion": inp["egomotion_matrix"]})
+        out = model(
+            {
+                "image": inp["image"],
+                "intrinsics": inp["intrinsics"],
+                "extrinsics": inp["extrinsics"],
+                "future_egomotion": inp["egomotion_matrix"],
+            }
+        )
     B, R, N = inp["image"].shape[:3]
-    out["cam_front"] = feats["f"].view(B, R, N, *feats["f"].shape[1:])[:, -1, cfg.image.cameras.index("CAM_FRONT")]
+    out["cam_front"] = feats["f"].view(B, R, N, *feats["f"].shape[1:])[
+        :, -1, cfg.image.cameras.index("CAM_FRONT")
+    ]
     return out, cfg
 
 
@@ -121,7 +193,7 @@ def reference_outputs(result: dict, run: str = "mixed64") -> dict:
     L = spec["latent_dim"]
     if spec["n_future"] and spec["method"] == "GAUSSIAN":
         mls = inter["present_distribution"][:, 0]
-        ref["present_mu"], ref["present_log_sigma"] = mls[:, :L], mls[:, L:2 * L].clamp(-5.0, 5.0)
+        ref["present_mu"], ref["present_log_sigma"] = mls[:, :L], mls[:, L : 2 * L].clamp(-5.0, 5.0)
     elif spec["n_future"]:
         ref["present_log_prob"] = inter["present_distribution"]
     return ref
@@ -151,8 +223,10 @@ def test_every_output_matches_the_reference(reference, case):
 
 # controls that the comparison above can fail: a reference option switched back to ours leaves the tolerance
 # (the truncation bug, the trunk's padding, the accumulation; the others are unit-tested against hand values)
-@pytest.mark.parametrize("override", ["lift.cell_index=floor", "model.encoder.padding=symmetric",
-                                      "model.temporal.accumulation=paper"])
+@pytest.mark.parametrize(
+    "override",
+    ["lift.cell_index=floor", "model.encoder.padding=symmetric", "model.temporal.accumulation=paper"],
+)
 def test_switching_a_reference_option_back_breaks_parity(reference, override):
     result = reference["perception"]
     ours, _ = run_ours(result, [override])
@@ -189,7 +263,7 @@ def test_efficientnet_pytorch_weight_file_loads_as_the_mapping_does(reference, t
     result = reference["perception"]
     cfg = our_config(result["spec"])
     prefix = "encoder.backbone."
-    trunk = {k[len(prefix):]: v for k, v in result["state_dict"].items() if k.startswith(prefix)}
+    trunk = {k[len(prefix) :]: v for k, v in result["state_dict"].items() if k.startswith(prefix)}
     path = tmp_path / "efficientnet-b4.pth"
     torch.save(trunk, path)
     cfg_w = copy.deepcopy(cfg)
@@ -200,4 +274,4 @@ def test_efficientnet_pytorch_weight_file_loads_as_the_mapping_does(reference, t
     names = [k for k in mapped if k.startswith(("encoder.stem.", "encoder.deep."))]
     assert len(names) == len(trunk)
     for k in names:
-        assert torch.equal(got[k[len("encoder."):]], mapped[k]), k
+        assert torch.equal(got[k[len("encoder.") :]], mapped[k]), k

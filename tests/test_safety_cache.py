@@ -31,10 +31,11 @@ def tiny():
 
 def _truncate(path: Path, keep: float = 1 / 3) -> None:
     data = path.read_bytes()
-    path.write_bytes(data[:int(len(data) * keep)])
+    path.write_bytes(data[: int(len(data) * keep)])
 
 
 # ------------------------------------------------------------------------------------------ 7: truncated .h5
+
 
 def test_truncated_scene_file_is_named_everywhere(tmp_path, tiny):
     make_scene(tiny, tmp_path)
@@ -42,8 +43,12 @@ def test_truncated_scene_file_is_named_everywhere(tmp_path, tiny):
     f = cache.scene_file(tmp_path, "scene-0001")
     _truncate(f)
     hint = "stp3 preprocess --check"
-    for call in (lambda: SequenceDataset(tmp_path, tiny, "train"), lambda: cache.SceneReader(f),
-                 lambda: cache.read_attrs(f), lambda: cache.hash_scene(f)):
+    for call in (
+        lambda: SequenceDataset(tmp_path, tiny, "train"),
+        lambda: cache.SceneReader(f),
+        lambda: cache.read_attrs(f),
+        lambda: cache.hash_scene(f),
+    ):
         with pytest.raises(CacheError) as e:
             call()
         msg = str(e.value)
@@ -63,9 +68,31 @@ def test_truncated_scene_file_on_the_command_line(tmp_path, tiny):
     f = cache.scene_file(cache_dir, "scene-0001")
     _truncate(f)
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-m", "stp3cli", "train", "--stage", "perception", "--cache",
-                           str(cache_dir), "--config", "tiny", "--out", str(tmp_path / "run"), "--max-steps", "1",
-                           "--device", "cpu", "--no-progress"], capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "stp3cli",
+            "train",
+            "--stage",
+            "perception",
+            "--cache",
+            str(cache_dir),
+            "--config",
+            "tiny",
+            "--out",
+            str(tmp_path / "run"),
+            "--max-steps",
+            "1",
+            "--device",
+            "cpu",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1, proc.stderr
@@ -96,6 +123,7 @@ def test_unreadable_chunk_is_named(tmp_path, tiny):
 
 
 # ------------------------------------------------------------------------------------------ 3: replaced file
+
 
 def _replace_with_other_version(cfg, cache_dir: Path) -> None:
     """Write a different version of scene-0001 (no cached JPEGs, other map) and rename it over the old one, as a

@@ -95,17 +95,20 @@ def test_out_of_range_values_name_the_key(override, key):
         load_config("tiny", [override])
 
 
-@pytest.mark.parametrize("override", [
-    "logging.ckpt_every=0",  # never checkpoint on a step count
-    "logging.val_every=0",  # once per epoch
-    "optim.max_steps=0",  # run `epochs`
-    "image.top_crop=-1",  # whatever remains
-    "image.resize_scale=0",  # fit the width
-    "data.num_workers=0",
-    "time.n_future=0",
-    "optim.grad_clip=inf",  # no clipping
-    "bev.x_bound=[-512.0,512.0,0.5]",  # exactly 2048 cells: the largest axis allowed
-])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "logging.ckpt_every=0",  # never checkpoint on a step count
+        "logging.val_every=0",  # once per epoch
+        "optim.max_steps=0",  # run `epochs`
+        "image.top_crop=-1",  # whatever remains
+        "image.resize_scale=0",  # fit the width
+        "data.num_workers=0",
+        "time.n_future=0",
+        "optim.grad_clip=inf",  # no clipping
+        "bev.x_bound=[-512.0,512.0,0.5]",  # exactly 2048 cells: the largest axis allowed
+    ],
+)
 def test_edge_values_that_mean_something_are_accepted(override):
     load_config("tiny", [override])
 
@@ -127,11 +130,17 @@ def secret_env(monkeypatch):
     monkeypatch.setenv("STP3_TEST_SECRET", SECRET)
 
 
-@pytest.mark.parametrize("text,key", [
-    ("preset: ${oc.env:STP3_TEST_SECRET}\n", "preset"),
-    ("model:\n  encoder:\n    name: efficientnet_b0${oc.env:STP3_TEST_SECRET,}\n", "model.encoder.name"),
-    ("data:\n  hdmap_layers: [lane_divider, '${oc.decode:${oc.env:STP3_TEST_SECRET}}']\n", "data.hdmap_layers"),
-])
+@pytest.mark.parametrize(
+    "text,key",
+    [
+        ("preset: ${oc.env:STP3_TEST_SECRET}\n", "preset"),
+        ("model:\n  encoder:\n    name: efficientnet_b0${oc.env:STP3_TEST_SECRET,}\n", "model.encoder.name"),
+        (
+            "data:\n  hdmap_layers: [lane_divider, '${oc.decode:${oc.env:STP3_TEST_SECRET}}']\n",
+            "data.hdmap_layers",
+        ),
+    ],
+)
 def test_env_interpolation_in_a_file_is_refused(tmp_path, secret_env, text, key):
     f = tmp_path / "shared.yaml"
     f.write_text(text)
@@ -166,10 +175,27 @@ def test_secret_never_reaches_a_saved_config(tmp_path, secret_env):
     f.write_text("preset: ${oc.env:STP3_TEST_SECRET}\n")
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-m", "stp3cli", "train", "--stage", "perception",
-                           "--cache", str(tmp_path / "nocache"),
-                           "--config", str(f), "--out", str(out)], capture_output=True, text=True, env=env,
-                          timeout=120, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "stp3cli",
+            "train",
+            "--stage",
+            "perception",
+            "--cache",
+            str(tmp_path / "nocache"),
+            "--config",
+            str(f),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert "interpolation" in proc.stderr and SECRET not in proc.stderr + proc.stdout
     written = [p for p in tmp_path.rglob("*") if p.is_file() and p != f]
@@ -180,6 +206,7 @@ def test_secret_never_reaches_a_saved_config(tmp_path, secret_env):
 
 
 # ------------------------------------------------------------------------------------------ presets vs cwd
+
 
 def test_presets_win_over_files_named_like_them(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -199,11 +226,15 @@ def test_presets_win_over_files_named_like_them(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------------------ non-mapping files
 
-@pytest.mark.parametrize("content,needle", [
-    ("- optim\n- lr\n", "a list"),
-    ("just some notes, not a config\n", "text"),
-    ("42\n", "a number"),
-])
+
+@pytest.mark.parametrize(
+    "content,needle",
+    [
+        ("- optim\n- lr\n", "a list"),
+        ("just some notes, not a config\n", "text"),
+        ("42\n", "a number"),
+    ],
+)
 def test_a_file_that_is_not_a_mapping_is_named(tmp_path, content, needle):
     f = tmp_path / "notes.yaml"
     f.write_text(content)

@@ -24,8 +24,14 @@ ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 
 def cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "stp3cli", *args], capture_output=True, text=True, env=ENV,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "stp3cli", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=timeout,
+        cwd=ROOT,
+    )
 
 
 def error_line(proc) -> str:
@@ -51,6 +57,7 @@ def _val_camera_file(synth_world, root: Path, k: int, cam: str = "CAM_FRONT") ->
 
 # ------------------------------------------------------------------------------------------ 2: truncated JPEG
 
+
 def test_jpeg_problem_on_hand_made_bytes(tmp_path):
     import cv2
     import numpy as np
@@ -63,7 +70,7 @@ def test_jpeg_problem_on_hand_made_bytes(tmp_path):
     data = buf.tobytes()
     full, cut, empty, png = (tmp_path / n for n in ("full.jpg", "cut.jpg", "empty.jpg", "x.jpg"))
     full.write_bytes(data)
-    cut.write_bytes(data[:len(data) // 3])
+    cut.write_bytes(data[: len(data) // 3])
     empty.write_bytes(b"")
     png.write_bytes(cv2.imencode(".png", img)[1].tobytes())  # not a JPEG by content: left to the decoder
     assert jpeg_problem(full) is None and jpeg_problem(png) is None
@@ -76,16 +83,32 @@ def test_truncated_jpeg_found_and_skipped(synth_world, world_copy, tmp_path):
     fname, token = _val_camera_file(synth_world, world_copy, 3)
     img = world_copy / fname
     data = img.read_bytes()
-    img.write_bytes(data[:len(data) // 3])  # the first third: OpenCV decodes it with grey rows
+    img.write_bytes(data[: len(data) // 3])  # the first third: OpenCV decodes it with grey rows
     rep = check_dataset(world_copy, synth_world.version, verify_images=True)
     assert rep.images["broken"] == 1
     assert any(fname in p and "broken" in p for p in rep.problems), rep.problems
-    line = error_line(cli("check-dataset", "--dataroot", str(world_copy), "--version", synth_world.version,
-                          "--verify-images"))
+    line = error_line(
+        cli(
+            "check-dataset",
+            "--dataroot",
+            str(world_copy),
+            "--version",
+            synth_world.version,
+            "--verify-images",
+        )
+    )
     assert "1 camera images broken" in line and fname in line
     out = tmp_path / "cache"
-    s = pp.run_preprocess(load_config("tiny"), pp.PreprocessOptions(
-        dataroot=str(world_copy), version=synth_world.version, out=str(out), splits=("val",), progress=False))
+    s = pp.run_preprocess(
+        load_config("tiny"),
+        pp.PreprocessOptions(
+            dataroot=str(world_copy),
+            version=synth_world.version,
+            out=str(out),
+            splits=("val",),
+            progress=False,
+        ),
+    )
     assert s.samples_skipped == 1
     skipped = cache.read_manifest(out)["skipped"]
     assert [x["sample_token"] for x in skipped] == [token]
@@ -93,6 +116,7 @@ def test_truncated_jpeg_found_and_skipped(synth_world, world_copy, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ 12: which file
+
 
 def test_missing_jpeg_and_lidar_each_named(synth_world, world_copy):
     fname, _ = _val_camera_file(synth_world, world_copy, 2, "CAM_BACK")
@@ -109,13 +133,22 @@ def test_missing_jpeg_and_lidar_each_named(synth_world, world_copy):
 
 # ------------------------------------------------------------------------------------------ 8: two runs
 
+
 def _holder(out: Path, shard: str):
     """A second real process holding the preprocess lock of ``out`` until its stdin closes."""
-    code = ("import sys; from pathlib import Path; from data_tools.preprocess import preprocess_lock, parse_shard\n"
-            f"with preprocess_lock(Path({str(out)!r}), parse_shard({shard!r})):\n"
-            "    print('locked', flush=True); sys.stdin.read()\n")
-    p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                         env=ENV, cwd=ROOT)
+    code = (
+        "import sys; from pathlib import Path; from data_tools.preprocess import preprocess_lock, parse_shard\n"
+        f"with preprocess_lock(Path({str(out)!r}), parse_shard({shard!r})):\n"
+        "    print('locked', flush=True); sys.stdin.read()\n"
+    )
+    p = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=ENV,
+        cwd=ROOT,
+    )
     assert p.stdout.readline().strip() == "locked"
     return p
 
@@ -125,8 +158,20 @@ def test_second_run_on_a_folder_is_refused(synth_world, tmp_path):
     out.mkdir()
     holder = _holder(out, "0/1")
     try:
-        args = ["preprocess", "--dataroot", str(synth_world.dataroot), "--version", synth_world.version, "--out",
-                str(out), "--config", "tiny", "--splits", "val", "--no-progress"]
+        args = [
+            "preprocess",
+            "--dataroot",
+            str(synth_world.dataroot),
+            "--version",
+            synth_world.version,
+            "--out",
+            str(out),
+            "--config",
+            "tiny",
+            "--splits",
+            "val",
+            "--no-progress",
+        ]
         line = error_line(cli(*args))
         assert f"pid {holder.pid}" in line and str(out) in line
         assert not list(out.glob("*.h5*"))  # refused before writing anything

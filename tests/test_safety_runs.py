@@ -31,6 +31,7 @@ def one_error(code, err, *needles):
 
 # ------------------------------------------------------------------------------------------ 1: demo --out
 
+
 class _Reached(Exception):
     """The demo got past its folder checks (the patched pipeline's first step)."""
 
@@ -98,8 +99,9 @@ def _own_folder(out, extra_runs=()):
     """A folder as an earlier demo run left it (the marker lists what it wrote)."""
     from stp3cli.demo import MARKER
 
-    wrote = ["world", "cache", "runs", "eval", "predict"] + [f"runs/{s}" for s in
-                                                             ("perception", "prediction", "planning", "ego-mlp")]
+    wrote = ["world", "cache", "runs", "eval", "predict"] + [
+        f"runs/{s}" for s in ("perception", "prediction", "planning", "ego-mlp")
+    ]
     for rel in ("runs/perception/checkpoints", "runs/planning", "eval", "cache", "world/v1.0-mini"):
         (out / rel).mkdir(parents=True, exist_ok=True)
     (out / "runs/perception/checkpoints/last.pt").write_bytes(b"demo's")
@@ -199,8 +201,13 @@ def test_checkpoint_write_failure_names_the_disk_and_keeps_last(tmp_path, disk):
 
     path = tmp_path / "checkpoints" / "last.pt"
     env = os.environ | {"PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    r = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path), disk], capture_output=True, text=True,
-                       env=env, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-c", _FULL_DISK, str(path), disk],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("USERERROR")]
     assert len(lines) == 1, r.stdout + r.stderr
@@ -237,12 +244,15 @@ def test_checkpoint_enospc_is_one_line(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------------------ 5: torn metrics.jsonl
 
+
 def test_torn_last_line_is_dropped_with_a_warning(tmp_path, caplog):
     from stp3.training import read_metrics
 
     path = tmp_path / "metrics.jsonl"
-    path.write_text('{"split": "train", "step": 1, "loss": 2.5}\n{"split": "train", "step": 2, "loss": 2.25}\n'
-                    '{"split": "train", "st')  # a full disk cut the append mid-line
+    path.write_text(
+        '{"split": "train", "step": 1, "loss": 2.5}\n{"split": "train", "step": 2, "loss": 2.25}\n'
+        '{"split": "train", "st'
+    )  # a full disk cut the append mid-line
     with caplog.at_level("WARNING"):
         rows = read_metrics(path)
     assert [r["step"] for r in rows] == [1, 2] and rows[1]["loss"] == 2.25
@@ -296,8 +306,10 @@ def test_resume_log_truncation_drops_a_torn_line(tmp_path, caplog):
     from stp3.training import Trainer, read_metrics
 
     log = tmp_path / "metrics.jsonl"
-    log.write_text('{"split": "train", "step": 1}\n{"split": "train", "step": 2}\n{"split": "train", "step": 3}\n'
-                   '{"split": "train", "step": 4, "lo')
+    log.write_text(
+        '{"split": "train", "step": 1}\n{"split": "train", "step": 2}\n{"split": "train", "step": 3}\n'
+        '{"split": "train", "step": 4, "lo'
+    )
     with caplog.at_level("WARNING"):
         Trainer._truncate_log(SimpleNamespace(out_dir=tmp_path, info=DistInfo(), step=2))
     assert log.read_text() == '{"split": "train", "step": 1}\n{"split": "train", "step": 2}\n'
@@ -306,7 +318,6 @@ def test_resume_log_truncation_drops_a_torn_line(tmp_path, caplog):
 
 
 # ------------------------------------------------------------------------------------------ 3: cache changed
-
 
 
 def _toy_trainer(tmp_path, workers, fail_after):
@@ -329,8 +340,10 @@ def _toy_trainer(tmp_path, workers, fail_after):
         def __getitem__(self, i):
             self.n += 1  # per process: a worker counts its own reads
             if self.n > fail_after:
-                raise CacheError("cache file C/scene-0001.h5 changed while reading (replaced, e.g. by another stp3 "
-                                 "preprocess, after this run read its index); rerun once preprocessing has finished")
+                raise CacheError(
+                    "cache file C/scene-0001.h5 changed while reading (replaced, e.g. by another stp3 "
+                    "preprocess, after this run read its index); rerun once preprocessing has finished"
+                )
             return {"x": torch.tensor([float(i), 1.0])}
 
     class Model(torch.nn.Module):
@@ -345,12 +358,30 @@ def _toy_trainer(tmp_path, workers, fail_after):
         def forward(self, out, batch):
             return {"total": (out["y"] ** 2).mean()}
 
-    cfg = load_config("tiny", ["optim.batch_size=1", "logging.log_every=1", "logging.ckpt_every=0",
-                               "logging.val_every=0", f"data.num_workers={workers}",
-                               "data.persistent_workers=false"])
+    cfg = load_config(
+        "tiny",
+        [
+            "optim.batch_size=1",
+            "logging.log_every=1",
+            "logging.ckpt_every=0",
+            "logging.val_every=0",
+            f"data.num_workers={workers}",
+            "data.persistent_workers=false",
+        ],
+    )
     torch.manual_seed(0)
-    return Trainer(cfg, "perception", tmp_path / "run", Model(), Loss(), Reads(), None, default_collate,
-                   max_steps=6, progress=False)
+    return Trainer(
+        cfg,
+        "perception",
+        tmp_path / "run",
+        Model(),
+        Loss(),
+        Reads(),
+        None,
+        default_collate,
+        max_steps=6,
+        progress=False,
+    )
 
 
 @pytest.mark.parametrize("workers", [0, 1])
@@ -373,6 +404,7 @@ def test_training_stopped_by_a_changed_cache_saves_first(tmp_path, workers):
 
 # ------------------------------------------------------------------------------------------ 11: predict --scene
 
+
 @pytest.fixture
 def one_scene_cache(tmp_path_factory):
     from test_dataset import make_scene
@@ -387,7 +419,9 @@ def one_scene_cache(tmp_path_factory):
 
 
 @pytest.mark.parametrize("scene", ["../../../escaped", "scene-9999", "/abs/x", "a/../../b"])
-def test_predict_checks_the_scene_before_creating_anything(tmp_path, capsys, monkeypatch, one_scene_cache, scene):
+def test_predict_checks_the_scene_before_creating_anything(
+    tmp_path, capsys, monkeypatch, one_scene_cache, scene
+):
     cwd = tmp_path / "a" / "b" / "c"
     cwd.mkdir(parents=True)
     monkeypatch.chdir(cwd)
@@ -395,10 +429,13 @@ def test_predict_checks_the_scene_before_creating_anything(tmp_path, capsys, mon
     before = _tree(tmp_path)
     code, err = run_cli(capsys, "predict", "--checkpoint", ck, "--cache", one_scene_cache, "--scene", scene)
     one_error(code, err, scene)
-    assert _tree(tmp_path) == before  # (the default --out predict_<scene> of "../../../escaped" lands in tmp_path)
+    assert (
+        _tree(tmp_path) == before
+    )  # (the default --out predict_<scene> of "../../../escaped" lands in tmp_path)
 
 
 # ------------------------------------------------------------------------------------------ 13: checkpoint refusals
+
 
 class _RunsCode:
     """Unpickling this calls os.system: what a hostile checkpoint does."""
@@ -438,7 +475,9 @@ def test_text_file_as_checkpoint(tmp_path):
     assert "text file" in msg and "not a PyTorch checkpoint" in msg and "(101)" not in msg, msg
 
 
-@pytest.mark.parametrize("content,what", [(b"", "empty"), (b"\x00\x01\x02garbage\xff\xfe" * 10, "not a PyTorch")])
+@pytest.mark.parametrize(
+    "content,what", [(b"", "empty"), (b"\x00\x01\x02garbage\xff\xfe" * 10, "not a PyTorch")]
+)
 def test_empty_or_binary_file_as_checkpoint(tmp_path, content, what):
     path = tmp_path / "x.pt"
     path.write_bytes(content)
@@ -454,8 +493,10 @@ def test_truncated_checkpoint(tmp_path):
     assert "truncated or corrupt" in _refusal(path)
 
 
-@pytest.mark.parametrize("key,value,needle", [("time.dt", 0.0, "time.dt"),
-                                              ("model.encoder.name", "${oc.env:HOME}", "model.encoder.name")])
+@pytest.mark.parametrize(
+    "key,value,needle",
+    [("time.dt", 0.0, "time.dt"), ("model.encoder.name", "${oc.env:HOME}", "model.encoder.name")],
+)
 def test_stored_config_out_of_range_names_checkpoint_and_key(tmp_path, key, value, needle):
     import torch
 

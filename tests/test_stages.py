@@ -43,8 +43,10 @@ def test_cli_stage_choice_is_the_registry():
 
 
 def test_skipped_losses_are_reported_but_not_trained():
-    cfg = load_config("tiny", ["data.hdmap_layers=[lane_divider,drivable_area]",
-                               "optim.skip_losses.perception=[instance_center]"])
+    cfg = load_config(
+        "tiny",
+        ["data.hdmap_layers=[lane_divider,drivable_area]", "optim.skip_losses.perception=[instance_center]"],
+    )
     loss = build_loss(cfg, "perception")
     outputs, batch = _outputs_and_batch(cfg, S=3)
     outputs["instance_center"].requires_grad_(True)
@@ -85,8 +87,17 @@ def test_stage_learning_rate_factor(tmp_path):
     cfg = load_config("tiny", ["optim.lr=0.01", "optim.lr_factor.prediction=0.5"])
     lrs = {}
     for stage in ("perception", "prediction", "planning"):
-        tr = Trainer(cfg, stage, tmp_path / stage, ToyModel(), ToyLoss(), ToyData(), None, default_collate,
-                     progress=False)
+        tr = Trainer(
+            cfg,
+            stage,
+            tmp_path / stage,
+            ToyModel(),
+            ToyLoss(),
+            ToyData(),
+            None,
+            default_collate,
+            progress=False,
+        )
         lrs[stage] = tr.optimizer.param_groups[0]["lr"]
     # 0.01 x 1, x 0.5 (override), x 0.1 (the planning default)
     assert lrs == pytest.approx({"perception": 0.01, "prediction": 0.005, "planning": 0.001})

@@ -21,16 +21,40 @@ from stp3.config import CAMERAS
 
 # official nuScenes names (from the nuScenes taxonomy), typed here as independent truth
 OFFICIAL_CATEGORIES = {
-    "animal", "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
-    "human.pedestrian.personal_mobility", "human.pedestrian.police_officer", "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
-    "movable_object.pushable_pullable", "movable_object.trafficcone", "static_object.bicycle_rack",
-    "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
-    "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer",
-    "vehicle.truck"}
-OFFICIAL_ATTRIBUTES = {"vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider",
-                       "cycle.without_rider", "pedestrian.sitting_lying_down", "pedestrian.standing",
-                       "pedestrian.moving"}
+    "animal",
+    "human.pedestrian.adult",
+    "human.pedestrian.child",
+    "human.pedestrian.construction_worker",
+    "human.pedestrian.personal_mobility",
+    "human.pedestrian.police_officer",
+    "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair",
+    "movable_object.barrier",
+    "movable_object.debris",
+    "movable_object.pushable_pullable",
+    "movable_object.trafficcone",
+    "static_object.bicycle_rack",
+    "vehicle.bicycle",
+    "vehicle.bus.bendy",
+    "vehicle.bus.rigid",
+    "vehicle.car",
+    "vehicle.construction",
+    "vehicle.emergency.ambulance",
+    "vehicle.emergency.police",
+    "vehicle.motorcycle",
+    "vehicle.trailer",
+    "vehicle.truck",
+}
+OFFICIAL_ATTRIBUTES = {
+    "vehicle.moving",
+    "vehicle.stopped",
+    "vehicle.parked",
+    "cycle.with_rider",
+    "cycle.without_rider",
+    "pedestrian.sitting_lying_down",
+    "pedestrian.standing",
+    "pedestrian.moving",
+}
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +68,10 @@ def _pose(rec) -> np.ndarray:
 
 def test_generation_speed(synth_world):
     s = synth_world.summary
-    print(f"\nsynthetic test world: {len(s.scenes)} scenes x {len(s.scenes[0].samples)} samples at "
-          f"{s.image_size[0]}x{s.image_size[1]} in {s.seconds:.1f} s")
+    print(
+        f"\nsynthetic test world: {len(s.scenes)} scenes x {len(s.scenes[0].samples)} samples at "
+        f"{s.image_size[0]}x{s.image_size[1]} in {s.seconds:.1f} s"
+    )
     assert s.seconds < 120  # generous ceiling on shared CI cores; the target is well under 30 s
 
 
@@ -77,7 +103,9 @@ def test_devkit_loads_tables_and_links(nusc, synth_world):
     assert {"vehicle.car", "human.pedestrian.adult"} <= {a["category_name"] for a in nusc.sample_annotation}
     assert {a["name"] for a in nusc.attribute} <= OFFICIAL_ATTRIBUTES
     assert {v["token"] for v in nusc.visibility} == {"1", "2", "3", "4"}
-    assert sum(len(st.annotations) for sc in summary.scenes for st in sc.samples) == len(nusc.sample_annotation)
+    assert sum(len(st.annotations) for sc in summary.scenes for st in sc.samples) == len(
+        nusc.sample_annotation
+    )
     # ego_pose tokens: every sample_data has its own pose at its own timestamp, standing on the scene's graded
     # ground plane (z = gx x + gy y + z0): height on the plane, z axis along its normal, so roll / pitch follow it
     truth = {sc.token: sc.world for sc in summary.scenes}
@@ -88,7 +116,9 @@ def test_devkit_loads_tables_and_links(nusc, synth_world):
         x, y, z = ep["translation"]
         assert ep["timestamp"] == sd["timestamp"] and abs(z - (gx * x + gy * y + z0)) < 1e-9
         R = Quaternion(ep["rotation"]).rotation_matrix
-        np.testing.assert_allclose(R[:, 2], np.array([-gx, -gy, 1.0]) / np.hypot(np.hypot(gx, gy), 1.0), atol=1e-9)
+        np.testing.assert_allclose(
+            R[:, 2], np.array([-gx, -gy, 1.0]) / np.hypot(np.hypot(gx, gy), 1.0), atol=1e-9
+        )
         tilts.append(np.degrees(np.arccos(R[2, 2])))
     # gentle grades (1-3 %), never flat
     assert 0.5 < min(tilts) and max(tilts) < 1.8
@@ -114,8 +144,14 @@ def test_calibration_frames(nusc):
         # cameras fire a few tens of ms around the LiDAR keyframe, with their own ego pose
         dt = sd["timestamp"] - lidar["timestamp"]
         assert 0 < abs(dt) < 60_000
-    expected = {"CAM_FRONT_LEFT": 55, "CAM_FRONT": 0, "CAM_FRONT_RIGHT": -55, "CAM_BACK_LEFT": 110,
-                "CAM_BACK": 180, "CAM_BACK_RIGHT": -110}
+    expected = {
+        "CAM_FRONT_LEFT": 55,
+        "CAM_FRONT": 0,
+        "CAM_FRONT_RIGHT": -55,
+        "CAM_BACK_LEFT": 110,
+        "CAM_BACK": 180,
+        "CAM_BACK_RIGHT": -110,
+    }
     for ch, y in expected.items():
         assert abs((yaws[ch] - y + 180) % 360 - 180) < 1.0
 
@@ -161,8 +197,11 @@ def test_can_bus_consistent_with_ego_poses(synth_world, nusc):
         ut = np.array([m["utime"] for m in pose])
         pos = np.array([m["pos"] for m in pose])
         vel = np.array([m["vel"][0] for m in pose])
-        recs = [nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])
-                for s in nusc.sample if s["scene_token"] == sc["token"]]
+        recs = [
+            nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])
+            for s in nusc.sample
+            if s["scene_token"] == sc["token"]
+        ]
         ts = np.array([r["timestamp"] for r in recs])
         xy = np.array([r["translation"][:2] for r in recs])
         for d in range(2):
@@ -201,8 +240,9 @@ def test_box_corners_land_on_the_object(synth_world, nusc):
                 # every pixel of the object lies inside the projected hull (1.5 px tolerance) ...
                 rr, cc = np.nonzero(ids == agent.index)
                 assert len(rr) > 0
-                dist = np.array([cv2.pointPolygonTest(hull, (float(c), float(r)), True) for r, c in
-                                 zip(rr[::7], cc[::7])])
+                dist = np.array(
+                    [cv2.pointPolygonTest(hull, (float(c), float(r)), True) for r, c in zip(rr[::7], cc[::7])]
+                )
                 assert dist.min() > -1.5
                 # ... and pixels well inside the hull (shrunk 20 % to its centroid) mostly show the object
                 centre = hull.mean(0)
@@ -294,8 +334,17 @@ def test_lidar_returns_inside_annotated_boxes(synth_world, nusc):
 
 
 def test_visibility_levels():
-    assert [visibility_level(f) for f in (0.0, 0.39, 0.4, 0.41, 0.6, 0.61, 0.8, 0.81, 1.0)] == \
-        [1, 1, 1, 2, 2, 3, 3, 4, 4]
+    assert [visibility_level(f) for f in (0.0, 0.39, 0.4, 0.41, 0.6, 0.61, 0.8, 0.81, 1.0)] == [
+        1,
+        1,
+        1,
+        2,
+        2,
+        3,
+        3,
+        4,
+        4,
+    ]
 
 
 def test_visibility_from_what_cameras_see(synth_world, nusc):
@@ -326,11 +375,16 @@ def test_scenarios_and_lidar_sweeps(synth_world_scenarios):
         truth = by_name[sc["name"]]
         samples = [s for s in nusc.sample if s["scene_token"] == sc["token"]]
         assert len(samples) == 12
-        poses = [nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])
-                 for s in samples]
+        poses = [
+            nusc.get("ego_pose", nusc.get("sample_data", s["data"]["LIDAR_TOP"])["ego_pose_token"])
+            for s in samples
+        ]
         first = _pose(poses[0])
         local = np.array([(np.linalg.inv(first) @ np.r_[p["translation"], 1])[:3] for p in poses])
-        yaw_end = Quaternion(poses[-1]["rotation"]).yaw_pitch_roll[0] - Quaternion(poses[0]["rotation"]).yaw_pitch_roll[0]
+        yaw_end = (
+            Quaternion(poses[-1]["rotation"]).yaw_pitch_roll[0]
+            - Quaternion(poses[0]["rotation"]).yaw_pitch_roll[0]
+        )
         yaw_end = (yaw_end + np.pi) % (2 * np.pi) - np.pi
         if truth.scenario == "straight":
             assert np.abs(local[:, 1]).max() < 0.05 and abs(yaw_end) < 1e-6
@@ -341,8 +395,12 @@ def test_scenarios_and_lidar_sweeps(synth_world_scenarios):
         else:
             assert abs(yaw_end + np.pi / 2) < 0.05 and local[-1, 1] < -5
         # one intermediate sweep per keyframe interval, with its own ego pose, linked in time order
-        lidar = [sd for sd in nusc.sample_data if sd["channel"] == "LIDAR_TOP"
-                 and nusc.get("sample", sd["sample_token"])["scene_token"] == sc["token"]]
+        lidar = [
+            sd
+            for sd in nusc.sample_data
+            if sd["channel"] == "LIDAR_TOP"
+            and nusc.get("sample", sd["sample_token"])["scene_token"] == sc["token"]
+        ]
         assert len(lidar) == 24 and sum(not sd["is_key_frame"] for sd in lidar) == 12
         tok = nusc.get("sample", sc["first_sample_token"])["data"]["LIDAR_TOP"]
         while nusc.get("sample_data", tok)["prev"]:
@@ -361,8 +419,14 @@ def test_scenarios_and_lidar_sweeps(synth_world_scenarios):
 
 def test_determinism(tmp_path):
     """Two generations with the same seed write the same bytes; another seed differs."""
-    kw = dict(version="v1.0-mini", n_scenes=2, samples_per_scene=2, image_size=(160, 90), lidar_sweeps=1,
-              lidar_azimuths=256)
+    kw = dict(
+        version="v1.0-mini",
+        n_scenes=2,
+        samples_per_scene=2,
+        image_size=(160, 90),
+        lidar_sweeps=1,
+        lidar_azimuths=256,
+    )
     t0 = time.time()
     generate_world(tmp_path / "a", seed=3, **kw)
     generate_world(tmp_path / "b", seed=3, **kw)
@@ -373,8 +437,9 @@ def test_determinism(tmp_path):
     assert files_a == files_b and len(files_a) > 30
     for rel in files_a:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
-    assert (tmp_path / "a" / "v1.0-mini" / "sample.json").read_bytes() != \
-        (tmp_path / "c" / "v1.0-mini" / "sample.json").read_bytes()
+    assert (tmp_path / "a" / "v1.0-mini" / "sample.json").read_bytes() != (
+        tmp_path / "c" / "v1.0-mini" / "sample.json"
+    ).read_bytes()
     assert not (tmp_path / "a.tmp-synth").exists()
 
 
@@ -414,17 +479,32 @@ def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
             for st in sc.samples:
                 x, y = st.ego_pose[:2, 3]
                 yaw = np.arctan2(st.ego_pose[1, 0], st.ego_pose[0, 0])
-                near = nmap.get_records_in_patch((x - 0.5, y - 0.5, x + 0.5, y + 0.5), ["lane", "lane_connector"])
-                toks = [t for layer, ts in near.items() for t in ts
-                        if nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]).covers(Point(x, y))]
-                assert toks, (sc.name, st.index, x, y)  # on a lane or a connector (boundary: where a lane ends)
+                near = nmap.get_records_in_patch(
+                    (x - 0.5, y - 0.5, x + 0.5, y + 0.5), ["lane", "lane_connector"]
+                )
+                toks = [
+                    t
+                    for layer, ts in near.items()
+                    for t in ts
+                    if nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]).covers(Point(x, y))
+                ]
+                assert toks, (
+                    sc.name,
+                    st.index,
+                    x,
+                    y,
+                )  # on a lane or a connector (boundary: where a lane ends)
                 # ... whose centre line passes through the pose with the ego's heading
                 best = []
                 for tok in toks:
                     poses = np.array(arcline_path_utils.discretize_lane(nmap.get_arcline_path(tok), 0.1))
                     k = np.argmin(np.hypot(poses[:, 0] - x, poses[:, 1] - y))
-                    best.append((np.hypot(poses[k, 0] - x, poses[k, 1] - y),
-                                 abs((poses[k, 2] - yaw + np.pi) % (2 * np.pi) - np.pi)))
+                    best.append(
+                        (
+                            np.hypot(poses[k, 0] - x, poses[k, 1] - y),
+                            abs((poses[k, 2] - yaw + np.pi) % (2 * np.pi) - np.pi),
+                        )
+                    )
                 assert any(d < 0.1 and a < 0.03 for d, a in best), (sc.name, st.index, best)
                 checked += 1
     assert checked == 4 * 16 + 3 * 12

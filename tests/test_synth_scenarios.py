@@ -17,15 +17,28 @@ from data_tools.synthetic.presets import PRESETS, preset_kwargs
 from stp3.errors import UserError
 from stp3.metrics.breakdown import parse_description
 
-EVENTS = ("lead_brake", "ped_crossing", "cut_in", "intersection_yield", "intersection_left", "intersection_right")
+EVENTS = (
+    "lead_brake",
+    "ped_crossing",
+    "cut_in",
+    "intersection_yield",
+    "intersection_left",
+    "intersection_right",
+)
 EGO_L, EGO_W, EGO_AHEAD = 4.084, 1.85, 1.44  # DESIGN.md's ego footprint
 HORIZON = 6  # 3 s at 0.5 s
 
 
 def rect(cx, cy, yaw, length, width) -> Polygon:
     c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[length / 2, width / 2], [-length / 2, width / 2], [-length / 2, -width / 2],
-                      [length / 2, -width / 2]])
+    local = np.array(
+        [
+            [length / 2, width / 2],
+            [-length / 2, width / 2],
+            [-length / 2, -width / 2],
+            [length / 2, -width / 2],
+        ]
+    )
     return Polygon(local @ np.array([[c, -s], [s, c]]).T + [cx, cy])
 
 
@@ -33,8 +46,16 @@ def rect(cx, cy, yaw, length, width) -> Polygon:
 def events_world(tmp_path_factory):
     root = tmp_path_factory.mktemp("events") / "world"
     scen = list(EVENTS) + ["cut_in", "ped_crossing"]
-    generate_world(root, version="v1.0-mini", n_scenes=8, samples_per_scene=20, image_size=(160, 90), seed=5,
-                   scenarios=scen, lidar_azimuths=256)
+    generate_world(
+        root,
+        version="v1.0-mini",
+        n_scenes=8,
+        samples_per_scene=20,
+        image_size=(160, 90),
+        seed=5,
+        scenarios=scen,
+        lidar_azimuths=256,
+    )
     return NuScenes("v1.0-mini", str(root), verbose=False)
 
 
@@ -51,8 +72,15 @@ def scene_tracks(nusc, scene):
         for a in s["anns"]:
             ann = nusc.get("sample_annotation", a)
             w, length = ann["size"][0], ann["size"][1]
-            frame.append(rect(ann["translation"][0], ann["translation"][1], Quaternion(ann["rotation"]).yaw_pitch_roll[0],
-                              length, w))
+            frame.append(
+                rect(
+                    ann["translation"][0],
+                    ann["translation"][1],
+                    Quaternion(ann["rotation"]).yaw_pitch_roll[0],
+                    length,
+                    w,
+                )
+            )
         boxes.append(frame)
         tok = s["next"]
     return np.array(ego), boxes
@@ -68,8 +96,13 @@ def test_constant_velocity_collides_and_the_gt_does_not(events_world):
         K = len(ego)
         # the GT ego never overlaps an annotated object at any keyframe
         for k in range(K):
-            fp = rect(ego[k, 0] + EGO_AHEAD * np.cos(ego[k, 2]), ego[k, 1] + EGO_AHEAD * np.sin(ego[k, 2]),
-                      ego[k, 2], EGO_L, EGO_W)
+            fp = rect(
+                ego[k, 0] + EGO_AHEAD * np.cos(ego[k, 2]),
+                ego[k, 1] + EGO_AHEAD * np.sin(ego[k, 2]),
+                ego[k, 2],
+                EGO_L,
+                EGO_W,
+            )
             assert not any(fp.intersects(b) for b in boxes[k]), (name, k)
         # constant velocity from each present around the event: straight on at the last 0.5 s's speed
         hits = []
@@ -90,9 +123,11 @@ def test_constant_velocity_collides_and_the_gt_does_not(events_world):
         speed = np.hypot(*np.diff(ego[:, :2], axis=0).T) / 0.5
         assert np.abs(np.diff(speed)).max() / 0.5 < 8.0, name
         before = speed[max(0, int(t_ev / 0.5) - 2)]
-        assert speed[int(t_ev / 0.5):].min() < 0.7 * before, name
-    print("\nconstant-velocity collision share around the event:",
-          {k: f"{np.mean(v):.0%} of {len(v)}" for k, v in share.items()})
+        assert speed[int(t_ev / 0.5) :].min() < 0.7 * before, name
+    print(
+        "\nconstant-velocity collision share around the event:",
+        {k: f"{np.mean(v):.0%} of {len(v)}" for k, v in share.items()},
+    )
     assert set(share) == set(EVENTS)
     for name, hits in share.items():
         assert np.mean(hits) > 0.5, (name, hits)

@@ -14,13 +14,16 @@ from stp3.data.targets import (
 )
 from stp3.geometry import BEVGrid
 
-GRID = BEVGrid((-4.0, 4.0, 1.0), (-4.0, 4.0, 1.0), (-10.0, 10.0, 20.0))  # 8 x 8 cells, centres at +-0.5 .. 3.5
+GRID = BEVGrid(
+    (-4.0, 4.0, 1.0), (-4.0, 4.0, 1.0), (-10.0, 10.0, 20.0)
+)  # 8 x 8 cells, centres at +-0.5 .. 3.5
 
 
 def test_axis_aligned_box_covers_exactly_the_cells_whose_centres_are_inside():
     # box centred at (1.0, -0.5): length 3 along x (x in [-0.5, 2.5]), width 2 along y (y in [-1.5, 0.5])
-    out = rasterize_boxes(GRID, np.array([[1.0, -0.5, 0]]), np.array([[2.0, 3.0, 1.5]]), np.array([0.0]),
-                          np.array([7]))
+    out = rasterize_boxes(
+        GRID, np.array([[1.0, -0.5, 0]]), np.array([[2.0, 3.0, 1.5]]), np.array([0.0]), np.array([7])
+    )
     # x centres inside: -0.5?, 0.5, 1.5, 2.5 (closed edges) -> i = 3, 4, 5, 6; y centres -1.5, -0.5, 0.5 -> j = 2, 3, 4
     expect = np.zeros((8, 8), dtype=np.int64)
     expect[3:7, 2:5] = 7
@@ -29,15 +32,18 @@ def test_axis_aligned_box_covers_exactly_the_cells_whose_centres_are_inside():
 
 def test_rotated_box_footprint_follows_yaw():
     # a 1 x 5 m box along the diagonal x = y through the origin (yaw 45 deg)
-    out = rasterize_boxes(GRID, np.array([[0.0, 0.0]]), np.array([[1.0, 5.0]]), np.array([np.pi / 4]),
-                          np.array([1]))
+    out = rasterize_boxes(
+        GRID, np.array([[0.0, 0.0]]), np.array([[1.0, 5.0]]), np.array([np.pi / 4]), np.array([1])
+    )
     on = np.argwhere(out == 1)
     # cells (i, j) with centres (i - 3.5, j - 3.5): on the diagonal i == j, |centre| <= 2.5 along it
     assert {tuple(x) for x in on} == {(2, 2), (3, 3), (4, 4), (5, 5)}
 
 
 def test_box_partly_outside_the_grid_is_clipped_not_wrapped():
-    out = rasterize_boxes(GRID, np.array([[4.0, 0.5]]), np.array([[0.8, 3.0]]), np.array([0.0]), np.array([1]))
+    out = rasterize_boxes(
+        GRID, np.array([[4.0, 0.5]]), np.array([[0.8, 3.0]]), np.array([0.0]), np.array([1])
+    )
     assert out.sum() == 2 and out[6:, 4].tolist() == [1, 1]  # x centres 2.5, 3.5 and y centre 0.5
     assert out[:2].sum() == 0
 
@@ -89,8 +95,15 @@ def test_visibility_window_seen_then_level1_then_seen_masks():
     centre = np.stack([frame, np.full(S, 0.5)], 1).astype(np.float64)
     n = int(keep.sum())
     masks = np.zeros((S, 8, 8), np.int64)
-    rasterize_boxes(GRID, centre[keep], np.tile([[1.0, 2.0]], (n, 1)), np.zeros(n), np.ones(n, np.int64),
-                    out=masks, frame=frame[keep])
+    rasterize_boxes(
+        GRID,
+        centre[keep],
+        np.tile([[1.0, 2.0]], (n, 1)),
+        np.zeros(n),
+        np.ones(n, np.int64),
+        out=masks,
+        frame=frame[keep],
+    )
     expect = np.zeros((S, 8, 8), np.int64)
     expect[0, 3:5, 4] = 1
     expect[2, 5:7, 4] = 1
@@ -122,8 +135,13 @@ def test_instance_targets_centre_offset_flow():
 
 
 @settings(max_examples=30, deadline=None)
-@given(cx=st.floats(-3, 3), cy=st.floats(-3, 3), yaw=st.floats(-3.2, 3.2),
-       w=st.floats(0.5, 3), length=st.floats(0.5, 4))
+@given(
+    cx=st.floats(-3, 3),
+    cy=st.floats(-3, 3),
+    yaw=st.floats(-3.2, 3.2),
+    w=st.floats(0.5, 3),
+    length=st.floats(0.5, 4),
+)
 def test_rasterization_is_point_in_polygon_on_cell_centres(cx, cy, yaw, w, length):
     from matplotlib.path import Path
 
@@ -131,9 +149,11 @@ def test_rasterization_is_point_in_polygon_on_cell_centres(cx, cy, yaw, w, lengt
     corners = box_corners_2d(np.array([[cx, cy]]), np.array([[w, length]]), np.array([yaw]))[0]
     centres = GRID.cell_centers().reshape(-1, 2)
     inside = Path(corners).contains_points(centres, radius=1e-6) | Path(corners[::-1]).contains_points(
-        centres, radius=1e-6)
+        centres, radius=1e-6
+    )
     strict = Path(corners).contains_points(centres, radius=-1e-6) & Path(corners[::-1]).contains_points(
-        centres, radius=-1e-6)
+        centres, radius=-1e-6
+    )
     got = out.reshape(-1) == 1
     # agree everywhere except possibly on cells whose centre lies within 1e-6 of an edge
     assert np.all(got[strict]) and not np.any(got & ~inside)
@@ -141,11 +161,15 @@ def test_rasterization_is_point_in_polygon_on_cell_centres(cx, cy, yaw, w, lengt
 
 def test_depth_bins_nearest_point_per_feature_cell():
     # final 8x16 image from a 16x32 original (scale 0.5, no crop), features 2x4 (downsample 4)
-    pts = np.array([[2.0, 2.0, 5.2],   # -> (1, 1) final -> cell (0, 0), bin floor((5.2-2)/2) = 1
-                    [3.0, 3.0, 3.0],   # same cell, nearer -> bin 0
-                    [30.0, 14.0, 20.0],  # -> (15, 7) -> cell (1, 3): 20 m >= d_max 18 -> ignore
-                    [9.0, 9.0, 9.9]],  # -> (4.5, 4.5) -> cell (1, 1), bin 3
-                   dtype=np.float32)
+    pts = np.array(
+        [
+            [2.0, 2.0, 5.2],  # -> (1, 1) final -> cell (0, 0), bin floor((5.2-2)/2) = 1
+            [3.0, 3.0, 3.0],  # same cell, nearer -> bin 0
+            [30.0, 14.0, 20.0],  # -> (15, 7) -> cell (1, 3): 20 m >= d_max 18 -> ignore
+            [9.0, 9.0, 9.9],
+        ],  # -> (4.5, 4.5) -> cell (1, 1), bin 3
+        dtype=np.float32,
+    )
     out = depth_bin_targets([pts], np.array([0.5]), np.zeros((1, 2)), (8, 16), (2, 4), [2.0, 18.0, 2.0], 255)
     expect = np.full((1, 2, 4), 255)
     expect[0, 0, 0] = 0
@@ -156,7 +180,9 @@ def test_depth_bins_nearest_point_per_feature_cell():
 def test_depth_bins_with_crop_drop_points_cropped_away():
     pts = np.array([[5.0, 1.0, 4.0], [5.0, 6.0, 4.0]], dtype=np.float32)
     # scale 1, crop 4 rows from the top: v=1 is cropped away, v=6 -> 2 -> cell row 0 of 2x? features (4x8 image)
-    out = depth_bin_targets([pts], np.array([1.0]), np.array([[4.0, 0.0]]), (4, 8), (2, 4), [2.0, 10.0, 2.0], 255)
+    out = depth_bin_targets(
+        [pts], np.array([1.0]), np.array([[4.0, 0.0]]), (4, 8), (2, 4), [2.0, 10.0, 2.0], 255
+    )
     expect = np.full((1, 2, 4), 255)
     expect[0, 1, 2] = 1
     np.testing.assert_array_equal(out, expect)

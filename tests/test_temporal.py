@@ -20,8 +20,15 @@ def test_accumulation_hand_computed():
 
 
 def test_egomotion_channels_are_past_motion_only():
-    v = torch.tensor([[1.0, 0.2, 0.0, 0.0, 0.0, 0.1], [2.0, -0.3, 0.0, 0.0, 0.0, -0.05],
-                      [3.0, 0.0, 0.0, 0.0, 0.0, 0.2], [4.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    v = torch.tensor(
+        [
+            [1.0, 0.2, 0.0, 0.0, 0.0, 0.1],
+            [2.0, -0.3, 0.0, 0.0, 0.0, -0.05],
+            [3.0, 0.0, 0.0, 0.0, 0.0, 0.2],
+            [4.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ],
+        dtype=torch.float64,
+    )
     ego = pose_vec_to_matrix(v)[None]  # (1, 4, 4, 4): frame t -> t+1
     ch = past_egomotion_channels(ego, 3)
     assert ch.shape == (1, 3, 6)
@@ -60,8 +67,11 @@ def test_recursive_accumulation_hand_computed():
 
 def _rot(axis, a):
     c, s = np.cos(a), np.sin(a)
-    m = {"x": [[1, 0, 0], [0, c, -s], [0, s, c]], "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
-         "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]]}[axis]
+    m = {
+        "x": [[1, 0, 0], [0, c, -s], [0, s, c]],
+        "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
+        "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]],
+    }[axis]
     return torch.tensor(m, dtype=torch.float64)
 
 

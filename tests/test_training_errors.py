@@ -37,8 +37,10 @@ def perception_checkpoint(path, overrides=(), config_overrides=None):
     stored = load_config("tiny", list(config_overrides)) if config_overrides is not None else cfg
     torch.manual_seed(0)
     model = STP3(cfg, "perception")
-    save_checkpoint(path, {"model": model.state_dict(), "config": config_to_dict(stored), "stage": "perception",
-                           "step": 1})
+    save_checkpoint(
+        path,
+        {"model": model.state_dict(), "config": config_to_dict(stored), "stage": "perception", "step": 1},
+    )
     return path
 
 
@@ -50,35 +52,74 @@ def mismatched(tmp_path_factory):
 
 
 def test_init_from_a_checkpoint_of_another_config(capsys, synth_cache, mismatched, tmp_path):
-    code, err = run_cli(capsys, "train", "--cache", synth_cache.cache_dir, "--config", "tiny", "--stage",
-                        "prediction", "--out", tmp_path / "run", "--init", mismatched, "--max-steps", 1)
+    code, err = run_cli(
+        capsys,
+        "train",
+        "--cache",
+        synth_cache.cache_dir,
+        "--config",
+        "tiny",
+        "--stage",
+        "prediction",
+        "--out",
+        tmp_path / "run",
+        "--init",
+        mismatched,
+        "--max-steps",
+        1,
+    )
     assert_one_error(code, err, "does not fit the config", str(mismatched))
 
 
 def test_eval_checkpoint_whose_weights_do_not_fit_its_config(capsys, synth_cache, mismatched, tmp_path):
-    code, err = run_cli(capsys, "eval", "--checkpoint", mismatched, "--cache", synth_cache.cache_dir,
-                        "--out", tmp_path / "ev")
+    code, err = run_cli(
+        capsys, "eval", "--checkpoint", mismatched, "--cache", synth_cache.cache_dir, "--out", tmp_path / "ev"
+    )
     assert_one_error(code, err, "does not fit the config")
 
 
 def test_unreadable_checkpoint(capsys, synth_cache, tmp_path):
     bad = tmp_path / "junk.pt"
     bad.write_bytes(b"not a checkpoint")
-    code, err = run_cli(capsys, "eval", "--checkpoint", bad, "--cache", synth_cache.cache_dir, "--out", tmp_path)
+    code, err = run_cli(
+        capsys, "eval", "--checkpoint", bad, "--cache", synth_cache.cache_dir, "--out", tmp_path
+    )
     assert_one_error(code, err, "junk.pt")
 
 
 def test_split_with_no_samples(capsys, synth_cache, tmp_path):
     # 16-sample scenes cannot hold a window of 20 past + 4 future frames
-    code, err = run_cli(capsys, "train", "--cache", synth_cache.cache_dir, "--config", "tiny", "--stage",
-                        "perception", "--out", tmp_path / "run", "--set", "time.receptive_field=20")
+    code, err = run_cli(
+        capsys,
+        "train",
+        "--cache",
+        synth_cache.cache_dir,
+        "--config",
+        "tiny",
+        "--stage",
+        "perception",
+        "--out",
+        tmp_path / "run",
+        "--set",
+        "time.receptive_field=20",
+    )
     assert_one_error(code, err, "no samples")
 
 
 def test_empty_cache(capsys, tmp_path):
     (tmp_path / "empty").mkdir()
-    code, err = run_cli(capsys, "train", "--cache", tmp_path / "empty", "--config", "tiny", "--stage",
-                        "perception", "--out", tmp_path / "run")
+    code, err = run_cli(
+        capsys,
+        "train",
+        "--cache",
+        tmp_path / "empty",
+        "--config",
+        "tiny",
+        "--stage",
+        "perception",
+        "--out",
+        tmp_path / "run",
+    )
     assert_one_error(code, err, "empty", "stp3 preprocess")
 
 
@@ -88,8 +129,18 @@ def test_stale_cache_schema_version(capsys, synth_cache, tmp_path):
     manifest = json.loads((stale / "manifest.json").read_text())
     manifest["schema_version"] = manifest["schema_version"] - 1
     (stale / "manifest.json").write_text(json.dumps(manifest))
-    code, err = run_cli(capsys, "train", "--cache", stale, "--config", "tiny", "--stage", "perception",
-                        "--out", tmp_path / "run")
+    code, err = run_cli(
+        capsys,
+        "train",
+        "--cache",
+        stale,
+        "--config",
+        "tiny",
+        "--stage",
+        "perception",
+        "--out",
+        tmp_path / "run",
+    )
     assert_one_error(code, err, "schema version", "stale")
     ck = perception_checkpoint(tmp_path / "ok.pt")
     code, err = run_cli(capsys, "eval", "--checkpoint", ck, "--cache", stale, "--out", tmp_path / "ev")
@@ -99,18 +150,48 @@ def test_stale_cache_schema_version(capsys, synth_cache, tmp_path):
 def test_unwritable_output_folder(capsys, synth_cache, tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")  # a folder cannot be created under a file (holds even for root)
-    code, err = run_cli(capsys, "train", "--cache", synth_cache.cache_dir, "--config", "tiny", "--stage",
-                        "ego-mlp", "--out", blocker / "run")
+    code, err = run_cli(
+        capsys,
+        "train",
+        "--cache",
+        synth_cache.cache_dir,
+        "--config",
+        "tiny",
+        "--stage",
+        "ego-mlp",
+        "--out",
+        blocker / "run",
+    )
     assert_one_error(code, err, "cannot write", "a_file")
     ck = perception_checkpoint(tmp_path / "ok.pt")
-    code, err = run_cli(capsys, "predict", "--checkpoint", ck, "--cache", synth_cache.cache_dir, "--scene",
-                        "scene-0103", "--out", blocker / "pred")
+    code, err = run_cli(
+        capsys,
+        "predict",
+        "--checkpoint",
+        ck,
+        "--cache",
+        synth_cache.cache_dir,
+        "--scene",
+        "scene-0103",
+        "--out",
+        blocker / "pred",
+    )
     assert_one_error(code, err, "cannot write")
 
 
 def test_resume_without_a_run_and_rerun_without_resume(capsys, synth_cache, tmp_path):
-    args = ["train", "--cache", synth_cache.cache_dir, "--config", "tiny", "--stage", "ego-mlp", "--out",
-            tmp_path / "run", "--no-progress"]
+    args = [
+        "train",
+        "--cache",
+        synth_cache.cache_dir,
+        "--config",
+        "tiny",
+        "--stage",
+        "ego-mlp",
+        "--out",
+        tmp_path / "run",
+        "--no-progress",
+    ]
     code, err = run_cli(capsys, *args, "--resume")
     assert_one_error(code, err, "no checkpoint")
     code, _ = run_cli(capsys, *args, "--max-steps", 2)
@@ -124,8 +205,18 @@ def test_resume_without_a_run_and_rerun_without_resume(capsys, synth_cache, tmp_
 
 def test_predict_unknown_scene(capsys, synth_cache, tmp_path):
     ck = perception_checkpoint(tmp_path / "ok.pt")
-    code, err = run_cli(capsys, "predict", "--checkpoint", ck, "--cache", synth_cache.cache_dir, "--scene",
-                        "scene-9999", "--out", tmp_path / "p")
+    code, err = run_cli(
+        capsys,
+        "predict",
+        "--checkpoint",
+        ck,
+        "--cache",
+        synth_cache.cache_dir,
+        "--scene",
+        "scene-9999",
+        "--out",
+        tmp_path / "p",
+    )
     assert_one_error(code, err, "scene-9999")
 
 
@@ -141,8 +232,17 @@ def test_train_reads_uncached_images_from_the_manifest_dataroot(synth_cache, tmp
     assert stored == str(synth_cache.synth.dataroot.resolve())
     cfg = load_config("tiny", ["image.final_dim=[56,128]"])
     with caplog.at_level(logging.INFO, logger="stp3.training"):
-        res = train(synth_cache.cache_dir, cfg, "perception", tmp_path / "run", max_steps=1, progress=False,
-                    device="cpu")
+        res = train(
+            synth_cache.cache_dir,
+            cfg,
+            "perception",
+            tmp_path / "run",
+            max_steps=1,
+            progress=False,
+            device="cpu",
+        )
     assert res.step == 1
-    assert any("reading them from the dataroot it was made from" in r.getMessage() and stored in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        "reading them from the dataroot it was made from" in r.getMessage() and stored in r.getMessage()
+        for r in caplog.records
+    )

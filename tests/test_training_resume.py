@@ -20,8 +20,9 @@ def test_resume_gives_the_same_losses(synth_cache, tmp_path):
     part = train(synth_cache.cache_dir, cfg, "prediction", tmp_path / "part", max_steps=2, progress=False)
     assert part.losses == full.losses[:2]
     torch.manual_seed(12345)  # a different global RNG state: resume must restore the saved one
-    rest = train(synth_cache.cache_dir, cfg, "prediction", tmp_path / "part", resume=True, max_steps=4,
-                 progress=False)
+    rest = train(
+        synth_cache.cache_dir, cfg, "prediction", tmp_path / "part", resume=True, max_steps=4, progress=False
+    )
     assert rest.losses == full.losses[2:]
     a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")["model"]
     b = load_checkpoint(tmp_path / "part" / "checkpoints" / "last.pt")["model"]

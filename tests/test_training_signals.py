@@ -11,9 +11,26 @@ import torch
 
 
 def _train_cmd(cache, out, *extra):
-    return [sys.executable, "-m", "stp3cli", "train", "--cache", str(cache), "--config", "tiny", "--stage",
-            "ego-mlp", "--out", str(out), "--no-progress", "--set", "logging.log_every=1",
-            "--set", "logging.ckpt_every=0", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "stp3cli",
+        "train",
+        "--cache",
+        str(cache),
+        "--config",
+        "tiny",
+        "--stage",
+        "ego-mlp",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        "logging.log_every=1",
+        "--set",
+        "logging.ckpt_every=0",
+        *extra,
+    ]
 
 
 def _logged_steps(run):
@@ -27,8 +44,12 @@ def _logged_steps(run):
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_signal_saves_checkpoint_then_resume(synth_cache, tmp_path, signum):
     run = tmp_path / "run"
-    proc = subprocess.Popen(_train_cmd(synth_cache.cache_dir, run, "--max-steps", "1000000"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        _train_cmd(synth_cache.cache_dir, run, "--max-steps", "1000000"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.time() + 120
         while _logged_steps(run) < 3:  # well inside the run, with no periodic checkpoint written
@@ -49,8 +70,12 @@ def test_signal_saves_checkpoint_then_resume(synth_cache, tmp_path, signum):
     stopped = ck["step"]
     assert stopped >= 3
     # the saved run continues where it stopped
-    r = subprocess.run(_train_cmd(synth_cache.cache_dir, run, "--resume", "--max-steps", str(stopped + 2)),
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        _train_cmd(synth_cache.cache_dir, run, "--resume", "--max-steps", str(stopped + 2)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     ck = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
     assert ck["finished"] and ck["step"] == stopped + 2

@@ -60,21 +60,37 @@ class ToyLoss(nn.Module):
 
 def toy_cfg(**over):
     items = [f"{k}={v}" for k, v in over.items()]
-    return load_config("tiny", ["optim.batch_size=4", "optim.lr=0.01", "logging.log_every=1",
-                                "logging.ckpt_every=0", *items])
+    return load_config(
+        "tiny", ["optim.batch_size=4", "optim.lr=0.01", "logging.log_every=1", "logging.ckpt_every=0", *items]
+    )
 
 
 def toy_trainer(tmp, cfg, data=None, max_steps=None):
     torch.manual_seed(0)
-    return Trainer(cfg, "perception", tmp, ToyModel(), ToyLoss(), data or ToyData(), ToyData(8),
-                   default_collate, max_steps=max_steps, progress=False)
+    return Trainer(
+        cfg,
+        "perception",
+        tmp,
+        ToyModel(),
+        ToyLoss(),
+        data or ToyData(),
+        ToyData(8),
+        default_collate,
+        max_steps=max_steps,
+        progress=False,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
 
+
 def test_checkpoint_round_trip_weights_only(tmp_path):
-    payload = {"model": {"w": torch.arange(6.0).view(2, 3)}, "config": {"a": [1, 2]}, "step": 7,
-               "rng": [rng_state(torch.device("cpu"))]}
+    payload = {
+        "model": {"w": torch.arange(6.0).view(2, 3)},
+        "config": {"a": [1, 2]},
+        "step": 7,
+        "rng": [rng_state(torch.device("cpu"))],
+    }
     p = save_checkpoint(tmp_path / "c" / "last.pt", payload)
     assert [f.name for f in (tmp_path / "c").iterdir()] == ["last.pt"]  # no temporary left
     back = torch.load(p, weights_only=True)  # only tensors and plain containers inside
@@ -116,16 +132,22 @@ def test_pickled_object_checkpoint_is_refused(tmp_path):
 def test_state_that_does_not_fit_is_one_line():
     model = nn.Linear(4, 2)
     with pytest.raises(UserError, match=r"does not fit the config: 'weight' has shape \(3, 4\)"):
-        load_model_state(model, {"weight": torch.zeros(3, 4), "bias": torch.zeros(2)}, strict=False, source="x")
-    missing, unexpected = load_model_state(model, {"weight": torch.ones(2, 4), "extra": torch.zeros(1)},
-                                           strict=False, source="x")
+        load_model_state(
+            model, {"weight": torch.zeros(3, 4), "bias": torch.zeros(2)}, strict=False, source="x"
+        )
+    missing, unexpected = load_model_state(
+        model, {"weight": torch.ones(2, 4), "extra": torch.zeros(1)}, strict=False, source="x"
+    )
     assert missing == ["bias"] and unexpected == ["extra"]
     assert torch.equal(model.weight, torch.ones(2, 4))
     with pytest.raises(UserError, match="1 missing and 1 unexpected"):
-        load_model_state(model, {"weight": torch.ones(2, 4), "extra": torch.zeros(1)}, strict=True, source="x")
+        load_model_state(
+            model, {"weight": torch.ones(2, 4), "extra": torch.zeros(1)}, strict=True, source="x"
+        )
 
 
 # ---------------------------------------------------------------------------------------------- data order
+
 
 def test_epoch_sampler_is_a_function_of_seed_and_epoch():
     a, b = EpochSampler(10, seed=3), EpochSampler(10, seed=3)
@@ -155,6 +177,7 @@ def test_epoch_sampler_ranks_partition_the_padded_permutation():
 
 
 # ---------------------------------------------------------------------------------------------- the loop
+
 
 def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path):
     cfg = toy_cfg(**{"optim.epochs": 3, "logging.val_every": 4})  # 6 steps/epoch; validation mid-epoch
@@ -214,18 +237,23 @@ def test_empty_training_set_is_a_user_error(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- baselines
 
+
 def test_ego_features_and_masked_l1():
     f = ego_features(torch.tensor([5.0]), torch.tensor([-0.02]), torch.tensor([2]))
     assert torch.allclose(f, torch.tensor([[0.5, -0.2, 0.0, 0.0, 1.0]]))
     out = {"refined_trajectory": torch.zeros(1, 2, 3)}
-    batch = {"gt_trajectory": torch.tensor([[[1.0, 2.0, 3.0], [100.0, 100.0, 100.0]]]),
-             "gt_trajectory_mask": torch.tensor([[True, False]])}
+    batch = {
+        "gt_trajectory": torch.tensor([[[1.0, 2.0, 3.0], [100.0, 100.0, 100.0]]]),
+        "gt_trajectory_mask": torch.tensor([[True, False]]),
+    }
     assert EgoMLPLoss()(out, batch)["total"].item() == pytest.approx(2.0)  # (1 + 2 + 3) / 3
 
 
 def test_ego_mlp_shapes():
     cfg = load_config("tiny")
-    out = EgoMLP(cfg)({"speed": torch.rand(4), "curvature": torch.zeros(4), "command": torch.tensor([0, 1, 2, 1])})
+    out = EgoMLP(cfg)(
+        {"speed": torch.rand(4), "curvature": torch.zeros(4), "command": torch.tensor([0, 1, 2, 1])}
+    )
     assert out["refined_trajectory"].shape == (4, cfg.planning.horizon, 3)
 
 
@@ -236,6 +264,7 @@ def test_metrics_jsonl_is_json_per_line(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- loaders
+
 
 class ThreadReportingData(ToyData):
     """Each item carries cv2's thread count and the process id of the process that loaded it."""

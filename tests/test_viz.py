@@ -17,7 +17,7 @@ def test_bev_panel_size_ego_marker_and_scale_bar():
     # nothing of the car 2 m behind the rear of the footprint
     assert tuple(img[(32 + 3) * 8, 32 * 8]) == viz.COLORS["background"]
     # heading arrow: black pixels ahead of the footprint (x = 3 .. 7 m) on the centre line
-    col = img[(32 - 7) * 8:(32 - 3) * 8, 32 * 8]
+    col = img[(32 - 7) * 8 : (32 - 3) * 8, 32 * 8]
     assert (col.max(1) < 60).any()
     # scale bar: 1/5 of 512 px at 0.125 m/px is 12.8 m -> a 10 m bar = 80 px from x = 10, 12 px above the bottom
     row = img[512 - 12]

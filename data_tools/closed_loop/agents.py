@@ -78,7 +78,9 @@ class ExpertAgent(Agent):
 
     def plan(self, obs: Observation) -> np.ndarray:
         inv = invert_pose(obs.pose)
-        rel = np.stack([inv @ obs.route.expert_pose(obs.time + k * self.dt) for k in range(1, self.horizon + 1)])
+        rel = np.stack(
+            [inv @ obs.route.expert_pose(obs.time + k * self.dt) for k in range(1, self.horizon + 1)]
+        )
         return np.stack([rel[:, 0, 3], rel[:, 1, 3], matrix_yaw(rel)], -1)
 
 
@@ -99,9 +101,13 @@ class EgoMLPAgent(_TorchAgent):
     name = "ego-mlp"
 
     def plan(self, obs: Observation) -> np.ndarray:
-        return self._run({"speed": torch.tensor([obs.speed], dtype=torch.float32),
-                          "curvature": torch.tensor([obs.curvature], dtype=torch.float32),
-                          "command": torch.tensor([obs.command], dtype=torch.int64)})
+        return self._run(
+            {
+                "speed": torch.tensor([obs.speed], dtype=torch.float32),
+                "curvature": torch.tensor([obs.curvature], dtype=torch.float32),
+                "command": torch.tensor([obs.command], dtype=torch.int64),
+            }
+        )
 
 
 class ModelAgent(_TorchAgent):
@@ -155,22 +161,30 @@ def make_agent(kind: str, checkpoint: Optional[str | Path] = None, cfg=None, dev
         raise UserError(f"unknown agent {kind!r}: use one of {', '.join(AGENTS)}")
     if kind in ("model", "ego-mlp"):
         if checkpoint is None:
-            raise UserError(f"--agent {kind} needs --checkpoint (a checkpoint of the "
-                            f"{'planning' if kind == 'model' else 'ego-mlp'} stage)")
+            raise UserError(
+                f"--agent {kind} needs --checkpoint (a checkpoint of the "
+                f"{'planning' if kind == 'model' else 'ego-mlp'} stage)"
+            )
         model, ckpt_cfg, ckpt = load_model(checkpoint, device)
         stage = ckpt.get("stage", "planning")
         if kind == "model" and stage != "planning":
             hint = "use --agent ego-mlp" if stage == "ego-mlp" else "train the planning stage first"
-            raise UserError(f"checkpoint {checkpoint} is of stage '{stage}', --agent model needs a planning "
-                            f"checkpoint ({hint})")
+            raise UserError(
+                f"checkpoint {checkpoint} is of stage '{stage}', --agent model needs a planning "
+                f"checkpoint ({hint})"
+            )
         if kind == "ego-mlp" and stage != "ego-mlp":
-            raise UserError(f"checkpoint {checkpoint} is of stage '{stage}', --agent ego-mlp needs an ego-mlp "
-                            "checkpoint (stp3 train --stage ego-mlp)")
+            raise UserError(
+                f"checkpoint {checkpoint} is of stage '{stage}', --agent ego-mlp needs an ego-mlp "
+                "checkpoint (stp3 train --stage ego-mlp)"
+            )
         if cfg is not None:
             diff = _config_difference(ckpt_cfg, cfg)
             if diff:
-                raise UserError(f"checkpoint {checkpoint} was trained with another config: {diff}; drop "
-                                "--config/--set to use the checkpoint's own config")
+                raise UserError(
+                    f"checkpoint {checkpoint} was trained with another config: {diff}; drop "
+                    "--config/--set to use the checkpoint's own config"
+                )
         return (ModelAgent if kind == "model" else EgoMLPAgent)(model, ckpt_cfg, device)
     if cfg is None:
         from stp3.config import load_config

@@ -52,6 +52,7 @@ IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA, IDM_HARD = 1.5, 2.5, 1.5, 2.0, 4.0, 8.0
 
 # ---------------------------------------------------------------------------------------------- geometry
 
+
 def advance(x: float, y: float, yaw: float, v: float, k: float, dt: float) -> tuple[float, float, float]:
     """Exact motion along a circular arc of curvature k at speed v for dt seconds."""
     d = v * dt
@@ -61,8 +62,9 @@ def advance(x: float, y: float, yaw: float, v: float, k: float, dt: float) -> tu
     return x + (math.sin(yaw1) - math.sin(yaw)) / k, y - (math.cos(yaw1) - math.cos(yaw)) / k, yaw1
 
 
-def follow_plan(plan: np.ndarray, present_pose: np.ndarray, pose_now: np.ndarray, v_prev: float,
-                span: float) -> tuple[float, float]:
+def follow_plan(
+    plan: np.ndarray, present_pose: np.ndarray, pose_now: np.ndarray, v_prev: float, span: float
+) -> tuple[float, float]:
     """The control (speed m/s, curvature 1/m) that takes the ego from pose_now (4, 4) to the plan's first
     waypoint along an arc tangent to its heading in ``span`` seconds, within the module's limits.
     plan: (T, 3) in the frame of present_pose (4, 4)."""
@@ -79,8 +81,9 @@ def follow_plan(plan: np.ndarray, present_pose: np.ndarray, pose_now: np.ndarray
     return v, float(np.clip(k, -kmax, kmax))
 
 
-def box_overlap(c: np.ndarray, yaw: float, half: np.ndarray, C: np.ndarray, YAW: np.ndarray,
-                HALF: np.ndarray) -> np.ndarray:
+def box_overlap(
+    c: np.ndarray, yaw: float, half: np.ndarray, C: np.ndarray, YAW: np.ndarray, HALF: np.ndarray
+) -> np.ndarray:
     """Separating-axis test of one oriented rectangle (centre (2,), yaw, half extents (2,)) against many
     (C (A, 2), YAW (A,), HALF (A, 2)) -> (A,) bool; touching counts as overlap."""
     if len(C) == 0:
@@ -106,7 +109,9 @@ def segments_crossed(p: np.ndarray, q: np.ndarray, segs: np.ndarray) -> np.ndarr
     a, b = segs[:, 0], segs[:, 1]
 
     def side(o, e, pt):
-        return (e[..., 0] - o[..., 0]) * (pt[..., 1] - o[..., 1]) - (e[..., 1] - o[..., 1]) * (pt[..., 0] - o[..., 0])
+        return (e[..., 0] - o[..., 0]) * (pt[..., 1] - o[..., 1]) - (e[..., 1] - o[..., 1]) * (
+            pt[..., 0] - o[..., 0]
+        )
 
     s1, s2 = side(a, b, p), side(a, b, q)
     s3, s4 = side(p, q, a), side(p, q, b)
@@ -114,6 +119,7 @@ def segments_crossed(p: np.ndarray, q: np.ndarray, segs: np.ndarray) -> np.ndarr
 
 
 # ---------------------------------------------------------------------------------------------- state logs
+
 
 class _Log:
     """States on the substep grid t = n * sub (n from n_first): rows of float arrays; linear interpolation."""
@@ -201,9 +207,16 @@ class Actors:
 
 # ---------------------------------------------------------------------------------------------- one route
 
-def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = False,
-              frame_hook: Optional[Callable] = None, progress: Optional[Callable] = None,
-              step_limit: Optional[int] = None) -> dict:
+
+def run_route(
+    world: DriveWorld,
+    route: Route,
+    agent: Agent,
+    reactive: bool = False,
+    frame_hook: Optional[Callable] = None,
+    progress: Optional[Callable] = None,
+    step_limit: Optional[int] = None,
+) -> dict:
     """Drive ``route`` with ``agent``; returns the route's result (docs/closed_loop.md: scores, infractions,
     events with their step and time, termination). ``frame_hook(info)`` is called at every keyframe (videos);
     ``progress(step, max_steps)`` after every step; ``step_limit`` ends the route after that many steps
@@ -214,8 +227,9 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
         raise UserError(f"config time.dt={dt}: the closed loop steps the world at its 2 Hz keyframes (0.5 s)")
     R = agent.receptive_field
     if R - 1 > HISTORY_FRAMES:
-        raise UserError(f"time.receptive_field={R}: the closed loop gives {HISTORY_FRAMES + 1} frames of history "
-                        "at most")
+        raise UserError(
+            f"time.receptive_field={R}: the closed loop gives {HISTORY_FRAMES + 1} frames of history at most"
+        )
     sub = dt / SUBSTEPS
     n0 = int(round(route.t0 / sub))
     n_first = n0 - (R - 1) * SUBSTEPS - 2  # covers the earliest camera exposure of the first frame
@@ -265,13 +279,27 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
     if stops is None:
         counts["stop_sign"] = "unavailable"  # no stop line of its own (stop sign) in this world's map
     events: list = []
-    state = {"v": float(ego.rows[-1][3]), "k": float(ego.rows[-1][4]), "distance": 0.0, "blocked": 0.0,
-             "n": n0, "step": 0}
+    state = {
+        "v": float(ego.rows[-1][3]),
+        "k": float(ego.rows[-1][4]),
+        "distance": 0.0,
+        "blocked": 0.0,
+        "n": n0,
+        "step": 0,
+    }
     max_steps = int(math.ceil((route.timeout - route.t0) / dt))
 
     def event(kind, t, xy, **extra):
-        events.append({"type": kind, "step": state["step"], "time": round(t - route.t0, 6),
-                       "x": round(float(xy[0]), 3), "y": round(float(xy[1]), 3), **extra})
+        events.append(
+            {
+                "type": kind,
+                "step": state["step"],
+                "time": round(t - route.t0, 6),
+                "x": round(float(xy[0]), 3),
+                "y": round(float(xy[1]), 3),
+                **extra,
+            }
+        )
 
     def centre_of(x, y, yaw):
         return np.array([x + ahead * math.cos(yaw), y + ahead * math.sin(yaw)])
@@ -303,8 +331,9 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
         for i in np.nonzero(contacts)[0]:
             a = route.actors[i]
             if filt.contact(t_new, a.id, a.kind, c_new):
-                name = {"vehicle": "collision_vehicle", "pedestrian": "collision_pedestrian"}.get(a.kind,
-                                                                                                  "collision_static")
+                name = {"vehicle": "collision_vehicle", "pedestrian": "collision_pedestrian"}.get(
+                    a.kind, "collision_static"
+                )
                 counts[name] += 1
                 event(name, t_new, c_new, other=int(a.id), category=a.category)
         for b in np.nonzero(bld)[0]:
@@ -315,8 +344,10 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
         lane = world.lane_direction(c_new)
         wrong = lane is not None and float(lane @ prog.dir[min(prog.index + 1, len(prog.dir) - 1)]) < -0.5
         prog.update(c_new, world.outside_lanes(c_new) or wrong)
-        for segs, name in ((world.lane_dividers, "lane_divider_crossing"), (world.road_dividers,
-                                                                            "road_divider_crossing")):
+        for segs, name in (
+            (world.lane_dividers, "lane_divider_crossing"),
+            (world.road_dividers, "road_divider_crossing"),
+        ):
             nx_ = int(segments_crossed(c_old, c_new, segs).sum())
             if nx_:
                 counts[name] += nx_
@@ -357,8 +388,15 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
         command = route.command_at(float(prog.accum[prog.index]))
         if agent.uses_cameras:
             frames.append(observe(t_key))
-        obs = Observation(t_key, pose_at(t_key), speed, curv, command, list(frames),
-                          route if agent.name == "expert" else None)
+        obs = Observation(
+            t_key,
+            pose_at(t_key),
+            speed,
+            curv,
+            command,
+            list(frames),
+            route if agent.name == "expert" else None,
+        )
         plan = np.asarray(agent.plan(obs), dtype=np.float64)
         if plan.ndim != 2 or plan.shape[1] < 2 or not np.all(np.isfinite(plan[:, :2])):
             raise UserError(f"agent {agent.name} returned a plan of shape {plan.shape} / non-finite values")
@@ -366,10 +404,24 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
         state["v"], state["k"] = v, k
         ego.rows[-1][3:] = (v, k)  # the control active from now on (the CAN-like log)
         if frame_hook is not None:
-            frame_hook({"world": world, "route": route, "time": t_key, "step": state["step"], "pose": obs.pose,
-                        "plan": plan, "command": command, "speed": speed, "actors": actors.state_at(t_key),
-                        "frame": frames[-1] if frames else None, "view": view, "pose_at": pose_at,
-                        "counts": dict(counts), "completion": prog.percentage})
+            frame_hook(
+                {
+                    "world": world,
+                    "route": route,
+                    "time": t_key,
+                    "step": state["step"],
+                    "pose": obs.pose,
+                    "plan": plan,
+                    "command": command,
+                    "speed": speed,
+                    "actors": actors.state_at(t_key),
+                    "frame": frames[-1] if frames else None,
+                    "view": view,
+                    "pose_at": pose_at,
+                    "counts": dict(counts),
+                    "completion": prog.percentage,
+                }
+            )
         for _ in range(SUBSTEPS - 1):
             termination = substep()
             if termination:
@@ -382,11 +434,22 @@ def run_route(world: DriveWorld, route: Route, agent: Agent, reactive: bool = Fa
     completed = termination == "completed"
     counts["outside_route_lanes"] = round(prog.outside_percentage, 6)
     scores = route_scores(counts, prog.percentage, completed, prog.outside_percentage)
-    return {"route": route.index, "name": route.name, "scenario": route.scenario, "agent": agent.name,
-            "reactive": bool(reactive), "length_m": round(prog.length, 6),
-            "distance_m": round(state["distance"], 6), "steps": state["step"],
-            "time_s": round(state["n"] * sub - route.t0, 6), "completed": completed, "termination": termination,
-            "scores": {k: round(float(v), 6) for k, v in scores.items()}, "infractions": counts, "events": events}
+    return {
+        "route": route.index,
+        "name": route.name,
+        "scenario": route.scenario,
+        "agent": agent.name,
+        "reactive": bool(reactive),
+        "length_m": round(prog.length, 6),
+        "distance_m": round(state["distance"], 6),
+        "steps": state["step"],
+        "time_s": round(state["n"] * sub - route.t0, 6),
+        "completed": completed,
+        "termination": termination,
+        "scores": {k: round(float(v), 6) for k, v in scores.items()},
+        "infractions": counts,
+        "events": events,
+    }
 
 
 def _approach(front: np.ndarray, lines: np.ndarray, headings: np.ndarray, yaw: float) -> np.ndarray:

@@ -40,7 +40,9 @@ class DriveOptions:
     video: bool = False
     seconds: float = 20.0
     image_size: Optional[tuple] = None
-    config: Optional[str] = None  # preset / YAML; None: the checkpoint's own (tiny for checkpoint-free agents)
+    config: Optional[str] = (
+        None  # preset / YAML; None: the checkpoint's own (tiny for checkpoint-free agents)
+    )
     overrides: list = field(default_factory=list)
     device: str = "cpu"
     progress: bool = True
@@ -49,10 +51,19 @@ class DriveOptions:
 
 def _settings(o: DriveOptions, world, cfg) -> dict:
     """What decides a route's result (the resume check compares these)."""
-    return {"world": o.world, "world_seed": int(world.seed), "image_size": list(world.image_size), "seed": o.seed,
-            "agent": o.agent, "checkpoint": str(Path(o.checkpoint).resolve()) if o.checkpoint else None,
-            "reactive": bool(o.reactive), "seconds": float(o.seconds), "horizon": int(cfg.planning.horizon),
-            "command_threshold": float(cfg.planning.command_threshold), "step_limit": o.step_limit}
+    return {
+        "world": o.world,
+        "world_seed": int(world.seed),
+        "image_size": list(world.image_size),
+        "seed": o.seed,
+        "agent": o.agent,
+        "checkpoint": str(Path(o.checkpoint).resolve()) if o.checkpoint else None,
+        "reactive": bool(o.reactive),
+        "seconds": float(o.seconds),
+        "horizon": int(cfg.planning.horizon),
+        "command_threshold": float(cfg.planning.command_threshold),
+        "step_limit": o.step_limit,
+    }
 
 
 def _write_json(path: Path, obj) -> None:
@@ -112,12 +123,25 @@ def _run_one(index: int) -> dict:
     world, agent, cfg = _WORKER["setup"]
     o: DriveOptions = _WORKER["opts"]
     torch.manual_seed(o.seed * 100003 + index)
-    route = make_route(world, index, o.seed, o.seconds, int(cfg.planning.horizon), float(cfg.time.dt),
-                       float(cfg.planning.command_threshold))
+    route = make_route(
+        world,
+        index,
+        o.seed,
+        o.seconds,
+        int(cfg.planning.horizon),
+        float(cfg.time.dt),
+        float(cfg.planning.command_threshold),
+    )
     rec = VideoRecorder(cfg) if o.video else None
     ident = mp.current_process()._identity
-    bar = tqdm(total=None, desc=f"{route.name} ({route.scenario})", unit="step", leave=False,
-               position=(ident[0] - 1) % max(o.workers, 1) if ident else 0, disable=not o.progress)
+    bar = tqdm(
+        total=None,
+        desc=f"{route.name} ({route.scenario})",
+        unit="step",
+        leave=False,
+        position=(ident[0] - 1) % max(o.workers, 1) if ident else 0,
+        disable=not o.progress,
+    )
 
     def progress(step, total):
         bar.total = total
@@ -125,8 +149,15 @@ def _run_one(index: int) -> dict:
 
     t0 = time.perf_counter()
     try:
-        result = run_route(world, route, agent, reactive=o.reactive, frame_hook=rec.hook if rec else None,
-                           progress=progress, step_limit=o.step_limit)
+        result = run_route(
+            world,
+            route,
+            agent,
+            reactive=o.reactive,
+            frame_hook=rec.hook if rec else None,
+            progress=progress,
+            step_limit=o.step_limit,
+        )
     finally:
         bar.close()
     wall = time.perf_counter() - t0
@@ -154,8 +185,10 @@ def run_drive(o: DriveOptions) -> dict:
             old = None
         if old != settings:
             diff = sorted(k for k in set(settings) | set(old or {}) if (old or {}).get(k) != settings.get(k))
-            raise UserError(f"{out} holds a drive run with other settings ({', '.join(diff)}); choose another --out "
-                            "or remove it")
+            raise UserError(
+                f"{out} holds a drive run with other settings ({', '.join(diff)}); choose another --out "
+                "or remove it"
+            )
     else:
         _write_json(run_file, settings)
     names = [f"route-{i:03d}" for i in range(o.routes)]
@@ -177,8 +210,12 @@ def run_drive(o: DriveOptions) -> dict:
             ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch / OpenCV thread state
             with ctx.Pool(min(o.workers, len(todo)), initializer=_init_worker, initargs=(o,)) as pool:
                 stats = list(pool.imap_unordered(_run_one, todo))
-        timing = {"steps": sum(s["steps"] for s in stats), "wall_s": time.perf_counter() - t0,
-                  "route_wall_s": sum(s["wall_s"] for s in stats), "routes_run": len(todo)}
+        timing = {
+            "steps": sum(s["steps"] for s in stats),
+            "wall_s": time.perf_counter() - t0,
+            "route_wall_s": sum(s["wall_s"] for s in stats),
+            "routes_run": len(todo),
+        }
     routes = [json.loads((out / "routes" / f"{n}.json").read_text()) for n in names]
     agg = aggregate(routes)
     results = {"settings": settings, "aggregate": agg, "routes": routes}

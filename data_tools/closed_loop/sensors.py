@@ -57,22 +57,27 @@ def camera_frame(raw: np.ndarray, rig, cameras, cam_poses: list, key_pose: np.nd
         scale, top, left = image_transform(raw[n].shape[:2], cfg.image)
         Ks.append(intrinsics_after_resize_crop(rig.intrinsics[name], scale, top, left))
         Es.append(sensor_to_present_ego(rig.cam_to_ego[name], cam_poses[n], key_pose))
-    return CameraFrame(np.stack(imgs), np.stack(Ks).astype(np.float32), np.stack(Es).astype(np.float32),
-                       key_pose, raw)
+    return CameraFrame(
+        np.stack(imgs), np.stack(Ks).astype(np.float32), np.stack(Es).astype(np.float32), key_pose, raw
+    )
 
 
 class _PoseMessages:
     """The CAN bus API's get_messages(scene, 'pose') over the loop's own ego history."""
 
     def __init__(self, utime: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray):
-        self.msgs = [{"utime": int(u), "vel": [float(v), 0.0, 0.0], "rotation_rate": [0.0, 0.0, float(w)]}
-                     for u, v, w in zip(utime, speed, yaw_rate)]
+        self.msgs = [
+            {"utime": int(u), "vel": [float(v), 0.0, 0.0], "rotation_rate": [0.0, 0.0, float(w)]}
+            for u, v, w in zip(utime, speed, yaw_rate)
+        ]
 
     def get_messages(self, scene_name, message_name, print_warnings=False):
         return self.msgs
 
 
-def ego_status(utime: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray, at_utime: int) -> tuple[float, float]:
+def ego_status(
+    utime: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray, at_utime: int
+) -> tuple[float, float]:
     """Speed (m/s) and curvature (1/m) at ``at_utime`` from pose messages (utime (K,) us, speed (K,), yaw rate
     (K,) rad/s), exactly as preprocessing reads them from the CAN bus."""
     out = can_speed_curvature(_PoseMessages(utime, speed, yaw_rate), "closed-loop", np.array([at_utime]))
@@ -88,7 +93,7 @@ def build_batch(frames: list, speed: float, curvature: float, command: int, cfg)
     S = R + cfg.future_frames(True)
     poses = np.stack([f.pose for f in frames])
     ego = np.tile(np.eye(4), (S, 1, 1))
-    ego[:R - 1] = egomotion(poses[:-1], poses[1:])
+    ego[: R - 1] = egomotion(poses[:-1], poses[1:])
     return {
         "image": torch.from_numpy(np.stack([f.image for f in frames]))[None],
         "intrinsics": torch.from_numpy(np.stack([f.intrinsics for f in frames]))[None],

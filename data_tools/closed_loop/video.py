@@ -13,8 +13,14 @@ from stp3.geometry import invert_pose, transform_points
 
 EXTENT = 64.0  # m across the BEV panel
 PX = 320
-COLOURS = {"vehicle": (30, 90, 220), "pedestrian": (230, 60, 30), "static": (240, 150, 0), "ego": (20, 170, 60),
-           "route": (250, 250, 0), "plan": (255, 0, 255)}
+COLOURS = {
+    "vehicle": (30, 90, 220),
+    "pedestrian": (230, 60, 30),
+    "static": (240, 150, 0),
+    "ego": (20, 170, 60),
+    "route": (250, 250, 0),
+    "plan": (255, 0, 255),
+}
 
 
 def _to_px(pts_ego: np.ndarray) -> np.ndarray:
@@ -26,8 +32,14 @@ def _to_px(pts_ego: np.ndarray) -> np.ndarray:
 def _box(c: np.ndarray, yaw: float, length: float, width: float) -> np.ndarray:
     u = np.array([math.cos(yaw), math.sin(yaw)])
     v = np.array([-u[1], u[0]])
-    return np.array([c + u * length / 2 + v * width / 2, c + u * length / 2 - v * width / 2,
-                     c - u * length / 2 - v * width / 2, c - u * length / 2 + v * width / 2])
+    return np.array(
+        [
+            c + u * length / 2 + v * width / 2,
+            c + u * length / 2 - v * width / 2,
+            c - u * length / 2 - v * width / 2,
+            c - u * length / 2 + v * width / 2,
+        ]
+    )
 
 
 def bev_panel(info: dict) -> np.ndarray:
@@ -44,20 +56,31 @@ def bev_panel(info: dict) -> np.ndarray:
     xy, yaw = info["actors"]
     for a, p, y in zip(route.actors, xy, yaw):
         corners = _to_px(ego_pts(_box(p, float(y), a.size[0], a.size[1])))
-        cv2.fillConvexPoly(img, np.round(corners * 16).astype(np.int32), COLOURS[a.kind], cv2.LINE_AA, shift=4)
+        cv2.fillConvexPoly(
+            img, np.round(corners * 16).astype(np.int32), COLOURS[a.kind], cv2.LINE_AA, shift=4
+        )
     L, W, ahead = world.ego_size
     ego = _to_px(_box(np.array([ahead, 0.0]), 0.0, L, W))
     cv2.fillConvexPoly(img, np.round(ego * 16).astype(np.int32), COLOURS["ego"], cv2.LINE_AA, shift=4)
     plan = np.concatenate([np.zeros((1, 2)), info["plan"][:, :2]], 0)
-    cv2.polylines(img, [np.round(_to_px(plan) * 16).astype(np.int32)], False, COLOURS["plan"], 2, cv2.LINE_AA,
-                  shift=4)
+    cv2.polylines(
+        img, [np.round(_to_px(plan) * 16).astype(np.int32)], False, COLOURS["plan"], 2, cv2.LINE_AA, shift=4
+    )
     names = ("LEFT", "FORWARD", "RIGHT")
     text = f"{route.name} t={info['time'] - route.t0:4.1f}s v={info['speed']:4.1f} {names[info['command']]}"
     cv2.putText(img, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
     c = info["counts"]
     col = sum(v for k, v in c.items() if k.startswith("collision") and isinstance(v, int))
-    cv2.putText(img, f"RC {info['completion']:5.1f}%  collisions {col}", (4, PX - 8), cv2.FONT_HERSHEY_SIMPLEX,
-                0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        f"RC {info['completion']:5.1f}%  collisions {col}",
+        (4, PX - 8),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.42,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
     return img
 
 

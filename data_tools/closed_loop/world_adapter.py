@@ -33,7 +33,7 @@ from stp3.errors import UserError
 from stp3.geometry import command_from_trajectory
 
 HISTORY_FRAMES = 4  # keyframes (2 s) the expert drives before the agent takes over: the past the network sees
-MAX_SEED_SEARCH = 2 ** 20
+MAX_SEED_SEARCH = 2**20
 RASTER_RES = 0.25  # m per pixel of the off-road / lane-direction rasters
 OUTSIDE_TOLERANCE = 1.3  # OutsideRouteLanesTest.ALLOWED_OUT_DISTANCE (m beyond the lane edge)
 
@@ -44,11 +44,16 @@ class WorldError(UserError):
 
 # ---------------------------------------------------------------------------------------------- plain types
 
+
 class Polyline:
     """A planar curve: xy (M, 2), cumulative arc length s (M,), heading (M,) (unwrapped)."""
 
     def __init__(self, xy: np.ndarray, s: np.ndarray, heading: np.ndarray):
-        self.xy, self.s, self.heading = np.asarray(xy, float), np.asarray(s, float), np.asarray(heading, float)
+        self.xy, self.s, self.heading = (
+            np.asarray(xy, float),
+            np.asarray(s, float),
+            np.asarray(heading, float),
+        )
 
     @property
     def length(self) -> float:
@@ -130,6 +135,7 @@ class Route:
 
 # ---------------------------------------------------------------------------------------------- the world
 
+
 @dataclass
 class DriveWorld:
     """Static side of a world: map geometry for the events, rendering, and the route factory's inputs."""
@@ -145,7 +151,9 @@ class DriveWorld:
     lane_dividers: np.ndarray  # (K, 2, 2) segments between same-direction lanes
     road_dividers: np.ndarray  # (K, 2, 2) centre lines between opposite directions
     buildings: tuple  # (centres (B, 2), half sizes (B, 2), yaws (B,))
-    stop_lines: Optional[np.ndarray] = None  # (L, 2, 2) segments + approach headings, None: no stop-line layer
+    stop_lines: Optional[np.ndarray] = (
+        None  # (L, 2, 2) segments + approach headings, None: no stop-line layer
+    )
     stop_headings: Optional[np.ndarray] = None
     scenarios: tuple = field(default_factory=tuple)
     _renderer: object = field(default=None, repr=False)
@@ -206,8 +214,14 @@ class DriveWorld:
         world = np.array([[c, -s, x0], [s, c, y0]]) @ np.vstack([ego_from_uv, [0, 0, 1]])
         M = world / res
         M[:, 2] -= 0.5
-        mat = cv2.warpAffine(self.renderer.materials, M, (px, px), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mat = cv2.warpAffine(
+            self.renderer.materials,
+            M,
+            (px, px),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
         return MATERIAL_COLOURS[mat].astype(np.uint8)
 
 
@@ -233,8 +247,13 @@ class SceneView:
     def boxes(self, t: float) -> dict:
         xy, yaw = self._state_at(float(t))
         center = np.concatenate([xy, self._size[:, 2:] / 2], 1) if len(xy) else np.zeros((0, 3))
-        return {"index": self._ids, "center": center, "size": self._size, "yaw": yaw,
-                "velocity": np.zeros((len(self._ids), 2))}
+        return {
+            "index": self._ids,
+            "center": center,
+            "size": self._size,
+            "yaw": yaw,
+            "velocity": np.zeros((len(self._ids), 2)),
+        }
 
 
 @dataclass
@@ -275,8 +294,10 @@ def _dataroot_world(root: Path) -> tuple[int, tuple]:
         raise WorldError(f"--world {root}: no v1.0-*/map.json; not a nuScenes dataroot written by stp3 synth")
     expansions = sorted((root / "maps" / "expansion").glob("*.json"))
     if not expansions:
-        raise WorldError(f"--world {root} has no map (maps/expansion/*.json): the closed loop needs the map for "
-                         "the off-road and lane events; regenerate the world with stp3 synth")
+        raise WorldError(
+            f"--world {root} has no map (maps/expansion/*.json): the closed loop needs the map for "
+            "the off-road and lane events; regenerate the world with stp3 synth"
+        )
     from data_tools.synthetic.world import LOCATIONS
     from data_tools.synthetic.writer import _Tokens
 
@@ -293,16 +314,20 @@ def _dataroot_world(root: Path) -> tuple[int, tuple]:
             seed = cand
             break
     if seed is None or _Tokens(seed)("map", loc) not in want:
-        raise WorldError(f"--world {root}: no seed in 0..{MAX_SEED_SEARCH - 1} matches its tokens; not a world "
-                         "written by stp3 synth (use --world synthetic:SEED for other seeds)")
+        raise WorldError(
+            f"--world {root}: no seed in 0..{MAX_SEED_SEARCH - 1} matches its tokens; not a world "
+            "written by stp3 synth (use --world synthetic:SEED for other seeds)"
+        )
     size = _image_size(versions[0])
     # the rebuilt city must be the one on disk
     from data_tools.synthetic.world import make_city
 
     city = make_city(np.random.default_rng([seed, 1]))
     if abs(float(exp.get("canvas_edge", [0])[0]) - city.size) > 1e-6:
-        raise WorldError(f"--world {root}: the map's canvas ({exp.get('canvas_edge')}) is not the city that seed "
-                         f"{seed} builds ({city.size} m); was it written by another version of stp3 synth?")
+        raise WorldError(
+            f"--world {root}: the map's canvas ({exp.get('canvas_edge')}) is not the city that seed "
+            f"{seed} builds ({city.size} m); was it written by another version of stp3 synth?"
+        )
     return seed, size
 
 
@@ -332,14 +357,27 @@ def _build(spec: str, seed: int, image_size: tuple) -> DriveWorld:
         rasterize_polygons(geoms, (n, n), RASTER_RES, code, lane_dir)
     stop_lines, stop_headings = _stop_lines(m, lane_dir)
     b = city.buildings
-    buildings = (np.array([x.center[:2] for x in b]).reshape(-1, 2),
-                 np.array([x.size[:2] / 2 for x in b]).reshape(-1, 2), np.zeros(len(b)))
-    return DriveWorld(spec=spec, seed=seed, image_size=tuple(int(v) for v in image_size), city=city,
-                      ego_size=(W.EGO_LENGTH, W.EGO_WIDTH, W.EGO_CENTER_AHEAD),
-                      lane_half_width=W.LANE_WIDTH / 2, outside_raster=dist > OUTSIDE_TOLERANCE,
-                      lane_dir_raster=lane_dir, lane_dividers=_segments(m.polygons("lane_divider")),
-                      road_dividers=_segments(m.polygons("road_divider")), buildings=buildings,
-                      stop_lines=stop_lines, stop_headings=stop_headings, scenarios=tuple(W.SCENARIOS))
+    buildings = (
+        np.array([x.center[:2] for x in b]).reshape(-1, 2),
+        np.array([x.size[:2] / 2 for x in b]).reshape(-1, 2),
+        np.zeros(len(b)),
+    )
+    return DriveWorld(
+        spec=spec,
+        seed=seed,
+        image_size=tuple(int(v) for v in image_size),
+        city=city,
+        ego_size=(W.EGO_LENGTH, W.EGO_WIDTH, W.EGO_CENTER_AHEAD),
+        lane_half_width=W.LANE_WIDTH / 2,
+        outside_raster=dist > OUTSIDE_TOLERANCE,
+        lane_dir_raster=lane_dir,
+        lane_dividers=_segments(m.polygons("lane_divider")),
+        road_dividers=_segments(m.polygons("road_divider")),
+        buildings=buildings,
+        stop_lines=stop_lines,
+        stop_headings=stop_headings,
+        scenarios=tuple(W.SCENARIOS),
+    )
 
 
 def _segments(lines: list) -> np.ndarray:
@@ -379,7 +417,11 @@ def _stop_lines(m, lane_dir: np.ndarray):
             nrm = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
             h = None
             for p in (mid - 1.5 * nrm, mid + 1.5 * nrm):
-                code = int(lane_dir[int(np.clip(p[1] / RASTER_RES, 0, n - 1)), int(np.clip(p[0] / RASTER_RES, 0, n - 1))])
+                code = int(
+                    lane_dir[
+                        int(np.clip(p[1] / RASTER_RES, 0, n - 1)), int(np.clip(p[0] / RASTER_RES, 0, n - 1))
+                    ]
+                )
                 if code:
                     v = _DIRS[code]
                     h = math.atan2(v[1], v[0])
@@ -393,8 +435,17 @@ def _stop_lines(m, lane_dir: np.ndarray):
 
 # ---------------------------------------------------------------------------------------------- routes
 
-def make_route(world: DriveWorld, index: int, seed: int, seconds: float, horizon: int, dt: float,
-               command_threshold: float, scenario: Optional[str] = None) -> Route:
+
+def make_route(
+    world: DriveWorld,
+    index: int,
+    seed: int,
+    seconds: float,
+    horizon: int,
+    dt: float,
+    command_threshold: float,
+    scenario: Optional[str] = None,
+) -> Route:
     """Route ``index`` of a run with ``seed``: a scene of the world's own generator (its ego drive is the expert's
     script, its agents the traffic), cycling through the world's scenarios; deterministic per (seed, index).
 
@@ -413,13 +464,16 @@ def make_route(world: DriveWorld, index: int, seed: int, seconds: float, horizon
     start_us = 1_533_151_603_547_590 + index * 3_600_000_000
     for attempt in range(20):
         try:
-            sw = W.make_scene(world.city, rng, index, name, W.LOCATIONS[index % len(W.LOCATIONS)], n_samples, scen,
-                              start_us)
+            sw = W.make_scene(
+                world.city, rng, index, name, W.LOCATIONS[index % len(W.LOCATIONS)], n_samples, scen, start_us
+            )
             break
         except RuntimeError:
             if attempt == 19:
-                raise UserError(f"route {index}: the world's {scen} scenario does not fit {seconds} s in this city; "
-                                "use shorter routes (--seconds)") from None
+                raise UserError(
+                    f"route {index}: the world's {scen} scenario does not fit {seconds} s in this city; "
+                    "use shorter routes (--seconds)"
+                ) from None
     track = sw.ego
     t0 = HISTORY_FRAMES * W.KEYFRAME_DT
     t_end = (n_samples - 1) * W.KEYFRAME_DT
@@ -442,9 +496,23 @@ def make_route(world: DriveWorld, index: int, seed: int, seconds: float, horizon
     actors = [_actor(a) for a in sw.agents]
     rig = make_rig(world.image_size, np.random.default_rng([world.seed, 3, index]))  # as writer.build_world
     D = t_end - t0
-    return Route(index=index, name=name, scenario=scen, t0=t0, t_end=t_end, timeout=t_end + max(10.0, D),
-                 path=path, waypoints=wp, headings=hd, commands=commands, expert_pose=expert_pose,
-                 expert_state=expert_state, actors=actors, rig=rig, start_us=start_us)
+    return Route(
+        index=index,
+        name=name,
+        scenario=scen,
+        t0=t0,
+        t_end=t_end,
+        timeout=t_end + max(10.0, D),
+        path=path,
+        waypoints=wp,
+        headings=hd,
+        commands=commands,
+        expert_pose=expert_pose,
+        expert_state=expert_state,
+        actors=actors,
+        rig=rig,
+        start_us=start_us,
+    )
 
 
 def _polyline(p) -> Polyline:
@@ -501,12 +569,27 @@ def _actor(a) -> Actor:
         return xy, yaw, speed
 
     moving = kind == "vehicle" and not getattr(a, "parked", False)
-    return Actor(a.index, kind, cat, np.asarray(a.size, float), tuple(a.colour), script,
-                 lane=line if moving else None, lane_s=lane_s if moving else None)
+    return Actor(
+        a.index,
+        kind,
+        cat,
+        np.asarray(a.size, float),
+        tuple(a.colour),
+        script,
+        lane=line if moving else None,
+        lane_s=lane_s if moving else None,
+    )
 
 
-def stopped_vehicle(world: DriveWorld, route: Route, gap: float, length: float = 4.5, width: float = 1.9,
-                    height: float = 1.6, actor_id: Optional[int] = None) -> Actor:
+def stopped_vehicle(
+    world: DriveWorld,
+    route: Route,
+    gap: float,
+    length: float = 4.5,
+    width: float = 1.9,
+    height: float = 1.6,
+    actor_id: Optional[int] = None,
+) -> Actor:
     """A vehicle standing on the route, ``gap`` m (along the route) ahead of the ego's front bumper at the
     takeover time; for scenario tests (a static vehicle, so never reactive)."""
     L, _, ahead = world.ego_size

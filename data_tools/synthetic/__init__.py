@@ -79,5 +79,13 @@ from .writer import (
     visibility_level,
 )
 
-__all__ = ["AnnotationTruth", "SampleTruth", "SceneTruth", "WorldSummary", "build_world", "generate_world",
-           "scene_names", "visibility_level"]
+__all__ = [
+    "AnnotationTruth",
+    "SampleTruth",
+    "SceneTruth",
+    "WorldSummary",
+    "build_world",
+    "generate_world",
+    "scene_names",
+    "visibility_level",
+]

@@ -19,20 +19,27 @@ from .world import CROSSWALK, DIRS, HALF_WIDTH, LANE_WIDTH, N_LANES, PARKING, SI
 STOP_LINE = HALF_WIDTH + CROSSWALK  # lanes end (and stop lines lie) this far from an intersection's centre
 # turn radii of the lane connectors per lane (offset right of the road's centre line): the world's routes
 # (world.lane_route: the ego in the outer lane, other traffic in the inner lane) drive exactly these arcs
-TURN_RADII = {(LANE_WIDTH * 1.5, "L"): 10.5, (LANE_WIDTH * 1.5, "R"): 6.0,
-              (LANE_WIDTH * 0.5, "L"): 7.0, (LANE_WIDTH * 0.5, "R"): 8.0}
+TURN_RADII = {
+    (LANE_WIDTH * 1.5, "L"): 10.5,
+    (LANE_WIDTH * 1.5, "R"): 6.0,
+    (LANE_WIDTH * 0.5, "L"): 7.0,
+    (LANE_WIDTH * 0.5, "R"): 8.0,
+}
 
 # ground materials (raster values)
 GRASS, SIDEWALK_MAT, ROAD, PARKING_MAT, CROSSING, MARKING_WHITE, MARKING_YELLOW = range(7)
-MATERIAL_COLOURS = np.array([
-    (86, 125, 60),  # grass
-    (175, 172, 165),  # sidewalk concrete
-    (82, 82, 86),  # asphalt
-    (96, 94, 92),  # parking strip
-    (235, 235, 230),  # crossing paint
-    (240, 240, 240),  # white lane marking
-    (235, 190, 40),  # yellow centre line
-], dtype=np.float32)
+MATERIAL_COLOURS = np.array(
+    [
+        (86, 125, 60),  # grass
+        (175, 172, 165),  # sidewalk concrete
+        (82, 82, 86),  # asphalt
+        (96, 94, 92),  # parking strip
+        (235, 235, 230),  # crossing paint
+        (240, 240, 240),  # white lane marking
+        (235, 190, 40),  # yellow centre line
+    ],
+    dtype=np.float32,
+)
 MATERIAL_INTENSITY = np.array([6, 20, 10, 12, 70, 80, 60], dtype=np.float32)  # LiDAR reflectance per material
 
 
@@ -49,7 +56,9 @@ class CityMap:
     walkway: list = field(default_factory=list)
     road_divider: list = field(default_factory=list)
     lane_divider: list = field(default_factory=list)
-    parking: list = field(default_factory=list)  # parking strips (drivable, not lanes): the carpark_area layer
+    parking: list = field(
+        default_factory=list
+    )  # parking strips (drivable, not lanes): the carpark_area layer
     lane_connector: list = field(default_factory=list)  # "geom", "pieces" (arcline), "from_lane", "to_lane"
     road_block: list = field(default_factory=list)  # the lanes of one direction of a road segment
     stop_line: list = field(default_factory=list)  # "geom", "lanes", "crossing" (ped_crossing index), "light"
@@ -73,12 +82,26 @@ def build_map(city: City) -> CityMap:
     stops = np.concatenate([[0.0], np.repeat(c, 2) + np.tile([-hw, hw], len(c)), [S]]).reshape(-1, 2)
     for x in c:
         for a, b in stops:
-            m.road_segment.append({"geom": box(x - hw, a, x + hw, b), "is_intersection": False,
-                                   "axis": 1, "centre": x, "span": (a, b)})
+            m.road_segment.append(
+                {
+                    "geom": box(x - hw, a, x + hw, b),
+                    "is_intersection": False,
+                    "axis": 1,
+                    "centre": x,
+                    "span": (a, b),
+                }
+            )
     for y in c:
         for a, b in stops:
-            m.road_segment.append({"geom": box(a, y - hw, b, y + hw), "is_intersection": False,
-                                   "axis": 0, "centre": y, "span": (a, b)})
+            m.road_segment.append(
+                {
+                    "geom": box(a, y - hw, b, y + hw),
+                    "is_intersection": False,
+                    "axis": 0,
+                    "centre": y,
+                    "span": (a, b),
+                }
+            )
     for x in c:
         for y in c:
             m.road_segment.append({"geom": box(x - hw, y - hw, x + hw, y + hw), "is_intersection": True})
@@ -102,17 +125,39 @@ def build_map(city: City) -> CityMap:
                 u0, u1 = (a2, b2) if direction > 0 else (b2, a2)
                 start, end = ((u0, mid), (u1, mid)) if seg["axis"] == 0 else ((mid, u0), (mid, u1))
                 yaw = math.atan2(end[1] - start[1], end[0] - start[0])
-                m.lane.append({"geom": g, "segment": seg_id, "direction": direction, "axis": seg["axis"],
-                               "start": start, "end": end, "yaw": yaw, "offset": (k + 0.5) * lw,
-                               "block": len(m.road_block)})
+                m.lane.append(
+                    {
+                        "geom": g,
+                        "segment": seg_id,
+                        "direction": direction,
+                        "axis": seg["axis"],
+                        "start": start,
+                        "end": end,
+                        "yaw": yaw,
+                        "offset": (k + 0.5) * lw,
+                        "block": len(m.road_block),
+                    }
+                )
             lo, hi = sorted((cc, cc + side * N_LANES * lw))
-            m.road_block.append({"geom": box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2),
-                                 "segment": seg_id, "axis": seg["axis"], "direction": direction,
-                                 "span": (a2, b2) if direction > 0 else (b2, a2)})
+            m.road_block.append(
+                {
+                    "geom": box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2),
+                    "segment": seg_id,
+                    "axis": seg["axis"],
+                    "direction": direction,
+                    "span": (a2, b2) if direction > 0 else (b2, a2),
+                }
+            )
             lo, hi = sorted((cc + side * N_LANES * lw, cc + side * (N_LANES * lw + PARKING)))
-            m.parking.append({"geom": box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b),
-                              "yaw": (0.0 if direction > 0 else math.pi) if seg["axis"] == 0 else
-                              (math.pi / 2 if direction > 0 else -math.pi / 2), "block": len(m.road_block) - 1})
+            m.parking.append(
+                {
+                    "geom": box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b),
+                    "yaw": (0.0 if direction > 0 else math.pi)
+                    if seg["axis"] == 0
+                    else (math.pi / 2 if direction > 0 else -math.pi / 2),
+                    "block": len(m.road_block) - 1,
+                }
+            )
             for k in range(1, N_LANES):
                 off = cc + side * k * lw
                 pts = [(a, off), (b, off)] if seg["axis"] == 0 else [(off, a), (off, b)]
@@ -123,14 +168,18 @@ def build_map(city: City) -> CityMap:
     for i, x in enumerate(c):
         for j, y in enumerate(c):
             inter = len(m.road_segment) - len(c) ** 2 + i * len(c) + j
-            for g in (box(x + hw, y - hw, x + hw + CROSSWALK, y + hw), box(x - hw - CROSSWALK, y - hw, x - hw, y + hw),
-                      box(x - hw, y + hw, x + hw, y + hw + CROSSWALK), box(x - hw, y - hw - CROSSWALK, x + hw, y - hw)):
+            for g in (
+                box(x + hw, y - hw, x + hw + CROSSWALK, y + hw),
+                box(x - hw - CROSSWALK, y - hw, x - hw, y + hw),
+                box(x - hw, y + hw, x + hw, y + hw + CROSSWALK),
+                box(x - hw, y - hw - CROSSWALK, x + hw, y - hw),
+            ):
                 m.ped_crossing.append({"geom": g, "segment": inter, "node": (i, j)})
     # sidewalks: a ring of SIDEWALK metres inside every block (outer blocks included)
     blocks = box(0, 0, S, S).difference(drivable)
-    for blk in (blocks.geoms if isinstance(blocks, MultiPolygon) else [blocks]):
+    for blk in blocks.geoms if isinstance(blocks, MultiPolygon) else [blocks]:
         ring = blk.difference(blk.buffer(-SIDEWALK, join_style=2))
-        for g in (ring.geoms if isinstance(ring, MultiPolygon) else [ring]):
+        for g in ring.geoms if isinstance(ring, MultiPolygon) else [ring]:
             if isinstance(g, Polygon) and g.area > 1.0:
                 m.walkway.append({"geom": g})
     _lane_graph(m, city)
@@ -160,7 +209,9 @@ def _lane_graph(m: CityMap, city: City) -> None:
     key = lambda p: (round(float(p[0]), 3), round(float(p[1]), 3))  # noqa: E731
     ends = {key(r["end"]): k for k, r in enumerate(m.lane)}
     starts = {key(r["start"]): k for k, r in enumerate(m.lane)}
-    crossings = {(r["node"], r["geom"].centroid.x, r["geom"].centroid.y): k for k, r in enumerate(m.ped_crossing)}
+    crossings = {
+        (r["node"], r["geom"].centroid.x, r["geom"].centroid.y): k for k, r in enumerate(m.ped_crossing)
+    }
     for i, x in enumerate(city.road_coords):
         for j, y in enumerate(city.road_coords):
             c = np.array([x, y])
@@ -175,7 +226,10 @@ def _lane_graph(m: CityMap, city: City) -> None:
                 # each lane straight on and both turns into the lane of the same offset; besides, left from the
                 # inner lane into the outer one and right from the outer lane into the inner one (so that the two
                 # lanes of a road are one network)
-                moves = [(o, t, o) for o in (inner, outer) for t in "SLR"] + [(inner, "L", outer), (outer, "R", inner)]
+                moves = [(o, t, o) for o in (inner, outer) for t in "SLR"] + [
+                    (inner, "L", outer),
+                    (outer, "R", inner),
+                ]
                 for o, turn, o2 in moves:
                     entry = c - d_in * STOP_LINE + r_in * o
                     k_in = ends[key(entry)]
@@ -189,30 +243,64 @@ def _lane_graph(m: CityMap, city: City) -> None:
                         ab = np.linalg.solve(np.stack([d_in, d_out], 1), exit_ - entry)
                         corner = entry + d_in * ab[0]
                         R = TURN_RADII[(o, turn)]
-                        assert ab[0] >= R - 1e-9 and ab[1] >= R - 1e-9, "turn radius does not fit the intersection"
+                        assert ab[0] >= R - 1e-9 and ab[1] >= R - 1e-9, (
+                            "turn radius does not fit the intersection"
+                        )
                         line = _fillet_polyline([entry, corner, exit_], [R], 0.2)
                     else:
                         line = np.stack([entry, exit_])
                     pieces = _arc_pieces(entry, d_in, d_out, corner, R)
                     last = pieces[-1]
-                    pieces[-1] = (last[0], last[1], float(np.linalg.norm(exit_ - np.array(last[1][:2]))), None)
+                    pieces[-1] = (
+                        last[0],
+                        last[1],
+                        float(np.linalg.norm(exit_ - np.array(last[1][:2]))),
+                        None,
+                    )
                     pieces = [p for p in pieces if p[2] > 1e-6]
                     geom = LineString(line).buffer(LANE_WIDTH / 2, cap_style="flat")
-                    m.lane_connector.append({"geom": geom, "pieces": pieces, "from_lane": k_in,
-                                             "to_lane": starts[key(exit_)], "turn": turn, "node": (i, j)})
+                    m.lane_connector.append(
+                        {
+                            "geom": geom,
+                            "pieces": pieces,
+                            "from_lane": k_in,
+                            "to_lane": starts[key(exit_)],
+                            "turn": turn,
+                            "node": (i, j),
+                        }
+                    )
                 # stop line: 0.3 m across the incoming lanes, just before the zebra crossing
                 a = c - d_in * STOP_LINE
-                q = [a, a - d_in * 0.3, a - d_in * 0.3 + r_in * N_LANES * LANE_WIDTH, a + r_in * N_LANES * LANE_WIDTH]
+                q = [
+                    a,
+                    a - d_in * 0.3,
+                    a - d_in * 0.3 + r_in * N_LANES * LANE_WIDTH,
+                    a + r_in * N_LANES * LANE_WIDTH,
+                ]
                 zebra = c - d_in * (HALF_WIDTH + CROSSWALK / 2)
-                cross = next(k for (node, cx, cy), k in crossings.items()
-                             if node == (i, j) and abs(cx - zebra[0]) + abs(cy - zebra[1]) < 1e-6)
+                cross = next(
+                    k
+                    for (node, cx, cy), k in crossings.items()
+                    if node == (i, j) and abs(cx - zebra[0]) + abs(cy - zebra[1]) < 1e-6
+                )
                 # the signal head stands at the far right corner of the intersection, facing the approach
                 pole = c + d_in * HALF_WIDTH + r_in * (HALF_WIDTH + 0.5)
-                m.traffic_light.append({"geom": LineString([pole, pole + r_in * 0.6]),
-                                        "pose": (float(pole[0]), float(pole[1]), math.atan2(-d_in[1], -d_in[0])),
-                                        "block": m.lane[approach[0]]["block"]})
-                m.stop_line.append({"geom": Polygon(q), "lanes": approach, "crossing": cross,
-                                    "light": len(m.traffic_light) - 1, "block": m.lane[approach[0]]["block"]})
+                m.traffic_light.append(
+                    {
+                        "geom": LineString([pole, pole + r_in * 0.6]),
+                        "pose": (float(pole[0]), float(pole[1]), math.atan2(-d_in[1], -d_in[0])),
+                        "block": m.lane[approach[0]]["block"],
+                    }
+                )
+                m.stop_line.append(
+                    {
+                        "geom": Polygon(q),
+                        "lanes": approach,
+                        "crossing": cross,
+                        "light": len(m.traffic_light) - 1,
+                        "block": m.lane[approach[0]]["block"],
+                    }
+                )
 
 
 def _poly_px(geom: Polygon, res: float) -> list:
@@ -222,7 +310,9 @@ def _poly_px(geom: Polygon, res: float) -> list:
     return [np.round((np.asarray(r.coords)[:, :2] / res - 0.5) * 16).astype(np.int32) for r in rings]
 
 
-def rasterize_polygons(geoms: list, shape: tuple, res: float, value: int = 1, out: np.ndarray = None) -> np.ndarray:
+def rasterize_polygons(
+    geoms: list, shape: tuple, res: float, value: int = 1, out: np.ndarray = None
+) -> np.ndarray:
     """Fill polygons (holes kept empty: cv2.fillPoly's even-odd rule over a polygon's rings) into a
     (rows=y, cols=x) raster of ``shape`` at ``res`` m/px; pixel (r, c) is filled when its centre
     ((c + 0.5) res, (r + 0.5) res) lies inside."""
@@ -266,13 +356,14 @@ def material_raster(m: CityMap, res: float = 0.1) -> np.ndarray:
         d = np.array([xb - xa, yb - ya]) / np.hypot(xb - xa, yb - ya)
         nrm = np.array([-d[1], d[0]])
         for off in (-0.15, 0.15):
-            _thick_line(mat, np.array([xa, ya]) + nrm * off, np.array([xb, yb]) + nrm * off, 0.12, res,
-                        MARKING_YELLOW)
+            _thick_line(
+                mat, np.array([xa, ya]) + nrm * off, np.array([xb, yb]) + nrm * off, 0.12, res, MARKING_YELLOW
+            )
     return mat
 
 
 def _thick_line(mat: np.ndarray, p0, p1, width: float, res: float, value: int) -> None:
-    d = (np.asarray(p1) - p0)
+    d = np.asarray(p1) - p0
     d = d / max(np.linalg.norm(d), 1e-9)
     nrm = np.array([-d[1], d[0]]) * width / 2
     quad = np.array([p0 - nrm, p1 - nrm, p1 + nrm, p0 + nrm]) / res - 0.5
@@ -286,15 +377,20 @@ def ground_texture(mat: np.ndarray, seed: int) -> np.ndarray:
     n0, n1 = mat.shape
     # fine grain: a blurred 256 x 256 tile repeated; coarse blotches: noise at 1/16 resolution, upsampled
     tile = np.pad(rng.standard_normal((256, 256)).astype(np.float32), 8, mode="wrap")
-    tile = cv2.GaussianBlur(tile, (0, 0), 1.0)[8:-8, 8:-8]  # blurred with wrap-around so tiles join seamlessly
+    tile = cv2.GaussianBlur(tile, (0, 0), 1.0)[
+        8:-8, 8:-8
+    ]  # blurred with wrap-around so tiles join seamlessly
     fine = np.tile(tile, (n0 // 256 + 1, n1 // 256 + 1))[:n0, :n1]
-    coarse = cv2.GaussianBlur(rng.standard_normal((n0 // 16 + 1, n1 // 16 + 1)).astype(np.float32), (0, 0), 1.0)
+    coarse = cv2.GaussianBlur(
+        rng.standard_normal((n0 // 16 + 1, n1 // 16 + 1)).astype(np.float32), (0, 0), 1.0
+    )
     coarse = cv2.resize(coarse, (n1, n0), interpolation=cv2.INTER_LINEAR)
     noise = fine * 5.0 + coarse * 18.0
     amp = np.array([1.6, 0.6, 0.7, 0.7, 0.3, 0.2, 0.3], np.float32)
+
     def lut(values):  # cv2.LUT: a 256-entry table lookup, ~10x faster than np.take on 10M pixels
         table = np.zeros(256, np.float32)
-        table[:len(values)] = values
+        table[: len(values)] = values
         return cv2.LUT(mat, table)
 
     na = cv2.multiply(noise, lut(amp))

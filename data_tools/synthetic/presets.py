@@ -15,14 +15,36 @@ from stp3.errors import UserError
 from .world import EVENT_SCENARIOS
 
 BENCHMARK_CYCLE = EVENT_SCENARIOS + ("random", "random")
-DEMO_MIX = ("lead_brake", "cut_in", "intersection_yield", "ped_crossing", "intersection_right", "random",
-            "intersection_left", "lead_brake", "random", "cut_in")
+DEMO_MIX = (
+    "lead_brake",
+    "cut_in",
+    "intersection_yield",
+    "ped_crossing",
+    "intersection_right",
+    "random",
+    "intersection_left",
+    "lead_brake",
+    "random",
+    "cut_in",
+)
 
 PRESETS = {
-    "benchmark": {"version": "v1.0-trainval", "n_scenes": 50, "samples_per_scene": 40, "image_size": (400, 225),
-                  "lidar_sweeps": 0, "cycle": BENCHMARK_CYCLE},
-    "demo": {"version": "v1.0-mini", "n_scenes": 10, "samples_per_scene": 20, "image_size": (400, 225),
-             "lidar_sweeps": 0, "cycle": DEMO_MIX},
+    "benchmark": {
+        "version": "v1.0-trainval",
+        "n_scenes": 50,
+        "samples_per_scene": 40,
+        "image_size": (400, 225),
+        "lidar_sweeps": 0,
+        "cycle": BENCHMARK_CYCLE,
+    },
+    "demo": {
+        "version": "v1.0-mini",
+        "n_scenes": 10,
+        "samples_per_scene": 20,
+        "image_size": (400, 225),
+        "lidar_sweeps": 0,
+        "cycle": DEMO_MIX,
+    },
 }
 
 

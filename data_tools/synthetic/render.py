@@ -44,8 +44,10 @@ SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
 # columns: camera axes (x right, y down, z forward) in the ego frame, for a camera looking along ego x
 CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 # box corners (unit), faces as corner indices counter-clockwise seen from outside, and outward normals (box frame)
-_CORNERS = np.array([[1, 1, 0], [1, -1, 0], [-1, -1, 0], [-1, 1, 0], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
-                    dtype=np.float64)
+_CORNERS = np.array(
+    [[1, 1, 0], [1, -1, 0], [-1, -1, 0], [-1, 1, 0], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
+    dtype=np.float64,
+)
 _FACES = np.array([[0, 1, 5, 4], [2, 3, 7, 6], [3, 0, 4, 7], [1, 2, 6, 5], [4, 5, 6, 7], [0, 3, 2, 1]])
 _NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
 
@@ -66,7 +68,9 @@ class SensorRig:
     lidar_azimuths: int = 1084
 
 
-def make_rig(image_size: tuple, rng: np.random.Generator | None = None, lidar_azimuths: int = 1084) -> SensorRig:
+def make_rig(
+    image_size: tuple, rng: np.random.Generator | None = None, lidar_azimuths: int = 1084
+) -> SensorRig:
     """nuScenes-like rig for (width, height); with ``rng``, small per-scene calibration differences (few cm,
     few tenths of a degree of yaw) like nuScenes' per-log calibrations."""
     W, H = image_size
@@ -126,8 +130,10 @@ class Renderer:
         cols = np.array([a.colour for a in scene.agents], dtype=np.float32).reshape(-1, 3)
         # buildings reach down to the lowest corner of their footprint on the graded ground
         half = self.bld_size[:, :2] / 2
-        lows = [scene.ground_z(self.bld_center[:, :2] + half * np.array(sgn)) for sgn in
-                ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+        lows = [
+            scene.ground_z(self.bld_center[:, :2] + half * np.array(sgn))
+            for sgn in ((1, 1), (1, -1), (-1, 1), (-1, -1))
+        ]
         bld = self.bld_center.copy()
         bsize = self.bld_size.copy()
         if len(bld):
@@ -159,8 +165,11 @@ class Renderer:
         W, H = rig.image_size
         n = len(channels)
         times = list(t) if np.ndim(t) else [float(t)] * n
-        poses = [ego_pose[c] for c in channels] if isinstance(ego_pose, dict) else (
-            list(ego_pose) if np.ndim(ego_pose) == 3 else [ego_pose] * n)
+        poses = (
+            [ego_pose[c] for c in channels]
+            if isinstance(ego_pose, dict)
+            else (list(ego_pose) if np.ndim(ego_pose) == 3 else [ego_pose] * n)
+        )
         images = np.empty((n, H, W, 3), np.uint8)
         depth = np.empty((n, H, W), np.float32)
         ids = np.empty((n, H, W), np.int32)
@@ -171,8 +180,9 @@ class Renderer:
             if key not in cache:
                 cache[key] = self._boxes(scene, times[k], poses[k][:2, 3], 250.0)
             cam_to_world = poses[k] @ rig.cam_to_ego[name]
-            img, dep, idb = self._render_one(cam_to_world, rig.intrinsics[name], (W, H), cache[key], projected,
-                                             scene.ground)
+            img, dep, idb = self._render_one(
+                cam_to_world, rig.intrinsics[name], (W, H), cache[key], projected, scene.ground
+            )
             images[k], depth[k], ids[k] = img, dep, idb
         return CameraFrame(images, depth, ids, projected)
 
@@ -225,8 +235,14 @@ class Renderer:
         G = np.stack([C[0] * nM + h * M[0], C[1] * nM + h * M[1], nM])
         # texel (c, r) covers x in [c res, (c + 1) res): its centre is at texture coordinate c
         A = np.array([[1.0 / self.res, 0, -0.5], [0, 1.0 / self.res, -0.5], [0, 0, 1.0]])
-        tex = cv2.warpPerspective(self.texture, A @ G, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(86, 125, 60))
+        tex = cv2.warpPerspective(
+            self.texture,
+            A @ G,
+            (W, H),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(86, 125, 60),
+        )
         tg, a, b = self._ground_sky(cam_to_world, K, size, ground)
         img = tex * a + b
         zbuf = tg.copy()
@@ -283,7 +299,7 @@ class Renderer:
                     continue
                 local = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.uint8)
                 pix = np.round((uv - [x0, y0]) * 16).astype(np.int64)
-                pix = np.clip(pix, -(2 ** 26), 2 ** 26).astype(np.int32)
+                pix = np.clip(pix, -(2**26), 2**26).astype(np.int32)
                 cv2.fillConvexPoly(local, pix, 1, lineType=cv2.LINE_8, shift=4)
                 m = local.astype(bool)
                 if not m.any():
@@ -301,11 +317,11 @@ class Renderer:
                 if ids[b] > 0:
                     obj_mask = [] if obj_mask is None else obj_mask
                     obj_mask.append((y0, x0, m.copy()))
-                zb = zbuf[y0:y1 + 1, x0:x1 + 1]
+                zb = zbuf[y0 : y1 + 1, x0 : x1 + 1]
                 win = m & (zf < zb)
                 zb[win] = zf[win]
-                idbuf[y0:y1 + 1, x0:x1 + 1][win] = ids[b]
-                img[y0:y1 + 1, x0:x1 + 1][win] = colours[b] * shade[f]
+                idbuf[y0 : y1 + 1, x0 : x1 + 1][win] = ids[b]
+                img[y0 : y1 + 1, x0 : x1 + 1][win] = colours[b] * shade[f]
             if obj_mask is not None:
                 # unoccluded silhouette: union of the front faces (they share edge pixels, so OR, not add)
                 oy = min(y for y, _, _ in obj_mask)
@@ -314,18 +330,22 @@ class Renderer:
                 sw = max(x + m.shape[1] for _, x, m in obj_mask) - ox
                 sil = np.zeros((sh, sw), bool)
                 for y0, x0, m in obj_mask:
-                    sil[y0 - oy:y0 - oy + m.shape[0], x0 - ox:x0 - ox + m.shape[1]] |= m
+                    sil[y0 - oy : y0 - oy + m.shape[0], x0 - ox : x0 - ox + m.shape[1]] |= m
                 projected[int(ids[b])] = projected.get(int(ids[b]), 0) + int(sil.sum())
 
     # ------------------------------------------------------------------------------------------ LiDAR
-    def lidar(self, scene: SceneWorld, t: float, ego_pose: np.ndarray, rig: SensorRig) -> tuple[np.ndarray, np.ndarray]:
+    def lidar(
+        self, scene: SceneWorld, t: float, ego_pose: np.ndarray, rig: SensorRig
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One sweep at scene time t from ego_pose (4x4). Returns points (P, 5) float32 in the LiDAR frame
         (x, y, z, intensity, ring) and ids (P,) int32 of the surface hit (0 = ground)."""
         L2W = ego_pose @ rig.lidar_to_ego
         el = np.radians(LIDAR_ELEVATIONS)
         az = np.linspace(-np.pi, np.pi, rig.lidar_azimuths, endpoint=False)
         ce, se = np.cos(el)[:, None], np.sin(el)[:, None]
-        d_l = np.stack([ce * np.cos(az)[None], ce * np.sin(az)[None], np.broadcast_to(se, (len(el), len(az)))], -1)
+        d_l = np.stack(
+            [ce * np.cos(az)[None], ce * np.sin(az)[None], np.broadcast_to(se, (len(el), len(az)))], -1
+        )
         ring = np.broadcast_to(np.arange(len(el))[:, None], (len(el), len(az))).reshape(-1)
         d_l = d_l.reshape(-1, 3)
         d_w = d_l @ L2W[:3, :3].T

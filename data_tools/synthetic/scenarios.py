@@ -51,7 +51,9 @@ from .world import (
 
 EGO_OFFSET = LANE_WIDTH * 1.5  # the ego drives in the outer (right) lane
 INNER_OFFSET = LANE_WIDTH * 0.5
-STOP_LINE = HALF_WIDTH + CROSSWALK  # distance of an intersection's stop lines from its centre (before the zebra)
+STOP_LINE = (
+    HALF_WIDTH + CROSSWALK
+)  # distance of an intersection's stop lines from its centre (before the zebra)
 EGO_FRONT = EGO_CENTER_AHEAD + EGO_LENGTH / 2  # rear axle -> front bumper
 
 
@@ -69,15 +71,23 @@ class IDMParams:
     a_lat: float = 2.0
 
 
-def idm_step(v: np.ndarray, v_goal: np.ndarray, gap: np.ndarray, v_obstacle: np.ndarray, dt: float,
-             p: IDMParams = IDMParams()) -> np.ndarray:
+def idm_step(
+    v: np.ndarray,
+    v_goal: np.ndarray,
+    gap: np.ndarray,
+    v_obstacle: np.ndarray,
+    dt: float,
+    p: IDMParams = IDMParams(),
+) -> np.ndarray:
     """One step of the longitudinal model for K vehicles: v, v_goal (K,) m/s, gap (K, M) m to each of M obstacles
     ahead (bumper to obstacle edge; inf = none), v_obstacle (K, M) their speeds along the path. Returns the new
     speeds (K,): towards v_goal at a_max / a_dec, and never above what IDM's interaction term allows."""
     v = np.asarray(v, np.float64)
     a_track = np.clip((np.asarray(v_goal) - v) / dt, -p.a_dec, p.a_max)
     dv = v[:, None] - v_obstacle
-    s_star = p.gap0 + np.maximum(0.0, v[:, None] * p.headway + v[:, None] * dv / (2 * math.sqrt(p.a_max * p.b)))
+    s_star = p.gap0 + np.maximum(
+        0.0, v[:, None] * p.headway + v[:, None] * dv / (2 * math.sqrt(p.a_max * p.b))
+    )
     with np.errstate(divide="ignore", invalid="ignore"):
         a_int = np.where(np.isfinite(gap), p.a_max * (1 - (s_star / np.maximum(gap, 0.05)) ** 2), np.inf)
     a = np.minimum(a_track, a_int.min(1) if a_int.shape[1] else np.inf)
@@ -109,8 +119,16 @@ def stop_decel(v: float, gap: float, b_start: float = 2.8, rest_gap: float = 1.0
     return -need if need >= b_start else math.inf
 
 
-def drive(path: Path, times: np.ndarray, v_des, obstacles: list, s0: float, v0: float,
-          p: IDMParams = IDMParams(), stop_lines=None) -> np.ndarray:
+def drive(
+    path: Path,
+    times: np.ndarray,
+    v_des,
+    obstacles: list,
+    s0: float,
+    v0: float,
+    p: IDMParams = IDMParams(),
+    stop_lines=None,
+) -> np.ndarray:
     """The ego's arc length s (T,) on the time grid: desired speed ``v_des`` (scalar or (T,)), curvature limits,
     obstacles, each a pair (edge (T,), speed (T,)) of arc length along ``path`` of the nearest edge of something
     the ego's front must stay behind (np.inf where it does not matter), and ``stop_lines`` (T,): arc length of a
@@ -146,6 +164,7 @@ def project(path: Path, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------------------------- plans
+
 
 @dataclass
 class Actor:
@@ -234,7 +253,9 @@ def plan_cut_in(city, rng, times, n_samples) -> Plan:
     # ego at constant v until the event: where it is then, from its free drive
     s_free = s_ego0 + v * (times - times[0])
     k_ev = int(np.searchsorted(times, t_ev))
-    ahead = float(rng.uniform(4.0, 8.0))  # cutter's rear this far ahead of the ego's front when it starts moving over
+    ahead = float(
+        rng.uniform(4.0, 8.0)
+    )  # cutter's rear this far ahead of the ego's front when it starts moving over
     v_cut = v - float(rng.uniform(3.5, 5.5))
     dur = float(rng.uniform(2.0, 3.0))  # lane change duration
     vc = np.where(times < t_ev, v, np.maximum(v_cut, v - (v - v_cut) * (times - t_ev) / 1.5))
@@ -392,8 +413,10 @@ def make_plan(city: City, rng: np.random.Generator, scenario: str, times: np.nda
 
 # ---------------------------------------------------------------------------------------------- CV check
 
-def cv_collisions(ego: Track, key_times: np.ndarray, agent_states: list, horizon: int = 6,
-                  margin: float = 0.0) -> np.ndarray:
+
+def cv_collisions(
+    ego: Track, key_times: np.ndarray, agent_states: list, horizon: int = 6, margin: float = 0.0
+) -> np.ndarray:
     """For each keyframe present k (R >= 2 past frames needed for the speed), whether constant-velocity
     extrapolation (straight ahead at the speed of the last 0.5 s) of the ego collides with one of the agents
     within ``horizon`` keyframes. agent_states: list of (xy (K, 2), yaw (K,), half (2,)) sampled on key_times.
@@ -410,8 +433,11 @@ def cv_collisions(ego: Track, key_times: np.ndarray, agent_states: list, horizon
         c = est["xy"][k] + (v * steps * KEYFRAME_DT + EGO_CENTER_AHEAD)[:, None] * f
         yy = np.full(horizon, yaw)
         for xy, ayaw, half in agent_states:
-            if np.any(_rect_overlap(c, yy, half_e, xy[k + 1:k + 1 + horizon], ayaw[k + 1:k + 1 + horizon], half,
-                                    margin)):
+            if np.any(
+                _rect_overlap(
+                    c, yy, half_e, xy[k + 1 : k + 1 + horizon], ayaw[k + 1 : k + 1 + horizon], half, margin
+                )
+            ):
                 out[k] = True
                 break
     return out
@@ -424,5 +450,9 @@ def event_cv_share(scene, before: float = 1.0, after: float = 2.0, horizon: int 
     kt = scene.key_times
     states = [(st["xy"], st["yaw"], a.size[:2] / 2) for a in scene.agents for st in [a.state(kt)]]
     hit = cv_collisions(scene.ego, kt, states, horizon)
-    around = (kt >= scene.event_time - before) & (kt <= scene.event_time + after) & (np.arange(len(kt)) < len(kt) - horizon)
+    around = (
+        (kt >= scene.event_time - before)
+        & (kt <= scene.event_time + after)
+        & (np.arange(len(kt)) < len(kt) - horizon)
+    )
     return int(hit[around].sum()), int(around.sum())

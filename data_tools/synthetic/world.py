@@ -32,12 +32,19 @@ KEYFRAME_DT = 0.5
 
 BASIC_SCENARIOS = ("straight", "left_turn", "right_turn", "random")
 # scenes built around an event where the trivial planners are wrong (scenarios.py)
-EVENT_SCENARIOS = ("lead_brake", "ped_crossing", "cut_in", "intersection_yield", "intersection_left",
-                   "intersection_right")
+EVENT_SCENARIOS = (
+    "lead_brake",
+    "ped_crossing",
+    "cut_in",
+    "intersection_yield",
+    "intersection_left",
+    "intersection_right",
+)
 SCENARIOS = BASIC_SCENARIOS + EVENT_SCENARIOS
 
 
 # ---------------------------------------------------------------------------------------------- categories
+
 
 @dataclass(frozen=True)
 class Kind:
@@ -47,13 +54,31 @@ class Kind:
     colours: tuple  # RGB palette for the body
 
 
-CAR = Kind("vehicle.car", (4.5, 1.9, 1.6), (0.4, 0.1, 0.15),
-           ((200, 30, 30), (30, 60, 200), (230, 200, 20), (20, 160, 60), (160, 40, 180), (240, 120, 20),
-            (20, 180, 190), (120, 70, 30)))
-TRUCK = Kind("vehicle.truck", (7.0, 2.5, 3.0), (0.8, 0.1, 0.3), ((250, 250, 250), (60, 90, 140), (180, 30, 90)))
+CAR = Kind(
+    "vehicle.car",
+    (4.5, 1.9, 1.6),
+    (0.4, 0.1, 0.15),
+    (
+        (200, 30, 30),
+        (30, 60, 200),
+        (230, 200, 20),
+        (20, 160, 60),
+        (160, 40, 180),
+        (240, 120, 20),
+        (20, 180, 190),
+        (120, 70, 30),
+    ),
+)
+TRUCK = Kind(
+    "vehicle.truck", (7.0, 2.5, 3.0), (0.8, 0.1, 0.3), ((250, 250, 250), (60, 90, 140), (180, 30, 90))
+)
 BUS = Kind("vehicle.bus.rigid", (11.0, 2.9, 3.3), (0.8, 0.05, 0.1), ((230, 60, 40), (40, 120, 220)))
-PEDESTRIAN = Kind("human.pedestrian.adult", (0.7, 0.65, 1.75), (0.1, 0.1, 0.1),
-                  ((255, 0, 128), (0, 200, 255), (255, 160, 0), (140, 255, 0), (110, 0, 255)))
+PEDESTRIAN = Kind(
+    "human.pedestrian.adult",
+    (0.7, 0.65, 1.75),
+    (0.1, 0.1, 0.1),
+    ((255, 0, 128), (0, 200, 255), (255, 160, 0), (140, 255, 0), (110, 0, 255)),
+)
 BARRIER = Kind("movable_object.barrier", (0.5, 2.0, 1.0), (0.0, 0.2, 0.05), ((255, 90, 0), (255, 255, 80)))
 CONE = Kind("movable_object.trafficcone", (0.4, 0.4, 0.75), (0.05, 0.05, 0.1), ((255, 110, 0),))
 
@@ -61,6 +86,7 @@ KINDS = {k.category: k for k in (CAR, TRUCK, BUS, PEDESTRIAN, BARRIER, CONE)}
 
 
 # ---------------------------------------------------------------------------------------------- city
+
 
 @dataclass
 class Building:
@@ -119,11 +145,14 @@ def make_city(rng: np.random.Generator, n_roads: int = 5, block: float = 60.0) -
                     g = int(rng.integers(120, 215))
                     tint = rng.integers(-25, 26, size=3)
                     col = tuple(int(np.clip(g + t, 0, 255)) for t in tint)
-                    city.buildings.append(Building(np.array([cx, cy]), np.array([w, d, rng.uniform(6, 22)]), col))
+                    city.buildings.append(
+                        Building(np.array([cx, cy]), np.array([w, d, rng.uniform(6, 22)]), col)
+                    )
     return city
 
 
 # ---------------------------------------------------------------------------------------------- paths
+
 
 class Path:
     """A planar curve sampled every ~0.2 m: positions (M, 2), cumulative arc length s (M,), heading (M,)."""
@@ -188,8 +217,16 @@ def _segment(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
 DIRS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S as grid steps
 
 
-def lane_route(city: City, start: tuple, heading_dir: int, turns: list, offset: float,
-               r_left: float, r_right: float, lead_in: float = 0.0) -> tuple[Path, list]:
+def lane_route(
+    city: City,
+    start: tuple,
+    heading_dir: int,
+    turns: list,
+    offset: float,
+    r_left: float,
+    r_right: float,
+    lead_in: float = 0.0,
+) -> tuple[Path, list]:
     """A lane-following path through the grid.
 
     start = (i, j) intersection the vehicle leaves, heading_dir in 0..3 (E, N, W, S), turns = list of
@@ -224,7 +261,7 @@ def lane_route(city: City, start: tuple, heading_dir: int, turns: list, offset: 
     dvec = DIRS[heading_dir].astype(np.float64)
     right = np.array([dvec[1], -dvec[0]])
     corners.append(first - dvec * lead_in + right * offset)
-    for (ii, jj, choice, d_in, d_out) in taken:
+    for ii, jj, choice, d_in, d_out in taken:
         if choice == "S":
             continue
         c = city.intersection(ii, jj)
@@ -247,6 +284,7 @@ def lane_route(city: City, start: tuple, heading_dir: int, turns: list, offset: 
 
 # ---------------------------------------------------------------------------------------------- motion
 
+
 @dataclass
 class Track:
     """Motion along a path: arc length sampled on the time grid ``times`` (s)."""
@@ -264,12 +302,25 @@ class Track:
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         s = np.interp(t, self.times, self.s)
         xy, yaw, k = self.path.at(s)
-        return {"xy": xy, "yaw": yaw, "speed": np.interp(t, self.times, self.v_grid),
-                "accel": np.interp(t, self.times, self.a_grid), "curvature": k}
+        return {
+            "xy": xy,
+            "yaw": yaw,
+            "speed": np.interp(t, self.times, self.v_grid),
+            "accel": np.interp(t, self.times, self.a_grid),
+            "curvature": k,
+        }
 
 
-def speed_profile(path: Path, times: np.ndarray, target: np.ndarray, s0: float, v0: float,
-                  a_acc: float = 1.5, a_dec: float = 2.5, a_lat: float = 2.0) -> np.ndarray:
+def speed_profile(
+    path: Path,
+    times: np.ndarray,
+    target: np.ndarray,
+    s0: float,
+    v0: float,
+    a_acc: float = 1.5,
+    a_dec: float = 2.5,
+    a_lat: float = 2.0,
+) -> np.ndarray:
     """Integrate speed along ``path`` on the time grid (T,) towards ``target`` (T,) m/s, limited by
     acceleration and by curvature ahead (v <= sqrt(a_lat / |k|), braking in time). Returns s (T,)."""
     ds = 0.25
@@ -294,6 +345,7 @@ def speed_profile(path: Path, times: np.ndarray, target: np.ndarray, s0: float, 
 
 # ---------------------------------------------------------------------------------------------- agents
 
+
 @dataclass
 class Agent:
     """One annotated object. size = (length, width, height); ``track`` None for static objects."""
@@ -311,8 +363,11 @@ class Agent:
         """t (K,) -> xy (K, 2), yaw (K,), speed (K,) (speed 0 for static objects)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         if self.track is None:
-            return {"xy": np.repeat(self.static_xy[None], len(t), 0), "yaw": np.full(len(t), self.static_yaw),
-                    "speed": np.zeros(len(t))}
+            return {
+                "xy": np.repeat(self.static_xy[None], len(t), 0),
+                "yaw": np.full(len(t), self.static_yaw),
+                "speed": np.zeros(len(t)),
+            }
         st = self.track.state(t)
         return {"xy": st["xy"], "yaw": st["yaw"], "speed": st["speed"]}
 
@@ -349,6 +404,7 @@ def _rect_overlap(c1, yaw1, half1, c2, yaw2, half2, margin: float) -> np.ndarray
 
 
 # ---------------------------------------------------------------------------------------------- scenes
+
 
 @dataclass
 class SceneWorld:
@@ -391,10 +447,13 @@ class SceneWorld:
         if getattr(self, "_grid", None) is None:
             times = self.ego.times
             sts = [a.state(times) for a in self.agents]
-            self._grid = (times, np.array([s["xy"][:, 0] for s in sts]).reshape(-1, len(times)),
-                          np.array([s["xy"][:, 1] for s in sts]).reshape(-1, len(times)),
-                          np.array([np.unwrap(s["yaw"]) for s in sts]).reshape(-1, len(times)),
-                          np.array([s["speed"] for s in sts]).reshape(-1, len(times)))
+            self._grid = (
+                times,
+                np.array([s["xy"][:, 0] for s in sts]).reshape(-1, len(times)),
+                np.array([s["xy"][:, 1] for s in sts]).reshape(-1, len(times)),
+                np.array([np.unwrap(s["yaw"]) for s in sts]).reshape(-1, len(times)),
+                np.array([s["speed"] for s in sts]).reshape(-1, len(times)),
+            )
         return self._grid
 
     def boxes(self, t: float) -> dict:
@@ -414,13 +473,22 @@ class SceneWorld:
         xy = np.stack([lerp(X), lerp(Y)], 1)
         # upright boxes on the graded ground: the bottom just above the highest corner of the footprint
         c, s_ = np.cos(yaw), np.sin(yaw)
-        corners = xy[:, None] + np.stack([
-            np.outer(c * size[:, 0] / 2, [1, 1, -1, -1]) - np.outer(s_ * size[:, 1] / 2, [1, -1, -1, 1]),
-            np.outer(s_ * size[:, 0] / 2, [1, 1, -1, -1]) + np.outer(c * size[:, 1] / 2, [1, -1, -1, 1])], -1)
+        corners = xy[:, None] + np.stack(
+            [
+                np.outer(c * size[:, 0] / 2, [1, 1, -1, -1]) - np.outer(s_ * size[:, 1] / 2, [1, -1, -1, 1]),
+                np.outer(s_ * size[:, 0] / 2, [1, 1, -1, -1]) + np.outer(c * size[:, 1] / 2, [1, -1, -1, 1]),
+            ],
+            -1,
+        )
         bottom = self.ground_z(corners).max(1) + FLOAT_GAP if len(xy) else np.zeros(0)
         center = np.concatenate([xy, (bottom + size[:, 2] / 2)[:, None]], 1)
-        return {"index": np.array([a.index for a in self.agents], dtype=int), "center": center, "size": size,
-                "yaw": yaw, "velocity": speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)}
+        return {
+            "index": np.array([a.index for a in self.agents], dtype=int),
+            "center": center,
+            "size": size,
+            "yaw": yaw,
+            "velocity": speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1),
+        }
 
 
 def ground_grades(rng: np.random.Generator) -> dict:
@@ -460,8 +528,16 @@ def _time_grid(n_samples: int, pre: float, post: float) -> np.ndarray:
     return np.arange(-pre, (n_samples - 1) * KEYFRAME_DT + post + DT, DT)
 
 
-def make_scene(city: City, rng: np.random.Generator, index: int, name: str, location: str,
-               n_samples: int, scenario: str, start_us: int) -> SceneWorld:
+def make_scene(
+    city: City,
+    rng: np.random.Generator,
+    index: int,
+    name: str,
+    location: str,
+    n_samples: int,
+    scenario: str,
+    start_us: int,
+) -> SceneWorld:
     """Ego route + agents for one scene. ``scenario`` in SCENARIOS."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; use one of {SCENARIOS}")
@@ -520,9 +596,18 @@ def make_scene(city: City, rng: np.random.Generator, index: int, name: str, loca
     if s[-1] > path.length - 1.0 or s[0] < 0:
         raise RuntimeError(f"scene {name}: route too short for {duration:.1f} s (city too small)")
     ego = Track(path, times, s)
-    scene = SceneWorld(index=index, name=name, location=location, scenario=scenario, ego=ego, agents=[],
-                       key_times=np.arange(n_samples) * KEYFRAME_DT, start_us=start_us, decisions=taken,
-                       event_time=plan.event_time if plan else None)
+    scene = SceneWorld(
+        index=index,
+        name=name,
+        location=location,
+        scenario=scenario,
+        ego=ego,
+        agents=[],
+        key_times=np.arange(n_samples) * KEYFRAME_DT,
+        start_us=start_us,
+        decisions=taken,
+        event_time=plan.event_time if plan else None,
+    )
     _populate(scene, city, rng, times, plan)
     return scene
 
@@ -544,8 +629,16 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
     near = est["xy"][:: max(1, len(times) // 8)]
 
     def try_add(kind, size, colour, track=None, xy=None, yaw=0.0, parked=False, margin=0.6):
-        ag = Agent(index=len(agents) + 1, kind=kind, size=size, colour=colour, track=track,
-                   static_xy=xy, static_yaw=yaw, parked=parked)
+        ag = Agent(
+            index=len(agents) + 1,
+            kind=kind,
+            size=size,
+            colour=colour,
+            track=track,
+            static_xy=xy,
+            static_yaw=yaw,
+            parked=parked,
+        )
         st = ag.state(times)
         half = size[:2] / 2
         for c, y, h in placed:
@@ -568,8 +661,15 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         from .scenarios import cv_collisions
 
         for act in plan.actors:
-            if not try_add(act.kind, act.size, colour(act.kind), track=act.track, xy=act.static_xy,
-                           yaw=act.static_yaw, margin=0.3):
+            if not try_add(
+                act.kind,
+                act.size,
+                colour(act.kind),
+                track=act.track,
+                xy=act.static_xy,
+                yaw=act.static_yaw,
+                margin=0.3,
+            ):
                 raise RuntimeError(f"scene {scene.name}: scenario actor collides with the ego")
         cands = plan.info.get("candidates", [])
         kt = scene.key_times
@@ -594,7 +694,9 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         states = [(st["xy"], st["yaw"], a.size[:2] / 2) for a in acts for st in [a.state(kt)]]
         hit = cv_collisions(scene.ego, kt, states)
         # (most presents within [-1, +2] s of the event, counting those with a full 3 s future)
-        around = (kt >= plan.event_time - 1.0) & (kt <= plan.event_time + 2.0) & (np.arange(len(kt)) < len(kt) - 6)
+        around = (
+            (kt >= plan.event_time - 1.0) & (kt <= plan.event_time + 2.0) & (np.arange(len(kt)) < len(kt) - 6)
+        )
         if hit[around].sum() <= around.sum() / 2:
             raise RuntimeError(f"scene {scene.name}: constant velocity hits nothing around the event")
 
@@ -608,8 +710,16 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         if not city.inside(i + DIRS[d][0], j + DIRS[d][1]):
             continue
         kind = rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS])
-        path, _ = lane_route(city, (i, j), d, list(rng.choice(["S", "L", "R"], size=n)),
-                             LANE_WIDTH * 0.5, 7.0, 8.0, lead_in=float(rng.uniform(0, 30)))
+        path, _ = lane_route(
+            city,
+            (i, j),
+            d,
+            list(rng.choice(["S", "L", "R"], size=n)),
+            LANE_WIDTH * 0.5,
+            7.0,
+            8.0,
+            lead_in=float(rng.uniform(0, 30)),
+        )
         v = rng.uniform(4, 10)
         target = np.full(len(times), v)
         if rng.random() < 0.35:
@@ -681,8 +791,11 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         arm = int(rng.integers(4))
         dvec = DIRS[arm].astype(np.float64)
         right = np.array([dvec[1], -dvec[0]])
-        xy = city.intersection(i, j) + dvec * (HALF_WIDTH + CROSSWALK + rng.uniform(2, 10)) \
+        xy = (
+            city.intersection(i, j)
+            + dvec * (HALF_WIDTH + CROSSWALK + rng.uniform(2, 10))
             + right * (HALF_WIDTH - PARKING / 2)
+        )
         yaw = math.atan2(dvec[1], dvec[0]) + (math.pi / 2 if kind is BARRIER else 0.0)
         if kind is BARRIER:
             yaw = math.atan2(dvec[1], dvec[0])  # along the curb
@@ -690,8 +803,15 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
     scene.agents = agents
 
 
-def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_samples: int,
-                      scenarios: list, base_us: int = 1_533_151_603_547_590, grades: dict | None = None) -> list:
+def make_world_scenes(
+    city: City,
+    rng: np.random.Generator,
+    names: list,
+    n_samples: int,
+    scenarios: list,
+    base_us: int = 1_533_151_603_547_590,
+    grades: dict | None = None,
+) -> list:
     """All scenes of a world; scene k's location cycles through LOCATIONS; ``grades`` (location -> (gx, gy))
     tilts each location's ground (the canvas centre stays at z = 0)."""
     scenes = []
@@ -699,8 +819,9 @@ def make_world_scenes(city: City, rng: np.random.Generator, names: list, n_sampl
         start_us = base_us + k * 3_600_000_000  # an hour apart
         for attempt in range(20):
             try:
-                scenes.append(make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc,
-                                         start_us))
+                scenes.append(
+                    make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc, start_us)
+                )
                 gx, gy = (grades or {}).get(scenes[-1].location, (0.0, 0.0))
                 scenes[-1].ground = (gx, gy, -(gx + gy) * city.size / 2)
                 break

@@ -53,10 +53,12 @@ ANNOTATION_RANGE = 75.0  # m from the ego: covers the corners of a +-50 m BEV gr
 # LiDAR returns lie exactly on the object's faces); the bottom lies between the ground and the object (which stands
 # world.FLOAT_GAP above it), so that the devkit's points_in_box counts exactly the object's own returns
 ANNOTATION_MARGIN = 0.05
-VISIBILITY_LEVELS = (("1", "v0-40", "visibility of whole object is between 0 and 40%"),
-                     ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
-                     ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
-                     ("4", "v80-100", "visibility of whole object is between 80 and 100%"))
+VISIBILITY_LEVELS = (
+    ("1", "v0-40", "visibility of whole object is between 0 and 40%"),
+    ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
+    ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
+    ("4", "v80-100", "visibility of whole object is between 80 and 100%"),
+)
 CATEGORY_DESCRIPTIONS = {
     CAR.category: "Vehicle designed primarily for personal use, e.g. sedans, hatch-backs, wagons, vans.",
     TRUCK.category: "Vehicles primarily designed to haul cargo including pick-ups, lorrys, trucks and semi-tractors.",
@@ -86,6 +88,7 @@ def camera_time_offset(name: str) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- truth records
+
 
 @dataclass
 class AnnotationTruth:
@@ -182,6 +185,7 @@ class WorldSummary:
 
 # ---------------------------------------------------------------------------------------------- names, splits
 
+
 def scene_description(sc: "SceneTruth") -> str:
     """The scene table's description: machine-readable ``key=value`` fields first, separated by "; ", then prose,
     e.g. "scenario=lead_brake; event_t=8.75; synthetic lead_brake drive, boston-seaport" (event_t: seconds from
@@ -205,18 +209,43 @@ def scene_names(version: str, n_scenes: int) -> list[tuple[str, str]]:
     n_train = n_scenes - n_val
     if version == "v1.0-mini":
         if n_scenes > len(splits.mini_train) + len(splits.mini_val):
-            raise UserError(f"v1.0-mini has at most 10 scenes (asked for {n_scenes}); use --version v1.0-trainval")
+            raise UserError(
+                f"v1.0-mini has at most 10 scenes (asked for {n_scenes}); use --version v1.0-trainval"
+            )
         n_val = min(n_val, len(splits.mini_val))
         n_train = n_scenes - n_val
         train, val = splits.mini_train, splits.mini_val
     else:
-        no_can = {161, 162, 163, 164, 165, 166, 167, 168, 170, 171, 172, 173, 174, 175, 176, 309, 310, 311, 312, 313,
-                  314}  # the devkit's CAN bus blacklist: avoid those names
+        no_can = {
+            161,
+            162,
+            163,
+            164,
+            165,
+            166,
+            167,
+            168,
+            170,
+            171,
+            172,
+            173,
+            174,
+            175,
+            176,
+            309,
+            310,
+            311,
+            312,
+            313,
+            314,
+        }  # the devkit's CAN bus blacklist: avoid those names
         train = [s for s in splits.train if int(s[-4:]) not in no_can]
         val = [s for s in splits.val if int(s[-4:]) not in no_can]
         if n_train > len(train) or n_val > len(val):
-            raise UserError(f"v1.0-trainval has {len(train)} train and {len(val)} val scene names; asked for "
-                            f"{n_scenes} scenes")
+            raise UserError(
+                f"v1.0-trainval has {len(train)} train and {len(val)} val scene names; asked for "
+                f"{n_scenes} scenes"
+            )
     # spread the val scenes over the world (scene k's location and scenario depend on k)
     val_pos = {int((j + 0.5) * n_scenes / n_val) for j in range(n_val)} if n_val else set()
     tr, va = iter(train[:n_train]), iter(val[:n_val])
@@ -224,6 +253,7 @@ def scene_names(version: str, n_scenes: int) -> list[tuple[str, str]]:
 
 
 # ---------------------------------------------------------------------------------------------- build
+
 
 class _Tokens:
     def __init__(self, seed: int):
@@ -233,9 +263,17 @@ class _Tokens:
         return hashlib.sha1((self.prefix + "/".join(str(p) for p in parts)).encode()).hexdigest()[:32]
 
 
-def build_world(version: str = "v1.0-mini", n_scenes: int = 4, samples_per_scene: int = 16,
-                image_size: tuple = (400, 225), seed: int = 0, lidar_sweeps: int = 0, scenarios=None,
-                lidar_azimuths: int | None = None, dataroot=None) -> WorldSummary:
+def build_world(
+    version: str = "v1.0-mini",
+    n_scenes: int = 4,
+    samples_per_scene: int = 16,
+    image_size: tuple = (400, 225),
+    seed: int = 0,
+    lidar_sweeps: int = 0,
+    scenarios=None,
+    lidar_azimuths: int | None = None,
+    dataroot=None,
+) -> WorldSummary:
     """The world's truth without writing files (deterministic per arguments); ``generate_world`` writes it.
 
     scenarios: None (all "random") or a list of per-scene names from world.SCENARIOS (shorter lists are padded
@@ -255,24 +293,49 @@ def build_world(version: str = "v1.0-mini", n_scenes: int = 4, samples_per_scene
     if len(scen) > n_scenes:
         raise UserError(f"{len(scen)} scenarios given for {n_scenes} scenes")
     if samples_per_scene < 16 and any(s in EVENT_SCENARIOS for s in scen):
-        raise UserError(f"event scenarios need scenes of at least 16 samples (8 s) around their event, got "
-                        f"{samples_per_scene}")
+        raise UserError(
+            f"event scenarios need scenes of at least 16 samples (8 s) around their event, got "
+            f"{samples_per_scene}"
+        )
     scen += ["random"] * (n_scenes - len(scen))
     rng = np.random.default_rng(seed)
     city = make_city(np.random.default_rng([seed, 1]))
     renderer = Renderer(city, seed=seed)
-    scenes_w = make_world_scenes(city, np.random.default_rng([seed, 2]), [n for n, _ in names], samples_per_scene,
-                                 scen, grades=ground_grades(np.random.default_rng([seed, 4])))
+    scenes_w = make_world_scenes(
+        city,
+        np.random.default_rng([seed, 2]),
+        [n for n, _ in names],
+        samples_per_scene,
+        scen,
+        grades=ground_grades(np.random.default_rng([seed, 4])),
+    )
     tok = _Tokens(seed)
     az = lidar_azimuths if lidar_azimuths is not None else 1084
     scenes = []
     for (name, split), sw in zip(names, scenes_w):
         rig = make_rig((W, H), np.random.default_rng([seed, 3, sw.index]), lidar_azimuths=az)
-        scenes.append(SceneTruth(name=name, token=tok("scene", name), split=split, location=sw.location,
-                                 scenario=sw.scenario, world=sw, rig=rig))
+        scenes.append(
+            SceneTruth(
+                name=name,
+                token=tok("scene", name),
+                split=split,
+                location=sw.location,
+                scenario=sw.scenario,
+                world=sw,
+                rig=rig,
+            )
+        )
     del rng
-    return WorldSummary(dataroot=FsPath(dataroot) if dataroot else FsPath("."), version=version, seed=seed,
-                        image_size=(W, H), lidar_sweeps=lidar_sweeps, city=city, renderer=renderer, scenes=scenes)
+    return WorldSummary(
+        dataroot=FsPath(dataroot) if dataroot else FsPath("."),
+        version=version,
+        seed=seed,
+        image_size=(W, H),
+        lidar_sweeps=lidar_sweeps,
+        city=city,
+        renderer=renderer,
+        scenes=scenes,
+    )
 
 
 def visibility_level(fraction: float) -> int:
@@ -286,9 +349,19 @@ def visibility_level(fraction: float) -> int:
     return 1
 
 
-def generate_world(out_dir, version: str = "v1.0-mini", n_scenes: int = 4, samples_per_scene: int = 16,
-                   image_size: tuple = (400, 225), seed: int = 0, lidar_sweeps: int = 0, scenarios=None,
-                   lidar_azimuths: int | None = None, jpeg_quality: int = 90, progress=None) -> WorldSummary:
+def generate_world(
+    out_dir,
+    version: str = "v1.0-mini",
+    n_scenes: int = 4,
+    samples_per_scene: int = 16,
+    image_size: tuple = (400, 225),
+    seed: int = 0,
+    lidar_sweeps: int = 0,
+    scenarios=None,
+    lidar_azimuths: int | None = None,
+    jpeg_quality: int = 90,
+    progress=None,
+) -> WorldSummary:
     """Generate a world and write it as a nuScenes dataroot at ``out_dir`` (which must not exist or be empty).
 
     Files are written into ``<out_dir>.tmp-synth`` and renamed at the end. ``progress(done, total)`` is called
@@ -299,8 +372,17 @@ def generate_world(out_dir, version: str = "v1.0-mini", n_scenes: int = 4, sampl
         raise UserError(f"output folder {out} exists and is not empty: remove it or choose another --out")
     parent = out.parent if str(out.parent) else FsPath(".")
     check_writable(parent)
-    summary = build_world(version, n_scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios,
-                          lidar_azimuths, dataroot=out)
+    summary = build_world(
+        version,
+        n_scenes,
+        samples_per_scene,
+        image_size,
+        seed,
+        lidar_sweeps,
+        scenarios,
+        lidar_azimuths,
+        dataroot=out,
+    )
     tmp = parent / (out.name + ".tmp-synth")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -324,14 +406,33 @@ class _Writer:
         self.q = jpeg_quality
         self.progress = progress
         self.tok = _Tokens(summary.seed)
-        self.tables = {k: [] for k in ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log",
-                                       "map", "sample", "sample_annotation", "sample_data", "scene", "sensor",
-                                       "visibility")}
+        self.tables = {
+            k: []
+            for k in (
+                "attribute",
+                "calibrated_sensor",
+                "category",
+                "ego_pose",
+                "instance",
+                "log",
+                "map",
+                "sample",
+                "sample_annotation",
+                "sample_data",
+                "scene",
+                "sensor",
+                "visibility",
+            )
+        }
 
     # ------------------------------------------------------------------------------------------ top level
     def write(self):
-        for d in ["samples/" + c for c in CAMERAS + ("LIDAR_TOP",)] + ["sweeps/LIDAR_TOP", "maps/expansion",
-                                                                        "can_bus", self.s.version]:
+        for d in ["samples/" + c for c in CAMERAS + ("LIDAR_TOP",)] + [
+            "sweeps/LIDAR_TOP",
+            "maps/expansion",
+            "can_bus",
+            self.s.version,
+        ]:
             (self.root / d).mkdir(parents=True, exist_ok=True)
         self._static_tables()
         total = sum(len(sc.world.key_times) for sc in self.s.scenes)
@@ -354,8 +455,13 @@ class _Writer:
         for token, level, desc in VISIBILITY_LEVELS:
             T["visibility"].append({"token": token, "level": level, "description": desc})
         for ch in CAMERAS + ("LIDAR_TOP",):
-            T["sensor"].append({"token": self.tok("sensor", ch), "channel": ch,
-                                "modality": "lidar" if ch == "LIDAR_TOP" else "camera"})
+            T["sensor"].append(
+                {
+                    "token": self.tok("sensor", ch),
+                    "channel": ch,
+                    "modality": "lidar" if ch == "LIDAR_TOP" else "camera",
+                }
+            )
 
     # ------------------------------------------------------------------------------------------ one scene
     def _scene(self, sc: SceneTruth):
@@ -364,16 +470,28 @@ class _Writer:
         date = time.strftime("%Y-%m-%d-%H-%M-%S", time.gmtime(sw.start_us / 1e6))
         logfile = f"{vehicle}-{date}+0000"
         log_token = tok("log", sc.name)
-        T["log"].append({"token": log_token, "logfile": logfile, "vehicle": vehicle,
-                         "date_captured": date[:10], "location": sc.location})
+        T["log"].append(
+            {
+                "token": log_token,
+                "logfile": logfile,
+                "vehicle": vehicle,
+                "date_captured": date[:10],
+                "location": sc.location,
+            }
+        )
         cs_tok = {}
         for ch in CAMERAS + ("LIDAR_TOP",):
             cs_tok[ch] = tok("calibrated_sensor", sc.name, ch)
             T2S = rig.lidar_to_ego if ch == "LIDAR_TOP" else rig.cam_to_ego[ch]
-            T["calibrated_sensor"].append({
-                "token": cs_tok[ch], "sensor_token": tok("sensor", ch),
-                "translation": [float(x) for x in T2S[:3, 3]], "rotation": matrix_to_quaternion(T2S[:3, :3]).tolist(),
-                "camera_intrinsic": [] if ch == "LIDAR_TOP" else rig.intrinsics[ch].tolist()})
+            T["calibrated_sensor"].append(
+                {
+                    "token": cs_tok[ch],
+                    "sensor_token": tok("sensor", ch),
+                    "translation": [float(x) for x in T2S[:3, 3]],
+                    "rotation": matrix_to_quaternion(T2S[:3, :3]).tolist(),
+                    "camera_intrinsic": [] if ch == "LIDAR_TOP" else rig.intrinsics[ch].tolist(),
+                }
+            )
         n = len(sw.key_times)
         sample_tokens = [tok("sample", sc.name, k) for k in range(n)]
         sd_chain = {ch: [] for ch in CAMERAS + ("LIDAR_TOP",)}  # sample_data rows in time order per channel
@@ -384,9 +502,15 @@ class _Writer:
             for ann in st.annotations:
                 inst_anns.setdefault(ann.agent_index, []).append((k, ann))
         for k, stoken in enumerate(sample_tokens):
-            T["sample"].append({"token": stoken, "timestamp": sc.samples[k].timestamp,
-                                "prev": sample_tokens[k - 1] if k > 0 else "",
-                                "next": sample_tokens[k + 1] if k < n - 1 else "", "scene_token": sc.token})
+            T["sample"].append(
+                {
+                    "token": stoken,
+                    "timestamp": sc.samples[k].timestamp,
+                    "prev": sample_tokens[k - 1] if k > 0 else "",
+                    "next": sample_tokens[k + 1] if k < n - 1 else "",
+                    "scene_token": sc.token,
+                }
+            )
         for rows in sd_chain.values():
             for a, row in enumerate(rows):
                 row["prev"] = rows[a - 1]["token"] if a > 0 else ""
@@ -396,24 +520,48 @@ class _Writer:
         for idx, kanns in sorted(inst_anns.items()):
             anns = [a for _, a in kanns]
             itoken = anns[0].instance_token
-            T["instance"].append({"token": itoken, "category_token": tok("category", agents[idx].kind.category),
-                                  "nbr_annotations": len(anns), "first_annotation_token": anns[0].token,
-                                  "last_annotation_token": anns[-1].token})
+            T["instance"].append(
+                {
+                    "token": itoken,
+                    "category_token": tok("category", agents[idx].kind.category),
+                    "nbr_annotations": len(anns),
+                    "first_annotation_token": anns[0].token,
+                    "last_annotation_token": anns[-1].token,
+                }
+            )
             for a, (k, ann) in enumerate(kanns):
-                T["sample_annotation"].append({
-                    "token": ann.token, "sample_token": sample_tokens[k],
-                    "instance_token": itoken, "visibility_token": str(ann.visibility),
-                    "attribute_tokens": [tok("attribute", x) for x in ann.attributes],
-                    "translation": [float(x) for x in ann.translation], "size": [float(x) for x in ann.size],
-                    "rotation": [float(x) for x in ann.rotation],
-                    "prev": anns[a - 1].token if a > 0 else "", "next": anns[a + 1].token if a < len(anns) - 1 else "",
-                    "num_lidar_pts": int(ann.num_lidar_pts), "num_radar_pts": 0})
-        T["scene"].append({"token": sc.token, "log_token": log_token, "nbr_samples": n,
-                           "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
-                           "name": sc.name, "description": scene_description(sc)})
+                T["sample_annotation"].append(
+                    {
+                        "token": ann.token,
+                        "sample_token": sample_tokens[k],
+                        "instance_token": itoken,
+                        "visibility_token": str(ann.visibility),
+                        "attribute_tokens": [tok("attribute", x) for x in ann.attributes],
+                        "translation": [float(x) for x in ann.translation],
+                        "size": [float(x) for x in ann.size],
+                        "rotation": [float(x) for x in ann.rotation],
+                        "prev": anns[a - 1].token if a > 0 else "",
+                        "next": anns[a + 1].token if a < len(anns) - 1 else "",
+                        "num_lidar_pts": int(ann.num_lidar_pts),
+                        "num_radar_pts": 0,
+                    }
+                )
+        T["scene"].append(
+            {
+                "token": sc.token,
+                "log_token": log_token,
+                "nbr_samples": n,
+                "first_sample_token": sample_tokens[0],
+                "last_sample_token": sample_tokens[-1],
+                "name": sc.name,
+                "description": scene_description(sc),
+            }
+        )
         self._can_bus(sc)
 
-    def _sample(self, sc: SceneTruth, k: int, t: float, sample_tokens, logfile, cs_tok, sd_chain) -> SampleTruth:
+    def _sample(
+        self, sc: SceneTruth, k: int, t: float, sample_tokens, logfile, cs_tok, sd_chain
+    ) -> SampleTruth:
         sw, rig, tok, R = sc.world, sc.rig, self.tok, self.s.renderer
         W, H = rig.image_size
         stoken = sample_tokens[k]
@@ -431,18 +579,38 @@ class _Writer:
             ts = sw.timestamp(cam_times[ch])
             sd = tok("sample_data", sc.name, ch, k)
             fname = f"samples/{ch}/{logfile}__{ch}__{ts}.jpg"
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame.images[ci], cv2.COLOR_RGB2BGR),
-                                   [cv2.IMWRITE_JPEG_QUALITY, self.q])
+            ok, buf = cv2.imencode(
+                ".jpg", cv2.cvtColor(frame.images[ci], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.q]
+            )
             (self.root / fname).write_bytes(buf.tobytes())
             self._ego_pose(sd, ts, cam_poses[ch])
-            sd_chain[ch].append({"token": sd, "sample_token": stoken, "ego_pose_token": sd,
-                                 "calibrated_sensor_token": cs_tok[ch], "timestamp": ts, "fileformat": "jpg",
-                                 "is_key_frame": True, "height": H, "width": W, "filename": fname})
+            sd_chain[ch].append(
+                {
+                    "token": sd,
+                    "sample_token": stoken,
+                    "ego_pose_token": sd,
+                    "calibrated_sensor_token": cs_tok[ch],
+                    "timestamp": ts,
+                    "fileformat": "jpg",
+                    "is_key_frame": True,
+                    "height": H,
+                    "width": W,
+                    "filename": fname,
+                }
+            )
             cam_tokens[ch] = sd
         ego = sw.ego_pose(t)
-        st = SampleTruth(token=stoken, index=k, time=t, timestamp=sw.timestamp(t), ego_pose=ego,
-                         camera_times=cam_times, camera_poses=cam_poses, lidar_token=lidar_token,
-                         camera_tokens=cam_tokens)
+        st = SampleTruth(
+            token=stoken,
+            index=k,
+            time=t,
+            timestamp=sw.timestamp(t),
+            ego_pose=ego,
+            camera_times=cam_times,
+            camera_poses=cam_poses,
+            lidar_token=lidar_token,
+            camera_tokens=cam_tokens,
+        )
         # annotations: agents within range; visibility from the id buffers of the six cameras
         n_ids = max([a.index for a in sw.agents], default=0) + 1
         visible = np.bincount(np.clip(frame.ids.reshape(-1), 0, None), minlength=n_ids)
@@ -465,13 +633,23 @@ class _Writer:
             c = np.array([c[0], c[1], (bottom + top) / 2])
             l_, w_, h_ = l_ + 2 * m, w_ + 2 * m, top - bottom
             attr = agent.attribute(t)
-            st.annotations.append(AnnotationTruth(
-                token=tok("sample_annotation", sc.name, agent.index, k),
-                instance_token=tok("instance", sc.name, agent.index), agent_index=agent.index,
-                category=agent.kind.category, attributes=[attr] if attr else [], translation=c.copy(),
-                size=np.array([w_, l_, h_]), yaw=yaw, rotation=yaw_quaternion(yaw), velocity=boxes["velocity"][a_i],
-                visibility=visibility_level(frac), visible_fraction=min(frac, 1.0),
-                num_lidar_pts=int(lidar_counts[agent.index])))
+            st.annotations.append(
+                AnnotationTruth(
+                    token=tok("sample_annotation", sc.name, agent.index, k),
+                    instance_token=tok("instance", sc.name, agent.index),
+                    agent_index=agent.index,
+                    category=agent.kind.category,
+                    attributes=[attr] if attr else [],
+                    translation=c.copy(),
+                    size=np.array([w_, l_, h_]),
+                    yaw=yaw,
+                    rotation=yaw_quaternion(yaw),
+                    velocity=boxes["velocity"][a_i],
+                    visibility=visibility_level(frac),
+                    visible_fraction=min(frac, 1.0),
+                    num_lidar_pts=int(lidar_counts[agent.index]),
+                )
+            )
         return st
 
     def _lidar_sd(self, sc, t, stoken, logfile, cs_tok, sd_chain, key: bool):
@@ -484,15 +662,31 @@ class _Writer:
         (self.root / fname).write_bytes(np.ascontiguousarray(pts, dtype=np.float32).tobytes())
         sd = self.tok("sample_data", sc.name, "LIDAR_TOP", ts)
         self._ego_pose(sd, ts, ego)
-        sd_chain["LIDAR_TOP"].append({"token": sd, "sample_token": stoken, "ego_pose_token": sd,
-                                      "calibrated_sensor_token": cs_tok["LIDAR_TOP"], "timestamp": ts,
-                                      "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
-                                      "filename": fname})
+        sd_chain["LIDAR_TOP"].append(
+            {
+                "token": sd,
+                "sample_token": stoken,
+                "ego_pose_token": sd,
+                "calibrated_sensor_token": cs_tok["LIDAR_TOP"],
+                "timestamp": ts,
+                "fileformat": "pcd",
+                "is_key_frame": key,
+                "height": 0,
+                "width": 0,
+                "filename": fname,
+            }
+        )
         return sd, pts, hit
 
     def _ego_pose(self, token, ts, pose):
-        self.tables["ego_pose"].append({"token": token, "timestamp": ts, "rotation": matrix_to_quaternion(pose[:3, :3]).tolist(),
-                                        "translation": [float(x) for x in pose[:3, 3]]})
+        self.tables["ego_pose"].append(
+            {
+                "token": token,
+                "timestamp": ts,
+                "rotation": matrix_to_quaternion(pose[:3, :3]).tolist(),
+                "translation": [float(x) for x in pose[:3, 3]],
+            }
+        )
 
     # ------------------------------------------------------------------------------------------ CAN bus
     def _can_bus(self, sc: SceneTruth):
@@ -510,38 +704,75 @@ class _Writer:
         for k in range(len(tt)):
             v, a, yw = float(st["speed"][k]), float(st["accel"][k]), float(st["yaw"][k])
             P = ground_pose(st["xy"][k], yw, sw.ground)
-            poses.append({"utime": sw.timestamp(tt[k]), "pos": [float(x) for x in P[:3, 3]],
-                          "orientation": matrix_to_quaternion(P[:3, :3]).tolist(), "vel": [v, 0.0, 0.0],
-                          "accel": [a, v * float(yaw_rate[k]), 9.81], "rotation_rate": [0.0, 0.0, float(yaw_rate[k])]})
+            poses.append(
+                {
+                    "utime": sw.timestamp(tt[k]),
+                    "pos": [float(x) for x in P[:3, 3]],
+                    "orientation": matrix_to_quaternion(P[:3, :3]).tolist(),
+                    "vel": [v, 0.0, 0.0],
+                    "accel": [a, v * float(yaw_rate[k]), 9.81],
+                    "rotation_rate": [0.0, 0.0, float(yaw_rate[k])],
+                }
+            )
         _dump(d / f"{sc.name}_pose.json", poses)
         tt, st = state(100)
-        steer = STEERING_RATIO * np.arctan(WHEELBASE * st["curvature"])  # steering wheel angle (rad), left > 0
-        _dump(d / f"{sc.name}_steeranglefeedback.json",
-              [{"utime": sw.timestamp(tt[k]), "value": float(steer[k])} for k in range(len(tt))])
+        steer = STEERING_RATIO * np.arctan(
+            WHEELBASE * st["curvature"]
+        )  # steering wheel angle (rad), left > 0
+        _dump(
+            d / f"{sc.name}_steeranglefeedback.json",
+            [{"utime": sw.timestamp(tt[k]), "value": float(steer[k])} for k in range(len(tt))],
+        )
         yr = st["speed"] * st["curvature"]
-        _dump(d / f"{sc.name}_ms_imu.json", [
-            {"utime": sw.timestamp(tt[k]), "linear_accel": [float(st["accel"][k]), float(st["speed"][k] * yr[k]), 9.81],
-             "q": matrix_to_quaternion(ground_pose(st["xy"][k], float(st["yaw"][k]), sw.ground)[:3, :3]).tolist(),
-             "rotation_rate": [0.0, 0.0, float(yr[k])]}
-            for k in range(len(tt))])
+        _dump(
+            d / f"{sc.name}_ms_imu.json",
+            [
+                {
+                    "utime": sw.timestamp(tt[k]),
+                    "linear_accel": [float(st["accel"][k]), float(st["speed"][k] * yr[k]), 9.81],
+                    "q": matrix_to_quaternion(
+                        ground_pose(st["xy"][k], float(st["yaw"][k]), sw.ground)[:3, :3]
+                    ).tolist(),
+                    "rotation_rate": [0.0, 0.0, float(yr[k])],
+                }
+                for k in range(len(tt))
+            ],
+        )
         tt, st = state(2)
         steer = STEERING_RATIO * np.arctan(WHEELBASE * st["curvature"])
         vm = []
         for k in range(len(tt)):
             v, a = float(st["speed"][k]), float(st["accel"][k])
             rpm = v / (2 * math.pi * 0.3) * 60  # wheel radius 0.3 m
-            vm.append({"utime": sw.timestamp(tt[k]), "vehicle_speed": v * 3.6, "steering": math.degrees(steer[k]),
-                       "steering_speed": 0.0, "yaw_rate": math.degrees(v * float(st["curvature"][k])),
-                       "brake": int(max(0.0, -a) * 20), "brake_switch": 1 + int(a < -0.3),
-                       "throttle": int(max(0.0, a) * 100), "gear_position": 7 if v > 0.05 else 0,
-                       "left_signal": 0, "right_signal": 0, "rear_left_rpm": rpm, "rear_right_rpm": rpm,
-                       "available_distance": 150, "battery_level": 80, "odom": 0, "odom_speed": v * 3.6,
-                       "odom_time": 0})
+            vm.append(
+                {
+                    "utime": sw.timestamp(tt[k]),
+                    "vehicle_speed": v * 3.6,
+                    "steering": math.degrees(steer[k]),
+                    "steering_speed": 0.0,
+                    "yaw_rate": math.degrees(v * float(st["curvature"][k])),
+                    "brake": int(max(0.0, -a) * 20),
+                    "brake_switch": 1 + int(a < -0.3),
+                    "throttle": int(max(0.0, a) * 100),
+                    "gear_position": 7 if v > 0.05 else 0,
+                    "left_signal": 0,
+                    "right_signal": 0,
+                    "rear_left_rpm": rpm,
+                    "rear_right_rpm": rpm,
+                    "available_distance": 150,
+                    "battery_level": 80,
+                    "odom": 0,
+                    "odom_speed": v * 3.6,
+                    "odom_time": 0,
+                }
+            )
         _dump(d / f"{sc.name}_vehicle_monitor.json", vm)
         route_s = np.arange(0.0, sw.ego.path.length, 5.0)
         route_xy, _, _ = sw.ego.path.at(route_s)
         _dump(d / f"{sc.name}_route.json", [[float(x), float(y)] for x, y in route_xy])
-        _dump(d / f"{sc.name}_meta.json", {"synthetic": True, "scenario": sc.scenario, "location": sc.location})
+        _dump(
+            d / f"{sc.name}_meta.json", {"synthetic": True, "scenario": sc.scenario, "location": sc.location}
+        )
 
     # ------------------------------------------------------------------------------------------ maps
     def _maps(self):
@@ -561,8 +792,14 @@ class _Writer:
         for loc in LOCATIONS:
             mtoken = tok("map", loc)
             (self.root / "maps" / f"{mtoken}.png").write_bytes(png.tobytes())
-            T["map"].append({"token": mtoken, "log_tokens": logs_by_loc[loc], "category": "semantic_prior",
-                             "filename": f"maps/{mtoken}.png"})
+            T["map"].append(
+                {
+                    "token": mtoken,
+                    "log_tokens": logs_by_loc[loc],
+                    "category": "semantic_prior",
+                    "filename": f"maps/{mtoken}.png",
+                }
+            )
             (self.root / "maps" / "expansion" / f"{loc}.json").write_bytes(blob)
 
 
@@ -581,8 +818,13 @@ def _map_expansion(m, tok) -> dict:
 
     def polygon(g):
         t = tok("map-polygon", len(polygons))
-        polygons.append({"token": t, "exterior_node_tokens": ring(g.exterior.coords),
-                         "holes": [{"node_tokens": ring(h.coords)} for h in g.interiors]})
+        polygons.append(
+            {
+                "token": t,
+                "exterior_node_tokens": ring(g.exterior.coords),
+                "holes": [{"node_tokens": ring(h.coords)} for h in g.interiors],
+            }
+        )
         return t
 
     def line(coords):
@@ -595,9 +837,15 @@ def _map_expansion(m, tok) -> dict:
     # polygons as in nuScenes): the devkit's rasterizer fills all exteriors, then clears all holes of a layer
     drivable = [{"token": da_token, "polygon_tokens": [polygon(r["geom"]) for r in m.road_segment]}]
     seg_tokens = [tok("map-road_segment", k) for k in range(len(m.road_segment))]
-    road_segment = [{"token": seg_tokens[k], "polygon_token": polygon(r["geom"]),
-                     "is_intersection": bool(r["is_intersection"]), "drivable_area_token": da_token}
-                    for k, r in enumerate(m.road_segment)]
+    road_segment = [
+        {
+            "token": seg_tokens[k],
+            "polygon_token": polygon(r["geom"]),
+            "is_intersection": bool(r["is_intersection"]),
+            "drivable_area_token": da_token,
+        }
+        for k, r in enumerate(m.road_segment)
+    ]
     lane_tokens = [tok("map-lane", k) for k in range(len(m.lane))]
     conn_tokens = [tok("map-lane_connector", k) for k in range(len(m.lane_connector))]
     block_tokens = [tok("map-road_block", k) for k in range(len(m.road_block))]
@@ -606,10 +854,17 @@ def _map_expansion(m, tok) -> dict:
         t = lane_tokens[k]
         (xa, ya), (xb, yb) = r["start"], r["end"]
         across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * LANE_WIDTH / 2
-        lanes.append({"token": t, "polygon_token": polygon(r["geom"]), "lane_type": "CAR",
-                      "from_edge_line_token": line([np.array(r["start"]) - across, np.array(r["start"]) + across]),
-                      "to_edge_line_token": line([np.array(r["end"]) - across, np.array(r["end"]) + across]),
-                      "left_lane_divider_segments": [], "right_lane_divider_segments": []})
+        lanes.append(
+            {
+                "token": t,
+                "polygon_token": polygon(r["geom"]),
+                "lane_type": "CAR",
+                "from_edge_line_token": line([np.array(r["start"]) - across, np.array(r["start"]) + across]),
+                "to_edge_line_token": line([np.array(r["end"]) - across, np.array(r["end"]) + across]),
+                "left_lane_divider_segments": [],
+                "right_lane_divider_segments": [],
+            }
+        )
         arcs[t] = [_arcline("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)]
     connectors = []
     for k, r in enumerate(m.lane_connector):
@@ -625,41 +880,120 @@ def _map_expansion(m, tok) -> dict:
     for k, r in enumerate(m.road_block):
         (ua, ub), horiz = r["span"], r["axis"] == 0
         x0, y0, x1, y1 = r["geom"].bounds
-        e_a, e_b = ([(ua, y0), (ua, y1)], [(ub, y0), (ub, y1)]) if horiz else ([(x0, ua), (x1, ua)], [(x0, ub), (x1, ub)])
-        blocks.append({"token": block_tokens[k], "polygon_token": polygon(r["geom"]),
-                       "from_edge_line_token": line(e_a), "to_edge_line_token": line(e_b),
-                       "road_segment_token": seg_tokens[r["segment"]]})
-    carparks = [{"token": tok("map-carpark_area", k), "polygon_token": polygon(r["geom"]),
-                 "orientation": float(r["yaw"]), "road_block_token": block_tokens[r["block"]]}
-                for k, r in enumerate(m.parking)]
-    lights = [{"token": tok("map-traffic_light", k), "line_token": line(r["geom"].coords),
-               "traffic_light_type": "VERTICAL", "from_road_block_token": block_tokens[r["block"]],
-               "items": [{"color": c, "shape": "CIRCLE", "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 3.0 - 0.3 * i,
-                                                                     "rx": 0.0, "ry": 0.0, "rz": 0.0},
-                          "to_road_block_tokens": []} for i, c in enumerate(("RED", "YELLOW", "GREEN"))],
-               "pose": {"tx": r["pose"][0], "ty": r["pose"][1], "tz": 3.0, "rx": 0.0, "ry": 0.0, "rz": r["pose"][2]}}
-              for k, r in enumerate(m.traffic_light)]
+        e_a, e_b = (
+            ([(ua, y0), (ua, y1)], [(ub, y0), (ub, y1)])
+            if horiz
+            else ([(x0, ua), (x1, ua)], [(x0, ub), (x1, ub)])
+        )
+        blocks.append(
+            {
+                "token": block_tokens[k],
+                "polygon_token": polygon(r["geom"]),
+                "from_edge_line_token": line(e_a),
+                "to_edge_line_token": line(e_b),
+                "road_segment_token": seg_tokens[r["segment"]],
+            }
+        )
+    carparks = [
+        {
+            "token": tok("map-carpark_area", k),
+            "polygon_token": polygon(r["geom"]),
+            "orientation": float(r["yaw"]),
+            "road_block_token": block_tokens[r["block"]],
+        }
+        for k, r in enumerate(m.parking)
+    ]
+    lights = [
+        {
+            "token": tok("map-traffic_light", k),
+            "line_token": line(r["geom"].coords),
+            "traffic_light_type": "VERTICAL",
+            "from_road_block_token": block_tokens[r["block"]],
+            "items": [
+                {
+                    "color": c,
+                    "shape": "CIRCLE",
+                    "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 3.0 - 0.3 * i, "rx": 0.0, "ry": 0.0, "rz": 0.0},
+                    "to_road_block_tokens": [],
+                }
+                for i, c in enumerate(("RED", "YELLOW", "GREEN"))
+            ],
+            "pose": {
+                "tx": r["pose"][0],
+                "ty": r["pose"][1],
+                "tz": 3.0,
+                "rx": 0.0,
+                "ry": 0.0,
+                "rz": r["pose"][2],
+            },
+        }
+        for k, r in enumerate(m.traffic_light)
+    ]
     ped_tokens = [tok("map-ped_crossing", k) for k in range(len(m.ped_crossing))]
-    stops = [{"token": tok("map-stop_line", k), "polygon_token": polygon(r["geom"]), "stop_line_type": "TRAFFIC_LIGHT",
-              "ped_crossing_tokens": [ped_tokens[r["crossing"]]], "traffic_light_tokens": [lights[r["light"]]["token"]],
-              "road_block_token": block_tokens[r["block"]]} for k, r in enumerate(m.stop_line)]
-    ped = [{"token": ped_tokens[k], "polygon_token": polygon(r["geom"]),
-            "road_segment_token": seg_tokens[r["segment"]]} for k, r in enumerate(m.ped_crossing)]
-    walk = [{"token": tok("map-walkway", k), "polygon_token": polygon(r["geom"])} for k, r in enumerate(m.walkway)]
-    road_div = [{"token": tok("map-road_divider", k), "line_token": line(r["geom"].coords),
-                 "road_segment_token": seg_tokens[r["segment"]]} for k, r in enumerate(m.road_divider)]
+    stops = [
+        {
+            "token": tok("map-stop_line", k),
+            "polygon_token": polygon(r["geom"]),
+            "stop_line_type": "TRAFFIC_LIGHT",
+            "ped_crossing_tokens": [ped_tokens[r["crossing"]]],
+            "traffic_light_tokens": [lights[r["light"]]["token"]],
+            "road_block_token": block_tokens[r["block"]],
+        }
+        for k, r in enumerate(m.stop_line)
+    ]
+    ped = [
+        {
+            "token": ped_tokens[k],
+            "polygon_token": polygon(r["geom"]),
+            "road_segment_token": seg_tokens[r["segment"]],
+        }
+        for k, r in enumerate(m.ped_crossing)
+    ]
+    walk = [
+        {"token": tok("map-walkway", k), "polygon_token": polygon(r["geom"])} for k, r in enumerate(m.walkway)
+    ]
+    road_div = [
+        {
+            "token": tok("map-road_divider", k),
+            "line_token": line(r["geom"].coords),
+            "road_segment_token": seg_tokens[r["segment"]],
+        }
+        for k, r in enumerate(m.road_divider)
+    ]
     lane_div = []
     for k, r in enumerate(m.lane_divider):
         lt = line(r["geom"].coords)
         nts = lines[-1]["node_tokens"]
-        lane_div.append({"token": tok("map-lane_divider", k), "line_token": lt,
-                         "lane_divider_segments": [{"node_token": n, "segment_type": "DOUBLE_DASHED_WHITE"}
-                                                   for n in nts]})
-    return {"version": "1.3", "canvas_edge": [float(m.size), float(m.size)], "node": nodes, "line": lines,
-            "polygon": polygons, "drivable_area": drivable, "road_segment": road_segment, "road_block": blocks,
-            "lane": lanes, "ped_crossing": ped, "walkway": walk, "stop_line": stops, "carpark_area": carparks,
-            "road_divider": road_div, "lane_divider": lane_div, "traffic_light": lights,
-            "lane_connector": connectors, "arcline_path_3": arcs, "connectivity": conn}
+        lane_div.append(
+            {
+                "token": tok("map-lane_divider", k),
+                "line_token": lt,
+                "lane_divider_segments": [
+                    {"node_token": n, "segment_type": "DOUBLE_DASHED_WHITE"} for n in nts
+                ],
+            }
+        )
+    return {
+        "version": "1.3",
+        "canvas_edge": [float(m.size), float(m.size)],
+        "node": nodes,
+        "line": lines,
+        "polygon": polygons,
+        "drivable_area": drivable,
+        "road_segment": road_segment,
+        "road_block": blocks,
+        "lane": lanes,
+        "ped_crossing": ped,
+        "walkway": walk,
+        "stop_line": stops,
+        "carpark_area": carparks,
+        "road_divider": road_div,
+        "lane_divider": lane_div,
+        "traffic_light": lights,
+        "lane_connector": connectors,
+        "arcline_path_3": arcs,
+        "connectivity": conn,
+    }
 
 
 def _arcline(kind: str, start: tuple, length: float, radius) -> dict:
@@ -667,8 +1001,12 @@ def _arcline(kind: str, start: tuple, length: float, radius) -> dict:
     its middle segment) or a quarter circle ("L" / "R": shape LSL / RSR with only its first segment)."""
     x, y, yaw = (float(v) for v in start)
     if kind == "S":
-        end, shape, seg, rad = (x + length * math.cos(yaw), y + length * math.sin(yaw), yaw), "LSL", \
-            [0.0, float(length), 0.0], 999.999
+        end, shape, seg, rad = (
+            (x + length * math.cos(yaw), y + length * math.sin(yaw), yaw),
+            "LSL",
+            [0.0, float(length), 0.0],
+            999.999,
+        )
     else:
         sgn = 1.0 if kind == "L" else -1.0
         yaw2 = yaw + sgn * length / radius
@@ -676,8 +1014,13 @@ def _arcline(kind: str, start: tuple, length: float, radius) -> dict:
         end = (cx + sgn * radius * math.sin(yaw2), cy - sgn * radius * math.cos(yaw2), yaw2)
         shape, seg, rad = ("LSL" if kind == "L" else "RSR"), [float(length), 0.0, 0.0], float(radius)
     wrap = lambda a: (a + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
-    return {"start_pose": [x, y, wrap(yaw)], "end_pose": [float(end[0]), float(end[1]), wrap(end[2])],
-            "shape": shape, "radius": rad, "segment_length": seg}
+    return {
+        "start_pose": [x, y, wrap(yaw)],
+        "end_pose": [float(end[0]), float(end[1]), wrap(end[2])],
+        "shape": shape,
+        "radius": rad,
+        "segment_length": seg,
+    }
 
 
 def _dump(path: FsPath, obj) -> None:

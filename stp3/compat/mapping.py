@@ -28,11 +28,25 @@ _LN = ("weight", "bias")
 # EfficientNet-B0's repeats per stage (stages 1..5, the ones the encoder keeps) and each variant's depth
 # multiplier: repeats = ceil(r * multiplier) (efficientnet_pytorch and torchvision agree)
 _B0_REPEATS = (1, 2, 2, 3, 3)
-_DEPTH_MULT = {"efficientnet_b0": 1.0, "efficientnet_b1": 1.1, "efficientnet_b2": 1.2, "efficientnet_b3": 1.4,
-               "efficientnet_b4": 1.8, "efficientnet_b5": 2.2, "efficientnet_b6": 2.6, "efficientnet_b7": 3.1}
-_REFERENCE_HEADS = {"segmentation": "segmentation_head", "pedestrian": "pedestrian_head", "hdmap": "hdmap_head",
-                    "instance_center": "instance_center_head", "instance_offset": "instance_offset_head",
-                    "instance_flow": "instance_future_head", "costvolume": "costvolume_head"}
+_DEPTH_MULT = {
+    "efficientnet_b0": 1.0,
+    "efficientnet_b1": 1.1,
+    "efficientnet_b2": 1.2,
+    "efficientnet_b3": 1.4,
+    "efficientnet_b4": 1.8,
+    "efficientnet_b5": 2.2,
+    "efficientnet_b6": 2.6,
+    "efficientnet_b7": 3.1,
+}
+_REFERENCE_HEADS = {
+    "segmentation": "segmentation_head",
+    "pedestrian": "pedestrian_head",
+    "hdmap": "hdmap_head",
+    "instance_center": "instance_center_head",
+    "instance_offset": "instance_offset_head",
+    "instance_flow": "instance_future_head",
+    "costvolume": "costvolume_head",
+}
 STAGES = ("perception", "prediction", "planning")
 
 
@@ -58,12 +72,15 @@ def _conv_bn(ref_conv: str, ref_bn: str, ours: str) -> Table:
 
 # ------------------------------------------------------------------------------------------ per-block tables
 
+
 def _efficientnet(cfg: Config) -> Table:
     """encoder.backbone (efficientnet_pytorch, blocks up to stride 16) -> encoder.stem / encoder.deep
     (torchvision features[0..3] / features[4..5], original indices)."""
     name = cfg.model.encoder.name
-    t = {**_conv("encoder.backbone._conv_stem", "encoder.stem.0.0"), **_pairs("encoder.backbone._bn0",
-                                                                                "encoder.stem.0.1", _BN)}
+    t = {
+        **_conv("encoder.backbone._conv_stem", "encoder.stem.0.0"),
+        **_pairs("encoder.backbone._bn0", "encoder.stem.0.1", _BN),
+    }
     i = 0
     for stage, r in enumerate(_B0_REPEATS, start=1):
         # a slice of a Sequential keeps the original indices: encoder.deep.4, encoder.deep.5
@@ -96,8 +113,11 @@ def _aspp_head(ref: str, ours: str) -> Table:
 
 def _upsample_concat(ref: str, ours: str) -> Table:
     """UpsamplingConcat (conv.0, BN .1, conv .3, BN .4) -> layers.UpsampleConcat (same indices)."""
-    return {**_conv_bn(f"{ref}.conv.0", f"{ref}.conv.1", f"{ours}.conv"),
-            **_conv(f"{ref}.conv.3", f"{ours}.conv.3"), **_pairs(f"{ref}.conv.4", f"{ours}.conv.4", _BN)}
+    return {
+        **_conv_bn(f"{ref}.conv.0", f"{ref}.conv.1", f"{ours}.conv"),
+        **_conv(f"{ref}.conv.3", f"{ours}.conv.3"),
+        **_pairs(f"{ref}.conv.4", f"{ours}.conv.4", _BN),
+    }
 
 
 def _encoder(cfg: Config) -> Table:
@@ -135,11 +155,15 @@ def _temporal(cfg: Config) -> Table:
 
 def _bottleneck(ref: str, ours: str, skip: bool) -> Table:
     """layers/convolutions.py Bottleneck (layers.*, projection.*) -> layers.Bottleneck."""
-    t = {**_conv_bn(f"{ref}.layers.conv_down_project", f"{ref}.layers.abn_down_project.0", f"{ours}.down"),
-         **_conv_bn(f"{ref}.layers.conv", f"{ref}.layers.abn.0", f"{ours}.mid"),
-         **_conv_bn(f"{ref}.layers.conv_up_project", f"{ref}.layers.abn_up_project.0", f"{ours}.up")}
+    t = {
+        **_conv_bn(f"{ref}.layers.conv_down_project", f"{ref}.layers.abn_down_project.0", f"{ours}.down"),
+        **_conv_bn(f"{ref}.layers.conv", f"{ref}.layers.abn.0", f"{ours}.mid"),
+        **_conv_bn(f"{ref}.layers.conv_up_project", f"{ref}.layers.abn_up_project.0", f"{ours}.up"),
+    }
     if skip:
-        t.update(_conv_bn(f"{ref}.projection.conv_skip_proj", f"{ref}.projection.bn_skip_proj", f"{ours}.skip"))
+        t.update(
+            _conv_bn(f"{ref}.projection.conv_skip_proj", f"{ref}.projection.bn_skip_proj", f"{ours}.skip")
+        )
     return t
 
 
@@ -148,7 +172,9 @@ def _distribution(cfg: Config) -> Table:
     if cfg.model.distribution.kind == "gaussian":
         t = {}
         for i in range(4):
-            t.update(_bottleneck(f"present_distribution.encoder.model.{i}", f"distribution.encoder.{i}", True))
+            t.update(
+                _bottleneck(f"present_distribution.encoder.model.{i}", f"distribution.encoder.{i}", True)
+            )
         t.update(_conv("present_distribution.decoder.1", "distribution.head", bias=True))
         return t
     skip = cfg.model.distribution.latent_dim != cfg.model.bev_channels
@@ -157,24 +183,33 @@ def _distribution(cfg: Config) -> Table:
 
 def _gru(ref: str, suffix: str, ours: str) -> Table:
     """conv_update<s>, conv_reset<s>, conv_state_tilde<s> -> LinearConvGRU update / reset / candidate."""
-    return {**_conv(f"{ref}.conv_update{suffix}", f"{ours}.update", True),
-            **_conv(f"{ref}.conv_reset{suffix}", f"{ours}.reset", True),
-            **_conv(f"{ref}.conv_state_tilde{suffix}", f"{ours}.candidate", True)}
+    return {
+        **_conv(f"{ref}.conv_update{suffix}", f"{ours}.update", True),
+        **_conv(f"{ref}.conv_reset{suffix}", f"{ours}.reset", True),
+        **_conv(f"{ref}.conv_state_tilde{suffix}", f"{ours}.candidate", True),
+    }
 
 
 def _convnext(ref: str, ours: str) -> Table:
     """ConvNeXt Block -> layers.ConvNeXtBlock (same names)."""
-    return {**_conv(f"{ref}.dwconv", f"{ours}.dwconv", True), **_pairs(f"{ref}.norm", f"{ours}.norm", _LN),
-            **_conv(f"{ref}.pwconv1", f"{ours}.pwconv1", True), **_conv(f"{ref}.pwconv2", f"{ours}.pwconv2", True),
-            f"{ref}.gamma": f"{ours}.gamma"}
+    return {
+        **_conv(f"{ref}.dwconv", f"{ours}.dwconv", True),
+        **_pairs(f"{ref}.norm", f"{ours}.norm", _LN),
+        **_conv(f"{ref}.pwconv1", f"{ours}.pwconv1", True),
+        **_conv(f"{ref}.pwconv2", f"{ours}.pwconv2", True),
+        f"{ref}.gamma": f"{ours}.gamma",
+    }
 
 
 def _prediction(cfg: Config) -> Table:
     """future_prediction (models/future_prediction.py, layers/temporal.py Dual_GRU, SpatialGRU) -> predictor,
     prediction_tail."""
     d = "future_prediction.dual_grus"
-    t = {**_gru(d, "_1", "predictor.gru_a"), **_gru(d, "_2", "predictor.gru_b"),
-         **_conv(f"{d}.conv_decoder_2", "predictor.decode_b", True)}
+    t = {
+        **_gru(d, "_1", "predictor.gru_a"),
+        **_gru(d, "_2", "predictor.gru_b"),
+        **_conv(f"{d}.conv_decoder_2", "predictor.decode_b", True),
+    }
     for k in (0, 3, 6):  # Bottleblock: convs 0, 3, 6 each followed by a channel LayerNorm
         t.update(_conv(f"{d}.trusting_gate.0.layers.{k}", f"predictor.gate.0.body.{k}"))
         t.update(_pairs(f"{d}.trusting_gate.0.layers.{k + 1}", f"predictor.gate.0.body.{k + 1}", _LN))
@@ -189,15 +224,23 @@ def _prediction(cfg: Config) -> Table:
         t.update(_conv(f"{ref}.conv_decoder", f"{ours}.decode"))
         if i < n - 1:
             for k in range(layers):
-                t.update(_convnext(f"future_prediction.res_blocks.{i}.{k}", f"prediction_tail.spatial_blocks.{i}.{k}"))
+                t.update(
+                    _convnext(
+                        f"future_prediction.res_blocks.{i}.{k}", f"prediction_tail.spatial_blocks.{i}.{k}"
+                    )
+                )
         else:
             t.update(_aspp_head(f"future_prediction.res_blocks.{i}", f"prediction_tail.spatial_blocks.{i}"))
     return t
 
 
 def _basic_block(ref: str, ours: str, downsample: bool) -> Table:
-    t = {**_conv(f"{ref}.conv1", f"{ours}.conv1"), **_pairs(f"{ref}.bn1", f"{ours}.bn1", _BN),
-         **_conv(f"{ref}.conv2", f"{ours}.conv2"), **_pairs(f"{ref}.bn2", f"{ours}.bn2", _BN)}
+    t = {
+        **_conv(f"{ref}.conv1", f"{ours}.conv1"),
+        **_pairs(f"{ref}.bn1", f"{ours}.bn1", _BN),
+        **_conv(f"{ref}.conv2", f"{ours}.conv2"),
+        **_pairs(f"{ref}.bn2", f"{ours}.bn2", _BN),
+    }
     if downsample:
         t.update(_conv_bn(f"{ref}.downsample.0", f"{ref}.downsample.1", f"{ours}.downsample"))
     return t
@@ -208,10 +251,17 @@ def _decoder(cfg: Config) -> Table:
     t = {**_conv("decoder.first_conv", "decoder.stem.0"), **_pairs("decoder.bn1", "decoder.stem.1", _BN)}
     for layer in (1, 2, 3):
         for b in (0, 1):
-            t.update(_basic_block(f"decoder.layer{layer}.{b}", f"decoder.layer{layer}.{b}", layer > 1 and b == 0))
+            t.update(
+                _basic_block(f"decoder.layer{layer}.{b}", f"decoder.layer{layer}.{b}", layer > 1 and b == 0)
+            )
     for k in (3, 2, 1):
-        t.update(_conv_bn(f"decoder.up{k}_skip.upsample_layer.1", f"decoder.up{k}_skip.upsample_layer.2",
-                          f"decoder.up{k}.conv"))
+        t.update(
+            _conv_bn(
+                f"decoder.up{k}_skip.upsample_layer.1",
+                f"decoder.up{k}_skip.upsample_layer.2",
+                f"decoder.up{k}.conv",
+            )
+        )
     for ours, ref in _REFERENCE_HEADS.items():
         if ours in cfg.model.decoder.heads:
             t.update(_conv_bn(f"decoder.{ref}.0", f"decoder.{ref}.1", f"decoder.heads.{ours}"))
@@ -223,11 +273,14 @@ def _planning(cfg: Config) -> tuple[Table, dict]:
     try:
         from stp3.compat.planning_map import planning_reference_constants, planning_reference_map
     except ImportError as e:  # written by the planner's side; without it no planning checkpoint maps
-        raise MappingError(f"planning tensors cannot be mapped: stp3.compat.planning_map is unavailable ({e})") from None
+        raise MappingError(
+            f"planning tensors cannot be mapped: stp3.compat.planning_map is unavailable ({e})"
+        ) from None
     return planning_reference_map(cfg), planning_reference_constants(cfg)
 
 
 # ------------------------------------------------------------------------------------------------ the table
+
 
 def reference_constants(cfg: Config, stage: str) -> dict[str, torch.Tensor]:
     """Reference tensors derived from its config -> the value they hold for ``cfg`` (checked, never loaded)."""
@@ -236,11 +289,13 @@ def reference_constants(cfg: Config, stage: str) -> dict[str, torch.Tensor]:
     bounds = (cfg.bev.x_bound, cfg.bev.y_bound, cfg.bev.z_bound)
     ref_cfg = copy.deepcopy(cfg)
     ref_cfg.lift.frustum = "reference"
-    out = {"bev_resolution": torch.tensor([b[2] for b in bounds]),
-           "bev_start_position": torch.tensor([b[0] + b[2] / 2.0 for b in bounds]),
-           "bev_dimension": torch.tensor([int((b[1] - b[0]) / b[2]) for b in bounds]),
-           # (D, H_e, W_e, 3) there, (H_e, W_e, D, 3) here
-           "frustum": make_frustum(ref_cfg).permute(2, 0, 1, 3).contiguous()}
+    out = {
+        "bev_resolution": torch.tensor([b[2] for b in bounds]),
+        "bev_start_position": torch.tensor([b[0] + b[2] / 2.0 for b in bounds]),
+        "bev_dimension": torch.tensor([int((b[1] - b[0]) / b[2]) for b in bounds]),
+        # (D, H_e, W_e, 3) there, (H_e, W_e, D, 3) here
+        "frustum": make_frustum(ref_cfg).permute(2, 0, 1, 3).contiguous(),
+    }
     if stage == "planning":
         out.update(_planning(cfg)[1])
     return out
@@ -252,17 +307,25 @@ def reference_table(cfg: Config, stage: str) -> Table:
     if stage not in STAGES:
         raise MappingError(f"unknown stage '{stage}': use one of {', '.join(STAGES)}")
     m = cfg.model
-    wrong = [k for k, v, want in (("model.encoder.head", m.encoder.head, "reference"),
-                                  ("model.temporal.block", m.temporal.block, "reference"),
-                                  ("model.temporal.final_head", m.temporal.final_head, True),
-                                  ("model.distribution.encoder", m.distribution.encoder, "reference"),
-                                  ("model.prediction.dual_gru", m.prediction.dual_gru, "reference"),
-                                  ("model.decoder.upsample_kernel", m.decoder.upsample_kernel, 1),
-                                  ("model.decoder.input_skip", m.decoder.input_skip, "identity")) if v != want]
+    wrong = [
+        k
+        for k, v, want in (
+            ("model.encoder.head", m.encoder.head, "reference"),
+            ("model.temporal.block", m.temporal.block, "reference"),
+            ("model.temporal.final_head", m.temporal.final_head, True),
+            ("model.distribution.encoder", m.distribution.encoder, "reference"),
+            ("model.prediction.dual_gru", m.prediction.dual_gru, "reference"),
+            ("model.decoder.upsample_kernel", m.decoder.upsample_kernel, 1),
+            ("model.decoder.input_skip", m.decoder.input_skip, "identity"),
+        )
+        if v != want
+    ]
     if wrong or m.prediction.spatial_gru_blocks < 1:
         key = wrong[0] if wrong else "model.prediction.spatial_gru_blocks"
-        raise MappingError(f"config key '{key}': the reference network's tensors only fit the reference's "
-                           "options (use --config paper-reference)")
+        raise MappingError(
+            f"config key '{key}': the reference network's tensors only fit the reference's "
+            "options (use --config paper-reference)"
+        )
     t = {**_encoder(cfg), **_temporal(cfg), **_decoder(cfg)}
     if stage != "perception":
         t.update(_distribution(cfg))
@@ -286,8 +349,12 @@ def _our_state_shapes(cfg: Config, stage: str) -> dict[str, tuple]:
             model = STP3(cfg, stage)
     except Exception:  # a module that computes in its constructor: build it for real (small, no weights read)
         model = STP3(cfg, stage)
-    bn = {f"{n}.{b}" for n, mod in model.named_modules() if isinstance(mod, nn.modules.batchnorm._BatchNorm)
-          for b in ("running_mean", "running_var", "num_batches_tracked")}
+    bn = {
+        f"{n}.{b}"
+        for n, mod in model.named_modules()
+        if isinstance(mod, nn.modules.batchnorm._BatchNorm)
+        for b in ("running_mean", "running_var", "num_batches_tracked")
+    }
     shapes = {n: tuple(p.shape) for n, p in model.named_parameters()}
     shapes.update({n: tuple(b.shape) for n, b in model.named_buffers() if n in bn})
     if stage == "perception":
@@ -313,14 +380,19 @@ def _check_constants(ref_state: dict, consts: dict) -> None:
         if name not in ref_state:
             continue  # derived: a checkpoint without it is fine
         got = ref_state[name]
-        if tuple(got.shape) != tuple(want.shape) or not torch.allclose(got.double(), want.double(), atol=1e-5):
-            raise MappingError(f"reference tensor '{name}' {tuple(got.shape)} does not match the config "
-                               f"(expected {tuple(want.shape)} {want.flatten()[:6].tolist()}): a checkpoint made "
-                               "for another grid, image size or depth range")
+        if tuple(got.shape) != tuple(want.shape) or not torch.allclose(
+            got.double(), want.double(), atol=1e-5
+        ):
+            raise MappingError(
+                f"reference tensor '{name}' {tuple(got.shape)} does not match the config "
+                f"(expected {tuple(want.shape)} {want.flatten()[:6].tolist()}): a checkpoint made "
+                "for another grid, image size or depth range"
+            )
 
 
-def reference_to_ours(ref_state: dict[str, torch.Tensor], cfg: Config, stage: str | None = None
-                      ) -> dict[str, torch.Tensor]:
+def reference_to_ours(
+    ref_state: dict[str, torch.Tensor], cfg: Config, stage: str | None = None
+) -> dict[str, torch.Tensor]:
     """Reference state dict (``model.`` prefix stripped) -> our state dict for ``cfg`` (reference options).
 
     ``stage`` defaults to :func:`infer_stage`. Every reference tensor must be mapped or be a checked config
@@ -332,12 +404,16 @@ def reference_to_ours(ref_state: dict[str, torch.Tensor], cfg: Config, stage: st
     consts = reference_constants(cfg, stage)
     unknown = [k for k in ref_state if k not in table and k not in consts]
     if unknown:
-        raise MappingError(f"{len(unknown)} reference tensor(s) have no counterpart in this network ({stage}): "
-                           f"{_first(unknown)}")
+        raise MappingError(
+            f"{len(unknown)} reference tensor(s) have no counterpart in this network ({stage}): "
+            f"{_first(unknown)}"
+        )
     absent = [k for k in table if k not in ref_state]
     if absent:
-        raise MappingError(f"the reference state lacks {len(absent)} tensor(s) this network ({stage}) needs: "
-                           f"{_first(absent)}")
+        raise MappingError(
+            f"the reference state lacks {len(absent)} tensor(s) this network ({stage}) needs: "
+            f"{_first(absent)}"
+        )
     _check_constants(ref_state, consts)
     shapes = _our_state_shapes(cfg, stage)
     out = {table[k]: v for k, v in ref_state.items() if k in table}
@@ -348,20 +424,26 @@ def reference_to_ours(ref_state: dict[str, torch.Tensor], cfg: Config, stage: st
 def _check_ours(state: dict, shapes: dict, stage: str) -> None:
     unset = [k for k in shapes if k not in state]
     if unset:
-        raise MappingError(f"{len(unset)} tensor(s) of this network ({stage}) left unset by the mapping: "
-                           f"{_first(unset)}")
+        raise MappingError(
+            f"{len(unset)} tensor(s) of this network ({stage}) left unset by the mapping: {_first(unset)}"
+        )
     extra = [k for k in state if k not in shapes]
     if extra:
-        raise MappingError(f"{len(extra)} mapped name(s) are not tensors of this network ({stage}): {_first(extra)}")
+        raise MappingError(
+            f"{len(extra)} mapped name(s) are not tensors of this network ({stage}): {_first(extra)}"
+        )
     bad = [k for k, v in state.items() if tuple(v.shape) != shapes[k]]
     if bad:
         k = bad[0]
-        raise MappingError(f"tensor '{k}' has shape {tuple(state[k].shape)} in the reference state, this network "
-                           f"({stage}) needs {shapes[k]} ({len(bad)} such)")
+        raise MappingError(
+            f"tensor '{k}' has shape {tuple(state[k].shape)} in the reference state, this network "
+            f"({stage}) needs {shapes[k]} ({len(bad)} such)"
+        )
 
 
-def ours_to_reference(our_state: dict[str, torch.Tensor], cfg: Config, stage: str | None = None
-                      ) -> dict[str, torch.Tensor]:
+def ours_to_reference(
+    our_state: dict[str, torch.Tensor], cfg: Config, stage: str | None = None
+) -> dict[str, torch.Tensor]:
     """Our state dict (reference options) -> the reference's state dict (without ``model.`` prefixes),
     including its config constants. ``stage`` defaults to planning when there are planner tensors, else
     prediction. Every learned tensor of ours for the stage must be present; tensors of ours without a reference
@@ -374,8 +456,9 @@ def ours_to_reference(our_state: dict[str, torch.Tensor], cfg: Config, stage: st
     inverse = {o: r for r, o in table.items()}
     unmapped = [k for k in shapes if k not in inverse]
     if unmapped:
-        raise MappingError(f"{len(unmapped)} tensor(s) of this network have no reference counterpart: "
-                           f"{_first(unmapped)}")
+        raise MappingError(
+            f"{len(unmapped)} tensor(s) of this network have no reference counterpart: {_first(unmapped)}"
+        )
     out = {r: our_state[o] for o, r in inverse.items()}
     out.update({k: v.clone() for k, v in reference_constants(cfg, stage).items()})
     return out

@@ -52,6 +52,7 @@ class RefusedGlobal(pickle.UnpicklingError):
 
 # ---------------------------------------------------------------------------------------------- stand-ins
 
+
 class ConfigDict(dict):
     """Stand-in for the reference's config classes (Lightning's AttributeDict, yacs / fvcore CfgNode): a plain
     dict; the instance attributes a pickle restores (yacs' ``__immutable__`` flags...) are kept aside, unused."""
@@ -87,11 +88,14 @@ _name_only_cache: dict[str, type] = {}
 
 def _name_only(qualified: str) -> type:
     if qualified not in _name_only_cache:
-        _name_only_cache[qualified] = type(qualified.rpartition(".")[2], (_ClassName,), {"qualified_name": qualified})
+        _name_only_cache[qualified] = type(
+            qualified.rpartition(".")[2], (_ClassName,), {"qualified_name": qualified}
+        )
     return _name_only_cache[qualified]
 
 
 # ---------------------------------------------------------------------------------------------- allow-list
+
 
 def _reconstructor(cls, base, state):
     """copyreg._reconstructor for protocol 0/1 pickles of the config stand-in only."""
@@ -149,7 +153,9 @@ def _allowed_globals() -> dict[str, Any]:
     for name in dir(torch):  # dtypes are pickled as globals (torch.float32)
         if isinstance(getattr(torch, name, None), torch.dtype):
             allowed[f"torch.{name}"] = getattr(torch, name)
-    for name in dir(np):  # numpy dtype classes (numpy.dtypes.Float32DType...) behind np.dtype(...) in new pickles
+    for name in dir(
+        np
+    ):  # numpy dtype classes (numpy.dtypes.Float32DType...) behind np.dtype(...) in new pickles
         obj = getattr(np, name, None)
         if isinstance(obj, type) and issubclass(obj, np.generic):
             allowed[f"numpy.{name}"] = obj
@@ -226,24 +232,31 @@ def read_reference_checkpoint(path: str | Path) -> dict:
         head = f.read(4)
     # torch files are zip archives (torch >= 1.6) or start with a pickle protocol opcode (legacy format)
     if head != b"PK\x03\x04" and not head[:1] == b"\x80":
-        raise OfficialCheckpointError(f"{path} is not a PyTorch checkpoint (neither a zip archive nor a pickle)")
+        raise OfficialCheckpointError(
+            f"{path} is not a PyTorch checkpoint (neither a zip archive nor a pickle)"
+        )
     try:
         obj = torch.load(path, map_location="cpu", weights_only=False, pickle_module=_RestrictedPickleModule)
     except RefusedGlobal as e:
         raise OfficialCheckpointError(
             f"{path}: refused to load: the pickle asks for '{e.global_name}', which is neither a tensor, a plain "
-            f"container nor a known config class (code inside a checkpoint is never run)") from None
+            f"container nor a known config class (code inside a checkpoint is never run)"
+        ) from None
     except Exception as e:  # not a torch file, truncated zip, bad pickle opcode...
         msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise OfficialCheckpointError(f"{path} is not a readable PyTorch checkpoint ({msg})") from None
     if not isinstance(obj, dict):
-        raise OfficialCheckpointError(f"{path} is not a Lightning checkpoint: it holds a {type(obj).__name__}, "
-                                      "not a dict with 'state_dict' and 'hyper_parameters'")
+        raise OfficialCheckpointError(
+            f"{path} is not a Lightning checkpoint: it holds a {type(obj).__name__}, "
+            "not a dict with 'state_dict' and 'hyper_parameters'"
+        )
     obj = _plain(obj)
     for key in ("state_dict", "hyper_parameters"):
         if not isinstance(obj.get(key), dict):
-            raise OfficialCheckpointError(f"{path} is not a Lightning checkpoint of ST-P3: no '{key}' dict "
-                                          f"(its keys: {', '.join(map(str, list(obj)[:8]))})")
+            raise OfficialCheckpointError(
+                f"{path} is not a Lightning checkpoint of ST-P3: no '{key}' dict "
+                f"(its keys: {', '.join(map(str, list(obj)[:8]))})"
+            )
     return obj
 
 
@@ -260,8 +273,10 @@ def _get(hp: dict, key: str, default=_MISSING):
         if not isinstance(node, dict) or part not in node:
             if default is not _MISSING:
                 return default
-            raise OfficialCheckpointError(f"reference config has no '{key}' (hyper_parameters of an ST-P3 "
-                                          "checkpoint hold its whole config)")
+            raise OfficialCheckpointError(
+                f"reference config has no '{key}' (hyper_parameters of an ST-P3 "
+                "checkpoint hold its whole config)"
+            )
         node = node[part]
     return node
 
@@ -275,6 +290,7 @@ def _floats(n: int) -> Callable:
         if out is None or len(out) != n:
             raise OfficialCheckpointError(f"reference config '{key}' = {v!r}: expected {n} numbers")
         return out
+
     return conv
 
 
@@ -293,6 +309,7 @@ def _ints(n: int) -> Callable:
         if any(x != int(x) for x in out):
             raise OfficialCheckpointError(f"reference config '{key}' = {v!r}: expected {n} integers")
         return [int(x) for x in out]
+
     return conv
 
 
@@ -301,6 +318,7 @@ def _num(kind) -> Callable:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and int(v) != v):
             raise OfficialCheckpointError(f"reference config '{key}' = {v!r}: expected a number")
         return kind(v)
+
     return conv
 
 
@@ -313,8 +331,9 @@ def _bool(v, key):
 def _encoder_name(v, key):
     # the reference builds efficientnet_pytorch's 'efficientnet-b0' or 'efficientnet-b4' only (models/encoder.py)
     if v not in ("efficientnet-b0", "efficientnet-b4"):
-        raise OfficialCheckpointError(f"reference config '{key}' = {v!r}: the reference builds efficientnet-b0 "
-                                      "or efficientnet-b4 only")
+        raise OfficialCheckpointError(
+            f"reference config '{key}' = {v!r}: the reference builds efficientnet-b0 or efficientnet-b4 only"
+        )
     return v.replace("-", "_")
 
 
@@ -322,16 +341,18 @@ def _cameras(v, key):
     names = list(v)
     unknown = [c for c in names if c not in CAMERAS]
     if unknown or names != [c for c in CAMERAS if c in names]:
-        raise OfficialCheckpointError(f"reference config '{key}' = {names}: this toolkit reads nuScenes cameras "
-                                      f"in the order {CAMERAS}")
+        raise OfficialCheckpointError(
+            f"reference config '{key}' = {names}: this toolkit reads nuScenes cameras in the order {CAMERAS}"
+        )
     return names
 
 
 def _distribution(v, key):
     kinds = {"GAUSSIAN": "gaussian", "BERNOULLI": "bernoulli"}
     if v not in kinds:
-        raise OfficialCheckpointError(f"reference config '{key}' = {v!r}: only GAUSSIAN and BERNOULLI have an "
-                                      "equivalent here")
+        raise OfficialCheckpointError(
+            f"reference config '{key}' = {v!r}: only GAUSSIAN and BERNOULLI have an equivalent here"
+        )
     return kinds[v]
 
 
@@ -400,26 +421,48 @@ _TRANSLATED: list[tuple[str, tuple[str, ...], Callable]] = [
 
 # Reference switches for parts our network always has (or never has): the value it must hold, and why.
 _FIXED: list[tuple[str, Any, str]] = [
-    ("DATASET.NAME", "nuscenes", "only nuScenes checkpoints can be imported (the CARLA model sees other cameras "
-                                 "and images)"),
+    (
+        "DATASET.NAME",
+        "nuscenes",
+        "only nuScenes checkpoints can be imported (the CARLA model sees other cameras and images)",
+    ),
     ("IMAGE.ORIGINAL_HEIGHT", 900, "nuScenes images are 900 x 1600"),
     ("IMAGE.ORIGINAL_WIDTH", 1600, "nuScenes images are 900 x 1600"),
     ("MODEL.ENCODER.USE_DEPTH_DISTRIBUTION", True, "the network always lifts with a depth distribution"),
     ("MODEL.TEMPORAL_MODEL.NAME", "temporal_block", "the network always has the temporal block model"),
     ("MODEL.TEMPORAL_MODEL.EXTRA_IN_CHANNELS", 0, "the temporal blocks take no extra input channels"),
-    ("MODEL.TEMPORAL_MODEL.INBETWEEN_LAYERS", 0, "the temporal model has no spatial layers between its blocks"),
+    (
+        "MODEL.TEMPORAL_MODEL.INBETWEEN_LAYERS",
+        0,
+        "the temporal model has no spatial layers between its blocks",
+    ),
     ("MODEL.TEMPORAL_MODEL.INPUT_EGOPOSE", True, "the network always appends the 6-DoF egomotion"),
     ("MODEL.FUTURE_PRED.MIXTURE", True, "the predictor mixes the sample as the reference's default does"),
     ("PLANNING.COMMAND", ["LEFT", "FORWARD", "RIGHT"], "commands are LEFT / FORWARD / RIGHT"),
 ]
 
 # Reference keys that steer only its training run or its tooling: not translated, listed in the output.
-_IGNORED_PREFIXES = ("LOG_DIR", "TAG", "GPUS", "N_WORKERS", "VIS_INTERVAL", "LOGGING_INTERVAL", "PRETRAINED",
-                     "DATASET.DATAROOT", "DATASET.VERSION", "DATASET.MAP_FOLDER", "DATASET.SAVE_DIR",
-                     "MODEL.DECODER", "SEMANTIC_SEG.VEHICLE.USE_TOP_K",
-                     "SEMANTIC_SEG.PEDESTRIAN.USE_TOP_K", "SEMANTIC_SEG.PEDESTRIAN.TOP_K_RATIO",
-                     "SEMANTIC_SEG.HDMAP.WEIGHTS", "SEMANTIC_SEG.HDMAP.TRAIN_WEIGHT", "SEMANTIC_SEG.HDMAP.USE_TOP_K",
-                     "SEMANTIC_SEG.HDMAP.TOP_K_RATIO")
+_IGNORED_PREFIXES = (
+    "LOG_DIR",
+    "TAG",
+    "GPUS",
+    "N_WORKERS",
+    "VIS_INTERVAL",
+    "LOGGING_INTERVAL",
+    "PRETRAINED",
+    "DATASET.DATAROOT",
+    "DATASET.VERSION",
+    "DATASET.MAP_FOLDER",
+    "DATASET.SAVE_DIR",
+    "MODEL.DECODER",
+    "SEMANTIC_SEG.VEHICLE.USE_TOP_K",
+    "SEMANTIC_SEG.PEDESTRIAN.USE_TOP_K",
+    "SEMANTIC_SEG.PEDESTRIAN.TOP_K_RATIO",
+    "SEMANTIC_SEG.HDMAP.WEIGHTS",
+    "SEMANTIC_SEG.HDMAP.TRAIN_WEIGHT",
+    "SEMANTIC_SEG.HDMAP.USE_TOP_K",
+    "SEMANTIC_SEG.HDMAP.TOP_K_RATIO",
+)
 
 # Reference switches of decoder heads -> the heads of ours (model.decoder.heads) they build (its models/decoder.py
 # builds the cost-volume head only when planning).
@@ -475,15 +518,18 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
     naming it."""
     missing = [k for k in _SIGNATURE if _get(hp, k, None) is None]
     if missing:
-        raise OfficialCheckpointError(f"not an ST-P3 checkpoint: its config has no '{missing[0]}' (a FIERY or "
-                                      "other Lightning checkpoint?)")
+        raise OfficialCheckpointError(
+            f"not an ST-P3 checkpoint: its config has no '{missing[0]}' (a FIERY or "
+            "other Lightning checkpoint?)"
+        )
     for key, value, why in _FIXED:
         got = _get(hp, key)
         if isinstance(value, list):
             got = list(got)
         if got != value:
-            raise OfficialCheckpointError(f"reference config '{key}' = {got!r} cannot be imported: {why} "
-                                          f"(needs {value!r})")
+            raise OfficialCheckpointError(
+                f"reference config '{key}' = {got!r} cannot be imported: {why} (needs {value!r})"
+            )
     data = config_to_dict(load_config(base))
     stage = reference_stage(hp)
     for ref_key, ours, conv in _TRANSLATED:
@@ -492,8 +538,9 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
             try:
                 _set(data, key, value)
             except KeyError:
-                raise OfficialCheckpointError(f"reference config '{ref_key}' has no equivalent in config "
-                                              f"'{base}' (no key '{key}')") from None
+                raise OfficialCheckpointError(
+                    f"reference config '{ref_key}' has no equivalent in config '{base}' (no key '{key}')"
+                ) from None
     heads = ["segmentation"]
     for ref_key, names in _HEAD_SWITCHES:
         if _bool(_get(hp, ref_key), ref_key):
@@ -502,11 +549,15 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
         data["model"]["decoder"]["heads"] = heads
     elif len(heads) < 1 + sum(len(n) for _, n in _HEAD_SWITCHES):
         off = next(k for k, n in _HEAD_SWITCHES if n[0] not in heads)
-        raise OfficialCheckpointError(f"reference config '{off}' is false: config '{base}' always builds that "
-                                      "head (no 'model.decoder.heads')")
+        raise OfficialCheckpointError(
+            f"reference config '{off}' is false: config '{base}' always builds that "
+            "head (no 'model.decoder.heads')"
+        )
     if not _bool(_get(hp, "PROBABILISTIC.ENABLED"), "PROBABILISTIC.ENABLED") and stage != "perception":
-        raise OfficialCheckpointError("reference config 'PROBABILISTIC.ENABLED' is false: the network always "
-                                      "samples its future from the present distribution")
+        raise OfficialCheckpointError(
+            "reference config 'PROBABILISTIC.ENABLED' is false: the network always "
+            "samples its future from the present distribution"
+        )
     # the weights come from the checkpoint: building the network must not fetch ImageNet weights first
     if _has(data, "model.encoder.pretrained"):
         data["model"]["encoder"]["pretrained"] = False
@@ -514,8 +565,12 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
         data["model"]["encoder"]["weights"] = ""
     if stage == "planning":  # the reference plans over its N_FUTURE_FRAMES
         data["planning"]["horizon"] = data["time"]["n_future"]
-    handled = {k for k, _, _ in _TRANSLATED} | {k for k, _, _ in _FIXED} | {k for k, _ in _HEAD_SWITCHES} | \
-        {"PROBABILISTIC.ENABLED"}
+    handled = (
+        {k for k, _, _ in _TRANSLATED}
+        | {k for k, _, _ in _FIXED}
+        | {k for k, _ in _HEAD_SWITCHES}
+        | {"PROBABILISTIC.ENABLED"}
+    )
     ignored, unknown = [], []
     for key in _flat_keys(hp):
         if key in handled:
@@ -525,12 +580,16 @@ def translate_config(hp: dict, base: str = DEFAULT_CONFIG) -> tuple[Config, str,
         else:
             unknown.append(key)
     if unknown:
-        raise OfficialCheckpointError(f"reference config key '{unknown[0]}' is not an ST-P3 setting this importer "
-                                      f"knows ({len(unknown)} such keys); a checkpoint of another version?")
+        raise OfficialCheckpointError(
+            f"reference config key '{unknown[0]}' is not an ST-P3 setting this importer "
+            f"knows ({len(unknown)} such keys); a checkpoint of another version?"
+        )
     try:
         cfg = config_from_dict(data)
     except ConfigError as e:
-        raise OfficialCheckpointError(f"the reference config does not make a valid config here: {e}") from None
+        raise OfficialCheckpointError(
+            f"the reference config does not make a valid config here: {e}"
+        ) from None
     return cfg, stage, ignored
 
 
@@ -576,21 +635,34 @@ def config_to_reference(cfg: Config, stage: str) -> dict:
         put("N_FUTURE_FRAMES", 0)
     elif stage == "planning":
         put("N_FUTURE_FRAMES", cfg.future_frames(True))
-    for key, value in (("LOG_DIR", "tensorboard_logs"), ("TAG", "default"), ("GPUS", [0]), ("N_WORKERS", 5),
-                       ("VIS_INTERVAL", 5000), ("LOGGING_INTERVAL", 500), ("PRETRAINED.LOAD_WEIGHTS", False),
-                       ("PRETRAINED.PATH", ""), ("DATASET.DATAROOT", "/data/Nuscenes"), ("DATASET.VERSION", "trainval"),
-                       ("DATASET.MAP_FOLDER", "/data/Nuscenes"), ("DATASET.SAVE_DIR", "datas"),
-                       ("SEMANTIC_SEG.VEHICLE.USE_TOP_K", True),
-                       ("SEMANTIC_SEG.PEDESTRIAN.USE_TOP_K", True), ("SEMANTIC_SEG.PEDESTRIAN.TOP_K_RATIO", 0.25),
-                       ("SEMANTIC_SEG.HDMAP.WEIGHTS", [[1.0, 5.0], [1.0, 1.0]]),
-                       ("SEMANTIC_SEG.HDMAP.TRAIN_WEIGHT", [1, 1]), ("SEMANTIC_SEG.HDMAP.USE_TOP_K", [True, False]),
-                       ("SEMANTIC_SEG.HDMAP.TOP_K_RATIO", [0.25, 0.25])):
+    for key, value in (
+        ("LOG_DIR", "tensorboard_logs"),
+        ("TAG", "default"),
+        ("GPUS", [0]),
+        ("N_WORKERS", 5),
+        ("VIS_INTERVAL", 5000),
+        ("LOGGING_INTERVAL", 500),
+        ("PRETRAINED.LOAD_WEIGHTS", False),
+        ("PRETRAINED.PATH", ""),
+        ("DATASET.DATAROOT", "/data/Nuscenes"),
+        ("DATASET.VERSION", "trainval"),
+        ("DATASET.MAP_FOLDER", "/data/Nuscenes"),
+        ("DATASET.SAVE_DIR", "datas"),
+        ("SEMANTIC_SEG.VEHICLE.USE_TOP_K", True),
+        ("SEMANTIC_SEG.PEDESTRIAN.USE_TOP_K", True),
+        ("SEMANTIC_SEG.PEDESTRIAN.TOP_K_RATIO", 0.25),
+        ("SEMANTIC_SEG.HDMAP.WEIGHTS", [[1.0, 5.0], [1.0, 1.0]]),
+        ("SEMANTIC_SEG.HDMAP.TRAIN_WEIGHT", [1, 1]),
+        ("SEMANTIC_SEG.HDMAP.USE_TOP_K", [True, False]),
+        ("SEMANTIC_SEG.HDMAP.TOP_K_RATIO", [0.25, 0.25]),
+    ):
         put(key, value)
     hp.setdefault("MODEL", {})["DECODER"] = {}
     return hp
 
 
 # ---------------------------------------------------------------------------------------------- import
+
 
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
@@ -611,12 +683,17 @@ def network_state(ckpt: dict, source: str) -> dict[str, torch.Tensor]:
     """The reference network's tensors: ``state_dict`` entries under ``model.``, prefix stripped, without the
     trainer's loss weights."""
     state = ckpt["state_dict"]
-    net = {k[len("model."):]: v for k, v in state.items() if isinstance(k, str) and k.startswith("model.")
-           and not _is_trainer_weight(k[len("model."):])}
+    net = {
+        k[len("model.") :]: v
+        for k, v in state.items()
+        if isinstance(k, str) and k.startswith("model.") and not _is_trainer_weight(k[len("model.") :])
+    }
     if not net:
-        raise OfficialCheckpointError(f"{source}: its state_dict has no tensor under 'model.' (e.g. "
-                                      f"'{next(iter(state), '')}'); not a checkpoint of the reference's "
-                                      "TrainingModule")
+        raise OfficialCheckpointError(
+            f"{source}: its state_dict has no tensor under 'model.' (e.g. "
+            f"'{next(iter(state), '')}'); not a checkpoint of the reference's "
+            "TrainingModule"
+        )
     bad = [k for k, v in net.items() if not isinstance(v, torch.Tensor)]
     if bad:
         raise OfficialCheckpointError(f"{source}: state_dict entry 'model.{bad[0]}' is not a tensor")
@@ -647,12 +724,17 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
     try:
         missing, _ = load_model_state(model, state, strict=not unused, source=source)
     except UserError as e:
-        raise OfficialCheckpointError(f"{e} (tensors of the reference mapped by stp3.compat.mapping)") from None
+        raise OfficialCheckpointError(
+            f"{e} (tensors of the reference mapped by stp3.compat.mapping)"
+        ) from None
     if unused:
-        bad = [k for k in missing if not k.startswith(unused)] + [k for k in state if k not in model.state_dict()]
+        bad = [k for k in missing if not k.startswith(unused)] + [
+            k for k in state if k not in model.state_dict()
+        ]
         if bad:
-            raise OfficialCheckpointError(f"{source}: tensor '{bad[0]}' of this network is not set by the "
-                                          f"reference's ({len(bad)} such)")
+            raise OfficialCheckpointError(
+                f"{source}: tensor '{bad[0]}' of this network is not set by the reference's ({len(bad)} such)"
+            )
     return {
         "model": {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()},
         "config": config_to_dict(cfg),
@@ -665,9 +747,15 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
             "ignored_keys": ignored,
             "base_config": base,
             # the reference trainer's learned loss weights, for the record (our loss has its own)
-            "loss_weights": {k[len("model."):]: float(v) for k, v in ckpt["state_dict"].items()
-                             if isinstance(k, str) and k.startswith("model.") and _is_trainer_weight(k[6:])
-                             and isinstance(v, torch.Tensor) and v.numel() == 1},
+            "loss_weights": {
+                k[len("model.") :]: float(v)
+                for k, v in ckpt["state_dict"].items()
+                if isinstance(k, str)
+                and k.startswith("model.")
+                and _is_trainer_weight(k[6:])
+                and isinstance(v, torch.Tensor)
+                and v.numel() == 1
+            },
         },
     }
 
@@ -686,12 +774,22 @@ def import_checkpoint(src: str | Path, out: str | Path, base: str = DEFAULT_CONF
     payload["imported_from"]["path"] = str(src)
     check_writable(out.parent, "--out folder")
     save_checkpoint(out, payload)
-    return {"out": str(out), "stage": payload["stage"], "n_tensors": len(payload["model"]),
-            "preset": base, "ignored_keys": payload["imported_from"]["ignored_keys"]}
+    return {
+        "out": str(out),
+        "stage": payload["stage"],
+        "n_tensors": len(payload["model"]),
+        "preset": base,
+        "ignored_keys": payload["imported_from"]["ignored_keys"],
+    }
 
 
-def write_reference_checkpoint(path: str | Path, ref_state: dict[str, torch.Tensor], hp: dict,
-                               hparams_class: Optional[type] = None, callback_class: Optional[type] = None) -> None:
+def write_reference_checkpoint(
+    path: str | Path,
+    ref_state: dict[str, torch.Tensor],
+    hp: dict,
+    hparams_class: Optional[type] = None,
+    callback_class: Optional[type] = None,
+) -> None:
     """Write a checkpoint laid out as Lightning 1.2 writes the reference's (for tests and benchmarks/parity.py).
 
     ref_state: the reference network's tensors without the ``model.`` prefix; hp: its config dict. With
@@ -699,10 +797,22 @@ def write_reference_checkpoint(path: str | Path, ref_state: dict[str, torch.Tens
     ``callbacks`` entry is keyed by it, as Lightning 1.x does.
     """
     payload = {
-        "epoch": 19, "global_step": 1000, "pytorch-lightning_version": "1.2.5",
-        "callbacks": {callback_class: {"monitor": None, "best_model_score": None, "best_model_path": "",
-                                       "current_score": None, "dirpath": "."}} if callback_class else {},
-        "optimizer_states": [], "lr_schedulers": [],
+        "epoch": 19,
+        "global_step": 1000,
+        "pytorch-lightning_version": "1.2.5",
+        "callbacks": {
+            callback_class: {
+                "monitor": None,
+                "best_model_score": None,
+                "best_model_path": "",
+                "current_score": None,
+                "dirpath": ".",
+            }
+        }
+        if callback_class
+        else {},
+        "optimizer_states": [],
+        "lr_schedulers": [],
         "state_dict": collections.OrderedDict((f"model.{k}", v) for k, v in ref_state.items()),
         "hparams_name": "hparams",
         "hyper_parameters": hparams_class(hp) if hparams_class else hp,
@@ -712,6 +822,15 @@ def write_reference_checkpoint(path: str | Path, ref_state: dict[str, torch.Tens
     Path(path).write_bytes(buf.getvalue())
 
 
-__all__ = ["ConfigDict", "OfficialCheckpointError", "RestrictedUnpickler", "config_to_reference", "convert",
-           "import_checkpoint", "read_reference_checkpoint", "reference_stage", "translate_config",
-           "write_reference_checkpoint"]
+__all__ = [
+    "ConfigDict",
+    "OfficialCheckpointError",
+    "RestrictedUnpickler",
+    "config_to_reference",
+    "convert",
+    "import_checkpoint",
+    "read_reference_checkpoint",
+    "reference_stage",
+    "translate_config",
+    "write_reference_checkpoint",
+]

@@ -17,8 +17,15 @@ REFERENCE_PREFIX = "planning."
 OUR_PREFIX = "planner."
 
 _BN = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
-_COST_MODULES = ("safetycost", "headwaycost", "lrdividercost", "comfortcost", "progresscost", "rulecost",
-                 "costvolume")
+_COST_MODULES = (
+    "safetycost",
+    "headwaycost",
+    "lrdividercost",
+    "comfortcost",
+    "progresscost",
+    "rulecost",
+    "costvolume",
+)
 
 
 def _bottleneck(ref: str, ours: str, skip: bool) -> dict[str, str]:
@@ -40,8 +47,10 @@ def planning_reference_map(cfg) -> dict[str, str]:
     """Reference tensor name (Lightning's ``model.`` prefix stripped) -> our parameter / buffer name, for every
     learned tensor of the reference planner. Raises ConfigError unless ``planning.refiner`` is reference."""
     if cfg.planning.refiner != "reference":
-        raise ConfigError("config key 'planning.refiner': reference checkpoints need the reference refiner "
-                          "(planning.refiner=reference, as in the paper-reference preset)")
+        raise ConfigError(
+            "config key 'planning.refiner': reference checkpoints need the reference refiner "
+            "(planning.refiner=reference, as in the paper-reference preset)"
+        )
     ref, ours = REFERENCE_PREFIX, OUR_PREFIX + "refiner."
     out: dict[str, str] = {}
     # four bottlenecks (c, c, down), (c, c/2, down), (c/2, c/2, down), (c/2, c/8): each has a skip conv (stride

@@ -197,8 +197,10 @@ def unreadable(path: str | Path, err: BaseException | str) -> CacheError:
     """The one message for a scene file that cannot be read: its name, h5py's reason, what to run."""
     path = Path(path)
     why = str(err).splitlines()[0] if str(err) else type(err).__name__
-    return CacheError(f"cache file {path} cannot be read (truncated or corrupt HDF5: {why}); run "
-                      f"`stp3 preprocess --check {path.parent}` and rerun stp3 preprocess to redo it")
+    return CacheError(
+        f"cache file {path} cannot be read (truncated or corrupt HDF5: {why}); run "
+        f"`stp3 preprocess --check {path.parent}` and rerun stp3 preprocess to redo it"
+    )
 
 
 def open_scene(path: str | Path) -> h5py.File:
@@ -267,10 +269,28 @@ class SceneReader:
     them.
     """
 
-    SMALL = ["sample_token", "timestamp", "valid", "ego_pose", "future_egomotion", "speed", "curvature",
-             "camera/intrinsics", "camera/extrinsics", "camera/size", "camera/path", "boxes/sample_index",
-             "boxes/instance_id", "boxes/category", "boxes/visibility", "boxes/center", "boxes/size",
-             "boxes/yaw", "instance_token", "depth/index"]
+    SMALL = [
+        "sample_token",
+        "timestamp",
+        "valid",
+        "ego_pose",
+        "future_egomotion",
+        "speed",
+        "curvature",
+        "camera/intrinsics",
+        "camera/extrinsics",
+        "camera/size",
+        "camera/path",
+        "boxes/sample_index",
+        "boxes/instance_id",
+        "boxes/category",
+        "boxes/visibility",
+        "boxes/center",
+        "boxes/size",
+        "boxes/yaw",
+        "instance_token",
+        "depth/index",
+    ]
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -288,15 +308,21 @@ class SceneReader:
             for name in self.SMALL:
                 arr = f[name][()]
                 if SCHEMA[name][0] == "str":
-                    arr = np.array([[_attr(x) for x in row] for row in arr] if arr.ndim == 2
-                                   else [_attr(x) for x in arr], dtype=object)
+                    arr = np.array(
+                        [[_attr(x) for x in row] for row in arr]
+                        if arr.ndim == 2
+                        else [_attr(x) for x in arr],
+                        dtype=object,
+                    )
                 self.arrays[name] = arr
             self.has_jpeg = "camera/jpeg_index" in f and "camera/jpeg_data" in f
             if self.has_jpeg:
                 self.arrays["camera/jpeg_index"] = f["camera/jpeg_index"][()]
         except KeyError as e:
-            raise CacheError(f"cache file {self.path} lacks {e}; run `stp3 preprocess --check {self.path.parent}` "
-                             "and rerun stp3 preprocess") from None
+            raise CacheError(
+                f"cache file {self.path} lacks {e}; run `stp3 preprocess --check {self.path.parent}` "
+                "and rerun stp3 preprocess"
+            ) from None
         except H5_ERRORS as e:
             raise unreadable(self.path, e) from None
         self.n = len(self.arrays["sample_token"])
@@ -313,11 +339,16 @@ class SceneReader:
         f.close()
         old = self._inherited()
         if old is not None:
-            log.warning("cache file %s was replaced while this run reads it; reading the version it started with "
-                        "(a new run will see the new one)", self.path)
+            log.warning(
+                "cache file %s was replaced while this run reads it; reading the version it started with "
+                "(a new run will see the new one)",
+                self.path,
+            )
             return old
-        raise CacheError(f"cache file {self.path} changed while reading (replaced, e.g. by another stp3 preprocess, "
-                         "after this run read its index); rerun once preprocessing has finished")
+        raise CacheError(
+            f"cache file {self.path} changed while reading (replaced, e.g. by another stp3 preprocess, "
+            "after this run read its index); rerun once preprocessing has finished"
+        )
 
     def _inherited(self) -> h5py.File | None:
         """The version we indexed through the descriptor a forked process inherited, or None when that descriptor
@@ -352,8 +383,10 @@ class SceneReader:
             try:
                 ds = self._ds[name] = f[name]
             except KeyError:
-                raise CacheError(f"cache file {self.path} lacks dataset {name}; run `stp3 preprocess --check "
-                                 f"{self.path.parent}` and rerun stp3 preprocess") from None
+                raise CacheError(
+                    f"cache file {self.path} lacks dataset {name}; run `stp3 preprocess --check "
+                    f"{self.path.parent}` and rerun stp3 preprocess"
+                ) from None
         return ds
 
     def _read(self, name: str, sel) -> np.ndarray:
@@ -364,7 +397,9 @@ class SceneReader:
         except H5_ERRORS as e:
             raise unreadable(self.path, e) from None
 
-    def __getstate__(self):  # picklable for DataLoader workers: drop the handles (the descriptor number stays)
+    def __getstate__(
+        self,
+    ):  # picklable for DataLoader workers: drop the handles (the descriptor number stays)
         d = dict(self.__dict__)
         d["_file"] = None
         d["_pid"] = None
@@ -396,7 +431,7 @@ class SceneReader:
     def jpeg(self, i: int) -> list[np.ndarray]:
         """N encoded JPEGs (1-D uint8 arrays) of sample i."""
         data, idx = self.jpeg_bytes(i, i + 1)
-        return [data[s:s + c] for s, c in idx[0]]
+        return [data[s : s + c] for s, c in idx[0]]
 
     def boxes(self, i: int) -> dict[str, np.ndarray]:
         """Box table rows of sample i (keys without the ``boxes/`` prefix)."""
@@ -432,12 +467,15 @@ def check_label_convention(attrs: dict[str, Any], path: str | Path, wanted: str)
 
     have = label_convention_of(attrs)
     if have != wanted:
-        raise UserError(f"cache {path} was made with data.label_convention={have}, the config asks for {wanted}; "
-                        f"preprocess another cache with --set data.label_convention={wanted} or set "
-                        f"data.label_convention={have}")
+        raise UserError(
+            f"cache {path} was made with data.label_convention={have}, the config asks for {wanted}; "
+            f"preprocess another cache with --set data.label_convention={wanted} or set "
+            f"data.label_convention={have}"
+        )
 
 
 # ---------------------------------------------------------------------------------------------- manifest
+
 
 def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Rebuild ``manifest.json`` from the complete scene files in ``cache_dir`` (atomic write)."""
@@ -452,9 +490,14 @@ def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -
             a = _decode_attrs(f)
             valid = f["valid"][()]
         scenes[a["scene_name"]] = {
-            "file": p.name, "split": a["split"], "n_samples": int(len(valid)), "n_valid": int(valid.sum()),
-            "speed_source": a["speed_source"], "images_cached": bool(a["images_cached"]),
-            "config_hash": a["config_hash"], "label_convention": label_convention_of(a),
+            "file": p.name,
+            "split": a["split"],
+            "n_samples": int(len(valid)),
+            "n_valid": int(valid.sum()),
+            "speed_source": a["speed_source"],
+            "images_cached": bool(a["images_cached"]),
+            "config_hash": a["config_hash"],
+            "label_convention": label_convention_of(a),
         }
         skipped += [dict(s, scene=a["scene_name"]) for s in a.get("skipped", [])]
         hashes.add(a["config_hash"])
@@ -464,8 +507,10 @@ def write_manifest(cache_dir: str | Path, extra: dict[str, Any] | None = None) -
         "label_convention": sorted({s["label_convention"] for s in scenes.values()}),
         "n_scenes": len(scenes),
         "n_samples": sum(s["n_samples"] for s in scenes.values()),
-        "splits": {sp: sorted(n for n, s in scenes.items() if s["split"] == sp)
-                   for sp in sorted({s["split"] for s in scenes.values()})},
+        "splits": {
+            sp: sorted(n for n, s in scenes.items() if s["split"] == sp)
+            for sp in sorted({s["split"] for s in scenes.values()})
+        },
         "scenes": scenes,
         "skipped": skipped,
     }
@@ -489,22 +534,27 @@ def check_manifest(cache_dir: str | Path) -> dict:
         raise UserError(f"cache not found: {cache_dir}; run `stp3 preprocess --out {cache_dir}` first")
     path = cache_dir / MANIFEST
     if not path.is_file():
-        raise UserError(f"cache {cache_dir} is empty or incomplete (no {MANIFEST}); run "
-                        f"`stp3 preprocess --out {cache_dir}`")
+        raise UserError(
+            f"cache {cache_dir} is empty or incomplete (no {MANIFEST}); run "
+            f"`stp3 preprocess --out {cache_dir}`"
+        )
     try:
         manifest = read_manifest(cache_dir)
     except (OSError, ValueError) as e:
         raise UserError(f"cache manifest {path} cannot be read ({e}); rerun stp3 preprocess") from None
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise UserError(f"cache {cache_dir} has schema version {version}, this toolkit reads version "
-                        f"{SCHEMA_VERSION}: rerun `stp3 preprocess --out {cache_dir}` (stale cache)")
+        raise UserError(
+            f"cache {cache_dir} has schema version {version}, this toolkit reads version "
+            f"{SCHEMA_VERSION}: rerun `stp3 preprocess --out {cache_dir}` (stale cache)"
+        )
     if not manifest.get("scenes"):
         raise UserError(f"cache {cache_dir} holds no scene; rerun `stp3 preprocess --out {cache_dir}`")
     return manifest
 
 
 # ---------------------------------------------------------------------------------------------- check / hash
+
 
 @dataclass
 class CheckResult:
@@ -548,7 +598,11 @@ def check_scene(path: str | Path) -> CheckResult:
                                 res.problems.append(f"{name}: shape {shape}, expected {spec}")
                         elif sizes.setdefault(sp, dim) != dim:
                             res.problems.append(f"{name}: size {sp}={dim}, elsewhere {sizes[sp]}")
-                    ok_dtype = h5py.check_string_dtype(dtype) is not None if kind == "str" else dtype == np.dtype(kind)
+                    ok_dtype = (
+                        h5py.check_string_dtype(dtype) is not None
+                        if kind == "str"
+                        else dtype == np.dtype(kind)
+                    )
                     if not ok_dtype:
                         res.problems.append(f"{name}: dtype {dtype}, expected {kind}")
                     arr = ds[()]  # reading everything also catches truncated chunks
@@ -580,8 +634,11 @@ def _check_indices(f: h5py.File, data: dict[str, np.ndarray], sizes: dict[str, i
     j = data.get("camera/jpeg_index")
     if j is not None and j.size:
         flat = j.reshape(-1, 2)
-        if flat.min() < 0 or (flat[:, 0] + flat[:, 1]).max() > sizes.get("J", 0) or np.any(
-                flat[1:, 0] != flat[:-1, 0] + flat[:-1, 1]):
+        if (
+            flat.min() < 0
+            or (flat[:, 0] + flat[:, 1]).max() > sizes.get("J", 0)
+            or np.any(flat[1:, 0] != flat[:-1, 0] + flat[:-1, 1])
+        ):
             out.append("camera/jpeg_index: out of range of camera/jpeg_data or not contiguous")
     bins = data.get("depth/bins")
     if bins is not None:
@@ -591,7 +648,9 @@ def _check_indices(f: h5py.File, data: dict[str, np.ndarray], sizes: dict[str, i
             lo, hi, step = meta["d_bound"]
             D, ignore = int(round((hi - lo) / step)), int(meta["ignore_index"])
             if list(bins.shape[2:]) != list(meta["feature_size"]):
-                out.append(f"depth/bins: feature size {list(bins.shape[2:])}, attrs say {meta['feature_size']}")
+                out.append(
+                    f"depth/bins: feature size {list(bins.shape[2:])}, attrs say {meta['feature_size']}"
+                )
             if bins.size and np.any((bins >= D) & (bins != ignore)):
                 out.append(f"depth/bins: values outside [0, {D}) and != ignore index {ignore}")
         except (TypeError, ValueError, KeyError):
@@ -604,7 +663,9 @@ def check_cache(cache_dir: str | Path) -> list[CheckResult]:
     cache_dir = Path(cache_dir)
     out = [check_scene(p) for p in sorted(cache_dir.glob("*.h5"))]
     for p in sorted(cache_dir.glob("*.h5.tmp-*")):
-        out.append(CheckResult(p.name, False, ["incomplete temporary file (an interrupted run; rerun preprocess)"]))
+        out.append(
+            CheckResult(p.name, False, ["incomplete temporary file (an interrupted run; rerun preprocess)"])
+        )
     return out
 
 

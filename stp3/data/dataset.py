@@ -71,6 +71,7 @@ SPLIT_ALIASES = {"train": ("train", "mini_train"), "val": ("val", "mini_val"), "
 
 # ---------------------------------------------------------------------------------------------- dataset
 
+
 def resolve_split(split: str, available: Sequence[str]) -> set[str]:
     """Dataset split name ('train', 'val', 'test' or a devkit split name) -> the cache split names it selects."""
     names = set(SPLIT_ALIASES.get(split, ())) | {split}
@@ -95,8 +96,15 @@ class SequenceDataset(Dataset):
     images: 'auto' (cached when usable, else dataroot) | 'cache' | 'dataroot' | 'none' (no image key).
     """
 
-    def __init__(self, cache_dir: str | Path, cfg: Config, split: str = "train", planning: bool = False,
-                 dataroot: str | Path | None = None, images: str = "auto"):
+    def __init__(
+        self,
+        cache_dir: str | Path,
+        cfg: Config,
+        split: str = "train",
+        planning: bool = False,
+        dataroot: str | Path | None = None,
+        images: str = "auto",
+    ):
         self.cache_dir = Path(cache_dir)
         self.cfg = cfg
         self.planning = planning
@@ -107,7 +115,9 @@ class SequenceDataset(Dataset):
         self.T = cfg.planning.horizon
         self.grid = BEVGrid.from_config(cfg.bev)
         if not (self.cache_dir / cache_mod.MANIFEST).is_file():
-            raise UserError(f"no {cache_mod.MANIFEST} in {self.cache_dir}; run `stp3 preprocess --out {self.cache_dir}`")
+            raise UserError(
+                f"no {cache_mod.MANIFEST} in {self.cache_dir}; run `stp3 preprocess --out {self.cache_dir}`"
+            )
         manifest = cache_mod.read_manifest(self.cache_dir)
         splits = resolve_split(split, list(manifest["splits"]))
         names = sorted(n for n, s in manifest["scenes"].items() if s["split"] in splits)
@@ -117,14 +127,19 @@ class SequenceDataset(Dataset):
         spec = depth_bins_spec(cfg)
         self.depth_from_cache = all(r.attrs.get("depth_bins") == spec for r in self.scenes)
         if not self.depth_from_cache:
-            log.warning("cache %s has no depth bins for feature size %s, d_bound %s, ignore index %s: computing "
-                        "them from the sparse points at load time (slower; rerun stp3 preprocess to store them)",
-                        self.cache_dir, spec["feature_size"], spec["d_bound"], spec["ignore_index"])
+            log.warning(
+                "cache %s has no depth bins for feature size %s, d_bound %s, ignore index %s: computing "
+                "them from the sparse points at load time (slower; rerun stp3 preprocess to store them)",
+                self.cache_dir,
+                spec["feature_size"],
+                spec["d_bound"],
+                spec["ignore_index"],
+            )
         self.windows: list[tuple[int, int]] = []
         for si, r in enumerate(self.scenes):
             valid = r.arrays["valid"]
             for p in range(self.R - 1, r.n - self.F):
-                if valid[p - self.R + 1:p + self.F + 1].all():
+                if valid[p - self.R + 1 : p + self.F + 1].all():
                     self.windows.append((si, p))
         if not self.windows:
             log.warning("split '%s' of %s has no complete window of %d frames", split, self.cache_dir, self.S)
@@ -134,13 +149,17 @@ class SequenceDataset(Dataset):
         for r in self.scenes:
             c = r.attrs["config"]
             if c["bev"] != {k: list(v) for k, v in vars(self.cfg.bev).items()}:
-                raise UserError(f"cache {r.path} was made for BEV grid {c['bev']}, the config asks for "
-                                f"{vars(self.cfg.bev)}; rerun stp3 preprocess with this config")
+                raise UserError(
+                    f"cache {r.path} was made for BEV grid {c['bev']}, the config asks for "
+                    f"{vars(self.cfg.bev)}; rerun stp3 preprocess with this config"
+                )
             cache_mod.check_label_convention(r.attrs, r.path, self.cfg.data.label_convention)
             missing = [x for x in self.cfg.data.hdmap_layers if x not in r.attrs["hdmap_layers"]]
             if missing:
-                raise UserError(f"cache {r.path} has no map layer(s) {missing}; rerun stp3 preprocess with "
-                                f"data.hdmap_layers={self.cfg.data.hdmap_layers}")
+                raise UserError(
+                    f"cache {r.path} has no map layer(s) {missing}; rerun stp3 preprocess with "
+                    f"data.hdmap_layers={self.cfg.data.hdmap_layers}"
+                )
             cams = [x for x in self.cfg.image.cameras if x not in r.attrs["cameras"]]
             if cams:
                 raise UserError(f"cache {r.path} has no camera(s) {cams}")
@@ -151,22 +170,30 @@ class SequenceDataset(Dataset):
 
     def _cached_images_match(self) -> bool:
         ic = self.cfg.image
-        return all(r.has_jpeg and list(r.attrs["image_final_dim"]) == list(ic.final_dim)
-                   and float(r.attrs["image_resize_scale"]) == float(ic.resize_scale)
-                   and int(r.attrs["image_top_crop"]) == int(ic.top_crop) for r in self.scenes)
+        return all(
+            r.has_jpeg
+            and list(r.attrs["image_final_dim"]) == list(ic.final_dim)
+            and float(r.attrs["image_resize_scale"]) == float(ic.resize_scale)
+            and int(r.attrs["image_top_crop"]) == int(ic.top_crop)
+            for r in self.scenes
+        )
 
     def _image_source(self, images: str) -> str:
         if images not in ("auto", "cache", "dataroot", "none"):
             raise UserError(f"images must be auto, cache, dataroot or none, got '{images}'")
         cached = self._cached_images_match()
         if images == "cache" and not cached:
-            raise UserError(f"cache {self.cache_dir} has no images at image.final_dim={self.cfg.image.final_dim}"
-                            " with this resize/crop; rerun stp3 preprocess --cache-images with this config")
+            raise UserError(
+                f"cache {self.cache_dir} has no images at image.final_dim={self.cfg.image.final_dim}"
+                " with this resize/crop; rerun stp3 preprocess --cache-images with this config"
+            )
         if images == "auto":
             images = "cache" if cached else "dataroot"
         if images == "dataroot" and (self.dataroot is None or not self.dataroot.is_dir()):
-            raise UserError("images are not cached for this config: pass the nuScenes dataroot "
-                            f"(got {self.dataroot}) or rerun stp3 preprocess --cache-images")
+            raise UserError(
+                "images are not cached for this config: pass the nuScenes dataroot "
+                f"(got {self.dataroot}) or rerun stp3 preprocess --cache-images"
+            )
         return images
 
     def __len__(self) -> int:
@@ -186,9 +213,15 @@ class SequenceDataset(Dataset):
         Rm = to_present[t, :2, :2]
         center = np.einsum("mij,mj->mi", Rm, c[:, :2]) + to_present[t, :2, 3]
         yaw = A["boxes/yaw"][rows] + matrix_yaw(to_present[t])
-        return dict(t=t, center=center, size=A["boxes/size"][rows].astype(np.float64), yaw=yaw,
-                    inst=A["boxes/instance_id"][rows], cat=A["boxes/category"][rows],
-                    vis=A["boxes/visibility"][rows])
+        return dict(
+            t=t,
+            center=center,
+            size=A["boxes/size"][rows].astype(np.float64),
+            yaw=yaw,
+            inst=A["boxes/instance_id"][rows],
+            cat=A["boxes/category"][rows],
+            vis=A["boxes/visibility"][rows],
+        )
 
     def _labels(self, b: dict, S: int) -> dict[str, np.ndarray]:
         """Window rasters from _window_boxes' (M, ...) columns: instance (S, X, Y) int64 (window ids 1..K),
@@ -209,10 +242,26 @@ class SequenceDataset(Dataset):
         pedestrian = np.zeros((S, X, Y), dtype=np.int64)
         # every frame's boxes painted in one call (each on its own frame's raster)
         conv = self.cfg.data.label_convention
-        rasterize_boxes(self.grid, b["center"][veh], b["size"][veh], b["yaw"][veh], win_id, out=instance,
-                        frame=b["t"][veh], convention=conv)
-        rasterize_boxes(self.grid, b["center"][ped], b["size"][ped], b["yaw"][ped], np.ones(int(ped.sum()), np.int64),
-                        out=pedestrian, frame=b["t"][ped], convention=conv)
+        rasterize_boxes(
+            self.grid,
+            b["center"][veh],
+            b["size"][veh],
+            b["yaw"][veh],
+            win_id,
+            out=instance,
+            frame=b["t"][veh],
+            convention=conv,
+        )
+        rasterize_boxes(
+            self.grid,
+            b["center"][ped],
+            b["size"][ped],
+            b["yaw"][ped],
+            np.ones(int(ped.sum()), np.int64),
+            out=pedestrian,
+            frame=b["t"][ped],
+            convention=conv,
+        )
         # ids are >= 0, so min(id, 1) is the vehicle mask (one pass, already int64)
         return {"instance": instance, "segmentation": np.minimum(instance, 1), "pedestrian": pedestrian}
 
@@ -249,8 +298,12 @@ class SequenceDataset(Dataset):
         flat = sizes.reshape(-1, 2)
         scale = np.array([params[tuple(x)][0] for x in flat.tolist()])
         crop = np.array([params[tuple(x)][1:] for x in flat.tolist()], dtype=np.float64)
-        Kf = np.stack([intrinsics_after_resize_crop(k, s, int(c[0]), int(c[1]))
-                       for k, s, c in zip(K.reshape(-1, 3, 3), scale, crop)]).reshape(K.shape)
+        Kf = np.stack(
+            [
+                intrinsics_after_resize_crop(k, s, int(c[0]), int(c[1]))
+                for k, s, c in zip(K.reshape(-1, 3, 3), scale, crop)
+            ]
+        ).reshape(K.shape)
         return Kf.astype(np.float32), E.astype(np.float32), scale, crop
 
     def _images(self, r: cache_mod.SceneReader, frames: np.ndarray) -> np.ndarray:
@@ -262,22 +315,33 @@ class SequenceDataset(Dataset):
             for a in range(len(frames)):
                 for b, c in enumerate(self.cam_idx):
                     st, n = index[a, c]
-                    decode_jpeg_into(data[st:st + n], out[a, b])
+                    decode_jpeg_into(data[st : st + n], out[a, b])
         else:
             for a, f in enumerate(frames):
                 for b, c in enumerate(self.cam_idx):
-                    img = resize_crop(read_image(self.dataroot / r.arrays["camera/path"][f, c]), self.cfg.image)
+                    img = resize_crop(
+                        read_image(self.dataroot / r.arrays["camera/path"][f, c]), self.cfg.image
+                    )
                     np.copyto(out[a, b], img.transpose(2, 0, 1))
         return out
 
-    def _depth(self, r: cache_mod.SceneReader, frames: np.ndarray, scale: np.ndarray, crop: np.ndarray) -> np.ndarray:
+    def _depth(
+        self, r: cache_mod.SceneReader, frames: np.ndarray, scale: np.ndarray, crop: np.ndarray
+    ) -> np.ndarray:
         """(R, N, H_e, W_e) int64 depth-bin targets of the consecutive ``frames`` (R,): the cache's precomputed
         bins when they were made for this config, else from the sparse points (scale (R*N,), crop (R*N, 2))."""
         if self.depth_from_cache:
             return r.depth_bins(int(frames[0]), int(frames[-1]) + 1)[:, self.cam_idx].astype(np.int64)
         pts = [r.depth_points(int(f), c) for f in frames for c in self.cam_idx]
-        d = depth_bin_targets(pts, scale, crop, tuple(self.cfg.image.final_dim), self.cfg.feature_size,
-                              self.cfg.lift.d_bound, self.cfg.depth.ignore_index)
+        d = depth_bin_targets(
+            pts,
+            scale,
+            crop,
+            tuple(self.cfg.image.final_dim),
+            self.cfg.feature_size,
+            self.cfg.lift.d_bound,
+            self.cfg.depth.ignore_index,
+        )
         return d.reshape(len(frames), len(self.cam_idx), *d.shape[-2:])
 
     def __getitem__(self, idx: int) -> dict[str, Any]:
@@ -287,33 +351,37 @@ class SequenceDataset(Dataset):
         poses = r.arrays["ego_pose"][frames]
         to_present = invert_pose(r.arrays["ego_pose"][p])[None] @ poses  # (S, 4, 4)
         labels = self._labels(self._window_boxes(r, frames, to_present), self.S)
-        tg = instance_targets(labels["instance"], self.cfg.instance.center_sigma, self.cfg.instance.ignore_index)
+        tg = instance_targets(
+            labels["instance"], self.cfg.instance.center_sigma, self.cfg.instance.ignore_index
+        )
         traj, mask, command = self._trajectory(r, p)
-        past = frames[:self.R]
+        past = frames[: self.R]
         K, E, scale, crop = self._camera(r, past)
         out: dict[str, Any] = {}
         if self.images != "none":
             out["image"] = torch.from_numpy(self._images(r, past))
-        out.update({
-            "intrinsics": torch.from_numpy(K),
-            "extrinsics": torch.from_numpy(E),
-            "future_egomotion": torch.from_numpy(r.arrays["future_egomotion"][frames].astype(np.float32)),
-            "segmentation": torch.from_numpy(labels["segmentation"]),
-            "pedestrian": torch.from_numpy(labels["pedestrian"]),
-            "instance": torch.from_numpy(labels["instance"]),
-            "centerness": torch.from_numpy(tg["centerness"]),
-            "offset": torch.from_numpy(tg["offset"]),
-            "flow": torch.from_numpy(tg["flow"]),
-            "hdmap": torch.from_numpy(r.hdmap(p)[self.layer_idx].astype(np.int64)),
-            "gt_trajectory": torch.from_numpy(traj),
-            "gt_trajectory_mask": torch.from_numpy(mask),
-            "command": torch.tensor(command, dtype=torch.int64),
-            "speed": torch.tensor(float(r.arrays["speed"][p]), dtype=torch.float32),
-            "curvature": torch.tensor(float(r.arrays["curvature"][p]), dtype=torch.float32),
-            "depth": torch.from_numpy(self._depth(r, past, scale, crop)),
-            "sample_token": str(r.arrays["sample_token"][p]),
-            "scene": str(r.attrs["scene_name"]),
-        })
+        out.update(
+            {
+                "intrinsics": torch.from_numpy(K),
+                "extrinsics": torch.from_numpy(E),
+                "future_egomotion": torch.from_numpy(r.arrays["future_egomotion"][frames].astype(np.float32)),
+                "segmentation": torch.from_numpy(labels["segmentation"]),
+                "pedestrian": torch.from_numpy(labels["pedestrian"]),
+                "instance": torch.from_numpy(labels["instance"]),
+                "centerness": torch.from_numpy(tg["centerness"]),
+                "offset": torch.from_numpy(tg["offset"]),
+                "flow": torch.from_numpy(tg["flow"]),
+                "hdmap": torch.from_numpy(r.hdmap(p)[self.layer_idx].astype(np.int64)),
+                "gt_trajectory": torch.from_numpy(traj),
+                "gt_trajectory_mask": torch.from_numpy(mask),
+                "command": torch.tensor(command, dtype=torch.int64),
+                "speed": torch.tensor(float(r.arrays["speed"][p]), dtype=torch.float32),
+                "curvature": torch.tensor(float(r.arrays["curvature"][p]), dtype=torch.float32),
+                "depth": torch.from_numpy(self._depth(r, past, scale, crop)),
+                "sample_token": str(r.arrays["sample_token"][p]),
+                "scene": str(r.attrs["scene_name"]),
+            }
+        )
         return out
 
 
@@ -324,20 +392,31 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
 
 def move_to_device(batch: dict, device: torch.device) -> dict:
     """Tensors of a batch dict to ``device`` (lists of strings stay)."""
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+    return {
+        k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()
+    }
 
 
 def seed_worker(worker_id: int) -> None:
     """DataLoader worker initialiser: numpy seeded from the worker's torch seed. (OpenCV's thread count is set
     in the parent by :func:`make_dataloader`: cv2.setNumThreads in a forked child deadlocks once the parent has
     used OpenCV's thread pool.)"""
-    seed = torch.initial_seed() % 2 ** 32
+    seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
 
 
-def make_dataloader(dataset, cfg: Config, shuffle: bool = False, sampler=None, batch_size: int | None = None,
-                    drop_last: bool = False, collate_fn=None, seed: int | None = None, device=None,
-                    num_workers: int | None = None) -> DataLoader:
+def make_dataloader(
+    dataset,
+    cfg: Config,
+    shuffle: bool = False,
+    sampler=None,
+    batch_size: int | None = None,
+    drop_last: bool = False,
+    collate_fn=None,
+    seed: int | None = None,
+    device=None,
+    num_workers: int | None = None,
+) -> DataLoader:
     """The one DataLoader factory (training, validation, evaluation, inference).
 
     The config's workers (``data.num_workers``; ``num_workers`` overrides), each started by the worker initialiser
@@ -357,9 +436,15 @@ def make_dataloader(dataset, cfg: Config, shuffle: bool = False, sampler=None, b
         # parallelism comes from the workers: OpenCV's own threads would only oversubscribe the cores
         cv2.setNumThreads(1)
     return DataLoader(
-        dataset, batch_size=batch_size or cfg.optim.batch_size, shuffle=shuffle if sampler is None else False,
-        sampler=sampler, num_workers=workers, collate_fn=collate_fn or collate, drop_last=drop_last,
+        dataset,
+        batch_size=batch_size or cfg.optim.batch_size,
+        shuffle=shuffle if sampler is None else False,
+        sampler=sampler,
+        num_workers=workers,
+        collate_fn=collate_fn or collate,
+        drop_last=drop_last,
         pin_memory=bool(cfg.data.pin_memory and on_cuda),
         persistent_workers=bool(cfg.data.persistent_workers and workers > 0),
-        worker_init_fn=seed_worker if workers > 0 else None, generator=generator,
+        worker_init_fn=seed_worker if workers > 0 else None,
+        generator=generator,
     )

@@ -16,16 +16,21 @@ from stp3.errors import UserError
 
 def depth_bins_spec(cfg: Config) -> dict[str, Any]:
     """What the precomputed depth bins depend on (stored as the cache attribute ``depth_bins``)."""
-    return {"feature_size": list(cfg.feature_size), "d_bound": [float(x) for x in cfg.lift.d_bound],
-            "ignore_index": int(cfg.depth.ignore_index)}
+    return {
+        "feature_size": list(cfg.feature_size),
+        "d_bound": [float(x) for x in cfg.lift.d_bound],
+        "ignore_index": int(cfg.depth.ignore_index),
+    }
 
 
 def check_depth_bins_config(cfg: Config) -> None:
     """UserError unless D bins and the ignore index fit the cache's uint8 depth bins without colliding."""
     ignore, D = int(cfg.depth.ignore_index), cfg.depth_bins
     if not (D <= ignore <= 255):
-        raise UserError(f"config keys 'depth.ignore_index'={ignore} and 'lift.d_bound' ({D} bins): the cache stores "
-                        "depth bins as uint8, so the ignore index must be in [D, 255] (and D <= 255)")
+        raise UserError(
+            f"config keys 'depth.ignore_index'={ignore} and 'lift.d_bound' ({D} bins): the cache stores "
+            "depth bins as uint8, so the ignore index must be in [D, 255] (and D <= 255)"
+        )
 
 
 def sample_depth_bins(uvd: list[np.ndarray], sizes_hw: np.ndarray, cfg: Config) -> np.ndarray:
@@ -39,5 +44,7 @@ def sample_depth_bins(uvd: list[np.ndarray], sizes_hw: np.ndarray, cfg: Config) 
     params = [image_transform(tuple(int(x) for x in hw), cfg.image) for hw in np.asarray(sizes_hw)]
     scale = np.array([p[0] for p in params], np.float64)
     crop = np.array([p[1:] for p in params], np.float64).reshape(-1, 2)
-    d = depth_bin_targets(uvd, scale, crop, tuple(cfg.image.final_dim), cfg.feature_size, cfg.lift.d_bound, ignore)
+    d = depth_bin_targets(
+        uvd, scale, crop, tuple(cfg.image.final_dim), cfg.feature_size, cfg.lift.d_bound, ignore
+    )
     return d.astype(np.uint8)

@@ -31,7 +31,7 @@ def resize_crop(img: np.ndarray, image_cfg) -> np.ndarray:
     h, w = image_cfg.final_dim
     new = (int(round(W * scale)), int(round(H * scale)))
     small = cv2.resize(img, new, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    return np.ascontiguousarray(small[top:top + h, left:left + w])
+    return np.ascontiguousarray(small[top : top + h, left : left + w])
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -40,14 +40,18 @@ def read_image(path: str | Path) -> np.ndarray:
     data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
     if img is None:
-        raise UserError(f"image {path} is missing or cannot be decoded; restore the file or skip it "
-                        f"(stp3 preprocess records such samples as skipped)")
+        raise UserError(
+            f"image {path} is missing or cannot be decoded; restore the file or skip it "
+            f"(stp3 preprocess records such samples as skipped)"
+        )
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:
     """(H, W, 3) uint8 RGB -> JPEG bytes."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
     assert ok
     return buf.tobytes()
 
@@ -59,8 +63,10 @@ def decode_jpeg_into(buf: np.ndarray, out: np.ndarray) -> None:
     if img is None:
         raise UserError("a cached JPEG cannot be decoded; run `stp3 preprocess --check` on the cache")
     if img.shape[:2] != out.shape[1:]:
-        raise UserError(f"a cached JPEG is {img.shape[1]}x{img.shape[0]}, expected {out.shape[2]}x{out.shape[1]} "
-                        "(image.final_dim); rerun stp3 preprocess --cache-images with this config")
+        raise UserError(
+            f"a cached JPEG is {img.shape[1]}x{img.shape[0]}, expected {out.shape[2]}x{out.shape[1]} "
+            "(image.final_dim); rerun stp3 preprocess --cache-images with this config"
+        )
     cv2.split(img, [out[2], out[1], out[0]])
 
 
@@ -73,8 +79,10 @@ def normalize_images(image: torch.Tensor, mean: Sequence[float], std: Sequence[f
     already normalized: normalizing twice would silently shift every pixel)."""
     if not isinstance(image, torch.Tensor) or image.dtype != torch.uint8:
         got = image.dtype if isinstance(image, torch.Tensor) else type(image).__name__
-        raise UserError(f"normalize_images needs the batch's uint8 'image' tensor (..., 3, H, W), got {got}: "
-                        "images are normalized once, by the network (stp3/data/images.py)")
+        raise UserError(
+            f"normalize_images needs the batch's uint8 'image' tensor (..., 3, H, W), got {got}: "
+            "images are normalized once, by the network (stp3/data/images.py)"
+        )
     if image.ndim < 3 or image.shape[-3] != 3:
         raise UserError(f"normalize_images needs images (..., 3, H, W), got shape {tuple(image.shape)}")
     mean_t = torch.as_tensor(mean, dtype=torch.float32, device=image.device).view(3, 1, 1)

@@ -21,14 +21,23 @@ def box_corners_2d(center: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.
     """
     c, s = np.cos(yaw), np.sin(yaw)
     hl, hw = size[:, 1] / 2, size[:, 0] / 2
-    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
-                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], 1)  # (M, 4, 2)
+    local = np.stack(
+        [np.stack([hl, hw], -1), np.stack([-hl, hw], -1), np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)],
+        1,
+    )  # (M, 4, 2)
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (M, 2, 2)
     return np.einsum("mij,mkj->mki", rot, local) + center[:, None, :2]
 
 
-def _rasterize_reference(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray, values: np.ndarray,
-                         out: np.ndarray, frame: np.ndarray) -> np.ndarray:
+def _rasterize_reference(
+    grid: BEVGrid,
+    center: np.ndarray,
+    size: np.ndarray,
+    yaw: np.ndarray,
+    values: np.ndarray,
+    out: np.ndarray,
+    frame: np.ndarray,
+) -> np.ndarray:
     """ST-P3's box rasterization (``NuscenesData._get_poly_region_in_image`` + ``cv2.fillPoly``): the corners are
     rounded to the nearest grid point, point i standing for x_min + i res (so cell i "samples" x_min + i res, half
     a cell before its centre), and the integer quadrilateral is filled by OpenCV, which also sets the cells its
@@ -36,18 +45,29 @@ def _rasterize_reference(grid: BEVGrid, center: np.ndarray, size: np.ndarray, ya
     res = grid.resolution[:2]
     start = grid.lower[:2] + res / 2  # the reference's bev_start_position; same arithmetic, same rounding
     corners = box_corners_2d(center, size, yaw)  # (M, 4, 2) metres
-    pts = np.round((corners - start + res / 2) / res).astype(np.int32)[..., ::-1]  # (M, 4, 2) as (col j, row i)
+    pts = np.round((corners - start + res / 2) / res).astype(np.int32)[
+        ..., ::-1
+    ]  # (M, 4, 2) as (col j, row i)
     pts = np.ascontiguousarray(pts)
     planes = out.astype(np.int32)  # OpenCV paints 32-bit integer images; copied back below
-    for m in range(len(center)):  # one polygon call per box: OpenCV's fill rule is the point of this convention
+    for m in range(
+        len(center)
+    ):  # one polygon call per box: OpenCV's fill rule is the point of this convention
         cv2.fillPoly(planes[frame[m]], [pts[m]], int(values[m]))
     out[...] = planes
     return out
 
 
-def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np.ndarray,
-                    values: np.ndarray, out: np.ndarray | None = None, frame: np.ndarray | None = None,
-                    convention: str = "centre") -> np.ndarray:
+def rasterize_boxes(
+    grid: BEVGrid,
+    center: np.ndarray,
+    size: np.ndarray,
+    yaw: np.ndarray,
+    values: np.ndarray,
+    out: np.ndarray | None = None,
+    frame: np.ndarray | None = None,
+    convention: str = "centre",
+) -> np.ndarray:
     """Paint boxes on the grid. Later boxes overwrite earlier ones (of the same frame).
 
     convention (``data.label_convention``): "centre": a cell takes a box's value when the cell's centre lies inside
@@ -59,7 +79,9 @@ def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np
     """
     X, Y = grid.size
     if out is None:
-        out = np.zeros((X, Y) if frame is None else (int(np.max(frame, initial=-1)) + 1, X, Y), dtype=np.int64)
+        out = np.zeros(
+            (X, Y) if frame is None else (int(np.max(frame, initial=-1)) + 1, X, Y), dtype=np.int64
+        )
     M = len(center)
     if M == 0:
         return out
@@ -105,8 +127,13 @@ def rasterize_boxes(grid: BEVGrid, center: np.ndarray, size: np.ndarray, yaw: np
     return out
 
 
-def visibility_keep(visibility: np.ndarray, frame: np.ndarray, instance: np.ndarray, receptive_field: int,
-                    min_visibility: int = 2) -> np.ndarray:
+def visibility_keep(
+    visibility: np.ndarray,
+    frame: np.ndarray,
+    instance: np.ndarray,
+    receptive_field: int,
+    min_visibility: int = 2,
+) -> np.ndarray:
     """FIERY / ST-P3's visibility filter over one window, vectorized.
 
     In past and present frames (t < R) a box is kept when its own visibility is >= ``min_visibility`` (a level-1
@@ -209,15 +236,22 @@ def instance_targets(instance: np.ndarray, sigma: float, ignore_index: float) ->
         pi = base[:, 0, None, None] + d[None, :, None]  # (K, 2r+1, 1)
         pj = base[:, 1, None, None] + d[None, None, :]
         pi, pj = np.broadcast_arrays(pi, pj)
-        g = np.exp(-((pi - cc[:, 0, None, None]) ** 2 + (pj - cc[:, 1, None, None]) ** 2) / sigma ** 2)
+        g = np.exp(-((pi - cc[:, 0, None, None]) ** 2 + (pj - cc[:, 1, None, None]) ** 2) / sigma**2)
         ok = (pi >= 0) & (pi < X) & (pj >= 0) & (pj < Y)
         tt = np.broadcast_to(tk[:, None, None], pi.shape)
         np.maximum.at(centerness.reshape(-1), (tt[ok] * X + pi[ok]) * Y + pj[ok], g[ok].astype(np.float32))
     return {"centerness": centerness, "offset": offset, "flow": flow}
 
 
-def depth_bin_targets(uvd: list[np.ndarray], scale: np.ndarray, crop: np.ndarray, final_hw: tuple[int, int],
-                      feature_hw: tuple[int, int], d_bound, ignore_index: int) -> np.ndarray:
+def depth_bin_targets(
+    uvd: list[np.ndarray],
+    scale: np.ndarray,
+    crop: np.ndarray,
+    final_hw: tuple[int, int],
+    feature_hw: tuple[int, int],
+    d_bound,
+    ignore_index: int,
+) -> np.ndarray:
     """Depth-bin targets at the encoder feature resolution from sparse LiDAR points.
 
     uvd: list of C arrays (P_c, 3): (u, v) original pixel coordinates, d metres (camera z).

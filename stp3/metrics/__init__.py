@@ -71,8 +71,10 @@ class CounterMetric:
         """Overwrite the counters with ``state`` (as returned by :meth:`state`); the key sets must be equal."""
         mine = self.state()
         if set(mine) != set(state):
-            raise ValueError(f"metric state keys differ: missing {sorted(set(mine) - set(state))}, "
-                             f"unexpected {sorted(set(state) - set(mine))}")
+            raise ValueError(
+                f"metric state keys differ: missing {sorted(set(mine) - set(state))}, "
+                f"unexpected {sorted(set(state) - set(mine))}"
+            )
         for k, v in mine.items():
             v.copy_(torch.as_tensor(state[k], dtype=torch.float64).reshape(v.shape))
 
@@ -105,7 +107,7 @@ class CounterMetric:
         i = 0
         for t in tensors:
             n = t.numel()
-            t.copy_(flat[i:i + n].reshape(t.shape))
+            t.copy_(flat[i : i + n].reshape(t.shape))
             i += n
         return self
 
@@ -150,8 +152,9 @@ def _nullify(x: Any) -> tuple[Any, bool]:
     return x, False
 
 
-def null_undefined(values: Dict[str, Any], reasons: Dict[str, str], where: str,
-                   undefined: Dict[str, str]) -> Dict[str, Any]:
+def null_undefined(
+    values: Dict[str, Any], reasons: Dict[str, str], where: str, undefined: Dict[str, str]
+) -> Dict[str, Any]:
     """A metric's ``compute()`` dict made JSON-safe: non-finite numbers become None, and for each key holding one,
     ``undefined[f"{where}.{key}"]`` = ``reasons[key]`` (the metric's own explanation) or a generic one."""
     out = {}
@@ -195,8 +198,20 @@ from stp3.metrics.planning import (  # noqa: E402
 from stp3.metrics.segmentation import BinaryIoU, PerceptionMetrics, SequenceIoU  # noqa: E402
 
 __all__ = [
-    "CounterMetric", "safe_ratio", "null_undefined", "json_safe", "dumps_strict", "BinaryIoU", "PerceptionMetrics",
-    "SequenceIoU", "PanopticQuality", "PredictionMetrics",
-    "PROTOCOLS", "PlanningProtocol", "PlanningMetrics", "constant_velocity_trajectory",
-    "constant_motion_trajectory", "baseline_trajectories",
+    "CounterMetric",
+    "safe_ratio",
+    "null_undefined",
+    "json_safe",
+    "dumps_strict",
+    "BinaryIoU",
+    "PerceptionMetrics",
+    "SequenceIoU",
+    "PanopticQuality",
+    "PredictionMetrics",
+    "PROTOCOLS",
+    "PlanningProtocol",
+    "PlanningMetrics",
+    "constant_velocity_trajectory",
+    "constant_motion_trajectory",
+    "baseline_trajectories",
 ]

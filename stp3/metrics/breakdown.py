@@ -50,8 +50,13 @@ class PlanningBreakdown:
     RIGHT of the window's GT). ``make_metric(protocol)`` builds one PlanningMetrics; ``scene_scenarios`` maps scene
     name -> label (scenes without one are grouped as "unlabelled")."""
 
-    def __init__(self, make_metric: Callable[[str], object], protocols: Iterable[str], methods: Iterable[str],
-                 scene_scenarios: Dict[str, str]) -> None:
+    def __init__(
+        self,
+        make_metric: Callable[[str], object],
+        protocols: Iterable[str],
+        methods: Iterable[str],
+        scene_scenarios: Dict[str, str],
+    ) -> None:
         self.make_metric = make_metric
         self.protocols = list(protocols)
         self.methods = list(methods)
@@ -88,19 +93,28 @@ class PlanningBreakdown:
         for kind, names in keys.items():
             for name in sorted(set(names)):
                 idx = torch.tensor([i for i, n in enumerate(names) if n == name], dtype=torch.long)
-                sub = {k: batch[k][idx.to(batch[k].device)] for k in _PLANNING_KEYS if batch.get(k) is not None}
+                sub = {
+                    k: batch[k][idx.to(batch[k].device)] for k in _PLANNING_KEYS if batch.get(k) is not None
+                }
                 for per_method in self._metrics(kind, name).values():
                     for m, metric in per_method.items():
-                        metric.update_from_batch(trajectories[m][idx.to(trajectories[m].device)], sub,
-                                                 target_present)
+                        metric.update_from_batch(
+                            trajectories[m][idx.to(trajectories[m].device)], sub, target_present
+                        )
                 self.windows[kind][name] += len(idx)
 
     def compute(self) -> dict:
         """{"scenario" | "command": {group: {"windows": n, "planning": {protocol: {method: metrics}}}}}."""
-        return {kind: {name: {"windows": self.windows[kind][name],
-                              "planning": {p: {m: met.compute() for m, met in per.items()} for p, per in g.items()}}
-                       for name, g in sorted(groups.items())}
-                for kind, groups in self.groups.items()}
+        return {
+            kind: {
+                name: {
+                    "windows": self.windows[kind][name],
+                    "planning": {p: {m: met.compute() for m, met in per.items()} for p, per in g.items()},
+                }
+                for name, g in sorted(groups.items())
+            }
+            for kind, groups in self.groups.items()
+        }
 
 
 def _f(x, digits: int) -> str:
@@ -122,8 +136,12 @@ def format_breakdown(breakdown: Optional[dict], method_names: Optional[Dict[str,
             m0 = next(iter(first[proto].values()))
             secs = [k[3:] for k in m0 if k.startswith("l2_")]
             head = " | ".join(f"L2 {s}" for s in secs) + " | " + " | ".join(f"col. {s}" for s in secs)
-            lines += [f"### Planning by {kind}, protocol `{proto}`: L2 (m), box collision rate (%)", "",
-                      f"| {kind} | windows | method | {head} |", "|---|---|---|" + "---|" * (2 * len(secs))]
+            lines += [
+                f"### Planning by {kind}, protocol `{proto}`: L2 (m), box collision rate (%)",
+                "",
+                f"| {kind} | windows | method | {head} |",
+                "|---|---|---|" + "---|" * (2 * len(secs)),
+            ]
             for name, g in groups.items():
                 for m, r in g["planning"][proto].items():
                     l2 = " | ".join(_f(r[f"l2_{s}"], 2) for s in secs)

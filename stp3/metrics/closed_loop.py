@@ -32,7 +32,13 @@ PENALTIES = {
 # events that are counted and reported but carry no penalty factor (the leaderboard has none for them either:
 # lane invasions are not scored; a timeout, a blocked agent and a route deviation end the route, which costs
 # route completion)
-COUNTED = ("lane_divider_crossing", "road_divider_crossing", "route_timeout", "agent_blocked", "route_deviation")
+COUNTED = (
+    "lane_divider_crossing",
+    "road_divider_crossing",
+    "route_timeout",
+    "agent_blocked",
+    "route_deviation",
+)
 INFRACTIONS = tuple(PENALTIES) + COUNTED + ("outside_route_lanes",)
 
 # scenario_runner atomic_criteria.py constants
@@ -45,6 +51,7 @@ BLOCKED_SPEED = 0.1  # ActorSpeedAboveThresholdTest speed_threshold (m/s)
 
 
 # ---------------------------------------------------------------------------------------------- route progress
+
 
 class RouteProgress:
     """RouteCompletionTest and the distance bookkeeping of OutsideRouteLanesTest over one route.
@@ -95,11 +102,14 @@ class RouteProgress:
 
     def completed(self, xy: np.ndarray) -> bool:
         """RouteCompletionTest's success: more than 99 % passed and within 10 m of the goal."""
-        return self.percentage > COMPLETION_PERCENTAGE and \
-            float(np.linalg.norm(np.asarray(xy, dtype=np.float64) - self.wp[-1])) < COMPLETION_DISTANCE
+        return (
+            self.percentage > COMPLETION_PERCENTAGE
+            and float(np.linalg.norm(np.asarray(xy, dtype=np.float64) - self.wp[-1])) < COMPLETION_DISTANCE
+        )
 
 
 # ---------------------------------------------------------------------------------------------- collisions
+
 
 @dataclass
 class CollisionFilter:
@@ -118,7 +128,10 @@ class CollisionFilter:
 
     def tick(self, time: float, location: np.ndarray) -> None:
         location = np.asarray(location, dtype=np.float64)
-        if self.last_location is not None and np.linalg.norm(location - self.last_location) > COLLISION_RADIUS:
+        if (
+            self.last_location is not None
+            and np.linalg.norm(location - self.last_location) > COLLISION_RADIUS
+        ):
             self.last_location = None
         if self.last_id is not None and time - self.last_time > COLLISION_MAX_ID_TIME:
             self.last_id = None
@@ -129,7 +142,10 @@ class CollisionFilter:
         location = np.asarray(location, dtype=np.float64)
         if other_id is not None and other_id == self.last_id:
             return False
-        if self.last_location is not None and np.linalg.norm(location - self.last_location) <= COLLISION_RADIUS:
+        if (
+            self.last_location is not None
+            and np.linalg.norm(location - self.last_location) <= COLLISION_RADIUS
+        ):
             return False
         self.last_time = time
         self.last_location = location
@@ -140,6 +156,7 @@ class CollisionFilter:
 
 
 # ---------------------------------------------------------------------------------------------- stop lines
+
 
 @dataclass
 class StopLineMonitor:
@@ -154,8 +171,9 @@ class StopLineMonitor:
         direction (negative once past, NaN where the ego is not approaching it); crossed (L,) bool: the ego
         crossed line l during this step. Returns the number of new infractions."""
         n = 0
-        for li in np.nonzero(np.isfinite(approach_distances) & (approach_distances >= 0)
-                             & (approach_distances <= self.zone))[0]:
+        for li in np.nonzero(
+            np.isfinite(approach_distances) & (approach_distances >= 0) & (approach_distances <= self.zone)
+        )[0]:
             self.min_speed[int(li)] = min(self.min_speed.get(int(li), math.inf), float(speed))
         for li in np.nonzero(crossed)[0]:
             if self.min_speed.pop(int(li), math.inf) >= BLOCKED_SPEED:
@@ -165,13 +183,14 @@ class StopLineMonitor:
 
 # ---------------------------------------------------------------------------------------------- scores
 
+
 def infraction_penalty(counts: dict, outside_percentage: float = 0.0) -> float:
     """prod_j p_j ** n_j over PENALTIES (missing / 'unavailable' counts are 0), times (1 - outside% / 100)."""
     p = 1.0
     for name, coef in PENALTIES.items():
         n = counts.get(name, 0)
         if isinstance(n, (int, float)) and n > 0:
-            p *= coef ** n
+            p *= coef**n
     return p * max(0.0, 1.0 - float(outside_percentage) / 100.0)
 
 
@@ -212,12 +231,21 @@ def aggregate(routes: list[dict]) -> dict:
 def format_table(rows: list[tuple[str, dict]]) -> str:
     """Plain-text table of (name, aggregate or route result) rows: DS, RC, IP and the infraction counts
     ('n/a' where the world cannot produce the event, e.g. stop lines without a lane graph)."""
-    cols = (("DS", "driving_score", "{:.1f}"), ("RC", "route_completion", "{:.1f}"),
-            ("IP", "infraction_penalty", "{:.3f}"), ("ped", "collision_pedestrian", "{}"),
-            ("veh", "collision_vehicle", "{}"), ("static", "collision_static", "{}"),
-            ("outside%", "outside_route_lanes", "{:.1f}"), ("lane.x", "lane_divider_crossing", "{}"),
-            ("stop", "stop_sign", "{}"), ("red", "red_light", "{}"), ("timeout", "route_timeout", "{}"),
-            ("blocked", "agent_blocked", "{}"), ("dev", "route_deviation", "{}"))
+    cols = (
+        ("DS", "driving_score", "{:.1f}"),
+        ("RC", "route_completion", "{:.1f}"),
+        ("IP", "infraction_penalty", "{:.3f}"),
+        ("ped", "collision_pedestrian", "{}"),
+        ("veh", "collision_vehicle", "{}"),
+        ("static", "collision_static", "{}"),
+        ("outside%", "outside_route_lanes", "{:.1f}"),
+        ("lane.x", "lane_divider_crossing", "{}"),
+        ("stop", "stop_sign", "{}"),
+        ("red", "red_light", "{}"),
+        ("timeout", "route_timeout", "{}"),
+        ("blocked", "agent_blocked", "{}"),
+        ("dev", "route_deviation", "{}"),
+    )
     width = max([len(name) for name, _ in rows] + [5])
     lines = [f"{'':<{width}}" + "".join(f"{c:>10}" for c, _, _ in cols)]
     for name, r in rows:

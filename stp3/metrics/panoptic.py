@@ -56,16 +56,19 @@ class PanopticQuality(CounterMetric):
         """pred_instance, gt_instance: (B, S, X, Y) int64 ids (0 = background); ids consistent over S within a
         sample. The temporal rule runs over the S frames of each sample, in order."""
         if pred_instance.shape != gt_instance.shape or pred_instance.dim() != 4:
-            raise UserError(f"PQ: prediction {tuple(pred_instance.shape)} and target {tuple(gt_instance.shape)} "
-                            "must both be (B, S, X, Y)")
+            raise UserError(
+                f"PQ: prediction {tuple(pred_instance.shape)} and target {tuple(gt_instance.shape)} "
+                "must both be (B, S, X, Y)"
+            )
         tp = fp = fn = 0
         iou_sum = 0.0
         B, S = gt_instance.shape[:2]
         for b in range(B):
             last_match: Dict[int, int] = {}  # gt id -> predicted id it was last matched to
             for s in range(S):
-                g, p, ious, g_all, p_all = match_instances(pred_instance[b, s], gt_instance[b, s],
-                                                           self.iou_threshold)
+                g, p, ious, g_all, p_all = match_instances(
+                    pred_instance[b, s], gt_instance[b, s], self.iou_threshold
+                )
                 for gid, pid, v in zip(g.tolist(), p.tolist(), ious.tolist()):
                     if self.temporally_consistent and gid in last_match and last_match[gid] != pid:
                         fp += 1  # id switch: neither a true positive nor silently forgiven
@@ -84,8 +87,11 @@ class PanopticQuality(CounterMetric):
     def compute(self) -> Dict[str, float]:
         tp, fp, fn, iou = (self.counter(k) for k in ("tp", "fp", "fn", "iou"))
         den = tp + fp / 2 + fn / 2
-        return {"pq": float(safe_ratio(iou, den, 100.0)), "sq": float(safe_ratio(iou, tp, 100.0)),
-                "rq": float(safe_ratio(tp, den, 100.0))}
+        return {
+            "pq": float(safe_ratio(iou, den, 100.0)),
+            "sq": float(safe_ratio(iou, tp, 100.0)),
+            "rq": float(safe_ratio(tp, den, 100.0)),
+        }
 
 
 class PredictionMetrics(CounterMetric):
@@ -97,9 +103,15 @@ class PredictionMetrics(CounterMetric):
     instances copied into every evaluated frame.
     """
 
-    def __init__(self, n_future: int, output_present: int, target_present: Optional[int] = None,
-                 include_present: bool = True, postprocess: Optional[dict] = None,
-                 use_pedestrian: bool = False) -> None:
+    def __init__(
+        self,
+        n_future: int,
+        output_present: int,
+        target_present: Optional[int] = None,
+        include_present: bool = True,
+        postprocess: Optional[dict] = None,
+        use_pedestrian: bool = False,
+    ) -> None:
         super().__init__()
         self.n_future = n_future
         self.output_present = output_present
@@ -115,27 +127,42 @@ class PredictionMetrics(CounterMetric):
         self.add_child("static_pq", PanopticQuality())
 
     @classmethod
-    def from_config(cls, cfg, output_present: Optional[int] = None, target_present: Optional[int] = None,
-                    include_present: bool = True):
+    def from_config(
+        cls,
+        cfg,
+        output_present: Optional[int] = None,
+        target_present: Optional[int] = None,
+        include_present: bool = True,
+    ):
         r = cfg.time.receptive_field - 1
-        return cls(cfg.time.n_future, r if output_present is None else output_present,
-                   r if target_present is None else target_present, include_present,
-                   use_pedestrian=cfg.semantic.use_pedestrian)
+        return cls(
+            cfg.time.n_future,
+            r if output_present is None else output_present,
+            r if target_present is None else target_present,
+            include_present,
+            use_pedestrian=cfg.semantic.use_pedestrian,
+        )
 
-    def update(self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor],
-               pred_instance: Optional[torch.Tensor] = None) -> None:
+    def update(
+        self,
+        outputs: Dict[str, torch.Tensor],
+        batch: Dict[str, torch.Tensor],
+        pred_instance: Optional[torch.Tensor] = None,
+    ) -> None:
         """outputs: 'segmentation' (B, S', 2, X, Y), 'instance_center' (B, S', 1, X, Y), 'instance_offset',
         'instance_flow' (B, S', 2, X, Y); batch: 'segmentation', 'instance' (B, S, X, Y).
         pred_instance: optional precomputed (B, 1 + n_future, X, Y) consistent ids from the present on."""
         ro, rt, n = self.output_present, self.target_present, self.n_future
         if outputs["segmentation"].shape[1] < ro + 1 + n or batch["segmentation"].shape[1] < rt + 1 + n:
-            raise UserError(f"prediction metrics need {n} future frames after the present: outputs have "
-                            f"{outputs['segmentation'].shape[1]} frames (present {ro}), batch has "
-                            f"{batch['segmentation'].shape[1]} (present {rt})")
+            raise UserError(
+                f"prediction metrics need {n} future frames after the present: outputs have "
+                f"{outputs['segmentation'].shape[1]} frames (present {ro}), batch has "
+                f"{batch['segmentation'].shape[1]} (present {rt})"
+            )
         first = 0 if self.include_present else 1
-        seg_pred = logits_to_mask(outputs["segmentation"][:, ro:ro + 1 + n], dim=2)  # (B, 1+n, X, Y)
-        seg_gt = batch["segmentation"][:, rt:rt + 1 + n].bool()
-        gt_inst = batch["instance"][:, rt:rt + 1 + n].long()
+        seg_pred = logits_to_mask(outputs["segmentation"][:, ro : ro + 1 + n], dim=2)  # (B, 1+n, X, Y)
+        seg_gt = batch["segmentation"][:, rt : rt + 1 + n].bool()
+        gt_inst = batch["instance"][:, rt : rt + 1 + n].long()
         # a model without instance heads (e.g. the released ST-P3 planning checkpoint) is scored on IoU only:
         # its PQ/SQ/RQ stay undefined (null in metrics.json)
         self.has_instances = pred_instance is not None or "instance_center" in outputs
@@ -145,8 +172,10 @@ class PredictionMetrics(CounterMetric):
 
         self.child("iou").update(seg_pred[:, first:], seg_gt[:, first:])
         if self.use_pedestrian:
-            ped_pred = logits_to_mask(outputs["pedestrian"][:, ro + first:ro + 1 + n], dim=2)
-            self.child("pedestrian_iou").update(ped_pred, batch["pedestrian"][:, rt + first:rt + 1 + n].bool())
+            ped_pred = logits_to_mask(outputs["pedestrian"][:, ro + first : ro + 1 + n], dim=2)
+            self.child("pedestrian_iou").update(
+                ped_pred, batch["pedestrian"][:, rt + first : rt + 1 + n].bool()
+            )
         self.child("static_iou").update(static_seg[:, first:], seg_gt[:, first:])
         # ids were linked from the present on; the scored frames are [first:]
         if self.has_instances:
@@ -155,8 +184,11 @@ class PredictionMetrics(CounterMetric):
             self.child("static_pq").update(static_inst[:, first:], gt_inst[:, first:])
 
     def compute(self) -> Dict[str, float]:
-        res = {"iou": self.child("iou").iou(), **self.child("pq").compute(),
-               "static_iou": self.child("static_iou").iou()}
+        res = {
+            "iou": self.child("iou").iou(),
+            **self.child("pq").compute(),
+            "static_iou": self.child("static_iou").iou(),
+        }
         res.update({f"static_{k}": v for k, v in self.child("static_pq").compute().items()})
         if self.use_pedestrian:
             res["pedestrian_iou"] = self.child("pedestrian_iou").iou()
@@ -165,9 +197,12 @@ class PredictionMetrics(CounterMetric):
     def undefined_reasons(self) -> Dict[str, str]:
         out = {}
         for pre in ("", "static_"):
-            out[f"{pre}iou"] = "no vehicle cell in the labels or the predictions of the scored frames: IoU = 0 / 0"
-            out[f"{pre}pq"] = out[f"{pre}rq"] = ("no instance in the labels or the predictions of the scored frames "
-                                                 "(TP + FP/2 + FN/2 = 0)")
+            out[f"{pre}iou"] = (
+                "no vehicle cell in the labels or the predictions of the scored frames: IoU = 0 / 0"
+            )
+            out[f"{pre}pq"] = out[f"{pre}rq"] = (
+                "no instance in the labels or the predictions of the scored frames (TP + FP/2 + FN/2 = 0)"
+            )
             out[f"{pre}sq"] = "no matched instance in the scored frames (TP = 0)"
             if not getattr(self, "has_instances", True):
                 out[f"{pre}pq"] = out[f"{pre}sq"] = out[f"{pre}rq"] = "the model has no instance heads"

@@ -59,7 +59,9 @@ class PlanningProtocol:
     classes: tuple  # occupancy: ("vehicle", "pedestrian") or ("vehicle",)
     exclude_gt_collisions: bool = True  # both reference codes do
     seconds: tuple = (1.0, 2.0, 3.0)
-    orientation: str = "stp3"  # BEV layout the point / box formulas run in: "stp3" (columns = +y) | "uniad" (-y)
+    orientation: str = (
+        "stp3"  # BEV layout the point / box formulas run in: "stp3" (columns = +y) | "uniad" (-y)
+    )
 
 
 PROTOCOLS: Dict[str, PlanningProtocol] = {
@@ -79,6 +81,7 @@ def get_protocol(name: str) -> PlanningProtocol:
 
 # ---------------------------------------------------------------------------------------------- per-step quantities
 
+
 def l2_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """pred, gt: (B, T, >=2) (x, y[, yaw]) -> (B, T) Euclidean distance of (x, y) in metres."""
     return torch.linalg.norm(pred[..., :2].double() - gt[..., :2].double(), dim=-1)
@@ -89,8 +92,9 @@ def _half_cell_origin(grid: BEVGrid) -> torch.Tensor:
     return torch.as_tensor(grid.lower[:2] + grid.resolution[:2] / 2, dtype=torch.float64)
 
 
-def reference_footprint_cells(grid: BEVGrid, length: float, width: float,
-                              forward: float = REFERENCE_FOOTPRINT_FORWARD) -> torch.Tensor:
+def reference_footprint_cells(
+    grid: BEVGrid, length: float, width: float, forward: float = REFERENCE_FOOTPRINT_FORWARD
+) -> torch.Tensor:
     """Cells of the reference's axis-aligned footprint at the origin: (K, 2) int64 (i, j), cells whose centres lie
     inside [-length/2 + forward, length/2 + forward] x [-width/2, width/2] (boundary included)."""
     bx = _half_cell_origin(grid)
@@ -109,13 +113,16 @@ def _gather(occupancy: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.
     return torch.gather(flat, 2, (i * Y + j).reshape(B, T, -1))
 
 
-def box_collision_reference(traj: torch.Tensor, occupancy: torch.Tensor, cells: torch.Tensor,
-                            grid: BEVGrid) -> torch.Tensor:
+def box_collision_reference(
+    traj: torch.Tensor, occupancy: torch.Tensor, cells: torch.Tensor, grid: BEVGrid
+) -> torch.Tensor:
     """The reference box collision. traj: (B, T, >=2) (x, y); occupancy: (B, T, X, Y); cells: (K, 2) from
     :func:`reference_footprint_cells`. Returns (B, T) bool."""
     X, Y = grid.size
     res = torch.as_tensor(grid.resolution[:2], dtype=torch.float64)
-    shift = traj[..., :2].double().to(occupancy.device) / res.to(occupancy.device)  # (B, T, 2) cells, fractional
+    shift = traj[..., :2].double().to(occupancy.device) / res.to(
+        occupancy.device
+    )  # (B, T, 2) cells, fractional
     pos = torch.floor(cells.to(occupancy.device).double()[None, None] + shift[:, :, None])  # (B, T, K, 2)
     i = pos[..., 0].clamp(0, X - 1).long()  # the reference clips off-grid cells onto the border
     j = pos[..., 1].clamp(0, Y - 1).long()
@@ -150,8 +157,9 @@ def to_uniad_layout(traj: torch.Tensor, occupancy: torch.Tensor) -> tuple[torch.
     return traj * flip, occupancy.flip(-1)
 
 
-def footprint_cells(traj: torch.Tensor, grid: BEVGrid, length: float, width: float,
-                    rear_to_center: float) -> tuple[torch.Tensor, torch.Tensor]:
+def footprint_cells(
+    traj: torch.Tensor, grid: BEVGrid, length: float, width: float, rear_to_center: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Cells of the heading-aware footprint of each pose.
 
     traj: (..., 3) rear-axle (x, y, yaw). Returns cells (..., K, 2) int64 candidate (i, j) and inside (..., K) bool:
@@ -170,7 +178,9 @@ def footprint_cells(traj: torch.Tensor, grid: BEVGrid, length: float, width: flo
     d = torch.stack(torch.meshgrid(di, dj, indexing="ij"), -1).reshape(-1, 2)  # (K, 2)
     base = torch.floor((centre - lower) / res).long()  # (..., 2)
     cells = base[..., None, :] + d  # (..., K, 2)
-    rel = lower + (cells.double() + 0.5) * res - centre[..., None, :]  # cell centre relative to the box centre
+    rel = (
+        lower + (cells.double() + 0.5) * res - centre[..., None, :]
+    )  # cell centre relative to the box centre
     along = rel[..., 0] * c[..., None] + rel[..., 1] * s[..., None]
     across = -rel[..., 0] * s[..., None] + rel[..., 1] * c[..., None]
     eps = 1e-9  # a centre exactly on an edge counts as inside, whatever the rounding of cos / sin
@@ -179,8 +189,14 @@ def footprint_cells(traj: torch.Tensor, grid: BEVGrid, length: float, width: flo
     return cells, inside
 
 
-def footprint_collision(traj: torch.Tensor, occupancy: torch.Tensor, grid: BEVGrid, length: float, width: float,
-                        rear_to_center: float) -> torch.Tensor:
+def footprint_collision(
+    traj: torch.Tensor,
+    occupancy: torch.Tensor,
+    grid: BEVGrid,
+    length: float,
+    width: float,
+    rear_to_center: float,
+) -> torch.Tensor:
     """Our heading-aware collision. traj: (B, T, 3); occupancy: (B, T, X, Y) -> (B, T) bool."""
     X, Y = grid.size
     cells, inside = footprint_cells(traj.to(occupancy.device), grid, length, width, rear_to_center)
@@ -200,16 +216,26 @@ class PlanningMetrics(CounterMetric):
     Counters, each (T,) per future step: count (valid GT steps), l2 (sum), point, box, footprint (collisions after
     the GT exclusion), gt_box, gt_footprint (steps where the GT itself collides: the excluded ones)."""
 
-    def __init__(self, grid: BEVGrid, horizon: int, dt: float, protocol: str | PlanningProtocol = "stp3",
-                 ego_length: float = 4.084, ego_width: float = 1.85, rear_axle_to_center: float = 1.44) -> None:
+    def __init__(
+        self,
+        grid: BEVGrid,
+        horizon: int,
+        dt: float,
+        protocol: str | PlanningProtocol = "stp3",
+        ego_length: float = 4.084,
+        ego_width: float = 1.85,
+        rear_axle_to_center: float = 1.44,
+    ) -> None:
         super().__init__()
         self.grid = grid
         self.horizon = horizon
         self.dt = dt
         self.protocol = get_protocol(protocol) if isinstance(protocol, str) else protocol
         if self.protocol.orientation not in ORIENTATIONS:
-            raise UserError(f"planning protocol '{self.protocol.name}': orientation must be one of "
-                            f"{', '.join(ORIENTATIONS)}, got '{self.protocol.orientation}'")
+            raise UserError(
+                f"planning protocol '{self.protocol.name}': orientation must be one of "
+                f"{', '.join(ORIENTATIONS)}, got '{self.protocol.orientation}'"
+            )
         self.ego = (ego_length, ego_width, rear_axle_to_center)
         # the grid the reference formulas run on (UniAD's layout: mirrored lateral bounds)
         self.ref_grid = mirrored_grid(grid) if self.protocol.orientation == "uniad" else grid
@@ -219,8 +245,15 @@ class PlanningMetrics(CounterMetric):
 
     @classmethod
     def from_config(cls, cfg, protocol: str = "stp3") -> "PlanningMetrics":
-        return cls(BEVGrid.from_config(cfg.bev), cfg.planning.horizon, cfg.time.dt, protocol,
-                   cfg.ego.length, cfg.ego.width, cfg.ego.rear_axle_to_center)
+        return cls(
+            BEVGrid.from_config(cfg.bev),
+            cfg.planning.horizon,
+            cfg.time.dt,
+            protocol,
+            cfg.ego.length,
+            cfg.ego.width,
+            cfg.ego.rear_axle_to_center,
+        )
 
     def occupancy(self, vehicles: torch.Tensor, pedestrians: Optional[torch.Tensor]) -> torch.Tensor:
         """The protocol's occupancy from (B, T, X, Y) masks -> (B, T, X, Y) bool."""
@@ -231,21 +264,35 @@ class PlanningMetrics(CounterMetric):
             occ = occ | pedestrians.bool()
         return occ
 
-    def update(self, pred: torch.Tensor, gt: torch.Tensor, gt_mask: Optional[torch.Tensor],
-               vehicles: torch.Tensor, pedestrians: Optional[torch.Tensor] = None) -> None:
+    def update(
+        self,
+        pred: torch.Tensor,
+        gt: torch.Tensor,
+        gt_mask: Optional[torch.Tensor],
+        vehicles: torch.Tensor,
+        pedestrians: Optional[torch.Tensor] = None,
+    ) -> None:
         """pred, gt: (B, T, 3) rear-axle (x, y, yaw), present ego frame; gt_mask: (B, T) bool valid GT steps (None =
         all); vehicles, pedestrians: (B, T, X, Y) ground-truth occupancy of future steps 1..T, present ego frame."""
         T = self.horizon
         if pred.shape[1:] != (T, 3) or gt.shape != pred.shape:
-            raise UserError(f"planning metrics: trajectories must be (B, {T}, 3), got planned {tuple(pred.shape)} "
-                            f"and ground truth {tuple(gt.shape)}")
+            raise UserError(
+                f"planning metrics: trajectories must be (B, {T}, 3), got planned {tuple(pred.shape)} "
+                f"and ground truth {tuple(gt.shape)}"
+            )
         if vehicles.shape[:2] != pred.shape[:2] or tuple(vehicles.shape[2:]) != tuple(self.grid.size):
-            raise UserError(f"planning metrics: occupancy must be (B, {T}, {self.grid.size[0]}, "
-                            f"{self.grid.size[1]}), got {tuple(vehicles.shape)}")
+            raise UserError(
+                f"planning metrics: occupancy must be (B, {T}, {self.grid.size[0]}, "
+                f"{self.grid.size[1]}), got {tuple(vehicles.shape)}"
+            )
         occ = self.occupancy(vehicles, pedestrians)
         dev = occ.device
         pred, gt = pred.to(dev), gt.to(dev)
-        valid = torch.ones(pred.shape[:2], dtype=torch.bool, device=dev) if gt_mask is None else gt_mask.to(dev).bool()
+        valid = (
+            torch.ones(pred.shape[:2], dtype=torch.bool, device=dev)
+            if gt_mask is None
+            else gt_mask.to(dev).bool()
+        )
         length, width, r2c = self.ego
         if self.protocol.orientation == "uniad":
             pred_ref, occ_ref = to_uniad_layout(pred, occ)
@@ -268,17 +315,26 @@ class PlanningMetrics(CounterMetric):
         for name, v in per_step.items():
             self.counter(name).add_(v.double().sum(0).cpu())
 
-    def update_from_batch(self, pred: torch.Tensor, batch: Dict[str, torch.Tensor], target_present: int) -> None:
+    def update_from_batch(
+        self, pred: torch.Tensor, batch: Dict[str, torch.Tensor], target_present: int
+    ) -> None:
         """pred: (B, T, 3), e.g. outputs['refined_trajectory']; batch: the dataset's batch (gt_trajectory (B, T, 3),
         gt_trajectory_mask (B, T), segmentation and pedestrian (B, S, X, Y) with S >= target_present + 1 + T);
         target_present: the present's index in the batch, R - 1 (cfg.time.receptive_field - 1)."""
         T = self.horizon
         sl = slice(target_present + 1, target_present + 1 + T)
         if batch["segmentation"].shape[1] < target_present + 1 + T:
-            raise UserError(f"planning metrics need {T} future frames of labels after the present "
-                            f"(index {target_present}); the batch has {batch['segmentation'].shape[1]} frames")
-        self.update(pred, batch["gt_trajectory"], batch.get("gt_trajectory_mask"), batch["segmentation"][:, sl],
-                    batch.get("pedestrian")[:, sl] if batch.get("pedestrian") is not None else None)
+            raise UserError(
+                f"planning metrics need {T} future frames of labels after the present "
+                f"(index {target_present}); the batch has {batch['segmentation'].shape[1]} frames"
+            )
+        self.update(
+            pred,
+            batch["gt_trajectory"],
+            batch.get("gt_trajectory_mask"),
+            batch["segmentation"][:, sl],
+            batch.get("pedestrian")[:, sl] if batch.get("pedestrian") is not None else None,
+        )
 
     def per_step(self) -> Dict[str, list]:
         """Per-step values over samples: l2 (m) and collision rates (%), lists of T floats (NaN without data)."""
@@ -292,7 +348,12 @@ class PlanningMetrics(CounterMetric):
         """Keys ``l2_{s}s``, ``collision_point_{s}s``, ``collision_box_{s}s``, ``collision_footprint_{s}s`` for each
         protocol second s within the horizon, and ``samples`` (valid first steps) and ``gt_collision_box_steps``."""
         steps = self.per_step()
-        names = {"l2": "l2", "point": "collision_point", "box": "collision_box", "footprint": "collision_footprint"}
+        names = {
+            "l2": "l2",
+            "point": "collision_point",
+            "box": "collision_box",
+            "footprint": "collision_footprint",
+        }
         res: Dict[str, float] = {}
         for s in self.protocol.seconds:
             k = int(round(s / self.dt))
@@ -310,12 +371,14 @@ class PlanningMetrics(CounterMetric):
         res["gt_collision_footprint_steps"] = float(self.counter("gt_footprint").sum())
         return res
 
-
     def undefined_reasons(self) -> Dict[str, str]:
         out = {}
         for s in self.protocol.seconds:
-            why = (f"a step up to {s:g} s has no valid ground-truth step in any sample" if self.protocol.cumulative
-                   else f"no sample has a valid ground-truth step at {s:g} s")
+            why = (
+                f"a step up to {s:g} s has no valid ground-truth step in any sample"
+                if self.protocol.cumulative
+                else f"no sample has a valid ground-truth step at {s:g} s"
+            )
             for name in ("l2", "collision_point", "collision_box", "collision_footprint"):
                 out[f"{name}_{s:g}s"] = why
         out["per_step"] = "null entries: steps without any valid ground-truth step"
@@ -323,6 +386,7 @@ class PlanningMetrics(CounterMetric):
 
 
 # ---------------------------------------------------------------------------------------------- baselines
+
 
 def _inverse_flat(E: torch.Tensor) -> torch.Tensor:
     """Rigid transforms E (..., 4, 4) -> their inverses (..., 4, 4) float64."""
@@ -355,23 +419,38 @@ def constant_motion_trajectory(egomotion: torch.Tensor, horizon: int) -> torch.T
     return torch.stack(out, 1).float()
 
 
-def baseline_trajectories(batch: Dict[str, torch.Tensor], receptive_field: int, horizon: int,
-                          dt: float) -> Dict[str, torch.Tensor]:
+def baseline_trajectories(
+    batch: Dict[str, torch.Tensor], receptive_field: int, horizon: int, dt: float
+) -> Dict[str, torch.Tensor]:
     """Baselines scored on the same samples as the model: 'constant_velocity' (straight at the speed of the last
     past step, from future_egomotion[R-2]; falls back to batch['speed'] when R == 1) and 'constant_motion' (the last
     past step's motion, with its yaw rate, repeated). Each (B, T, 3). Uses no future information."""
     if receptive_field >= 2:
         E = batch["future_egomotion"][:, receptive_field - 2]
         speed = speed_from_egomotion(E, dt)
-        return {"constant_velocity": constant_velocity_trajectory(speed, horizon, dt),
-                "constant_motion": constant_motion_trajectory(E, horizon)}
+        return {
+            "constant_velocity": constant_velocity_trajectory(speed, horizon, dt),
+            "constant_motion": constant_motion_trajectory(E, horizon),
+        }
     return {"constant_velocity": constant_velocity_trajectory(batch["speed"], horizon, dt)}
 
 
 __all__: Sequence[str] = [
-    "REFERENCE_FOOTPRINT_FORWARD", "PlanningProtocol", "PROTOCOLS", "get_protocol", "l2_error",
-    "reference_footprint_cells", "box_collision_reference", "point_collision_reference", "mirrored_grid",
-    "to_uniad_layout", "footprint_cells",
-    "footprint_collision", "PlanningMetrics", "speed_from_egomotion", "constant_velocity_trajectory",
-    "constant_motion_trajectory", "baseline_trajectories",
+    "REFERENCE_FOOTPRINT_FORWARD",
+    "PlanningProtocol",
+    "PROTOCOLS",
+    "get_protocol",
+    "l2_error",
+    "reference_footprint_cells",
+    "box_collision_reference",
+    "point_collision_reference",
+    "mirrored_grid",
+    "to_uniad_layout",
+    "footprint_cells",
+    "footprint_collision",
+    "PlanningMetrics",
+    "speed_from_egomotion",
+    "constant_velocity_trajectory",
+    "constant_motion_trajectory",
+    "baseline_trajectories",
 ]

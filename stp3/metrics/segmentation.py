@@ -34,7 +34,9 @@ class BinaryIoU(CounterMetric):
     def update(self, pred: torch.Tensor, target: torch.Tensor, valid: Optional[torch.Tensor] = None) -> None:
         """pred, target: (...) any shape, bool or {0, 1}; valid: same shape, bool, pixels to count (default all)."""
         if pred.shape != target.shape:
-            raise UserError(f"IoU: prediction shape {tuple(pred.shape)} != target shape {tuple(target.shape)}")
+            raise UserError(
+                f"IoU: prediction shape {tuple(pred.shape)} != target shape {tuple(target.shape)}"
+            )
         p = pred.bool()
         t = target.bool()
         if valid is not None:
@@ -64,8 +66,13 @@ class PerceptionMetrics(CounterMetric):
     layer is not configured is left out of the result and of the mean.
     """
 
-    def __init__(self, hdmap_layers: Sequence[str], output_present: int, target_present: Optional[int] = None,
-                 use_pedestrian: bool = True) -> None:
+    def __init__(
+        self,
+        hdmap_layers: Sequence[str],
+        output_present: int,
+        target_present: Optional[int] = None,
+        use_pedestrian: bool = True,
+    ) -> None:
         super().__init__()
         self.hdmap_layers = list(hdmap_layers)
         self.output_present = output_present
@@ -77,8 +84,12 @@ class PerceptionMetrics(CounterMetric):
     @classmethod
     def from_config(cls, cfg, output_present: Optional[int] = None, target_present: Optional[int] = None):
         r = cfg.time.receptive_field - 1
-        return cls(cfg.data.hdmap_layers, r if output_present is None else output_present,
-                   r if target_present is None else target_present, cfg.semantic.use_pedestrian)
+        return cls(
+            cfg.data.hdmap_layers,
+            r if output_present is None else output_present,
+            r if target_present is None else target_present,
+            cfg.semantic.use_pedestrian,
+        )
 
     @property
     def classes(self) -> list:
@@ -102,7 +113,7 @@ class PerceptionMetrics(CounterMetric):
                 target = batch[key][:, rt]
             else:
                 layer = self.hdmap_layers.index(name)
-                pred = logits_to_mask(outputs["hdmap"][:, 2 * layer:2 * layer + 2], dim=1)
+                pred = logits_to_mask(outputs["hdmap"][:, 2 * layer : 2 * layer + 2], dim=1)
                 target = batch["hdmap"][:, layer]
             self.child(name).update(pred, target)
 
@@ -114,9 +125,11 @@ class PerceptionMetrics(CounterMetric):
         return res
 
     def undefined_reasons(self) -> Dict[str, str]:
-        out = {name: f"no {name} cell in the labels or the predictions of the present frames: IoU = 0 / 0 (ST-P3 "
-                     f"reports {'1' if name in ('drivable_area', 'lane_divider') else '0'} there)"
-               for name in self.classes}
+        out = {
+            name: f"no {name} cell in the labels or the predictions of the present frames: IoU = 0 / 0 (ST-P3 "
+            f"reports {'1' if name in ('drivable_area', 'lane_divider') else '0'} there)"
+            for name in self.classes
+        }
         out["mean"] = "no class IoU is defined"
         return out
 
@@ -128,7 +141,9 @@ class SequenceIoU(CounterMetric):
     perception checkpoint, present + ``time.n_future`` for prediction, present + max(F, horizon) for planning, as
     evaluate.py with each released config (N_FUTURE_FRAMES 0 / 4 / 6). Argmax masks, no threshold."""
 
-    def __init__(self, output_present: int, target_present: Optional[int] = None, use_pedestrian: bool = True):
+    def __init__(
+        self, output_present: int, target_present: Optional[int] = None, use_pedestrian: bool = True
+    ):
         super().__init__()
         self.output_present = output_present
         self.target_present = output_present if target_present is None else target_present
@@ -140,8 +155,11 @@ class SequenceIoU(CounterMetric):
     @classmethod
     def from_config(cls, cfg, output_present: Optional[int] = None, target_present: Optional[int] = None):
         r = cfg.time.receptive_field - 1
-        return cls(r if output_present is None else output_present, r if target_present is None else target_present,
-                   cfg.semantic.use_pedestrian)
+        return cls(
+            r if output_present is None else output_present,
+            r if target_present is None else target_present,
+            cfg.semantic.use_pedestrian,
+        )
 
     @property
     def classes(self) -> list:
@@ -153,12 +171,14 @@ class SequenceIoU(CounterMetric):
         ro, rt = self.output_present, self.target_present
         n = outputs["segmentation"].shape[1] - ro
         if batch["segmentation"].shape[1] - rt < n:
-            raise UserError(f"evaluate.py IoU: outputs have {n} frames from the present, the batch has "
-                            f"{batch['segmentation'].shape[1] - rt}")
+            raise UserError(
+                f"evaluate.py IoU: outputs have {n} frames from the present, the batch has "
+                f"{batch['segmentation'].shape[1] - rt}"
+            )
         self.counter("frames").fill_(n)
         for name in self.classes:
             key = "segmentation" if name == "vehicle" else "pedestrian"
-            self.child(name).update(logits_to_mask(outputs[key][:, ro:], dim=2), batch[key][:, rt:rt + n])
+            self.child(name).update(logits_to_mask(outputs[key][:, ro:], dim=2), batch[key][:, rt : rt + n])
 
     def compute(self) -> Dict[str, float]:
         res = {f"{name}_iou": self.child(name).iou() for name in self.classes}
@@ -166,5 +186,8 @@ class SequenceIoU(CounterMetric):
         return res
 
     def undefined_reasons(self) -> Dict[str, str]:
-        return {f"{name}_iou": f"no {name} cell in the labels or the predictions of the scored frames: IoU = 0 / 0 "
-                               "(ST-P3 reports 0 there)" for name in self.classes}
+        return {
+            f"{name}_iou": f"no {name} cell in the labels or the predictions of the scored frames: IoU = 0 / 0 "
+            "(ST-P3 reports 0 there)"
+            for name in self.classes
+        }

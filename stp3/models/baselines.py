@@ -25,8 +25,10 @@ def ego_features(speed: torch.Tensor, curvature: torch.Tensor, command: torch.Te
     [speed / 10, curvature * 10, one-hot(command)].
     """
     one_hot = torch.nn.functional.one_hot(command.long().clamp(0, 2), 3).to(torch.float32)
-    return torch.cat([(speed.float() / SPEED_SCALE)[:, None], (curvature.float() * CURVATURE_SCALE)[:, None],
-                      one_hot], dim=1)
+    return torch.cat(
+        [(speed.float() / SPEED_SCALE)[:, None], (curvature.float() * CURVATURE_SCALE)[:, None], one_hot],
+        dim=1,
+    )
 
 
 class EgoMLP(nn.Module):
@@ -41,8 +43,10 @@ class EgoMLP(nn.Module):
         super().__init__()
         self.horizon = cfg.planning.horizon
         self.net = nn.Sequential(
-            nn.Linear(5, hidden), nn.ReLU(inplace=True),
-            nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+            nn.Linear(5, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, self.horizon * 3),
         )
 

@@ -34,8 +34,12 @@ class _UpAdd(nn.Module):
 
 
 def _head(c: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
-                         nn.Conv2d(c, cout, 1))
+    return nn.Sequential(
+        nn.Conv2d(c, c, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c, cout, 1),
+    )
 
 
 class Decoder(nn.Module):
@@ -59,8 +63,15 @@ class Decoder(nn.Module):
         self.up2 = _UpAdd(128, 64, k)
         self.up1 = _UpAdd(64, c, k)
         self.skip0 = nn.Conv2d(cin, c, 1) if dcfg.input_skip == "conv" else nn.Identity()
-        n_out = {"segmentation": 2, "pedestrian": 2, "hdmap": 2 * len(cfg.data.hdmap_layers), "instance_center": 1,
-                 "instance_offset": 2, "instance_flow": 2, "costvolume": 1}
+        n_out = {
+            "segmentation": 2,
+            "pedestrian": 2,
+            "hdmap": 2 * len(cfg.data.hdmap_layers),
+            "instance_center": 1,
+            "instance_offset": 2,
+            "instance_flow": 2,
+            "costvolume": 1,
+        }
         self.heads = nn.ModuleDict({name: _head(c, n_out[name]) for name in dcfg.heads})
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:

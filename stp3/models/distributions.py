@@ -32,10 +32,17 @@ class ResBlock(nn.Module):
     def __init__(self, cin: int, cout: int, stride: int = 1):
         super().__init__()
         self.body = nn.Sequential(
-            nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
-            nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout))
-        self.skip = (nn.Identity() if cin == cout and stride == 1 else
-                     nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)))
+            nn.Conv2d(cin, cout, 3, stride, 1, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(cout, cout, 3, 1, 1, bias=False),
+            nn.BatchNorm2d(cout),
+        )
+        self.skip = (
+            nn.Identity()
+            if cin == cout and stride == 1
+            else nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+        )
 
     def forward(self, x):
         return F.relu(self.body(x) + self.skip(x))
@@ -53,8 +60,9 @@ class GaussianDistribution(nn.Module):
         self.min_log_sigma, self.max_log_sigma = dcfg.min_log_sigma, dcfg.max_log_sigma
         if dcfg.encoder == "reference":
             h = c // 2
-            self.encoder = nn.Sequential(Bottleneck(c, h, downsample=True),
-                                         *[Bottleneck(h, h, downsample=True) for _ in range(3)])
+            self.encoder = nn.Sequential(
+                Bottleneck(c, h, downsample=True), *[Bottleneck(h, h, downsample=True) for _ in range(3)]
+            )
         else:
             # strided blocks shrink the grid before the global pooling (cheap at 200x200)
             h = c
@@ -64,7 +72,7 @@ class GaussianDistribution(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """x (B, C, X, Y) present BEV state -> sample (B, L, X, Y), params."""
         h = self.head(F.adaptive_avg_pool2d(self.encoder(x), 1)).flatten(1)  # (B, 2L)
-        mu, log_sigma = h[:, : self.latent_dim], h[:, self.latent_dim:]
+        mu, log_sigma = h[:, : self.latent_dim], h[:, self.latent_dim :]
         log_sigma = torch.clamp(log_sigma, self.min_log_sigma, self.max_log_sigma)
         if self.training:
             z = mu + torch.exp(log_sigma) * torch.randn_like(mu)
@@ -102,4 +110,6 @@ class BernoulliDistribution(nn.Module):
 
 def build_distribution(cfg: Config) -> nn.Module:
     """The configured present distribution (``model.distribution.kind``)."""
-    return GaussianDistribution(cfg) if cfg.model.distribution.kind == "gaussian" else BernoulliDistribution(cfg)
+    return (
+        GaussianDistribution(cfg) if cfg.model.distribution.kind == "gaussian" else BernoulliDistribution(cfg)
+    )

@@ -39,13 +39,22 @@ _STRIDE8_STAGE = 3
 _STRIDE16_STAGE = 5
 # the resolution each EfficientNet was designed for; efficientnet_pytorch computes its static "SAME" padding
 # for it (efficientnet_pytorch/utils.py, efficientnet_params)
-NATIVE_RESOLUTION = {"efficientnet_b0": 224, "efficientnet_b1": 240, "efficientnet_b2": 260, "efficientnet_b3": 300,
-                     "efficientnet_b4": 380, "efficientnet_b5": 456, "efficientnet_b6": 528, "efficientnet_b7": 600}
+NATIVE_RESOLUTION = {
+    "efficientnet_b0": 224,
+    "efficientnet_b1": 240,
+    "efficientnet_b2": 260,
+    "efficientnet_b3": 300,
+    "efficientnet_b4": 380,
+    "efficientnet_b5": 456,
+    "efficientnet_b6": 528,
+    "efficientnet_b7": 600,
+}
 
 
 def _conv_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, k, padding=k // 2, bias=False), nn.BatchNorm2d(cout),
-                         nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, padding=k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+    )
 
 
 def pretrained_weights_path(name: str) -> str:
@@ -68,20 +77,35 @@ def efficientnet_pytorch_to_torchvision(state: dict, net: nn.Module) -> dict:
     """
     blocks = _torchvision_block_names(net)
     head = f"features.{len(net.features) - 1}"
-    fixed = {"_conv_stem": "features.0.0", "_bn0": "features.0.1", "_conv_head": f"{head}.0", "_bn1": f"{head}.1",
-             "_fc": "classifier.1"}
+    fixed = {
+        "_conv_stem": "features.0.0",
+        "_bn0": "features.0.1",
+        "_conv_head": f"{head}.0",
+        "_bn1": f"{head}.1",
+        "_fc": "classifier.1",
+    }
     out = {}
     for name, value in state.items():
         m = re.fullmatch(r"_blocks\.(\d+)\.(\w+)\.(\w+)", name)
         if m:
             i, part, tensor = int(m.group(1)), m.group(2), m.group(3)
             if i >= len(blocks):
-                raise UserError(f"efficientnet_pytorch weights: block {i} does not exist in torchvision's "
-                                f"{len(blocks)}-block trunk (another EfficientNet size?)")
+                raise UserError(
+                    f"efficientnet_pytorch weights: block {i} does not exist in torchvision's "
+                    f"{len(blocks)}-block trunk (another EfficientNet size?)"
+                )
             # expansion 1 blocks have no expand conv: torchvision's sequence starts at the depthwise conv
             base = 0 if f"_blocks.{i}._expand_conv.weight" in state else -1
-            parts = {"_expand_conv": (0, 0), "_bn0": (0, 1), "_depthwise_conv": (1, 0), "_bn1": (1, 1),
-                     "_se_reduce": (2, "fc1"), "_se_expand": (2, "fc2"), "_project_conv": (3, 0), "_bn2": (3, 1)}
+            parts = {
+                "_expand_conv": (0, 0),
+                "_bn0": (0, 1),
+                "_depthwise_conv": (1, 0),
+                "_bn1": (1, 1),
+                "_se_reduce": (2, "fc1"),
+                "_se_expand": (2, "fc2"),
+                "_project_conv": (3, 0),
+                "_bn2": (3, 1),
+            }
             if part not in parts:
                 raise UserError(f"efficientnet_pytorch weights: unknown tensor '{name}'")
             k, sub = parts[part]
@@ -101,8 +125,10 @@ def _load_weights_file(path: str, net: nn.Module, name: str) -> None:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a pickle with code, a truncated file, not a torch file at all
-        raise UserError(f"model.encoder.weights: {path} is not a readable state dict ({type(e).__name__}: "
-                        f"{str(e).splitlines()[0] if str(e) else ''})") from None
+        raise UserError(
+            f"model.encoder.weights: {path} is not a readable state dict ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''})"
+        ) from None
     if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
         state = state["state_dict"]
     if not isinstance(state, dict) or not all(torch.is_tensor(v) for v in state.values()):
@@ -116,8 +142,10 @@ def _load_weights_file(path: str, net: nn.Module, name: str) -> None:
     unexpected = [k for k in unexpected if not k.startswith("classifier")]
     if missing or unexpected:
         what = missing[:3] if missing else unexpected[:3]
-        raise UserError(f"model.encoder.weights: {path} does not fit torchvision's {name} "
-                        f"({'missing' if missing else 'unexpected'} tensors, e.g. {what})")
+        raise UserError(
+            f"model.encoder.weights: {path} does not fit torchvision's {name} "
+            f"({'missing' if missing else 'unexpected'} tensors, e.g. {what})"
+        )
 
 
 def build_efficientnet(name: str, pretrained: bool, weights: str = "") -> nn.Module:
@@ -135,9 +163,11 @@ def build_efficientnet(name: str, pretrained: bool, weights: str = "") -> nn.Mod
         state = api.get_state_dict(progress=False, check_hash=True)
     except Exception as e:  # no network, a proxy, a corrupt cache: the user has two ways out
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise UserError(f"ImageNet weights for {name} unavailable ({reason}): let torchvision download {api.url} "
-                        f"to {pretrained_weights_path(name)} (internet, or copy the file there), or set "
-                        f"model.encoder.weights=PATH to a local copy (or model.encoder.pretrained=false)") from None
+        raise UserError(
+            f"ImageNet weights for {name} unavailable ({reason}): let torchvision download {api.url} "
+            f"to {pretrained_weights_path(name)} (internet, or copy the file there), or set "
+            f"model.encoder.weights=PATH to a local copy (or model.encoder.pretrained=false)"
+        ) from None
     net.load_state_dict(state)
     return net
 
@@ -147,8 +177,16 @@ class _StaticPadConv2d(nn.Conv2d):
     (B, Cin, H, W) -> (B, Cout, (H + top + bottom - k) // s + 1, (W + left + right - k) // s + 1) for dilation 1."""
 
     def __init__(self, conv: nn.Conv2d, pad: tuple[int, int, int, int]):
-        super().__init__(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, 0, conv.dilation,
-                         conv.groups, conv.bias is not None)
+        super().__init__(
+            conv.in_channels,
+            conv.out_channels,
+            conv.kernel_size,
+            conv.stride,
+            0,
+            conv.dilation,
+            conv.groups,
+            conv.bias is not None,
+        )
         self.static_pad = pad
         with torch.no_grad():
             self.weight.copy_(conv.weight)
@@ -193,7 +231,9 @@ class Encoder(nn.Module):
         super().__init__()
         ecfg = cfg.model.encoder
         if ecfg.downsample != 8:
-            raise UserError(f"config key 'model.encoder.downsample': only 8 is supported, got {ecfg.downsample}")
+            raise UserError(
+                f"config key 'model.encoder.downsample': only 8 is supported, got {ecfg.downsample}"
+            )
         net = build_efficientnet(ecfg.name, ecfg.pretrained, ecfg.weights)
         if ecfg.padding == "tf_same":
             apply_tf_same_padding(net.features, NATIVE_RESOLUTION[ecfg.name])
@@ -202,7 +242,7 @@ class Encoder(nn.Module):
                 m.eps = ecfg.bn_eps
         # keep the stages up to stride 16; the deeper (stride 32) ones are unused
         self.stem = net.features[: _STRIDE8_STAGE + 1]
-        self.deep = net.features[_STRIDE8_STAGE + 1: _STRIDE16_STAGE + 1]
+        self.deep = net.features[_STRIDE8_STAGE + 1 : _STRIDE16_STAGE + 1]
         c8 = _last_out_channels(self.stem)
         c16 = _last_out_channels(self.deep)
         self.out_channels = ecfg.out_channels
@@ -226,7 +266,7 @@ class Encoder(nn.Module):
             return self.feature_up(self.feature_head(x16), x8), self.depth_up(self.depth_head(x16), x8)
         up = F.interpolate(x16, size=x8.shape[-2:], mode="bilinear", align_corners=False)
         out = self.head(self.fuse(torch.cat([x8, up], 1)))
-        return out[:, : self.out_channels], out[:, self.out_channels:]
+        return out[:, : self.out_channels], out[:, self.out_channels :]
 
 
 def _last_out_channels(seq: nn.Module) -> int:

@@ -24,8 +24,11 @@ from torch import nn
 def conv_bn_relu(cin: int, cout: int, k: int = 1, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     """Conv2d (no bias, 'same' symmetric padding) + BN + ReLU: (B, cin, H, W) -> (B, cout, H/stride, W/stride)."""
     pad = dilation * (k - 1) // 2
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False), nn.BatchNorm2d(cout),
-                         nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
 
 
 class ASPPHead(nn.Module):
@@ -34,8 +37,9 @@ class ASPPHead(nn.Module):
 
     def __init__(self, cin: int, cout: int, hidden: int, rates: tuple[int, ...] = (12, 24, 36)):
         super().__init__()
-        self.branches = nn.ModuleList([conv_bn_relu(cin, hidden)] +
-                                      [conv_bn_relu(cin, hidden, 3, dilation=r) for r in rates])
+        self.branches = nn.ModuleList(
+            [conv_bn_relu(cin, hidden)] + [conv_bn_relu(cin, hidden, 3, dilation=r) for r in rates]
+        )
         self.pool = conv_bn_relu(cin, hidden)  # on the global average
         self.project = conv_bn_relu((len(rates) + 2) * hidden, hidden)
         self.dropout = nn.Dropout(0.5)
@@ -55,9 +59,14 @@ class UpsampleConcat(nn.Module):
 
     def __init__(self, cin: int, cout: int):
         super().__init__()
-        self.conv = nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
-                                  nn.ReLU(inplace=True), nn.Conv2d(cout, cout, 3, padding=1, bias=False),
-                                  nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+        self.conv = nn.Sequential(
+            nn.Conv2d(cin, cout, 3, padding=1, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(cout, cout, 3, padding=1, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.ReLU(inplace=True),
+        )
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
@@ -103,8 +112,9 @@ class LayerNorm2d(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, C, H, W) -> (B, C, H, W)."""
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias,
-                            self.eps).permute(0, 3, 1, 2)
+        return F.layer_norm(
+            x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps
+        ).permute(0, 3, 1, 2)
 
 
 class LNBottleneck(nn.Module):
@@ -115,9 +125,17 @@ class LNBottleneck(nn.Module):
         super().__init__()
         cout = cout or cin
         mid = cin // 2
-        self.body = nn.Sequential(nn.Conv2d(cin, mid, 7, padding=3, bias=False), LayerNorm2d(mid), nn.GELU(),
-                                  nn.Conv2d(mid, mid, 1, bias=False), LayerNorm2d(mid), nn.GELU(),
-                                  nn.Conv2d(mid, cout, 3, padding=1, bias=False), LayerNorm2d(cout), nn.GELU())
+        self.body = nn.Sequential(
+            nn.Conv2d(cin, mid, 7, padding=3, bias=False),
+            LayerNorm2d(mid),
+            nn.GELU(),
+            nn.Conv2d(mid, mid, 1, bias=False),
+            LayerNorm2d(mid),
+            nn.GELU(),
+            nn.Conv2d(mid, cout, 3, padding=1, bias=False),
+            LayerNorm2d(cout),
+            nn.GELU(),
+        )
         self.skip = None if cout == cin else nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.GELU())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -73,8 +73,9 @@ def frames_to_present(future_egomotion: torch.Tensor, receptive_field: int) -> t
     return torch.stack(mats[::-1], 1)
 
 
-def frustum_to_present_ego(frustum: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
-                           future_egomotion: torch.Tensor) -> torch.Tensor:
+def frustum_to_present_ego(
+    frustum: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, future_egomotion: torch.Tensor
+) -> torch.Tensor:
     """Frustum points in the present ego frame.
 
     frustum (H_e, W_e, D, 3) (u, v, d); intrinsics (B, R, N, 3, 3); extrinsics (B, R, N, 4, 4) camera -> frame-t
@@ -110,13 +111,18 @@ def point_cells(points: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.
     ix, iy, iz = (rounding((points[..., a] - lo[a]) / res[a]).to(torch.int32) for a in range(3))
     valid = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (iz >= 0) & (iz < nz)
     del iz
-    frame = (torch.arange(B, device=points.device)[:, None] * R + torch.arange(R, device=points.device)[None])
+    frame = torch.arange(B, device=points.device)[:, None] * R + torch.arange(R, device=points.device)[None]
     cell = ix.add_(frame.view(B, R, 1, 1, 1, 1).to(torch.int32) * X).mul_(Y).add_(iy)
     return cell, valid
 
 
-def ray_cells(frustum: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
-              future_egomotion: torch.Tensor, cfg: Config) -> torch.Tensor:
+def ray_cells(
+    frustum: torch.Tensor,
+    intrinsics: torch.Tensor,
+    extrinsics: torch.Tensor,
+    future_egomotion: torch.Tensor,
+    cfg: Config,
+) -> torch.Tensor:
     """BEV cell key of every frustum point, straight from the rays (never builds the 3-D points).
 
     frustum (H_e, W_e, D, 3) from :func:`make_frustum`; intrinsics (B, R, N, 3, 3); extrinsics (B, R, N, 4, 4);
@@ -146,7 +152,9 @@ def ray_cells(frustum: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch
     valid = None
     truncate = cfg.lift.cell_index == "truncate"
     for a in range(3):  # the three coordinates, one at a time
-        coord = torch.addcmul(origin[:, a:a + 1], depth, rays[:, a:a + 1], out=coord)  # (B R N, D, H_e W_e)
+        coord = torch.addcmul(
+            origin[:, a : a + 1], depth, rays[:, a : a + 1], out=coord
+        )  # (B R N, D, H_e W_e)
         coord.sub_(bounds[a][0]).div_(bounds[a][2])
         # floor((p - min) / res): -1 just below min; the reference's truncation puts (-1, 0) in cell 0
         coord.trunc_() if truncate else coord.floor_()
@@ -201,15 +209,22 @@ class _Splat(torch.autograd.Function):
         idx = key.dtype
         sorted_key, order = torch.sort(key)
         del key
-        n_valid = int(torch.searchsorted(sorted_key, torch.tensor([n_cells], dtype=idx, device=sorted_key.device)))
+        n_valid = int(
+            torch.searchsorted(sorted_key, torch.tensor([n_cells], dtype=idx, device=sorted_key.device))
+        )
         sorted_key = sorted_key[:n_valid]
-        crow = torch.searchsorted(sorted_key, torch.arange(n_cells + 1, dtype=idx, device=sorted_key.device),
-                                  out_int32=idx == torch.int32)
+        crow = torch.searchsorted(
+            sorted_key,
+            torch.arange(n_cells + 1, dtype=idx, device=sorted_key.device),
+            out_int32=idx == torch.int32,
+        )
         del sorted_key
         order = order[:n_valid]
         values = probs.reshape(-1).index_select(0, order).to(dtype)
         order = order.to(idx)
-        pix = torch.div(order, D * HW, rounding_mode="floor").mul_(HW).add_(order.remainder_(HW))  # pixel of q
+        pix = (
+            torch.div(order, D * HW, rounding_mode="floor").mul_(HW).add_(order.remainder_(HW))
+        )  # pixel of q
         del order
         feats = features.permute(0, 1, 2, 4, 5, 3).reshape(n_pix, C).to(dtype)  # (pixels, C) rows
         bev = feats.new_zeros(n_cells, C)
@@ -244,7 +259,8 @@ class _Splat(torch.autograd.Function):
             n_entries = int(run[-1]) + 1 if run.numel() else 0
             # points outside (sorted after the row's entries) add zero to the entry before them: no masked copies
             values = p_sorted.new_zeros(max(n_entries, 1)).index_add_(
-                0, run.clamp_(min=0), p_sorted.masked_fill_(~keep, 0).reshape(-1))[:n_entries]
+                0, run.clamp_(min=0), p_sorted.masked_fill_(~keep, 0).reshape(-1)
+            )[:n_entries]
             del run, p_sorted
             col = skey[first]
             del skey
@@ -274,8 +290,9 @@ class _Splat(torch.autograd.Function):
                     run = torch.cumsum(first.reshape(-1), 0, dtype=idx).sub_(1).clamp_(min=0)
                     g_sorted = grad_v.index_select(0, run).masked_fill_(~keep.reshape(-1), 0).to(probs.dtype)
                     del run, grad_v
-                    grad_p.view(BRN, D, HW).transpose(1, 2).scatter_(2, perm.view(BRN, HW, D).long(),
-                                                                     g_sorted.view(BRN, HW, D))
+                    grad_p.view(BRN, D, HW).transpose(1, 2).scatter_(
+                        2, perm.view(BRN, HW, D).long(), g_sorted.view(BRN, HW, D)
+                    )
         return grad_f, grad_p, None, None
 
 
@@ -286,8 +303,13 @@ def _splat(features, depth_prob, make_keys, bev_size):
     return out.to(features.dtype)
 
 
-def bev_pool(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tensor, valid: torch.Tensor,
-             bev_size: tuple[int, int]) -> torch.Tensor:
+def bev_pool(
+    features: torch.Tensor,
+    depth_prob: torch.Tensor,
+    cell: torch.Tensor,
+    valid: torch.Tensor,
+    bev_size: tuple[int, int],
+) -> torch.Tensor:
     """Sum-pool depth-weighted features into BEV cells, in one sparse product for all samples, frames, cameras.
 
     features (B, R, N, C, H_e, W_e); depth_prob (B, R, N, D, H_e, W_e) (softmax over D); cell, valid
@@ -300,14 +322,22 @@ def bev_pool(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tenso
     idx = torch.int32 if n_cells < 2**31 - 1 and cell.numel() < 2**31 - 1 else torch.int64
 
     def make_keys():  # (B, R, N, D, H_e, W_e), n_cells outside
-        return torch.where(valid, cell.to(idx), torch.full((), n_cells, dtype=idx, device=cell.device)
-                           ).permute(0, 1, 2, 5, 3, 4)
+        return torch.where(
+            valid, cell.to(idx), torch.full((), n_cells, dtype=idx, device=cell.device)
+        ).permute(0, 1, 2, 5, 3, 4)
 
     return _splat(features, depth_prob, make_keys, bev_size)
 
 
-def lift_splat(features: torch.Tensor, depth_prob: torch.Tensor, frustum: torch.Tensor, intrinsics: torch.Tensor,
-               extrinsics: torch.Tensor, future_egomotion: torch.Tensor, cfg: Config) -> torch.Tensor:
+def lift_splat(
+    features: torch.Tensor,
+    depth_prob: torch.Tensor,
+    frustum: torch.Tensor,
+    intrinsics: torch.Tensor,
+    extrinsics: torch.Tensor,
+    future_egomotion: torch.Tensor,
+    cfg: Config,
+) -> torch.Tensor:
     """Lift + egocentric alignment + BEV pooling in one call: :func:`bev_pool` with the cells of
     :func:`ray_cells`, which are computed inside (and again in the backward) instead of being kept.
 
@@ -323,8 +353,13 @@ def lift_splat(features: torch.Tensor, depth_prob: torch.Tensor, frustum: torch.
     return _splat(features, depth_prob, make_keys, cfg.bev_size)
 
 
-def bev_pool_naive(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tensor, valid: torch.Tensor,
-                   bev_size: tuple[int, int]) -> torch.Tensor:
+def bev_pool_naive(
+    features: torch.Tensor,
+    depth_prob: torch.Tensor,
+    cell: torch.Tensor,
+    valid: torch.Tensor,
+    bev_size: tuple[int, int],
+) -> torch.Tensor:
     """Reference for tests: the same sum as :func:`bev_pool`, adding the points one by one in Python.
     Shapes as :func:`bev_pool`. Only for tiny inputs."""
     B, R, N, C, He, We = features.shape
@@ -343,8 +378,13 @@ def bev_pool_naive(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch
     return out.view(B, R, X, Y, C).permute(0, 1, 4, 2, 3)
 
 
-def bev_pool_cumsum_baseline(features: torch.Tensor, depth_prob: torch.Tensor, cell: torch.Tensor,
-                             valid: torch.Tensor, bev_size: tuple[int, int]) -> torch.Tensor:
+def bev_pool_cumsum_baseline(
+    features: torch.Tensor,
+    depth_prob: torch.Tensor,
+    cell: torch.Tensor,
+    valid: torch.Tensor,
+    bev_size: tuple[int, int],
+) -> torch.Tensor:
     """The Lift-Splat baseline for benchmarks: outer product materialised, then per sample and per frame sort the
     points by cell, cumulative sum, keep the last of each run. Shapes as :func:`bev_pool`."""
     B, R, N, C, He, We = features.shape

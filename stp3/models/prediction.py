@@ -142,8 +142,9 @@ class PredictionTail(nn.Module):
         self.future_blocks = nn.Sequential(*[ConvNeXtBlock(c) for _ in range(pcfg.res_layers)])
         self.spatial_grus = nn.ModuleList([SpatialGRU(c) for _ in range(n)])
         self.spatial_blocks = nn.ModuleList(
-            [nn.Sequential(*[ConvNeXtBlock(c) for _ in range(pcfg.res_layers)]) for _ in range(n - 1)] +
-            [ASPPHead(c, c, 128)])
+            [nn.Sequential(*[ConvNeXtBlock(c) for _ in range(pcfg.res_layers)]) for _ in range(n - 1)]
+            + [ASPPHead(c, c, 128)]
+        )
 
     def forward(self, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
         """history (B, R, C, X, Y), future (B, F, C, X, Y) -> (B, R + F, C, X, Y)."""
@@ -156,4 +157,6 @@ class PredictionTail(nn.Module):
 
 def build_predictor(cfg: Config) -> nn.Module:
     """The configured dual pathway (``model.prediction.dual_gru``)."""
-    return ReferenceDualGRU(cfg) if cfg.model.prediction.dual_gru == "reference" else DualPathwayPredictor(cfg)
+    return (
+        ReferenceDualGRU(cfg) if cfg.model.prediction.dual_gru == "reference" else DualPathwayPredictor(cfg)
+    )

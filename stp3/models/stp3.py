@@ -86,17 +86,25 @@ class STP3(nn.Module):
         if stage == "planning":
             from stp3.models.planning import Planner
 
-            needed = ["segmentation", "hdmap", "costvolume"] + (["pedestrian"] if cfg.semantic.use_pedestrian else [])
+            needed = ["segmentation", "hdmap", "costvolume"] + (
+                ["pedestrian"] if cfg.semantic.use_pedestrian else []
+            )
             lacking = [h for h in needed if h not in cfg.model.decoder.heads]
             if lacking:
-                raise UserError(f"config key 'model.decoder.heads': the planning stage needs the heads {lacking}")
+                raise UserError(
+                    f"config key 'model.decoder.heads': the planning stage needs the heads {lacking}"
+                )
             self.planner = Planner(cfg)
             layers = cfg.data.hdmap_layers
             for name in ("drivable_area", "lane_divider"):
                 if name not in layers:
-                    log.warning("hdmap layer '%s' is not in data.hdmap_layers: the planner gets zeros for it", name)
+                    log.warning(
+                        "hdmap layer '%s' is not in data.hdmap_layers: the planner gets zeros for it", name
+                    )
             self.front_camera = cfg.image.cameras.index(cfg.planning.front_camera)
-        for m in self.modules():  # after every module is built, the planner's included (as the reference does)
+        for (
+            m
+        ) in self.modules():  # after every module is built, the planner's included (as the reference does)
             if isinstance(m, nn.modules.batchnorm._BatchNorm):
                 m.momentum = cfg.model.bn_momentum
 
@@ -115,11 +123,15 @@ class STP3(nn.Module):
         R, N = self.receptive_field, self.cfg.n_cameras
         H, W = self.cfg.image.final_dim
         if img.ndim != 6 or tuple(img.shape[1:]) != (R, N, 3, H, W):
-            raise UserError(f"batch 'image' has shape {tuple(img.shape)}, expected (B, {R}, {N}, 3, {H}, {W}) "
-                            "for this config")
+            raise UserError(
+                f"batch 'image' has shape {tuple(img.shape)}, expected (B, {R}, {N}, 3, {H}, {W}) "
+                "for this config"
+            )
         if batch["future_egomotion"].shape[1] < R - 1:
-            raise UserError(f"batch 'future_egomotion' has {batch['future_egomotion'].shape[1]} frames, "
-                            f"need at least {R - 1}")
+            raise UserError(
+                f"batch 'future_egomotion' has {batch['future_egomotion'].shape[1]} frames, "
+                f"need at least {R - 1}"
+            )
 
     def perceive(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Encoder + lift + EAA + temporal model.
@@ -134,8 +146,15 @@ class STP3(nn.Module):
         depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
         # geometry (no parameters) + pooling in one call: the points' cells are computed inside, never kept
         geo = torch.float64 if self.cfg.lift.geometry_dtype == "float64" else torch.float32
-        bev = lift_splat(feat, depth_logits.softmax(3), self.frustum, batch["intrinsics"].to(geo),
-                         batch["extrinsics"].to(geo), batch["future_egomotion"].to(geo), self.cfg)
+        bev = lift_splat(
+            feat,
+            depth_logits.softmax(3),
+            self.frustum,
+            batch["intrinsics"].to(geo),
+            batch["extrinsics"].to(geo),
+            batch["future_egomotion"].to(geo),
+            self.cfg,
+        )
         tcfg = self.cfg.model.temporal
         x = accumulate(bev, tcfg.accumulation_alpha, tcfg.accumulation)
         ego6 = past_egomotion_channels(batch["future_egomotion"].to(geo), R, tcfg.egomotion_euler).float()
@@ -170,9 +189,9 @@ class STP3(nn.Module):
         front_feature (B, C, H_e, W_e).
         """
         R, T = self.receptive_field, self.cfg.planning.horizon
-        p = out["segmentation"][:, R: R + T].softmax(2)[:, :, 1]
+        p = out["segmentation"][:, R : R + T].softmax(2)[:, :, 1]
         if self.cfg.semantic.use_pedestrian:
-            p_ped = out["pedestrian"][:, R: R + T].softmax(2)[:, :, 1]
+            p_ped = out["pedestrian"][:, R : R + T].softmax(2)[:, :, 1]
             p = 1 - (1 - p) * (1 - p_ped)
         layers = self.cfg.data.hdmap_layers
         hd = out["hdmap"]
@@ -182,13 +201,18 @@ class STP3(nn.Module):
             if name not in layers:
                 return hd.new_zeros(B, X, Y)
             i = layers.index(name)
-            return hd[:, 2 * i: 2 * i + 2].softmax(1)[:, 1]
+            return hd[:, 2 * i : 2 * i + 2].softmax(1)[:, 1]
 
         drivable, lane = layer("drivable_area"), layer("lane_divider")
         if self.cfg.planning.detach_perception:  # see PlanningConfig.detach_perception
             p, drivable, lane = p.detach(), drivable.detach(), lane.detach()
-        return {"occupancy": p, "drivable": drivable, "lane_divider": lane,
-                "cost_volume": out["costvolume"][:, R: R + T], "front_feature": feat[:, R - 1, self.front_camera]}
+        return {
+            "occupancy": p,
+            "drivable": drivable,
+            "lane_divider": lane,
+            "cost_volume": out["costvolume"][:, R : R + T],
+            "front_feature": feat[:, R - 1, self.front_camera],
+        }
 
     def plan(self, out: dict, feat: torch.Tensor, batch: dict) -> dict[str, torch.Tensor]:
         """Run the planner; returns its output dict unchanged."""
@@ -204,6 +228,15 @@ class STP3(nn.Module):
         # the expert is only scored (for the margin loss, also in validation); selection and refinement never see it
         gt = batch.get("gt_trajectory")
         gt_mask = batch.get("gt_trajectory_mask")
-        return self.planner(inp["occupancy"], inp["drivable"], inp["lane_divider"], inp["cost_volume"],
-                            batch["speed"], batch["curvature"], batch["command"].long(), inp["front_feature"],
-                            gt_trajectory=gt, gt_mask=gt_mask)
+        return self.planner(
+            inp["occupancy"],
+            inp["drivable"],
+            inp["lane_divider"],
+            inp["cost_volume"],
+            batch["speed"],
+            batch["curvature"],
+            batch["command"].long(),
+            inp["front_feature"],
+            gt_trajectory=gt,
+            gt_mask=gt_mask,
+        )

@@ -27,7 +27,9 @@ from stp3.geometry import matrix_to_pose_vec
 from stp3.models.layers import ASPPHead
 
 
-def accumulation_matrix(R: int, alpha: float, dtype=torch.float32, device=None, mode: str = "paper") -> torch.Tensor:
+def accumulation_matrix(
+    R: int, alpha: float, dtype=torch.float32, device=None, mode: str = "paper"
+) -> torch.Tensor:
     """(R, R) lower-triangular W with x~_t = sum_s W[t, s] b_s.
 
     mode "paper": x~_t = b_t + sum_{i=1}^{t} alpha^i x~_{t-i} (eq. 2); "recursive": x~_t = b_t + alpha x~_{t-1}.
@@ -40,7 +42,7 @@ def accumulation_matrix(R: int, alpha: float, dtype=torch.float32, device=None, 
                 W[t] += alpha * W[t - 1]
             continue
         for i in range(1, t + 1):
-            W[t] += alpha ** i * W[t - i]
+            W[t] += alpha**i * W[t - i]
     return W.to(dtype=dtype, device=device)
 
 
@@ -61,7 +63,9 @@ def matrix_to_pose_vec_xyz(T: torch.Tensor) -> torch.Tensor:
     return torch.cat([T[..., :3, 3], torch.stack([rx, ry, rz], -1)], -1)
 
 
-def past_egomotion_channels(future_egomotion: torch.Tensor, receptive_field: int, euler: str = "zyx") -> torch.Tensor:
+def past_egomotion_channels(
+    future_egomotion: torch.Tensor, receptive_field: int, euler: str = "zyx"
+) -> torch.Tensor:
     """future_egomotion (B, S, 4, 4) -> (B, R, 6) 6-DoF motion from frame t-1 into frame t (zeros for t = 0);
     ``euler`` "zyx" (R = Rz Ry Rx, ours) or "xyz" (R = Rx Ry Rz, the reference's)."""
     to_vec = matrix_to_pose_vec_xyz if euler == "xyz" else matrix_to_pose_vec
@@ -81,8 +85,10 @@ class _CausalConv3d(nn.Module):
         self.bn = nn.BatchNorm3d(cout)
 
     def forward(self, x):
-        return F.relu(self.bn(self.conv(F.pad(x, self.pad, mode="replicate" if self.pad[4] else "constant"))),
-                      inplace=True)
+        return F.relu(
+            self.bn(self.conv(F.pad(x, self.pad, mode="replicate" if self.pad[4] else "constant"))),
+            inplace=True,
+        )
 
 
 class TemporalBlock(nn.Module):
@@ -96,10 +102,13 @@ class TemporalBlock(nn.Module):
         self.pyramid = pyramid_pooling
         n = 2 * mid
         if pyramid_pooling:
-            self.pool_conv = nn.Sequential(nn.Conv3d(cin, mid, 1, bias=False), nn.BatchNorm3d(mid),
-                                           nn.ReLU(inplace=True))
+            self.pool_conv = nn.Sequential(
+                nn.Conv3d(cin, mid, 1, bias=False), nn.BatchNorm3d(mid), nn.ReLU(inplace=True)
+            )
             n += mid
-        self.compress = nn.Sequential(nn.Conv3d(n, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
+        self.compress = nn.Sequential(
+            nn.Conv3d(n, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True)
+        )
         self.project = nn.Conv3d(cin, cout, 1, bias=False) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -147,18 +156,24 @@ class ReferenceTemporalBlock(nn.Module):
     def __init__(self, cin: int, cout: int, pyramid_pooling: bool = True):
         super().__init__()
         half = cin // 2
-        self.paths = nn.ModuleList([
-            nn.Sequential(_conv1_bn_relu(cin, half), _ZeroPadCausalConv3d(half, half, (2, 3, 3))),
-            nn.Sequential(_conv1_bn_relu(cin, half), _ZeroPadCausalConv3d(half, half, (1, 3, 3))),
-            _conv1_bn_relu(cin, half)])
+        self.paths = nn.ModuleList(
+            [
+                nn.Sequential(_conv1_bn_relu(cin, half), _ZeroPadCausalConv3d(half, half, (2, 3, 3))),
+                nn.Sequential(_conv1_bn_relu(cin, half), _ZeroPadCausalConv3d(half, half, (1, 3, 3))),
+                _conv1_bn_relu(cin, half),
+            ]
+        )
         n = 3 * half
         self.pool_conv = None
         if pyramid_pooling:
             self.pool_conv = _conv1_bn_relu(cin, cin // 3)
             n += cin // 3
         self.aggregate = _conv1_bn_relu(n, cout)
-        self.project = (nn.Sequential(nn.Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout))
-                        if cin != cout else nn.Identity())
+        self.project = (
+            nn.Sequential(nn.Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout))
+            if cin != cout
+            else nn.Identity()
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, Cin, T, X, Y) -> (B, Cout, T, X, Y)."""
@@ -189,11 +204,17 @@ class TemporalModel(nn.Module):
         self.extra = tcfg.extra_in_channels
         if tcfg.block == "reference":
             n_blocks = cfg.time.receptive_field - 1
-            self.blocks = nn.Sequential(*[ReferenceTemporalBlock(cin if i == 0 else cout, cout, tcfg.pyramid_pooling)
-                                          for i in range(n_blocks)])
+            self.blocks = nn.Sequential(
+                *[
+                    ReferenceTemporalBlock(cin if i == 0 else cout, cout, tcfg.pyramid_pooling)
+                    for i in range(n_blocks)
+                ]
+            )
         else:
-            self.blocks = nn.Sequential(TemporalBlock(cin, tcfg.start_out_channels, tcfg.pyramid_pooling),
-                                        TemporalBlock(tcfg.start_out_channels, cout, tcfg.pyramid_pooling))
+            self.blocks = nn.Sequential(
+                TemporalBlock(cin, tcfg.start_out_channels, tcfg.pyramid_pooling),
+                TemporalBlock(tcfg.start_out_channels, cout, tcfg.pyramid_pooling),
+            )
         self.final_head = ASPPHead(cout, cout, 128) if tcfg.final_head else None
 
     def forward(self, x: torch.Tensor, egomotion6: torch.Tensor) -> torch.Tensor:

@@ -19,8 +19,12 @@ from pathlib import Path
 import torch
 
 OLD = ["planning.cost_style=area", "planning.train_costs_from=predicted", "planning.loss_weights=[1.0,1.0]"]
-REFERENCE_LOOKUPS = ["planning.cell_cost.box_offset=0.5", "planning.cell_cost.lambda_cells_as_metres=true",
-                     "planning.cell_cost.reference_box_lookup=true", "planning.cell_cost.reference_point_lookup=true"]
+REFERENCE_LOOKUPS = [
+    "planning.cell_cost.box_offset=0.5",
+    "planning.cell_cost.lambda_cells_as_metres=true",
+    "planning.cell_cost.reference_box_lookup=true",
+    "planning.cell_cost.reference_point_lookup=true",
+]
 
 
 def build_world(work: Path):
@@ -32,9 +36,17 @@ def build_world(work: Path):
     if not (world / "v1.0-mini").exists():
         generate_world(world, version="v1.0-mini", n_scenes=6, samples_per_scene=20, seed=5)
     if not (cache / "manifest.json").exists():
-        run_preprocess(load_config("tiny"), PreprocessOptions(dataroot=str(world), version="v1.0-mini", out=str(cache),
-                                                              splits=("train", "val"), cache_images=True,
-                                                              progress=False))
+        run_preprocess(
+            load_config("tiny"),
+            PreprocessOptions(
+                dataroot=str(world),
+                version="v1.0-mini",
+                out=str(cache),
+                splits=("train", "val"),
+                cache_images=True,
+                progress=False,
+            ),
+        )
     return cache
 
 
@@ -59,16 +71,30 @@ def costs_only(cache: Path, overrides: list[str]) -> dict:
             X, Y = cfg.bev_size
             H, W = cfg.feature_size
             with torch.no_grad():
-                out = planner(maps["occupancy"], maps["drivable"], maps["lane_divider"], torch.zeros(B, T, X, Y),
-                              batch["speed"], batch["curvature"], batch["command"], torch.zeros(B, 16, H, W),
-                              gt_trajectory=batch["gt_trajectory"], gt_mask=batch["gt_trajectory_mask"])
+                out = planner(
+                    maps["occupancy"],
+                    maps["drivable"],
+                    maps["lane_divider"],
+                    torch.zeros(B, T, X, Y),
+                    batch["speed"],
+                    batch["curvature"],
+                    batch["command"],
+                    torch.zeros(B, 16, H, W),
+                    gt_trajectory=batch["gt_trajectory"],
+                    gt_mask=batch["gt_trajectory_mask"],
+                )
             metric.update_from_batch(out["selected_trajectory"], batch, R - 1)
             expert_cheapest += int((out["expert_cost"] <= out["costs"].min(-1).values).sum())
             n += B
     res = metric.compute()
-    return {"windows": n, "l2_3s": res["l2_3s"], "l2_1s": res["l2_1s"],
-            "collision_footprint_3s": res["collision_footprint_3s"], "collision_box_3s": res["collision_box_3s"],
-            "expert_cheapest_pct": 100.0 * expert_cheapest / max(n, 1)}
+    return {
+        "windows": n,
+        "l2_3s": res["l2_3s"],
+        "l2_1s": res["l2_1s"],
+        "collision_footprint_3s": res["collision_footprint_3s"],
+        "collision_box_3s": res["collision_box_3s"],
+        "expert_cheapest_pct": 100.0 * expert_cheapest / max(n, 1),
+    }
 
 
 def trained(cache: Path, work: Path, name: str, overrides: list[str], steps: int) -> dict:
@@ -105,19 +131,27 @@ def main():
     if not args.skip_training:
         res["training"] = {
             "old defaults": trained(cache, args.work, "old", OLD, args.steps),
-            "old + loss_weights [1, 10]": trained(cache, args.work, "old_w110",
-                                                  OLD[:2] + ["planning.loss_weights=[1.0,10.0]"], args.steps),
+            "old + loss_weights [1, 10]": trained(
+                cache, args.work, "old_w110", OLD[:2] + ["planning.loss_weights=[1.0,10.0]"], args.steps
+            ),
             "new defaults": trained(cache, args.work, "new", [], args.steps),
-            "new + train_costs_from=gt": trained(cache, args.work, "new_gt", ["planning.train_costs_from=gt"],
-                                                 args.steps),
+            "new + train_costs_from=gt": trained(
+                cache, args.work, "new_gt", ["planning.train_costs_from=gt"], args.steps
+            ),
         }
-    name = "planner_measure.json" if not (args.skip_costs or args.skip_training) else "planner_measure_part.json"
+    name = (
+        "planner_measure.json" if not (args.skip_costs or args.skip_training) else "planner_measure_part.json"
+    )
     (args.work / name).write_text(json.dumps(res, indent=1))
     for part, rows in res.items():
         keys = list(next(iter(rows.values())))
         print(f"\n{part}\n| variant | " + " | ".join(keys) + " |\n|---|" + "---|" * len(keys))
         for k, v in rows.items():
-            print(f"| {k} | " + " | ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in v.values()) + " |")
+            print(
+                f"| {k} | "
+                + " | ".join(f"{x:.3f}" if isinstance(x, float) else str(x) for x in v.values())
+                + " |"
+            )
 
 
 if __name__ == "__main__":

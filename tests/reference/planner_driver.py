@@ -29,10 +29,14 @@ def run_case(spec: dict) -> dict:
 
     from stp3.config import get_cfg
 
-    cfg = get_cfg(cfg_dict={"LIFT": {"X_BOUND": spec["x_bound"], "Y_BOUND": spec["y_bound"]},
-                            "N_FUTURE_FRAMES": spec["n_future"],
-                            "PLANNING": {"SAMPLE_NUM": spec["sample_num"], "GRU_STATE_SIZE": spec["gru_state"]},
-                            "COST_FUNCTION": spec["cost_function"]})
+    cfg = get_cfg(
+        cfg_dict={
+            "LIFT": {"X_BOUND": spec["x_bound"], "Y_BOUND": spec["y_bound"]},
+            "N_FUTURE_FRAMES": spec["n_future"],
+            "PLANNING": {"SAMPLE_NUM": spec["sample_num"], "GRU_STATE_SIZE": spec["gru_state"]},
+            "COST_FUNCTION": spec["cost_function"],
+        }
+    )
     B, T, M = spec["batch"], spec["n_future"], spec["sample_num"]
     X = int(round((spec["x_bound"][1] - spec["x_bound"][0]) / spec["x_bound"][2]))
     Y = int(round((spec["y_bound"][1] - spec["y_bound"][0]) / spec["y_bound"][2]))
@@ -73,14 +77,14 @@ def run_case(spec: dict) -> dict:
     g = torch.Generator().manual_seed(spec["seed"])
     cost_volume = torch.rand(B, T, X, Y, generator=g) * 3.0 - 1.0  # below 0, inside [0, 1] and above the cap
     occ = torch.rand(B, T, X, Y, generator=g) < 0.08
-    occ[:, :, X // 2 + 6: X // 2 + 14, Y // 2 - 3: Y // 2 + 3] = True  # a vehicle ahead
+    occ[:, :, X // 2 + 6 : X // 2 + 14, Y // 2 - 3 : Y // 2 + 3] = True  # a vehicle ahead
     if spec["maps"] == "logits":
         lane = torch.randn(B, 2, X, Y, generator=g)
         lane[:, 1] -= 3.0
         lane[:, 1, :, Y // 2 + 4] += 8.0  # dividers along x, left and right of the ego
         lane[:, 1, :, Y // 2 - 5] += 8.0
         drivable = torch.randn(B, 2, X, Y, generator=g) * 2.0
-        drivable[:, 1, :, Y // 2 - 8: Y // 2 + 8] += 4.0
+        drivable[:, 1, :, Y // 2 - 8 : Y // 2 + 8] += 4.0
         hd_map = torch.cat([lane, drivable], 1)  # (B, 4, X, Y) logits: the reference's evaluation input
         semantic = occ
     else:
@@ -115,16 +119,26 @@ def run_case(spec: dict) -> dict:
 
     # every term as Cost_Function clamps it, from hooks on its sub-modules (first call = selection in eval)
     captured = {}
-    names = {"safetycost": "safety", "headwaycost": "headway", "lrdividercost": "lane", "comfortcost": "comfort",
-             "progresscost": "progress", "rulecost": "drivable", "costvolume": "learned"}
+    names = {
+        "safetycost": "safety",
+        "headwaycost": "headway",
+        "lrdividercost": "lane",
+        "comfortcost": "comfort",
+        "progresscost": "progress",
+        "rulecost": "drivable",
+        "costvolume": "learned",
+    }
 
     def hook(term):
         def f(_module, _inputs, output):
             lo = -100.0 if term == "progress" else 0.0
             captured.setdefault(term, torch.clamp(output, lo, 100).detach().clone())
+
         return f
 
-    handles = [getattr(model.cost_function, mod).register_forward_hook(hook(term)) for mod, term in names.items()]
+    handles = [
+        getattr(model.cost_function, mod).register_forward_hook(hook(term)) for mod, term in names.items()
+    ]
     picked = {}
     select = model.select
 
@@ -147,16 +161,29 @@ def run_case(spec: dict) -> dict:
         index.append(int(hit[0]) % K)
     model.select = select
     model.train()
-    loss, final_train = model(cam_front, trajs_future, gt[:, 1:], cost_volume, semantic, hd_map, commands, target)
+    loss, final_train = model(
+        cam_front, trajs_future, gt[:, 1:], cost_volume, semantic, hd_map, commands, target
+    )
 
     return {
-        "spec": spec, "v0": torch.from_numpy(v0), "kappa": torch.from_numpy(kappa),
+        "spec": spec,
+        "v0": torch.from_numpy(v0),
+        "kappa": torch.from_numpy(kappa),
         "draws": [[torch.from_numpy(np.asarray(d)) for d in per] for per in draws],
-        "sets": torch.from_numpy(np.stack(sets)), "trajs": trajs_future, "cost_volume": cost_volume,
-        "semantic": semantic, "hd_map": hd_map, "target": target, "commands": commands, "gt": gt[:, 1:],
-        "cam_front": cam_front, "state_dict": state,
+        "sets": torch.from_numpy(np.stack(sets)),
+        "trajs": trajs_future,
+        "cost_volume": cost_volume,
+        "semantic": semantic,
+        "hd_map": hd_map,
+        "target": target,
+        "commands": commands,
+        "gt": gt[:, 1:],
+        "cam_front": cam_front,
+        "state_dict": state,
         "terms": {k: v[:, :K] for k, v in captured.items()},  # (B, 3K, ...) holds the group three times
-        "selected_index": torch.tensor(index), "final": final.detach(), "loss": loss.detach(),
+        "selected_index": torch.tensor(index),
+        "final": final.detach(),
+        "loss": loss.detach(),
         "final_train": final_train.detach(),
     }
 

@@ -123,12 +123,18 @@ def make_inputs(spec: dict, n_cams: int, gen: torch.Generator) -> dict:
                 cp, sp = math.cos(pitch), math.sin(pitch)
                 rx = torch.tensor([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
                 ext[b, t, n, :3, :3] = rz @ cam_to_ego @ rx
-                ext[b, t, n, :3, 3] = torch.tensor([1.0 * c, 0.5 * s, 1.6]) + 0.05 * torch.randn(3, generator=gen)
+                ext[b, t, n, :3, 3] = torch.tensor([1.0 * c, 0.5 * s, 1.6]) + 0.05 * torch.randn(
+                    3, generator=gen
+                )
                 ext[b, t, n, 3, 3] = 1.0
                 f = 0.5 * W / math.tan(math.radians(35)) * (1 + 0.05 * float(torch.randn(1, generator=gen)))
-                intr[b, t, n] = torch.tensor([[f, 0.0, W / 2 - 0.5 + float(torch.randn(1, generator=gen))],
-                                              [0.0, f, H / 2 - 0.5 + float(torch.randn(1, generator=gen))],
-                                              [0.0, 0.0, 1.0]])
+                intr[b, t, n] = torch.tensor(
+                    [
+                        [f, 0.0, W / 2 - 0.5 + float(torch.randn(1, generator=gen))],
+                        [0.0, f, H / 2 - 0.5 + float(torch.randn(1, generator=gen))],
+                        [0.0, 0.0, 1.0],
+                    ]
+                )
     # frame t -> t+1: the world moves back 1-3 m, sideways, and turns by up to ~0.3 rad; small roll / pitch
     vec = torch.zeros(B, S, 6)
     vec[..., 0] = -1.0 - 2.0 * torch.rand(B, S, generator=gen)
@@ -136,8 +142,14 @@ def make_inputs(spec: dict, n_cams: int, gen: torch.Generator) -> dict:
     vec[..., 2] = 0.05 * torch.randn(B, S, generator=gen)
     vec[..., 3:5] = 0.02 * torch.randn(B, S, 2, generator=gen)
     vec[..., 5] = 0.3 * (2 * torch.rand(B, S, generator=gen) - 1)
-    return {"image": image, "image_norm": image_norm, "intrinsics": intr, "extrinsics": ext,
-            "egomotion_vec": vec, "egomotion_matrix": pose_vec2mat(vec.double())}
+    return {
+        "image": image,
+        "image_norm": image_norm,
+        "intrinsics": intr,
+        "extrinsics": ext,
+        "egomotion_vec": vec,
+        "egomotion_matrix": pose_vec2mat(vec.double()),
+    }
 
 
 def run(model: nn.Module, inputs: dict, dtype: torch.dtype, geometry64: bool = False) -> tuple[dict, dict]:
@@ -148,10 +160,13 @@ def run(model: nn.Module, inputs: dict, dtype: torch.dtype, geometry64: bool = F
     def keep(name):
         def hook(_m, _inp, out):
             inter[name] = out
+
         return hook
 
-    handles = [model.encoder.register_forward_hook(keep("encoder")),
-               model.temporal_model.register_forward_hook(keep("temporal"))]
+    handles = [
+        model.encoder.register_forward_hook(keep("encoder")),
+        model.temporal_model.register_forward_hook(keep("temporal")),
+    ]
     if hasattr(model, "present_distribution"):
         handles.append(model.present_distribution.register_forward_hook(keep("present_distribution")))
     if hasattr(model, "future_prediction"):
@@ -180,8 +195,12 @@ def run(model: nn.Module, inputs: dict, dtype: torch.dtype, geometry64: bool = F
     torch.set_default_dtype(dtype)  # the reference allocates its BEV buffers in the default dtype
     try:
         with torch.no_grad():
-            out = model(inputs["image_norm"].to(dtype), inputs["intrinsics"].to(dtype),
-                        inputs["extrinsics"].to(dtype), inputs["egomotion_vec"].to(dtype))
+            out = model(
+                inputs["image_norm"].to(dtype),
+                inputs["intrinsics"].to(dtype),
+                inputs["extrinsics"].to(dtype),
+                inputs["egomotion_vec"].to(dtype),
+            )
     finally:
         torch.set_default_dtype(default)
         model.projection_to_birds_eye_view = projection
@@ -209,7 +228,8 @@ def main(argv=None) -> int:
 
     # random weights, no download: from_pretrained = from_name + a weight file, the same padding (native size)
     efficientnet_pytorch.EfficientNet.from_pretrained = classmethod(
-        lambda cls, name, **kw: cls.from_name(name))
+        lambda cls, name, **kw: cls.from_name(name)
+    )
     results = [run_case(s) for s in (specs if isinstance(specs, list) else [specs])]
     torch.save(results if isinstance(specs, list) else results[0], args.out)
     return 0
@@ -229,7 +249,12 @@ def run_case(spec: dict) -> dict:
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     result = {"spec": spec, "state_dict": state, "inputs": inputs}
     runs = spec.get("runs", ["float32", "geometry64", "mixed64", "float64"])
-    for name in ("float32", "geometry64", "mixed64", "float64"):  # the float64 ones last: they convert the model
+    for name in (
+        "float32",
+        "geometry64",
+        "mixed64",
+        "float64",
+    ):  # the float64 ones last: they convert the model
         if name not in runs:
             continue
         if name == "mixed64":
@@ -240,8 +265,12 @@ def run_case(spec: dict) -> dict:
         if name == "float64":
             model.encoder.forward = type(model.encoder).forward.__get__(model.encoder)
             model.double()
-        out, inter = run(model, inputs, torch.float32 if name in ("float32", "geometry64") else torch.float64,
-                         geometry64=name == "geometry64")
+        out, inter = run(
+            model,
+            inputs,
+            torch.float32 if name in ("float32", "geometry64") else torch.float64,
+            geometry64=name == "geometry64",
+        )
         result[f"outputs_{name}"], result[f"intermediate_{name}"] = out, inter
     return result
 

@@ -73,15 +73,28 @@ from stp3.models.planning.loss import planning_loss
 from stp3.models.planning.planner import Planner
 from stp3.models.planning.refine import ReferenceRefiner, TrajectoryRefiner, build_refiner
 from stp3.models.planning.sampler import (
-                                          command_groups,
-                                          draw_reference_draws,
-                                          draw_sampler_params,
-                                          sample_reference_trajectories,
-                                          sample_trajectories,
+    command_groups,
+    draw_reference_draws,
+    draw_sampler_params,
+    sample_reference_trajectories,
+    sample_trajectories,
 )
 
 __all__ = [
-    "Planner", "planning_loss", "sample_trajectories", "TrajectoryCost", "TrajectoryRefiner", "TERMS",
-    "trajectory_kinematics", "command_groups", "draw_sampler_params", "CellCost", "CELL_TERMS", "build_cost",
-    "ReferenceRefiner", "build_refiner", "draw_reference_draws", "sample_reference_trajectories",
+    "Planner",
+    "planning_loss",
+    "sample_trajectories",
+    "TrajectoryCost",
+    "TrajectoryRefiner",
+    "TERMS",
+    "trajectory_kinematics",
+    "command_groups",
+    "draw_sampler_params",
+    "CellCost",
+    "CELL_TERMS",
+    "build_cost",
+    "ReferenceRefiner",
+    "build_refiner",
+    "draw_reference_draws",
+    "sample_reference_trajectories",
 ]

@@ -55,8 +55,9 @@ TRAJECTORY_TERMS = ("comfort", "progress")
 CELL_TERMS = STEP_TERMS + TRAJECTORY_TERMS
 
 
-def box_cells_at_origin(x0: float, x1: float, y0: float, y1: float, centre0: tuple[float, float],
-                        res: tuple[float, float]) -> torch.Tensor:
+def box_cells_at_origin(
+    x0: float, x1: float, y0: float, y1: float, centre0: tuple[float, float], res: tuple[float, float]
+) -> torch.Tensor:
     """Integer cells (P, 2) long (i along x, j along y) whose centres lie in [x0, x1] x [y0, y1] (m, boundaries
     included); ``centre0`` is the centre of cell (0, 0). Cells may lie off the grid (callers clamp)."""
     u0, u1 = (x0 - centre0[0]) / res[0], (x1 - centre0[0]) / res[0]
@@ -89,20 +90,31 @@ class CellCost(nn.Module):
         self.offset = float(cfg.ego.rear_axle_to_center if w.box_offset is None else w.box_offset)
         self.half = (float(cfg.ego.length) / 2, float(cfg.ego.width) / 2)
         # the reference converts lambda to cells and then uses the count as metres
-        self.lam = float(int(w.safety_lambda / self.res[0])) if w.lambda_cells_as_metres else float(w.safety_lambda)
+        self.lam = (
+            float(int(w.safety_lambda / self.res[0])) if w.lambda_cells_as_metres else float(w.safety_lambda)
+        )
         hl, hw = self.half
         if w.reference_box_lookup:
             for name, lam in (("box0", 0.0), ("box_lam", self.lam)):
-                cells = box_cells_at_origin(-hl + self.offset - lam, hl + self.offset + lam, -hw - lam, hw + lam,
-                                            self.centre0, self.res)
+                cells = box_cells_at_origin(
+                    -hl + self.offset - lam,
+                    hl + self.offset + lam,
+                    -hw - lam,
+                    hw + lam,
+                    self.centre0,
+                    self.res,
+                )
                 self.register_buffer(name, cells, persistent=False)
         else:
             # window of cells around the box centre, large enough for the inflated box at any yaw
             r = math.hypot(hl + self.lam, hw + self.lam)
             ri, rj = math.ceil(r / self.res[0]) + 1, math.ceil(r / self.res[1]) + 1
             di, dj = torch.arange(-ri, ri + 1), torch.arange(-rj, rj + 1)
-            self.register_buffer("taps", torch.stack(torch.meshgrid(di, dj, indexing="ij"), -1).reshape(-1, 2),
-                                 persistent=False)
+            self.register_buffer(
+                "taps",
+                torch.stack(torch.meshgrid(di, dj, indexing="ij"), -1).reshape(-1, 2),
+                persistent=False,
+            )
         # lane: (d_max - d)^2 of every window tap within d_max; the reference scales row offsets by res_y and
         # column offsets by res_x (equal on square cells)
         d_max = float(w.lane_distance)
@@ -118,14 +130,19 @@ class CellCost(nn.Module):
 
     # ------------------------------------------------------------------------------------------ look-ups
 
-    def _gather(self, maps: torch.Tensor, i: torch.Tensor, j: torch.Tensor, ok: torch.Tensor | None) -> torch.Tensor:
+    def _gather(
+        self, maps: torch.Tensor, i: torch.Tensor, j: torch.Tensor, ok: torch.Tensor | None
+    ) -> torch.Tensor:
         """Sum of maps (B, T', X, Y), T' in {1, T}, at cells i, j (B, K, T, P) long of frame t (or 0 when T' = 1)
         over P; cells where ``ok`` (B, K, T, P) bool is False count 0. -> (B, K, T)."""
         B, Tm, X, Y = maps.shape
         _, K, T, P = i.shape
         b = torch.arange(B, device=i.device).view(B, 1, 1, 1)
-        t = torch.arange(T, device=i.device).view(1, 1, T, 1) if Tm > 1 else torch.zeros(1, 1, 1, 1, dtype=torch.long,
-                                                                                       device=i.device)
+        t = (
+            torch.arange(T, device=i.device).view(1, 1, T, 1)
+            if Tm > 1
+            else torch.zeros(1, 1, 1, 1, dtype=torch.long, device=i.device)
+        )
         if ok is not None:
             i, j = torch.where(ok, i, torch.zeros_like(i)), torch.where(ok, j, torch.zeros_like(j))
         flat = ((b * Tm + t) * X + i) * Y + j
@@ -185,9 +202,16 @@ class CellCost(nn.Module):
 
     # ------------------------------------------------------------------------------------------ terms
 
-    def forward(self, trajectories: torch.Tensor, occupancy: torch.Tensor, drivable: torch.Tensor,
-                lane_divider: torch.Tensor, cost_volume: torch.Tensor, speed: torch.Tensor,
-                target: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        trajectories: torch.Tensor,
+        occupancy: torch.Tensor,
+        drivable: torch.Tensor,
+        lane_divider: torch.Tensor,
+        cost_volume: torch.Tensor,
+        speed: torch.Tensor,
+        target: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """See the class docstring; computed in float32 with autocast off (cell indices must not be rounded)."""
         with torch.autocast(device_type=occupancy.device.type, enabled=False):
             f = [t.float() for t in (trajectories, occupancy, drivable, lane_divider, cost_volume)]
@@ -198,15 +222,18 @@ class CellCost(nn.Module):
         xy = traj[..., :2]
         prev = torch.cat([torch.zeros_like(xy[..., :1, :]), xy[..., :-1, :]], -2)
         step = xy - prev
-        v = torch.sqrt((step ** 2).sum(-1)) / dt  # (B, K, T)
+        v = torch.sqrt((step**2).sum(-1)) / dt  # (B, K, T)
         # the reference's map rules: drivable kept where p >= 0.5, divider where p > 0.5
         drivable = torch.where(drivable < 0.5, torch.zeros_like(drivable), drivable)
         divider = (lane_divider > 0.5).to(lane_divider.dtype)
         out = {}
         safety = self._box_sum(occupancy, traj, 0.0, 0.0) + self._box_sum(occupancy, traj, self.lam, 0.0) * v
         out["safety"] = safety * w.safety
-        ahead = float(w.headway_distance) if w.headway_time == 0 else torch.clamp(v * w.headway_time,
-                                                                                 min=w.headway_distance)
+        ahead = (
+            float(w.headway_distance)
+            if w.headway_time == 0
+            else torch.clamp(v * w.headway_time, min=w.headway_distance)
+        )
         out["headway"] = self._box_sum(occupancy * drivable[:, None], traj, 0.0, ahead) * w.headway
         i, j, ok = self._point_cells(traj)
         lane = self._gather(self.lane_cost_map(divider)[:, None], i, j, ok)

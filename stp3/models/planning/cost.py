@@ -40,7 +40,17 @@ from torch import nn
 
 from stp3.geometry import BEVGrid
 
-TERMS = ("safety", "headway", "lane", "drivable", "learned", "lateral_acc", "longitudinal_acc", "jerk", "progress")
+TERMS = (
+    "safety",
+    "headway",
+    "lane",
+    "drivable",
+    "learned",
+    "lateral_acc",
+    "longitudinal_acc",
+    "jerk",
+    "progress",
+)
 
 
 def _rectangle_points(length: float, width: float, spacing: float, x_offset: float = 0.0) -> torch.Tensor:
@@ -52,7 +62,9 @@ def _rectangle_points(length: float, width: float, spacing: float, x_offset: flo
     return torch.stack(torch.meshgrid(u, w, indexing="ij"), -1).reshape(-1, 2)
 
 
-def trajectory_kinematics(trajectories: torch.Tensor, speed: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
+def trajectory_kinematics(
+    trajectories: torch.Tensor, speed: torch.Tensor, dt: float
+) -> dict[str, torch.Tensor]:
     """Finite-difference kinematics of trajectories starting at the rear axle (0, 0, 0).
 
     trajectories: (B, K, T, 3) (x, y, yaw); speed: (B,) current speed (m/s). Returns (B, K, T) tensors:
@@ -64,7 +76,7 @@ def trajectory_kinematics(trajectories: torch.Tensor, speed: torch.Tensor, dt: f
     prev = torch.cat([torch.zeros_like(xy[..., :1, :]), xy[..., :-1, :]], -2)
     step = xy - prev
     # sqrt with an epsilon: gradients stay finite for standing trajectories
-    v = torch.sqrt((step ** 2).sum(-1) + 1e-12) / dt
+    v = torch.sqrt((step**2).sum(-1) + 1e-12) / dt
     v0 = speed.to(v.dtype)[:, None, None].expand_as(v[..., :1])
     a_first = (v[..., :1] - v0) / (dt / 2)  # v_1 is the mean speed over [0, dt], i.e. at dt / 2
     a_lon = torch.cat([a_first, (v[..., 1:] - v[..., :-1]) / dt], -1)
@@ -109,10 +121,18 @@ class TrajectoryCost(nn.Module):
         lam = float(self.w.safety_lambda)
         self.ego_length, self.ego_width = float(ego.length), float(ego.width)
         self.front = float(ego.rear_axle_to_center) + ego.length / 2  # front bumper ahead of the rear axle
-        self.register_buffer("footprint", _rectangle_points(ego.length, ego.width, spacing, ego.rear_axle_to_center)
-                             .float(), persistent=False)
-        self.register_buffer("inflated", _rectangle_points(ego.length + 2 * lam, ego.width + 2 * lam, self.spacing,
-                                                           ego.rear_axle_to_center).float(), persistent=False)
+        self.register_buffer(
+            "footprint",
+            _rectangle_points(ego.length, ego.width, spacing, ego.rear_axle_to_center).float(),
+            persistent=False,
+        )
+        self.register_buffer(
+            "inflated",
+            _rectangle_points(
+                ego.length + 2 * lam, ego.width + 2 * lam, self.spacing, ego.rear_axle_to_center
+            ).float(),
+            persistent=False,
+        )
         self.area = ego.length * ego.width
         self.area_inflated = (ego.length + 2 * lam) * (ego.width + 2 * lam)
         # headway box: a fixed grid of (fraction of L, lateral offset), one cell apart for the box at 20 m/s
@@ -130,8 +150,9 @@ class TrajectoryCost(nn.Module):
         di = torch.arange(-rx, rx + 1, dtype=torch.float64) * res_x
         dj = torch.arange(-ry, ry + 1, dtype=torch.float64) * res_y
         dist = torch.sqrt(di[:, None] ** 2 + dj[None, :] ** 2)
-        self.register_buffer("lane_kernel", torch.exp(-dist / max(sigma, 1e-6)).reshape(-1).float(),
-                             persistent=False)
+        self.register_buffer(
+            "lane_kernel", torch.exp(-dist / max(sigma, 1e-6)).reshape(-1).float(), persistent=False
+        )
 
     # ------------------------------------------------------------------------------------------- maps
 
@@ -149,8 +170,11 @@ class TrajectoryCost(nn.Module):
         x, y, yaw = trajectories.unbind(-1)
         c, s = torch.cos(yaw), torch.sin(yaw)
         rx, ry = self.res
-        rows = [torch.stack([c / rx, s / ry], -1), torch.stack([-s / rx, c / ry], -1),
-                torch.stack([(x - self.lower[0]) / rx + 1, (y - self.lower[1]) / ry + 1], -1)]
+        rows = [
+            torch.stack([c / rx, s / ry], -1),
+            torch.stack([-s / rx, c / ry], -1),
+            torch.stack([(x - self.lower[0]) / rx + 1, (y - self.lower[1]) / ry + 1], -1),
+        ]
         return torch.stack(rows, -2)
 
     def _flat_index(self, cells: torch.Tensor) -> torch.Tensor:
@@ -164,7 +188,9 @@ class TrajectoryCost(nn.Module):
         flat = (cells @ stride).long()
         # frame t for step t, then batch element b
         per_t = (X + 2) * (Y + 2)
-        offset = (torch.arange(B, device=flat.device)[:, None] * T + torch.arange(T, device=flat.device)) * per_t
+        offset = (
+            torch.arange(B, device=flat.device)[:, None] * T + torch.arange(T, device=flat.device)
+        ) * per_t
         return flat + offset[:, None, :, None]
 
     @staticmethod
@@ -182,9 +208,16 @@ class TrajectoryCost(nn.Module):
 
     # ------------------------------------------------------------------------------------------- cost
 
-    def forward(self, trajectories: torch.Tensor, occupancy: torch.Tensor, drivable: torch.Tensor,
-                lane_divider: torch.Tensor, cost_volume: torch.Tensor, speed: torch.Tensor,
-                target: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        trajectories: torch.Tensor,
+        occupancy: torch.Tensor,
+        drivable: torch.Tensor,
+        lane_divider: torch.Tensor,
+        cost_volume: torch.Tensor,
+        speed: torch.Tensor,
+        target: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Weighted cost terms per step.
 
         trajectories: (B, K, T, 3) (x, y, yaw) rear-axle poses at dt..T dt; occupancy, cost_volume: (B, T, X, Y)
@@ -206,7 +239,9 @@ class TrajectoryCost(nn.Module):
         T = traj.shape[2]
         A = self._pose_matrices(traj)  # (B, K, T, 3, 2)
 
-        def cells(body: torch.Tensor) -> torch.Tensor:  # body (P, 2) -> padded cell coordinates (B, K, T, P, 2)
+        def cells(
+            body: torch.Tensor,
+        ) -> torch.Tensor:  # body (P, 2) -> padded cell coordinates (B, K, T, P, 2)
             return torch.cat([body, torch.ones_like(body[:, :1])], -1).to(A.dtype) @ A
 
         # channels read under the footprint; 'unknown' (padding, outside the grid) reads 0 in every one of them
@@ -219,7 +254,9 @@ class TrajectoryCost(nn.Module):
 
         # headway box: from the front bumper to L = max(headway_min, v * headway_time) ahead
         L = torch.clamp(v * w.headway_time, min=w.headway_min)  # (B, K, T)
-        base = torch.stack([torch.full_like(self.headway_unit[:, 1], self.front), self.headway_unit[:, 1]], -1)
+        base = torch.stack(
+            [torch.full_like(self.headway_unit[:, 1], self.front), self.headway_unit[:, 1]], -1
+        )
         along = self.headway_unit[:, 0].to(A.dtype)  # (Ph,) fraction of L of each base point
         hcells = cells(base) + along[:, None] * (L[..., None] * A[..., 0, :])[..., None, :]
         ahead = self._read(self._padded(occupancy * drivable[:, None]), self._flat_index(hcells))

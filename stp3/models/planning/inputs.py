@@ -21,11 +21,13 @@ def ground_truth_cost_maps(batch: dict, cfg, dtype=torch.float32) -> dict[str, t
             raise UserError(f"batch has no '{key}', needed by planning.train_costs_from=gt")
     seg = batch["segmentation"]
     if seg.shape[1] < R + T:
-        raise UserError(f"batch 'segmentation' has {seg.shape[1]} frames, planning.train_costs_from=gt needs "
-                        f"{R + T} (R + planning.horizon)")
-    occ = seg[:, R: R + T] > 0
+        raise UserError(
+            f"batch 'segmentation' has {seg.shape[1]} frames, planning.train_costs_from=gt needs "
+            f"{R + T} (R + planning.horizon)"
+        )
+    occ = seg[:, R : R + T] > 0
     if cfg.semantic.use_pedestrian:
-        occ = occ | (batch["pedestrian"][:, R: R + T] > 0)
+        occ = occ | (batch["pedestrian"][:, R : R + T] > 0)
     hd = batch["hdmap"]
     layers = cfg.data.hdmap_layers
 
@@ -34,7 +36,11 @@ def ground_truth_cost_maps(batch: dict, cfg, dtype=torch.float32) -> dict[str, t
             return hd.new_zeros(hd.shape[0], *hd.shape[2:]).to(dtype)
         return (hd[:, layers.index(name)] > 0).to(dtype)
 
-    return {"occupancy": occ.to(dtype), "drivable": layer("drivable_area"), "lane_divider": layer("lane_divider")}
+    return {
+        "occupancy": occ.to(dtype),
+        "drivable": layer("drivable_area"),
+        "lane_divider": layer("lane_divider"),
+    }
 
 
 def adjust_planner_inputs(inp: dict, out: dict, batch: dict, cfg, training: bool) -> dict:
@@ -51,9 +57,9 @@ def adjust_planner_inputs(inp: dict, out: dict, batch: dict, cfg, training: bool
     elif pc.occupancy_input == "binary":
         # the reference's evaluation: argmax of each head (ties -> background), vehicles or pedestrians
         R, T = cfg.time.receptive_field, pc.horizon
-        occ = out["segmentation"][:, R: R + T].argmax(2) > 0
+        occ = out["segmentation"][:, R : R + T].argmax(2) > 0
         if cfg.semantic.use_pedestrian:
-            occ = occ | (out["pedestrian"][:, R: R + T].argmax(2) > 0)
+            occ = occ | (out["pedestrian"][:, R : R + T].argmax(2) > 0)
         inp["occupancy"] = occ.to(inp["occupancy"].dtype)
     if pc.detach_front_feature:
         inp["front_feature"] = inp["front_feature"].detach()

@@ -8,8 +8,13 @@ import torch.nn.functional as F
 from stp3.errors import UserError
 
 
-def planning_loss(outputs: dict, gt_trajectory: torch.Tensor, gt_mask: torch.Tensor | None = None,
-                  weights=(1.0, 1.0), formulation: str = "toolkit") -> dict:
+def planning_loss(
+    outputs: dict,
+    gt_trajectory: torch.Tensor,
+    gt_mask: torch.Tensor | None = None,
+    weights=(1.0, 1.0),
+    formulation: str = "toolkit",
+) -> dict:
     """Planning loss terms, each a scalar (mean over the batch).
 
     outputs: the Planner's dict: trajectories (B, K, T, 3), refined_trajectory (B, T, 3), and the costs, either
@@ -31,15 +36,19 @@ def planning_loss(outputs: dict, gt_trajectory: torch.Tensor, gt_mask: torch.Ten
     traj = outputs["trajectories"]
     B, K, T, _ = traj.shape
     if gt_trajectory.shape != (B, T, 3):
-        raise UserError(f"planning_loss: gt_trajectory has shape {tuple(gt_trajectory.shape)}, expected {(B, T, 3)}")
+        raise UserError(
+            f"planning_loss: gt_trajectory has shape {tuple(gt_trajectory.shape)}, expected {(B, T, 3)}"
+        )
     if formulation not in ("toolkit", "reference"):
         raise UserError(f"planning_loss: formulation must be toolkit or reference, got '{formulation}'")
     mask = torch.ones(B, T, dtype=torch.bool, device=traj.device) if gt_mask is None else gt_mask
     m = mask.to(traj.dtype)
     gt = gt_trajectory.to(traj.dtype)
     if "expert_cost_steps" not in outputs and "expert_cost" not in outputs:
-        raise UserError("planning_loss: the planner outputs have no expert cost; call the Planner with "
-                        "gt_trajectory (it only scores the expert, selection and refinement never see it)")
+        raise UserError(
+            "planning_loss: the planner outputs have no expert cost; call the Planner with "
+            "gt_trajectory (it only scores the expert, selection and refinement never see it)"
+        )
     per_step = "cost_steps" in outputs and "expert_cost_steps" in outputs
     whole = outputs.get("cost_trajectory", torch.zeros_like(traj[..., 0, 0]))
     expert_whole = outputs.get("expert_cost_trajectory", torch.zeros_like(gt[:, 0, 0]))
@@ -49,8 +58,10 @@ def planning_loss(outputs: dict, gt_trajectory: torch.Tensor, gt_mask: torch.Ten
     n_valid = m.sum(-1).clamp(min=1.0)
     if formulation == "reference":
         if not per_step:
-            raise UserError("planning_loss: the reference formulation needs per-step costs (cost_steps, "
-                            "expert_cost_steps) from the Planner")
+            raise UserError(
+                "planning_loss: the reference formulation needs per-step costs (cost_steps, "
+                "expert_cost_steps) from the Planner"
+            )
         gap = F.relu(outputs["expert_cost_steps"][:, None] - outputs["cost_steps"]) * m[:, None]
         sq = ((traj[..., :2] - gt[:, None, :, :2]) ** 2).sum(-1) * m[:, None]  # (B, K, T)
         margin = F.relu(gap.sum(-1) + expert_whole[:, None] - whole + sq.sum(-1) / n_valid[:, None])

@@ -60,11 +60,13 @@ class Planner(nn.Module):
             return traj, torch.ones(B, K, dtype=torch.bool, device=device)
         with torch.no_grad():  # the sampled set is a fixed function of the ego state: no gradient to it
             if self.cfg.planning.sampler == "reference":
-                all_traj, all_valid = sample_reference_trajectories(speed.detach().cpu(), curvature.detach().cpu(),
-                                                                    self.cfg, self.reference_draws)
+                all_traj, all_valid = sample_reference_trajectories(
+                    speed.detach().cpu(), curvature.detach().cpu(), self.cfg, self.reference_draws
+                )
             else:
-                all_traj, all_valid = sample_trajectories(speed.detach(), curvature.detach(), self.cfg,
-                                                          params=self.sampler_params)
+                all_traj, all_valid = sample_trajectories(
+                    speed.detach(), curvature.detach(), self.cfg, params=self.sampler_params
+                )
         all_traj, all_valid = all_traj.to(device), all_valid.to(device)
         return all_traj[rows, cmd].to(dtype), all_valid[rows, cmd]
 
@@ -79,11 +81,21 @@ class Planner(nn.Module):
             whole = whole + terms[k]
         return terms, steps, whole
 
-    def forward(self, occupancy: torch.Tensor, drivable: torch.Tensor, lane_divider: torch.Tensor,
-                cost_volume: torch.Tensor, speed: torch.Tensor, curvature: torch.Tensor, command: torch.Tensor,
-                front_feature: torch.Tensor, gt_trajectory: torch.Tensor | None = None,
-                gt_mask: torch.Tensor | None = None, candidates: torch.Tensor | None = None,
-                target_point: torch.Tensor | None = None) -> dict:
+    def forward(
+        self,
+        occupancy: torch.Tensor,
+        drivable: torch.Tensor,
+        lane_divider: torch.Tensor,
+        cost_volume: torch.Tensor,
+        speed: torch.Tensor,
+        curvature: torch.Tensor,
+        command: torch.Tensor,
+        front_feature: torch.Tensor,
+        gt_trajectory: torch.Tensor | None = None,
+        gt_mask: torch.Tensor | None = None,
+        candidates: torch.Tensor | None = None,
+        target_point: torch.Tensor | None = None,
+    ) -> dict:
         """occupancy, cost_volume: (B, T, X, Y); drivable, lane_divider: (B, X, Y); speed, curvature: (B,);
         command: (B,) long; front_feature: (B, C, H_e, W_e); gt_trajectory: (B, T, 3); gt_mask: (B, T) bool;
         candidates: (B, N, T, 3) a given trajectory set (N = n_samples, thirds = LEFT / FORWARD / RIGHT) instead
@@ -106,12 +118,16 @@ class Planner(nn.Module):
         if target_point is not None:
             _check("target_point", target_point, (B, 2))
         if front_feature.ndim != 4 or front_feature.shape[:2] != (B, self.cfg.model.encoder.out_channels):
-            raise UserError(f"Planner input 'front_feature' has shape {tuple(front_feature.shape)}, expected "
-                            f"(B={B}, C={self.cfg.model.encoder.out_channels}, H_e, W_e)")
+            raise UserError(
+                f"Planner input 'front_feature' has shape {tuple(front_feature.shape)}, expected "
+                f"(B={B}, C={self.cfg.model.encoder.out_channels}, H_e, W_e)"
+            )
         if ((command < 0) | (command > 2)).any():
             raise UserError("Planner input 'command' must be LEFT 0, FORWARD 1 or RIGHT 2")
 
-        traj, valid = self._candidates(speed, curvature, command, candidates, occupancy.device, occupancy.dtype)
+        traj, valid = self._candidates(
+            speed, curvature, command, candidates, occupancy.device, occupancy.dtype
+        )
         maps = (occupancy, drivable, lane_divider, cost_volume, speed)
         terms, steps, whole = self._score(traj, *maps, target_point)
         per_traj = set(self.cost.trajectory_terms)
@@ -125,11 +141,15 @@ class Planner(nn.Module):
         else:
             target = selected[:, -1, :2]
         out = {
-            "trajectories": traj, "valid": valid, "costs": costs,
+            "trajectories": traj,
+            "valid": valid,
+            "costs": costs,
             "cost_terms": {k: v if k in per_traj else v.sum(-1) for k, v in terms.items()},
-            "cost_steps": steps, "cost_trajectory": whole, "cost_step_terms": {k: terms[k] for k in
-                                                                              self.cost.step_terms},
-            "selected_trajectory": selected, "selected_index": index,
+            "cost_steps": steps,
+            "cost_trajectory": whole,
+            "cost_step_terms": {k: terms[k] for k in self.cost.step_terms},
+            "selected_trajectory": selected,
+            "selected_index": index,
             "refined_trajectory": self.refiner(front_feature, selected, target),
         }
         if gt_trajectory is not None:

@@ -36,8 +36,12 @@ class TrajectoryRefiner(nn.Module):
         hidden = cfg.planning.gru_hidden
         mid = max(8, c // 2)
         self.bottleneck = nn.Sequential(
-            nn.Conv2d(c, mid, 1, bias=False), nn.GroupNorm(1, mid), nn.ReLU(inplace=True),
-            nn.Conv2d(mid, mid, 3, stride=2, padding=1, bias=False), nn.GroupNorm(1, mid), nn.ReLU(inplace=True),
+            nn.Conv2d(c, mid, 1, bias=False),
+            nn.GroupNorm(1, mid),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(mid, mid, 3, stride=2, padding=1, bias=False),
+            nn.GroupNorm(1, mid),
+            nn.ReLU(inplace=True),
             nn.Conv2d(mid, hidden, 1),
         )
         self.pool = nn.AdaptiveAvgPool2d(1)
@@ -52,8 +56,9 @@ class TrajectoryRefiner(nn.Module):
         xb = cfg.bev.x_bound
         self.scale = float(max(abs(xb[0]), abs(xb[1])))
 
-    def forward(self, front_feature: torch.Tensor, selected: torch.Tensor,
-                target: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, front_feature: torch.Tensor, selected: torch.Tensor, target: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """front_feature: (B, C, H_e, W_e); selected: (B, T, 3) (x, y, yaw); target: (B, 2) m (default: the
         selected last point). Returns refined (B, T, 3)."""
         B, T, _ = selected.shape
@@ -110,8 +115,11 @@ class Bottleneck(nn.Module):
         self.bn_up = nn.BatchNorm2d(c_out)
         self.skip = None
         if c_in != c_out or down:
-            self.skip = nn.Sequential(nn.MaxPool2d(2, 2) if down else nn.Identity(), nn.Conv2d(c_in, c_out, 1, bias=False),
-                                      nn.BatchNorm2d(c_out))
+            self.skip = nn.Sequential(
+                nn.MaxPool2d(2, 2) if down else nn.Identity(),
+                nn.Conv2d(c_in, c_out, 1, bias=False),
+                nn.BatchNorm2d(c_out),
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         r = torch.relu(self.bn_down(self.conv_down(x)))
@@ -138,8 +146,12 @@ class ReferenceRefiner(nn.Module):
         super().__init__()
         c = cfg.model.encoder.out_channels
         hidden = cfg.planning.gru_hidden
-        self.reduce = nn.Sequential(Bottleneck(c, c, down=True), Bottleneck(c, c // 2, down=True),
-                                    Bottleneck(c // 2, c // 2, down=True), Bottleneck(c // 2, c // 8))
+        self.reduce = nn.Sequential(
+            Bottleneck(c, c, down=True),
+            Bottleneck(c, c // 2, down=True),
+            Bottleneck(c // 2, c // 2, down=True),
+            Bottleneck(c // 2, c // 8),
+        )
         self.gru = nn.GRUCell(6, hidden)
         self.decoder = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 2))
 
@@ -148,8 +160,9 @@ class ReferenceRefiner(nn.Module):
         """(..., 2) (x forward, y left) -> (x right, y forward)."""
         return torch.stack([-xy[..., 1], xy[..., 0]], -1)
 
-    def forward(self, front_feature: torch.Tensor, selected: torch.Tensor,
-                target: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, front_feature: torch.Tensor, selected: torch.Tensor, target: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """See the class docstring; target defaults to (0, 0), the reference's nuScenes input."""
         h = self.reduce(front_feature).flatten(1)
         B, T, _ = selected.shape

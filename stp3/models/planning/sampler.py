@@ -54,7 +54,9 @@ class SamplerParams:
     priority: torch.Tensor
 
     def to(self, device) -> "SamplerParams":
-        return SamplerParams(*(getattr(self, f).to(device) for f in ("kind", "accel_u", "kappa_u", "priority")))
+        return SamplerParams(
+            *(getattr(self, f).to(device) for f in ("kind", "accel_u", "kappa_u", "priority"))
+        )
 
 
 def draw_sampler_params(n_samples: int, generator: torch.Generator | None = None) -> SamplerParams:
@@ -67,14 +69,23 @@ def draw_sampler_params(n_samples: int, generator: torch.Generator | None = None
     # anchors: constant-speed straight line, constant-speed circle of the current curvature, full brake
     kind[:_N_ANCHORS] = torch.tensor([0, 2, 0])
     accel_u[:_N_ANCHORS] = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
-    kappa_u[:_N_ANCHORS] = torch.tensor([0.0, math.nan, 0.0], dtype=torch.float64)  # nan: keep current curvature
+    kappa_u[:_N_ANCHORS] = torch.tensor(
+        [0.0, math.nan, 0.0], dtype=torch.float64
+    )  # nan: keep current curvature
     priority[:_N_ANCHORS] = torch.arange(-_N_ANCHORS, 0, dtype=torch.float64)  # anchors first, in this order
     return SamplerParams(kind, accel_u, kappa_u, priority)
 
 
-def integrate_candidates(speed: torch.Tensor, curvature: torch.Tensor, params: SamplerParams, horizon: int,
-                         dt: float, max_acceleration: float, max_curvature: float,
-                         max_lateral_acceleration: float) -> torch.Tensor:
+def integrate_candidates(
+    speed: torch.Tensor,
+    curvature: torch.Tensor,
+    params: SamplerParams,
+    horizon: int,
+    dt: float,
+    max_acceleration: float,
+    max_curvature: float,
+    max_lateral_acceleration: float,
+) -> torch.Tensor:
     """Integrate the candidate pool for each batch element.
 
     speed, curvature: (B,) m/s and 1/m (left positive). Returns (B, M, T, 3) float64 (x, y, yaw) at dt..T dt.
@@ -91,15 +102,17 @@ def integrate_candidates(speed: torch.Tensor, curvature: torch.Tensor, params: S
 
     # curvature bound from the lateral-acceleration limit at the candidate's top speed
     v_top = torch.maximum(v[..., :1], v[..., -1:])
-    k_bound = torch.minimum(torch.full_like(v_top, max_curvature),
-                            max_lateral_acceleration / v_top.clamp(min=1e-6) ** 2)
+    k_bound = torch.minimum(
+        torch.full_like(v_top, max_curvature), max_lateral_acceleration / v_top.clamp(min=1e-6) ** 2
+    )
     k_sampled = p.kappa_u[None, :, None] * k_bound
     k_keep = torch.isnan(p.kappa_u)[None, :, None]
     k_end = torch.where(k_keep, k0.expand_as(k_sampled), torch.nan_to_num(k_sampled))
     kind = p.kind[None, :, None]
     frac = t / t[-1]
-    kappa = torch.where(kind == 0, torch.zeros_like(v),
-                        torch.where(kind == 1, k_end.expand_as(v), k0 + (k_end - k0) * frac))
+    kappa = torch.where(
+        kind == 0, torch.zeros_like(v), torch.where(kind == 1, k_end.expand_as(v), k0 + (k_end - k0) * frac)
+    )
 
     def cumtrapz(f: torch.Tensor) -> torch.Tensor:
         inc = 0.5 * (f[..., 1:] + f[..., :-1]) * h
@@ -119,8 +132,13 @@ def command_groups(final_y: torch.Tensor, threshold: float) -> torch.Tensor:
     return torch.where(final_y <= -threshold, torch.full_like(g, RIGHT), g)
 
 
-def sample_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg, generator: torch.Generator | None = None,
-                        params: SamplerParams | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_trajectories(
+    speed: torch.Tensor,
+    curvature: torch.Tensor,
+    cfg,
+    generator: torch.Generator | None = None,
+    params: SamplerParams | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The trajectory set of ST-P3, K = cfg.planning.n_samples // 3 per command group.
 
     speed, curvature: (B,) m/s and 1/m (left positive). ``params`` (from :func:`draw_sampler_params`) or a
@@ -132,15 +150,25 @@ def sample_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg, gener
     if speed.ndim != 1 or curvature.shape != speed.shape:
         from stp3.errors import UserError
 
-        raise UserError(f"sample_trajectories: speed and curvature must both be (B,), got {tuple(speed.shape)} "
-                        f"and {tuple(curvature.shape)}")
+        raise UserError(
+            f"sample_trajectories: speed and curvature must both be (B,), got {tuple(speed.shape)} "
+            f"and {tuple(curvature.shape)}"
+        )
     if params is None:
         if generator is None:
             generator = torch.Generator().manual_seed(pc.seed)
         params = draw_sampler_params(pc.n_samples, generator)
     k = pc.n_samples // 3
-    pool = integrate_candidates(speed, curvature, params, pc.horizon, cfg.time.dt, pc.max_acceleration,
-                                pc.max_curvature, pc.max_lateral_acceleration)  # (B, M, T, 3)
+    pool = integrate_candidates(
+        speed,
+        curvature,
+        params,
+        pc.horizon,
+        cfg.time.dt,
+        pc.max_acceleration,
+        pc.max_curvature,
+        pc.max_lateral_acceleration,
+    )  # (B, M, T, 3)
     B, M = pool.shape[:2]
     group = command_groups(pool[:, :, -1, 1], pc.command_threshold)  # (B, M)
     member = group[:, None, :] == torch.arange(3, device=pool.device)[None, :, None]  # (B, 3, M)
@@ -150,8 +178,9 @@ def sample_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg, gener
     count = member.sum(-1, keepdim=True)  # (B, 3, 1)
     slot = torch.arange(k, device=pool.device)[None, None, :] % count.clamp(min=1)  # (B, 3, K)
     idx = torch.gather(order, -1, slot)  # (B, 3, K) pool indices
-    traj = torch.gather(pool[:, None].expand(B, 3, M, pc.horizon, 3), 2,
-                        idx[..., None, None].expand(B, 3, k, pc.horizon, 3))
+    traj = torch.gather(
+        pool[:, None].expand(B, 3, M, pc.horizon, 3), 2, idx[..., None, None].expand(B, 3, k, pc.horizon, 3)
+    )
     valid = (count > 0).expand(B, 3, k)
     traj = torch.where(valid[..., None, None], traj, torch.zeros_like(traj))
     return traj.to(torch.float32), valid
@@ -188,7 +217,9 @@ def draw_reference_draws(n_samples: int, generator: torch.Generator | None = Non
     return ReferenceDraws(u(m), u(m), u(m), u(n_curves), (u(n_curves) >= 0.2).astype(np.int64))
 
 
-def reference_trajectory_set(v0: float, kappa: float, draws: ReferenceDraws, horizon: int, dt: float) -> np.ndarray:
+def reference_trajectory_set(
+    v0: float, kappa: float, draws: ReferenceDraws, horizon: int, dt: float
+) -> np.ndarray:
     """The reference's trajectory set for one sample: (M, horizon, 3) float64 (x, y, yaw) in our frame at
     dt..horizon dt, ordered as the reference orders it (by final lateral offset, leftmost first).
 
@@ -208,7 +239,9 @@ def reference_trajectory_set(v0: float, kappa: float, draws: ReferenceDraws, hor
     L_straight, L = L[:straight_num], L[straight_num:]
     alphas = (80 - 6) * draws.alpha + 6
     # straight lines
-    lines = np.concatenate((L_straight[:, :, None] * T0[None, None, :], np.zeros_like(L_straight)[:, :, None]), -1)
+    lines = np.concatenate(
+        (L_straight[:, :, None] * T0[None, None, :], np.zeros_like(L_straight)[:, :, None]), -1
+    )
     # circles of the current curvature (at least 0.01 1/m)
     krappa = min(-0.01, kappa) if kappa <= 0 else max(0.01, kappa)
     radius = np.abs(1 / krappa)
@@ -238,17 +271,18 @@ def reference_trajectory_set(v0: float, kappa: float, draws: ReferenceDraws, hor
         return np.dstack((-c[:, :, 0], c[:, :, 1], -c[:, :, 2]))
 
     if kappa > 0:
-        left_curve, right_curve = curves[:left_num], mirror(curves[left_num: left_num + right_num])
+        left_curve, right_curve = curves[:left_num], mirror(curves[left_num : left_num + right_num])
     else:
-        right_curve, left_curve = curves[:left_num], mirror(curves[left_num: left_num + right_num])
+        right_curve, left_curve = curves[:left_num], mirror(curves[left_num : left_num + right_num])
     trajs = np.concatenate([left_curve, lines, right_curve], axis=0)
     trajs = trajs[np.argsort(trajs[:, -1, 0])]  # numpy's default sort, as the reference
-    trajs = trajs[:, ::10][:, 1: horizon + 1]  # keyframes dt..horizon dt
+    trajs = trajs[:, ::10][:, 1 : horizon + 1]  # keyframes dt..horizon dt
     return np.stack([trajs[..., 1], -trajs[..., 0], trajs[..., 2]], -1)  # (x right, y fwd) -> (x fwd, y left)
 
 
-def sample_reference_trajectories(speed: torch.Tensor, curvature: torch.Tensor, cfg,
-                                  draws: ReferenceDraws) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_reference_trajectories(
+    speed: torch.Tensor, curvature: torch.Tensor, cfg, draws: ReferenceDraws
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The reference's set per batch element, grouped as the reference groups it: LEFT / FORWARD / RIGHT are
     the first / second / last third of the set ordered by final lateral offset.
 
@@ -256,7 +290,9 @@ def sample_reference_trajectories(speed: torch.Tensor, curvature: torch.Tensor, 
     K = n_samples // 3."""
     pc = cfg.planning
     k = pc.n_samples // 3
-    sets = [reference_trajectory_set(float(v), float(c), draws, pc.horizon, cfg.time.dt)
-            for v, c in zip(speed.tolist(), curvature.tolist())]
+    sets = [
+        reference_trajectory_set(float(v), float(c), draws, pc.horizon, cfg.time.dt)
+        for v, c in zip(speed.tolist(), curvature.tolist())
+    ]
     traj = torch.from_numpy(np.stack(sets)).to(torch.float32).view(len(sets), 3, k, pc.horizon, 3)
     return traj.to(speed.device), torch.ones(len(sets), 3, k, dtype=torch.bool, device=speed.device)
