@@ -121,7 +121,7 @@ def _job_model(preset: str, B: int, backward: bool, runs: int) -> dict:
     from stp3.models import STP3
 
     torch.manual_seed(0)
-    cfg = load_config(preset)
+    cfg = load_config(preset, ["model.encoder.pretrained=false"])  # random weights: speed, not accuracy
     model = STP3(cfg, "prediction")
     R, N = cfg.time.receptive_field, cfg.n_cameras
     H, W = cfg.image.final_dim

@@ -330,7 +330,7 @@ def from_reference_xy(xy: torch.Tensor) -> torch.Tensor:
 
 def reference_batch(batch: dict, cfg) -> dict:
     """Our batch -> the reference's forward / planning inputs (normalised float images, 6-DoF egomotion)."""
-    from stp3.data.dataset import normalize_images
+    from stp3.data.images import normalize_images
     from stp3.geometry import matrix_to_pose_vec
 
     cand = batch["candidates"]

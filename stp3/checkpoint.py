@@ -10,6 +10,7 @@ it; evaluation and inference read it through this module only.
 
 from __future__ import annotations
 
+import copy
 import errno
 import pickle
 import random
@@ -289,6 +290,10 @@ def load_trained_model(checkpoint: str | Path, device: torch.device | str = "cpu
     ckpt = load_checkpoint(checkpoint)
     cfg = checkpoint_config(ckpt, checkpoint)
     stage = ckpt.get("stage", "planning")
-    model = build_model(cfg, stage)
+    # every weight comes from the checkpoint: building without ImageNet initialisation needs no download (an
+    # offline machine evaluates a `paper` checkpoint); the returned config still says how it was trained
+    build_cfg = copy.deepcopy(cfg)
+    build_cfg.model.encoder.pretrained, build_cfg.model.encoder.weights = False, ""
+    model = build_model(build_cfg, stage)
     load_model_state(model, ckpt["model"], strict=True, source=str(checkpoint))
     return model.to(device).eval(), cfg, ckpt

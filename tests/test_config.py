@@ -36,6 +36,11 @@ def test_paper_preset_is_the_papers_appendix():
     assert cfg.planning.n_samples == 1800 and cfg.planning.gru_hidden == 256
     assert cfg.optim.lr == pytest.approx(2e-4)
     assert cfg.model.temporal.accumulation_alpha == 0.5
+    # the reference's recipe (configs/nuscenes/*.yml): ImageNet start, perception LR 1e-3, BN momentum 0.05
+    assert cfg.model.encoder.pretrained is True
+    assert cfg.optim.lr * cfg.optim.lr_factor["perception"] == pytest.approx(1e-3)
+    assert cfg.optim.lr * cfg.optim.lr_factor["prediction"] == pytest.approx(2e-4)
+    assert cfg.model.bn_momentum == 0.05 and cfg.optim.batch_size == 2 and cfg.optim.precision == "16"
 
 
 def test_tiny_is_small():

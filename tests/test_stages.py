@@ -101,3 +101,24 @@ def test_stage_learning_rate_factor(tmp_path):
         lrs[stage] = tr.optimizer.param_groups[0]["lr"]
     # 0.01 x 1, x 0.5 (override), x 0.1 (the planning default)
     assert lrs == pytest.approx({"perception": 0.01, "prediction": 0.005, "planning": 0.001})
+
+
+def test_a_checkpoint_trained_from_imagenet_loads_offline(tmp_path, monkeypatch):
+    """A checkpoint whose config says model.encoder.pretrained=true loads without the ImageNet file: every weight
+    comes from the checkpoint, so building it must not download (an offline machine evaluates `paper` runs)."""
+    from stp3.checkpoint import load_trained_model, save_checkpoint
+    from stp3.config import config_to_dict, load_config
+    from stp3.stages import build_model
+
+    cfg = load_config("tiny")
+    model = build_model(cfg, "perception")
+    stored = load_config("tiny", ["model.encoder.pretrained=true"])
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "no-weights-here"))  # no cached ImageNet file
+    path = tmp_path / "ck.pt"
+    save_checkpoint(
+        path, {"model": model.state_dict(), "config": config_to_dict(stored), "stage": "perception"}
+    )
+    loaded, cfg2, _ = load_trained_model(path)
+    assert cfg2.model.encoder.pretrained is True  # the config still says how it was trained
+    for k, v in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k

@@ -285,9 +285,18 @@ def test_training_loader_workers_run_the_worker_initialiser(tmp_path):
     before = cv2.getNumThreads()
     cv2.setNumThreads(3)  # what a worker would inherit unless the loader factory sets 1
     try:
+        # this process has run OpenCV's and torch's thread pools: a worker forked after that hung when it called
+        # cv2.setNumThreads itself
+        img = np.zeros((2000, 3000, 3), np.uint8)
+        for _ in range(3):
+            cv2.resize(img, (1500, 1000), interpolation=cv2.INTER_AREA)
+        a = torch.randn(1500, 1500)
+        for _ in range(3):
+            a @ a
         cfg = toy_cfg(**{"data.num_workers": 2, "data.persistent_workers": "true"})
         tr = toy_trainer(tmp_path, cfg, data=ThreadReportingData())
         assert tr.train_loader.persistent_workers and tr.train_loader.num_workers == 2
+        tr.train_loader.timeout = 120  # a hung worker fails the test instead of hanging the suite
         tr.sampler.set_epoch(0)
         batches = list(tr.train_loader)
         pids = {int(p) for b in batches for p in b["pid"]}

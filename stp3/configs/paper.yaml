@@ -17,6 +17,7 @@ time:
 model:
   encoder:
     name: efficientnet_b4
+    pretrained: true        # ImageNet start as the paper; offline: model.encoder.weights=PATH (or pretrained=false)
     out_channels: 64
     downsample: 8           # 28x60 features
   temporal:
@@ -25,6 +26,7 @@ model:
     kind: gaussian
     latent_dim: 32
   bev_channels: 64
+  bn_momentum: 0.05         # ST-P3 MODEL.BN_MOMENTUM
 semantic:
   hdmap:                    # ST-P3 stp3/config.py SEMANTIC_SEG.HDMAP (WEIGHTS, USE_TOP_K, TOP_K_RATIO)
     lane_divider: {weights: [1.0, 5.0], top_k_ratio: 0.25}
@@ -37,6 +39,11 @@ planning:
   train_costs_from: predicted  # the costs read the network's outputs in training as in evaluation
   loss_weights: [1.0, 10.0]    # smooth L1 on (x longitudinal, y lateral)
 optim:
+  # the reference's recipe (ST-P3 configs/nuscenes/*.yml): perception LR 1e-3, prediction and planning 2e-4
+  # (planning divides the pretrained parts' LR by LRDIVIDER = 10), batch 3 / 2 / 2 per GPU x 4 GPUs, 16-bit,
+  # 20 epochs, BN momentum 0.05
   lr: 2.0e-4
-  batch_size: 1
+  lr_factor: {perception: 5.0, prediction: 1.0, planning: 0.1, ego-mlp: 1.0}
+  batch_size: 2
   epochs: 20
+  precision: "16"           # CUDA only; the CPU runs float32
