@@ -25,7 +25,7 @@ EVENTS = (
     "intersection_left",
     "intersection_right",
 )
-EGO_L, EGO_W, EGO_AHEAD = 4.084, 1.85, 1.44  # DESIGN.md's ego footprint
+EGO_L, EGO_W, EGO_AHEAD = 4.084, 1.85, 1.44  # docs/design.md's ego footprint
 HORIZON = 6  # 3 s at 0.5 s
 
 

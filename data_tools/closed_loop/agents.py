@@ -1,7 +1,7 @@
 """Who drives: the network, and the baselines that make its numbers mean something, behind one interface.
 
 Every agent returns a plan: (T, 3) = (x, y, yaw) of the future rear-axle poses at dt, 2 dt, ... in the present
-ego frame (DESIGN.md's trajectory convention), from an :class:`Observation`.
+ego frame (docs/design.md's trajectory convention), from an :class:`Observation`.
 
 - ``model``: the ST-P3 network of a planning checkpoint (its refined trajectory);
 - ``ego-mlp``: :class:`stp3.models.baselines.EgoMLP` from an ego-mlp checkpoint (speed, curvature, command only);

@@ -1,7 +1,7 @@
 """The cell-count planning cost (``planning.cost_style: cells``): the reference's formulation of ST-P3's cost.
 
 The terms, their weights and scales are those of OpenDriveLab/ST-P3 (stp3/cost.py, configs/nuscenes/Planning.yml),
-written for our frame (DESIGN.md: x forward, y left, BEV axis -2 = x). Weights: ``cfg.planning.cell_cost``.
+written for our frame (docs/design.md: x forward, y left, BEV axis -2 = x). Weights: ``cfg.planning.cell_cost``.
 Per step t = 1..T (frame t of occupancy and cost volume scores step t), each clamped to [0, term_cap]:
 
 - ``safety``  = w * (n(occ_t, box_0) + v_t * n(occ_t, box_lambda)): n(m, box) the sum of the map over the cells
