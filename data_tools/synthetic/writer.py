@@ -19,6 +19,7 @@ from pathlib import Path as FsPath
 import cv2
 import numpy as np
 
+from data_tools.check import CAN_BLACKLIST
 from stp3.config import CAMERAS
 from stp3.errors import UserError, check_writable
 from stp3.geometry import matrix_to_quaternion, yaw_quaternion
@@ -216,29 +217,7 @@ def scene_names(version: str, n_scenes: int) -> list[tuple[str, str]]:
         n_train = n_scenes - n_val
         train, val = splits.mini_train, splits.mini_val
     else:
-        no_can = {
-            161,
-            162,
-            163,
-            164,
-            165,
-            166,
-            167,
-            168,
-            170,
-            171,
-            172,
-            173,
-            174,
-            175,
-            176,
-            309,
-            310,
-            311,
-            312,
-            313,
-            314,
-        }  # the devkit's CAN bus blacklist: avoid those names
+        no_can = CAN_BLACKLIST  # the devkit's CAN bus blacklist: avoid those names
         train = [s for s in splits.train if int(s[-4:]) not in no_can]
         val = [s for s in splits.val if int(s[-4:]) not in no_can]
         if n_train > len(train) or n_val > len(val):
