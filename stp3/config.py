@@ -267,7 +267,7 @@ class CellCostWeights:
     # footprint centre ahead of the trajectory point (m); null = ego.rear_axle_to_center (our poses are rear
     # axles). The reference uses 0.5 m with LiDAR-frame points (the LiDAR sits ~0.94 m ahead of the rear axle).
     box_offset: Optional[float] = None
-    # --- reference bugs, reproduced only when set (paper-reference); see docs/reference/planner.md
+    # --- reference bugs, reproduced only when set (paper-reference); see docs/reference.md
     # the inflation lambda converted to cells (int(lambda / res_x)) and then used as metres (2 m at 0.5 m cells)
     lambda_cells_as_metres: bool = False
     # the footprint is never rotated: the box of cells at the origin is shifted by the truncated offset of the
@@ -306,7 +306,7 @@ class PlanningConfig:
     cost_style: str = "cells"
     # what the hand-crafted costs read while training: predicted (the network's own outputs, as in evaluation)
     # or gt (label occupancy of vehicles or pedestrians and the label map, as the reference trains; measured worse
-    # on the synthetic world, docs/reference/planner.md); evaluation always reads predictions
+    # on the synthetic world, docs/reference.md); evaluation always reads predictions
     train_costs_from: str = "predicted"
     # predicted occupancy fed to the costs: probability (1 - (1 - p_veh)(1 - p_ped)) or binary (argmax of each
     # head, or-ed: the reference's evaluation)

@@ -1,6 +1,6 @@
 # The official ST-P3 (OpenDriveLab/ST-P3, configs/nuscenes/*.yml) as our modules compute it: every setting
 # below reproduces the reference, bugs included, so that its weights (stp3 import-checkpoint --official) give its
-# outputs. docs/reference.md lists each difference to `paper` (network rows: docs/reference/net.md).
+# outputs. docs/reference.md lists each difference to `paper`.
 preset: paper-reference
 bev:
   x_bound: [-50.0, 50.0, 0.5]

@@ -1,4 +1,4 @@
-"""Before / after figures of the planner defaults on the synthetic world (docs/reference/planner.md).
+"""Before / after figures of the planner defaults on the synthetic world (docs/reference.md).
 
     PYTHONPATH=. python tests/reference/measure_planner.py WORKDIR [--steps N] [--skip-training]
 
