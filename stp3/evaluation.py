@@ -44,6 +44,7 @@ from stp3.data.dataset import move_to_device
 from stp3.errors import UserError, check_writable
 from stp3.files import atomic_write
 from stp3.metrics import json_safe
+from stp3.stages import STAGES
 
 log = logging.getLogger(__name__)
 
@@ -118,9 +119,9 @@ def evaluate(
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model, cfg, ckpt = load_trained_model(checkpoint, dev)
     stage = ckpt.get("stage")
-    if stage == "ego-mlp":
+    if stage in STAGES and not STAGES[stage].network:  # a baseline (the ego-status MLP)
         raise UserError(
-            f"{checkpoint} is an ego-MLP checkpoint: pass it as --ego-mlp next to an ST-P3 checkpoint"
+            f"{checkpoint} is a '{stage}' baseline checkpoint: pass it as --ego-mlp next to an ST-P3 checkpoint"
         )
     ego_model = ego_prov = None
     if ego_mlp is not None:

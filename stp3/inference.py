@@ -31,6 +31,7 @@ from stp3.data.dataset import move_to_device
 from stp3.errors import UserError, check_writable
 from stp3.files import atomic_write
 from stp3.metrics import dumps_strict
+from stp3.stages import STAGES
 
 log = logging.getLogger(__name__)
 
@@ -236,8 +237,8 @@ def predict_scene(
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model, cfg, ckpt = load_trained_model(checkpoint, dev)
     stage = ckpt.get("stage")
-    if stage == "ego-mlp":
-        raise UserError(f"{checkpoint} is an ego-MLP baseline checkpoint; predict needs an ST-P3 checkpoint")
+    if stage in STAGES and not STAGES[stage].network:  # a baseline (the ego-status MLP)
+        raise UserError(f"{checkpoint} is a '{stage}' baseline checkpoint; predict needs an ST-P3 checkpoint")
     subset, _ = scene_dataset(cache_dir, cfg, scene, dataroot=dataroot, planning=True)
     out_dir = check_writable(out_dir)
     frames_dir = check_writable(out_dir / "frames")

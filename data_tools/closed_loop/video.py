@@ -10,14 +10,16 @@ import numpy as np
 
 from stp3 import viz
 from stp3.geometry import invert_pose, transform_points
+from stp3.viz import COLORS
 
 EXTENT = 64.0  # m across the BEV panel
 PX = 320
+# the agents in predict's palette (stp3.viz.COLORS), plus what only the closed loop draws
 COLOURS = {
-    "vehicle": (30, 90, 220),
-    "pedestrian": (230, 60, 30),
+    "vehicle": COLORS["vehicle_now"],
+    "pedestrian": COLORS["pedestrian_now"],
     "static": (240, 150, 0),
-    "ego": (20, 170, 60),
+    "ego": COLORS["ego"],
     "route": (250, 250, 0),
     "plan": (255, 0, 255),
 }

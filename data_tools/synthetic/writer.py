@@ -19,7 +19,7 @@ from pathlib import Path as FsPath
 import cv2
 import numpy as np
 
-from data_tools.check import CAN_BLACKLIST
+from data_tools.check import CAN_BLACKLIST, TABLES
 from stp3.config import CAMERAS
 from stp3.errors import UserError, check_writable
 from stp3.geometry import matrix_to_quaternion, yaw_quaternion
@@ -385,24 +385,7 @@ class _Writer:
         self.q = jpeg_quality
         self.progress = progress
         self.tok = _Tokens(summary.seed)
-        self.tables = {
-            k: []
-            for k in (
-                "attribute",
-                "calibrated_sensor",
-                "category",
-                "ego_pose",
-                "instance",
-                "log",
-                "map",
-                "sample",
-                "sample_annotation",
-                "sample_data",
-                "scene",
-                "sensor",
-                "visibility",
-            )
-        }
+        self.tables = {k: [] for k in TABLES}  # the 13 tables of a nuScenes version folder
 
     # ------------------------------------------------------------------------------------------ top level
     def write(self):
