@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -139,9 +140,6 @@ def _items(loader):
     return [{k: v for k, v in b.items() if isinstance(v, torch.Tensor)} for b in loader]
 
 
-# slow (make test-all) because it fails about 1 run in 3: a real race left in the replaced-file reader (a worker
-# sometimes reads the new file against the old JPEG index); issue 13 stays open for it
-@pytest.mark.slow
 def test_workers_read_the_version_they_indexed(tmp_path, tiny):
     """The scene file is replaced between two epochs; the workers of the second epoch (new processes, forked
     after the replacement) must still read the version whose index the dataset holds: identical batches."""
@@ -162,6 +160,26 @@ def test_workers_read_the_version_they_indexed(tmp_path, tiny):
     # and a dataset made now sees the new version (no cached images any more)
     with pytest.raises(UserError, match="no images"):
         SequenceDataset(tmp_path, tiny, "train", images="cache")
+
+
+def test_positional_reader_ignores_the_shared_offset(tmp_path, tiny):
+    """The reader of an inherited descriptor reads the file by position: another process moving the shared
+    offset between its reads (what a sibling worker does) changes nothing."""
+    make_scene(tiny, tmp_path)
+    f = cache.scene_file(tmp_path, "scene-0001")
+    want = cache.SceneReader(f).hdmap(1)
+    fd = os.open(f, os.O_RDONLY)
+    try:
+        h = h5py.File(cache._PositionalReader(os.dup(fd), os.fstat(fd).st_size), "r")
+        ds = h["hdmap"]
+        for i in range(3):
+            os.lseek(fd, 7 + 1000 * i, os.SEEK_SET)  # a sibling's seek on the shared description
+            np.testing.assert_array_equal(ds[1], want)
+        h.close()
+        os.lseek(fd, 0, os.SEEK_SET)
+        assert os.read(fd, 8) == b"\x89HDF\r\n\x1a\n"  # the descriptor itself still works
+    finally:
+        os.close(fd)
 
 
 def test_reader_without_the_old_handle_refuses_a_replaced_file(tmp_path, tiny):

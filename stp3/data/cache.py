@@ -55,6 +55,7 @@ on several machines never race on it.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import os
@@ -255,6 +256,41 @@ def _identity(f: h5py.File) -> tuple[int, int, int, int]:
     return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
+class _PositionalReader(io.RawIOBase):
+    """A read-only file object that owns a descriptor, keeps its own position and reads with os.pread, so that
+    processes sharing the open file (a parent and its forked workers) never move each other's offset."""
+
+    def __init__(self, fd: int, size: int):
+        super().__init__()
+        self._fd, self._size, self._pos = fd, size, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        self._pos = base + offset
+        return self._pos
+
+    def readinto(self, b) -> int:
+        view = memoryview(b).cast("B")
+        data = os.pread(self._fd, len(view), self._pos)
+        view[: len(data)] = data
+        self._pos += len(data)
+        return len(data)
+
+    def close(self) -> None:
+        if not self.closed:
+            os.close(self._fd)
+        super().close()
+
+
 class SceneReader:
     """Read access to one scene file. Small arrays (poses, calibration, box tables, indices) are loaded once;
     rasters, depth bins and JPEG bytes are read per window, the R or S frames of a window in one slice read.
@@ -352,21 +388,24 @@ class SceneReader:
 
     def _inherited(self) -> h5py.File | None:
         """The version we indexed through the descriptor a forked process inherited, or None when that descriptor
-        is gone or now names another file. Read through a Python file object (slower than the path, but only
-        after a replacement): HDF5 itself cannot reopen a deleted file by name."""
+        is gone or now names another file. HDF5 cannot reopen a deleted file by name, so it reads a duplicate of the
+        descriptor; that shares its file offset with the parent and every sibling worker (a seek-then-read through
+        it raced theirs: wrong bytes), hence positional reads (os.pread) that never use the shared offset."""
         if self._fd is None:
             return None
         try:
             st = os.fstat(self._fd)
-            if (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns) != self._ident:
-                return None
-            fh = os.fdopen(os.dup(self._fd), "rb")
         except OSError:
             return None
+        if (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns) != self._ident:
+            return None
+        fd = os.dup(
+            self._fd
+        )  # ours: closing the forked copy of the parent's h5py file closes the inherited one
         try:
-            return h5py.File(fh, "r")
+            return h5py.File(_PositionalReader(fd, st.st_size), "r")
         except H5_ERRORS as e:
-            fh.close()
+            os.close(fd)
             raise unreadable(self.path, e) from None
 
     def _h5(self) -> h5py.File:
