@@ -267,11 +267,14 @@ def train_stages(
     state: dict,
     state_path: Path,
     progress: bool,
+    clock: str = "wall",
 ) -> None:
-    """Train every stage within ``budget_s`` seconds (see the module docstring), recording the curves in
-    ``state`` (saved to ``state_path`` after every chunk)."""
+    """Train every stage within ``budget_s`` seconds of ``clock`` (stp3.training.BUDGET_CLOCKS; see the module
+    docstring), recording the curves in ``state`` (saved to ``state_path`` after every chunk)."""
     from stp3.stages import STAGES
-    from stp3.training import train
+    from stp3.training import BUDGET_CLOCKS, train
+
+    now = BUDGET_CLOCKS[clock]
 
     shares = _stage_shares()
     order = [s for s in STAGES if s in shares]
@@ -287,6 +290,7 @@ def train_stages(
             st = stages[stage] = {
                 "budget_s": max(left * share, 5.0),
                 "train_s": 0.0,
+                "wall_s": 0.0,
                 "eval_s": 0.0,
                 "step": 0,
                 "chunks": 0,
@@ -308,7 +312,7 @@ def train_stages(
                 chunk,
                 " (resumed)" if resume else (f" from {init}" if init else ""),
             )
-            t = time.time()
+            t, c = time.time(), now()
             res = train(
                 cache,
                 cfg,
@@ -318,8 +322,10 @@ def train_stages(
                 resume=resume,
                 time_budget_s=chunk,
                 progress=progress,
+                budget_clock=clock,
             )
-            st["train_s"] += time.time() - t
+            st["train_s"] += now() - c
+            st["wall_s"] = st.get("wall_s", 0.0) + time.time() - t
             st["step"], st["chunks"] = int(res.step), st["chunks"] + 1
             point, eval_s = _evaluate_point(runs, cache, stage)
             st["eval_s"] += eval_s
@@ -348,7 +354,9 @@ def format_markdown(result: dict, breakdown_md: str) -> str:
     lines = [
         f"# Learning benchmark: world `{b['world']}`, config `{b['config']}`",
         "",
-        f"Budget {b['minutes']:g} min of training ({b['train_seconds'] / 60:.1f} min used; evaluation "
+        f"Budget {b['minutes']:g} min of training by the {b.get('clock', 'wall')} clock "
+        f"({b['train_seconds'] / 60:.1f} min used, {b.get('train_wall_seconds', b['train_seconds']) / 60:.1f} min "
+        f"wall; evaluation "
         f"{b['eval_seconds'] / 60:.1f} min on top; this invocation {b['total_seconds'] / 60:.1f} min in all); steps: {steps}. "
         f"Val split: {b['val_windows']} windows. Overrides: {', '.join(b['overrides']) or 'none'}.",
         "",
@@ -479,10 +487,13 @@ def run(
     seed: int = 0,
     world_overrides: Optional[dict] = None,
     progress: bool = False,
+    clock: str = "wall",
 ) -> dict:
     """The whole benchmark into ``out`` (see the module docstring); returns the learning.json object.
 
-    ``world_overrides``: generate_world arguments replacing the preset's (e.g. {"n_scenes": 4} for a test)."""
+    ``world_overrides``: generate_world arguments replacing the preset's (e.g. {"n_scenes": 4} for a test);
+    ``clock``: what the budget counts ("wall" seconds, or "cpu": this process's CPU seconds per torch thread, the
+    same on an idle machine and fair on a shared one)."""
     from stp3.config import load_config
     from stp3.errors import check_writable
     from stp3.evaluation import evaluate, write_report
@@ -502,6 +513,7 @@ def run(
         "overrides": list(overrides),
         "seed": seed,
         "world_overrides": world_overrides or {},
+        "clock": clock,
     }
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
     if state and state.get("settings") != settings:
@@ -516,7 +528,7 @@ def run(
     cache, runs = out / "cache", out / "runs"
     prepare_cache(cfg, world_root, spec["version"], cache)
     _write_json(state_path, state)
-    train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress)
+    train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress, clock)
 
     t = time.time()
     report = evaluate(
@@ -535,12 +547,15 @@ def run(
             "world_settings": spec,
             "minutes": minutes,
             "eval_every_s": eval_every,
+            "clock": clock,
             "train_seconds": sum(s["train_s"] for s in stages.values()),
+            "train_wall_seconds": sum(s.get("wall_s", 0.0) for s in stages.values()),
             "eval_seconds": sum(s["eval_s"] for s in stages.values()) + final_eval_s,
             "total_seconds": time.time() - t0,  # this invocation (a resumed run: since the rerun)
             "steps": {s: v["step"] for s, v in stages.items()},
             "stage_budget_s": {s: v["budget_s"] for s, v in stages.items()},
             "stage_train_s": {s: v["train_s"] for s, v in stages.items()},
+            "stage_wall_s": {s: v.get("wall_s") for s, v in stages.items()},
             "val_windows": report["samples"]["evaluated"],
             "report": str(report_path),
         },
@@ -581,6 +596,12 @@ def main(argv=None) -> int:
         help="seconds of training between val evaluations (0: at each stage's end only)",
     )
     ap.add_argument("--seed", type=int, default=0, help="world seed")
+    ap.add_argument(
+        "--clock",
+        choices=["wall", "cpu"],
+        default="wall",
+        help="what --minutes counts: wall time, or CPU time per torch thread (fair on a shared machine)",
+    )
     ap.add_argument("--progress", action="store_true", help="tqdm bars while training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[learning] %(message)s")
@@ -598,6 +619,7 @@ def main(argv=None) -> int:
             args.eval_every,
             args.seed,
             progress=args.progress,
+            clock=args.clock,
         )
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

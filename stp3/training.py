@@ -52,6 +52,17 @@ from stp3.files import atomic_write
 from stp3.metrics import dumps_strict
 from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
 
+
+def core_seconds() -> float:
+    """CPU seconds of this process (all its threads) per intra-op thread: a clock that advances like wall time on
+    an otherwise idle machine and slower when other jobs take the cores, so that a time budget measured with it
+    buys the same training on a busy machine."""
+    return time.process_time() / max(torch.get_num_threads(), 1)
+
+
+# what ``time_budget_s`` is measured with
+BUDGET_CLOCKS: dict[str, Callable[[], float]] = {"wall": time.time, "cpu": core_seconds}
+
 log = logging.getLogger(__name__)
 
 
@@ -166,9 +177,13 @@ class Trainer:
         max_steps: Optional[int] = None,
         progress: bool = True,
         time_budget_s: Optional[float] = None,
+        budget_clock: str = "wall",
     ):
         self.cfg, self.stage = cfg, stage
         self.time_budget_s = time_budget_s
+        if budget_clock not in BUDGET_CLOCKS:
+            raise UserError(f"unknown budget clock {budget_clock!r}; one of {', '.join(BUDGET_CLOCKS)}")
+        self._clock = BUDGET_CLOCKS[budget_clock]
         self.out_dir = Path(out_dir)
         self.info = info or DistInfo()
         self.train_set, self.val_set, self.collate = train_set, val_set, collate
@@ -368,7 +383,7 @@ class Trainer:
         from tqdm.auto import tqdm
 
         cfg, info = self.cfg, self.info
-        t0 = time.time()
+        t0, b0 = time.time(), self._clock()
         if info.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, self.out_dir / "config.yaml")
@@ -389,7 +404,7 @@ class Trainer:
         self.module.train()
         with _StopFlag() as stop:
             try:
-                self._loop(stop, result, bar, t0)
+                self._loop(stop, result, bar, b0)
             except CacheError as e:  # the cache was replaced under the run: keep what it learnt, then stop
                 bar.close()
                 raise self._stopped_by_cache(e) from None
@@ -426,7 +441,8 @@ class Trainer:
         return err
 
     def _loop(self, stop: _StopFlag, result: TrainResult, bar, t0: float) -> None:
-        """The epochs until ``total_steps`` (or the time budget, or a stop signal)."""
+        """The epochs until ``total_steps`` (or the time budget, or a stop signal); ``t0``: the budget clock at the
+        start."""
         cfg = self.cfg
         window: list[float] = []
         last_log = time.time()
@@ -444,7 +460,7 @@ class Trainer:
                 self.step += 1
                 result.losses.append(loss_value)
                 if timed:
-                    bar.n = min(int(time.time() - t0), bar.total)
+                    bar.n = min(int(self._clock() - t0), bar.total)
                     bar.set_postfix(step=self.step, refresh=False)
                 bar.update(0 if timed else 1)
                 if math.isfinite(loss_value):
@@ -495,7 +511,7 @@ class Trainer:
     def _over_budget(self, t0: float) -> bool:
         if not self.time_budget_s:
             return False
-        flag = torch.tensor([float(time.time() - t0 > self.time_budget_s)])
+        flag = torch.tensor([float(self._clock() - t0 > self.time_budget_s)])
         return (
             bool(all_reduce(flag, self.info, dist.ReduceOp.MAX).item())
             if self.info.distributed
@@ -569,14 +585,16 @@ def train(
     info: Optional[DistInfo] = None,
     time_budget_s: Optional[float] = None,
     dataroot: Optional[str | Path] = None,
+    budget_clock: str = "wall",
 ) -> TrainResult:
     """Train one stage from a cache into ``out_dir`` (see the module docstring for what lands there).
 
     ``init``: a checkpoint of an earlier stage (or any compatible one) whose matching tensors initialise the model
     (strict=False; missing / unexpected keys are logged). ``resume``: continue ``out_dir/checkpoints/last.pt``
     exactly. Under torchrun (WORLD_SIZE > 1) every process calls this; rank 0 logs and saves.
-    ``time_budget_s``: stop (and save) after that many seconds of training; ``dataroot``: where images are read
-    when the cache holds none.
+    ``time_budget_s``: stop (and save) after that many seconds of training, measured by ``budget_clock`` ("wall",
+    or "cpu": this process's CPU seconds per torch thread, see :func:`core_seconds`); ``dataroot``: where images
+    are read when the cache holds none.
     """
     get_stage(stage)  # an unknown stage is a UserError before anything is written
     out_dir = Path(out_dir)
@@ -647,6 +665,7 @@ def train(
             max_steps,
             progress=progress,
             time_budget_s=time_budget_s,
+            budget_clock=budget_clock,
         )
         seed_everything(cfg.optim.seed + 1 + info.rank)  # per-rank streams for stochastic layers
         if resume:

@@ -4,6 +4,7 @@ import json
 import math
 import pickle
 import random
+import time
 
 import numpy as np
 import pytest
@@ -326,3 +327,55 @@ def test_every_run_writes_tensorboard_events(tmp_path):
     scalars = acc.Scalars("train/loss")
     assert [s.step for s in scalars] == [1, 2, 3] == [r["step"] for r in rows]
     assert [s.value for s in scalars] == pytest.approx([r["loss"] for r in rows], rel=1e-6)
+
+
+class SleepyModel(ToyModel):
+    """Each forward waits 50 ms without using the CPU: what a step looks like to a process whose cores another
+    job has taken."""
+
+    def forward(self, batch):
+        time.sleep(0.05)
+        return super().forward(batch)
+
+
+@pytest.mark.parametrize("clock", ["wall", "cpu"])
+def test_time_budget_clock(tmp_path, clock):
+    """A 0.4 s budget: by the wall clock the 50 ms waits end the run after a few of its 18 steps; by the CPU
+    clock (CPU seconds per thread) waiting costs nothing, so all 18 steps run."""
+    cfg = toy_cfg(**{"optim.epochs": 3})  # 24 samples / batch 4 = 6 steps per epoch
+    torch.manual_seed(0)
+    trainer = Trainer(
+        cfg,
+        "perception",
+        tmp_path,
+        SleepyModel(),
+        ToyLoss(),
+        ToyData(),
+        None,
+        default_collate,
+        progress=False,
+        time_budget_s=0.4,
+        budget_clock=clock,
+    )
+    res = trainer.fit()
+    if clock == "wall":
+        assert 1 <= res.step <= 9
+    else:
+        assert res.step == 18
+
+
+def test_unknown_budget_clock_is_refused(tmp_path):
+    with pytest.raises(UserError, match="unknown budget clock 'gpu'"):
+        Trainer(
+            toy_cfg(),
+            "perception",
+            tmp_path,
+            ToyModel(),
+            ToyLoss(),
+            ToyData(),
+            None,
+            default_collate,
+            progress=False,
+            time_budget_s=1.0,
+            budget_clock="gpu",
+        )
