@@ -25,6 +25,7 @@ Tables (medians of several runs; --quick: fewer runs):
    once timed; peak = that process's ru_maxrss (everything it ever held: weights, activations, the warm-up).
    Rounds interleave ours and the reference (forward, then forward + backward); medians over ``--rounds``.
    The reference at paper size peaks at ~22 GB for forward + backward: run it on a quiet machine.
+   ``--recompute`` adds ours with ``model.recompute=true`` (activations recomputed in backward) as a third row.
 
 Times: medians after warm-up runs (oneDNN builds its kernels over the first calls), in a fresh subprocess.
 Peak memory: in another fresh subprocess (inputs and model built, one warm-up run); during one more run a thread
@@ -236,13 +237,15 @@ def _grad_sum(outputs) -> torch.Tensor:
     return sum(v.float().mean() for v in outputs.values() if isinstance(v, torch.Tensor) and v.requires_grad)
 
 
-def _ours_job(work: Path, config: str, backward: bool) -> dict:
-    """In a fresh process with this repository: our network of the translated reference config."""
+def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False) -> dict:
+    """In a fresh process with this repository: our network of the translated reference config (with
+    ``model.recompute`` when ``recompute``)."""
     from stp3.compat.official import translate_config
     from stp3.models import STP3
 
     hp = json.loads((work / "reference_config.json").read_text())
     cfg, _, _ = translate_config(hp, config)
+    cfg.model.recompute = recompute
     torch.manual_seed(0)
     model = STP3(
         cfg, "prediction"
@@ -314,8 +317,11 @@ def _run_child(argv: list[str], pythonpath: str, threads: int, timeout: float = 
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def reference_table(repo: str, deps: str, size: str, config: str, threads: int, rounds: int) -> dict:
-    """Ours vs the reference network (docstring item 3); prints one table, returns the medians."""
+def reference_table(
+    repo: str, deps: str, size: str, config: str, threads: int, rounds: int, recompute: bool = False
+) -> dict:
+    """Ours vs the reference network (docstring item 3); prints one table, returns the medians. ``recompute``:
+    ours with ``model.recompute=true`` too, as a third row."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import parity
 
@@ -334,9 +340,8 @@ def reference_table(repo: str, deps: str, size: str, config: str, threads: int, 
             work / "batch_ours.pt",
         )
         torch.save(parity.reference_batch(batch, cfg), work / "batch_reference.pt")
-        samples: dict = {
-            (side, kind): [] for side in ("ours", "reference") for kind in ("forward", "fwd_bwd")
-        }
+        sides = ("ours", "ours_recompute", "reference") if recompute else ("ours", "reference")
+        samples: dict = {(side, kind): [] for side in sides for kind in ("forward", "fwd_bwd")}
         for r in range(rounds):
             for kind in ("forward", "fwd_bwd"):
                 bwd = ["--backward"] if kind == "fwd_bwd" else []
@@ -347,6 +352,15 @@ def reference_table(repo: str, deps: str, size: str, config: str, threads: int, 
                         threads,
                     )
                 )
+                if recompute:
+                    samples[("ours_recompute", kind)].append(
+                        _run_child(
+                            ["--_ours-job", "--recompute", "--work", str(work), "--reference-config", config]
+                            + bwd,
+                            ours_path,
+                            threads,
+                        )
+                    )
                 samples[("reference", kind)].append(
                     _run_child(
                         [
@@ -379,23 +393,28 @@ def reference_table(repo: str, deps: str, size: str, config: str, threads: int, 
         "forward peak MB | fwd+bwd s | fwd+bwd peak MB |"
     )
     print("|---|---|---|---|---|")
-    for side, label in (
-        ("ours", f"ours ({config}, stage prediction)"),
-        ("reference", "reference (OpenDriveLab/ST-P3)"),
-    ):
+    labels = {
+        "ours": f"ours ({config}, stage prediction)",
+        "ours_recompute": f"ours ({config}, model.recompute=true)",
+        "reference": "reference (OpenDriveLab/ST-P3)",
+    }
+    for side in sides:
+        label = labels[side]
         f, fb = med[f"{side}/forward"], med[f"{side}/fwd_bwd"]
         print(
             f"| {label} | {f['time_s']:.2f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.2f} | "
             f"{_fmt_mb(fb['peak_bytes'])} |"
         )
 
-    def ratio(key, m):
-        return med[f"ours/{key}"][m] / med[f"reference/{key}"][m]
+    def ratio(side, key, m):
+        return med[f"{side}/{key}"][m] / med[f"reference/{key}"][m]
 
-    print(
-        f"| ours / reference | {ratio('forward', 'time_s'):.2f}x | {ratio('forward', 'peak_bytes'):.2f}x | "
-        f"{ratio('fwd_bwd', 'time_s'):.2f}x | {ratio('fwd_bwd', 'peak_bytes'):.2f}x |"
-    )
+    for side in sides[:-1]:
+        print(
+            f"| {labels[side].split(' (')[0]}{' recompute' if side == 'ours_recompute' else ''} / reference | "
+            f"{ratio(side, 'forward', 'time_s'):.2f}x | {ratio(side, 'forward', 'peak_bytes'):.2f}x | "
+            f"{ratio(side, 'fwd_bwd', 'time_s'):.2f}x | {ratio(side, 'fwd_bwd', 'peak_bytes'):.2f}x |"
+        )
     return {
         "size": size,
         "threads": threads,
@@ -425,6 +444,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--size", choices=["small", "paper"], default="paper", help="size of the reference table")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the reference table")
+    ap.add_argument(
+        "--recompute", action="store_true", help="reference table: also ours with model.recompute=true"
+    )
     ap.add_argument("--work", help=argparse.SUPPRESS)
     ap.add_argument("--backward", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--_ours-job", dest="ours_job", action="store_true", help=argparse.SUPPRESS)
@@ -433,7 +455,7 @@ def main(argv=None) -> int:
     if args.ours_job or args.reference_job:  # a child of the reference table: one JSON line on stdout
         torch.set_num_threads(int(os.environ.get("STP3_BENCH_THREADS", "2")))
         res = (
-            _ours_job(Path(args.work), args.reference_config, args.backward)
+            _ours_job(Path(args.work), args.reference_config, args.backward, args.recompute)
             if args.ours_job
             else _reference_job(Path(args.work), Path(args.reference_repo), args.size, args.backward)
         )
@@ -448,6 +470,7 @@ def main(argv=None) -> int:
             args.reference_config,
             args.threads,
             1 if args.quick else args.rounds,
+            args.recompute,
         )
         print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
         if args.json:

@@ -175,6 +175,10 @@ class ModelConfig:
     bev_channels: int = 64  # channels of the BEV state after the temporal model
     # momentum of every BatchNorm of the model a stage trains (PyTorch's default 0.1; the reference uses 0.05)
     bn_momentum: float = 0.1
+    # recompute the activations of encoder, temporal model, predictor, prediction tail and decoder in the backward
+    # pass instead of keeping them (stp3/models/recompute.py): the same function, less training memory, one more
+    # forward of those modules per step
+    recompute: bool = False
 
 
 @dataclass

@@ -51,6 +51,7 @@ from stp3.models.distributions import build_distribution
 from stp3.models.encoder import Encoder
 from stp3.models.lift import lift_splat, make_frustum
 from stp3.models.prediction import PredictionTail, build_predictor
+from stp3.models.recompute import recomputed
 from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
 from stp3.stages import NETWORK_STAGES, future_frames_of_stage
 
@@ -69,6 +70,7 @@ class STP3(nn.Module):
         self.stage = stage
         self.n_future = future_frames_of_stage(cfg, stage)
         self.receptive_field = cfg.time.receptive_field
+        self.recompute = cfg.model.recompute  # stp3/models/recompute.py
         self.bev_size = cfg.bev_size
         self.encoder = Encoder(cfg)
         self.temporal = TemporalModel(cfg)
@@ -141,7 +143,7 @@ class STP3(nn.Module):
         # uint8 images are normalised here, on the model's device (4x fewer bytes through the loader)
         img = normalize_images(batch["image"], self.cfg.image.mean, self.cfg.image.std)
         B, R, N = img.shape[:3]
-        feat, depth_logits = self.encoder(img.flatten(0, 2))
+        feat, depth_logits = recomputed(self.encoder, img.flatten(0, 2), enabled=self.recompute)
         feat = feat.view(B, R, N, *feat.shape[1:])
         depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
         # geometry (no parameters) + pooling in one call: the points' cells are computed inside, never kept
@@ -158,7 +160,7 @@ class STP3(nn.Module):
         tcfg = self.cfg.model.temporal
         x = accumulate(bev, tcfg.accumulation_alpha, tcfg.accumulation)
         ego6 = past_egomotion_channels(batch["future_egomotion"].to(geo), R, tcfg.egomotion_euler).float()
-        return self.temporal(x, ego6), feat, depth_logits
+        return recomputed(self.temporal, x, ego6, enabled=self.recompute), feat, depth_logits
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         """batch (stp3/data/dataset.py keys) -> outputs (module docstring)."""
@@ -169,12 +171,20 @@ class STP3(nn.Module):
         if self.n_future > 0:
             latent, params = self.distribution(states[:, -1])
             out.update(params)
-            future = self.predictor(states, latent, self.n_future)
+            future = recomputed(
+                self.predictor,
+                states,
+                latent,
+                enabled=self.recompute,
+                fn=lambda s, z: self.predictor(s, z, self.n_future),
+            )
             if self.prediction_tail is not None:
-                states = self.prediction_tail(states, future)
+                states = recomputed(self.prediction_tail, states, future, enabled=self.recompute)
             else:
                 states = torch.cat([states, future], 1)
-        out.update(self.decoder(states, R - 1))
+        out.update(
+            recomputed(self.decoder, states, enabled=self.recompute, fn=lambda s: self.decoder(s, R - 1))
+        )
         out["depth"] = depth_logits
         if self.planner is not None:
             out.update(self.plan(out, feat, batch))
