@@ -217,8 +217,12 @@ def _time_and_peak(target, *args, runs: int) -> dict:
     return out
 
 
-def _fmt_mb(b: int) -> str:
-    return f"{b / 2**20:,.0f}"
+def _fmt_s(t: float) -> str:
+    return f"{t:.2f}" if math.isfinite(t) else "killed (OOM)"
+
+
+def _fmt_mb(b: float) -> str:
+    return f"{b / 2**20:,.0f}" if math.isfinite(b) else "killed (OOM)"
 
 
 # ------------------------------------------------------------------------------------ ours vs the reference
@@ -312,9 +316,18 @@ def _run_child(argv: list[str], pythonpath: str, threads: int, timeout: float = 
         text=True,
         timeout=timeout,
     )
+    if proc.returncode == -9:  # the kernel's OOM killer (the reference at paper size on a small machine)
+        print(f"  child {' '.join(argv[:1])} killed (SIGKILL: out of memory?)", file=sys.stderr)
+        return {"time_s": math.nan, "peak_bytes": math.nan, "killed": True}
     if proc.returncode != 0:
         raise SystemExit(f"benchmark child {' '.join(argv)} failed:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _median_finite(xs) -> float:
+    """Median of the finite values (a killed run is NaN); NaN when none."""
+    xs = [x for x in xs if math.isfinite(x)]
+    return statistics.median(xs) if xs else math.nan
 
 
 def reference_table(
@@ -383,7 +396,7 @@ def reference_table(
                     file=sys.stderr,
                 )
     med = {
-        f"{side}/{kind}": {m: statistics.median(x[m] for x in v) for m in ("time_s", "peak_bytes")}
+        f"{side}/{kind}": {m: _median_finite([x[m] for x in v]) for m in ("time_s", "peak_bytes")}
         for (side, kind), v in samples.items()
     }
     H, W = cfg.image.final_dim
@@ -402,7 +415,7 @@ def reference_table(
         label = labels[side]
         f, fb = med[f"{side}/forward"], med[f"{side}/fwd_bwd"]
         print(
-            f"| {label} | {f['time_s']:.2f} | {_fmt_mb(f['peak_bytes'])} | {fb['time_s']:.2f} | "
+            f"| {label} | {_fmt_s(f['time_s'])} | {_fmt_mb(f['peak_bytes'])} | {_fmt_s(fb['time_s'])} | "
             f"{_fmt_mb(fb['peak_bytes'])} |"
         )
 
@@ -474,7 +487,9 @@ def main(argv=None) -> int:
         )
         print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
         if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
+            from stp3.metrics import json_safe
+
+            Path(args.json).write_text(json.dumps(json_safe(res), indent=1, allow_nan=False))
         return 0
     os.environ["STP3_BENCH_THREADS"] = str(args.threads)  # read by the spawned workers
     runs_small, runs_big = (3, 1) if args.quick else (7, 2)
