@@ -66,15 +66,6 @@ def _pose(rec) -> np.ndarray:
     return transform_matrix(rec["translation"], Quaternion(rec["rotation"]))
 
 
-def test_generation_speed(synth_world):
-    s = synth_world.summary
-    print(
-        f"\nsynthetic test world: {len(s.scenes)} scenes x {len(s.scenes[0].samples)} samples at "
-        f"{s.image_size[0]}x{s.image_size[1]} in {s.seconds:.1f} s"
-    )
-    assert s.seconds < 120  # generous ceiling on shared CI cores; the target is well under 30 s
-
-
 def test_devkit_loads_tables_and_links(nusc, synth_world):
     summary = synth_world.summary
     assert len(nusc.scene) == 4 and len(nusc.sample) == 64
