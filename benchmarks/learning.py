@@ -1,15 +1,16 @@
 """Does it learn? Train every stage on a synthetic world within a time budget and score it against the baselines.
 
     PYTHONPATH=. .venv/bin/python benchmarks/learning.py --out DIR --minutes N [--world benchmark|demo]
-        [--config tiny] [--set KEY=VALUE ...] [--eval-every S] [--seed 0]
+        [--config tiny] [--set KEY=VALUE ...] [--eval-every S] [--seed 0] [--clock wall|cpu]
+        [--shares perception=45,prediction=20,planning=30,ego-mlp=5]
 
 Steps (each one reused when DIR already holds its result, so a rerun with the same DIR continues):
 
 1. the world: ``stp3 synth --preset <world>`` (data_tools/synthetic/presets.py) into DIR/world;
 2. the cache: ``stp3 preprocess`` into DIR/cache (complete scenes are skipped, so an interrupted one resumes);
 3. training: perception -> prediction -> planning (each initialised from the previous stage) and the ego-MLP
-   baseline, with the shares of the budget that ``stp3 demo`` uses (stp3cli/demo.py STAGE_SHARE; unused time of a
-   stage carries over to the later ones). A stage trains in chunks of --eval-every seconds; after each chunk its
+   baseline, with the shares of the budget that ``stp3 demo`` uses (stp3cli/demo.py STAGE_SHARE) or ``--shares``;
+   unused time of a stage carries over to the later ones. A stage trains in chunks of --eval-every seconds; after each chunk its
    checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval`` reports), which
    gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its last.pt
    (stp3.training's exact resume); the budget counts the wall time of the training calls, evaluation excluded;
@@ -172,9 +173,37 @@ def targets(final: dict, base: dict) -> list[dict]:
 
 # ---------------------------------------------------------------------------------------------------- stages
 def _stage_shares() -> dict:
-    from stp3cli.demo import STAGE_SHARE  # the benchmark follows the demo's split of the budget
+    from stp3cli.demo import STAGE_SHARE  # by default the benchmark follows the demo's split of the budget
 
     return dict(STAGE_SHARE)
+
+
+def parse_shares(text: str) -> dict:
+    """``--shares`` text 'perception=45,prediction=20,planning=30,ego-mlp=5' -> {stage: fraction} summing to 1,
+    in the demo's stage order. Every stage of the demo's split must be given once, with a positive number."""
+    names = list(_stage_shares())
+    out: dict = {}
+    for part in text.split(","):
+        key, sep, value = part.partition("=")
+        key = key.strip()
+        if not sep or key not in names:
+            raise UserError(
+                f"--shares: {part.strip()!r} is not STAGE=NUMBER with STAGE one of {', '.join(names)}"
+            )
+        if key in out:
+            raise UserError(f"--shares: stage {key} given twice")
+        try:
+            v = float(value)
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"--shares: the share of {key} must be a positive number, got {value.strip()!r}")
+        out[key] = v
+    missing = [n for n in names if n not in out]
+    if missing:
+        raise UserError(f"--shares: no share for {', '.join(missing)}")
+    total = sum(out.values())
+    return {n: out[n] / total for n in names}
 
 
 def prepare_world(
@@ -268,6 +297,7 @@ def train_stages(
     state_path: Path,
     progress: bool,
     clock: str = "wall",
+    shares: Optional[dict] = None,
 ) -> None:
     """Train every stage within ``budget_s`` seconds of ``clock`` (stp3.training.BUDGET_CLOCKS; see the module
     docstring), recording the curves in ``state`` (saved to ``state_path`` after every chunk)."""
@@ -276,7 +306,7 @@ def train_stages(
 
     now = BUDGET_CLOCKS[clock]
 
-    shares = _stage_shares()
+    shares = dict(shares) if shares else _stage_shares()
     order = [s for s in STAGES if s in shares]
     stages = state.setdefault("stages", {})
     for i, stage in enumerate(order):
@@ -488,6 +518,7 @@ def run(
     world_overrides: Optional[dict] = None,
     progress: bool = False,
     clock: str = "wall",
+    shares: Optional[dict] = None,
 ) -> dict:
     """The whole benchmark into ``out`` (see the module docstring); returns the learning.json object.
 
@@ -513,7 +544,9 @@ def run(
         "overrides": list(overrides),
         "seed": seed,
         "world_overrides": world_overrides or {},
-        "clock": clock,
+        # absent when default, so that run folders made before these options still continue
+        **({"clock": clock} if clock != "wall" else {}),
+        **({"shares": shares} if shares else {}),
     }
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
     if state and state.get("settings") != settings:
@@ -528,7 +561,7 @@ def run(
     cache, runs = out / "cache", out / "runs"
     prepare_cache(cfg, world_root, spec["version"], cache)
     _write_json(state_path, state)
-    train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress, clock)
+    train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress, clock, shares)
 
     t = time.time()
     report = evaluate(
@@ -548,6 +581,7 @@ def run(
             "minutes": minutes,
             "eval_every_s": eval_every,
             "clock": clock,
+            "shares": shares or _stage_shares(),
             "train_seconds": sum(s["train_s"] for s in stages.values()),
             "train_wall_seconds": sum(s.get("wall_s", 0.0) for s in stages.values()),
             "eval_seconds": sum(s["eval_s"] for s in stages.values()) + final_eval_s,
@@ -602,6 +636,11 @@ def main(argv=None) -> int:
         default="wall",
         help="what --minutes counts: wall time, or CPU time per torch thread (fair on a shared machine)",
     )
+    ap.add_argument(
+        "--shares",
+        help="split of the budget, e.g. perception=45,prediction=20,planning=30,ego-mlp=5 "
+        "(default: stp3 demo's 55 / 25 / 15 / 5)",
+    )
     ap.add_argument("--progress", action="store_true", help="tqdm bars while training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[learning] %(message)s")
@@ -610,6 +649,7 @@ def main(argv=None) -> int:
             logging.WARNING
         )  # the trainer's per-chunk notes would drown the curve
     try:
+        shares = parse_shares(args.shares) if args.shares else None
         res = run(
             args.out,
             args.minutes,
@@ -620,6 +660,7 @@ def main(argv=None) -> int:
             args.seed,
             progress=args.progress,
             clock=args.clock,
+            shares=shares,
         )
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -193,3 +193,28 @@ def test_targets_rule_hand_cases():
     t = bench.targets(final, base)
     assert [x["passed"] for x in t][5:] == [False, False]
     assert "note" in t[5] and "note" not in t[6]
+
+
+def test_shares_parse_and_refuse():
+    """--shares: normalised to fractions in the demo's stage order; every malformed text is one clear error."""
+    bench = _bench()
+    got = bench.parse_shares("planning=30,perception=45,ego-mlp=5,prediction=20")
+    assert list(got) == ["perception", "prediction", "planning", "ego-mlp"]
+    assert got == pytest.approx({"perception": 0.45, "prediction": 0.20, "planning": 0.30, "ego-mlp": 0.05})
+    for text, msg in (
+        ("perception=45,prediction=20,planning=30", "no share for ego-mlp"),
+        ("perception=45,perception=1,prediction=20,planning=30,ego-mlp=5", "given twice"),
+        ("perception=0,prediction=20,planning=30,ego-mlp=5", "positive number"),
+        ("perception=x,prediction=20,planning=30,ego-mlp=5", "positive number"),
+        ("percept=45,prediction=20,planning=30,ego-mlp=5", "STAGE=NUMBER"),
+    ):
+        with pytest.raises(UserError, match=msg):
+            bench.parse_shares(text)
+
+
+def test_bad_shares_on_the_command_line(tmp_path, capsys):
+    bench = _bench()
+    assert bench.main(["--out", str(tmp_path / "x"), "--minutes", "1", "--shares", "planning=1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no share for" in err[0]
+    assert not (tmp_path / "x").exists()
