@@ -9,7 +9,7 @@ Steps (each one reused when DIR already holds its result, so a rerun with the sa
 1. the world: ``stp3 synth --preset <world>`` (data_tools/synthetic/presets.py) into DIR/world;
 2. the cache: ``stp3 preprocess`` into DIR/cache (complete scenes are skipped, so an interrupted one resumes);
 3. training: perception -> prediction -> planning (each initialised from the previous stage) and the ego-MLP
-   baseline, with the shares of the budget that ``stp3 demo`` uses (stp3cli/demo.py STAGE_SHARE) or ``--shares``;
+   baseline, with the shares of the budget that ``stp3 demo`` uses (stp3.stages.BUDGET_SHARES) or ``--shares``;
    unused time of a stage carries over to the later ones. A stage trains in chunks of --eval-every seconds; after each chunk its
    checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval`` reports), which
    gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its last.pt
@@ -173,9 +173,9 @@ def targets(final: dict, base: dict) -> list[dict]:
 
 # ---------------------------------------------------------------------------------------------------- stages
 def _stage_shares() -> dict:
-    from stp3cli.demo import STAGE_SHARE  # by default the benchmark follows the demo's split of the budget
+    from stp3.stages import BUDGET_SHARES  # by default the benchmark follows the demo's split of the budget
 
-    return dict(STAGE_SHARE)
+    return dict(BUDGET_SHARES)
 
 
 def parse_shares(text: str) -> dict:
@@ -301,24 +301,22 @@ def train_stages(
 ) -> None:
     """Train every stage within ``budget_s`` seconds of ``clock`` (stp3.training.BUDGET_CLOCKS; see the module
     docstring), recording the curves in ``state`` (saved to ``state_path`` after every chunk)."""
-    from stp3.stages import STAGES
+    from stp3.stages import STAGES, stage_budget
     from stp3.training import BUDGET_CLOCKS, train
 
     now = BUDGET_CLOCKS[clock]
 
-    shares = dict(shares) if shares else _stage_shares()
-    order = [s for s in STAGES if s in shares]
+    given = shares or _stage_shares()
+    shares = {s: given[s] for s in STAGES if s in given}  # schedule order: what "later stages" means
     stages = state.setdefault("stages", {})
-    for i, stage in enumerate(order):
+    for stage in shares:
         st = stages.get(stage)
         if st is not None and st["done"]:
             continue
         if st is None:
             used = sum(s["train_s"] for s in stages.values())
-            left = budget_s - used
-            share = shares[stage] / sum(shares[s] for s in order[i:])
             st = stages[stage] = {
-                "budget_s": max(left * share, 5.0),
+                "budget_s": stage_budget(shares, stage, budget_s - used),
                 "train_s": 0.0,
                 "wall_s": 0.0,
                 "eval_s": 0.0,

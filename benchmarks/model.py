@@ -134,18 +134,7 @@ def _job_model(preset: str, B: int, backward: bool, runs: int) -> dict:
         "future_egomotion": ego,
     }
 
-    def fwd():
-        model.eval()
-        with torch.no_grad():
-            model(batch)
-
-    def fwd_bwd():
-        model.train()
-        model.zero_grad(set_to_none=True)
-        out = model(batch)
-        sum(v.float().mean() for v in out.values()).backward()
-
-    return _measure(fwd_bwd if backward else fwd, runs)
+    return _measure(_step(model, lambda m: m(batch), backward), runs)
 
 
 def _job_pool(method: str, backward: bool, runs: int) -> dict:
@@ -241,6 +230,23 @@ def _grad_sum(outputs) -> torch.Tensor:
     return sum(v.float().mean() for v in outputs.values() if isinstance(v, torch.Tensor) and v.requires_grad)
 
 
+def _step(model: torch.nn.Module, call, backward: bool):
+    """The measured function: ``call(model)`` (-> dict of output tensors) in eval mode without gradients, or with
+    ``backward`` in train mode followed by the backward pass of the outputs' means."""
+
+    def fwd():
+        model.eval()
+        with torch.no_grad():
+            call(model)
+
+    def fwd_bwd():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        _grad_sum(call(model)).backward()
+
+    return fwd_bwd if backward else fwd
+
+
 def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False) -> dict:
     """In a fresh process with this repository: our network of the translated reference config (with
     ``model.recompute`` when ``recompute``)."""
@@ -256,17 +262,7 @@ def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False) 
     )  # 6 future frames of the planning config; the reference's forward has no planner
     batch = torch.load(work / "batch_ours.pt", weights_only=True)
 
-    def fwd():
-        model.eval()
-        with torch.no_grad():
-            model(batch)
-
-    def fwd_bwd():
-        model.train()
-        model.zero_grad(set_to_none=True)
-        _grad_sum(model(batch)).backward()
-
-    return _child_measure(fwd_bwd if backward else fwd)
+    return _child_measure(_step(model, lambda m: m(batch), backward))
 
 
 def _reference_job(work: Path, repo: Path, size: str, backward: bool) -> dict:
@@ -292,17 +288,7 @@ def _reference_job(work: Path, repo: Path, size: str, backward: bool) -> dict:
     b = torch.load(work / "batch_reference.pt", weights_only=True)
     args = (b["image"], b["intrinsics"], b["extrinsics"], b["future_egomotion"])
 
-    def fwd():
-        model.eval()
-        with torch.no_grad():
-            model(*args)
-
-    def fwd_bwd():
-        model.train()
-        model.zero_grad(set_to_none=True)
-        _grad_sum(model(*args)).backward()
-
-    return _child_measure(fwd_bwd if backward else fwd)
+    return _child_measure(_step(model, lambda m: m(*args), backward))
 
 
 def _run_child(argv: list[str], pythonpath: str, threads: int, timeout: float = 3600) -> dict:
@@ -412,10 +398,9 @@ def reference_table(
         "reference": "reference (OpenDriveLab/ST-P3)",
     }
     for side in sides:
-        label = labels[side]
         f, fb = med[f"{side}/forward"], med[f"{side}/fwd_bwd"]
         print(
-            f"| {label} | {_fmt_s(f['time_s'])} | {_fmt_mb(f['peak_bytes'])} | {_fmt_s(fb['time_s'])} | "
+            f"| {labels[side]} | {_fmt_s(f['time_s'])} | {_fmt_mb(f['peak_bytes'])} | {_fmt_s(fb['time_s'])} | "
             f"{_fmt_mb(fb['peak_bytes'])} |"
         )
 
@@ -424,7 +409,7 @@ def reference_table(
 
     for side in sides[:-1]:
         print(
-            f"| {labels[side].split(' (')[0]}{' recompute' if side == 'ours_recompute' else ''} / reference | "
+            f"| {side.replace('_', ' ')} / reference | "
             f"{ratio(side, 'forward', 'time_s'):.2f}x | {ratio(side, 'forward', 'peak_bytes'):.2f}x | "
             f"{ratio(side, 'fwd_bwd', 'time_s'):.2f}x | {ratio(side, 'fwd_bwd', 'peak_bytes'):.2f}x |"
         )

@@ -136,6 +136,19 @@ def future_frames_of_stage(cfg: Config, stage: str) -> int:
     return STAGES[stage].future(cfg)
 
 
+# split of one time budget over all stages (stp3 demo; benchmarks/learning.py unless --shares)
+BUDGET_SHARES = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
+
+
+def stage_budget(shares: dict[str, float], stage: str, left_s: float) -> float:
+    """Seconds that ``stage`` gets of ``left_s``, the budget still left to it and the stages after it in the order
+    of ``shares``: its share over the sum of its own and the later shares, so that time an earlier stage left
+    unused carries over; at least 5 s (the trainer always does one step)."""
+    names = list(shares)
+    later = names[names.index(stage) :]
+    return max(left_s * shares[stage] / sum(shares[s] for s in later), 5.0)
+
+
 def lr_factor(cfg: Config, stage: str) -> float:
     """The stage's learning rate is ``optim.lr`` times this (``optim.lr_factor[stage]``, 1 when absent)."""
     return float(cfg.optim.lr_factor.get(get_stage(stage).name, 1.0))

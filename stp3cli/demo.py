@@ -10,10 +10,9 @@ from pathlib import Path
 import click
 
 from stp3.errors import UserError
-from stp3.stages import STAGES
+from stp3.stages import BUDGET_SHARES, STAGES, stage_budget
 
 # share of the training budget per stage (perception learns the BEV that everything else builds on)
-STAGE_SHARE = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
 VAL_SCENE = "scene-0103"
 VERSION = "v1.0-mini"
 # written by the demo into --out: lists what it wrote there, so that a rerun replaces only that
@@ -161,15 +160,10 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     for stage, st in STAGES.items():
         init = ckpt.get(st.init_from) if st.init_from else None
         # unused time of earlier stages carries over to later ones
-        left = budget - (time.time() - t_train)
-        share = STAGE_SHARE[stage] / sum(
-            v for k, v in STAGE_SHARE.items() if list(STAGE_SHARE).index(k) >= list(STAGE_SHARE).index(stage)
-        )
-        click.echo(f"[demo] train {stage} for up to {left * share:.0f} s" + (f" from {init}" if init else ""))
+        stage_s = stage_budget(BUDGET_SHARES, stage, budget - (time.time() - t_train))
+        click.echo(f"[demo] train {stage} for up to {stage_s:.0f} s" + (f" from {init}" if init else ""))
         # the stage's learning rate factor (optim.lr_factor) is applied by train itself
-        res = train(
-            cache, cfg, stage, runs / stage, init=init, time_budget_s=max(left * share, 5.0), progress=True
-        )
+        res = train(cache, cfg, stage, runs / stage, init=init, time_budget_s=stage_s, progress=True)
         ckpt[stage] = res.checkpoint
         click.echo(
             f"[demo]   {res.step} steps in {res.seconds:.0f} s, last loss "
