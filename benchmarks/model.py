@@ -25,7 +25,9 @@ Tables (medians of several runs; --quick: fewer runs):
    once timed; peak = that process's ru_maxrss (everything it ever held: weights, activations, the warm-up).
    Rounds interleave ours and the reference (forward, then forward + backward); medians over ``--rounds``.
    The reference at paper size peaks at ~22 GB for forward + backward: run it on a quiet machine.
-   ``--recompute`` adds ours with ``model.recompute=true`` (activations recomputed in backward) as a third row.
+   ``--recompute`` adds ours with ``model.recompute=true`` (activations recomputed in backward) as a row;
+   ``--bf16`` ours under CPU bf16 autocast (``optim.precision=bf16``: oneDNN's bf16 kernels on AMX / AVX512-BF16;
+   the reference's Lightning 1.2 has no bf16), and with both flags also bf16 + recompute.
 
 Times: medians after warm-up runs (oneDNN builds its kernels over the first calls), in a fresh subprocess.
 Peak memory: in another fresh subprocess (inputs and model built, one warm-up run); during one more run a thread
@@ -247,9 +249,10 @@ def _step(model: torch.nn.Module, call, backward: bool):
     return fwd_bwd if backward else fwd
 
 
-def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False) -> dict:
+def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False, bf16: bool = False) -> dict:
     """In a fresh process with this repository: our network of the translated reference config (with
-    ``model.recompute`` when ``recompute``)."""
+    ``model.recompute`` when ``recompute``; under CPU bf16 autocast, as ``optim.precision=bf16`` trains, when
+    ``bf16``)."""
     from stp3.compat.official import translate_config
     from stp3.models import STP3
 
@@ -262,7 +265,11 @@ def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False) 
     )  # 6 future frames of the planning config; the reference's forward has no planner
     batch = torch.load(work / "batch_ours.pt", weights_only=True)
 
-    return _child_measure(_step(model, lambda m: m(batch), backward))
+    def call(m):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            return m(batch)
+
+    return _child_measure(_step(model, call, backward))
 
 
 def _reference_job(work: Path, repo: Path, size: str, backward: bool) -> dict:
@@ -317,10 +324,18 @@ def _median_finite(xs) -> float:
 
 
 def reference_table(
-    repo: str, deps: str, size: str, config: str, threads: int, rounds: int, recompute: bool = False
+    repo: str,
+    deps: str,
+    size: str,
+    config: str,
+    threads: int,
+    rounds: int,
+    recompute: bool = False,
+    bf16: bool = False,
 ) -> dict:
     """Ours vs the reference network (docstring item 3); prints one table, returns the medians. ``recompute``:
-    ours with ``model.recompute=true`` too, as a third row."""
+    ours with ``model.recompute=true`` too; ``bf16``: ours under CPU bf16 autocast too (and bf16 + recompute with
+    both), one row each."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import parity
 
@@ -339,23 +354,26 @@ def reference_table(
             work / "batch_ours.pt",
         )
         torch.save(parity.reference_batch(batch, cfg), work / "batch_reference.pt")
-        sides = ("ours", "ours_recompute", "reference") if recompute else ("ours", "reference")
+        # our variants: (flags of the child, row label)
+        variants = {"ours": ([], f"ours ({config}, stage prediction)")}
+        if recompute:
+            variants["ours_recompute"] = (["--recompute"], f"ours ({config}, model.recompute=true)")
+        if bf16:
+            variants["ours_bf16"] = (["--bf16"], f"ours ({config}, optim.precision=bf16)")
+            if recompute:
+                variants["ours_bf16_recompute"] = (
+                    ["--bf16", "--recompute"],
+                    f"ours ({config}, bf16 + recompute)",
+                )
+        sides = (*variants, "reference")
         samples: dict = {(side, kind): [] for side in sides for kind in ("forward", "fwd_bwd")}
         for r in range(rounds):
             for kind in ("forward", "fwd_bwd"):
                 bwd = ["--backward"] if kind == "fwd_bwd" else []
-                samples[("ours", kind)].append(
-                    _run_child(
-                        ["--_ours-job", "--work", str(work), "--reference-config", config, *bwd],
-                        ours_path,
-                        threads,
-                    )
-                )
-                if recompute:
-                    samples[("ours_recompute", kind)].append(
+                for side, (flags, _) in variants.items():
+                    samples[(side, kind)].append(
                         _run_child(
-                            ["--_ours-job", "--recompute", "--work", str(work), "--reference-config", config]
-                            + bwd,
+                            ["--_ours-job", *flags, "--work", str(work), "--reference-config", config, *bwd],
                             ours_path,
                             threads,
                         )
@@ -377,8 +395,8 @@ def reference_table(
                     )
                 )
                 print(
-                    f"  round {r + 1}/{rounds} {kind}: ours {samples[('ours', kind)][-1]['time_s']:.2f} s, "
-                    f"reference {samples[('reference', kind)][-1]['time_s']:.2f} s",
+                    f"  round {r + 1}/{rounds} {kind}: "
+                    + ", ".join(f"{side} {samples[(side, kind)][-1]['time_s']:.2f} s" for side in sides),
                     file=sys.stderr,
                 )
     med = {
@@ -392,10 +410,8 @@ def reference_table(
         "forward peak MB | fwd+bwd s | fwd+bwd peak MB |"
     )
     print("|---|---|---|---|---|")
-    labels = {
-        "ours": f"ours ({config}, stage prediction)",
-        "ours_recompute": f"ours ({config}, model.recompute=true)",
-        "reference": "reference (OpenDriveLab/ST-P3)",
+    labels = {side: label for side, (_, label) in variants.items()} | {
+        "reference": "reference (OpenDriveLab/ST-P3)"
     }
     for side in sides:
         f, fb = med[f"{side}/forward"], med[f"{side}/fwd_bwd"]
@@ -445,6 +461,11 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--recompute", action="store_true", help="reference table: also ours with model.recompute=true"
     )
+    ap.add_argument(
+        "--bf16",
+        action="store_true",
+        help="reference table: also ours under CPU bf16 autocast (optim.precision=bf16)",
+    )
     ap.add_argument("--work", help=argparse.SUPPRESS)
     ap.add_argument("--backward", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--_ours-job", dest="ours_job", action="store_true", help=argparse.SUPPRESS)
@@ -453,7 +474,7 @@ def main(argv=None) -> int:
     if args.ours_job or args.reference_job:  # a child of the reference table: one JSON line on stdout
         torch.set_num_threads(int(os.environ.get("STP3_BENCH_THREADS", "2")))
         res = (
-            _ours_job(Path(args.work), args.reference_config, args.backward, args.recompute)
+            _ours_job(Path(args.work), args.reference_config, args.backward, args.recompute, args.bf16)
             if args.ours_job
             else _reference_job(Path(args.work), Path(args.reference_repo), args.size, args.backward)
         )
@@ -469,6 +490,7 @@ def main(argv=None) -> int:
             args.threads,
             1 if args.quick else args.rounds,
             args.recompute,
+            args.bf16,
         )
         print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
         if args.json:

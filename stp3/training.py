@@ -56,7 +56,9 @@ from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
 def core_seconds() -> float:
     """CPU seconds of this process (all its threads) per intra-op thread: a clock that advances like wall time on
     an otherwise idle machine and slower when other jobs take the cores, so that a time budget measured with it
-    buys the same training on a busy machine."""
+    buys about the same training on a machine shared lightly. Not under heavy sharing: a thread that waits at a
+    parallel region's barrier for a descheduled sibling spins, and spinning counts as CPU time (measured: 413
+    perception steps per 900 s at load 4 on 2 cores, against 867 at load ~1.5)."""
     return time.process_time() / max(torch.get_num_threads(), 1)
 
 
@@ -192,9 +194,15 @@ class Trainer:
             raise UserError(f"the training split has no samples; check the cache (stage {stage})")
         dev = self.info.device
         self.module = _TrainModule(model, loss).to(dev)
-        # optim.precision: autocast to fp16 (with gradient scaling) or bf16 on CUDA; fp32 otherwise
-        self.amp = cfg.optim.precision in ("16", "bf16") and dev.type == "cuda"
+        # optim.precision: autocast to fp16 (with gradient scaling) or bf16 on CUDA; bf16 also on the CPU (oneDNN's
+        # bf16 kernels: AMX / AVX512-BF16); fp32 otherwise ("16" on the CPU: fp16 autocast there is slow and unscaled)
+        self.amp = (cfg.optim.precision in ("16", "bf16") and dev.type == "cuda") or (
+            cfg.optim.precision == "bf16" and dev.type == "cpu"
+        )
+        self.amp_device = dev.type
         self.amp_dtype = torch.bfloat16 if cfg.optim.precision == "bf16" else torch.float16
+        if self.amp and dev.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            log.warning("optim.precision=bf16 on a CPU without bf16 instructions: emulated, slower than fp32")
         self.scaled = self.amp and self.amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
         params = [p for p in self.module.parameters() if p.requires_grad]
         self.lr = cfg.optim.lr * lr_factor(cfg, stage)
@@ -353,7 +361,7 @@ class Trainer:
         try:  # restored also when a CacheError stops the run here: the checkpoint then saved is the training state
             for batch in loader:
                 batch = move_to_device(batch, self.info.device)
-                with torch.autocast("cuda", dtype=self.amp_dtype, enabled=self.amp):
+                with torch.autocast(self.amp_device, dtype=self.amp_dtype, enabled=self.amp):
                     outputs, losses = self.module(batch)
                 if iou is not None and not {"segmentation", "pedestrian", "hdmap"} <= set(outputs):
                     iou = None  # a model without BEV outputs (same on every rank): losses only
@@ -530,7 +538,7 @@ class Trainer:
         """One optimisation step; a non-finite loss or gradient skips it (counted, and capped by nan_patience)."""
         cfg, info = self.cfg, self.info
         batch = move_to_device(batch, info.device)
-        with torch.autocast("cuda", dtype=self.amp_dtype, enabled=self.amp):
+        with torch.autocast(self.amp_device, dtype=self.amp_dtype, enabled=self.amp):
             _, losses = self.ddp(batch)
         total = losses["total"]
         # backward runs even for a non-finite loss so DDP's gradient reduction stays in step across ranks

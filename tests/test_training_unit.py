@@ -213,6 +213,20 @@ def test_training_reduces_the_toy_loss(tmp_path):
     assert {"loss", "loss_avg", "grad_norm", "lr", "it_s", "loss/mse"} <= set(rows[0])
 
 
+@pytest.mark.parametrize("precision, dtype", [("bf16", torch.bfloat16), ("16", torch.float32), ("32", torch.float32)])
+def test_cpu_precision(tmp_path, precision, dtype):
+    """On the CPU, bf16 autocasts the forward (linear layers compute in bf16) with fp32 weights and optimiser;
+    "16" (fp16 needs CUDA's kernels and gradient scaling) and "32" train in fp32."""
+    cfg = toy_cfg(**{"optim.epochs": 30, "optim.lr": 0.05, "optim.precision": precision})
+    trainer = toy_trainer(tmp_path, cfg)
+    seen = []
+    trainer.module.model.lin.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    res = trainer.fit()
+    assert set(seen) == {dtype}
+    assert trainer.module.model.lin.weight.dtype == torch.float32
+    assert np.mean(res.losses[-6:]) < 0.5 * np.mean(res.losses[:6])  # and it still learns y = x . w
+
+
 def test_nan_loss_skips_the_step_and_counts_it(tmp_path):
     cfg = toy_cfg(**{"optim.epochs": 1, "optim.batch_size": 1})
     data = ToyData(nan_at=(3, 7))  # shuffled order: two separate NaN batches
