@@ -213,7 +213,9 @@ def test_training_reduces_the_toy_loss(tmp_path):
     assert {"loss", "loss_avg", "grad_norm", "lr", "it_s", "loss/mse"} <= set(rows[0])
 
 
-@pytest.mark.parametrize("precision, dtype", [("bf16", torch.bfloat16), ("16", torch.float32), ("32", torch.float32)])
+@pytest.mark.parametrize(
+    "precision, dtype", [("bf16", torch.bfloat16), ("16", torch.float32), ("32", torch.float32)]
+)
 def test_cpu_precision(tmp_path, precision, dtype):
     """On the CPU, bf16 autocasts the forward (linear layers compute in bf16) with fp32 weights and optimiser;
     "16" (fp16 needs CUDA's kernels and gradient scaling) and "32" train in fp32."""
