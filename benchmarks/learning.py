@@ -9,9 +9,10 @@ Steps (each one reused when DIR already holds its result, so a rerun with the sa
 1. the world: ``stp3 synth --preset <world>`` (data_tools/synthetic/presets.py) into DIR/world;
 2. the cache: ``stp3 preprocess`` into DIR/cache (complete scenes are skipped, so an interrupted one resumes);
 3. training: perception -> prediction -> planning (each initialised from the previous stage) and the ego-MLP
-   baseline, with the shares of the budget that ``stp3 demo`` uses (stp3.stages.BUDGET_SHARES) or ``--shares``;
-   unused time of a stage carries over to the later ones. A stage trains in chunks of --eval-every seconds; after each chunk its
-   checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval`` reports), which
+   baseline, with the benchmark's shares of the budget (LEARNING_SHARES: 45 / 20 / 30 / 5 %) or ``--shares``;
+   unused time of a stage carries over to the later ones. A stage trains in chunks of --eval-every seconds;
+   after each chunk its checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval``
+   reports), which
    gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its last.pt
    (stp3.training's exact resume); the budget counts the wall time of the training calls, evaluation excluded;
 4. the final report: the planning checkpoint with the ego-MLP beside it (``stp3 eval --protocol all``), written
@@ -172,10 +173,14 @@ def targets(final: dict, base: dict) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------------- stages
-def _stage_shares() -> dict:
-    from stp3.stages import BUDGET_SHARES  # by default the benchmark follows the demo's split of the budget
+# the benchmark's default split of the budget: measured on the 60-minute benchmark run against stp3 demo's split
+# (stp3.stages.BUDGET_SHARES, 55 / 25 / 15 / 5: 5 of 7 targets) it met 6 of 7 (docs/learning.md); the demo keeps
+# its own (its short perception stage is the one short of steps there)
+LEARNING_SHARES = {"perception": 0.45, "prediction": 0.20, "planning": 0.30, "ego-mlp": 0.05}
 
-    return dict(BUDGET_SHARES)
+
+def _stage_shares() -> dict:
+    return dict(LEARNING_SHARES)
 
 
 def parse_shares(text: str) -> dict:
@@ -637,7 +642,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--shares",
         help="split of the budget, e.g. perception=45,prediction=20,planning=30,ego-mlp=5 "
-        "(default: stp3 demo's 55 / 25 / 15 / 5)",
+        "(default: 45 / 20 / 30 / 5; stp3 demo's is 55 / 25 / 15 / 5)",
     )
     ap.add_argument("--progress", action="store_true", help="tqdm bars while training")
     args = ap.parse_args(argv)

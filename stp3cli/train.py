@@ -53,7 +53,8 @@ def train(
     time_budget,
     no_progress,
 ):
-    """Train a stage: Adam, gradient clipping, AMP on CUDA, DDP under torchrun (rank 0 logs and saves).
+    """Train a stage: Adam, gradient clipping, mixed precision (optim.precision: fp16 / bf16 on CUDA, bf16 on
+    the CPU), DDP under torchrun (rank 0 logs and saves).
 
     Multi-GPU / multi-process: torchrun --nproc_per_node=G -m stp3cli train ...
     """

@@ -103,3 +103,31 @@ def test_reference_temporal_blocks_shape_and_causality():
     x2[:, 2] += 1.0
     y2 = m(x2, e)
     assert torch.equal(y[:, :2], y2[:, :2]) and not torch.allclose(y[:, 2], y2[:, 2])
+
+
+def test_conv3d_under_cpu_bf16_autocast_runs_in_fp32():
+    """torch's oneDNN bf16 backward of a 1x1x1 Conv3d on a (1, 64, 3, 200, 200) input (the paper's BEV) kills the
+    process; the temporal model's convolutions compute in fp32 under CPU autocast instead. In a subprocess, so that
+    a crash is a failure, not the end of the test run; the result must equal the plain fp32 convolution."""
+    import subprocess
+    import sys
+
+    code = """
+import torch
+from stp3.models.temporal import _Conv3d
+torch.manual_seed(0)
+conv = _Conv3d(64, 64, 1, bias=False)
+ref = torch.nn.Conv3d(64, 64, 1, bias=False)
+ref.load_state_dict(conv.state_dict())
+x = torch.randn(1, 64, 3, 200, 200, requires_grad=True)
+with torch.autocast("cpu", dtype=torch.bfloat16):
+    y = conv(x)
+assert y.dtype == torch.float32, y.dtype
+y.mean().backward()
+g = x.grad.clone(); x.grad = None
+ref(x).mean().backward()
+assert torch.allclose(y, ref(x), atol=1e-6) and torch.allclose(g, x.grad, atol=1e-9)
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", (proc.returncode, proc.stderr[-2000:])

@@ -74,6 +74,19 @@ def past_egomotion_channels(
     return torch.cat([zeros, vec], 1)
 
 
+class _Conv3d(nn.Conv3d):
+    """nn.Conv3d that computes in fp32 under CPU autocast (the parameters and state-dict keys are nn.Conv3d's):
+    torch 2.14's oneDNN bf16 backward of 3D convolutions crashes the process (segmentation fault) at the paper's
+    200x200 BEV, e.g. a 1x1x1 kernel with 48-64 input channels on (1, 64, 3, 200, 200); 100x100 runs.
+    (B, Cin, T, X, Y) -> (B, Cout, T', X', Y')."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
 class _CausalConv3d(nn.Module):
     """Conv3d over (T, X, Y) padded in time on the past side only, + BN + ReLU. (B, Cin, T, X, Y) -> (B, Cout, T, X, Y)."""
 
@@ -81,7 +94,7 @@ class _CausalConv3d(nn.Module):
         super().__init__()
         kt, kx, ky = kernel
         self.pad = (ky // 2, ky // 2, kx // 2, kx // 2, kt - 1, 0)
-        self.conv = nn.Conv3d(cin, cout, kernel, bias=False)
+        self.conv = _Conv3d(cin, cout, kernel, bias=False)
         self.bn = nn.BatchNorm3d(cout)
 
     def forward(self, x):
@@ -103,13 +116,13 @@ class TemporalBlock(nn.Module):
         n = 2 * mid
         if pyramid_pooling:
             self.pool_conv = nn.Sequential(
-                nn.Conv3d(cin, mid, 1, bias=False), nn.BatchNorm3d(mid), nn.ReLU(inplace=True)
+                _Conv3d(cin, mid, 1, bias=False), nn.BatchNorm3d(mid), nn.ReLU(inplace=True)
             )
             n += mid
         self.compress = nn.Sequential(
-            nn.Conv3d(n, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True)
+            _Conv3d(n, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True)
         )
-        self.project = nn.Conv3d(cin, cout, 1, bias=False) if cin != cout else nn.Identity()
+        self.project = _Conv3d(cin, cout, 1, bias=False) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, Cin, T, X, Y) -> (B, Cout, T, X, Y)."""
@@ -126,7 +139,7 @@ class TemporalBlock(nn.Module):
 
 def _conv1_bn_relu(cin: int, cout: int) -> nn.Sequential:
     """1x1x1 Conv3d (no bias) + BN + ReLU: (B, cin, T, X, Y) -> (B, cout, T, X, Y)."""
-    return nn.Sequential(nn.Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
+    return nn.Sequential(_Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
 
 
 class _ZeroPadCausalConv3d(nn.Module):
@@ -137,7 +150,7 @@ class _ZeroPadCausalConv3d(nn.Module):
         super().__init__()
         kt, kx, ky = kernel
         self.pad = (ky // 2, ky // 2, kx // 2, kx // 2, kt - 1, 0)
-        self.conv = nn.Conv3d(cin, cout, kernel, bias=False)
+        self.conv = _Conv3d(cin, cout, kernel, bias=False)
         self.bn = nn.BatchNorm3d(cout)
 
     def forward(self, x):
@@ -170,7 +183,7 @@ class ReferenceTemporalBlock(nn.Module):
             n += cin // 3
         self.aggregate = _conv1_bn_relu(n, cout)
         self.project = (
-            nn.Sequential(nn.Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout))
+            nn.Sequential(_Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout))
             if cin != cout
             else nn.Identity()
         )
