@@ -420,14 +420,15 @@ def reference_table(
             f"{_fmt_mb(fb['peak_bytes'])} |"
         )
 
-    def ratio(side, key, m):
-        return med[f"{side}/{key}"][m] / med[f"reference/{key}"][m]
+    def ratio(side, key, m):  # "-" where a side has no measurement (killed)
+        r = med[f"{side}/{key}"][m] / med[f"reference/{key}"][m]
+        return f"{r:.2f}x" if math.isfinite(r) else "-"
 
     for side in sides[:-1]:
         print(
             f"| {side.replace('_', ' ')} / reference | "
-            f"{ratio(side, 'forward', 'time_s'):.2f}x | {ratio(side, 'forward', 'peak_bytes'):.2f}x | "
-            f"{ratio(side, 'fwd_bwd', 'time_s'):.2f}x | {ratio(side, 'fwd_bwd', 'peak_bytes'):.2f}x |"
+            f"{ratio(side, 'forward', 'time_s')} | {ratio(side, 'forward', 'peak_bytes')} | "
+            f"{ratio(side, 'fwd_bwd', 'time_s')} | {ratio(side, 'fwd_bwd', 'peak_bytes')} |"
         )
     return {
         "size": size,

@@ -370,7 +370,8 @@ class OptimConfig:
     epochs: int = 20
     max_steps: int = 0  # 0 = run `epochs`
     # "32" | "16" (fp16 autocast + gradient scaling, CUDA only: fp32 on the CPU) | "bf16" (bf16 autocast, CUDA
-    # or CPU; on a CPU with AMX / AVX512-BF16 ~2x faster than fp32 at ~0.7x its memory, benchmarks/model.py)
+    # or CPU; on a CPU with AMX / AVX512-BF16 a paper-size step is 1.7x faster than fp32 at 0.6x its memory,
+    # benchmarks/model.py; tiny gains nothing)
     precision: str = "16"
     seed: int = 0
     # per stage: the stage's learning rate is optim.lr * lr_factor[stage]; the planning
