@@ -12,9 +12,9 @@ Steps (each one reused when DIR already holds its result, so a rerun with the sa
    baseline, with the benchmark's shares of the budget (LEARNING_SHARES: 45 / 20 / 30 / 5 %) or ``--shares``;
    unused time of a stage carries over to the later ones. A stage trains in chunks of --eval-every seconds;
    after each chunk its checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval``
-   reports), which
-   gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its last.pt
-   (stp3.training's exact resume); the budget counts the wall time of the training calls, evaluation excluded;
+   reports), which gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its
+   last.pt (stp3.training's exact resume); the budget counts the training calls (``--clock``: wall time, or CPU
+   time per torch thread), evaluation excluded;
 4. the final report: the planning checkpoint with the ego-MLP beside it (``stp3 eval --protocol all``), written
    to DIR/eval/metrics.json + metrics.md, with the planning breakdown by scenario and command.
 
@@ -179,14 +179,10 @@ def targets(final: dict, base: dict) -> list[dict]:
 LEARNING_SHARES = {"perception": 0.45, "prediction": 0.20, "planning": 0.30, "ego-mlp": 0.05}
 
 
-def _stage_shares() -> dict:
-    return dict(LEARNING_SHARES)
-
-
 def parse_shares(text: str) -> dict:
     """``--shares`` text 'perception=45,prediction=20,planning=30,ego-mlp=5' -> {stage: fraction} summing to 1,
-    in the demo's stage order. Every stage of the demo's split must be given once, with a positive number."""
-    names = list(_stage_shares())
+    in schedule order. Every stage of LEARNING_SHARES must be given once, with a positive number."""
+    names = list(LEARNING_SHARES)
     out: dict = {}
     for part in text.split(","):
         key, sep, value = part.partition("=")
@@ -311,7 +307,7 @@ def train_stages(
 
     now = BUDGET_CLOCKS[clock]
 
-    given = shares or _stage_shares()
+    given = shares or LEARNING_SHARES
     shares = {s: given[s] for s in STAGES if s in given}  # schedule order: what "later stages" means
     stages = state.setdefault("stages", {})
     for stage in shares:
@@ -584,7 +580,7 @@ def run(
             "minutes": minutes,
             "eval_every_s": eval_every,
             "clock": clock,
-            "shares": shares or _stage_shares(),
+            "shares": shares or LEARNING_SHARES,
             "train_seconds": sum(s["train_s"] for s in stages.values()),
             "train_wall_seconds": sum(s.get("wall_s", 0.0) for s in stages.values()),
             "eval_seconds": sum(s["eval_s"] for s in stages.values()) + final_eval_s,

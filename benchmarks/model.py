@@ -265,8 +265,10 @@ def _ours_job(work: Path, config: str, backward: bool, recompute: bool = False, 
     )  # 6 future frames of the planning config; the reference's forward has no planner
     batch = torch.load(work / "batch_ours.pt", weights_only=True)
 
+    from stp3.training import precision_autocast
+
     def call(m):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with precision_autocast("bf16" if bf16 else "32", "cpu"):
             return m(batch)
 
     return _child_measure(_step(model, call, backward))

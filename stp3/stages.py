@@ -136,7 +136,8 @@ def future_frames_of_stage(cfg: Config, stage: str) -> int:
     return STAGES[stage].future(cfg)
 
 
-# split of one time budget over all stages (stp3 demo; benchmarks/learning.py unless --shares)
+# split of one time budget over all stages in stp3 demo (perception learns the BEV that everything else builds on);
+# benchmarks/learning.py has its own (LEARNING_SHARES)
 BUDGET_SHARES = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
 
 

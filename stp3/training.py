@@ -62,6 +62,23 @@ def core_seconds() -> float:
     return time.process_time() / max(torch.get_num_threads(), 1)
 
 
+def autocast_dtype(precision: str, device_type: str) -> Optional[torch.dtype]:
+    """The dtype that ``optim.precision`` autocasts to on this device, None for fp32: "16" -> fp16 on CUDA only
+    (the CPU has neither fast fp16 kernels nor the gradient scaling it needs), "bf16" -> bf16 on CUDA and on the
+    CPU (oneDNN's bf16 kernels: AMX / AVX512-BF16), "32" -> None."""
+    if precision == "bf16" and device_type in ("cuda", "cpu"):
+        return torch.bfloat16
+    if precision == "16" and device_type == "cuda":
+        return torch.float16
+    return None
+
+
+def precision_autocast(precision: str, device_type: str) -> torch.autocast:
+    """The autocast context in which a forward runs under ``optim.precision`` (disabled where it means fp32)."""
+    dtype = autocast_dtype(precision, device_type)
+    return torch.autocast(device_type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+
 # what ``time_budget_s`` is measured with
 BUDGET_CLOCKS: dict[str, Callable[[], float]] = {"wall": time.time, "cpu": core_seconds}
 
@@ -194,16 +211,14 @@ class Trainer:
             raise UserError(f"the training split has no samples; check the cache (stage {stage})")
         dev = self.info.device
         self.module = _TrainModule(model, loss).to(dev)
-        # optim.precision: autocast to fp16 (with gradient scaling) or bf16 on CUDA; bf16 also on the CPU (oneDNN's
-        # bf16 kernels: AMX / AVX512-BF16); fp32 otherwise ("16" on the CPU: fp16 autocast there is slow and unscaled)
-        self.amp = (cfg.optim.precision in ("16", "bf16") and dev.type == "cuda") or (
-            cfg.optim.precision == "bf16" and dev.type == "cpu"
-        )
-        self.amp_device = dev.type
-        self.amp_dtype = torch.bfloat16 if cfg.optim.precision == "bf16" else torch.float16
-        if self.amp and dev.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        self.amp_dtype = autocast_dtype(cfg.optim.precision, dev.type)
+        if (
+            self.amp_dtype is not None
+            and dev.type == "cpu"
+            and not torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        ):
             log.warning("optim.precision=bf16 on a CPU without bf16 instructions: emulated, slower than fp32")
-        self.scaled = self.amp and self.amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
+        self.scaled = self.amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
         params = [p for p in self.module.parameters() if p.requires_grad]
         self.lr = cfg.optim.lr * lr_factor(cfg, stage)
         self.optimizer = torch.optim.Adam(params, lr=self.lr, weight_decay=cfg.optim.weight_decay)
@@ -361,7 +376,7 @@ class Trainer:
         try:  # restored also when a CacheError stops the run here: the checkpoint then saved is the training state
             for batch in loader:
                 batch = move_to_device(batch, self.info.device)
-                with torch.autocast(self.amp_device, dtype=self.amp_dtype, enabled=self.amp):
+                with precision_autocast(self.cfg.optim.precision, self.info.device.type):
                     outputs, losses = self.module(batch)
                 if iou is not None and not {"segmentation", "pedestrian", "hdmap"} <= set(outputs):
                     iou = None  # a model without BEV outputs (same on every rank): losses only
@@ -538,7 +553,7 @@ class Trainer:
         """One optimisation step; a non-finite loss or gradient skips it (counted, and capped by nan_patience)."""
         cfg, info = self.cfg, self.info
         batch = move_to_device(batch, info.device)
-        with torch.autocast(self.amp_device, dtype=self.amp_dtype, enabled=self.amp):
+        with precision_autocast(cfg.optim.precision, info.device.type):
             _, losses = self.ddp(batch)
         total = losses["total"]
         # backward runs even for a non-finite loss so DDP's gradient reduction stays in step across ranks

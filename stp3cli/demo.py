@@ -12,7 +12,6 @@ import click
 from stp3.errors import UserError
 from stp3.stages import BUDGET_SHARES, STAGES, stage_budget
 
-# share of the training budget per stage (perception learns the BEV that everything else builds on)
 VAL_SCENE = "scene-0103"
 VERSION = "v1.0-mini"
 # written by the demo into --out: lists what it wrote there, so that a rerun replaces only that

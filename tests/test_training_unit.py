@@ -17,7 +17,7 @@ from stp3.config import load_config
 from stp3.distributed import EpochSampler
 from stp3.errors import UserError
 from stp3.models.baselines import EgoMLP, EgoMLPLoss, ego_features
-from stp3.training import Trainer, TrainingDiverged, read_metrics
+from stp3.training import Trainer, TrainingDiverged, autocast_dtype, read_metrics
 
 # ---------------------------------------------------------------------------------------------- toy task
 
@@ -227,6 +227,19 @@ def test_cpu_precision(tmp_path, precision, dtype):
     assert set(seen) == {dtype}
     assert trainer.module.model.lin.weight.dtype == torch.float32
     assert np.mean(res.losses[-6:]) < 0.5 * np.mean(res.losses[:6])  # and it still learns y = x . w
+
+
+def test_autocast_dtype_per_precision_and_device():
+    table = {
+        ("16", "cuda"): torch.float16,
+        ("bf16", "cuda"): torch.bfloat16,
+        ("bf16", "cpu"): torch.bfloat16,
+        ("16", "cpu"): None,
+        ("32", "cpu"): None,
+        ("32", "cuda"): None,
+    }
+    for (precision, device), dtype in table.items():
+        assert autocast_dtype(precision, device) is dtype, (precision, device)
 
 
 def test_nan_loss_skips_the_step_and_counts_it(tmp_path):
