@@ -10,6 +10,8 @@ Steps (each one reused when DIR already holds its result, so a rerun with the sa
 2. the cache: ``stp3 preprocess`` into DIR/cache (complete scenes are skipped, so an interrupted one resumes);
 3. training: perception -> prediction -> planning (each initialised from the previous stage) and the ego-MLP
    baseline, with the benchmark's shares of the budget (LEARNING_SHARES: 45 / 20 / 30 / 5 %) or ``--shares``;
+   the planning stage trains the decoder's heads and the planner only (PLANNING_FROZEN; ``--set
+   'optim.freeze.planning=[]'`` trains everything, as the reference);
    unused time of a stage carries over to the later ones. A stage trains in chunks of --eval-every seconds;
    after each chunk its checkpoint is scored on the val split (stp3.evaluation.evaluate: the numbers ``stp3 eval``
    reports), which gives the learning curves (val metrics vs training steps). A rerun resumes the stage from its
@@ -53,13 +55,32 @@ log = logging.getLogger("stp3.benchmarks.learning")
 
 STATE_NAME = "learning_state.json"
 MIN_CHUNK_S = 1.0  # a chunk shorter than this is not started (the trainer always does one step)
-# training defaults of the benchmark (the same as stp3 demo's); the trainer's own loss-only validation is off
-# (val_every beyond any run) because the benchmark scores the checkpoints itself, outside the budget
+# the planning stage trains only the decoder's heads (the cost volume among them) and the planner: measured on
+# the benchmark world from the same prediction checkpoint and planning budget, training everything made 719 steps
+# and lowered vehicle IoU (47.3 -> 44.2, and 45.8 -> 37.8 in a second run) while L2 stayed above its bound;
+# frozen below the heads, 2.4x the steps per second and every target met (docs/learning.md)
+PLANNING_FROZEN = [
+    "encoder",
+    "temporal",
+    "distribution",
+    "predictor",
+    "decoder.stem",
+    "decoder.skip0",
+    "decoder.layer1",
+    "decoder.layer2",
+    "decoder.layer3",
+    "decoder.up1",
+    "decoder.up2",
+    "decoder.up3",
+]
+# training defaults of the benchmark (stp3 demo's, + PLANNING_FROZEN); the trainer's own loss-only validation is
+# off (val_every beyond any run) because the benchmark scores the checkpoints itself, outside the budget
 BASE_OVERRIDES = [
     "optim.epochs=100000",
     "logging.log_every=10",
     "logging.ckpt_every=200",
     "logging.val_every=1000000000",
+    f"optim.freeze.planning=[{','.join(PLANNING_FROZEN)}]",
 ]
 
 # (key in a curve point, panel title, unit): the metrics plotted and tabled

@@ -390,6 +390,12 @@ class OptimConfig:
             "ego-mlp": [],
         }
     )
+    # per stage: modules (names as in model.named_modules(), e.g. "encoder", "decoder.layer1") that the stage does
+    # not train: their parameters get no gradient and their BatchNorms keep their running statistics; empty = train
+    # everything, as the reference does
+    freeze: Dict[str, List[str]] = field(
+        default_factory=lambda: {"perception": [], "prediction": [], "planning": [], "ego-mlp": []}
+    )
 
 
 @dataclass
@@ -754,7 +760,7 @@ def validate(cfg: Config) -> None:
 
 
 def _validate_training_recipe(cfg: Config) -> None:
-    """optim.precision, optim.lr_factor, optim.skip_losses and model.bn_momentum."""
+    """optim.precision, optim.lr_factor, optim.skip_losses, optim.freeze and model.bn_momentum."""
     from stp3.stages import STAGE_NAMES
 
     if cfg.optim.precision not in PRECISIONS:
@@ -762,7 +768,7 @@ def _validate_training_recipe(cfg: Config) -> None:
             f"config key 'optim.precision': must be one of {', '.join(PRECISIONS)}, got "
             f"'{cfg.optim.precision}'"
         )
-    for key in ("lr_factor", "skip_losses"):
+    for key in ("lr_factor", "skip_losses", "freeze"):
         unknown = sorted(set(getattr(cfg.optim, key)) - set(STAGE_NAMES))
         if unknown:
             raise ConfigError(

@@ -165,11 +165,35 @@ def set_bn_momentum(model: nn.Module, momentum: float) -> int:
     return len(bns)
 
 
+def freeze_modules(model: nn.Module, names: list[str]) -> int:
+    """Stop training the named submodules of ``model`` (names as in ``model.named_modules()``): their parameters
+    stop requiring gradients (the optimiser skips them, and backward stops where nothing below needs a gradient)
+    and their BatchNorms get momentum 0, so their running statistics stay as trained. Returns the number of
+    parameters frozen; a name that is not a submodule is a ConfigError listing the top-level ones."""
+    modules = dict(model.named_modules())
+    unknown = [n for n in names if n not in modules or not n]
+    if unknown:
+        from stp3.config import ConfigError
+
+        top = [n for n, _ in model.named_children()]
+        raise ConfigError(
+            f"config key 'optim.freeze': {unknown} are not modules of the model (top level: {top})"
+        )
+    frozen = 0
+    for n in names:
+        for p in modules[n].parameters():
+            frozen += p.numel() if p.requires_grad else 0
+            p.requires_grad_(False)
+        set_bn_momentum(modules[n], 0.0)
+    return frozen
+
+
 def build_model(cfg: Config, stage: str) -> nn.Module:
     """The model a stage trains (STP3(cfg, stage), or the baseline of a baseline stage), its BatchNorms at
-    ``model.bn_momentum``."""
+    ``model.bn_momentum``, the modules of ``optim.freeze[stage]`` frozen (freeze_modules)."""
     model = get_stage(stage).model(cfg, stage)
     set_bn_momentum(model, cfg.model.bn_momentum)
+    freeze_modules(model, list(cfg.optim.freeze.get(stage, [])))
     return model
 
 

@@ -218,3 +218,20 @@ def test_bad_shares_on_the_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no share for" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_planning_stage_trains_only_the_heads_and_the_planner():
+    """The benchmark's recipe freezes everything below the decoder's heads in planning (PLANNING_FROZEN): a module
+    renamed in the network must fail here, not in the middle of an hour's run."""
+    from stp3.config import load_config
+    from stp3.stages import build_model
+
+    bench = _bench()
+    cfg = load_config("tiny", bench.BASE_OVERRIDES)
+    trained = {
+        n.split(".")[0] + "." + n.split(".")[1]
+        for n, p in build_model(cfg, "planning").named_parameters()
+        if p.requires_grad
+    }
+    assert trained == {"decoder.heads", "planner.refiner"}
+    assert all(p.requires_grad for p in build_model(cfg, "prediction").parameters())

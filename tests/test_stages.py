@@ -1,4 +1,5 @@
-"""The stage registry and the training recipe hooks it carries (lr factor, skipped losses, BatchNorm momentum)."""
+"""The stage registry and the training recipe hooks it carries (lr factor, skipped losses, BatchNorm momentum,
+frozen modules)."""
 
 import math
 
@@ -15,6 +16,7 @@ from stp3.stages import (
     STAGES,
     build_loss,
     build_model,
+    freeze_modules,
     future_frames_of_stage,
     get_stage,
 )
@@ -77,6 +79,41 @@ def test_bn_momentum_reaches_every_batchnorm():
     model = build_model(cfg, "perception")
     bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     assert len(bns) > 10 and all(m.momentum == 0.05 for m in bns)
+
+
+def test_frozen_modules_keep_weights_and_batchnorm_statistics():
+    torch.manual_seed(0)
+    model = torch.nn.Sequential()
+    model.add_module("body", torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4)))
+    model.add_module("head", torch.nn.Linear(4, 1))
+    assert freeze_modules(model, ["body"]) == 3 * 4 + 4 + 4 + 4  # linear weight + bias, BN weight + bias
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    model.train()
+    for _ in range(3):  # batches whose mean and variance are far from BN's initial (0, 1)
+        loss = model(torch.randn(8, 3) * 5 + 3).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = model.state_dict()
+    for k in before:
+        if k.startswith("body.") and not k.endswith("num_batches_tracked"):
+            assert torch.equal(before[k], after[k]), k
+    assert all(p.grad is None for p in model.body.parameters())  # backward stopped above them
+    assert not torch.equal(before["head.weight"], after["head.weight"])
+
+
+def test_freeze_config_reaches_the_stage_model():
+    cfg = load_config("tiny", ["optim.freeze.planning=[encoder,decoder.layer1]"])
+    model = build_model(cfg, "planning")
+    frozen = {n for n, p in model.named_parameters() if not p.requires_grad}
+    assert frozen and all(n.startswith(("encoder.", "decoder.layer1.")) for n in frozen)
+    assert frozen == {n for n, _ in model.named_parameters() if n.startswith(("encoder.", "decoder.layer1."))}
+    assert all(p.requires_grad for p in build_model(cfg, "prediction").parameters())  # other stages train all
+    with pytest.raises(ConfigError, match="optim.freeze.*'decoder.layer9'"):
+        build_model(load_config("tiny", ["optim.freeze.planning=[decoder.layer9]"]), "planning")
+    with pytest.raises(ConfigError, match=r"optim\.freeze\.plan.*unknown key"):
+        load_config("tiny", ["optim.freeze.plan=[encoder]"])
 
 
 def test_stage_learning_rate_factor(tmp_path):
