@@ -73,8 +73,9 @@ PLANNING_FROZEN = [
     "decoder.up2",
     "decoder.up3",
 ]
-# training defaults of the benchmark (stp3 demo's, + PLANNING_FROZEN); the trainer's own loss-only validation is
-# off (val_every beyond any run) because the benchmark scores the checkpoints itself, outside the budget
+# training defaults of the benchmark (epochs beyond any budget: the budget stops a stage; PLANNING_FROZEN); the
+# trainer's own loss-only validation is off (val_every beyond any run) because the benchmark scores the
+# checkpoints itself, outside the budget
 BASE_OVERRIDES = [
     "optim.epochs=100000",
     "logging.log_every=10",

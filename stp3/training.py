@@ -211,14 +211,10 @@ class Trainer:
             raise UserError(f"the training split has no samples; check the cache (stage {stage})")
         dev = self.info.device
         self.module = _TrainModule(model, loss).to(dev)
-        self.amp_dtype = autocast_dtype(cfg.optim.precision, dev.type)
-        if (
-            self.amp_dtype is not None
-            and dev.type == "cpu"
-            and not torch.ops.mkldnn._is_mkldnn_bf16_supported()
-        ):
+        amp_dtype = autocast_dtype(cfg.optim.precision, dev.type)  # the forwards use precision_autocast
+        if amp_dtype is not None and dev.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             log.warning("optim.precision=bf16 on a CPU without bf16 instructions: emulated, slower than fp32")
-        self.scaled = self.amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
+        self.scaled = amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
         params = [p for p in self.module.parameters() if p.requires_grad]
         self.lr = cfg.optim.lr * lr_factor(cfg, stage)
         self.optimizer = torch.optim.Adam(params, lr=self.lr, weight_decay=cfg.optim.weight_decay)

@@ -228,10 +228,7 @@ def test_planning_stage_trains_only_the_heads_and_the_planner():
 
     bench = _bench()
     cfg = load_config("tiny", bench.BASE_OVERRIDES)
-    trained = {
-        n.split(".")[0] + "." + n.split(".")[1]
-        for n, p in build_model(cfg, "planning").named_parameters()
-        if p.requires_grad
-    }
+    model = build_model(cfg, "planning")
+    trained = {".".join(n.split(".")[:2]) for n, p in model.named_parameters() if p.requires_grad}
     assert trained == {"decoder.heads", "planner.refiner"}
     assert all(p.requires_grad for p in build_model(cfg, "prediction").parameters())
