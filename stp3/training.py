@@ -266,6 +266,8 @@ class Trainer:
             "world_size": self.info.world_size,
             "rng": rngs,
             "config": config_to_dict(self.cfg),
+            # the image path the network was trained on (a closed loop must feed it the same)
+            "data_source": dict(getattr(self.train_set, "image_provenance", {"images": "unknown"})),
             "finished": self.step >= self.total_steps,
         }
 

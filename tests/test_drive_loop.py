@@ -105,7 +105,8 @@ def test_reactive_vehicle_stops_behind_a_standing_ego(world):
 
 def test_ego_status_and_egomotion_follow_the_script(world, cfg):
     """The batch's ego inputs, computed by the loop through the dataset's functions, equal the world's truth:
-    7 m/s straight ahead -> speed 7, curvature 0, each past egomotion 3.5 m forward; the command is FORWARD."""
+    7 m/s straight ahead -> speed 7, curvature 0, each past egomotion 3.5 m forward up the road's grade; the
+    command is FORWARD."""
     from data_tools.closed_loop.sensors import build_batch
 
     route = make_route(world, 0, 5, 3.0, 6, 0.5, 2.0, scenario="straight")
@@ -127,10 +128,50 @@ def test_ego_status_and_egomotion_follow_the_script(world, cfg):
     H, W = cfg.image.final_dim
     assert tuple(b["image"].shape) == (1, 3, 6, 3, H, W)
     ego = b["future_egomotion"][0].numpy()
-    for t in range(2):  # points of frame t seen from frame t+1: 3.5 m further back
-        assert ego[t, :3, 3] == pytest.approx([-3.5, 0.0, 0.0], abs=1e-4)
+    # points of frame t seen from frame t+1: 3.5 m further back, and lower by the road's climb over 3.5 m (the
+    # route's grade, as stp3 synth tilts the scenes of its location; the sample frame keeps its height)
+    gx, gy, _ = route.ground
+    yaw = route.headings[0]
+    climb = 3.5 * (gx * math.cos(yaw) + gy * math.sin(yaw))
+    assert abs(climb) > 1e-3  # the route is graded
+    for t in range(2):
+        assert ego[t, :3, 3] == pytest.approx([-3.5, 0.0, -climb], abs=1e-4)
     assert np.allclose(ego[2:], np.eye(4))
-    # CAM_FRONT fires 5 ms after the keyframe: 3.5 cm further along, so its extrinsics' x is the rig's + 0.035
+    # CAM_FRONT fires 5 ms after the keyframe: 3.5 cm further along; the ego body is pitched by the grade g along
+    # the heading, so the rig's offset (x, z) appears in the flat sample frame at x / sqrt(1 + g^2) - z g / |n|
     k = list(cfg.image.cameras).index("CAM_FRONT")
-    x_rig = route.rig.cam_to_ego["CAM_FRONT"][0, 3]
-    assert float(b["extrinsics"][0, -1, k, 0, 3]) == pytest.approx(x_rig + 0.035, abs=1e-4)
+    x_rig, _, z_rig = route.rig.cam_to_ego["CAM_FRONT"][:3, 3]
+    g = climb / 3.5
+    want = 0.035 + x_rig / math.sqrt(1 + g * g) - z_rig * g / math.sqrt(1 + gx * gx + gy * gy)
+    assert float(b["extrinsics"][0, -1, k, 0, 3]) == pytest.approx(want, abs=1e-4)
+
+
+def test_expert_replays_every_keyframe_pose_and_curvature(world, cfg):
+    """Driven through the controller, the expert's plan reproduces the expert's script at every keyframe: position
+    within 0.05 m, heading within 0.5 degrees, the logged curvature within 0.01 1/m, on the default routes (seed 0,
+    20 s) and on turn-heavy ones; the ego status the agent is given is the script's speed and curvature."""
+    expert = make_agent("expert", cfg=cfg)
+    routes = [make_route(world, i, 0, 20.0, 6, 0.5, 2.0) for i in range(8)]
+    routes += [
+        make_route(world, i, 1, 20.0, 6, 0.5, 2.0, scenario=s)
+        for i, s in enumerate(["left_turn", "right_turn"] * 2)
+    ]
+    turned = 0.0
+    for route in routes:
+        seen = []
+        res = run_route(world, route, expert, frame_hook=seen.append)
+        assert res["termination"] == "completed", (route.scenario, res["events"])
+        assert len(seen) >= 30
+        for info in seen:
+            x, y, yaw, v, k, _ = route.expert_track(info["time"])
+            ex, ey, eyaw, ev, ek, _ = info["ego_state"]
+            assert math.hypot(ex - x, ey - y) <= 0.05, (route.name, info["time"])
+            assert abs(math.degrees(eyaw - yaw)) <= 0.5, (route.name, info["time"])
+            assert abs(ek - k) <= 0.01, (route.name, info["time"])
+            assert info["speed"] == pytest.approx(ev, abs=1e-9) and info["curvature"] == pytest.approx(
+                ek if ev >= 0.5 else 0.0, abs=1e-9
+            )
+        turned = max(
+            turned, abs(route.expert_track(seen[-1]["time"])[2] - route.expert_track(seen[0]["time"])[2])
+        )
+    assert turned > math.radians(80)  # the routes do turn

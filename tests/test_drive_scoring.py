@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from data_tools.closed_loop.engine import advance, box_overlap, follow_plan, segments_crossed
+from data_tools.closed_loop.control import A_LAT, A_MAX, B_MAX, K_MAX, EgoState, control_period
+from data_tools.closed_loop.engine import box_overlap, segments_crossed
 from stp3.metrics.closed_loop import (
     CollisionFilter,
     RouteProgress,
@@ -126,23 +127,51 @@ def test_box_overlap_and_crossings():
     assert segments_crossed(np.array([-0.5, 0.0]), np.array([0.5, 0.0]), segs).tolist() == [True, False]
 
 
-def test_follow_plan_reaches_the_first_waypoint():
-    I = np.eye(4)
-    # straight: 3.5 m ahead in 0.5 s -> 7 m/s, no curvature
-    v, k = follow_plan(np.array([[3.5, 0.0, 0.0]]), I, I, 7.0, 0.5)
-    assert v == pytest.approx(7.0) and k == pytest.approx(0.0)
-    # a point on the circle of radius 10 m to the left, 30 degrees round: arc 10 * pi / 6 in 1 s (5.24 m/s,
-    # lateral acceleration 2.7 m/s^2: inside the limits)
-    R, a = 10.0, math.pi / 6
-    p = np.array([[R * math.sin(a), R * (1 - math.cos(a)), 0.0]])
-    v, k = follow_plan(p, I, I, 5.0, 1.0)
-    assert k == pytest.approx(1 / R) and v == pytest.approx(R * a)
-    x, y, yaw = advance(0.0, 0.0, 0.0, v, k, 1.0)
-    assert (x, y, yaw) == pytest.approx((p[0, 0], p[0, 1], a))
-    # the same arc asked at 15 m/s: curvature limited to 6 m/s^2 / v^2 (and speed to +4 m/s^2 * 0.5 s)
-    v, k = follow_plan(p, I, I, 15.0, R * a / 15.0)
-    assert v == pytest.approx(15.0) and k == pytest.approx(6.0 / 15.0**2)
-    # limits: from 2 m/s the ego gains at most 4 m/s^2 * 0.5 s; a waypoint behind means stop (within braking)
-    assert follow_plan(np.array([[10.0, 0.0, 0.0]]), I, I, 2.0, 0.5)[0] == pytest.approx(4.0)
-    assert follow_plan(np.array([[-1.0, 0.0, 0.0]]), I, I, 10.0, 0.5)[0] == pytest.approx(6.0)
-    assert follow_plan(np.array([[-1.0, 0.0, 0.0]]), I, I, 3.0, 0.5)[0] == 0.0
+def _period(start, plan, v_present):
+    return control_period(EgoState(*start), np.asarray(plan, float), np.eye(4), 0.5, 0.05, v_present)
+
+
+def test_controller_reaches_the_first_waypoint_pose_speed_and_curvature():
+    # straight at 7 m/s: the control takes effect 0.05 s after the keyframe (0.35 m on); every substep 0.35 m on,
+    # the 9th state on the first waypoint, the 10th one substep beyond
+    plan = [[3.5 * i, 0.0, 0.0] for i in range(1, 7)]
+    out = _period((0.35, 0.0, 0.0, 7.0, 0.0), plan, 7.0)
+    assert len(out) == 10
+    assert [o.x for o in out] == pytest.approx([0.35 + 0.35 * (i + 1) for i in range(10)], abs=1e-6)
+    assert all(o.y == pytest.approx(0.0, abs=1e-9) and o.v == pytest.approx(7.0) for o in out)
+    # a circle of radius 10 m to the left at 5 m/s: waypoints every 2.5 m of arc; the ego starts on the circle
+    # 0.25 m in (heading 0.025 rad) and reaches waypoint 1 with its heading, speed and curvature; in between it
+    # stays on the circle (a quartic arc within a millimetre)
+    R, v = 10.0, 5.0
+
+    def on_circle(s):
+        a = s / R
+        return [R * math.sin(a), R * (1 - math.cos(a)), a]
+
+    plan = [on_circle(2.5 * i) for i in range(1, 7)]
+    out = _period(tuple(on_circle(0.25)) + (v, 1 / R), plan, v)
+    w = out[8]
+    assert (w.x, w.y, w.yaw) == pytest.approx(tuple(plan[0]), abs=1e-4)
+    assert w.v == pytest.approx(v, abs=1e-6) and w.k == pytest.approx(1 / R, abs=1e-3)
+    assert [math.hypot(o.x, o.y - R) for o in out] == pytest.approx([R] * 10, abs=1e-3)
+    # a plan with its own speed and curvature columns (T, 5): those are what the ego arrives with
+    plan5 = [p + [v, 1 / R] for p in plan]
+    assert _period(tuple(on_circle(0.25)) + (v, 1 / R), plan5, v)[8].k == pytest.approx(1 / R, abs=1e-9)
+
+
+def test_controller_limits():
+    # from 2 m/s towards a waypoint 10 m ahead: +4 m/s^2 at most, 0.5 s -> 4 m/s
+    out = _period((0.0, 0.0, 0.0, 2.0, 0.0), [[10.0 * i, 0.0, 0.0] for i in range(1, 7)], 2.0)
+    assert out[-1].v == pytest.approx(4.0) and max(o.a for o in out) <= A_MAX + 1e-9
+    # a waypoint behind means stop: braking at 8 m/s^2, 10 -> 6 m/s in 0.5 s; from 3 m/s to a stand
+    behind = [[-1.0, 0.0, 0.0]] * 6
+    assert _period((0.0, 0.0, 0.0, 10.0, 0.0), behind, 10.0)[-1].v == pytest.approx(6.0)
+    out = _period((0.0, 0.0, 0.0, 3.0, 0.0), behind, 3.0)
+    assert out[-1].v == 0.0 and min(o.v for o in out) >= 0.0
+    assert out[-1].x == pytest.approx(3.0**2 / (2 * B_MAX), abs=1e-3)  # the braking distance
+    # a circle of radius 2 m at 5 m/s: curvature limited to 6 m/s^2 / 25 = 0.24 1/m (below 0.25 at full lock)
+    R = 2.0
+    plan = [[R * math.sin(2.5 * i / R), R * (1 - math.cos(2.5 * i / R)), 2.5 * i / R] for i in range(1, 7)]
+    out = _period((0.0, 0.0, 0.0, 5.0, 0.0), plan, 5.0)
+    assert max(abs(o.k) for o in out) <= min(K_MAX, A_LAT / 25.0) + 1e-9
+    assert max(abs(o.k) for o in out) == pytest.approx(0.24, abs=1e-6)

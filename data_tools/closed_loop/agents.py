@@ -1,7 +1,9 @@
 """Who drives: the network, and the baselines that make its numbers mean something, behind one interface.
 
 Every agent returns a plan: (T, 3) = (x, y, yaw) of the future rear-axle poses at dt, 2 dt, ... in the present
-ego frame (docs/design.md's trajectory convention), from an :class:`Observation`.
+ego frame (docs/design.md's trajectory convention), from an :class:`Observation`; an agent that knows its speed
+and curvature at the waypoints may return (T, 5) = (x, y, yaw, speed, curvature) (the expert does), otherwise the
+controller takes them from the poses (control.py).
 
 - ``model``: the ST-P3 network of a planning checkpoint (its refined trajectory);
 - ``ego-mlp``: :class:`stp3.models.baselines.EgoMLP` from an ego-mlp checkpoint (speed, curvature, command only);
@@ -51,6 +53,7 @@ class Agent:
     name = "agent"
     uses_cameras = False
     receptive_field = 1
+    image_path: dict = {"images": "dataroot"}  # how camera frames are made (sensors.camera_frame)
 
     def __init__(self, cfg):
         self.cfg = cfg
@@ -72,16 +75,17 @@ class ConstantVelocityAgent(Agent):
 
 
 class ExpertAgent(Agent):
-    """The route's script (the world's ego drive), expressed in the present ego frame."""
+    """The route's script (the world's ego drive), expressed in the present ego frame, with its speed and
+    curvature at each waypoint: (T, 5)."""
 
     name = "expert"
 
     def plan(self, obs: Observation) -> np.ndarray:
         inv = invert_pose(obs.pose)
-        rel = np.stack(
-            [inv @ obs.route.expert_pose(obs.time + k * self.dt) for k in range(1, self.horizon + 1)]
-        )
-        return np.stack([rel[:, 0, 3], rel[:, 1, 3], matrix_yaw(rel)], -1)
+        times = [obs.time + k * self.dt for k in range(1, self.horizon + 1)]
+        rel = np.stack([inv @ obs.route.expert_pose(t) for t in times])
+        st = np.array([obs.route.expert_state(t) for t in times])
+        return np.stack([rel[:, 0, 3], rel[:, 1, 3], matrix_yaw(rel), st[:, 0], st[:, 1]], -1)
 
 
 class _TorchAgent(Agent):
@@ -114,9 +118,11 @@ class ModelAgent(_TorchAgent):
     name = "model"
     uses_cameras = True
 
-    def __init__(self, model, cfg, device: str):
+    def __init__(self, model, cfg, device: str, image_path: dict | None = None):
         super().__init__(model, cfg, device)
         self.receptive_field = int(cfg.time.receptive_field)
+        if image_path is not None:
+            self.image_path = dict(image_path)
 
     def plan(self, obs: Observation) -> np.ndarray:
         from .sensors import build_batch
@@ -153,6 +159,37 @@ def _config_difference(a, b) -> Optional[str]:
     return None
 
 
+def training_image_path(ckpt: dict, source) -> dict:
+    """The image path of the data a checkpoint was trained on (its ``data_source``: cached JPEGs re-encoded at
+    the cache's quality, or the dataroot's files). A checkpoint written before it was recorded: the config's
+    ``data.cache_images``, with a warning (the dataset reads cached images whenever the cache holds them, so the
+    flag may be wrong)."""
+    src = ckpt.get("data_source")
+    if isinstance(src, dict) and src.get("images") == "cache":
+        q = src.get("jpeg_quality")
+        if isinstance(q, int):
+            return {"images": "cache", "jpeg_quality": q}
+        raise UserError(
+            f"checkpoint {source} was trained on caches of several JPEG qualities ({q}); "
+            "the closed loop cannot feed it one image path"
+        )
+    if isinstance(src, dict) and src.get("images") == "dataroot":
+        return {"images": "dataroot"}
+    import logging
+
+    cfg = ckpt.get("config", {})
+    data, image = cfg.get("data", {}), cfg.get("image", {})
+    logging.getLogger(__name__).warning(
+        "checkpoint %s does not record how its training images were made; assuming %s (config "
+        "data.cache_images)",
+        source,
+        "cached JPEGs" if data.get("cache_images") else "the dataroot's files",
+    )
+    if data.get("cache_images"):
+        return {"images": "cache", "jpeg_quality": int(image.get("jpeg_quality", 95))}
+    return {"images": "dataroot"}
+
+
 def make_agent(kind: str, checkpoint: Optional[str | Path] = None, cfg=None, device: str = "cpu") -> Agent:
     """The agent ``kind`` (AGENTS). ``model`` and ``ego-mlp`` need a checkpoint of that stage; the checkpoint's
     own config is used, and a given ``cfg`` must agree with it on every model-defining key (else one UserError
@@ -185,7 +222,9 @@ def make_agent(kind: str, checkpoint: Optional[str | Path] = None, cfg=None, dev
                     f"checkpoint {checkpoint} was trained with another config: {diff}; drop "
                     "--config/--set to use the checkpoint's own config"
                 )
-        return (ModelAgent if kind == "model" else EgoMLPAgent)(model, ckpt_cfg, device)
+        if kind == "ego-mlp":
+            return EgoMLPAgent(model, ckpt_cfg, device)
+        return ModelAgent(model, ckpt_cfg, device, training_image_path(ckpt, checkpoint))
     if cfg is None:
         from stp3.config import load_config
 

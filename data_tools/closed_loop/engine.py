@@ -5,13 +5,17 @@ step). At keyframe t the cameras fire at their dataset offsets (t - 35 ms .. t +
 them, and the new control takes effect one substep later, at t + 0.05 s (the exposure-to-actuation latency; it
 keeps the loop causal: no camera sees a motion that its own plan caused).
 
-Controller: the ego follows the first 0.5 s of the plan kinematically: from its pose at t + 0.05 s it drives the
-circular arc tangent to its heading through the plan's first waypoint (x1, y1), at the constant speed that
-reaches it at t + 0.5 s, and keeps that arc and speed until the next control. Limits: acceleration 4 m/s^2,
-braking 8 m/s^2, speed 20 m/s, curvature 0.2 1/m and lateral acceleration 6 m/s^2; a waypoint behind the ego means
-stop (no reversing). Why this and not pure pursuit + PID: the plan is replanned every 0.5 s anyway, executing
-its first segment exactly scores the planner instead of a controller's tuning, and the expert (the world's own
-drive) is reproduced at every keyframe, which makes its score a check of the loop itself (it must be 100).
+Controller (control.py): from its state at t + 0.05 s the ego drives the plan's own curve to the plan's first
+waypoint, reaching its position, heading, speed and curvature at its time (t + 0.5 s), within physical limits;
+speed, heading and curvature stay continuous. Why this and not pure pursuit + PID: the plan is replanned every
+0.5 s anyway, executing its first segment exactly scores the planner instead of a controller's tuning, and the
+expert (the world's own drive) is reproduced at every keyframe, pose, speed and curvature, which makes its score
+a check of the loop itself (it must be 100) and its inputs those of the dataset (replay parity).
+
+Ego status: the ego's state (speed, yaw rate) on the substep grid is its CAN bus; the network's speed and
+curvature at a keyframe are read from it by the dataset's own function, as preprocessing reads the synthetic CAN
+bus at the sample time. The command comes from the rear axle's progress along the route (the route is laid out
+for the rear axle); the ground is the route's road grade, as in the scenes of ``stp3 synth``.
 
 Contacts: a substep that would move the ego into a vehicle, a static object or a building that it did not touch
 before is not executed (the ego stops there), the contact is registered; pedestrians do not stop the ego.
@@ -26,8 +30,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from data_tools.synthetic.world import ground_pose, planar_pose
 from stp3.errors import UserError
-from stp3.geometry import invert_pose
 from stp3.metrics.closed_loop import (
     BLOCKED_SPEED,
     COUNTED,
@@ -40,45 +44,17 @@ from stp3.metrics.closed_loop import (
 )
 
 from .agents import Agent, Observation
+from .control import EgoState, control_period
 from .sensors import camera_frame, ego_status
 from .world_adapter import HISTORY_FRAMES, DriveWorld, Route, SceneView
 
 SUBSTEPS = 10
-A_MAX, B_MAX, V_MAX, K_MAX, A_LAT = 4.0, 8.0, 20.0, 0.2, 6.0
 BLOCKED_TIME = 10.0  # s below 0.1 m/s that end a route as blocked (CARLA: 180 s on routes of 1-2 km)
 # IDM (reactive vehicles): max acceleration, comfortable braking, time headway, jam distance, exponent
 IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA, IDM_HARD = 1.5, 2.5, 1.5, 2.0, 4.0, 8.0
 
 
 # ---------------------------------------------------------------------------------------------- geometry
-
-
-def advance(x: float, y: float, yaw: float, v: float, k: float, dt: float) -> tuple[float, float, float]:
-    """Exact motion along a circular arc of curvature k at speed v for dt seconds."""
-    d = v * dt
-    if abs(k) < 1e-9:
-        return x + d * math.cos(yaw), y + d * math.sin(yaw), yaw
-    yaw1 = yaw + k * d
-    return x + (math.sin(yaw1) - math.sin(yaw)) / k, y - (math.cos(yaw1) - math.cos(yaw)) / k, yaw1
-
-
-def follow_plan(
-    plan: np.ndarray, present_pose: np.ndarray, pose_now: np.ndarray, v_prev: float, span: float
-) -> tuple[float, float]:
-    """The control (speed m/s, curvature 1/m) that takes the ego from pose_now (4, 4) to the plan's first
-    waypoint along an arc tangent to its heading in ``span`` seconds, within the module's limits.
-    plan: (T, 3) in the frame of present_pose (4, 4)."""
-    target = present_pose @ np.array([plan[0, 0], plan[0, 1], 0.0, 1.0])
-    x, y = (invert_pose(pose_now) @ target)[:2]
-    lo, hi = max(0.0, v_prev - B_MAX * 0.5), min(V_MAX, v_prev + A_MAX * 0.5)
-    if x <= 1e-3:  # the waypoint is beside or behind: stop
-        return float(np.clip(0.0, lo, hi)), 0.0
-    d2 = x * x + y * y
-    k = 2.0 * y / d2
-    arc = math.sqrt(d2) if abs(k) < 1e-9 else 2.0 * math.atan2(y, x) / k
-    v = float(np.clip(arc / span, lo, hi))
-    kmax = K_MAX if v < 1e-6 else min(K_MAX, A_LAT / (v * v))
-    return v, float(np.clip(k, -kmax, kmax))
 
 
 def box_overlap(
@@ -216,11 +192,14 @@ def run_route(
     frame_hook: Optional[Callable] = None,
     progress: Optional[Callable] = None,
     step_limit: Optional[int] = None,
+    replay: bool = False,
 ) -> dict:
     """Drive ``route`` with ``agent``; returns the route's result (docs/closed_loop.md: scores, infractions,
     events with their step and time, termination). ``frame_hook(info)`` is called at every keyframe (videos);
     ``progress(step, max_steps)`` after every step; ``step_limit`` ends the route after that many steps
-    (termination 'step_limit', no penalty: for quick looks and tests, not for scores)."""
+    (termination 'step_limit', no penalty: for quick looks and tests, not for scores). ``replay``: the ego drives
+    the expert's script exactly while the agent still observes and plans every step (its plans are not executed:
+    replay parity compares what the agent sees with the dataset's batches of the same drive)."""
     cfg = agent.cfg
     dt = float(cfg.time.dt)
     if abs(dt - 0.5) > 1e-9:
@@ -239,27 +218,35 @@ def run_route(
     cameras = list(cfg.image.cameras)
 
     # -- history: the expert's script up to the takeover
-    ego = _Log(n_first, sub)  # rows: (x, y, yaw, v, k) with v, k the control active from that time
+    ego = _Log(n_first, sub)  # rows: the ego's state (x, y, yaw unwrapped, v, k, a) at each substep
     actors = Actors(route, world, reactive, n_first, sub)
     for n in range(n_first, n0 + 1):
         t = n * sub
-        P = route.expert_pose(t)
-        v, k = route.expert_state(t)
-        ego.push(np.array([P[0, 3], P[1, 3], math.atan2(P[1, 0], P[0, 0]), v, k]))
+        ego.push(np.array(route.expert_track(t)))
         actors.push_scripted(t)
     actors.start_reactive(route.t0)
-    view = SceneView(route.actors, actors.state_at)
+    view = SceneView(route.actors, actors.state_at, route.ground)
+    gx, gy, gz = route.ground
+    # until the agent's first control takes effect (one substep after the takeover) the expert's drive goes on
+    pending = [EgoState(*route.expert_track((n0 + 1) * sub))]
 
     def pose_at(t):
+        """The ego -> world pose at time t on the graded ground (roll and pitch of the grade), as the cameras see."""
         x, y, yaw = ego.at(t)[:3]
-        c, s = math.cos(yaw), math.sin(yaw)
-        return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        return ground_pose((x, y), yaw, route.ground)
+
+    def flat_pose_at(t):
+        """The sample frame at time t: yaw only, the translation kept (as preprocessing flattens the ego pose)."""
+        x, y, yaw = ego.at(t)[:3]
+        return planar_pose((x, y), yaw, gx * x + gy * y + gz)
 
     def observe(t):
         times = world.camera_times(t, cameras)
         poses = [pose_at(tc) for tc in times]
         raw = world.render(view, times, poses, route.rig, cameras)
-        return camera_frame(raw, route.rig, cameras, poses, pose_at(t), cfg)
+        return camera_frame(
+            raw, route.rig, cameras, poses, flat_pose_at(t), cfg, getattr(agent, "image_path", None)
+        )
 
     def status(t):
         rows = np.array(ego.rows)
@@ -272,6 +259,7 @@ def run_route(
             frames.append(observe(route.t0 - j * dt))
 
     prog = RouteProgress(route.waypoints, route.headings)
+    axle = RouteProgress(route.waypoints, route.headings)  # the rear axle's progress: the command's
     filt = CollisionFilter()
     stops = StopLineMonitor() if world.stop_lines is not None else None
     counts: dict = {k: 0 for k in tuple(PENALTIES) + COUNTED}
@@ -280,8 +268,6 @@ def run_route(
         counts["stop_sign"] = "unavailable"  # no stop line of its own (stop sign) in this world's map
     events: list = []
     state = {
-        "v": float(ego.rows[-1][3]),
-        "k": float(ego.rows[-1][4]),
         "distance": 0.0,
         "blocked": 0.0,
         "n": n0,
@@ -307,10 +293,11 @@ def run_route(
     def substep() -> Optional[str]:
         n = state["n"]
         t_new = (n + 1) * sub
-        x, y, yaw = ego.rows[-1][:3]
-        nx, ny, nyaw = advance(x, y, yaw, state["v"], state["k"], sub)
+        x, y, yaw, v_old = ego.rows[-1][:4]
+        nxt = pending.pop(0) if pending else EgoState(x, y, yaw, 0.0, float(ego.rows[-1][4]), 0.0)
+        nx, ny, nyaw = nxt.x, nxt.y, nxt.yaw
         c_old, c_new = centre_of(x, y, yaw), centre_of(nx, ny, nyaw)
-        actors.step(t_new, c_old, yaw, state["v"])
+        actors.step(t_new, c_old, yaw, v_old)
         axy, ayaw, _ = actors.latest()
         solid = np.array([k != "pedestrian" for k in actors.kind], dtype=bool)
         hit_new = box_overlap(c_new, nyaw, half, axy, ayaw, actors.half)
@@ -319,14 +306,16 @@ def run_route(
         bld_old = box_overlap(c_old, yaw, half, bc, by, bh)
         if np.any(hit_new & ~hit_old & solid) or np.any(bld_new & ~bld_old):
             contacts, bld = hit_new | hit_old, bld_new | bld_old  # the contact happens, the move does not
+            nxt = EgoState(x, y, yaw, 0.0, nxt.k, 0.0)
             nx, ny, nyaw, c_new = x, y, yaw, c_old
-            state["v"] = 0.0
+            pending.clear()  # standing against it until the next control
         else:
             contacts, bld = hit_new, bld_new
         moved = float(np.hypot(nx - x, ny - y))
         state["distance"] += moved
-        ego.push(np.array([nx, ny, nyaw, state["v"], state["k"]]))
+        ego.push(nxt.row())
         state["n"] = n + 1
+        axle.update(np.array([nx, ny]))
         filt.tick(t_new, c_new)
         for i in np.nonzero(contacts)[0]:
             a = route.actors[i]
@@ -356,7 +345,7 @@ def run_route(
             front = np.array([nx + (ahead + L / 2) * math.cos(nyaw), ny + (ahead + L / 2) * math.sin(nyaw)])
             d = _approach(front, world.stop_lines, world.stop_headings, nyaw)
             crossed = segments_crossed(c_old, c_new, world.stop_lines)
-            k = stops.update(d, state["v"], crossed)
+            k = stops.update(d, nxt.v, crossed)
             if k:
                 counts["stop_sign"] += k
                 event("stop_sign", t_new, c_new)
@@ -367,7 +356,7 @@ def run_route(
             counts["route_deviation"] += 1
             event("route_deviation", t_new, c_new)
             return "route_deviation"
-        state["blocked"] = state["blocked"] + sub if state["v"] < BLOCKED_SPEED else 0.0
+        state["blocked"] = state["blocked"] + sub if nxt.v < BLOCKED_SPEED else 0.0
         if state["blocked"] >= BLOCKED_TIME - 1e-9:
             counts["agent_blocked"] += 1
             event("agent_blocked", t_new, c_new)
@@ -385,12 +374,13 @@ def run_route(
         if termination:
             break
         speed, curv = status(t_key)
-        command = route.command_at(float(prog.accum[prog.index]))
+        x, y, yaw = ego.at(t_key)[:3]
+        command = route.command_at(axle.position(np.array([x, y])))
         if agent.uses_cameras:
             frames.append(observe(t_key))
         obs = Observation(
             t_key,
-            pose_at(t_key),
+            flat_pose_at(t_key),
             speed,
             curv,
             command,
@@ -400,9 +390,11 @@ def run_route(
         plan = np.asarray(agent.plan(obs), dtype=np.float64)
         if plan.ndim != 2 or plan.shape[1] < 2 or not np.all(np.isfinite(plan[:, :2])):
             raise UserError(f"agent {agent.name} returned a plan of shape {plan.shape} / non-finite values")
-        v, k = follow_plan(plan, obs.pose, pose_at((state["n"]) * sub), state["v"], dt - sub)
-        state["v"], state["k"] = v, k
-        ego.rows[-1][3:] = (v, k)  # the control active from now on (the CAN-like log)
+        if replay:
+            pending[:] = [EgoState(*route.expert_track(t_key + j * sub)) for j in range(2, SUBSTEPS + 2)]
+        else:
+            start = EgoState(*(float(v) for v in ego.rows[-1]))
+            pending[:] = control_period(start, plan, obs.pose, dt, sub, v_present=speed)
         if frame_hook is not None:
             frame_hook(
                 {
@@ -414,6 +406,8 @@ def run_route(
                     "plan": plan,
                     "command": command,
                     "speed": speed,
+                    "curvature": curv,
+                    "ego_state": tuple(float(v) for v in ego.at(t_key)),  # (x, y, yaw, v, k, a)
                     "actors": actors.state_at(t_key),
                     "frame": frames[-1] if frames else None,
                     "view": view,

@@ -2,9 +2,11 @@
 stp3.geometry, data_tools.nuscenes): nothing here re-implements an image resize / crop, an intrinsics update, an
 egomotion or the ego status.
 
-A camera frame goes the way a synthetic sample goes into a training batch: rendered at the world's camera size
--> JPEG at the writer's quality (``stp3 synth``'s 90) -> decoded -> ``resize_crop`` to ``image.final_dim`` ->
-(when the config caches images) JPEG at ``image.jpeg_quality`` and decoded again, as ``stp3 preprocess`` stores it.
+A camera frame goes the way a synthetic sample went into the batches that trained the network: rendered at the
+world's camera size -> JPEG at the writer's quality (``stp3 synth``'s 90) -> decoded -> ``resize_crop`` to
+``image.final_dim`` -> (when the training cache held the images) JPEG at the cache's quality and decoded again, as
+``stp3 preprocess --cache-images`` stored it. Which of the two is the checkpoint's record of its training data
+(``data_source``), not a config flag: the dataset reads cached images whenever the cache has them.
 Extrinsics map each camera, at its own exposure time and ego pose, into the flat ego frame of its keyframe, as
 ``data_tools.nuscenes.sample_cameras`` does; speed and curvature come from CAN-bus-like pose messages of the
 driven ego through ``data_tools.nuscenes.can_speed_curvature``, as preprocessing reads the synthetic CAN bus.
@@ -44,15 +46,20 @@ def _jpeg_roundtrip(img: np.ndarray, quality: int) -> np.ndarray:
     return np.ascontiguousarray(out.transpose(1, 2, 0))
 
 
-def camera_frame(raw: np.ndarray, rig, cameras, cam_poses: list, key_pose: np.ndarray, cfg) -> CameraFrame:
+def camera_frame(
+    raw: np.ndarray, rig, cameras, cam_poses: list, key_pose: np.ndarray, cfg, image_path: dict | None = None
+) -> CameraFrame:
     """raw (N, H0, W0, 3) uint8 rendered images in ``cameras`` order, rig (render.SensorRig), cam_poses N ego
-    poses (4, 4) at each camera's exposure, key_pose (4, 4) the keyframe's ego pose -> CameraFrame."""
+    poses (4, 4) at each camera's exposure, key_pose (4, 4) the keyframe's flat ego pose -> CameraFrame.
+    image_path: {'images': 'cache', 'jpeg_quality': q} (the cache's re-encoding) or {'images': 'dataroot'}
+    (default)."""
+    path = image_path or {"images": "dataroot"}
     imgs, Ks, Es = [], [], []
     for n, name in enumerate(cameras):
         jpg = _jpeg_roundtrip(raw[n], WRITER_JPEG_QUALITY)
         img = resize_crop(jpg, cfg.image)
-        if cfg.data.cache_images:
-            img = _jpeg_roundtrip(img, cfg.image.jpeg_quality)
+        if path.get("images") == "cache":
+            img = _jpeg_roundtrip(img, int(path["jpeg_quality"]))
         imgs.append(img.transpose(2, 0, 1))
         scale, top, left = image_transform(raw[n].shape[:2], cfg.image)
         Ks.append(intrinsics_after_resize_crop(rig.intrinsics[name], scale, top, left))

@@ -99,7 +99,10 @@ class Route:
     path: the rear-axle route from the start to the goal (waypoints every ~1 m: ``waypoints`` (M, 2),
     ``headings`` (M,)); ``lookahead``: the expert's whole path (it goes on past the goal); ``commands``: list of
     (s_from, s_to, command) over the route's arc length (LEFT 0, FORWARD 1, RIGHT 2); ``expert_pose(t)`` 4x4;
-    ``expert_state(t)`` (speed, curvature); ``rig``: the calibration (render.SensorRig) of this route."""
+    ``expert_state(t)`` (speed, curvature); ``expert_track(t)`` (x, y, yaw unwrapped, speed, curvature,
+    acceleration); ``rig``: the calibration (render.SensorRig) of this route; ``ground``: its road grade (gx, gy,
+    z0), as ``stp3 synth`` tilts a scene of its location; ``scene``: the world's scene it was made from (what the
+    synthetic writer writes as a dataroot)."""
 
     index: int
     name: str
@@ -116,6 +119,9 @@ class Route:
     actors: list
     rig: object
     start_us: int
+    expert_track: Callable = None
+    ground: tuple = (0.0, 0.0, 0.0)
+    scene: object = None
 
     def command_at(self, s: float) -> int:
         """The route's command at arc length s (m from the start)."""
@@ -151,6 +157,9 @@ class DriveWorld:
     lane_dividers: np.ndarray  # (K, 2, 2) segments between same-direction lanes
     road_dividers: np.ndarray  # (K, 2, 2) centre lines between opposite directions
     buildings: tuple  # (centres (B, 2), half sizes (B, 2), yaws (B,))
+    grades: dict = field(
+        default_factory=dict
+    )  # location -> (gx, gy): the road grades stp3 synth gives its scenes
     stop_lines: Optional[np.ndarray] = (
         None  # (L, 2, 2) segments + approach headings, None: no stop-line layer
     )
@@ -229,24 +238,27 @@ _DIRS = {1: np.array([1.0, 0.0]), 2: np.array([-1.0, 0.0]), 3: np.array([0.0, 1.
 
 
 class SceneView:
-    """What the renderer needs of a scene (``boxes(t)``, ``agents`` with colours, the ground), with the actors
-    where the loop put them: ``state_at(t) -> (xy (A, 2), yaw (A,))``."""
+    """What the renderer needs of a scene (``boxes(t)``, ``agents`` with colours, the ground plane (gx, gy, z0)),
+    with the actors where the loop put them: ``state_at(t) -> (xy (A, 2), yaw (A,))``."""
 
-    ground = (0.0, 0.0, 0.0)  # flat: routes come from make_scene; make_world_scenes alone adds road grades
-
-    def __init__(self, actors: list, state_at: Callable):
+    def __init__(self, actors: list, state_at: Callable, ground: tuple = (0.0, 0.0, 0.0)):
         self.agents = [_Colour(a.colour) for a in actors]
         self._ids = np.array([a.id for a in actors], dtype=int)
         self._size = np.array([a.size for a in actors], dtype=np.float64).reshape(-1, 3)
         self._state_at = state_at
+        self.ground = tuple(float(g) for g in ground)
 
     def ground_z(self, xy) -> np.ndarray:
-        """Ground height (...,) at world points xy (..., 2) (flat: see ``ground``)."""
-        return np.zeros(np.shape(xy)[:-1])
+        """Ground height (...,) at world points xy (..., 2)."""
+        gx, gy, z0 = self.ground
+        xy = np.asarray(xy, np.float64)
+        return gx * xy[..., 0] + gy * xy[..., 1] + z0
 
     def boxes(self, t: float) -> dict:
+        from data_tools.synthetic.world import box_centers_on_ground
+
         xy, yaw = self._state_at(float(t))
-        center = np.concatenate([xy, self._size[:, 2:] / 2], 1) if len(xy) else np.zeros((0, 3))
+        center = box_centers_on_ground(xy, yaw, self._size, self.ground)
         return {
             "index": self._ids,
             "center": center,
@@ -374,6 +386,7 @@ def _build(spec: str, seed: int, image_size: tuple) -> DriveWorld:
         lane_dividers=_segments(m.polygons("lane_divider")),
         road_dividers=_segments(m.polygons("road_divider")),
         buildings=buildings,
+        grades=W.ground_grades(np.random.default_rng([seed, 4])),  # as writer.build_world
         stop_lines=stop_lines,
         stop_headings=stop_headings,
         scenarios=tuple(W.SCENARIOS),
@@ -474,6 +487,7 @@ def make_route(
                     f"route {index}: the world's {scen} scenario does not fit {seconds} s in this city; "
                     "use shorter routes (--seconds)"
                 ) from None
+    sw.ground = W.scene_ground(world.grades, sw.location, world.city.size)  # graded as in stp3 synth
     track = sw.ego
     t0 = HISTORY_FRAMES * W.KEYFRAME_DT
     t_end = (n_samples - 1) * W.KEYFRAME_DT
@@ -491,6 +505,13 @@ def make_route(
     def expert_state(t):
         st = track.state([float(t)])
         return float(st["speed"][0]), float(st["curvature"][0])
+
+    def expert_track(t):
+        st = track.state([float(t)])  # the path's heading is unwrapped
+        xy = st["xy"][0]
+        return tuple(
+            float(v) for v in (xy[0], xy[1], st["yaw"][0], st["speed"][0], st["curvature"][0], st["accel"][0])
+        )
 
     commands = _commands(track, full, s0, s1, horizon * dt, command_threshold)
     actors = [_actor(a) for a in sw.agents]
@@ -512,6 +533,9 @@ def make_route(
         actors=actors,
         rig=rig,
         start_us=start_us,
+        expert_track=expert_track,
+        ground=sw.ground,
+        scene=sw,
     )
 
 

@@ -471,17 +471,7 @@ class SceneWorld:
         yaw = lerp(YAW)
         speed = lerp(V)
         xy = np.stack([lerp(X), lerp(Y)], 1)
-        # upright boxes on the graded ground: the bottom just above the highest corner of the footprint
-        c, s_ = np.cos(yaw), np.sin(yaw)
-        corners = xy[:, None] + np.stack(
-            [
-                np.outer(c * size[:, 0] / 2, [1, 1, -1, -1]) - np.outer(s_ * size[:, 1] / 2, [1, -1, -1, 1]),
-                np.outer(s_ * size[:, 0] / 2, [1, 1, -1, -1]) + np.outer(c * size[:, 1] / 2, [1, -1, -1, 1]),
-            ],
-            -1,
-        )
-        bottom = self.ground_z(corners).max(1) + FLOAT_GAP if len(xy) else np.zeros(0)
-        center = np.concatenate([xy, (bottom + size[:, 2] / 2)[:, None]], 1)
+        center = box_centers_on_ground(xy, yaw, size, self.ground)
         return {
             "index": np.array([a.index for a in self.agents], dtype=int),
             "center": center,
@@ -489,6 +479,33 @@ class SceneWorld:
             "yaw": yaw,
             "velocity": speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1),
         }
+
+
+def box_centers_on_ground(
+    xy: np.ndarray, yaw: np.ndarray, size: np.ndarray, ground=(0.0, 0.0, 0.0)
+) -> np.ndarray:
+    """Centres (A, 3) of upright boxes (footprint centres xy (A, 2), yaw (A,), size (A, 3) = l, w, h) standing on
+    the plane z = gx x + gy y + z0: the bottom just above the highest corner of the footprint."""
+    xy, yaw, size = np.asarray(xy, float).reshape(-1, 2), np.asarray(yaw, float), np.asarray(size, float)
+    if not len(xy):
+        return np.zeros((0, 3))
+    gx, gy, z0 = ground
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    corners = xy[:, None] + np.stack(
+        [
+            np.outer(c * size[:, 0] / 2, [1, 1, -1, -1]) - np.outer(s_ * size[:, 1] / 2, [1, -1, -1, 1]),
+            np.outer(s_ * size[:, 0] / 2, [1, 1, -1, -1]) + np.outer(c * size[:, 1] / 2, [1, -1, -1, 1]),
+        ],
+        -1,
+    )
+    bottom = (gx * corners[..., 0] + gy * corners[..., 1] + z0).max(1) + FLOAT_GAP
+    return np.concatenate([xy, (bottom + size[:, 2] / 2)[:, None]], 1)
+
+
+def scene_ground(grades: dict | None, location: str, city_size: float) -> tuple:
+    """The ground plane (gx, gy, z0) of a scene at ``location``: its location's grade, the canvas centre at z = 0."""
+    gx, gy = (grades or {}).get(location, (0.0, 0.0))
+    return (gx, gy, -(gx + gy) * city_size / 2)
 
 
 def ground_grades(rng: np.random.Generator) -> dict:
@@ -822,8 +839,7 @@ def make_world_scenes(
                 scenes.append(
                     make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc, start_us)
                 )
-                gx, gy = (grades or {}).get(scenes[-1].location, (0.0, 0.0))
-                scenes[-1].ground = (gx, gy, -(gx + gy) * city.size / 2)
+                scenes[-1].ground = scene_ground(grades, scenes[-1].location, city.size)
                 break
             except RuntimeError:
                 if attempt == 19:

@@ -178,6 +178,17 @@ class SequenceDataset(Dataset):
             for r in self.scenes
         )
 
+    @property
+    def image_provenance(self) -> dict:
+        """How this dataset's images were made, for a checkpoint to record (the closed loop builds its camera
+        frames the same way): {'images': 'cache', 'jpeg_quality': q} (resized + cropped JPEGs re-encoded by
+        preprocessing at quality q), {'images': 'dataroot'} (the dataroot's files, resized + cropped on load) or
+        {'images': 'none'}."""
+        if self.images != "cache":
+            return {"images": self.images}
+        qualities = sorted({int(r.attrs["config"]["image"]["jpeg_quality"]) for r in self.scenes})
+        return {"images": "cache", "jpeg_quality": qualities[0] if len(qualities) == 1 else qualities}
+
     def _image_source(self, images: str) -> str:
         if images not in ("auto", "cache", "dataroot", "none"):
             raise UserError(f"images must be auto, cache, dataroot or none, got '{images}'")

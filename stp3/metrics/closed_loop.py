@@ -100,6 +100,19 @@ class RouteProgress:
             self.outside += new
         return new
 
+    def position(self, xy: np.ndarray) -> float:
+        """Arc length (m from the start) of the point (2,) along the route: the last passed waypoint's, plus the
+        point's projection onto the segment after it (clamped to the segment)."""
+        i = min(self.index, len(self.wp) - 2)
+        if i < 0:
+            return 0.0
+        seg = self.wp[i + 1] - self.wp[i]
+        n = float(np.linalg.norm(seg))
+        if n < 1e-12:
+            return float(self.accum[i])
+        along = float((np.asarray(xy, dtype=np.float64) - self.wp[i]) @ seg) / n
+        return float(self.accum[i]) + min(max(along, 0.0), n)
+
     def completed(self, xy: np.ndarray) -> bool:
         """RouteCompletionTest's success: more than 99 % passed and within 10 m of the goal."""
         return (
