@@ -175,3 +175,17 @@ def test_controller_limits():
     out = _period((0.0, 0.0, 0.0, 5.0, 0.0), plan, 5.0)
     assert max(abs(o.k) for o in out) <= min(K_MAX, A_LAT / 25.0) + 1e-9
     assert max(abs(o.k) for o in out) == pytest.approx(0.24, abs=1e-6)
+
+
+def test_bootstrap_interval_of_the_mean():
+    from stp3.metrics.closed_loop import bootstrap_interval
+
+    # two routes, 0 and 100: a resample's mean is 0, 50 or 100 with probabilities 1/4, 1/2, 1/4
+    assert bootstrap_interval([0.0, 100.0]) == (0.0, 100.0)
+    assert bootstrap_interval([42.0] * 5) == (42.0, 42.0)
+    assert bootstrap_interval([7.0]) == (7.0, 7.0)
+    # 0..99: the normal approximation, mean 49.5 +- 1.96 * 28.87 / 10
+    lo, hi = bootstrap_interval(np.arange(100.0))
+    assert lo < 49.5 < hi
+    assert (hi - lo) / 2 == pytest.approx(1.96 * np.std(np.arange(100.0)) / 10, rel=0.1)
+    assert bootstrap_interval(np.arange(100.0)) == (lo, hi)  # deterministic

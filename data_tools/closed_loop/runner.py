@@ -26,6 +26,8 @@ from stp3.metrics.closed_loop import aggregate, format_table
 
 from .agents import AGENTS
 
+HARNESS_VERSION = 2  # 2: pose-true controller, CAN-bus ego status, graded routes, training image path
+
 
 @dataclass
 class DriveOptions:
@@ -63,6 +65,8 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
         "horizon": int(cfg.planning.horizon),
         "command_threshold": float(cfg.planning.command_threshold),
         "step_limit": o.step_limit,
+        # the loop's version: routes scored by an earlier controller / sensor path are not mixed with these
+        "harness": HARNESS_VERSION,
     }
 
 

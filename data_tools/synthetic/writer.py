@@ -362,6 +362,18 @@ def generate_world(
         lidar_azimuths,
         dataroot=out,
     )
+    write_world(summary, out, jpeg_quality, progress)
+    summary.seconds = time.time() - t0
+    return summary
+
+
+def write_world(summary: WorldSummary, out_dir, jpeg_quality: int = 90, progress=None) -> None:
+    """Write a world's truth (``build_world``'s, or scenes assembled elsewhere, e.g. the closed loop's routes) as
+    a nuScenes dataroot at ``out_dir`` (absent or empty): into ``<out_dir>.tmp-synth``, renamed at the end."""
+    out = FsPath(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"output folder {out} exists and is not empty: remove it or choose another --out")
+    parent = out.parent if str(out.parent) else FsPath(".")
     tmp = parent / (out.name + ".tmp-synth")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -374,8 +386,6 @@ def generate_world(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    summary.seconds = time.time() - t0
-    return summary
 
 
 class _Writer:

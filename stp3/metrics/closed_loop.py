@@ -214,13 +214,32 @@ def route_scores(counts: dict, route_completion: float, completed: bool, outside
     return {"route_completion": rc, "infraction_penalty": ip, "driving_score": max(rc * ip, 0.0)}
 
 
+def bootstrap_interval(
+    values, level: float = 0.95, resamples: int = 10000, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``values`` (n,): the mean over ``resamples`` resamplings of
+    the n values with replacement, its (1 - level) / 2 and (1 + level) / 2 quantiles. Deterministic (``seed``),
+    so results files stay byte-identical across runs; (mean, mean) for fewer than two values."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) < 2:
+        m = float(v.mean()) if len(v) else 0.0
+        return m, m
+    idx = np.random.default_rng(seed).integers(0, len(v), size=(resamples, len(v)))
+    means = v[idx].mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 def aggregate(routes: list[dict]) -> dict:
-    """Mean scores over routes (each a dict with 'scores', 'infractions', 'distance_m') and infraction totals /
-    per km driven. 'unavailable' infractions stay 'unavailable' when every route has them so."""
+    """Mean scores over routes (each a dict with 'scores', 'infractions', 'distance_m'), each with its bootstrap
+    95 % interval over the routes ('<score>_ci95': [lo, hi]), and infraction totals / per km driven.
+    'unavailable' infractions stay 'unavailable' when every route has them so."""
     n = len(routes)
     out: dict = {"routes": n}
     for key in ("driving_score", "route_completion", "infraction_penalty"):
-        out[key] = float(np.mean([r["scores"][key] for r in routes])) if n else 0.0
+        vals = [r["scores"][key] for r in routes]
+        out[key] = float(np.mean(vals)) if n else 0.0
+        out[f"{key}_ci95"] = list(bootstrap_interval(vals))
     km = sum(float(r.get("distance_m", 0.0)) for r in routes) / 1000.0
     out["distance_km"] = km
     totals, per_km = {}, {}
