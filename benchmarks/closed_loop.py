@@ -9,7 +9,8 @@ parity (does the loop feed a network what training fed it?).
 Driving: every agent (default: expert, constant-velocity; add the network and the ego-MLP with ``--agent
 stp3=model:runs/planning/checkpoints/last.pt --agent ego-mlp=ego-mlp:runs/ego-mlp/checkpoints/last.pt``) drives
 ``--routes`` routes of each world seed with ``stp3 drive``'s runner (one resumable run folder per agent and seed
-under ``--out``: a rerun continues). The routes of all seeds are pooled: DS, RC and IP are means over routes with a
+under ``--out``: a rerun continues); world j of the list drives the routes of route seed ``--route-seed`` + j
+(today every world seed has the same roads, so the same route seed would give the same routes in each). The routes of all seeds are pooled: DS, RC and IP are means over routes with a
 percentile bootstrap 95 % interval over routes; collisions, red lights etc. per driven km; outside route lanes
 as the mean percentage; completed routes. Prints a markdown table, writes ``table.md``, ``summary.json`` and
 ``driving_score.png`` (DS per agent with its interval) into ``--out``.
@@ -48,11 +49,17 @@ def drive_table(args) -> dict:
     out = Path(args.out)
     agents = [parse_agent(a) for a in (args.agent or ["expert", "constant-velocity"])]
     seeds = [int(s) for s in args.worlds.split(",")]
-    summary = {"command": " ".join(sys.argv), "worlds": seeds, "routes_per_world": args.routes, "agents": {}}
+    summary = {
+        "command": " ".join(sys.argv),
+        "worlds": seeds,
+        "route_seeds": [args.route_seed + j for j in range(len(seeds))],
+        "routes_per_world": args.routes,
+        "agents": {},
+    }
     for name, kind, ckpt in agents:
         routes = []
         t0 = time.perf_counter()
-        for seed in seeds:
+        for j, seed in enumerate(seeds):
             res = run_drive(
                 DriveOptions(
                     world=f"synthetic:{seed}",
@@ -60,7 +67,7 @@ def drive_table(args) -> dict:
                     routes=args.routes,
                     agent=kind,
                     checkpoint=ckpt,
-                    seed=args.route_seed,
+                    seed=args.route_seed + j,  # other routes in every world: seeds share their roads
                     workers=args.workers,
                     seconds=args.seconds,
                     progress=False,

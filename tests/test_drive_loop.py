@@ -175,3 +175,43 @@ def test_expert_replays_every_keyframe_pose_and_curvature(world, cfg):
             turned, abs(route.expert_track(seen[-1]["time"])[2] - route.expert_track(seen[0]["time"])[2])
         )
     assert turned > math.radians(80)  # the routes do turn
+
+
+def test_history_across_the_heading_wrap_keeps_the_camera_poses(world, cfg):
+    """Route 11 (seed 0) turns left through the heading +-pi during the expert's 2 s of history: every camera's
+    extrinsics equal those of the script's own poses (a wrapped yaw interpolated linearly would turn them round)."""
+    from data_tools.synthetic.world import ground_pose, planar_pose
+    from stp3.geometry import invert_pose
+
+    route = make_route(world, 11, 0, 6.0, 6, 0.5, 2.0)
+    yaws = [route.expert_track(route.t0 - 1.1 + 0.05 * n)[2] for n in range(23)]
+    assert min(yaws) <= math.pi < max(yaws)  # the drive crosses the wrap in the frames the network sees
+    seen = []
+    conf = cfg
+
+    class Spy:
+        name, uses_cameras, receptive_field, cfg = "spy", True, 3, conf
+
+        def plan(self, obs):
+            seen.append(obs)
+            return make_agent("constant-velocity", cfg=cfg).plan(obs)
+
+    hooks = []
+    run_route(world, route, Spy(), step_limit=1, frame_hook=hooks.append)
+    # the ego's pose at any time of the history, between substeps too, has the script's heading
+    pose_at = hooks[0]["pose_at"]
+    for t in route.t0 - 1.1 + 0.005 * np.arange(230):
+        P = pose_at(t)
+        err = math.remainder(math.atan2(P[1, 0], P[0, 0]) - route.expert_track(t)[2], 2 * math.pi)
+        assert abs(err) < 0.01, t
+    obs = seen[0]
+    cams = list(cfg.image.cameras)
+    for j, frame in enumerate(obs.frames):  # keyframes t0 - 1.0, t0 - 0.5, t0
+        t_key = route.t0 - 0.5 * (len(obs.frames) - 1 - j)
+        x, y, yaw = route.expert_track(t_key)[:3]
+        gx, gy, gz = route.ground
+        key = planar_pose((x, y), yaw, gx * x + gy * y + gz)
+        for n, (name, tc) in enumerate(zip(cams, world.camera_times(t_key, cams))):
+            xc, yc, yawc = route.expert_track(tc)[:3]
+            want = invert_pose(key) @ ground_pose((xc, yc), yawc, route.ground) @ route.rig.cam_to_ego[name]
+            assert np.abs(frame.extrinsics[n] - want).max() < 2e-3, (j, name)
