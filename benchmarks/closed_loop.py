@@ -164,7 +164,14 @@ def parity(args) -> int:
     print(res.table())
     (work / "parity.json").write_text(
         json.dumps(
-            {"worst": res.worst, "steps": res.steps, "per_route": res.per_route, "ok": res.ok}, indent=1
+            {
+                "worst": res.worst,
+                "steps": res.steps,
+                "per_route": res.per_route,
+                "ok": res.ok,
+                "records": res.records,
+            },
+            indent=1,
         )
         + "\n"
     )

@@ -7,7 +7,7 @@ keeps the loop causal: no camera sees a motion that its own plan caused).
 
 Controller (control.py): from its state at t + 0.05 s the ego drives the plan's own curve to the plan's first
 waypoint, reaching its position, heading, speed and curvature at its time (t + 0.5 s), within physical limits;
-speed, heading and curvature stay continuous. Why this and not pure pursuit + PID: the plan is replanned every
+speed and heading stay continuous. Why this and not pure pursuit + PID: the plan is replanned every
 0.5 s anyway, executing its first segment exactly scores the planner instead of a controller's tuning, and the
 expert (the world's own drive) is reproduced at every keyframe, pose, speed and curvature, which makes its score
 a check of the loop itself (it must be 100) and its inputs those of the dataset (replay parity).
@@ -230,14 +230,18 @@ def run_route(
     # until the agent's first control takes effect (one substep after the takeover) the expert's drive goes on
     pending = [EgoState(*route.expert_track((n0 + 1) * sub))]
 
+    def state_at(t):
+        """(x, y, yaw) of the ego at time t: between substeps linear in the log; replayed, the script's own."""
+        return route.expert_track(t)[:3] if replay else ego.at(t)[:3]
+
     def pose_at(t):
         """The ego -> world pose at time t on the graded ground (roll and pitch of the grade), as the cameras see."""
-        x, y, yaw = ego.at(t)[:3]
+        x, y, yaw = state_at(t)
         return ground_pose((x, y), yaw, route.ground)
 
     def flat_pose_at(t):
         """The sample frame at time t: yaw only, the translation kept (as preprocessing flattens the ego pose)."""
-        x, y, yaw = ego.at(t)[:3]
+        x, y, yaw = state_at(t)
         return planar_pose((x, y), yaw, gx * x + gy * y + gz)
 
     def observe(t):
@@ -374,7 +378,7 @@ def run_route(
         if termination:
             break
         speed, curv = status(t_key)
-        x, y, yaw = ego.at(t_key)[:3]
+        x, y, yaw = state_at(t_key)
         command = route.command_at(axle.position(np.array([x, y])))
         if agent.uses_cameras:
             frames.append(observe(t_key))

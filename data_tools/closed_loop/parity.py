@@ -61,11 +61,12 @@ class _Recorder(Agent):
 @dataclass
 class ParityResult:
     """Per key the largest difference over every compared keyframe (``worst``), the tolerances, the number of
-    keyframes compared and per route the keyframes compared."""
+    keyframes compared, per route the keyframes compared, and every keyframe's differences (``records``)."""
 
     worst: dict = field(default_factory=dict)
     steps: int = 0
     per_route: dict = field(default_factory=dict)
+    records: list = field(default_factory=list)  # per keyframe: route, sample index, the difference per key
 
     @property
     def ok(self) -> bool:
@@ -167,27 +168,26 @@ def replay_parity(
                 continue
             loop_batch, loop_plan = hit
             data_batch = collate([ds[idx]])
-            _compare(res, loop_batch, data_batch, R)
+            diff = _compare(loop_batch, data_batch, R)
             data_plan = agent._run({k: v for k, v in data_batch.items() if isinstance(v, torch.Tensor)})
-            d = float(np.max(np.linalg.norm(data_plan[:, :2] - loop_plan[:, :2], axis=-1)))
-            res.worst["plan"] = max(res.worst["plan"], d)
+            diff["plan"] = float(np.max(np.linalg.norm(data_plan[:, :2] - loop_plan[:, :2], axis=-1)))
+            for k, v in diff.items():
+                res.worst[k] = res.worst[k] + v if k == "command" else max(res.worst[k], v)
+            res.records.append({"route": route.name, "scenario": route.scenario, "sample": int(p), **diff})
             res.steps += 1
             res.per_route[route.name] = res.per_route.get(route.name, 0) + 1
     return res
 
 
-def _compare(res: ParityResult, loop: dict, data: dict, R: int) -> None:
-    """Fold the differences of one keyframe's two batches (B = 1) into ``res.worst``."""
-
-    def worst(key, value):
-        res.worst[key] = max(res.worst[key], float(value))
-
+def _compare(loop: dict, data: dict, R: int) -> dict:
+    """The differences per key of one keyframe's two batches (B = 1): largest absolute difference (images: the
+    largest per-image mean), command: 1 where they differ."""
+    out = {}
     a, b = loop["image"].double(), data["image"].double()
-    worst("image", (a - b).abs().mean(dim=(-3, -2, -1)).max())
-    for key in ("intrinsics", "extrinsics"):
-        worst(key, (loop[key].double() - data[key].double()).abs().max())
+    out["image"] = float((a - b).abs().mean(dim=(-3, -2, -1)).max())
+    for key in ("intrinsics", "extrinsics", "speed", "curvature"):
+        out[key] = float((loop[key].double() - data[key].double()).abs().max())
     ego_l, ego_d = loop["future_egomotion"][:, : R - 1], data["future_egomotion"][:, : R - 1]
-    worst("future_egomotion", (ego_l.double() - ego_d.double()).abs().max())
-    worst("speed", (loop["speed"].double() - data["speed"].double()).abs().max())
-    worst("curvature", (loop["curvature"].double() - data["curvature"].double()).abs().max())
-    res.worst["command"] += int((loop["command"] != data["command"]).sum())
+    out["future_egomotion"] = float((ego_l.double() - ego_d.double()).abs().max())
+    out["command"] = int((loop["command"] != data["command"]).sum())
+    return out

@@ -98,7 +98,8 @@ class Route:
 
     path: the rear-axle route from the start to the goal (waypoints every ~1 m: ``waypoints`` (M, 2),
     ``headings`` (M,)); ``lookahead``: the expert's whole path (it goes on past the goal); ``commands``: list of
-    (s_from, s_to, command) over the route's arc length (LEFT 0, FORWARD 1, RIGHT 2); ``expert_pose(t)`` 4x4;
+    (s_from, s_to, command) over the route's arc length (LEFT 0, FORWARD 1, RIGHT 2), sampled every 0.5 m from
+    ``command_rule(s)``, which ``command_at`` evaluates exactly; ``expert_pose(t)`` 4x4;
     ``expert_state(t)`` (speed, curvature); ``expert_track(t)`` (x, y, yaw unwrapped, speed, curvature,
     acceleration); ``rig``: the calibration (render.SensorRig) of this route; ``ground``: its road grade (gx, gy,
     z0), as ``stp3 synth`` tilts a scene of its location; ``scene``: the world's scene it was made from (what the
@@ -120,11 +121,15 @@ class Route:
     rig: object
     start_us: int
     expert_track: Callable = None
+    command_rule: Callable = None
     ground: tuple = (0.0, 0.0, 0.0)
     scene: object = None
 
     def command_at(self, s: float) -> int:
-        """The route's command at arc length s (m from the start)."""
+        """The route's command at arc length s (m from the start): the rule itself where the route has it,
+        else its 0.5 m segments."""
+        if self.command_rule is not None:
+            return int(self.command_rule(s))
         for a, b, c in self.commands:
             if a <= s < b:
                 return c
@@ -513,7 +518,8 @@ def make_route(
             float(v) for v in (xy[0], xy[1], st["yaw"][0], st["speed"][0], st["curvature"][0], st["accel"][0])
         )
 
-    commands = _commands(track, full, s0, s1, horizon * dt, command_threshold)
+    rule = _command_rule(track, full, s0, horizon * dt, command_threshold)
+    commands = _commands(rule, s1 - s0)
     actors = [_actor(a) for a in sw.agents]
     rig = make_rig(world.image_size, np.random.default_rng([world.seed, 3, index]))  # as writer.build_world
     D = t_end - t0
@@ -528,6 +534,7 @@ def make_route(
         waypoints=wp,
         headings=hd,
         commands=commands,
+        command_rule=rule,
         expert_pose=expert_pose,
         expert_state=expert_state,
         actors=actors,
@@ -543,25 +550,40 @@ def _polyline(p) -> Polyline:
     return Polyline(p.xy, p.s, p.heading)
 
 
-def _commands(track, full: Polyline, s0: float, s1: float, lookahead_s: float, threshold: float) -> list:
-    """(s_from, s_to, command) segments of the route (s relative to s0), sampled every 0.5 m."""
-    ss = np.arange(s0, s1 + 1e-9, 0.5)
-    # the time the expert first passes each s (the track's s is non-decreasing: stops make plateaus)
-    idx = np.clip(np.searchsorted(track.s, ss), 0, len(track.s) - 1)
-    t_pass = track.times[idx]
-    s_ahead = np.interp(t_pass + lookahead_s, track.times, track.s)
-    p, yaw = full.at(ss)
-    q, _ = full.at(s_ahead)
-    d = q - p
-    y = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]  # lateral offset in the route's frame at s
-    cmds = [command_from_trajectory(float(v), threshold) for v in y]
+def _first_pass_times(track, s: np.ndarray) -> np.ndarray:
+    """The time (s) the expert first reaches arc length s (K,) along its track (non-decreasing s: stops make
+    plateaus), linear between its motion steps."""
+    i = np.clip(np.searchsorted(track.s, s, side="left"), 1, len(track.s) - 1)
+    s_a, s_b = track.s[i - 1], track.s[i]
+    w = np.clip((s - s_a) / np.where(s_b > s_a, s_b - s_a, 1.0), 0.0, 1.0)
+    return track.times[i - 1] + w * (track.times[i] - track.times[i - 1])
+
+
+def _command_rule(track, full: Polyline, s0: float, lookahead_s: float, threshold: float) -> Callable:
+    """s (m from the route's start) -> command: the design's rule on the point the expert reaches ``lookahead_s``
+    after first passing s, as lateral offset in the route's frame at s."""
+
+    def command(s_rel: float) -> int:
+        ss = np.array([s0 + float(s_rel)])
+        s_ahead = np.interp(_first_pass_times(track, ss) + lookahead_s, track.times, track.s)
+        p, yaw = full.at(ss)
+        q, _ = full.at(s_ahead)
+        d = q - p
+        y = -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]  # lateral offset in the route's frame at s
+        return command_from_trajectory(float(y[0]), threshold)
+
+    return command
+
+
+def _commands(rule: Callable, length: float) -> list:
+    """(s_from, s_to, command) segments of the rule sampled every 0.5 m over the route (for display)."""
     out = []
-    for k, c in enumerate(cmds):
-        a = float(ss[k] - s0)
+    for a in np.arange(0.0, length + 1e-9, 0.5):
+        c = rule(float(a))
         if out and out[-1][2] == c:
-            out[-1][1] = a + 0.5
+            out[-1][1] = float(a) + 0.5
         else:
-            out.append([a, a + 0.5, c])
+            out.append([float(a), float(a) + 0.5, c])
     return [tuple(x) for x in out]
 
 
