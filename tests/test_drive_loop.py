@@ -215,3 +215,20 @@ def test_history_across_the_heading_wrap_keeps_the_camera_poses(world, cfg):
             xc, yc, yawc = route.expert_track(tc)[:3]
             want = invert_pose(key) @ ground_pose((xc, yc), yawc, route.ground) @ route.rig.cam_to_ego[name]
             assert np.abs(frame.extrinsics[n] - want).max() < 2e-3, (j, name)
+
+
+def test_a_plan_without_yaw_or_with_nan_is_refused_in_one_line(world, cfg):
+    from stp3.errors import UserError
+
+    route = make_route(world, 0, 5, 3.0, 6, 0.5, 2.0, scenario="straight")
+    conf = cfg
+    for bad in (np.zeros((6, 2)), np.full((6, 3), np.nan), np.zeros((0, 3))):
+
+        class Bad:
+            name, uses_cameras, receptive_field, cfg = "bad", False, 1, conf
+
+            def plan(self, obs, bad=bad):
+                return bad
+
+        with pytest.raises(UserError, match="returned a plan of shape"):
+            run_route(world, route, Bad(), step_limit=1)

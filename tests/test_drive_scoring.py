@@ -66,8 +66,12 @@ def test_aggregate_means_the_per_route_products():
     assert agg["infractions_per_km"]["collision_pedestrian"] == pytest.approx(0.5)  # 1 in 2 km
     assert agg["infractions"]["stop_sign"] == "unavailable"
     assert agg["infractions"]["outside_route_lanes"] == pytest.approx(5.0)
+    # two routes with DS 50 and 50: every resample's mean is 50
+    assert agg["driving_score_ci95"] == [50.0, 50.0]
+    assert agg["route_completion_ci95"] == [50.0, 100.0]  # RC 100 and 50: resample means 50, 75 or 100
     json.dumps(agg, allow_nan=False)
-    assert "n/a" in format_table([("mean", agg)])
+    table = format_table([("mean", agg)])
+    assert "n/a" in table and "DS 95 % CI [50.0, 50.0]" in table
 
 
 def test_route_progress_dot_rule_window_and_outside_distance():

@@ -392,8 +392,11 @@ def run_route(
             route if agent.name == "expert" else None,
         )
         plan = np.asarray(agent.plan(obs), dtype=np.float64)
-        if plan.ndim != 2 or plan.shape[1] < 2 or not np.all(np.isfinite(plan[:, :2])):
-            raise UserError(f"agent {agent.name} returned a plan of shape {plan.shape} / non-finite values")
+        if plan.ndim != 2 or plan.shape[1] not in (3, 5) or len(plan) < 1 or not np.all(np.isfinite(plan)):
+            raise UserError(
+                f"agent {agent.name} returned a plan of shape {plan.shape} or non-finite values; a plan is "
+                "(T, 3) (x, y, yaw) or (T, 5) with speed and curvature"
+            )
         if replay:
             pending[:] = [EgoState(*route.expert_track(t_key + j * sub)) for j in range(2, SUBSTEPS + 2)]
         else:

@@ -262,7 +262,8 @@ def aggregate(routes: list[dict]) -> dict:
 
 def format_table(rows: list[tuple[str, dict]]) -> str:
     """Plain-text table of (name, aggregate or route result) rows: DS, RC, IP and the infraction counts
-    ('n/a' where the world cannot produce the event, e.g. stop lines without a lane graph)."""
+    ('n/a' where the world cannot produce the event, e.g. stop lines without a lane graph); an aggregate row ends
+    with the bootstrap 95 % interval of its DS."""
     cols = (
         ("DS", "driving_score", "{:.1f}"),
         ("RC", "route_completion", "{:.1f}"),
@@ -286,5 +287,7 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         for _, key, fmt in cols:
             v = scores[key] if key in scores else r["infractions"].get(key, 0)
             cells.append("n/a" if isinstance(v, str) else fmt.format(v))
-        lines.append(f"{name:<{width}}" + "".join(f"{x:>10}" for x in cells))
+        ci = r.get("driving_score_ci95")  # aggregates carry the interval of their mean DS
+        tail = f"   DS 95 % CI [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else ""
+        lines.append(f"{name:<{width}}" + "".join(f"{x:>10}" for x in cells) + tail)
     return "\n".join(lines)
