@@ -60,6 +60,8 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
         "seed": o.seed,
         "agent": o.agent,
         "checkpoint": str(Path(o.checkpoint).resolve()) if o.checkpoint else None,
+        # the file's content: a checkpoint replaced at the same path is another run, not a resume
+        "checkpoint_sha256": _sha256(o.checkpoint) if o.checkpoint else None,
         "reactive": bool(o.reactive),
         "seconds": float(o.seconds),
         "horizon": int(cfg.planning.horizon),
@@ -68,6 +70,16 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
         # the loop's version: routes scored by an earlier controller / sensor path are not mixed with these
         "harness": HARNESS_VERSION,
     }
+
+
+def _sha256(path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _write_json(path: Path, obj) -> None:
@@ -89,6 +101,15 @@ def _setup(o: DriveOptions):
         raise UserError(f"--routes must be at least 1 (got {o.routes})")
     if o.workers < 1:
         raise UserError(f"--workers must be at least 1 (got {o.workers})")
+    if o.step_limit is not None and o.step_limit < 1:
+        raise UserError(f"--step-limit must be at least 1 (got {o.step_limit})")
+    if o.checkpoint is not None and o.agent not in ("model", "ego-mlp"):
+        raise UserError(
+            f"--checkpoint is read by --agent model and ego-mlp only; --agent {o.agent} needs none"
+        )
+    from .world_adapter import check_route_seconds
+
+    check_route_seconds(o.seconds)  # before run.json is written: a corrected rerun is not "other settings"
     cfg = load_config(o.config, list(o.overrides)) if (o.config or o.overrides) else None
     if cfg is None and o.agent not in ("model", "ego-mlp"):
         cfg = load_config("tiny")
@@ -229,10 +250,15 @@ def run_drive(o: DriveOptions) -> dict:
 
 
 def _valid(path: Path) -> bool:
-    """A finished route's file (a half-written one never has the final name; a corrupt one is rerun)."""
+    """A finished route's file (a half-written one never has the final name; a corrupt or incomplete one, e.g.
+    without its scores, is rerun)."""
     if not path.is_file():
         return False
     try:
-        return "scores" in json.loads(path.read_text())
-    except ValueError:
+        scores = json.loads(path.read_text()).get("scores")
+    except (ValueError, AttributeError):
         return False
+    return isinstance(scores, dict) and all(
+        isinstance(scores.get(k), (int, float))
+        for k in ("driving_score", "route_completion", "infraction_penalty")
+    )

@@ -286,6 +286,8 @@ def parse_world_spec(spec: str) -> tuple[str, Optional[int], Optional[Path]]:
             seed = int(tail)
         except ValueError:
             raise WorldError(f"--world {spec!r}: the seed after 'synthetic:' must be an integer") from None
+        if seed < 0:  # numpy's generators take no negative seeds
+            raise WorldError(f"--world {spec!r}: the seed after 'synthetic:' must be 0 or more")
         return "synthetic", seed, None
     return "dataroot", None, Path(spec)
 
@@ -454,6 +456,12 @@ def _stop_lines(m, lane_dir: np.ndarray):
 # ---------------------------------------------------------------------------------------------- routes
 
 
+def check_route_seconds(seconds: float) -> None:
+    """UserError unless ``seconds`` (of expert driving per route) is a number in 1..300."""
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and 1.0 <= seconds <= 300.0):
+        raise UserError(f"route duration {seconds} s out of range: use 1..300 s")
+
+
 def make_route(
     world: DriveWorld,
     index: int,
@@ -473,8 +481,7 @@ def make_route(
     from data_tools.synthetic import world as W
     from data_tools.synthetic.render import make_rig
 
-    if seconds < 1.0 or seconds > 300.0:
-        raise UserError(f"route duration {seconds} s out of range: use 1..300 s")
+    check_route_seconds(seconds)
     scen = scenario or world.scenarios[index % len(world.scenarios)]
     name = f"route-{index:03d}"
     n_samples = HISTORY_FRAMES + int(round(seconds / W.KEYFRAME_DT)) + 1
