@@ -135,23 +135,11 @@ def plot(summary: dict, path: Path) -> None:
 def parity(args) -> int:
     from data_tools.closed_loop.agents import make_agent
     from data_tools.closed_loop.parity import replay_parity
-    from data_tools.closed_loop.world_adapter import make_route, open_world
+    from data_tools.closed_loop.world_adapter import config_route, open_world
 
     agent = make_agent("model", args.checkpoint)
-    cfg = agent.cfg
     world = open_world(args.world)
-    routes = [
-        make_route(
-            world,
-            i,
-            args.route_seed,
-            args.seconds,
-            int(cfg.planning.horizon),
-            float(cfg.time.dt),
-            float(cfg.planning.command_threshold),
-        )
-        for i in range(args.routes)
-    ]
+    routes = [config_route(world, i, args.route_seed, args.seconds, agent.cfg) for i in range(args.routes)]
     work = Path(args.out)
     shutil.rmtree(work / "dataroot", ignore_errors=True)
     shutil.rmtree(work / "cache", ignore_errors=True)

@@ -13,6 +13,20 @@ from data_tools.closed_loop.world_adapter import make_route, open_world, stopped
 from stp3.config import load_config
 
 
+class _Spy:
+    """A camera agent (receptive field 3) that keeps every observation and drives constant velocity."""
+
+    name, uses_cameras, receptive_field = "spy", True, 3
+
+    def __init__(self, cfg, seen: list):
+        self.cfg, self.seen = cfg, seen
+        self.cv = make_agent("constant-velocity", cfg=cfg)
+
+    def plan(self, obs):
+        self.seen.append(obs)
+        return self.cv.plan(obs)
+
+
 @pytest.fixture(scope="module")
 def world():
     return open_world("synthetic:0", (64, 36))
@@ -111,16 +125,8 @@ def test_ego_status_and_egomotion_follow_the_script(world, cfg):
 
     route = make_route(world, 0, 5, 3.0, 6, 0.5, 2.0, scenario="straight")
     seen = []
-    conf = cfg
-
-    class Spy:
-        name, uses_cameras, receptive_field, cfg = "spy", True, 3, conf
-
-        def plan(self, obs):
-            seen.append(obs)
-            return make_agent("constant-velocity", cfg=cfg).plan(obs)
-
-    run_route(world, route, Spy())
+    spy = _Spy(cfg, seen)
+    run_route(world, route, spy)
     obs = seen[0]
     assert obs.speed == pytest.approx(7.0) and obs.curvature == pytest.approx(0.0, abs=1e-9)
     assert obs.command == 1 and len(obs.frames) == 3
@@ -187,17 +193,9 @@ def test_history_across_the_heading_wrap_keeps_the_camera_poses(world, cfg):
     yaws = [route.expert_track(route.t0 - 1.1 + 0.05 * n)[2] for n in range(23)]
     assert min(yaws) <= math.pi < max(yaws)  # the drive crosses the wrap in the frames the network sees
     seen = []
-    conf = cfg
-
-    class Spy:
-        name, uses_cameras, receptive_field, cfg = "spy", True, 3, conf
-
-        def plan(self, obs):
-            seen.append(obs)
-            return make_agent("constant-velocity", cfg=cfg).plan(obs)
-
+    spy = _Spy(cfg, seen)
     hooks = []
-    run_route(world, route, Spy(), step_limit=1, frame_hook=hooks.append)
+    run_route(world, route, spy, step_limit=1, frame_hook=hooks.append)
     # the ego's pose at any time of the history, between substeps too, has the script's heading
     pose_at = hooks[0]["pose_at"]
     for t in route.t0 - 1.1 + 0.005 * np.arange(230):

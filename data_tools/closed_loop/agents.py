@@ -13,6 +13,8 @@ controller takes them from the poses (control.py).
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -21,9 +23,10 @@ import numpy as np
 import torch
 
 from stp3.errors import UserError
-from stp3.geometry import invert_pose, matrix_yaw
+from stp3.geometry import invert_pose
 
 AGENTS = ("model", "constant-velocity", "ego-mlp", "expert")
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -82,10 +85,10 @@ class ExpertAgent(Agent):
 
     def plan(self, obs: Observation) -> np.ndarray:
         inv = invert_pose(obs.pose)
-        times = [obs.time + k * self.dt for k in range(1, self.horizon + 1)]
-        rel = np.stack([inv @ obs.route.expert_pose(t) for t in times])
-        st = np.array([obs.route.expert_state(t) for t in times])
-        return np.stack([rel[:, 0, 3], rel[:, 1, 3], matrix_yaw(rel), st[:, 0], st[:, 1]], -1)
+        st = np.array([obs.route.expert_track(obs.time + k * self.dt) for k in range(1, self.horizon + 1)])
+        xy = st[:, :2] @ inv[:2, :2].T + inv[:2, 3]  # world -> present ego frame (the flat pose: yaw only)
+        yaw = st[:, 2] - math.atan2(obs.pose[1, 0], obs.pose[0, 0])
+        return np.stack([xy[:, 0], xy[:, 1], np.angle(np.exp(1j * yaw)), st[:, 3], st[:, 4]], -1)
 
 
 class _TorchAgent(Agent):
@@ -124,10 +127,14 @@ class ModelAgent(_TorchAgent):
         if image_path is not None:
             self.image_path = dict(image_path)
 
-    def plan(self, obs: Observation) -> np.ndarray:
+    def batch(self, obs: Observation) -> dict:
+        """The network's batch (B = 1, sensors.build_batch) of an observation."""
         from .sensors import build_batch
 
-        return self._run(build_batch(obs.frames, obs.speed, obs.curvature, obs.command, self.cfg))
+        return build_batch(obs.frames, obs.speed, obs.curvature, obs.command, self.cfg)
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        return self._run(self.batch(obs))
 
 
 # config sections that decide what a network computes: a checkpoint must have been trained with the same
@@ -175,11 +182,9 @@ def training_image_path(ckpt: dict, source) -> dict:
         )
     if isinstance(src, dict) and src.get("images") == "dataroot":
         return {"images": "dataroot"}
-    import logging
-
     cfg = ckpt.get("config", {})
     data, image = cfg.get("data", {}), cfg.get("image", {})
-    logging.getLogger(__name__).warning(
+    log.warning(
         "checkpoint %s does not record how its training images were made; assuming %s (config "
         "data.cache_images)",
         source,

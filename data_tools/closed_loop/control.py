@@ -80,18 +80,15 @@ def plan_states(plan: np.ndarray, dt: float, v_present: float) -> np.ndarray:
     )
     s = np.concatenate([[0.0], np.cumsum(arc)])
     if plan.shape[1] >= 5:
-        v = np.concatenate([[np.nan], plan[:, 3]])
-        k = plan[:, 4]
+        v, k = plan[:, 3], plan[:, 4]
     else:
-        v = np.gradient(s, times) if T >= 1 else np.zeros(1)
-        k = np.zeros(T)
-        for i in range(1, T + 1):
-            a, b = i - 1, min(i + 1, T)
-            ds = s[b] - s[a]
-            k[i - 1] = (yaw[b] - yaw[a]) / ds if ds > MIN_DS else 0.0
-    vv = v[1:]
-    acc = np.gradient(np.concatenate([[v_present], vv]), dt)[1:]
-    return np.stack([P[1:, 0], P[1:, 1], yaw[1:], vv, k, acc], -1)
+        v = np.gradient(s, times)[1:]
+        # central differences at waypoints 1..T (one-sided at the last)
+        a, b = np.arange(T), np.minimum(np.arange(2, T + 2), T)
+        ds = s[b] - s[a]
+        k = np.where(ds > MIN_DS, (yaw[b] - yaw[a]) / np.where(ds > MIN_DS, ds, 1.0), 0.0)
+    acc = np.gradient(np.concatenate([[v_present], v]), dt)[1:]
+    return np.stack([P[1:, 0], P[1:, 1], yaw[1:], v, k, acc], -1)
 
 
 def _speed_profile(v0: float, L: float, v1: float, T: float):

@@ -30,7 +30,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from data_tools.synthetic.world import ground_pose, planar_pose
+from data_tools.synthetic.world import ground_pose, planar_pose, plane_z
 from stp3.errors import UserError
 from stp3.metrics.closed_loop import (
     BLOCKED_SPEED,
@@ -226,7 +226,6 @@ def run_route(
         actors.push_scripted(t)
     actors.start_reactive(route.t0)
     view = SceneView(route.actors, actors.state_at, route.ground)
-    gx, gy, gz = route.ground
     # until the agent's first control takes effect (one substep after the takeover) the expert's drive goes on
     pending = [EgoState(*route.expert_track((n0 + 1) * sub))]
 
@@ -242,7 +241,7 @@ def run_route(
     def flat_pose_at(t):
         """The sample frame at time t: yaw only, the translation kept (as preprocessing flattens the ego pose)."""
         x, y, yaw = state_at(t)
-        return planar_pose((x, y), yaw, gx * x + gy * y + gz)
+        return planar_pose((x, y), yaw, float(plane_z(route.ground, (x, y))))
 
     def observe(t):
         times = world.camera_times(t, cameras)

@@ -22,7 +22,6 @@ import torch
 
 from .agents import Agent, ModelAgent
 from .engine import run_route
-from .sensors import build_batch
 from .world_adapter import DriveWorld, Route
 
 # key -> (tolerance, unit): what counts as equal inputs
@@ -52,7 +51,7 @@ class _Recorder(Agent):
         self.records: dict = {}
 
     def plan(self, obs) -> np.ndarray:
-        batch = build_batch(obs.frames, obs.speed, obs.curvature, obs.command, self.cfg)
+        batch = self.agent.batch(obs)
         plan = self.agent._run(batch)
         self.records[round(obs.time / self.dt)] = (batch, plan)
         return plan
@@ -180,8 +179,10 @@ def replay_parity(
 
 
 def _compare(loop: dict, data: dict, R: int) -> dict:
-    """The differences per key of one keyframe's two batches (B = 1): largest absolute difference (images: the
-    largest per-image mean), command: 1 where they differ."""
+    """The differences per key of one keyframe's two batches (B = 1; image (1, R, N, 3, H, W) uint8, intrinsics /
+    extrinsics (1, R, N, 3/4, 3/4), future_egomotion (1, S, 4, 4), speed / curvature / command (1,)): largest
+    absolute difference (images: the largest per-image mean; egomotion: the R - 1 past transitions), command: 1
+    where they differ."""
     out = {}
     a, b = loop["image"].double(), data["image"].double()
     out["image"] = float((a - b).abs().mean(dim=(-3, -2, -1)).max())

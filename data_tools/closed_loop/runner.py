@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Optional
 
 from stp3.errors import UserError, check_writable
+from stp3.files import file_sha256
 from stp3.metrics.closed_loop import aggregate, format_table
 
 from .agents import AGENTS
@@ -61,7 +62,7 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
         "agent": o.agent,
         "checkpoint": str(Path(o.checkpoint).resolve()) if o.checkpoint else None,
         # the file's content: a checkpoint replaced at the same path is another run, not a resume
-        "checkpoint_sha256": _sha256(o.checkpoint) if o.checkpoint else None,
+        "checkpoint_sha256": file_sha256(o.checkpoint) if o.checkpoint else None,
         "reactive": bool(o.reactive),
         "seconds": float(o.seconds),
         "horizon": int(cfg.planning.horizon),
@@ -70,16 +71,6 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
         # the loop's version: routes scored by an earlier controller / sensor path are not mixed with these
         "harness": HARNESS_VERSION,
     }
-
-
-def _sha256(path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _write_json(path: Path, obj) -> None:
@@ -143,20 +134,12 @@ def _run_one(index: int) -> dict:
 
     from .engine import run_route
     from .video import VideoRecorder
-    from .world_adapter import make_route
+    from .world_adapter import config_route
 
     world, agent, cfg = _WORKER["setup"]
     o: DriveOptions = _WORKER["opts"]
     torch.manual_seed(o.seed * 100003 + index)
-    route = make_route(
-        world,
-        index,
-        o.seed,
-        o.seconds,
-        int(cfg.planning.horizon),
-        float(cfg.time.dt),
-        float(cfg.planning.command_threshold),
-    )
+    route = config_route(world, index, o.seed, o.seconds, cfg)
     rec = VideoRecorder(cfg) if o.video else None
     ident = mp.current_process()._identity
     bar = tqdm(

@@ -97,13 +97,11 @@ class Route:
     expert) and the expert reaches the goal at ``t_end``; the route times out at ``timeout``.
 
     path: the rear-axle route from the start to the goal (waypoints every ~1 m: ``waypoints`` (M, 2),
-    ``headings`` (M,)); ``lookahead``: the expert's whole path (it goes on past the goal); ``commands``: list of
-    (s_from, s_to, command) over the route's arc length (LEFT 0, FORWARD 1, RIGHT 2), sampled every 0.5 m from
-    ``command_rule(s)``, which ``command_at`` evaluates exactly; ``expert_pose(t)`` 4x4;
-    ``expert_state(t)`` (speed, curvature); ``expert_track(t)`` (x, y, yaw unwrapped, speed, curvature,
-    acceleration); ``rig``: the calibration (render.SensorRig) of this route; ``ground``: its road grade (gx, gy,
-    z0), as ``stp3 synth`` tilts a scene of its location; ``scene``: the world's scene it was made from (what the
-    synthetic writer writes as a dataroot)."""
+    ``headings`` (M,)); ``command_rule(s)``: the command (LEFT 0, FORWARD 1, RIGHT 2) at arc length s;
+    ``expert_track(t)``: the expert's (x, y, yaw unwrapped, speed, curvature, acceleration) at time t, of which
+    ``expert_pose`` and ``expert_state`` are views; ``rig``: the calibration (render.SensorRig) of this route;
+    ``ground``: its road grade (gx, gy, z0), as ``stp3 synth`` tilts a scene of its location; ``scene``: the
+    world's scene it was made from (what the synthetic writer writes as a dataroot)."""
 
     index: int
     name: str
@@ -114,26 +112,28 @@ class Route:
     path: Polyline
     waypoints: np.ndarray
     headings: np.ndarray
-    commands: list
-    expert_pose: Callable
-    expert_state: Callable
+    command_rule: Callable
+    expert_track: Callable
     actors: list
     rig: object
     start_us: int
-    expert_track: Callable = None
-    command_rule: Callable = None
     ground: tuple = (0.0, 0.0, 0.0)
     scene: object = None
 
     def command_at(self, s: float) -> int:
-        """The route's command at arc length s (m from the start): the rule itself where the route has it,
-        else its 0.5 m segments."""
-        if self.command_rule is not None:
-            return int(self.command_rule(s))
-        for a, b, c in self.commands:
-            if a <= s < b:
-                return c
-        return self.commands[-1][2] if s >= self.commands[-1][1] else self.commands[0][2]
+        """The route's command at arc length s (m from the start)."""
+        return int(self.command_rule(s))
+
+    def expert_pose(self, t: float) -> np.ndarray:
+        """4x4 flat (yaw only) rear-axle pose of the expert at time t."""
+        from data_tools.synthetic.world import planar_pose
+
+        x, y, yaw = self.expert_track(t)[:3]
+        return planar_pose((x, y), yaw)
+
+    def expert_state(self, t: float) -> tuple[float, float]:
+        """(speed m/s, curvature 1/m) of the expert at time t."""
+        return self.expert_track(t)[3:5]
 
     @property
     def start_pose(self) -> np.ndarray:
@@ -255,9 +255,9 @@ class SceneView:
 
     def ground_z(self, xy) -> np.ndarray:
         """Ground height (...,) at world points xy (..., 2)."""
-        gx, gy, z0 = self.ground
-        xy = np.asarray(xy, np.float64)
-        return gx * xy[..., 0] + gy * xy[..., 1] + z0
+        from data_tools.synthetic.world import plane_z
+
+        return plane_z(self.ground, xy)
 
     def boxes(self, t: float) -> dict:
         from data_tools.synthetic.world import box_centers_on_ground
@@ -393,7 +393,7 @@ def _build(spec: str, seed: int, image_size: tuple) -> DriveWorld:
         lane_dividers=_segments(m.polygons("lane_divider")),
         road_dividers=_segments(m.polygons("road_divider")),
         buildings=buildings,
-        grades=W.ground_grades(np.random.default_rng([seed, 4])),  # as writer.build_world
+        grades=W.world_grades(seed),
         stop_lines=stop_lines,
         stop_headings=stop_headings,
         scenarios=tuple(W.SCENARIOS),
@@ -510,14 +510,6 @@ def make_route(
     wp, hd = full.at(wp_s)
     path = Polyline(wp, wp_s - s0, hd)
 
-    def expert_pose(t):
-        st = track.state([float(t)])
-        return W.planar_pose(st["xy"][0], float(st["yaw"][0]))
-
-    def expert_state(t):
-        st = track.state([float(t)])
-        return float(st["speed"][0]), float(st["curvature"][0])
-
     def expert_track(t):
         st = track.state([float(t)])  # the path's heading is unwrapped
         xy = st["xy"][0]
@@ -526,7 +518,6 @@ def make_route(
         )
 
     rule = _command_rule(track, full, s0, horizon * dt, command_threshold)
-    commands = _commands(rule, s1 - s0)
     actors = [_actor(a) for a in sw.agents]
     rig = make_rig(world.image_size, np.random.default_rng([world.seed, 3, index]))  # as writer.build_world
     D = t_end - t0
@@ -540,16 +531,26 @@ def make_route(
         path=path,
         waypoints=wp,
         headings=hd,
-        commands=commands,
         command_rule=rule,
-        expert_pose=expert_pose,
-        expert_state=expert_state,
+        expert_track=expert_track,
         actors=actors,
         rig=rig,
         start_us=start_us,
-        expert_track=expert_track,
         ground=sw.ground,
         scene=sw,
+    )
+
+
+def config_route(world: DriveWorld, index: int, seed: int, seconds: float, cfg) -> Route:
+    """``make_route`` with the planning horizon, keyframe interval and command threshold of config ``cfg``."""
+    return make_route(
+        world,
+        index,
+        seed,
+        seconds,
+        int(cfg.planning.horizon),
+        float(cfg.time.dt),
+        float(cfg.planning.command_threshold),
     )
 
 
@@ -580,18 +581,6 @@ def _command_rule(track, full: Polyline, s0: float, lookahead_s: float, threshol
         return command_from_trajectory(float(y[0]), threshold)
 
     return command
-
-
-def _commands(rule: Callable, length: float) -> list:
-    """(s_from, s_to, command) segments of the rule sampled every 0.5 m over the route (for display)."""
-    out = []
-    for a in np.arange(0.0, length + 1e-9, 0.5):
-        c = rule(float(a))
-        if out and out[-1][2] == c:
-            out[-1][1] = float(a) + 0.5
-        else:
-            out.append([float(a), float(a) + 0.5, c])
-    return [tuple(x) for x in out]
 
 
 def _actor(a) -> Actor:

@@ -428,9 +428,7 @@ class SceneWorld:
 
     def ground_z(self, xy) -> np.ndarray:
         """Ground height (...,) at world points xy (..., 2)."""
-        gx, gy, z0 = self.ground
-        xy = np.asarray(xy, np.float64)
-        return gx * xy[..., 0] + gy * xy[..., 1] + z0
+        return plane_z(self.ground, xy)
 
     def ego_pose(self, t: float) -> np.ndarray:
         """4x4 rear-axle ego -> world at time t (s): on the graded ground (z = ground height, z axis = ground
@@ -489,7 +487,6 @@ def box_centers_on_ground(
     xy, yaw, size = np.asarray(xy, float).reshape(-1, 2), np.asarray(yaw, float), np.asarray(size, float)
     if not len(xy):
         return np.zeros((0, 3))
-    gx, gy, z0 = ground
     c, s_ = np.cos(yaw), np.sin(yaw)
     corners = xy[:, None] + np.stack(
         [
@@ -498,8 +495,20 @@ def box_centers_on_ground(
         ],
         -1,
     )
-    bottom = (gx * corners[..., 0] + gy * corners[..., 1] + z0).max(1) + FLOAT_GAP
+    bottom = plane_z(ground, corners).max(1) + FLOAT_GAP
     return np.concatenate([xy, (bottom + size[:, 2] / 2)[:, None]], 1)
+
+
+def plane_z(ground, xy) -> np.ndarray:
+    """Height (...,) of the ground plane (gx, gy, z0), z = gx x + gy y + z0, at world points xy (..., 2)."""
+    gx, gy, z0 = ground
+    xy = np.asarray(xy, np.float64)
+    return gx * xy[..., 0] + gy * xy[..., 1] + z0
+
+
+def world_grades(seed: int) -> dict:
+    """The road grades of the world ``stp3 synth --seed seed`` writes (location -> (gx, gy))."""
+    return ground_grades(np.random.default_rng([seed, 4]))
 
 
 def scene_ground(grades: dict | None, location: str, city_size: float) -> tuple:
@@ -520,7 +529,7 @@ def ground_grades(rng: np.random.Generator) -> dict:
 def ground_pose(xy, yaw: float, ground=(0.0, 0.0, 0.0)) -> np.ndarray:
     """4x4 of a frame standing on the ground plane z = gx x + gy y + z0 at xy, heading ``yaw`` (world, seen from
     above): z axis = the plane's normal, x axis = the heading direction lying in the plane."""
-    gx, gy, z0 = ground
+    gx, gy, _ = ground
     n = np.array([-gx, -gy, 1.0])
     n /= np.linalg.norm(n)
     h = np.array([math.cos(yaw), math.sin(yaw), 0.0])
@@ -528,7 +537,7 @@ def ground_pose(xy, yaw: float, ground=(0.0, 0.0, 0.0)) -> np.ndarray:
     x = h / np.linalg.norm(h)
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2] = x, np.cross(n, x), n
-    T[:3, 3] = [xy[0], xy[1], gx * xy[0] + gy * xy[1] + z0]
+    T[:3, 3] = [xy[0], xy[1], plane_z(ground, xy)]
     return T
 
 

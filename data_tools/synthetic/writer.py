@@ -40,10 +40,10 @@ from .world import (
     TRUCK,
     City,
     SceneWorld,
-    ground_grades,
     ground_pose,
     make_city,
     make_world_scenes,
+    world_grades,
 )
 
 log = logging.getLogger(__name__)
@@ -286,7 +286,7 @@ def build_world(
         [n for n, _ in names],
         samples_per_scene,
         scen,
-        grades=ground_grades(np.random.default_rng([seed, 4])),
+        grades=world_grades(seed),
     )
     tok = _Tokens(seed)
     az = lidar_azimuths if lidar_azimuths is not None else 1084

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import _compat_pickle
 import collections
-import hashlib
 import io
 import pickle
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch
 
 from stp3.config import CAMERAS, Config, ConfigError, config_from_dict, config_to_dict, load_config
 from stp3.errors import UserError, check_writable
+from stp3.files import file_sha256
 
 DEFAULT_CONFIG = "paper-reference"
 
@@ -664,14 +664,6 @@ def config_to_reference(cfg: Config, stage: str) -> dict:
 # ---------------------------------------------------------------------------------------------- import
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _is_trainer_weight(name: str) -> bool:
     """The reference's TrainingModule adds its learned loss weights to the network as top-level parameters
     (segmentation_weight, pedestrian_weight, hdmap_weight, depths_weight, centerness_weight, offset_weight,
@@ -770,7 +762,7 @@ def import_checkpoint(src: str | Path, out: str | Path, base: str = DEFAULT_CONF
         raise OfficialCheckpointError(f"--out {out} is the input file; choose another name")
     ckpt = read_reference_checkpoint(src)
     payload = convert(ckpt, str(src), base)
-    payload["imported_from"]["sha256"] = _sha256(src)
+    payload["imported_from"]["sha256"] = file_sha256(src)
     payload["imported_from"]["path"] = str(src)
     check_writable(out.parent, "--out folder")
     save_checkpoint(out, payload)
