@@ -324,8 +324,9 @@ def train_stages(
 ) -> None:
     """Train every stage within ``budget_s`` seconds of ``clock`` (stp3.training.BUDGET_CLOCKS; see the module
     docstring), recording the curves in ``state`` (saved to ``state_path`` after every chunk)."""
-    from stp3.stages import STAGES, stage_budget
+    from stp3.stages import STAGES
     from stp3.training import BUDGET_CLOCKS, train
+    from stp3cli.demo import stage_budget
 
     now = BUDGET_CLOCKS[clock]
 

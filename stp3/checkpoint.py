@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from stp3.builders import build_model
 from stp3.config import Config, ConfigError, config_from_dict
 from stp3.errors import UserError
 from stp3.files import atomic_write
-from stp3.stages import build_model
 
 CHECKPOINT_NAME = "last.pt"
 

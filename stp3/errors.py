@@ -1,5 +1,5 @@
-"""The one exception type for bad input (the CLI prints its message as one line and exits non-zero), and the
-writable-folder check every command that writes shares."""
+"""The exception types for bad input (the CLI prints their message as one line and exits non-zero): UserError and
+its kinds ConfigError and CacheError; and the writable-folder check every command that writes shares."""
 
 import os
 from pathlib import Path
@@ -42,3 +42,9 @@ def check_writable(folder, what: str = "output folder") -> Path:
 
 class CacheError(UserError):
     """A cache file that cannot be read: truncated, corrupt, or replaced while a run reads it."""
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration problem (a preset, file, override or stored config); its message names the offending key
+    or file. Also a ValueError, which it was before it became a UserError, so that callers catching bad values
+    keep catching it."""

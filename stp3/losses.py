@@ -37,7 +37,7 @@ from torch import nn
 
 from stp3.config import Config
 from stp3.errors import UserError
-from stp3.models.stp3 import future_frames_of_stage
+from stp3.stages import future_frames_of_stage
 
 
 def frame_weights(n_frames: int, present_index: int, discount: float, dtype=torch.float32, device=None):

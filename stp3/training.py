@@ -34,6 +34,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from stp3.builders import build_loss, build_model
 from stp3.checkpoint import (
     CHECKPOINT_NAME,
     load_checkpoint,
@@ -50,7 +51,7 @@ from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distrib
 from stp3.errors import CacheError, UserError, check_writable
 from stp3.files import atomic_write
 from stp3.metrics import dumps_strict
-from stp3.stages import STAGES, build_loss, build_model, get_stage, lr_factor
+from stp3.stages import STAGES, get_stage, lr_factor
 
 
 def core_seconds() -> float:

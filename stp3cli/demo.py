@@ -10,13 +10,25 @@ from pathlib import Path
 import click
 
 from stp3.errors import UserError
-from stp3.stages import BUDGET_SHARES, STAGES, stage_budget
+from stp3.stages import STAGES
 
 VAL_SCENE = "scene-0103"
 VERSION = "v1.0-mini"
 # written by the demo into --out: lists what it wrote there, so that a rerun replaces only that
 MARKER = ".stp3-demo.json"
 TOP = ("world", "cache", "runs", "eval", "predict")  # what the demo writes into --out
+# split of the training budget over the stages (perception learns the BEV that everything else builds on);
+# benchmarks/learning.py has its own (LEARNING_SHARES)
+BUDGET_SHARES = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
+
+
+def stage_budget(shares: dict[str, float], stage: str, left_s: float) -> float:
+    """Seconds that ``stage`` gets of ``left_s``, the budget still left to it and the stages after it in the order
+    of ``shares``: its share over the sum of its own and the later shares, so that time an earlier stage left
+    unused carries over; at least 5 s (the trainer always does one step)."""
+    names = list(shares)
+    later = names[names.index(stage) :]
+    return max(left_s * shares[stage] / sum(shares[s] for s in later), 5.0)
 
 
 def _own_entries() -> list[str]:

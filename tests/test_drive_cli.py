@@ -34,7 +34,7 @@ def _save(path, model, cfg, stage):
 
 
 def test_bad_inputs_give_one_line(tmp_path, capsys):
-    from stp3.stages import build_model
+    from stp3.builders import build_model
 
     code, _, err = _cli(["--world", "synthetic:0", "--agent", "foo", "--out", str(tmp_path / "o")], capsys)
     assert code == 2 and err.strip().count("\n") == 0 and "unknown agent 'foo'" in err
@@ -92,7 +92,7 @@ def test_dataroot_world_rebuilds_from_its_seed_and_needs_its_map(tmp_path, capsy
 
 
 def test_model_and_ego_mlp_agents_drive_from_checkpoints(tmp_path, capsys):
-    from stp3.stages import build_model
+    from stp3.builders import build_model
 
     cfg = _tiny_cfg()
     for stage, agent in (("planning", "model"), ("ego-mlp", "ego-mlp")):

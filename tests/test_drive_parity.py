@@ -8,9 +8,9 @@ import torch
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
+    from stp3.builders import build_model
     from stp3.checkpoint import save_checkpoint
     from stp3.config import config_to_dict, load_config
-    from stp3.stages import build_model
 
     cfg = load_config("tiny", ["planning.n_samples=30"])
     torch.manual_seed(0)

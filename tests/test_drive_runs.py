@@ -37,9 +37,9 @@ def test_runs_are_deterministic_across_workers_and_resume(tmp_path):
 def _ego_mlp_checkpoint(path, seed):
     import torch
 
+    from stp3.builders import build_model
     from stp3.checkpoint import save_checkpoint
     from stp3.config import config_to_dict, load_config
-    from stp3.stages import build_model
 
     cfg = load_config("tiny")
     torch.manual_seed(seed)

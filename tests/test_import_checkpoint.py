@@ -443,8 +443,8 @@ SMALL = [
 def reference_file(tmp_path_factory):
     """A checkpoint laid out as the reference writes it, made from our own paper-reference network (random
     weights) through the tensor table: (path, our model, config)."""
+    from stp3.builders import build_model
     from stp3.config import load_config, preset_names
-    from stp3.stages import build_model
 
     if "paper-reference" not in preset_names():
         pytest.skip("no paper-reference preset yet (the NET helper's network options)")

@@ -50,3 +50,20 @@ def test_preprocess_does_not_import_the_dataset():
 @pytest.mark.parametrize("module", ["stp3.stages", "stp3cli.main", "stp3cli.train"])
 def test_cli_and_stage_registry_start_without_torch(module):
     assert "torch" not in loaded_after(module)
+
+
+def test_config_imports_neither_the_stage_registry_nor_torch():
+    """The config validates its per-stage settings against stp3.stage_names, a leaf, not the registry."""
+    mods = loaded_after("stp3.config")
+    assert "stp3.config.schema" in mods and "stp3.stage_names" in mods
+    assert "stp3.stages" not in mods and "stp3.builders" not in mods and "torch" not in mods
+
+
+def test_stage_registry_imports_no_model_or_loss():
+    mods = loaded_after("stp3.stages")
+    assert not {m for m in mods if m.startswith("stp3.models") or m in ("stp3.losses", "stp3.builders")}
+
+
+def test_models_and_losses_take_the_stages_from_the_registry_not_the_builders():
+    mods = loaded_after("stp3.models.stp3", "stp3.losses")
+    assert "stp3.stages" in mods and "stp3.builders" not in mods

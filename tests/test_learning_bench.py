@@ -223,8 +223,8 @@ def test_bad_shares_on_the_command_line(tmp_path, capsys):
 def test_planning_stage_trains_only_the_heads_and_the_planner():
     """The benchmark's recipe freezes everything below the decoder's heads in planning (PLANNING_FROZEN): a module
     renamed in the network must fail here, not in the middle of an hour's run."""
+    from stp3.builders import build_model
     from stp3.config import load_config
-    from stp3.stages import build_model
 
     bench = _bench()
     cfg = load_config("tiny", bench.BASE_OVERRIDES)

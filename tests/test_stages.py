@@ -8,18 +8,10 @@ import torch
 from test_losses import LN2, _outputs_and_batch
 from torch.utils.data import default_collate
 
+from stp3.builders import build_loss, build_model, freeze_modules
 from stp3.config import ConfigError, load_config
 from stp3.errors import UserError
-from stp3.stages import (
-    NETWORK_STAGES,
-    STAGE_NAMES,
-    STAGES,
-    build_loss,
-    build_model,
-    freeze_modules,
-    future_frames_of_stage,
-    get_stage,
-)
+from stp3.stages import NETWORK_STAGES, STAGE_NAMES, STAGES, future_frames_of_stage, get_stage
 
 
 def test_registry_schedule_and_windows():
@@ -143,9 +135,9 @@ def test_stage_learning_rate_factor(tmp_path):
 def test_a_checkpoint_trained_from_imagenet_loads_offline(tmp_path, monkeypatch):
     """A checkpoint whose config says model.encoder.pretrained=true loads without the ImageNet file: every weight
     comes from the checkpoint, so building it must not download (an offline machine evaluates `paper` runs)."""
+    from stp3.builders import build_model
     from stp3.checkpoint import load_trained_model, save_checkpoint
     from stp3.config import config_to_dict, load_config
-    from stp3.stages import build_model
 
     cfg = load_config("tiny")
     model = build_model(cfg, "perception")
@@ -163,7 +155,7 @@ def test_a_checkpoint_trained_from_imagenet_loads_offline(tmp_path, monkeypatch)
 
 def test_stage_budget_carries_unused_time_over():
     """Hand-computed: the demo's split of 100 s; a stage that used less leaves its time to the later ones."""
-    from stp3.stages import BUDGET_SHARES, stage_budget
+    from stp3cli.demo import BUDGET_SHARES, stage_budget
 
     assert stage_budget(BUDGET_SHARES, "perception", 100.0) == pytest.approx(55.0)
     # perception used 40 s of its 55: prediction gets 0.25 / 0.45 of the 60 s left

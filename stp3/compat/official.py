@@ -700,9 +700,9 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
     """
     cfg, stage, ignored = translate_config(ckpt["hyper_parameters"], base)
     ref_state = network_state(ckpt, source)
+    from stp3.builders import build_model
     from stp3.checkpoint import load_model_state
     from stp3.compat.mapping import reference_to_ours
-    from stp3.stages import build_model
 
     try:
         state = reference_to_ours(ref_state, cfg, stage)

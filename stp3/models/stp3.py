@@ -53,12 +53,9 @@ from stp3.models.lift import lift_splat, make_frustum
 from stp3.models.prediction import PredictionTail, build_predictor
 from stp3.models.recompute import recomputed
 from stp3.models.temporal import TemporalModel, accumulate, past_egomotion_channels
-from stp3.stages import NETWORK_STAGES, future_frames_of_stage
+from stp3.stages import future_frames_of_stage
 
 log = logging.getLogger(__name__)
-
-# the stages of the network and their future frames come from the stage registry (stp3.stages)
-STAGES = NETWORK_STAGES
 
 
 class STP3(nn.Module):
