@@ -383,6 +383,9 @@ def _diff(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
 
 def compare(ours: dict, ref: dict, ref_cost: dict, num: int, batch: dict, horizon: int) -> list[dict]:
     """Rows {name, abs, rel, ok, note} for every output, cost term, the selection and the refined trajectory."""
+    # imported here, not at the top: the reference side runs this file with the reference's own stp3 package
+    from stp3.config import DECODER_HEADS
+
     rows = []
 
     def row(name, a, b, note=""):
@@ -408,17 +411,7 @@ def compare(ours: dict, ref: dict, ref_cost: dict, num: int, batch: dict, horizo
         d, r = _diff(a, b)
         rows.append({"name": name, "abs": d, "rel": r, "ok": r <= TOLERANCE, "note": note})
 
-    for key in (
-        "segmentation",
-        "pedestrian",
-        "hdmap",
-        "instance_center",
-        "instance_offset",
-        "instance_flow",
-        "costvolume",
-        "present_mu",
-        "present_log_sigma",
-    ):
+    for key in (*DECODER_HEADS, "present_mu", "present_log_sigma"):
         row(key, ours.get(key), ref[key])
     row("depth", ours.get("depth"), ref["depth_prediction"], "logits (B, R, N, D, H_e, W_e)")
     terms = ours.get("cost_terms") or {}

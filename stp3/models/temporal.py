@@ -88,20 +88,25 @@ class _Conv3d(nn.Conv3d):
 
 
 class _CausalConv3d(nn.Module):
-    """Conv3d over (T, X, Y) padded in time on the past side only, + BN + ReLU. (B, Cin, T, X, Y) -> (B, Cout, T, X, Y)."""
+    """Conv3d over (T, X, Y) padded in time on the past side only (kt - 1 frames, so frame t sees t and earlier)
+    and spatially to the same size, + BN + ReLU. (B, Cin, T, X, Y) -> (B, Cout, T, X, Y).
 
-    def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int]):
+    ``padding``: "replicate" (ours) repeats the edge values, in time and space, when the kernel spans time (a
+    kernel of one frame pads zeros); "zeros" pads zeros everywhere (the reference's)."""
+
+    def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int], padding: str = "replicate"):
         super().__init__()
+        if padding not in ("replicate", "zeros"):
+            raise ValueError(f"padding must be replicate or zeros, got {padding!r}")
         kt, kx, ky = kernel
         self.pad = (ky // 2, ky // 2, kx // 2, kx // 2, kt - 1, 0)
+        self.mode = "replicate" if padding == "replicate" and kt > 1 else "constant"
         self.conv = _Conv3d(cin, cout, kernel, bias=False)
         self.bn = nn.BatchNorm3d(cout)
 
-    def forward(self, x):
-        return F.relu(
-            self.bn(self.conv(F.pad(x, self.pad, mode="replicate" if self.pad[4] else "constant"))),
-            inplace=True,
-        )
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, Cin, T, X, Y) -> (B, Cout, T, X, Y)."""
+        return F.relu(self.bn(self.conv(F.pad(x, self.pad, mode=self.mode))), inplace=True)
 
 
 class TemporalBlock(nn.Module):
@@ -142,21 +147,6 @@ def _conv1_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(_Conv3d(cin, cout, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
 
 
-class _ZeroPadCausalConv3d(nn.Module):
-    """Conv3d zero-padded in time on the past side (spatially 'same') + BN + ReLU.
-    (B, Cin, T, X, Y) -> (B, Cout, T, X, Y)."""
-
-    def __init__(self, cin: int, cout: int, kernel: tuple[int, int, int]):
-        super().__init__()
-        kt, kx, ky = kernel
-        self.pad = (ky // 2, ky // 2, kx // 2, kx // 2, kt - 1, 0)
-        self.conv = _Conv3d(cin, cout, kernel, bias=False)
-        self.bn = nn.BatchNorm3d(cout)
-
-    def forward(self, x):
-        return F.relu(self.bn(self.conv(F.pad(x, self.pad))), inplace=True)
-
-
 class ReferenceTemporalBlock(nn.Module):
     """The reference's temporal block (layers/temporal.py ``TemporalBlock``). (B, Cin, T, X, Y) -> (B, Cout, T, X, Y).
 
@@ -171,8 +161,8 @@ class ReferenceTemporalBlock(nn.Module):
         half = cin // 2
         self.paths = nn.ModuleList(
             [
-                nn.Sequential(_conv1_bn_relu(cin, half), _ZeroPadCausalConv3d(half, half, (2, 3, 3))),
-                nn.Sequential(_conv1_bn_relu(cin, half), _ZeroPadCausalConv3d(half, half, (1, 3, 3))),
+                nn.Sequential(_conv1_bn_relu(cin, half), _CausalConv3d(half, half, (2, 3, 3), "zeros")),
+                nn.Sequential(_conv1_bn_relu(cin, half), _CausalConv3d(half, half, (1, 3, 3), "zeros")),
                 _conv1_bn_relu(cin, half),
             ]
         )
