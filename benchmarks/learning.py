@@ -103,41 +103,31 @@ def _write_json(path: Path, obj) -> None:
         tmp.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
 
 
-def _get(d: Optional[dict], *keys):
-    """d[k0][k1]... or None where a level is missing / None."""
-    for k in keys:
-        if not isinstance(d, dict) or d.get(k) is None:
-            return None
-        d = d[k]
-    return float(d) if isinstance(d, (int, float)) else d
-
-
-def point_from_report(report: dict) -> dict:
-    """The curve metrics of one evaluation report (stp3.evaluation.evaluate): None where the checkpoint's stage
-    does not produce them (a perception checkpoint has no future, only a planning one plans)."""
-    pl = report["planning"]["stp3"]
+def point_from_report(report) -> dict:
+    """The curve metrics of one evaluation report (stp3.evaluation.EvaluationReport): None where the checkpoint's
+    stage does not produce them (a perception checkpoint has no future, only a planning one plans)."""
     return {
-        "vehicle_iou": _get(report, "perception", "vehicle"),
-        "drivable_iou": _get(report, "perception", "drivable_area"),
-        "future_iou": _get(report, "prediction", "iou"),
-        "future_pq": _get(report, "prediction", "pq"),
-        "l2_3s": _get(pl, "stp3", "l2_3s"),
-        "collision_3s": _get(pl, "stp3", "collision_box_3s"),
-        "ego_l2_3s": _get(pl, "ego_mlp", "l2_3s"),
-        "ego_collision_3s": _get(pl, "ego_mlp", "collision_box_3s"),
+        "vehicle_iou": report.perception_iou("vehicle"),
+        "drivable_iou": report.perception_iou("drivable_area"),
+        "future_iou": report.prediction_metric("iou"),
+        "future_pq": report.prediction_metric("pq"),
+        "l2_3s": report.planning_metric("stp3", "l2_3s"),
+        "collision_3s": report.planning_metric("stp3", "collision_box_3s"),
+        "ego_l2_3s": report.planning_metric("ego_mlp", "l2_3s"),
+        "ego_collision_3s": report.planning_metric("ego_mlp", "collision_box_3s"),
     }
 
 
-def baselines_from_report(report: dict) -> dict:
-    """Static (prediction) and constant velocity / constant motion / ego-MLP (planning, protocol stp3) numbers."""
-    pl = report["planning"]["stp3"]
+def baselines_from_report(report) -> dict:
+    """Static (prediction) and constant velocity / constant motion / ego-MLP (planning, protocol stp3) numbers of
+    an EvaluationReport."""
     out = {
-        "static_iou": _get(report, "prediction", "static_iou"),
-        "static_pq": _get(report, "prediction", "static_pq"),
+        "static_iou": report.prediction_metric("static_iou"),
+        "static_pq": report.prediction_metric("static_pq"),
     }
     for m in ("constant_velocity", "constant_motion", "ego_mlp"):
-        out[f"{m}_l2_3s"] = _get(pl, m, "l2_3s")
-        out[f"{m}_collision_3s"] = _get(pl, m, "collision_box_3s")
+        out[f"{m}_l2_3s"] = report.planning_metric(m, "l2_3s")
+        out[f"{m}_collision_3s"] = report.planning_metric(m, "collision_box_3s")
     return out
 
 
@@ -612,18 +602,18 @@ def run(
             "stage_budget_s": {s: v["budget_s"] for s, v in stages.items()},
             "stage_train_s": {s: v["train_s"] for s, v in stages.items()},
             "stage_wall_s": {s: v.get("wall_s") for s, v in stages.items()},
-            "val_windows": report["samples"]["evaluated"],
+            "val_windows": report.samples.evaluated,
             "report": str(report_path),
         },
         "curves": {s: v["curve"] for s, v in stages.items()},
         "final": final,
         "baselines": base,
         "targets": targets(final, base),
-        "breakdown": report.get("planning_breakdown"),
+        "breakdown": report.planning_breakdown,
     }
     from stp3.evaluation import METHOD_NAMES
 
-    breakdown_md = format_breakdown(report.get("planning_breakdown"), METHOD_NAMES)
+    breakdown_md = format_breakdown(report.planning_breakdown, METHOD_NAMES)
     result["benchmark"]["panels"] = plot_curves(result, out / "learning.png")
     with atomic_write(out / "learning.md") as tmp:
         tmp.write_text(format_markdown(result, breakdown_md))

@@ -4,7 +4,7 @@ Every number is defined in docs/evaluation.md. All methods are scored on the sam
 that have R past+present frames and max(F, T) future frames (the planning windows), so that perception,
 prediction, planning and the baselines share one denominator.
 
-Report (``evaluate`` return value and metrics.json)::
+Report (``evaluate`` returns an :class:`EvaluationReport`; its ``to_json()`` is metrics.json)::
 
     {"split", "protocols": [...], "checkpoint": {"path", "stage", "step", "config_hash", "preset"},
      "ego_mlp_checkpoint": {...} | null, "cache": path,
@@ -28,11 +28,13 @@ ego-MLP checkpoint).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional, Union
 
 import numpy as np
 import torch
@@ -51,14 +53,99 @@ log = logging.getLogger(__name__)
 PROTOCOL_CHOICES = ("stp3", "uniad", "all")
 
 
-def _provenance(path, ckpt: dict, cfg) -> dict:
-    return {
-        "path": str(path),
-        "stage": ckpt.get("stage"),
-        "step": int(ckpt.get("step", 0)),
-        "config_hash": config_hash(cfg),
-        "preset": cfg.preset,
-    }
+@dataclass
+class Provenance:
+    """Which checkpoint was scored: its file, stage, training step and config."""
+
+    path: str
+    stage: Optional[str]
+    step: int
+    config_hash: str
+    preset: str
+
+
+@dataclass
+class SampleCounts:
+    evaluated: int  # windows scored (every method shares them)
+    skipped: int
+    skipped_reasons: dict[str, int]  # reason -> samples
+
+
+# a metric section: metric name -> value (%, m, counts; None where undefined, the reason in ``undefined``), or a
+# nested section (per_step)
+Section = dict[str, Any]
+
+
+@dataclass
+class EvaluationReport:
+    """What :func:`evaluate` returns; :meth:`to_json` is metrics.json (the module docstring's layout), and
+    :meth:`from_json` reads metrics.json back. The accessors return a metric as a float, or None where the
+    checkpoint's stage does not produce it or it is undefined."""
+
+    split: str
+    cache: str
+    protocols: list[str]
+    checkpoint: Provenance
+    ego_mlp_checkpoint: Optional[Provenance]
+    samples: SampleCounts
+    perception: Section  # class -> IoU %
+    prediction: Optional[Section]  # None below the prediction stage
+    evaluate_py: Section
+    planning: dict[str, dict[str, Section]]  # protocol -> method -> metrics
+    undefined: dict[str, str]  # dotted path of every null metric -> why
+    planning_breakdown: Optional[dict] = None  # only when the scenes carry scenario labels
+    # further top-level sections a caller adds (``stp3 demo``: its timings), written after the others
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data, in metrics.json's key order (not yet made strict: write_report nulls non-finite values)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
+        out["checkpoint"] = dataclasses.asdict(self.checkpoint)
+        out["ego_mlp_checkpoint"] = (
+            None if self.ego_mlp_checkpoint is None else dataclasses.asdict(self.ego_mlp_checkpoint)
+        )
+        out["samples"] = dataclasses.asdict(self.samples)
+        if self.planning_breakdown is None:
+            del out["planning_breakdown"]
+        return out | self.extra
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> EvaluationReport:
+        """The report of a parsed metrics.json (or of :meth:`to_json`); keys it does not know go to ``extra``."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"extra"}
+        kw = {k: v for k, v in data.items() if k in names}
+        kw["checkpoint"] = Provenance(**data["checkpoint"])
+        ego = data.get("ego_mlp_checkpoint")
+        kw["ego_mlp_checkpoint"] = None if ego is None else Provenance(**ego)
+        kw["samples"] = SampleCounts(**data["samples"])
+        return cls(**kw, extra={k: v for k, v in data.items() if k not in names})
+
+    def perception_iou(self, name: str) -> Optional[float]:
+        """Present-frame IoU (%) of ``name`` (a map layer, vehicle, pedestrian, mean)."""
+        return _number(self.perception.get(name))
+
+    def prediction_metric(self, name: str) -> Optional[float]:
+        """A prediction number (%): iou, pq, sq, rq, static_iou, static_pq, ..., pedestrian_iou."""
+        return None if self.prediction is None else _number(self.prediction.get(name))
+
+    def planning_metric(self, method: str, name: str, protocol: str = "stp3") -> Optional[float]:
+        """A planning number of ``method`` (stp3, constant_velocity, constant_motion, ego_mlp) under ``protocol``:
+        l2_1s .. l2_3s (m), collision_box_*, collision_footprint_* (%)."""
+        return _number(self.planning.get(protocol, {}).get(method, {}).get(name))
+
+
+def _number(x) -> Optional[float]:
+    return float(x) if isinstance(x, (int, float)) else None
+
+
+def _provenance(path, ckpt: dict, cfg) -> Provenance:
+    return Provenance(
+        path=str(path),
+        stage=ckpt.get("stage"),
+        step=int(ckpt.get("step", 0)),
+        config_hash=config_hash(cfg),
+        preset=cfg.preset,
+    )
 
 
 def skipped_samples(dataset) -> dict:
@@ -98,7 +185,7 @@ def evaluate(
     device: Optional[str] = None,
     batch_size: Optional[int] = None,
     progress: bool = True,
-) -> dict:
+) -> EvaluationReport:
     """Score a checkpoint (any ST-P3 stage) and the baselines on ``split`` of a cache. Returns the report."""
     from tqdm.auto import tqdm
 
@@ -191,37 +278,43 @@ def evaluate(
                 f"planning.{p}.{m}",
                 undefined,
             )
-    report = {
-        "split": split,
-        "cache": str(cache_dir),
-        "protocols": protocols,
-        "checkpoint": _provenance(checkpoint, ckpt, cfg),
-        "ego_mlp_checkpoint": ego_prov,
-        "samples": {"evaluated": n, "skipped": int(sum(skipped.values())), "skipped_reasons": skipped},
-        "perception": null_undefined(
+    return EvaluationReport(
+        split=split,
+        cache=str(cache_dir),
+        protocols=protocols,
+        checkpoint=_provenance(checkpoint, ckpt, cfg),
+        ego_mlp_checkpoint=ego_prov,
+        samples=SampleCounts(evaluated=n, skipped=int(sum(skipped.values())), skipped_reasons=skipped),
+        perception=null_undefined(
             perception.compute(), perception.undefined_reasons(), "perception", undefined
         ),
-        "prediction": null_undefined(
+        prediction=null_undefined(
             prediction.compute(), prediction.undefined_reasons(), "prediction", undefined
         )
         if prediction is not None
         else None,
-        "evaluate_py": null_undefined(
+        evaluate_py=null_undefined(
             evaluate_py.compute(), evaluate_py.undefined_reasons(), "evaluate_py", undefined
         ),
-        "planning": planning_report,
-        "undefined": undefined,
-    }
-    if breakdown is not None:  # scenes labelled with a scenario (the synthetic world's event scenes)
-        report["planning_breakdown"] = breakdown.compute()
-    return report
+        planning=planning_report,
+        undefined=undefined,
+        # scenes labelled with a scenario (the synthetic world's event scenes)
+        planning_breakdown=breakdown.compute() if breakdown is not None else None,
+    )
 
 
-def write_report(report: dict, out_dir: str | Path) -> Path:
+ReportLike = Union[EvaluationReport, dict]  # a report, or plain data in metrics.json's layout
+
+
+def _plain(report: ReportLike) -> dict:
+    return report.to_json() if isinstance(report, EvaluationReport) else dict(report)
+
+
+def write_report(report: ReportLike, out_dir: str | Path) -> Path:
     """metrics.json (atomically) and metrics.md (the table) into ``out_dir``; returns the JSON path."""
     out_dir = check_writable(out_dir)
     path = out_dir / "metrics.json"
-    report = dict(report)
+    report = _plain(report)
     report["undefined"] = dict(report.get("undefined") or {})
     report = json_safe(report, report["undefined"])  # anything still non-finite: null, with a generic reason
     with atomic_write(path) as tmp:
@@ -245,12 +338,14 @@ METHOD_NAMES = {
 }
 
 
-def format_report(report: dict) -> str:
+def format_report(report: ReportLike) -> str:
     """The report as Markdown: perception, prediction, planning per protocol, samples and provenance."""
+    if not isinstance(report, EvaluationReport):
+        report = EvaluationReport.from_json(report)
     lines = []
-    ck = report["checkpoint"]
-    lines += [f"## Evaluation on split `{report['split']}`", ""]
-    p = report["perception"]
+    ck = report.checkpoint
+    lines += [f"## Evaluation on split `{report.split}`", ""]
+    p = report.perception
     lines += [
         "### Perception: IoU (%) of the present frame",
         "",
@@ -260,7 +355,7 @@ def format_report(report: dict) -> str:
         f"{_f(p.get('pedestrian'))} | {_f(p.get('mean'))} |",
         "",
     ]
-    q = report.get("prediction")
+    q = report.prediction
     if q:
         lines += [
             "### Prediction: vehicles, present + future frames (%)",
@@ -277,10 +372,10 @@ def format_report(report: dict) -> str:
         lines += [
             "### Prediction",
             "",
-            f"(not evaluated: a '{ck['stage']}' checkpoint predicts no future)",
+            f"(not evaluated: a '{ck.stage}' checkpoint predicts no future)",
             "",
         ]
-    e = report.get("evaluate_py")
+    e = report.evaluate_py
     if e:
         n = int(e["frames"]) if e.get("frames") is not None else 0
         lines += [
@@ -291,7 +386,7 @@ def format_report(report: dict) -> str:
             f"| ST-P3 | {_f(e.get('vehicle_iou'))} | {_f(e.get('pedestrian_iou'))} |",
             "",
         ]
-    for proto, methods in report["planning"].items():
+    for proto, methods in report.planning.items():
         secs = [k[3:] for k in next(iter(methods.values())) if k.startswith("l2_")]
         head = " | ".join(f"L2 {s}" for s in secs) + " | " + " | ".join(f"col. {s}" for s in secs)
         lines += [
@@ -308,20 +403,20 @@ def format_report(report: dict) -> str:
             )
             lines.append(f"| {METHOD_NAMES.get(m, m)} | {l2} | {col} |")
         lines.append("")
-    if report.get("undefined"):
+    if report.undefined:
         lines += ["Undefined (shown as -, null in metrics.json):"]
-        lines += [f"- `{k}`: {why}" for k, why in report["undefined"].items()]
+        lines += [f"- `{k}`: {why}" for k, why in report.undefined.items()]
         lines.append("")
-    s = report["samples"]
-    lines += [f"Samples evaluated: {s['evaluated']}; skipped: {s['skipped']}"]
-    for why, k in s["skipped_reasons"].items():
+    s = report.samples
+    lines += [f"Samples evaluated: {s.evaluated}; skipped: {s.skipped}"]
+    for why, k in s.skipped_reasons.items():
         lines.append(f"- {k} skipped: {why}")
     lines += [
         "",
-        f"Checkpoint: `{ck['path']}` (stage {ck['stage']}, step {ck['step']}, config "
-        f"{ck['preset']} #{ck['config_hash']}); cache `{report['cache']}`",
+        f"Checkpoint: `{ck.path}` (stage {ck.stage}, step {ck.step}, config "
+        f"{ck.preset} #{ck.config_hash}); cache `{report.cache}`",
     ]
-    if report.get("ego_mlp_checkpoint"):
-        e = report["ego_mlp_checkpoint"]
-        lines.append(f"Ego-MLP: `{e['path']}` (step {e['step']}, config #{e['config_hash']})")
+    if report.ego_mlp_checkpoint:
+        e = report.ego_mlp_checkpoint
+        lines.append(f"Ego-MLP: `{e.path}` (step {e.step}, config #{e.config_hash})")
     return "\n".join(lines)

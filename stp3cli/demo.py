@@ -183,7 +183,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     train_s = time.time() - t_train
     click.echo("[demo] evaluate on val")
     report = evaluate(ckpt["planning"], cache, "val", "all", ego_mlp=ckpt["ego-mlp"])
-    report["demo"] = {
+    report.extra["demo"] = {
         "train_seconds": train_s,
         "total_seconds": time.time() - t0,
         "steps": {s: int(_step(p)) for s, p in ckpt.items()},
@@ -196,7 +196,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     click.echo("")
     click.echo(
         f"training {train_s / 60:.1f} min, total {(time.time() - t0) / 60:.1f} min; steps "
-        + ", ".join(f"{s} {n}" for s, n in report["demo"]["steps"].items())
+        + ", ".join(f"{s} {n}" for s, n in report.extra["demo"]["steps"].items())
     )
     click.echo(f"metrics: {out_dir / 'eval' / 'metrics.json'}")
     click.echo(

@@ -232,3 +232,39 @@ def test_planning_stage_trains_only_the_heads_and_the_planner():
     trained = {".".join(n.split(".")[:2]) for n, p in model.named_parameters() if p.requires_grad}
     assert trained == {"decoder.heads", "planner.refiner"}
     assert all(p.requires_grad for p in build_model(cfg, "prediction").parameters())
+
+
+def test_curve_point_reads_the_typed_report():
+    """point_from_report / baselines_from_report read an EvaluationReport (here one of a parsed metrics.json): a
+    perception checkpoint's report has no prediction section and plans nothing, so those numbers are None."""
+    from stp3.evaluation import EvaluationReport
+
+    data = {
+        "split": "val",
+        "cache": "c",
+        "protocols": ["stp3"],
+        "checkpoint": {
+            "path": "p.pt",
+            "stage": "perception",
+            "step": 3,
+            "config_hash": "h",
+            "preset": "tiny",
+        },
+        "ego_mlp_checkpoint": None,
+        "samples": {"evaluated": 5, "skipped": 1, "skipped_reasons": {"why": 1}},
+        "perception": {"vehicle": 41.5, "drivable_area": None, "mean": 20.0},
+        "prediction": None,
+        "evaluate_py": {"vehicle_iou": 1.0, "frames": 1.0},
+        "planning": {"stp3": {"constant_velocity": {"l2_3s": 2, "collision_box_3s": 0.5}}},
+        "undefined": {"perception.drivable_area": "no cell"},
+        "demo": {"steps": {"perception": 3}},
+    }
+    report = EvaluationReport.from_json(data)
+    assert report.to_json() == data and report.extra == {"demo": {"steps": {"perception": 3}}}
+    bench = _bench()
+    point = bench.point_from_report(report)
+    assert point["vehicle_iou"] == 41.5 and point["drivable_iou"] is None
+    assert point["future_iou"] is None and point["l2_3s"] is None and point["ego_l2_3s"] is None
+    base = bench.baselines_from_report(report)
+    assert base["constant_velocity_l2_3s"] == 2.0 and isinstance(base["constant_velocity_l2_3s"], float)
+    assert base["static_iou"] is None and base["ego_mlp_collision_3s"] is None

@@ -107,7 +107,7 @@ def trained(cache: Path, work: Path, name: str, overrides: list[str], steps: int
     result = train(cache, cfg, "planning", out, max_steps=steps, progress=False)
     ckpt = getattr(result, "checkpoint", None) or (out / "checkpoints" / "last.pt")
     report = evaluate(ckpt, cache, "val", protocol="stp3")
-    m = report["planning"]["stp3"]["stp3"]
+    m = report.planning["stp3"]["stp3"]
     return {k: m[k] for k in ("l2_1s", "l2_3s", "collision_footprint_3s", "collision_box_3s")}
 
 
