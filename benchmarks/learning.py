@@ -24,12 +24,12 @@ Outputs (written atomically: a killed run leaves the previous file or none, neve
 
 - DIR/learning.json  strict JSON: {"benchmark": settings and timings, "curves": {stage: [point]}, "final":
   the table's numbers, "baselines", "targets": [{"name", "value", "reference", "op", "passed", ...}]};
-- DIR/learning.md    the eval table next to the baselines, the targets of issue 10 with pass / fail, the
-  breakdown by scenario;
+- DIR/learning.md    the eval table next to the baselines, the targets with pass / fail, the breakdown by
+  scenario;
 - DIR/learning.png   one panel per metric: val metric vs training step per stage, baselines as horizontal lines;
 - DIR/learning_state.json  progress of the run (what a rerun continues from).
 
-The targets (issue 10, on the val split): vehicle IoU >= 40 %, drivable area IoU >= 85 %, future vehicle IoU and
+The targets (on the val split): vehicle IoU >= 40 %, drivable area IoU >= 85 %, future vehicle IoU and
 PQ above Static, planning collision rate at 3 s (protocol stp3, box) below constant velocity's and below the
 ego-MLP's, L2 at 3 s at most 1.5x constant velocity's. A target whose number is undefined (null) fails.
 """
@@ -55,10 +55,9 @@ log = logging.getLogger("stp3.benchmarks.learning")
 
 STATE_NAME = "learning_state.json"
 MIN_CHUNK_S = 1.0  # a chunk shorter than this is not started (the trainer always does one step)
-# the planning stage trains only the decoder's heads (the cost volume among them) and the planner: measured on
-# the benchmark world from the same prediction checkpoint and planning budget, training everything made 719 steps
-# and lowered vehicle IoU (47.3 -> 44.2, and 45.8 -> 37.8 in a second run) while L2 stayed above its bound;
-# frozen below the heads, 2.4x the steps per second and every target met (docs/learning.md)
+# the planning stage trains only the decoder's heads (the cost volume among them) and the planner: with the whole
+# network trainable the planning loss, which dominates the total, reshapes the BEV features that the other heads
+# read, and every step pays for the backward through the image encoder (docs/learning.md has the runs)
 PLANNING_FROZEN = [
     "encoder",
     "temporal",
@@ -132,7 +131,7 @@ def baselines_from_report(report) -> dict:
 
 
 def targets(final: dict, base: dict) -> list[dict]:
-    """The issue-10 targets from the final numbers (``point_from_report``) and the baselines
+    """The targets from the final numbers (``point_from_report``) and the baselines
     (``baselines_from_report``). A target whose value or reference is None (undefined) fails."""
     rows = [
         ("vehicle IoU >= 40 %", final["vehicle_iou"], ">=", 40.0, "40 %"),
@@ -185,9 +184,9 @@ def targets(final: dict, base: dict) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------------- stages
-# the benchmark's default split of the budget: measured on the 60-minute benchmark run against stp3 demo's split
-# (stp3.stages.BUDGET_SHARES, 55 / 25 / 15 / 5: 5 of 7 targets) it met 6 of 7 (docs/learning.md); the demo keeps
-# its own (its short perception stage is the one short of steps there)
+# the benchmark's default split of the budget: more for planning than stp3 demo's split (stp3cli.demo.BUDGET_SHARES),
+# because within an hour the planning stage is the one short of steps (docs/learning.md compares the splits); the
+# demo keeps its own (in its few minutes perception is the stage short of steps)
 LEARNING_SHARES = {"perception": 0.45, "prediction": 0.20, "planning": 0.30, "ego-mlp": 0.05}
 
 
@@ -422,7 +421,7 @@ def format_markdown(result: dict, breakdown_md: str) -> str:
         ("ego_mlp", "ego-status MLP"),
     ):
         lines.append(f"| {name} | {_fmt(base[f'{m}_l2_3s'], 2)} | {_fmt(base[f'{m}_collision_3s'], 2)} |")
-    lines += ["", "## Targets (issue 10)", "", "| target | value | reference | result |", "|---|---|---|---|"]
+    lines += ["", "## Targets", "", "| target | value | reference | result |", "|---|---|---|---|"]
     for t in result["targets"]:
         lines.append(
             f"| {t['name']} | {_fmt(t['value'], 2)} | {t['reference_name']} = {_fmt(t['reference'], 2)} | "

@@ -1,7 +1,7 @@
 """benchmarks/learning.py at a minimal size: a 4-scene demo-preset world, a few seconds per stage.
 
 The outputs are checked against independent truth: learning.json's final numbers against the evaluation report
-the run wrote (eval/metrics.json, the `stp3 eval` path), and every target's pass / fail against the issue's
+the run wrote (eval/metrics.json, the `stp3 eval` path), and every target's pass / fail against the benchmark's
 thresholds recomputed here from those numbers, in learning.json and in learning.md's table alike.
 """
 
@@ -39,7 +39,7 @@ def _strict(text: str):
 
 
 def _expected_pass(name: str, value, ref) -> bool:
-    """The issue-10 rule of target ``name`` (written out independently of the script's table)."""
+    """The rule of target ``name`` (written out independently of the script's table)."""
     if value is None:
         return False
     if name.startswith("vehicle IoU"):
@@ -94,7 +94,7 @@ def test_learning_benchmark_outputs(tmp_path):
     assert b["ego_mlp_collision_3s"] == st["ego_mlp"]["collision_box_3s"]
     assert "planning_breakdown" in rep and data["breakdown"] == rep["planning_breakdown"]
 
-    # one target per issue-10 target, pass / fail by the issue's rule on the numbers above
+    # one row per target, pass / fail by its rule on the numbers above
     refs = {
         "vehicle IoU": None,
         "drivable": None,
@@ -122,7 +122,7 @@ def test_learning_benchmark_outputs(tmp_path):
 
     # learning.md: a targets row per target, its pass / FAIL as in learning.json
     md = (out / "learning.md").read_text()
-    table = md.split("## Targets (issue 10)")[1].split("\n\n")[1]
+    table = md.split("## Targets")[1].split("\n\n")[1]
     rows = [r for r in table.splitlines() if r.startswith("| ") and not r.startswith("| target")]
     assert len(rows) == len(tg)
     for r, t in zip(rows, tg):
