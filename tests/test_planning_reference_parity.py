@@ -1,4 +1,4 @@
-"""Our planner under paper-reference computes what the official ST-P3 planner computes (issue 8, planner part).
+"""Our planner under paper-reference computes what the official ST-P3 planner computes.
 
 The reference (a checkout of OpenDriveLab/ST-P3, STP3_REFERENCE_REPO) runs in a subprocess through
 tests/reference/planner_driver.py on random valid inputs with random weights; here the same inputs, converted to

@@ -1,4 +1,4 @@
-"""Cache safety (issue 13, defects 3 and 7): a truncated scene file gives one message naming it and the hint
+"""Cache safety: a truncated scene file gives one message naming it and the hint
 wherever it is opened; a scene file replaced while a run reads it (DataLoader workers reopening it) is still read
 as the version whose index the run loaded, or refused with one line."""
 

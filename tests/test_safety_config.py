@@ -1,4 +1,4 @@
-"""Config safety (issue 13, defects 6, 9, 10, 13): ranges named by key, no environment interpolation, presets
+"""Config safety: ranges named by key, no environment interpolation, presets
 not shadowed by files in the working directory, non-mapping config files refused with the file name."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def _key_re(key: str) -> str:
     return r"config key '" + key.replace(".", r"\.") + r"'"
 
 
-# (override, the key the error must name). The issue's list first, then the ones that were silently accepted.
+# (override, the key the error must name). The reported cases first, then the ones that were silently accepted.
 BAD = [
     ("model.encoder.downsample=0", "model.encoder.downsample"),  # was ZeroDivisionError inside validate
     ("model.encoder.downsample=-8", "model.encoder.downsample"),

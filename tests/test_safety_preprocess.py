@@ -1,4 +1,4 @@
-"""Dataset and preprocess safety (issue 13, defects 2, 8, 12): a truncated JPEG is found by check-dataset
+"""Dataset and preprocess safety: a truncated JPEG is found by check-dataset
 --verify-images and skipped by preprocess; two preprocess runs on one folder do not destroy each other's work;
 check-dataset names the right file per modality."""
 

@@ -1,7 +1,7 @@
-"""Run-folder safety (issue 13, phase 2): `stp3 demo` never deletes what it did not write (defect 1), a full disk
-while saving a checkpoint names the disk and leaves last.pt intact (4), a torn last line of metrics.jsonl is
-dropped with a warning (5), a training run stopped by a changed cache saves first (3), `predict` validates the
-scene name before it creates anything (11), checkpoint refusals say what the file is and why (13)."""
+"""Run-folder safety: `stp3 demo` never deletes what it did not write, a full disk while saving a checkpoint names
+the disk and leaves last.pt intact, a torn last line of metrics.jsonl is dropped with a warning, a training run
+stopped by a changed cache saves first, `predict` validates the scene name before it creates anything, checkpoint
+refusals say what the file is and why."""
 
 from __future__ import annotations
 

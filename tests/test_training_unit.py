@@ -121,7 +121,7 @@ class Evil:
 def test_pickled_object_checkpoint_is_refused(tmp_path):
     p = tmp_path / "evil.pt"
     torch.save({"model": {}, "config": {}, "obj": Evil()}, p)
-    # issue 13 #13: the refusal says why (pickled objects could run code) and keeps torch's reason
+    # the refusal says why (pickled objects could run code) and keeps torch's reason
     with pytest.raises(UserError, match="is refused: it holds pickled Python objects.*Evil"):
         load_checkpoint(p)
     (tmp_path / "junk.pt").write_bytes(pickle.dumps([1, 2]) + b"garbage")
