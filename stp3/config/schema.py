@@ -287,15 +287,15 @@ class PlanningConfig:
     # cells: the reference's cell-count cost (planning.cell_cost); area: continuous areas (planning.cost)
     cost_style: str = "cells"
     # what the hand-crafted costs read while training: predicted (the network's own outputs, as in evaluation)
-    # or gt (label occupancy of vehicles or pedestrians and the label map, as the reference trains; measured worse
-    # on the synthetic world, docs/reference.md); evaluation always reads predictions
+    # or gt (label occupancy of vehicles or pedestrians and the label map, as the reference trains; docs/reference.md
+    # compares the two); evaluation always reads predictions, so training on them keeps train and test alike
     train_costs_from: str = "predicted"
     # predicted occupancy fed to the costs: probability (1 - (1 - p_veh)(1 - p_ped)) or binary (argmax of each
     # head, or-ed: the reference's evaluation)
     occupancy_input: str = "probability"
     # The prior-knowledge costs read the perceived occupancy and map as fixed inputs: letting the margin loss
-    # reach them teaches the network to hallucinate occupancy off the expert's path (it wrecked vehicle IoU in
-    # a few dozen steps on the synthetic world); the learned cost volume and the front features stay trainable.
+    # reach them teaches the network to hallucinate occupancy off the expert's path, which ruins perception
+    # (docs/learning.md); the learned cost volume and the front features stay trainable.
     detach_perception: bool = True
     # detach the front camera features before the refiner (the reference does: the GRU does not train the encoder)
     detach_front_feature: bool = False
