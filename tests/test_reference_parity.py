@@ -27,7 +27,7 @@ import pytest
 import torch
 
 from stp3.compat.mapping import ours_to_reference, reference_table, reference_to_ours
-from stp3.config import load_config
+from stp3.config import DECODER_HEADS, load_config
 from stp3.models import STP3
 from stp3.models.encoder import Encoder
 
@@ -84,15 +84,7 @@ CASES = {
         "seed": 2,
     },
 }
-HEADS = (
-    "segmentation",
-    "pedestrian",
-    "hdmap",
-    "instance_center",
-    "instance_offset",
-    "instance_flow",
-    "costvolume",
-)
+HEADS = tuple(DECODER_HEADS)  # every decoder head, the cost volume included
 
 
 @pytest.fixture(scope="module")
