@@ -135,6 +135,89 @@ def _file_kind(path: Path) -> str:
     return "text" if all(c.isprintable() or c in "\t\r\n" for c in text) else "binary"
 
 
+# What a checkpoint's containers may expand to when read as a tree (tensors count one each). Ours hold a model and
+# an optimizer state of a few thousand tensors and a config of a few hundred values; a pickle whose lists refer to
+# one list twice, level after level, is a few hundred bytes and expands exponentially (or forever, when a list holds
+# itself) in any code that walks it, such as the config validation.
+EXPANDED_LIMIT = 2_000_000
+DEPTH_LIMIT = 64
+
+
+def _children(x) -> list | None:
+    """The values a container holds (dict keys too), None for a leaf (tensors, numbers, strings...)."""
+    if isinstance(x, dict):
+        return [*x.keys(), *x.values()]
+    if isinstance(x, (list, tuple, set, frozenset)):
+        return list(x)
+    return None
+
+
+def expansion_problem(obj, max_nodes: int = EXPANDED_LIMIT, max_depth: int = DEPTH_LIMIT) -> str | None:
+    """Why ``obj`` (a loaded pickle: containers and leaves) may not be walked, or None.
+
+    Counts the values a recursive walk would visit (a container shared by several parents once per parent) without
+    walking that way: each container's expanded size is computed once, so the cost is linear in the distinct
+    objects however much sharing multiplies them. A container that holds itself (directly or deeper), nesting deeper
+    than ``max_depth`` or more than ``max_nodes`` expanded values is refused, in words for an error message."""
+    sizes: dict[int, int] = {}  # id -> expanded size of a finished container (all of them stay alive in obj)
+    on_path: set[int] = set()
+    frames: list[list] = []  # [container, children, next child, expanded size so far, depth]
+    total = 0
+
+    def enter(x, depth: int) -> int | None:
+        kids = _children(x)
+        if kids is None:
+            return 1
+        if id(x) in sizes:
+            return sizes[id(x)]
+        if id(x) in on_path:
+            raise _Refused("a container holds itself (a self-referencing list or dict)")
+        if depth > max_depth:
+            raise _Refused(f"containers are nested more than {max_depth} levels deep")
+        on_path.add(id(x))
+        frames.append([x, kids, 0, 1, depth])
+        return None
+
+    def add(n: int) -> None:
+        nonlocal total
+        if frames:
+            frames[-1][3] += n
+            grown = frames[-1][3]
+        else:
+            total += n
+            grown = total
+        if grown > max_nodes:
+            raise _Refused(
+                f"its containers expand to more than {max_nodes:,} values when read (containers shared "
+                "level after level: a memo bomb)"
+            )
+
+    try:
+        n = enter(obj, 1)
+        if n is not None:
+            add(n)
+        while frames:
+            f = frames[-1]
+            if f[2] < len(f[1]):
+                child = f[1][f[2]]
+                f[2] += 1
+                n = enter(child, f[4] + 1)
+                if n is not None:
+                    add(n)
+            else:
+                frames.pop()
+                on_path.discard(id(f[0]))
+                sizes[id(f[0])] = f[3]
+                add(f[3])
+    except _Refused as e:
+        return str(e)
+    return None
+
+
+class _Refused(Exception):
+    pass
+
+
 def load_checkpoint(
     path: str | Path, map_location: str | torch.device = "cpu", check_config: bool = True
 ) -> dict:
@@ -178,6 +261,13 @@ def load_checkpoint(
             f"checkpoint {path} ({'zip' if kind == 'zip' else 'pickle'} file, {size} bytes) is "
             f"truncated or corrupt: torch.load failed with {type(e).__name__}: {reason}"
         ) from None
+    # before anything walks it (the config validation, a dict comprehension): a few hundred crafted bytes can
+    # expand to billions of values
+    problem = expansion_problem(ckpt)
+    if problem:
+        raise UserError(
+            f"checkpoint {path} is refused: {problem}; stp3 checkpoints hold a tree of plain data"
+        )
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         what = (
             f"a dict with keys {sorted(map(str, ckpt))[:5]}"

@@ -23,11 +23,12 @@ import click
     show_default=True,
     help="Preset (or YAML file) the reference's settings are translated onto.",
 )
-def import_checkpoint(official, out, config_name):
+@click.option("--force", is_flag=True, help="Replace --out if it exists (after the import has succeeded).")
+def import_checkpoint(official, out, config_name, force):
     """Translate the reference's config and tensors into this toolkit's checkpoint format."""
     from stp3.compat.official import import_checkpoint as run
 
-    summary = run(official, out, config_name)
+    summary = run(official, out, config_name, force=force)
     click.echo(
         f"wrote {summary['out']}: stage {summary['stage']}, {summary['n_tensors']} tensors, "
         f"config {summary['preset']} + the reference's settings"

@@ -9,7 +9,11 @@ unpickler instead (:func:`read_reference_checkpoint`): every global the pickle n
 (tensor rebuild functions, storages, plain containers, numpy scalars/arrays); the known config classes are read as
 plain dicts through a stand-in class, Lightning's callback classes are read as inert names (usable as dict keys,
 never instantiated); anything else stops the load with one line naming the global. Nothing from the file is ever
-called except the allow-listed functions.
+called except the allow-listed functions. numpy values are rebuilt by this module, never by numpy's unpickling: a
+dtype from a fixed set of plain number types whose state is exactly what numpy writes, an array from plain bytes
+of exactly its size. Budgets bound what a pickle may build: its record size, the operations it executes, and the
+size and depth of the result when read as a tree (a list shared level after level expands exponentially), each
+failing with one line.
 
 Then :func:`translate_config` turns the reference config into ours (grid, frames, cameras, image sizes, depth
 bins, channels, distribution, planner; the table is :data:`_TRANSLATED`), the tensors are renamed with
@@ -25,6 +29,7 @@ import _compat_pickle
 import collections
 import io
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -42,11 +47,27 @@ class OfficialCheckpointError(UserError):
     """The file is not an importable ST-P3 checkpoint; the message names the reason."""
 
 
-class RefusedGlobal(pickle.UnpicklingError):
+# ---------------------------------------------------------------------------------------------- budgets
+
+# What one pickle may build. A Lightning checkpoint's pickle holds the config, the callbacks and a few thousand
+# tensor records (the tensor data are separate records of the zip file), so these are far above any real one and
+# far below what would exhaust the machine.
+PICKLE_BYTES_LIMIT = 256 << 20  # the pickle record (data.pkl) of a zip checkpoint
+PICKLE_OPS_LIMIT = 5_000_000  # opcodes one pickle may execute (each builds at most one object)
+
+
+class RefusedPickle(pickle.UnpicklingError):
+    """The pickle asks for something the restricted unpickler does not build; the message says what."""
+
+
+class RefusedGlobal(RefusedPickle):
     """The pickle names a global outside the allow-list."""
 
     def __init__(self, module: str, name: str):
-        super().__init__(f"{module}.{name}")
+        super().__init__(
+            f"the pickle asks for '{module}.{name}', which is neither a tensor, a plain container nor a known "
+            "config class (code inside a checkpoint is never run)"
+        )
         self.global_name = f"{module}.{name}"
 
 
@@ -94,6 +115,117 @@ def _name_only(qualified: str) -> type:
     return _name_only_cache[qualified]
 
 
+# ---------------------------------------------------------------------------------------------- numpy
+
+# numpy is never asked to build anything from the pickle's own description of memory: ``numpy.dtype`` and
+# ``_reconstruct`` return the inert records below, and an array is made only from plain bytes and a dtype of this
+# fixed set, after checking that the bytes are exactly shape x item size. (numpy's own unpickling would accept a
+# dtype whose flags a BUILD rewrote, e.g. to say that plain bytes hold object pointers.)
+_DTYPE_CODES = ("b1", "i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8", "f2", "f4", "f8", "c8", "c16")
+
+
+class _PickledDtype:
+    """What a pickle's ``numpy.dtype(code, align, copy)`` + BUILD(state) asked for; :meth:`dtype` vets it."""
+
+    def __init__(self, code, *flags):
+        self.code, self.flags, self.state = code, flags, None
+
+    def __setstate__(self, state):
+        self.state = state
+
+    def dtype(self) -> np.dtype:
+        """The numpy dtype, when the code is one of the fixed set and the state is exactly what numpy writes for
+        it (byte order aside); otherwise RefusedPickle."""
+        if self.code not in _DTYPE_CODES or self.flags not in ((), (False,), (False, True)):
+            raise RefusedPickle(
+                f"the pickle asks for numpy dtype {self.code!r}; only plain numbers are read "
+                f"({', '.join(_DTYPE_CODES)})"
+            )
+        base = np.dtype(self.code)
+        if self.state is None:
+            return base
+        for order in ("<", ">"):
+            d = base.newbyteorder(order)
+            if self.state == d.__reduce__()[2]:
+                return d
+        raise RefusedPickle(
+            f"the pickle restores numpy dtype {self.code!r} with the state {str(self.state)[:80]}, which numpy "
+            "never writes for it (rewritten flags or fields)"
+        )
+
+
+def _np_dtype(code, *flags):
+    return _PickledDtype(code, *flags)
+
+
+class _PickledArray:
+    """What a pickle's ``_reconstruct(ndarray, ...)`` + BUILD(state) asked for; :meth:`array` makes the array."""
+
+    def __init__(self):
+        self.array_state = None
+
+    def __setstate__(self, state):
+        # (version, shape, dtype, is_fortran, raw bytes); pickles of old numpy leave the version out
+        if isinstance(state, tuple) and len(state) == 5:
+            state = state[1:]
+        if not (isinstance(state, tuple) and len(state) == 4):
+            raise RefusedPickle("the pickle restores a numpy array from a state numpy never writes")
+        shape, dtype, fortran, raw = state
+        if not isinstance(dtype, _PickledDtype):
+            raise RefusedPickle("the pickle restores a numpy array without a numpy dtype")
+        dt = dtype.dtype()
+        if not (
+            isinstance(shape, tuple)
+            and all(type(s) is int and s >= 0 for s in shape)
+            and isinstance(fortran, bool)
+        ):
+            raise RefusedPickle(f"the pickle restores a numpy array of shape {str(shape)[:60]}")
+        if not isinstance(raw, bytes):  # object arrays store a list of objects here
+            raise RefusedPickle(
+                f"the pickle restores a numpy array from a {type(raw).__name__}, not from plain bytes"
+            )
+        n = 1
+        for s in shape:
+            n *= s
+        if n * dt.itemsize != len(raw):
+            raise RefusedPickle(
+                f"the pickle restores a numpy array of shape {shape} ({dt}) from {len(raw)} bytes, not "
+                f"{n * dt.itemsize}"
+            )
+        self.array_state = (shape, dt, fortran, raw)
+
+    def array(self) -> np.ndarray:
+        if self.array_state is None:
+            raise RefusedPickle("the pickle leaves a numpy array without its data")
+        shape, dt, fortran, raw = self.array_state
+        # a copy: the array owns its memory, nothing points into the pickle's bytes
+        return np.frombuffer(raw, dtype=dt).reshape(shape, order="F" if fortran else "C").copy()
+
+
+_NDARRAY = _name_only("numpy.ndarray")
+
+
+def _np_reconstruct(subtype, shape, dtype):
+    """numpy's array unpickling entry point, for plain ndarrays only: an inert record until BUILD gives it data."""
+    if subtype is not _NDARRAY:
+        raise RefusedGlobal("numpy.core.multiarray", f"_reconstruct({getattr(subtype, '__name__', subtype)})")
+    return _PickledArray()
+
+
+def _np_scalar(dtype, data=None):
+    """numpy scalar from (dtype, bytes) of a vetted dtype; object dtypes would unpickle nested objects: refused."""
+    if not isinstance(dtype, _PickledDtype):
+        raise RefusedGlobal("numpy.core.multiarray", "scalar(not a numpy dtype)")
+    dt = dtype.dtype()
+    if data is None:
+        return dt.type()
+    if not isinstance(data, bytes) or len(data) != dt.itemsize:
+        raise RefusedPickle(
+            f"the pickle restores a numpy {dt} scalar from something other than {dt.itemsize} bytes"
+        )
+    return np.frombuffer(data, dtype=dt, count=1)[0].copy()
+
+
 # ---------------------------------------------------------------------------------------------- allow-list
 
 
@@ -107,75 +239,160 @@ def _reconstructor(cls, base, state):
     return obj
 
 
-def _np_reconstruct(subtype, shape, dtype):
-    """numpy's array unpickling entry point, for plain ndarrays only."""
-    if subtype is not np.ndarray:
-        raise RefusedGlobal("numpy.core.multiarray", f"_reconstruct({getattr(subtype, '__name__', subtype)})")
-    return np.ndarray.__new__(np.ndarray, shape, dtype)
-
-
-def _np_scalar(dtype, data=None):
-    """numpy scalar from (dtype, bytes); object dtypes would unpickle nested objects: refused."""
-    if not isinstance(dtype, np.dtype) or dtype.hasobject:
-        raise RefusedGlobal("numpy.core.multiarray", "scalar(object dtype)")
-    return np.frombuffer(data, dtype=dtype, count=1)[0] if data is not None else dtype.type()
+_TEXT_ENCODINGS = {"latin1", "latin-1", "utf-8", "utf8", "ascii"}
 
 
 def _codecs_encode(text, encoding="utf-8", errors="strict"):
     """Protocol-2 pickles store bytes as _codecs.encode(str, 'latin1'); strings in, bytes out, nothing else."""
-    if not isinstance(text, str) or not isinstance(encoding, str):
-        raise RefusedGlobal("_codecs", "encode(non-string)")
+    if not isinstance(text, str) or encoding not in _TEXT_ENCODINGS or errors != "strict":
+        raise RefusedGlobal("_codecs", "encode(non-string or other encoding)")
     return text.encode(encoding, errors)
+
+
+def _empty_bytes(*args):
+    """Protocol-2 pickles write b"" as builtins.bytes() (an empty numpy array's data); nothing else."""
+    if args:
+        raise RefusedGlobal("builtins", "bytes(...)")
+    return b""
+
+
+def _ints(seq) -> bool:
+    return isinstance(seq, (tuple, list)) and all(type(s) is int for s in seq)
+
+
+def _tensor_rebuild(name: str, fn: Callable, hooks_at: int) -> Callable:
+    """torch._utils' rebuild function ``fn``, called only with a storage from the file, integer sizes / strides and
+    no backward hooks (a hook would be a callable taken from the file). torch checks the offset, sizes and strides
+    against the storage's length."""
+
+    def rebuild(*args):
+        if name == "_rebuild_parameter":
+            if not isinstance(args[0], torch.Tensor):
+                raise RefusedGlobal("torch._utils", f"{name}(not a tensor)")
+        else:
+            storage, offset, size, stride = (list(args) + [None] * 4)[:4]
+            if not (
+                isinstance(storage, torch.storage.TypedStorage)
+                and type(offset) is int
+                and _ints(size)
+                and _ints(stride)
+            ):
+                raise RefusedGlobal("torch._utils", f"{name}(not a storage, offset, sizes and strides)")
+        hooks = args[hooks_at] if len(args) > hooks_at else None
+        if hooks:
+            raise RefusedGlobal("torch._utils", f"{name}(with backward hooks)")
+        return fn(*args)
+
+    return rebuild
+
+
+def _sized(ctor: Callable) -> Callable:
+    """A container constructor that takes only containers the pickle built itself (their size bounded by it)."""
+
+    def build(*args):
+        if any(not isinstance(a, (tuple, list, dict, set, frozenset, bytes, str, int, float)) for a in args):
+            raise RefusedGlobal(
+                getattr(ctor, "__module__", "builtins") or "builtins", f"{ctor.__name__}(...)"
+            )
+        return ctor(*args)
+
+    build.__name__ = ctor.__name__
+    return build
 
 
 def _allowed_globals() -> dict[str, Any]:
     u = torch._utils
     allowed: dict[str, Any] = {
         "_codecs.encode": _codecs_encode,
+        "builtins.bytes": _empty_bytes,
         "collections.OrderedDict": collections.OrderedDict,
-        "builtins.set": set,
-        "builtins.frozenset": frozenset,
+        "builtins.set": _sized(set),
+        "builtins.frozenset": _sized(frozenset),
         "builtins.complex": complex,
         "builtins.slice": slice,
-        "builtins.range": range,
         "copyreg._reconstructor": _reconstructor,
-        "torch.Size": torch.Size,
+        "torch.Size": _sized(torch.Size),
         "torch.device": torch.device,
-        "numpy.dtype": np.dtype,
-        "numpy.ndarray": np.ndarray,
+        "numpy.dtype": _np_dtype,
+        "numpy.ndarray": _NDARRAY,
     }
-    for name in ("_rebuild_tensor", "_rebuild_tensor_v2", "_rebuild_tensor_v3", "_rebuild_parameter"):
+    for name, hooks_at in (
+        ("_rebuild_tensor", 99),
+        ("_rebuild_tensor_v2", 5),
+        ("_rebuild_tensor_v3", 5),
+        ("_rebuild_parameter", 2),
+    ):
         if hasattr(u, name):
-            allowed[f"torch._utils.{name}"] = getattr(u, name)
+            allowed[f"torch._utils.{name}"] = _tensor_rebuild(name, getattr(u, name), hooks_at)
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
         allowed[f"{mod}._reconstruct"] = _np_reconstruct
         allowed[f"{mod}.scalar"] = _np_scalar
     for name in dir(torch):  # dtypes are pickled as globals (torch.float32)
         if isinstance(getattr(torch, name, None), torch.dtype):
             allowed[f"torch.{name}"] = getattr(torch, name)
-    for name in dir(
-        np
-    ):  # numpy dtype classes (numpy.dtypes.Float32DType...) behind np.dtype(...) in new pickles
+    # numpy's scalar types and dtype classes may be *named* (a config holding np.float32): inert names, never
+    # called (np.float32(x) builds arrays from whatever x is)
+    for name in dir(np):
         obj = getattr(np, name, None)
         if isinstance(obj, type) and issubclass(obj, np.generic):
-            allowed[f"numpy.{name}"] = obj
+            allowed[f"numpy.{name}"] = _name_only(f"numpy.{name}")
     dtypes = getattr(np, "dtypes", None)
     if dtypes is not None:
         for name in dir(dtypes):
             obj = getattr(dtypes, name)
             if isinstance(obj, type) and issubclass(obj, np.dtype):
-                allowed[f"numpy.dtypes.{name}"] = obj
+                allowed[f"numpy.dtypes.{name}"] = _name_only(f"numpy.dtypes.{name}")
     return allowed
 
 
 _ALLOWED: Optional[dict[str, Any]] = None
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """pickle.Unpickler whose ``find_class`` (the only way a pickle reaches code) serves the allow-list only.
+def _counted(op: Callable) -> Callable:
+    def run(self):
+        self.ops += 1
+        if self.ops > PICKLE_OPS_LIMIT:
+            raise RefusedPickle(
+                f"the pickle executes more than {PICKLE_OPS_LIMIT:,} operations (a real checkpoint's needs "
+                "far fewer)"
+            )
+        op(self)
 
-    Storage classes never reach it: torch.load's wrapper answers names containing 'Storage' itself (a dtype tag).
+    return run
+
+
+def _load_build(self) -> None:
+    """BUILD (restore an object's state) only on the stand-ins and on OrderedDicts (state dicts carry their
+    ``_metadata`` attribute that way); setting attributes on anything else could alter allowed functions."""
+    state = self.stack.pop()
+    inst = self.stack[-1]
+    if isinstance(inst, (ConfigDict, _PickledDtype, _PickledArray)):
+        inst.__setstate__(state)
+    elif (
+        type(inst) is collections.OrderedDict
+        and isinstance(state, dict)
+        and all(isinstance(k, str) and not k.startswith("__") for k in state)
+    ):
+        inst.__dict__.update(state)
+    else:
+        raise RefusedPickle(f"the pickle restores the state of a {type(inst).__name__}, which is never done")
+
+
+class RestrictedUnpickler(pickle._Unpickler):
+    """Python's own unpickler whose ``find_class`` (the only way a pickle reaches code) serves the allow-list only,
+    whose BUILD acts on the stand-ins only, and which counts the operations it executes (PICKLE_OPS_LIMIT).
+
+    The pure-Python implementation, because the C one offers no hook per opcode; a Lightning checkpoint's pickle is
+    small (tensor data are not in it), so the speed does not matter. Storage classes never reach ``find_class``:
+    torch.load's wrapper answers names containing 'Storage' itself (a dtype tag).
     """
+
+    dispatch = {code: _counted(op) for code, op in pickle._Unpickler.dispatch.items()}
+    dispatch[pickle.BUILD[0]] = _counted(_load_build)
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.ops = 0
 
     def find_class(self, module: str, name: str):
         global _ALLOWED
@@ -207,25 +424,68 @@ class _RestrictedPickleModule:
 
 
 def _plain(x):
-    """The loaded object with the stand-ins turned into dicts / qualified names (recursively)."""
+    """The loaded object with the stand-ins turned into dicts / qualified names / numpy values (recursively; the
+    caller has bounded its size and depth, stp3.checkpoint.expansion_problem)."""
     if isinstance(x, dict):
-        return {(_plain(k) if isinstance(k, type) else k): _plain(v) for k, v in x.items()}
+        return {_plain_key(k): _plain(v) for k, v in x.items()}
     if isinstance(x, type) and issubclass(x, _ClassName):
         return x.qualified_name
+    if isinstance(x, _PickledArray):
+        return x.array()
+    if isinstance(x, _PickledDtype):
+        return x.dtype()
     if isinstance(x, list):
         return [_plain(v) for v in x]
     if isinstance(x, tuple):
         return tuple(_plain(v) for v in x)
+    if isinstance(x, (set, frozenset)):
+        return type(x)(_plain_key(v) for v in x)
     return x
+
+
+def _plain_key(k):
+    if isinstance(k, (type, _PickledDtype, tuple)):
+        return _plain(k)
+    if isinstance(k, _PickledArray):
+        raise RefusedPickle("the pickle uses a numpy array as a dict key")
+    return k
+
+
+def _zip_problem(path: Path) -> Optional[str]:
+    """Why the zip file's records are refused before torch reads them (None: they are not): the pickle record
+    over PICKLE_BYTES_LIMIT, or records that unpack to more than the file holds (torch writes them
+    uncompressed, so a record larger than the file is a compressed one that would unpack a bomb)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return None  # torch.load names the damage
+    size = path.stat().st_size
+    for info in infos:
+        if info.filename.endswith("data.pkl") and info.file_size > PICKLE_BYTES_LIMIT:
+            return f"its pickle record is {info.file_size:,} bytes (at most {PICKLE_BYTES_LIMIT:,} are read)"
+    total = sum(i.file_size for i in infos)
+    if total > size + (1 << 20):
+        return (
+            f"its records unpack to {total:,} bytes from a file of {size:,} (torch writes them uncompressed)"
+        )
+    return None
 
 
 def read_reference_checkpoint(path: str | Path) -> dict:
     """Read a Lightning checkpoint of the reference without executing pickled code.
 
     Returns the checkpoint dict with config classes as plain dicts and callback classes as their qualified names.
-    Raises OfficialCheckpointError (one line) for a missing / unreadable file or a refused global.
+    Raises OfficialCheckpointError (one line) for a missing / unreadable file, a refused global, or a pickle over
+    the budgets (PICKLE_BYTES_LIMIT, PICKLE_OPS_LIMIT, and stp3.checkpoint's size and depth when expanded).
     """
+    from stp3.checkpoint import expansion_problem
+
     path = Path(path)
+    if path.is_dir():
+        raise OfficialCheckpointError(
+            f"{path} is a directory, expected a checkpoint file (the reference's Lightning .ckpt)"
+        )
     if not path.is_file():
         raise OfficialCheckpointError(f"checkpoint not found: {path}")
     with open(path, "rb") as f:
@@ -235,22 +495,28 @@ def read_reference_checkpoint(path: str | Path) -> dict:
         raise OfficialCheckpointError(
             f"{path} is not a PyTorch checkpoint (neither a zip archive nor a pickle)"
         )
+    problem = _zip_problem(path) if head == b"PK\x03\x04" else None
+    if problem:
+        raise OfficialCheckpointError(f"{path}: refused to load: {problem}")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=False, pickle_module=_RestrictedPickleModule)
-    except RefusedGlobal as e:
-        raise OfficialCheckpointError(
-            f"{path}: refused to load: the pickle asks for '{e.global_name}', which is neither a tensor, a plain "
-            f"container nor a known config class (code inside a checkpoint is never run)"
-        ) from None
+    except RefusedPickle as e:
+        raise OfficialCheckpointError(f"{path}: refused to load: {e}") from None
     except Exception as e:  # not a torch file, truncated zip, bad pickle opcode...
         msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise OfficialCheckpointError(f"{path} is not a readable PyTorch checkpoint ({msg})") from None
+    problem = expansion_problem(obj)
+    if problem:
+        raise OfficialCheckpointError(f"{path}: refused to load: {problem}")
     if not isinstance(obj, dict):
         raise OfficialCheckpointError(
             f"{path} is not a Lightning checkpoint: it holds a {type(obj).__name__}, "
             "not a dict with 'state_dict' and 'hyper_parameters'"
         )
-    obj = _plain(obj)
+    try:
+        obj = _plain(obj)
+    except RefusedPickle as e:
+        raise OfficialCheckpointError(f"{path}: refused to load: {e}") from None
     for key in ("state_dict", "hyper_parameters"):
         if not isinstance(obj.get(key), dict):
             raise OfficialCheckpointError(
@@ -689,6 +955,15 @@ def network_state(ckpt: dict, source: str) -> dict[str, torch.Tensor]:
     bad = [k for k, v in net.items() if not isinstance(v, torch.Tensor)]
     if bad:
         raise OfficialCheckpointError(f"{source}: state_dict entry 'model.{bad[0]}' is not a tensor")
+    # a NaN or Inf weight makes every output it reaches NaN; evaluation would then score masked, finite numbers
+    for k, v in net.items():
+        if v.is_floating_point() or v.is_complex():
+            finite = torch.isfinite(v)
+            if not bool(finite.all()):
+                raise OfficialCheckpointError(
+                    f"{source}: tensor 'model.{k}' holds {int((~finite).sum())} NaN / Inf values of "
+                    f"{v.numel()}; a network with non-finite weights is not imported"
+                )
     return net
 
 
@@ -752,14 +1027,23 @@ def convert(ckpt: dict, source: str, base: str = DEFAULT_CONFIG) -> dict:
     }
 
 
-def import_checkpoint(src: str | Path, out: str | Path, base: str = DEFAULT_CONFIG) -> dict:
+def import_checkpoint(
+    src: str | Path, out: str | Path, base: str = DEFAULT_CONFIG, force: bool = False
+) -> dict:
     """``stp3 import-checkpoint``: read ``src`` safely, convert, write ``out`` atomically. Returns a summary dict
-    (stage, n_tensors, preset, ignored_keys, out). Nothing is written when anything fails."""
+    (stage, n_tensors, preset, ignored_keys, out). Nothing is written when anything fails; an existing ``out`` is
+    refused unless ``force`` (then it is replaced atomically, only once the import has succeeded)."""
     from stp3.checkpoint import save_checkpoint
 
     src, out = Path(src), Path(out)
     if out.exists() and out.resolve() == src.resolve():
         raise OfficialCheckpointError(f"--out {out} is the input file; choose another name")
+    if out.is_dir():
+        raise OfficialCheckpointError(f"--out {out} is a directory, expected the checkpoint file to write")
+    if out.exists() and not force:
+        raise OfficialCheckpointError(
+            f"--out {out} already exists; pass --force to replace it or choose another name"
+        )
     ckpt = read_reference_checkpoint(src)
     payload = convert(ckpt, str(src), base)
     payload["imported_from"]["sha256"] = file_sha256(src)
