@@ -1,16 +1,20 @@
 """Closed-loop benchmark: agents driven on the routes of several world seeds, with bootstrap intervals; and replay
 parity (does the loop feed a network what training fed it?).
 
-    .venv/bin/python benchmarks/closed_loop.py --out DIR [--worlds 0,1] [--routes 16] [--seconds 20]
+    .venv/bin/python benchmarks/closed_loop.py --out DIR [--worlds 0:eastleigh,1:fairhaven] [--routes 16]
+        [--seconds 20]
         [--agent NAME=KIND[:CHECKPOINT] ...] [--workers 2]
     .venv/bin/python benchmarks/closed_loop.py --replay-parity --checkpoint CKPT [--routes 2] [--seconds 6]
         [--world synthetic:0] --out DIR
 
 Driving: every agent (default: expert, constant-velocity; add the network and the ego-MLP with ``--agent
 stp3=model:runs/planning/checkpoints/last.pt --agent ego-mlp=ego-mlp:runs/ego-mlp/checkpoints/last.pt``) drives
-``--routes`` routes of each world seed with ``stp3 drive``'s runner (one resumable run folder per agent and seed
-under ``--out``: a rerun continues); world j of the list drives the routes of route seed ``--route-seed`` + j
-(today every world seed has the same roads, so the same route seed would give the same routes in each). The routes of all seeds are pooled: DS, RC and IP are means over routes with a
+``--routes`` routes of each world with ``stp3 drive``'s runner (one resumable run folder per agent and world under
+``--out``: a rerun continues). A world is ``SEED`` (the town that seed draws) or ``SEED:TOWN`` (a named town,
+data_tools/synthetic/towns.py; the default is the two held-out towns); world j of the list drives the routes of
+route seed ``--route-seed`` + j. A checkpoint trained on one of the worlds' towns is refused (its ``data_source``
+lists the towns of its training scenes): the table is for towns training never saw. The routes of all worlds are
+pooled: DS, RC and IP are means over routes with a
 percentile bootstrap 95 % interval over routes; collisions, red lights etc. per driven km; outside route lanes
 as the mean percentage; completed routes. Prints a markdown table, writes ``table.md``, ``summary.json`` and
 ``driving_score.png`` (DS per agent with its interval) into ``--out``.
@@ -42,38 +46,78 @@ def parse_agent(spec: str) -> tuple[str, str, str | None]:
     return name, kind, ckpt or None
 
 
+def parse_worlds(text: str) -> list[dict]:
+    """'0:eastleigh,1' -> [{"spec": "synthetic:0:eastleigh", "seed": 0, "town": "eastleigh"}, {"spec":
+    "synthetic:1", "seed": 1, "town": "seed-1"}]; UserError on a bad entry."""
+    from data_tools.synthetic.towns import check_town, seed_town
+    from stp3.errors import UserError
+
+    out = []
+    for item in (x.strip() for x in text.split(",") if x.strip()):
+        seed_s, _, town = item.partition(":")
+        try:
+            seed = int(seed_s)
+        except ValueError:
+            raise UserError(f"--worlds: {item!r} is not SEED or SEED:TOWN") from None
+        town = check_town(town) if town else None
+        spec = f"synthetic:{seed}:{town}" if town else f"synthetic:{seed}"
+        out.append({"spec": spec, "seed": seed, "town": town or seed_town(seed)})
+    if not out:
+        raise UserError("--worlds: no world given")
+    return out
+
+
+def check_unseen(agents: list, worlds: list) -> None:
+    """UserError when an agent's checkpoint was trained on scenes of one of the worlds' towns."""
+    from data_tools.synthetic.towns import check_held_out
+    from stp3.checkpoint import load_checkpoint
+
+    for name, _, ckpt in agents:
+        if not ckpt:
+            continue
+        towns = (load_checkpoint(ckpt, check_config=False).get("data_source") or {}).get("towns")
+        if towns is None:
+            print(
+                f"warning: {name}: {ckpt} records no training towns; cannot check that the worlds are unseen"
+            )
+            continue
+        check_held_out(towns, [w["town"] for w in worlds])
+
+
 def drive_table(args) -> dict:
     from data_tools.closed_loop.runner import DriveOptions, run_drive
     from stp3.metrics.closed_loop import aggregate
 
     out = Path(args.out)
     agents = [parse_agent(a) for a in (args.agent or ["expert", "constant-velocity"])]
-    seeds = [int(s) for s in args.worlds.split(",")]
+    worlds = parse_worlds(args.worlds)
+    check_unseen(agents, worlds)
     summary = {
         "command": " ".join(sys.argv),
-        "worlds": seeds,
-        "route_seeds": [args.route_seed + j for j in range(len(seeds))],
+        "worlds": [w["spec"] for w in worlds],
+        "towns": [w["town"] for w in worlds],
+        "route_seeds": [args.route_seed + j for j in range(len(worlds))],
         "routes_per_world": args.routes,
         "agents": {},
     }
     for name, kind, ckpt in agents:
         routes = []
         t0 = time.perf_counter()
-        for j, seed in enumerate(seeds):
+        for j, w in enumerate(worlds):
             res = run_drive(
                 DriveOptions(
-                    world=f"synthetic:{seed}",
-                    out=str(out / name / f"world-{seed}"),
+                    world=w["spec"],
+                    out=str(out / name / f"world-{w['seed']}-{w['town']}"),
                     routes=args.routes,
                     agent=kind,
                     checkpoint=ckpt,
-                    seed=args.route_seed + j,  # other routes in every world: seeds share their roads
+                    seed=args.route_seed + j,
                     workers=args.workers,
                     seconds=args.seconds,
                     progress=False,
                 )
             )
-            routes += [dict(r, world_seed=seed) for r in res["results"]["routes"]]
+            routes += [dict(r, world_seed=w["seed"], town=w["town"]) for r in res["results"]["routes"]]
         agg = aggregate(routes)
         summary["agents"][name] = {"kind": kind, "checkpoint": ckpt, "aggregate": agg}
         print(f"{name}: {len(routes)} routes in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -126,7 +170,7 @@ def plot(summary: dict, path: Path) -> None:
     ax.set_ylabel("driving score")
     ax.set_ylim(0, 105)
     n = summary["agents"][names[0]]["aggregate"]["routes"] if names else 0
-    ax.set_title(f"{n} routes of worlds {summary['worlds']}, bootstrap 95 % intervals", fontsize=9)
+    ax.set_title(f"{n} routes of towns {', '.join(summary['towns'])}, bootstrap 95 % intervals", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -172,7 +216,11 @@ def main(argv=None) -> int:
     ap.add_argument("--replay-parity", action="store_true")
     ap.add_argument("--checkpoint", help="planning checkpoint (replay parity)")
     ap.add_argument("--world", default="synthetic:0", help="world of the replay parity routes")
-    ap.add_argument("--worlds", default="0,1", help="world seeds of the driving table")
+    ap.add_argument(
+        "--worlds",
+        default="0:eastleigh,1:fairhaven",
+        help="worlds of the driving table: SEED or SEED:TOWN, comma-separated (default: the held-out towns)",
+    )
     ap.add_argument("--routes", type=int, default=None, help="routes per world (16; replay parity: 2)")
     ap.add_argument("--seconds", type=float, default=None, help="expert seconds per route (20; parity: 6)")
     ap.add_argument("--route-seed", type=int, default=0)
@@ -188,7 +236,13 @@ def main(argv=None) -> int:
         return parity(args)
     args.routes = args.routes or 16
     args.seconds = args.seconds or 20.0
-    drive_table(args)
+    from stp3.errors import UserError
+
+    try:
+        drive_table(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

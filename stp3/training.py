@@ -245,6 +245,16 @@ class Trainer:
         self._tb = None
 
     # ------------------------------------------------------------------ state
+    def _data_source(self) -> dict:
+        """What the training data was, for the checkpoint: the image path (the closed loop feeds the same one) and
+        the synthetic towns of its scenes (a benchmark refuses to evaluate on them)."""
+        from stp3.metrics.breakdown import scene_towns
+
+        src = dict(getattr(self.train_set, "image_provenance", {"images": "unknown"}))
+        scenes = getattr(self.train_set, "scenes", [])
+        src["towns"] = scene_towns(getattr(r, "attrs", {}).get("description") for r in scenes)
+        return src
+
     def state_dict(self) -> dict:
         rng = rng_state(self.info.device)
         if self.info.distributed:
@@ -268,7 +278,7 @@ class Trainer:
             "rng": rngs,
             "config": config_to_dict(self.cfg),
             # the image path the network was trained on (a closed loop must feed it the same)
-            "data_source": dict(getattr(self.train_set, "image_provenance", {"images": "unknown"})),
+            "data_source": self._data_source(),
             "finished": self.step >= self.total_steps,
         }
 

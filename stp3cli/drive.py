@@ -8,7 +8,11 @@ from stp3cli.synth import _parse_size
 
 
 @click.command("drive")
-@click.option("--world", required=True, help="synthetic[:SEED] or a dataroot written by stp3 synth.")
+@click.option(
+    "--world",
+    required=True,
+    help="synthetic[:SEED[:TOWN]] (e.g. synthetic:0:eastleigh, a held-out town) or a dataroot written by stp3 synth.",
+)
 @click.option(
     "--checkpoint",
     default=None,

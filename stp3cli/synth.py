@@ -58,14 +58,24 @@ def _parse_size(text: str) -> tuple[int, int]:
     help="Force scene k's scenario (repeat, in scene order): straight, left_turn, right_turn, random, "
     "lead_brake, ped_crossing, cut_in, intersection_yield, intersection_left, intersection_right.",
 )
+@click.option(
+    "--town",
+    default=None,
+    help="A named town's road layout (ashford, brookfield, carrow, dunmore for training; eastleigh, fairhaven "
+    "held out for evaluation); default: a layout drawn from --seed.",
+)
 @click.pass_context
-def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios):
+def synth(
+    ctx, out, preset, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios, town
+):
     """Generate a synthetic city drive in the nuScenes on-disk format (tables, cameras, LiDAR, maps, CAN bus)."""
     from tqdm import tqdm
 
     from data_tools.synthetic import generate_world
+    from data_tools.synthetic.towns import check_town
 
     size = _parse_size(image_size)
+    town = check_town(town)
     if preset is not None:
         from data_tools.synthetic.presets import preset_kwargs
 
@@ -104,6 +114,7 @@ def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed
             lidar_sweeps=lidar_sweeps,
             scenarios=list(scenarios) or None,
             progress=progress,
+            town=town,
         )
     finally:
         for b in bars:
@@ -111,6 +122,7 @@ def synth(ctx, out, preset, version, scenes, samples_per_scene, image_size, seed
     n_val = sum(s.split == "val" for s in summary.scenes)
     click.echo(
         f"wrote {len(summary.scenes)} scenes ({n_val} val), {summary.n_samples} samples, "
-        f"{size[0]}x{size[1]} images, {lidar_sweeps} LiDAR sweeps per interval, {version}, to {out} "
+        f"{size[0]}x{size[1]} images, {lidar_sweeps} LiDAR sweeps per interval, {version}, "
+        f"town {town or f'of seed {seed}'}, to {out} "
         f"in {summary.seconds:.1f} s"
     )

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from data_tools.synthetic import WorldSummary, generate_world
@@ -53,3 +54,21 @@ def synth_world_scenarios(tmp_path_factory) -> SynthWorld:
         scenarios=["straight", "left_turn", "right_turn"],
     )
     return SynthWorld(root, "v1.0-mini", summary)
+
+
+def drivable_truth(city, X, Y):
+    """Drivable cells by the city's own definition: within half_width of a road's centre line where the road is
+    built, or inside an intersection's square."""
+    xs, ys = city.road_coords
+    hw = city.half_width
+    out = np.zeros(X.shape, bool)
+    for i, x in enumerate(xs):
+        built = np.vectorize(lambda y, i=i: city.built_at(1, i, y))(Y)
+        out |= (np.abs(X - x) <= hw) & built
+    for j, y in enumerate(ys):
+        built = np.vectorize(lambda x, j=j: city.built_at(0, j, x))(X)
+        out |= (np.abs(Y - y) <= hw) & built
+    for x in xs:
+        for y in ys:
+            out |= (np.abs(X - x) <= hw) & (np.abs(Y - y) <= hw)
+    return out

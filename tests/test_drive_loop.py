@@ -184,14 +184,23 @@ def test_expert_replays_every_keyframe_pose_and_curvature(world, cfg):
 
 
 def test_history_across_the_heading_wrap_keeps_the_camera_poses(world, cfg):
-    """Route 11 (seed 0) turns left through the heading +-pi during the expert's 2 s of history: every camera's
-    extrinsics equal those of the script's own poses (a wrapped yaw interpolated linearly would turn them round)."""
+    """A route (the first of seed 0 found) that turns through the heading +-pi during the expert's 2 s of
+    history: every camera's extrinsics equal those of the script's own poses (a wrapped yaw interpolated linearly
+    would turn them round)."""
     from data_tools.synthetic.world import ground_pose, planar_pose
     from stp3.geometry import invert_pose
 
-    route = make_route(world, 11, 0, 6.0, 6, 0.5, 2.0)
-    yaws = [route.expert_track(route.t0 - 1.1 + 0.05 * n)[2] for n in range(23)]
-    assert min(yaws) <= math.pi < max(yaws)  # the drive crosses the wrap in the frames the network sees
+    def crosses(route):  # the drive crosses the wrap in the frames the network sees
+        yaws = [route.expert_track(route.t0 - 1.1 + 0.05 * n)[2] for n in range(23)]
+        # (heading exactly +-pi at one end counts: its wrapped value flips between pi and -pi)
+        wraps = [math.pi * (2 * m + 1) for m in (-2, -1, 0, 1)]
+        return any(min(yaws) - 1e-6 <= w <= max(yaws) + 1e-6 for w in wraps) and np.ptp(yaws) > 0.2
+
+    # a 3 s turn route has the middle of its turn 0.5 s after the takeover: its start lies in the history
+    turns = ("left_turn", "right_turn")
+    route = next(
+        r for i in range(100) for r in [make_route(world, i, 0, 3.0, 6, 0.5, 2.0, turns[i % 2])] if crosses(r)
+    )
     seen = []
     spy = _Spy(cfg, seen)
     hooks = []

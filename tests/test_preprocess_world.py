@@ -307,7 +307,10 @@ def test_pseudo_depth_matches_rendered_surface(synth_cache, readers):
             ]
         )
         smooth = (nb.max(0) - nb.min(0)) <= 0.05 * np.maximum(truth, 1e-3)
-        keep = smooth[v, u] & (truth[v, u] > 0)
+        # and parallax: a point the roof LiDAR sees over an agent beside the ego that hides it from the camera (the
+        # camera's pixel shows the agent, nearer than the point); the pseudo depth keeps such points, as nuScenes'
+        hidden = (frame.ids[j][v, u] > 0) & (truth[v, u] < uvd[:, 2] * 0.98)
+        keep = smooth[v, u] & (truth[v, u] > 0) & ~hidden
         rel = np.abs(uvd[keep, 2] - truth[v[keep], u[keep]]) / truth[v[keep], u[keep]]
         n_ok += int((rel <= 0.02).sum())
         n_all += int(keep.sum())

@@ -7,6 +7,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from fixtures_world import drivable_truth
 from nuscenes.can_bus.can_bus_api import NuScenesCanBus
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
@@ -16,7 +17,6 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
 from data_tools.synthetic import generate_world, visibility_level
-from data_tools.synthetic.world import HALF_WIDTH, LANE_WIDTH
 from stp3.config import CAMERAS
 
 # official nuScenes names (from the nuScenes taxonomy), typed here as independent truth
@@ -149,7 +149,9 @@ def test_calibration_frames(nusc):
 
 def test_map_expansion_masks_match_the_city(synth_world, nusc):
     summary = synth_world.summary
-    roads = summary.city.road_coords
+    city = summary.city
+    roads_x, roads_y = city.road_coords
+    hw, lw = city.half_width, city.lane_width
     for loc in {lg["location"] for lg in nusc.log}:
         nmap = NuScenesMap(str(synth_world.dataroot), loc)
         assert nmap.version >= "1.3"
@@ -161,19 +163,32 @@ def test_map_expansion_masks_match_the_city(synth_world, nusc):
         ys = cy - 50 + (np.arange(200) + 0.5) * 0.5
         xs = cx - 50 + (np.arange(200) + 0.5) * 0.5
         X, Y = np.meshgrid(xs, ys)
-        dx = np.min(np.abs(X[..., None] - roads), -1)
-        dy = np.min(np.abs(Y[..., None] - roads), -1)
-        S = summary.city.size  # the map ends at the canvas edge
+        dx = np.min(np.abs(X[..., None] - roads_x), -1)
+        dy = np.min(np.abs(Y[..., None] - roads_y), -1)
+        S = city.size  # the map ends at the canvas edge
         inside = (X >= 0) & (X <= S) & (Y >= 0) & (Y <= S)
-        truth = ((dx <= HALF_WIDTH) | (dy <= HALF_WIDTH)) & inside
+        truth = drivable_truth(city, X, Y) & inside
         edge = np.minimum(np.minimum(np.abs(X), np.abs(X - S)), np.minimum(np.abs(Y), np.abs(Y - S)))
-        margin = (np.minimum(np.abs(dx - HALF_WIDTH), np.abs(dy - HALF_WIDTH)) > 0.75) & (edge > 0.75)
+        # away from the drivable area's edges: road sides, and the ends of closed segments at the nodes
+        near_y = np.min(np.abs(Y[..., None] - roads_y), -1)
+        near_x = np.min(np.abs(X[..., None] - roads_x), -1)
+        margin = (
+            (np.minimum(np.abs(dx - hw), np.abs(dy - hw)) > 0.75)
+            & (np.abs(near_y - hw) > 0.75)
+            & (np.abs(near_x - hw) > 0.75)
+            & (edge > 0.75)
+        )
+        assert truth[margin].any() and (~truth[margin]).any()
         assert np.array_equal(masks[0].astype(bool)[margin], truth[margin])
-        # lane dividers: LANE_WIDTH from a road centre line, outside intersections
+        # lane dividers: k lane widths from a road centre line (k = 1 .. lanes - 1), outside intersections
         lane = masks[1].astype(bool)
-        assert lane.sum() > 100
-        on_x = (np.abs(dx - LANE_WIDTH) < 0.75) & (dy > HALF_WIDTH - 0.75)
-        on_y = (np.abs(dy - LANE_WIDTH) < 0.75) & (dx > HALF_WIDTH - 0.75)
+        if city.lanes == 1:
+            assert lane.sum() == 0
+        else:
+            assert lane.sum() > 100
+        offs = lw * np.arange(1, city.lanes)[None, None]
+        on_x = (np.min(np.abs(dx[..., None] - offs), -1, initial=9.0) < 0.75) & (dy > hw - 0.75)
+        on_y = (np.min(np.abs(dy[..., None] - offs), -1, initial=9.0) < 0.75) & (dx > hw - 0.75)
         assert (lane & ~(on_x | on_y)).sum() == 0
         break
 
@@ -284,7 +299,11 @@ def test_lidar_points_project_onto_the_same_surface(synth_world, nusc):
             # points hidden from the camera's other viewpoint (a closer surface at their pixel) are not compared
             seen = np.zeros_like(ok)
             seen[ok] = frame.depth[0][v[ok], u[ok]] > 0.97 * cam[2, ok]
-            assert seen.sum() > 0.7 * ok.sum()
+            # most of the rest must be seen: all but those behind an agent next to the ego (a car beside the
+            # camera hides what the roof LiDAR sees over it)
+            behind_agent = np.zeros_like(ok)
+            behind_agent[ok] = (frame.ids[0][v[ok], u[ok]] > 0) & ~seen[ok]
+            assert seen.sum() > 0.7 * (ok & ~behind_agent).sum()
             ok &= seen
             d_img = frame.depth[0][v[ok], u[ok]]
             id_img = frame.ids[0][v[ok], u[ok]]
@@ -442,15 +461,28 @@ def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
     from nuscenes.map_expansion.utils import get_disconnected_lanes
     from shapely.geometry import Point
 
-    n = len(synth_world.summary.city.road_coords)
+    city = synth_world.summary.city
+    nx, ny = city.shape
+    L = city.lanes
     nmap = NuScenesMap(str(synth_world.dataroot), "boston-seaport")
-    # by hand: 2 x n roads, each cut by n intersections into n + 1 segments, 4 lanes per segment; per intersection
-    # 4 approaches x (2 lanes x 3 movements + 2 lane-changing turns) connectors, one stop line and light each;
-    # a road block and a parking strip per segment and direction
-    segments = 2 * n * (n + 1)
-    assert len(nmap.lane) == 4 * segments and len(nmap.lane_connector) == n * n * 4 * 8
-    assert len(nmap.stop_line) == len(nmap.traffic_light) == 4 * n * n
-    assert len(nmap.road_block) == len(nmap.carpark_area) == 2 * segments
+    # by hand: nx + ny roads, each cut by the other axis' roads into segments (two stubs to the edge), minus the
+    # closed ones, 2 x lanes lanes per segment; per intersection and open arm an approach with a stop line and a
+    # light, and per approach: each lane into each open exit (straight, left, right), plus a left turn into
+    # the next lane out and a right turn into the next lane in; a road block (and parking strip) per segment side
+    segments = nx * (ny + 1) + ny * (nx + 1) - len(city.closed)
+    arms = {(i, j): [city.arm_open(i, j, d) for d in range(4)] for i in range(nx) for j in range(ny)}
+    approaches = connectors = 0
+    for a in arms.values():
+        for d in range(4):  # heading d: the vehicle comes in from side (d + 2) % 4
+            if not a[(d + 2) % 4]:
+                continue
+            exits = {t: a[(d + k) % 4] for t, k in (("S", 0), ("L", 1), ("R", 3))}
+            approaches += 1
+            connectors += L * sum(exits.values()) + (L - 1) * (exits["L"] + exits["R"])
+    assert len(nmap.lane) == 2 * L * segments and len(nmap.lane_connector) == connectors
+    assert len(nmap.stop_line) == len(nmap.traffic_light) == approaches
+    assert len(nmap.road_block) == 2 * segments
+    assert len(nmap.carpark_area) == (2 * segments if city.parking > 0 else 0)
     assert set(nmap.connectivity) == {r["token"] for r in nmap.lane + nmap.lane_connector}
     assert get_disconnected_lanes(nmap) == []
     for st in nmap.stop_line:
@@ -466,6 +498,7 @@ def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
         assert rec["token"] in nmap.get_outgoing_lane_ids(inc)
     checked = 0
     for w in (synth_world, synth_world_scenarios):
+        nmap = NuScenesMap(str(w.dataroot), "boston-seaport")  # each world its own town
         for sc in w.summary.scenes:
             for st in sc.samples:
                 x, y = st.ego_pose[:2, 3]

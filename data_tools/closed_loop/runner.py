@@ -57,6 +57,8 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
     return {
         "world": o.world,
         "world_seed": int(world.seed),
+        # the town (a named one or "seed-S"); a run folder of an older world has no such key and is not resumed
+        "town": world.city.town,
         "image_size": list(world.image_size),
         "seed": o.seed,
         "agent": o.agent,

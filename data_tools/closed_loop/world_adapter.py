@@ -9,11 +9,13 @@ report stop-sign infractions as unavailable.
 
 World specs (``open_world``):
 
-- ``synthetic`` or ``synthetic:SEED``: the city that ``stp3 synth --seed SEED`` builds (default SEED 0); cameras
-  at ``image_size`` (default 400x225, the synth default of ``generate_world``).
+- ``synthetic``, ``synthetic:SEED`` or ``synthetic:SEED:TOWN``: the world that ``stp3 synth --seed SEED
+  [--town TOWN]`` builds (default SEED 0, the town of the seed's own layout); cameras at ``image_size`` (default
+  400x225, the synth default of ``generate_world``).
 - a dataroot written by ``stp3 synth``: its seed is recovered from its tokens (writer.py: every token is a SHA-1
   over ``stp3-synth/<seed>/<table>/<key>``; seeds 0..2**20 are tried against the map table's token and the match
-  is checked against the map expansion's canvas size), its camera size from sample_data. A dataroot
+  is checked against the map expansion's canvas size), its town from the scene descriptions (``town=``), its
+  camera size from sample_data. A dataroot
   without ``maps/expansion/*.json`` is refused (no map, no off-road or lane events).
 """
 
@@ -278,34 +280,45 @@ class _Colour:
     colour: tuple
 
 
-def parse_world_spec(spec: str) -> tuple[str, Optional[int], Optional[Path]]:
-    """'synthetic[:SEED]' -> ('synthetic', seed, None); anything else is a dataroot path."""
+def parse_world_spec(spec: str) -> tuple[str, Optional[int], Optional[Path], Optional[str]]:
+    """'synthetic[:SEED[:TOWN]]' -> ('synthetic', seed, None, town or None); anything else is a dataroot path:
+    ('dataroot', None, path, None)."""
     if spec == "synthetic" or spec.startswith("synthetic:"):
-        tail = spec.split(":", 1)[1] if ":" in spec else "0"
+        parts = spec.split(":")
+        if len(parts) > 3:
+            raise WorldError(f"--world {spec!r}: use synthetic, synthetic:SEED or synthetic:SEED:TOWN")
         try:
-            seed = int(tail)
+            seed = int(parts[1]) if len(parts) > 1 else 0
         except ValueError:
             raise WorldError(f"--world {spec!r}: the seed after 'synthetic:' must be an integer") from None
         if seed < 0:  # numpy's generators take no negative seeds
             raise WorldError(f"--world {spec!r}: the seed after 'synthetic:' must be 0 or more")
-        return "synthetic", seed, None
-    return "dataroot", None, Path(spec)
+        town = None
+        if len(parts) == 3:
+            from data_tools.synthetic.towns import check_town
+
+            try:
+                town = check_town(parts[2])
+            except UserError as e:
+                raise WorldError(f"--world {spec!r}: {e}") from None
+        return "synthetic", seed, None, town
+    return "dataroot", None, Path(spec), None
 
 
 def open_world(spec: str, image_size: Optional[tuple] = None) -> DriveWorld:
     """Build the DriveWorld of a world spec (module docstring); WorldError naming the problem otherwise."""
-    kind, seed, root = parse_world_spec(spec)
+    kind, seed, root, town = parse_world_spec(spec)
     if kind == "dataroot":
-        seed, size = _dataroot_world(root)
+        seed, size, town = _dataroot_world(root)
         image_size = image_size or size
     image_size = tuple(image_size or (400, 225))
     W, H = image_size
     if not (16 <= W <= 4000 and 16 <= H <= 4000):
         raise WorldError(f"image size {W}x{H} out of range: use e.g. 400x225")
-    return _build(spec, seed, image_size)
+    return _build(spec, seed, image_size, town)
 
 
-def _dataroot_world(root: Path) -> tuple[int, tuple]:
+def _dataroot_world(root: Path) -> tuple[int, tuple, Optional[str]]:
     if not root.is_dir():
         raise WorldError(f"--world {root}: not 'synthetic[:SEED]' and not a folder")
     versions = sorted(p for p in root.glob("v1.0-*") if (p / "map.json").is_file())
@@ -338,16 +351,36 @@ def _dataroot_world(root: Path) -> tuple[int, tuple]:
             "written by stp3 synth (use --world synthetic:SEED for other seeds)"
         )
     size = _image_size(versions[0])
+    town = _dataroot_town(versions[0], seed)
     # the rebuilt city must be the one on disk
-    from data_tools.synthetic.world import make_city
+    from data_tools.synthetic.towns import town_city
 
-    city = make_city(np.random.default_rng([seed, 1]))
+    city = town_city(seed, town)
     if abs(float(exp.get("canvas_edge", [0])[0]) - city.size) > 1e-6:
         raise WorldError(
             f"--world {root}: the map's canvas ({exp.get('canvas_edge')}) is not the city that seed "
             f"{seed} builds ({city.size} m); was it written by another version of stp3 synth?"
         )
-    return seed, size
+    return seed, size, town
+
+
+def _dataroot_town(version_dir: Path, seed: int) -> Optional[str]:
+    """The named town of a dataroot's scenes (their descriptions' ``town=`` field), None for the seed's own layout
+    ("seed-S" with the seed the tokens gave)."""
+    from data_tools.synthetic.towns import check_town, seed_town
+    from stp3.metrics.breakdown import parse_description
+
+    scenes = json.loads((version_dir / "scene.json").read_text())
+    towns = {parse_description(s.get("description")).get("town") or seed_town(seed) for s in scenes}
+    if len(towns) > 1:
+        raise WorldError(f"{version_dir}: scenes of several towns ({', '.join(sorted(towns))})")
+    town = towns.pop() if towns else seed_town(seed)
+    if town == seed_town(seed):
+        return None
+    try:
+        return check_town(town)
+    except UserError as e:
+        raise WorldError(f"{version_dir}: {e}") from None
 
 
 def _image_size(version_dir: Path) -> tuple:
@@ -358,11 +391,12 @@ def _image_size(version_dir: Path) -> tuple:
     raise WorldError(f"{version_dir}: no camera sample_data to read the image size from")
 
 
-def _build(spec: str, seed: int, image_size: tuple) -> DriveWorld:
+def _build(spec: str, seed: int, image_size: tuple, town: Optional[str] = None) -> DriveWorld:
     from data_tools.synthetic import world as W
     from data_tools.synthetic.mapgeom import build_map, rasterize_polygons
+    from data_tools.synthetic.towns import town_city
 
-    city = W.make_city(np.random.default_rng([seed, 1]))  # as writer.build_world
+    city = town_city(seed, town)  # as writer.build_world
     m = build_map(city)  # what Renderer(city) draws its ground from
     n = int(round(city.size / RASTER_RES))
     drivable = rasterize_polygons(m.polygons("drivable_area"), (n, n), RASTER_RES)
@@ -387,7 +421,7 @@ def _build(spec: str, seed: int, image_size: tuple) -> DriveWorld:
         image_size=tuple(int(v) for v in image_size),
         city=city,
         ego_size=(W.EGO_LENGTH, W.EGO_WIDTH, W.EGO_CENTER_AHEAD),
-        lane_half_width=W.LANE_WIDTH / 2,
+        lane_half_width=city.lane_width / 2,
         outside_raster=dist > OUTSIDE_TOLERANCE,
         lane_dir_raster=lane_dir,
         lane_dividers=_segments(m.polygons("lane_divider")),

@@ -14,17 +14,7 @@ import numpy as np
 from shapely.geometry import LineString, MultiPolygon, Polygon, box
 from shapely.ops import unary_union
 
-from .world import CROSSWALK, DIRS, HALF_WIDTH, LANE_WIDTH, N_LANES, PARKING, SIDEWALK, City, _fillet_polyline
-
-STOP_LINE = HALF_WIDTH + CROSSWALK  # lanes end (and stop lines lie) this far from an intersection's centre
-# turn radii of the lane connectors per lane (offset right of the road's centre line): the world's routes
-# (world.lane_route: the ego in the outer lane, other traffic in the inner lane) drive exactly these arcs
-TURN_RADII = {
-    (LANE_WIDTH * 1.5, "L"): 10.5,
-    (LANE_WIDTH * 1.5, "R"): 6.0,
-    (LANE_WIDTH * 0.5, "L"): 7.0,
-    (LANE_WIDTH * 0.5, "R"): 8.0,
-}
+from .world import DIRS, City, _fillet_polyline
 
 # ground materials (raster values)
 GRASS, SIDEWALK_MAT, ROAD, PARKING_MAT, CROSSING, MARKING_WHITE, MARKING_YELLOW = range(7)
@@ -49,6 +39,7 @@ class CityMap:
     (LineString)."""
 
     size: float
+    lane_width: float = 3.5
     drivable_area: list = field(default_factory=list)
     road_segment: list = field(default_factory=list)
     lane: list = field(default_factory=list)
@@ -70,55 +61,53 @@ class CityMap:
 
 
 def build_map(city: City) -> CityMap:
-    c = city.road_coords
+    """The town's map layers: roads as segments between intersections (closed segments left out), lanes per
+    direction ending at the stop lines, parking strips, dividers, zebra crossings on each open arm, sidewalks round
+    every block, and the lane graph (connectors, stop lines, traffic lights)."""
+    xs, ys = city.road_coords
     S = city.size
-    hw = HALF_WIDTH
-    m = CityMap(size=S)
-    roads = [box(x - hw, 0, x + hw, S) for x in c] + [box(0, y - hw, S, y + hw) for y in c]
-    drivable = unary_union(roads)
+    hw = city.half_width
+    lw = city.lane_width
+    nx, ny = city.shape
+    m = CityMap(size=S, lane_width=lw)
+    # road segments between intersections (and the stubs to the canvas edge), per orientation: axis 0 = along x
+    spans = []  # (axis, road index, centre, a, b)
+    for axis, roads, cross in ((1, xs, ys), (0, ys, xs)):
+        stops = np.concatenate([[0.0], np.repeat(cross, 2) + np.tile([-hw, hw], len(cross)), [S]]).reshape(
+            -1, 2
+        )
+        for r, cc in enumerate(roads):
+            for k, (a, b) in enumerate(stops):
+                if 0 < k < len(cross):  # between node k-1 and node k of this road
+                    node = (r, k - 1) if axis == 1 else (k - 1, r)
+                    if not city.linked(*node, 1 if axis == 1 else 0):
+                        continue
+                spans.append((axis, r, float(cc), float(a), float(b)))
+    for axis, _road, cc, a, b in spans:
+        geom = box(cc - hw, a, cc + hw, b) if axis == 1 else box(a, cc - hw, b, cc + hw)
+        m.road_segment.append(
+            {"geom": geom, "is_intersection": False, "axis": axis, "centre": cc, "span": (a, b)}
+        )
+    first_node = len(m.road_segment)
+    for x in xs:  # node (i, j) is intersection first_node + i * ny + j
+        for y in ys:
+            m.road_segment.append({"geom": box(x - hw, y - hw, x + hw, y + hw), "is_intersection": True})
+    drivable = unary_union([r["geom"] for r in m.road_segment])
     geoms = list(drivable.geoms) if isinstance(drivable, MultiPolygon) else [drivable]
     m.drivable_area = [{"geom": g} for g in geoms]
-    # road segments between intersections (and the stubs to the canvas edge), per orientation
-    stops = np.concatenate([[0.0], np.repeat(c, 2) + np.tile([-hw, hw], len(c)), [S]]).reshape(-1, 2)
-    for x in c:
-        for a, b in stops:
-            m.road_segment.append(
-                {
-                    "geom": box(x - hw, a, x + hw, b),
-                    "is_intersection": False,
-                    "axis": 1,
-                    "centre": x,
-                    "span": (a, b),
-                }
-            )
-    for y in c:
-        for a, b in stops:
-            m.road_segment.append(
-                {
-                    "geom": box(a, y - hw, b, y + hw),
-                    "is_intersection": False,
-                    "axis": 0,
-                    "centre": y,
-                    "span": (a, b),
-                }
-            )
-    for x in c:
-        for y in c:
-            m.road_segment.append({"geom": box(x - hw, y - hw, x + hw, y + hw), "is_intersection": True})
-    # lanes (ending at the stop lines, STOP_LINE from an intersection's centre: the zebra crossing and the
+    # lanes (ending at the stop lines, stop_line from an intersection's centre: the zebra crossing and the
     # intersection belong to the lane connectors), road blocks, dividers and parking strips of each segment
-    lw = LANE_WIDTH
     for seg_id, seg in enumerate(m.road_segment):
         if seg["is_intersection"]:
             continue
         a, b = seg["span"]
-        a2 = a + CROSSWALK if a > 0 else a
-        b2 = b - CROSSWALK if b < S else b
+        a2 = a + city.crosswalk if a > 0 else a
+        b2 = b - city.crosswalk if b < S else b
         cc = seg["centre"]
         for side in (-1, 1):
             # right-hand traffic: heading +x keeps y below the centre; heading +y keeps x above it
             direction = (1 if side < 0 else -1) if seg["axis"] == 0 else (1 if side > 0 else -1)
-            for k in range(N_LANES):
+            for k in range(city.lanes):
                 lo, hi = sorted((cc + side * k * lw, cc + side * (k + 1) * lw))
                 g = box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2)
                 mid = cc + side * (k + 0.5) * lw
@@ -138,7 +127,7 @@ def build_map(city: City) -> CityMap:
                         "block": len(m.road_block),
                     }
                 )
-            lo, hi = sorted((cc, cc + side * N_LANES * lw))
+            lo, hi = sorted((cc, cc + side * city.lanes * lw))
             m.road_block.append(
                 {
                     "geom": box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2),
@@ -148,37 +137,41 @@ def build_map(city: City) -> CityMap:
                     "span": (a2, b2) if direction > 0 else (b2, a2),
                 }
             )
-            lo, hi = sorted((cc + side * N_LANES * lw, cc + side * (N_LANES * lw + PARKING)))
-            m.parking.append(
-                {
-                    "geom": box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b),
-                    "yaw": (0.0 if direction > 0 else math.pi)
-                    if seg["axis"] == 0
-                    else (math.pi / 2 if direction > 0 else -math.pi / 2),
-                    "block": len(m.road_block) - 1,
-                }
-            )
-            for k in range(1, N_LANES):
+            if city.parking > 0:
+                lo, hi = sorted((cc + side * city.lanes * lw, cc + side * hw))
+                m.parking.append(
+                    {
+                        "geom": box(a, lo, b, hi) if seg["axis"] == 0 else box(lo, a, hi, b),
+                        "yaw": (0.0 if direction > 0 else math.pi)
+                        if seg["axis"] == 0
+                        else (math.pi / 2 if direction > 0 else -math.pi / 2),
+                        "block": len(m.road_block) - 1,
+                    }
+                )
+            for k in range(1, city.lanes):
                 off = cc + side * k * lw
                 pts = [(a, off), (b, off)] if seg["axis"] == 0 else [(off, a), (off, b)]
                 m.lane_divider.append({"geom": LineString(pts), "segment": seg_id})
         pts = [(a, cc), (b, cc)] if seg["axis"] == 0 else [(cc, a), (cc, b)]
         m.road_divider.append({"geom": LineString(pts), "segment": seg_id})
-    # zebra crossings on the four arms of every intersection, on the sidewalk band's extension
-    for i, x in enumerate(c):
-        for j, y in enumerate(c):
-            inter = len(m.road_segment) - len(c) ** 2 + i * len(c) + j
-            for g in (
-                box(x + hw, y - hw, x + hw + CROSSWALK, y + hw),
-                box(x - hw - CROSSWALK, y - hw, x - hw, y + hw),
-                box(x - hw, y + hw, x + hw, y + hw + CROSSWALK),
-                box(x - hw, y - hw - CROSSWALK, x + hw, y - hw),
-            ):
-                m.ped_crossing.append({"geom": g, "segment": inter, "node": (i, j)})
-    # sidewalks: a ring of SIDEWALK metres inside every block (outer blocks included)
+    # zebra crossings on the open arms of every intersection, on the sidewalk band's extension
+    cw = city.crosswalk
+    for i, x in enumerate(xs):
+        for j, y in enumerate(ys):
+            inter = first_node + i * ny + j
+            arms = (
+                box(x + hw, y - hw, x + hw + cw, y + hw),  # E
+                box(x - hw, y + hw, x + hw, y + hw + cw),  # N
+                box(x - hw - cw, y - hw, x - hw, y + hw),  # W
+                box(x - hw, y - hw - cw, x + hw, y - hw),  # S
+            )
+            for d, g in enumerate(arms):
+                if city.arm_open(i, j, d):
+                    m.ped_crossing.append({"geom": g, "segment": inter, "node": (i, j)})
+    # sidewalks: a ring of sidewalk width inside every block (outer blocks included)
     blocks = box(0, 0, S, S).difference(drivable)
     for blk in blocks.geoms if isinstance(blocks, MultiPolygon) else [blocks]:
-        ring = blk.difference(blk.buffer(-SIDEWALK, join_style=2))
+        ring = blk.difference(blk.buffer(-city.sidewalk, join_style=2))
         for g in ring.geoms if isinstance(ring, MultiPolygon) else [ring]:
             if isinstance(g, Polygon) and g.area > 1.0:
                 m.walkway.append({"geom": g})
@@ -212,37 +205,39 @@ def _lane_graph(m: CityMap, city: City) -> None:
     crossings = {
         (r["node"], r["geom"].centroid.x, r["geom"].centroid.y): k for k, r in enumerate(m.ped_crossing)
     }
-    for i, x in enumerate(city.road_coords):
-        for j, y in enumerate(city.road_coords):
+    xs, ys = city.road_coords
+    stop, lw, hw = city.stop_line, city.lane_width, city.half_width
+    offsets = [float(o) for o in city.offsets]
+    for i, x in enumerate(xs):
+        for j, y in enumerate(ys):
             c = np.array([x, y])
             for d in range(4):
+                if not city.arm_open(i, j, (d + 2) % 4):
+                    continue  # no road comes in from that side
                 d_in = DIRS[d].astype(np.float64)
                 r_in = np.array([d_in[1], -d_in[0]])
-                approach = []
-                inner, outer = LANE_WIDTH * 0.5, LANE_WIDTH * 1.5
-                for o in (inner, outer):
-                    entry = c - d_in * STOP_LINE + r_in * o
-                    approach.append(ends[key(entry)])
-                # each lane straight on and both turns into the lane of the same offset; besides, left from the
-                # inner lane into the outer one and right from the outer lane into the inner one (so that the two
-                # lanes of a road are one network)
-                moves = [(o, t, o) for o in (inner, outer) for t in "SLR"] + [
-                    (inner, "L", outer),
-                    (outer, "R", inner),
-                ]
+                approach = [ends[key(c - d_in * stop + r_in * o)] for o in offsets]
+                # each lane straight on and both turns into the lane of the same offset; besides, left into the
+                # next lane out and right into the next lane in (so that the lanes of a road are one network);
+                # only onto open arms
+                moves = [(o, t, o) for o in offsets for t in "SLR"]
+                moves += [(o, "L", o2) for o, o2 in zip(offsets[:-1], offsets[1:])]
+                moves += [(o2, "R", o) for o, o2 in zip(offsets[:-1], offsets[1:])]
                 for o, turn, o2 in moves:
-                    entry = c - d_in * STOP_LINE + r_in * o
-                    k_in = ends[key(entry)]
                     d2 = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}[turn]
+                    if not city.arm_open(i, j, d2):
+                        continue
+                    entry = c - d_in * stop + r_in * o
+                    k_in = ends[key(entry)]
                     d_out = DIRS[d2].astype(np.float64)
                     r_out = np.array([d_out[1], -d_out[0]])
-                    exit_ = c + d_out * STOP_LINE + r_out * o2
+                    exit_ = c + d_out * stop + r_out * o2
                     corner, R = None, None
                     if turn != "S":
                         # the lane lines meet at the corner: entry + d_in a = exit - d_out b
                         ab = np.linalg.solve(np.stack([d_in, d_out], 1), exit_ - entry)
                         corner = entry + d_in * ab[0]
-                        R = TURN_RADII[(o, turn)]
+                        R = city.turn_radius(o, turn)
                         assert ab[0] >= R - 1e-9 and ab[1] >= R - 1e-9, (
                             "turn radius does not fit the intersection"
                         )
@@ -258,7 +253,7 @@ def _lane_graph(m: CityMap, city: City) -> None:
                         None,
                     )
                     pieces = [p for p in pieces if p[2] > 1e-6]
-                    geom = LineString(line).buffer(LANE_WIDTH / 2, cap_style="flat")
+                    geom = LineString(line).buffer(lw / 2, cap_style="flat")
                     m.lane_connector.append(
                         {
                             "geom": geom,
@@ -270,21 +265,21 @@ def _lane_graph(m: CityMap, city: City) -> None:
                         }
                     )
                 # stop line: 0.3 m across the incoming lanes, just before the zebra crossing
-                a = c - d_in * STOP_LINE
+                a = c - d_in * stop
                 q = [
                     a,
                     a - d_in * 0.3,
-                    a - d_in * 0.3 + r_in * N_LANES * LANE_WIDTH,
-                    a + r_in * N_LANES * LANE_WIDTH,
+                    a - d_in * 0.3 + r_in * city.lanes * lw,
+                    a + r_in * city.lanes * lw,
                 ]
-                zebra = c - d_in * (HALF_WIDTH + CROSSWALK / 2)
+                zebra = c - d_in * (hw + city.crosswalk / 2)
                 cross = next(
                     k
                     for (node, cx, cy), k in crossings.items()
                     if node == (i, j) and abs(cx - zebra[0]) + abs(cy - zebra[1]) < 1e-6
                 )
                 # the signal head stands at the far right corner of the intersection, facing the approach
-                pole = c + d_in * HALF_WIDTH + r_in * (HALF_WIDTH + 0.5)
+                pole = c + d_in * hw + r_in * (hw + 0.5)
                 m.traffic_light.append(
                     {
                         "geom": LineString([pole, pole + r_in * 0.6]),
@@ -370,9 +365,9 @@ def _thick_line(mat: np.ndarray, p0, p1, width: float, res: float, value: int) -
     cv2.fillConvexPoly(mat, np.round(quad * 16).astype(np.int32), int(value), lineType=cv2.LINE_8, shift=4)
 
 
-def ground_texture(mat: np.ndarray, seed: int) -> np.ndarray:
-    """(rows, cols, 3) uint8 RGB ground colours from materials, with deterministic low-contrast noise so that
-    surfaces have texture."""
+def ground_texture(mat: np.ndarray, seed: int, grass_tint=(0, 0, 0)) -> np.ndarray:
+    """(rows, cols, 3) uint8 RGB ground colours from materials (the grass shifted by the town's ``grass_tint``),
+    with deterministic low-contrast noise so that surfaces have texture."""
     rng = np.random.default_rng(seed)
     n0, n1 = mat.shape
     # fine grain: a blurred 256 x 256 tile repeated; coarse blotches: noise at 1/16 resolution, upsampled
@@ -394,5 +389,7 @@ def ground_texture(mat: np.ndarray, seed: int) -> np.ndarray:
         return cv2.LUT(mat, table)
 
     na = cv2.multiply(noise, lut(amp))
-    chans = [cv2.add(lut(MATERIAL_COLOURS[:, c]), na) for c in range(3)]
+    colours = MATERIAL_COLOURS.copy()
+    colours[GRASS] += np.asarray(grass_tint, np.float32)
+    chans = [cv2.add(lut(colours[:, c]), na) for c in range(3)]
     return cv2.convertScaleAbs(cv2.max(cv2.merge(chans), 0.0))  # saturating float -> uint8

@@ -39,7 +39,6 @@ LIDAR_YAW = -90.0  # like nuScenes: the LiDAR's x axis points to the ego's right
 LIDAR_ELEVATIONS = np.linspace(-30.67, 10.67, 32)  # HDL-32E-like rings (deg), ring 0 lowest
 LIDAR_RANGE = 80.0
 NEAR = 0.2  # camera near plane (m)
-SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
 
 # columns: camera axes (x right, y down, z forward) in the ego frame, for a camera looking along ego x
 CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -112,7 +111,8 @@ class Renderer:
         self.map = build_map(city)
         self.res = texture_res
         self.materials = material_raster(self.map, texture_res)
-        self.texture = ground_texture(self.materials, seed)
+        self.texture = ground_texture(self.materials, seed, city.grass_tint)
+        self.sun = np.asarray(city.sun, np.float64) / np.linalg.norm(city.sun)  # towards the sun, world frame
         b = city.buildings
         self.bld_center = np.array([[x.center[0], x.center[1], 0.0] for x in b]).reshape(-1, 3)
         self.bld_size = np.array([x.size for x in b]).reshape(-1, 3)
@@ -280,7 +280,7 @@ class Renderer:
             c, s = math.cos(yaws[b]), math.sin(yaws[b])
             Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
             nw = _NORMALS @ Rz.T  # (6, 3)
-            shade = 0.55 + 0.45 * np.clip(nw @ SUN, 0, 1)
+            shade = 0.55 + 0.45 * np.clip(nw @ self.sun, 0, 1)
             nc = nw @ world_to_cam[:3, :3].T  # normals in camera frame
             pts = cc[b]
             # a face is visible when the camera is on its outer side

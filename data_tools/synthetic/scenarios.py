@@ -30,30 +30,23 @@ import numpy as np
 from .world import (
     BUS,
     CAR,
-    CROSSWALK,
     DIRS,
     EGO_CENTER_AHEAD,
     EGO_LENGTH,
     EGO_WIDTH,
-    HALF_WIDTH,
     KEYFRAME_DT,
-    LANE_WIDTH,
     PEDESTRIAN,
-    SIDEWALK,
     TRUCK,
     City,
     Path,
     Track,
     _rect_overlap,
     _segment,
+    edge_start,
     lane_route,
+    turn_site,
 )
 
-EGO_OFFSET = LANE_WIDTH * 1.5  # the ego drives in the outer (right) lane
-INNER_OFFSET = LANE_WIDTH * 0.5
-STOP_LINE = (
-    HALF_WIDTH + CROSSWALK
-)  # distance of an intersection's stop lines from its centre (before the zebra)
 EGO_FRONT = EGO_CENTER_AHEAD + EGO_LENGTH / 2  # rear axle -> front bumper
 
 
@@ -114,7 +107,10 @@ def stop_decel(v: float, gap: float, b_start: float = 2.8, rest_gap: float = 1.0
         return math.inf
     room = gap - rest_gap
     if room <= 0.3:
-        return -1e9  # at the line: stand (the caller clips the speed at 0)
+        if v <= 0.0:
+            return -1e9  # standing at the line: stay (the caller clips the speed at 0)
+        # nearly there: brake to a stand in the room left, as hard as a car can (not instantly)
+        return -min(7.0, max(v * v / (2 * max(room, 0.01)), b_start))
     need = v * v / (2 * room)
     return -need if need >= b_start else math.inf
 
@@ -197,11 +193,11 @@ def _smoothstep(x):
 
 
 def _straight_route(city: City, rng, v_max: float, duration: float):
-    n = city.n_roads
+    """The ego's route straight across the town from its border (in the outer lane; turning where a segment is
+    closed)."""
     d = int(rng.integers(4))
-    k = int(rng.integers(1, n - 1)) if n > 2 else 0
-    start = {0: (0, k), 1: (k, 0), 2: (n - 1, k), 3: (k, n - 1)}[d]
-    path, taken = lane_route(city, start, d, ["S"] * n, EGO_OFFSET, 10.5, 6.0, lead_in=30.0)
+    start = edge_start(city, d, rng)
+    path, taken = lane_route(city, start, d, ["S"] * max(city.shape), city.ego_offset, lead_in=30.0)
     return path, taken
 
 
@@ -266,7 +262,9 @@ def plan_cut_in(city, rng, times, n_samples) -> Plan:
     u1 = u0 + float(np.interp(t_ev + dur, times, sc)) - u0
     base_s = np.arange(max(0.0, float(sc[0]) - 5), min(path.length, float(sc[-1]) + 5), 0.2)
     xy, yaw, _ = path.at(base_s)
-    shift = LANE_WIDTH * (1 - _smoothstep((base_s - u0) / (u1 - u0)))
+    # from the neighbouring lane on the left, or, on a one-lane street, out of the parking strip on the right
+    start_off = city.lane_width if city.lanes > 1 else -(city.lane_width + city.parking) / 2
+    shift = start_off * (1 - _smoothstep((base_s - u0) / (u1 - u0)))
     cxy = xy + shift[:, None] * np.stack([-np.sin(yaw), np.cos(yaw)], -1)
     cpath = Path(cxy)
     # the cutter's arc on its own path: map the along-road coordinate through the lane change geometry
@@ -284,31 +282,33 @@ def plan_ped_crossing(city, rng, times, n_samples) -> Plan:
     v = float(rng.uniform(7.0, 10.0))
     path, taken = _straight_route(city, rng, v, times[-1] - times[0])
     s_ego0 = 10.0
-    c = city.road_coords
+    xs, ys = city.road_coords
+    hw, ego_off = city.half_width, city.ego_offset
     for _ in range(50):
         t_ev = _event_time(rng, n_samples)  # the pedestrian steps off the curb
         vp = float(rng.uniform(1.2, 1.7))
         # unobstructed, the ego's centre would pass the crossing point while they walk through its lane
-        t_reach = t_ev + (HALF_WIDTH - EGO_OFFSET) / vp + float(rng.uniform(-0.3, 0.5))
+        t_reach = t_ev + (hw - ego_off) / vp + float(rng.uniform(-0.3, 0.5))
         s_cross = s_ego0 + v * (t_reach - times[0]) + EGO_CENTER_AHEAD
         pxy, pyaw, _ = path.at(np.array([s_cross]))
-        along_road = pxy[0, 0] if abs(math.cos(pyaw[0])) > 0.5 else pxy[0, 1]
-        if np.min(np.abs(c - along_road)) > HALF_WIDTH + CROSSWALK + 6 and 5 < along_road < city.size - 5:
+        along_x = abs(math.cos(pyaw[0])) > 0.5
+        along_road, cross = (pxy[0, 0], xs) if along_x else (pxy[0, 1], ys)
+        if np.min(np.abs(cross - along_road)) > city.stop_line + 6 and 5 < along_road < city.size - 5:
             break
     else:
         raise RuntimeError("no mid-block crossing point on the route")
     h = float(pyaw[0])
     fwd = np.array([math.cos(h), math.sin(h)])
     left = np.array([-math.sin(h), math.cos(h)])
-    centre = pxy[0] + left * EGO_OFFSET  # road centre line at the crossing
-    side = HALF_WIDTH + SIDEWALK / 2
+    centre = pxy[0] + left * ego_off  # road centre line at the crossing
+    side = hw + city.sidewalk / 2
     a = centre - left * side - fwd * float(rng.uniform(4, 10))  # walking along the right sidewalk, towards it
     b = centre - left * side
     e = centre + left * side
     ped_path = Path(np.concatenate([_segment(a, b, 0.2), _segment(b, e, 0.2)]))
     size = _sized(rng, PEDESTRIAN)
-    # arc length at which they step onto the road (the curb, HALF_WIDTH from the centre)
-    s_curb = float(np.linalg.norm(b - a)) + (side - HALF_WIDTH)
+    # arc length at which they step onto the road (the curb, half_width from the centre)
+    s_curb = float(np.linalg.norm(b - a)) + (side - hw)
     sp = s_curb + vp * (times - t_ev)
     ped = Track(ped_path, times, np.clip(sp, 0, ped_path.length))
     st = ped.state(times)
@@ -317,31 +317,32 @@ def plan_ped_crossing(city, rng, times, n_samples) -> Plan:
     near = (lat > -(EGO_WIDTH / 2 + size[1] / 2 + 1.6)) & (lat < EGO_WIDTH / 2 + size[1] / 2 + 0.8)
     edge = np.where(near, along - size[0] / 2, np.inf)
     s = drive(path, times, v, [(edge, np.zeros_like(times))], s_ego0, v)
+    # where the kerb is close to the ego's lane (no parking strip) the driver brakes before they step off: the
+    # event is then the start of braking, when the hazard becomes visible in the ego's motion
+    vs = np.gradient(s, times)
+    braking = vs < v - 0.2
+    if braking.any():
+        t_ev = min(t_ev, round(float(times[np.argmax(braking)]) / 0.05) * 0.05)
     return Plan(path, taken, s, [Actor(PEDESTRIAN, size, ped)], t_ev, {"ped_speed": vp})
 
 
 def _turn_route(city, rng, turn: str):
-    n = city.n_roads
-    for _ in range(200):
-        i, j = (int(x) for x in rng.integers(0, n, size=2))
-        d = int(rng.integers(4))
-        ni, nj = i + DIRS[d][0], j + DIRS[d][1]
-        nd = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}[turn]
-        if city.inside(ni, nj) and city.inside(ni + DIRS[nd][0], nj + DIRS[nd][1]):
-            path, taken = lane_route(city, (i, j), d, [turn, "S"], EGO_OFFSET, 10.5, 6.0, lead_in=40.0)
-            return path, taken, (ni, nj), d
-    raise RuntimeError("no intersection for the turn")
+    start, d, node = turn_site(city, rng, turn)
+    path, taken = lane_route(city, start, d, [turn, "S"], city.ego_offset, lead_in=40.0)
+    return path, taken, node, d
 
 
 def _stream_candidates(city, rng, node, ego_dir: int, t_lo: float, t_hi: float, times, n: int) -> list:
     """Vehicles driving straight through intersection ``node`` on the other arms, passing its centre at times in
-    [t_lo, t_hi]."""
+    [t_lo, t_hi], on the built stretch of their road through the node."""
     out = []
     centre = city.intersection(*node)
     for _ in range(n):
         # heading of the stream vehicle: mostly cross traffic, some oncoming
         arm = (ego_dir + [1, 3, 1, 3, 2][int(rng.integers(5))]) % 4
-        off = EGO_OFFSET if rng.random() < 0.5 else INNER_OFFSET
+        if not (city.arm_open(*node, arm) and city.arm_open(*node, (arm + 2) % 4)):
+            continue  # no straight road through the node on that axis (a T-junction's stem)
+        off = city.ego_offset if rng.random() < 0.5 else city.inner_offset
         kind = [CAR, CAR, CAR, TRUCK, BUS][int(rng.integers(5))]
         size = _sized(rng, kind)
         v = float(rng.uniform(7.0, 10.0))
@@ -349,6 +350,9 @@ def _stream_candidates(city, rng, node, ego_dir: int, t_lo: float, t_hi: float, 
         right = np.array([dvec[1], -dvec[0]])
         a = centre - dvec * 150 + right * off
         b = centre + dvec * 150 + right * off
+        lo, hi = city.open_run(*node, arm % 2)
+        ax = arm % 2
+        a[ax], b[ax] = (lo, hi) if dvec[ax] > 0 else (hi, lo)
         a = np.clip(a, 0.5, city.size - 0.5)
         b = np.clip(b, 0.5, city.size - 0.5)
         path = Path(_segment(a, b, 0.5))
@@ -367,8 +371,9 @@ def plan_intersection(city, rng, times, n_samples, turn: str, stop: bool) -> Pla
     v = float(rng.uniform(7.0, 10.0))
     centre = city.intersection(*node)
     dvec = DIRS[d].astype(np.float64)
-    # arc length of the stop line on the ego path: STOP_LINE before the centre along the approach
-    s_line, _ = project(path, (centre - dvec * STOP_LINE + np.array([dvec[1], -dvec[0]]) * EGO_OFFSET)[None])
+    # arc length of the stop line on the ego path: stop_line before the centre along the approach
+    stop_at = centre - dvec * city.stop_line + np.array([dvec[1], -dvec[0]]) * city.ego_offset
+    s_line, _ = project(path, stop_at[None])
     s_line = float(s_line[0])
     t_ev = _event_time(rng, n_samples)
     p = IDMParams()

@@ -1,12 +1,14 @@
-"""The synthetic world: a grid city, its agents and the ego's route, as continuous functions of time.
+"""The synthetic world: a town, its agents and the ego's route, as continuous functions of time.
 
 World frame: x east, y north, z up, metres, origin at the south-west corner of the map canvas (all coordinates
 positive, like nuScenes maps). Traffic drives on the right. Everything here is truth: the writer turns it into
 nuScenes tables and the renderer draws it; tests compare both against these objects.
 
-Road geometry (per road, across it from the centre line): 2 lanes of 3.5 m each way, then a 2.5 m parking strip
-(drivable), then a 3.5 m sidewalk. Intersections are squares of the road's drivable width, with a zebra crossing on
-each arm lying on the sidewalk band's extension.
+Road geometry (per road, across it from the centre line): ``City.lanes`` lanes of ``City.lane_width`` each way,
+then a parking strip (drivable; some towns have none), then a sidewalk. The layout (road spacing, lane counts and
+widths, closed segments, buildings, ground tint, sun) is drawn per town by ``sample_layout``. Intersections are
+squares of the road's drivable width, with a zebra crossing on each open arm lying on the sidewalk band's
+extension.
 """
 
 from __future__ import annotations
@@ -17,13 +19,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LOCATIONS = ("boston-seaport", "singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown")
-
-LANE_WIDTH = 3.5
-N_LANES = 2  # per direction
-PARKING = 2.5
-SIDEWALK = 3.5
-HALF_WIDTH = N_LANES * LANE_WIDTH + PARKING  # drivable half width of a road (m)
-CROSSWALK = SIDEWALK  # crossing band width along the road
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT, EGO_CENTER_AHEAD = 4.084, 1.85, 1.56, 1.44
 DT = 0.05  # motion integration step (s)
@@ -85,9 +80,6 @@ CONE = Kind("movable_object.trafficcone", (0.4, 0.4, 0.75), (0.05, 0.05, 0.1), (
 KINDS = {k.category: k for k in (CAR, TRUCK, BUS, PEDESTRIAN, BARRIER, CONE)}
 
 
-# ---------------------------------------------------------------------------------------------- city
-
-
 @dataclass
 class Building:
     center: np.ndarray  # (2,)
@@ -95,59 +87,257 @@ class Building:
     colour: tuple
 
 
+# the ranges make_city draws a town's layout from (nuScenes' cities: Boston's 3.0-3.7 m lanes and one to three
+# lanes per direction, Singapore's wider kerbs); blocks are long enough that two stop lines leave >= 30 m of lane
+LAYOUT_RANGES = {
+    "roads": (4, 6),  # roads per axis
+    "block": (50.0, 90.0),  # m between neighbouring parallel roads
+    "extent": (300.0, 420.0),  # m from the canvas edge to the far canvas edge along each axis
+    "lanes": (1, 3),  # per direction
+    "lane_width": (3.0, 3.7),
+    "parking": (2.0, 2.6),  # when a town has parking strips
+    "sidewalk": (2.8, 4.2),
+    "closed": (0, 3),  # road segments between two intersections closed (each makes two T-junctions)
+}
+
+
 @dataclass
 class City:
-    """A grid of ``n_roads`` x ``n_roads`` roads ``block`` metres apart, ``margin`` metres of land around."""
+    """A town: north-south roads at x = ``xs``, east-west roads at y = ``ys`` (irregular spacing), every road with
+    ``lanes`` lanes per direction of ``lane_width``, then a ``parking`` strip (0 = none) and a ``sidewalk``; road
+    segments between two intersections listed in ``closed`` are not built (the intersections at their ends become
+    T-junctions). Roads run to the edge of the square canvas of side ``size``. Intersections are rectangles of the
+    crossing roads' drivable width with a zebra crossing on each open arm.
 
-    n_roads: int = 5
-    block: float = 60.0
-    margin: float = 45.0
+    Node (i, j) is the intersection of road x = xs[i] and road y = ys[j]; directions d = 0..3 are E, N, W, S."""
+
+    xs: tuple = (45.0, 105.0, 165.0, 225.0, 285.0)
+    ys: tuple = (45.0, 105.0, 165.0, 225.0, 285.0)
+    size: float = 330.0
+    lanes: int = 2
+    lane_width: float = 3.5
+    parking: float = 2.5
+    sidewalk: float = 3.5
+    closed: frozenset = frozenset()  # of sorted ((i, j), (i2, j2)) node pairs
+    town: str = ""  # a named town (towns.py), or "seed-S" for the layout world seed S draws
+    building_skip: float = 0.25  # share of building lots left empty
+    building_height: tuple = (6.0, 22.0)
+    grass_tint: tuple = (0, 0, 0)  # RGB added to the grass colour
+    sun: tuple = (0.35, -0.45, 0.82)  # direction towards the sun (world frame), for the buildings' shading
     buildings: list = field(default_factory=list)
 
     @property
-    def road_coords(self) -> np.ndarray:
-        """(n_roads,) x of the north-south roads (= y of the east-west roads)."""
-        return self.margin + self.block * np.arange(self.n_roads)
+    def half_width(self) -> float:
+        """Drivable half width of a road (lanes + parking strip), m."""
+        return self.lanes * self.lane_width + self.parking
 
     @property
-    def size(self) -> float:
-        """Side of the square canvas (m)."""
-        return 2 * self.margin + self.block * (self.n_roads - 1)
+    def crosswalk(self) -> float:
+        """Width of a zebra crossing along the road: the sidewalk band's extension."""
+        return self.sidewalk
+
+    @property
+    def stop_line(self) -> float:
+        """Distance of an intersection's stop lines (the lanes' ends) from its centre."""
+        return self.half_width + self.crosswalk
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """(lanes,) lane centre distances right of a road's centre line, inner lane first."""
+        return (np.arange(self.lanes) + 0.5) * self.lane_width
+
+    @property
+    def ego_offset(self) -> float:
+        """The outer (kerb-side) lane, where the ego drives."""
+        return float(self.offsets[-1])
+
+    @property
+    def inner_offset(self) -> float:
+        return float(self.offsets[0])
+
+    def turn_radius(self, offset: float, turn: str) -> float:
+        """Radius (m) of the lane connector turning ``turn`` ("L" / "R") from the lane at ``offset`` into the lane of
+        the same offset: the map's connectors and the world's routes drive the same arcs. A right turn's arc must
+        end before the corner the lane lines meet at, stop_line - offset from both lines."""
+        room = self.stop_line - offset
+        if turn == "R":
+            return float(min(room - 0.3, max(5.5, room - 1.75)))
+        # a left turn sweeps the wider corner: half its room, at least 7 m where the room allows
+        room = self.stop_line + offset
+        return float(max(0.5 * room, min(room - 0.5, 7.0)))
+
+    @property
+    def road_coords(self) -> tuple:
+        """(xs, ys): x of the north-south roads, y of the east-west roads."""
+        return np.asarray(self.xs, np.float64), np.asarray(self.ys, np.float64)
+
+    @property
+    def shape(self) -> tuple:
+        return len(self.xs), len(self.ys)
 
     def intersection(self, i: int, j: int) -> np.ndarray:
-        c = self.road_coords
-        return np.array([c[i], c[j]], dtype=np.float64)
+        return np.array([self.xs[i], self.ys[j]], dtype=np.float64)
 
     def inside(self, i: int, j: int) -> bool:
-        return 0 <= i < self.n_roads and 0 <= j < self.n_roads
+        return 0 <= i < len(self.xs) and 0 <= j < len(self.ys)
+
+    def linked(self, i: int, j: int, d: int) -> bool:
+        """Whether a built road segment joins node (i, j) to its neighbour in direction d (both inside)."""
+        ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
+        if not (self.inside(i, j) and self.inside(ni, nj)):
+            return False
+        return _edge((i, j), (ni, nj)) not in self.closed
+
+    def arm_open(self, i: int, j: int, d: int) -> bool:
+        """Whether node (i, j) has a road leaving it in direction d: a segment to a neighbour, or a stub to the
+        canvas edge from a node on the grid's border."""
+        ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
+        return self.linked(i, j, d) or (self.inside(i, j) and not self.inside(ni, nj))
+
+    def next_stop(self, i: int, j: int, d: int) -> float:
+        """The coordinate (along d's axis) of the next node from (i, j) in direction d, or the canvas edge."""
+        ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
+        if self.inside(ni, nj):
+            return float(self.xs[ni] if d % 2 == 0 else self.ys[nj])
+        return float(self.size if d in (0, 1) else 0.0)
+
+    def built_at(self, axis: int, road: int, along: float) -> bool:
+        """Whether road ``road`` (axis 0: the east-west road y = ys[road]; 1: the north-south road x = xs[road]) is
+        built at coordinate ``along`` on the canvas (not on a closed segment)."""
+        cross = np.asarray(self.xs if axis == 0 else self.ys)
+        k = int(np.searchsorted(cross, along)) - 1
+        if k < 0 or k >= len(cross) - 1:
+            return 0.0 <= along <= self.size  # a stub to the canvas edge
+        node = (k, road) if axis == 0 else (road, k)
+        return self.linked(*node, 0 if axis == 0 else 1)
+
+    def open_run(self, i: int, j: int, axis: int) -> tuple:
+        """(lo, hi): the stretch of the road through node (i, j) along ``axis`` (0 = x, 1 = y) that is built without
+        a break, from the last closed segment (or the canvas edge) on one side to the next on the other."""
+        ends = []
+        for d in (2, 0) if axis == 0 else (3, 1):
+            a, b = i, j
+            while self.linked(a, b, d):
+                a, b = a + int(DIRS[d][0]), b + int(DIRS[d][1])
+            if self.arm_open(a, b, d):  # a stub to the edge
+                ends.append(self.next_stop(a, b, d))
+            else:
+                ends.append(float(self.xs[a] if axis == 0 else self.ys[b]))
+        return ends[0], ends[1]
 
 
-def make_city(rng: np.random.Generator, n_roads: int = 5, block: float = 60.0) -> City:
-    """A city with a few buildings per block (static, not annotated: scenery for the cameras and LiDAR)."""
-    city = City(n_roads=n_roads, block=block)
-    c = city.road_coords
-    edge = HALF_WIDTH + SIDEWALK + 2.0  # set back from the sidewalk
-    lo = np.concatenate([[edge], c + edge])
-    hi = np.concatenate([c - edge, [city.size - edge]])
-    for bx0, bx1 in zip(lo, hi):
-        for by0, by1 in zip(lo, hi):
+def _edge(a: tuple, b: tuple) -> tuple:
+    return tuple(sorted((tuple(a), tuple(b))))
+
+
+def _connected(city: City) -> bool:
+    """Whether every node reaches every other over built segments (the lane graph is then connected: every
+    segment has lanes both ways)."""
+    nx, ny = city.shape
+    seen, todo = {(0, 0)}, [(0, 0)]
+    while todo:
+        i, j = todo.pop()
+        for d in range(4):
+            if city.linked(i, j, d):
+                n = (i + int(DIRS[d][0]), j + int(DIRS[d][1]))
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+    return len(seen) == nx * ny
+
+
+def _road_positions(rng: np.random.Generator, n: int, block_lo: float, block_hi: float, extent: tuple):
+    """n road coordinates with irregular spacing, the first ~45-60 m from the canvas edge, and the axis' extent
+    (first road's margin + blocks + last margin) inside ``extent``; None when the draw does not fit."""
+    blocks = rng.uniform(block_lo, block_hi, n - 1)
+    m0, m1 = rng.uniform(45.0, 60.0, 2)
+    total = m0 + blocks.sum() + m1
+    if not (extent[0] <= total <= extent[1]):
+        return None
+    return m0 + np.concatenate([[0.0], np.cumsum(blocks)]), total
+
+
+def sample_layout(rng: np.random.Generator) -> City:
+    """A town's road network drawn from LAYOUT_RANGES (no buildings yet)."""
+    R = LAYOUT_RANGES
+    lanes = int(rng.integers(R["lanes"][0], R["lanes"][1] + 1))
+    lane_width = round(float(rng.uniform(*R["lane_width"])), 2)
+    # one-lane streets always have a parking strip (room for the cut-in scenario's car pulling out)
+    parking = round(float(rng.uniform(*R["parking"])), 2) if lanes == 1 or rng.random() < 0.7 else 0.0
+    sidewalk = round(float(rng.uniform(*R["sidewalk"])), 2)
+    stop = lanes * lane_width + parking + sidewalk
+    block_lo = max(R["block"][0], 2 * stop + 30.0)
+    for _ in range(1000):
+        nx, ny = (int(v) for v in rng.integers(R["roads"][0], R["roads"][1] + 1, 2))
+        ax = _road_positions(rng, nx, block_lo, R["block"][1], R["extent"])
+        ay = _road_positions(rng, ny, block_lo, R["block"][1], R["extent"])
+        if ax is not None and ay is not None:
+            break
+    else:
+        raise RuntimeError("no road layout fits the extent range")
+    size = round(max(ax[1], ay[1]), 2)
+    city = City(
+        xs=tuple(round(float(v), 2) for v in ax[0]),
+        ys=tuple(round(float(v), 2) for v in ay[0]),
+        size=size,
+        lanes=lanes,
+        lane_width=lane_width,
+        parking=parking,
+        sidewalk=sidewalk,
+    )
+    # closed segments: interior edges whose two nodes keep three arms each and the network stays connected
+    edges = [((i, j), (i + 1, j)) for i in range(nx - 1) for j in range(ny)] + [
+        ((i, j), (i, j + 1)) for i in range(nx) for j in range(ny - 1)
+    ]
+    want = int(rng.integers(R["closed"][0], R["closed"][1] + 1))
+    closed: set = set()
+    for k in rng.permutation(len(edges)):
+        if len(closed) >= want:
+            break
+        e = _edge(*edges[k])
+        trial = City(**{**city.__dict__, "closed": frozenset(closed | {e}), "buildings": []})
+        arms = [sum(trial.arm_open(*node, d) for d in range(4)) for node in e]
+        if min(arms) >= 3 and _connected(trial):
+            closed.add(e)
+    city.closed = frozenset(closed)
+    city.building_skip = float(rng.uniform(0.1, 0.5))
+    lo = float(rng.uniform(4.0, 9.0))
+    city.building_height = (lo, lo + float(rng.uniform(8.0, 30.0)))
+    city.grass_tint = tuple(int(v) for v in rng.integers(-20, 21, 3))
+    az, el = float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.5, 1.2))
+    city.sun = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+    return city
+
+
+def make_city(rng: np.random.Generator, layout: City | None = None) -> City:
+    """A town with a few buildings per block (static, not annotated: scenery for the cameras and LiDAR): the road
+    network ``layout`` (default: drawn from ``rng`` by sample_layout), buildings drawn from ``rng``."""
+    city = sample_layout(rng) if layout is None else City(**{**layout.__dict__, "buildings": []})
+    xs, ys = city.road_coords
+    edge = city.half_width + city.sidewalk + 2.0  # set back from the sidewalk
+    lots = []
+    for c in (xs, ys):
+        lots.append(
+            list(zip(np.concatenate([[edge], c + edge]), np.concatenate([c - edge, [city.size - edge]])))
+        )
+    for bx0, bx1 in lots[0]:
+        for by0, by1 in lots[1]:
             # 2 x 2 buildings per block, with gaps so that streets are not canyons
-            xs = np.linspace(bx0, bx1, 3)
-            ys = np.linspace(by0, by1, 3)
+            xg = np.linspace(bx0, bx1, 3)
+            yg = np.linspace(by0, by1, 3)
             for a in range(2):
                 for b in range(2):
-                    if rng.random() < 0.25:
+                    if rng.random() < city.building_skip:
                         continue
-                    w = (xs[a + 1] - xs[a]) * rng.uniform(0.55, 0.85)
-                    d = (ys[b + 1] - ys[b]) * rng.uniform(0.55, 0.85)
-                    cx = 0.5 * (xs[a] + xs[a + 1])
-                    cy = 0.5 * (ys[b] + ys[b + 1])
+                    w = (xg[a + 1] - xg[a]) * rng.uniform(0.55, 0.85)
+                    d = (yg[b + 1] - yg[b]) * rng.uniform(0.55, 0.85)
+                    cx = 0.5 * (xg[a] + xg[a + 1])
+                    cy = 0.5 * (yg[b] + yg[b + 1])
                     g = int(rng.integers(120, 215))
                     tint = rng.integers(-25, 26, size=3)
                     col = tuple(int(np.clip(g + t, 0, 255)) for t in tint)
-                    city.buildings.append(
-                        Building(np.array([cx, cy]), np.array([w, d, rng.uniform(6, 22)]), col)
-                    )
+                    h = rng.uniform(*city.building_height)
+                    city.buildings.append(Building(np.array([cx, cy]), np.array([w, d, h]), col))
     return city
 
 
@@ -223,34 +413,36 @@ def lane_route(
     heading_dir: int,
     turns: list,
     offset: float,
-    r_left: float,
-    r_right: float,
+    r_left: float | None = None,
+    r_right: float | None = None,
     lead_in: float = 0.0,
 ) -> tuple[Path, list]:
-    """A lane-following path through the grid.
+    """A lane-following path through the town.
 
     start = (i, j) intersection the vehicle leaves, heading_dir in 0..3 (E, N, W, S), turns = list of
     "S"/"L"/"R" decisions at the following intersections, offset = lane centre distance right of the road
-    centre line. ``lead_in`` metres of the previous leg are prepended. Returns the path and the list of
-    (i, j, decision) actually taken (a decision leaving the grid is replaced by a turn that stays inside).
+    centre line; turn radii default to the map's lane connectors (City.turn_radius). ``lead_in`` metres of the
+    previous leg are prepended. Returns the path and the list of (i, j, decision) actually taken (a decision onto
+    a closed segment or off the grid is replaced by one that stays on built roads; the route ends on a stub to the
+    canvas edge only when nothing else is left). RuntimeError when the start leaves on no road.
     """
     i, j = start
     d = heading_dir
+    if not city.arm_open(i, j, d):
+        raise RuntimeError(f"no road leaves node {start} heading {d}")
     nodes = [(i, j, d)]
     taken = []
     for t in turns:
-        ni, nj = i + DIRS[d][0], j + DIRS[d][1]
-        if not city.inside(ni, nj):
-            break
-        i, j = ni, nj
+        if not city.linked(i, j, d):
+            break  # a stub to the edge: the last leg
+        i, j = i + int(DIRS[d][0]), j + int(DIRS[d][1])
         options = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}
-        choice = t
         order = [t] + [o for o in "SLR" if o != t]
-        for o in order:
-            nd = options[o]
-            if city.inside(i + DIRS[nd][0], j + DIRS[nd][1]):
-                choice = o
-                break
+        choice = next((o for o in order if city.linked(i, j, options[o])), None)
+        if choice is None:
+            choice = next((o for o in order if city.arm_open(i, j, options[o])), None)
+        if choice is None:
+            raise RuntimeError(f"node {(i, j)} is a dead end")
         taken.append((i, j, choice, d, options[choice]))
         d = options[choice]
         nodes.append((i, j, d))
@@ -272,11 +464,13 @@ def lane_route(
         # the lane lines before and after the turn meet at the corner: c + rin*o + dprev*a = c + rout*o + dnext*b
         ab = np.linalg.solve(np.stack([dprev, -dnext], 1), (rout - rin) * offset)
         corners.append(c + rin * offset + dprev * ab[0])
-        radii.append(r_left if choice == "L" else r_right)
+        given = r_left if choice == "L" else r_right
+        radii.append(given if given is not None else city.turn_radius(offset, choice))
     last_i, last_j, last_d = nodes[-1]
     dl = DIRS[last_d].astype(np.float64)
     rl = np.array([dl[1], -dl[0]])
-    end = city.intersection(last_i, last_j) + dl * city.block + rl * offset
+    end = city.intersection(last_i, last_j) + rl * offset
+    end[last_d % 2] = city.next_stop(last_i, last_j, last_d)
     end = np.clip(end, 1.0, city.size - 1.0)
     corners.append(end)
     return Path(_fillet_polyline(corners, radii)), [t[:3] for t in taken]
@@ -570,8 +764,8 @@ def make_scene(
     pre, post = 1.0, 1.0  # seconds of motion before the first / after the last keyframe (sweeps, cameras)
     times = _time_grid(n_samples, pre, post)
     duration = times[-1] - times[0]
-    n = city.n_roads
-    ego_offset = LANE_WIDTH * 1.5  # right (outer) lane
+    nx, ny = city.shape
+    ego_offset = city.ego_offset  # the outer (kerb-side) lane
     plan = None
     if scenario in EVENT_SCENARIOS:
         from .scenarios import make_plan
@@ -581,33 +775,26 @@ def make_scene(
     elif scenario == "straight":
         v = 7.0
         d = int(rng.integers(4))
-        start = _edge_start(n, d, rng)
-        path, taken = lane_route(city, start, d, ["S"] * n, ego_offset, 10.5, 6.0, lead_in=30.0)
+        start = edge_start(city, d, rng)
+        path, taken = lane_route(city, start, d, ["S"] * max(nx, ny), ego_offset, lead_in=30.0)
         s0 = 10.0
         s = s0 + v * (times - times[0])
     elif scenario in ("left_turn", "right_turn"):
         v = 4.0
-        d = int(rng.integers(4))
         turn = "L" if scenario == "left_turn" else "R"
         # start one block before an inner intersection, turn there, mid-scene
-        for _ in range(100):
-            i, j = (int(x) for x in rng.integers(0, n, size=2))
-            d = int(rng.integers(4))
-            ni, nj = i + DIRS[d][0], j + DIRS[d][1]
-            nd = (d + 1) % 4 if turn == "L" else (d + 3) % 4
-            if city.inside(ni, nj) and city.inside(ni + DIRS[nd][0], nj + DIRS[nd][1]):
-                break
-        path, taken = lane_route(city, (i, j), d, [turn, "S"], ego_offset, 10.5, 6.0, lead_in=40.0)
+        (i, j), d, _ = turn_site(city, rng, turn)
+        path, taken = lane_route(city, (i, j), d, [turn, "S"], ego_offset, lead_in=40.0)
         # arc length of the turn's middle: where heading has changed by 45 degrees
         h = np.abs(path.heading - path.heading[0])
         s_mid = float(path.s[np.argmax(h >= np.pi / 4)])
         t_mid = 0.5 * (n_samples - 1) * KEYFRAME_DT
         s = s_mid + v * (times - t_mid)
     else:
-        d = int(rng.integers(4))
-        start = (int(rng.integers(n)), int(rng.integers(n)))
-        turns = list(rng.choice(["S", "L", "R"], size=2 * n, p=[0.4, 0.3, 0.3]))
-        path, taken = lane_route(city, start, d, turns, ego_offset, 10.5, 6.0, lead_in=30.0)
+        start = (int(rng.integers(nx)), int(rng.integers(ny)))
+        d = int(rng.choice([k for k in range(4) if city.arm_open(*start, k)]))
+        turns = list(rng.choice(["S", "L", "R"], size=2 * max(nx, ny), p=[0.4, 0.3, 0.3]))
+        path, taken = lane_route(city, start, d, turns, ego_offset, lead_in=30.0)
         # target speeds change every few seconds; sometimes a stop of 1.5-3 s
         target = np.empty_like(times)
         tcur = times[0]
@@ -638,9 +825,33 @@ def make_scene(
     return scene
 
 
-def _edge_start(n: int, d: int, rng: np.random.Generator) -> tuple:
-    k = int(rng.integers(1, n - 1)) if n > 2 else 0
-    return {0: (0, k), 1: (k, 0), 2: (n - 1, k), 3: (k, n - 1)}[d]
+def edge_start(city: City, d: int, rng: np.random.Generator) -> tuple:
+    """A node on the grid's border from which a road leads inwards in direction d (an inner road where one is
+    built: the roads on the border run along the canvas' margin)."""
+    nx, ny = city.shape
+    n_across = ny if d % 2 == 0 else nx
+    ks = [k for k in range(1, n_across - 1)] or [0]
+    node = {0: lambda k: (0, k), 1: lambda k: (k, 0), 2: lambda k: (nx - 1, k), 3: lambda k: (k, ny - 1)}[d]
+    good = [k for k in ks if city.linked(*node(k), d)] or [
+        k for k in range(n_across) if city.linked(*node(k), d)
+    ]
+    return node(int(rng.choice(good)))
+
+
+def turn_site(city: City, rng: np.random.Generator, turn: str, tries: int = 200) -> tuple:
+    """(start node, heading d, turn node) for a route that leaves ``start`` heading d, reaches the neighbouring
+    node and turns ``turn`` ("S" / "L" / "R") there onto a built segment. RuntimeError when none is found."""
+    nx, ny = city.shape
+    for _ in range(tries):
+        i, j = int(rng.integers(nx)), int(rng.integers(ny))
+        d = int(rng.integers(4))
+        if not city.linked(i, j, d):
+            continue
+        ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
+        nd = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}[turn]
+        if city.linked(ni, nj, nd):
+            return (i, j), d, (ni, nj)
+    raise RuntimeError(f"no intersection for a {turn} turn")
 
 
 def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np.ndarray, plan=None) -> None:
@@ -651,7 +862,8 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
     ego_c = est["xy"] + EGO_CENTER_AHEAD * np.stack([np.cos(est["yaw"]), np.sin(est["yaw"])], -1)
     placed = [(ego_c, est["yaw"], np.array([EGO_LENGTH / 2, EGO_WIDTH / 2]))]
     agents = []
-    n = city.n_roads
+    nx, ny = city.shape
+    xs, ys = city.road_coords
     near = est["xy"][:: max(1, len(times) // 8)]
 
     def try_add(kind, size, colour, track=None, xy=None, yaw=0.0, parked=False, margin=0.6):
@@ -730,20 +942,18 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
     # stop for a while in traffic (vehicle.stopped), so that the moving / stopped / parked shares are nuScenes-like
     for _ in range(26):
         p = near[int(rng.integers(len(near)))]
-        i = int(np.clip(np.argmin(np.abs(city.road_coords - p[0])) + rng.integers(-1, 2), 0, n - 1))
-        j = int(np.clip(np.argmin(np.abs(city.road_coords - p[1])) + rng.integers(-1, 2), 0, n - 1))
+        i = int(np.clip(np.argmin(np.abs(xs - p[0])) + rng.integers(-1, 2), 0, nx - 1))
+        j = int(np.clip(np.argmin(np.abs(ys - p[1])) + rng.integers(-1, 2), 0, ny - 1))
         d = int(rng.integers(4))
-        if not city.inside(i + DIRS[d][0], j + DIRS[d][1]):
+        if not city.linked(i, j, d):
             continue
         kind = rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS])
         path, _ = lane_route(
             city,
             (i, j),
             d,
-            list(rng.choice(["S", "L", "R"], size=n)),
-            LANE_WIDTH * 0.5,
-            7.0,
-            8.0,
+            list(rng.choice(["S", "L", "R"], size=max(nx, ny))),
+            city.inner_offset,
             lead_in=float(rng.uniform(0, 30)),
         )
         v = rng.uniform(4, 10)
@@ -756,34 +966,36 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
             continue
         try_add(kind, sized(kind), colour(kind), track=Track(path, times, s))
     # parked vehicles along the parking strips of roads near the ego
-    for _ in range(16):
+    hw = city.half_width
+    for _ in range(16 if city.parking > 0 else 0):
         p = near[int(rng.integers(len(near)))]
         horizontal = rng.random() < 0.5
         side = rng.choice([-1.0, 1.0])
-        c = city.road_coords
         if horizontal:
-            y_road = c[np.argmin(np.abs(c - p[1]))]
+            k_road = int(np.argmin(np.abs(ys - p[1])))
             x = p[0] + rng.uniform(-50, 50)
-            xy = np.array([x, y_road + side * (HALF_WIDTH - PARKING / 2)])
+            xy = np.array([x, ys[k_road] + side * (hw - city.parking / 2)])
             yaw = 0.0 if side < 0 else math.pi
-            along = x
+            along, cross = x, xs
         else:
-            x_road = c[np.argmin(np.abs(c - p[0]))]
+            k_road = int(np.argmin(np.abs(xs - p[0])))
             y = p[1] + rng.uniform(-50, 50)
-            xy = np.array([x_road + side * (HALF_WIDTH - PARKING / 2), y])
+            xy = np.array([xs[k_road] + side * (hw - city.parking / 2), y])
             yaw = math.pi / 2 if side > 0 else -math.pi / 2
-            along = y
-        if np.min(np.abs(c - along)) < HALF_WIDTH + CROSSWALK + 3.0 or not (5 < along < city.size - 5):
+            along, cross = y, ys
+        if np.min(np.abs(cross - along)) < city.stop_line + 3.0 or not (5 < along < city.size - 5):
+            continue
+        if not city.built_at(0 if horizontal else 1, k_road, along):
             continue
         size = sized(CAR)
-        size[1] = min(size[1], PARKING - 0.4 + 0.5)
+        size[1] = min(size[1], city.parking - 0.4 + 0.5)
         try_add(CAR, size, colour(CAR), xy=xy, yaw=yaw, parked=True, margin=0.3)
     # pedestrians: walk on sidewalks between block corners and cross at crosswalks
-    a = HALF_WIDTH + SIDEWALK / 2
+    a = hw + city.sidewalk / 2
     for _ in range(16):
         p = near[int(rng.integers(len(near)))]
-        i = int(np.argmin(np.abs(city.road_coords - p[0])))
-        j = int(np.argmin(np.abs(city.road_coords - p[1])))
+        i = int(np.argmin(np.abs(xs - p[0])))
+        j = int(np.argmin(np.abs(ys - p[1])))
         sx, sy = rng.choice([-1, 1]), rng.choice([-1, 1])
         pts = [city.intersection(i, j) + a * np.array([sx, sy])]
         for _step in range(3):
@@ -808,19 +1020,20 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
             continue
         try_add(PEDESTRIAN, sized(PEDESTRIAN), colour(PEDESTRIAN), track=Track(path, times, s), margin=0.3)
     # barriers and cones in parking strips near intersections
-    for _ in range(5):
+    for _ in range(5 if city.parking > 0 else 0):
         p = near[int(rng.integers(len(near)))]
-        c = city.road_coords
-        i = int(np.argmin(np.abs(c - p[0])))
-        j = int(np.argmin(np.abs(c - p[1])))
+        i = int(np.argmin(np.abs(xs - p[0])))
+        j = int(np.argmin(np.abs(ys - p[1])))
         kind = BARRIER if rng.random() < 0.6 else CONE
         arm = int(rng.integers(4))
+        if not city.arm_open(i, j, arm):
+            continue
         dvec = DIRS[arm].astype(np.float64)
         right = np.array([dvec[1], -dvec[0]])
         xy = (
             city.intersection(i, j)
-            + dvec * (HALF_WIDTH + CROSSWALK + rng.uniform(2, 10))
-            + right * (HALF_WIDTH - PARKING / 2)
+            + dvec * (city.stop_line + rng.uniform(2, 10))
+            + right * (hw - city.parking / 2)
         )
         yaw = math.atan2(dvec[1], dvec[0]) + (math.pi / 2 if kind is BARRIER else 0.0)
         if kind is BARRIER:

@@ -25,6 +25,7 @@ from stp3.errors import UserError, check_writable
 from stp3.geometry import matrix_to_quaternion, yaw_quaternion
 
 from .render import CAMERA_SPECS, Renderer, SensorRig, make_rig
+from .towns import town_city
 from .world import (
     BARRIER,
     BUS,
@@ -33,7 +34,6 @@ from .world import (
     EVENT_SCENARIOS,
     FLOAT_GAP,
     KEYFRAME_DT,
-    LANE_WIDTH,
     LOCATIONS,
     PEDESTRIAN,
     SCENARIOS,
@@ -41,7 +41,6 @@ from .world import (
     City,
     SceneWorld,
     ground_pose,
-    make_city,
     make_world_scenes,
     world_grades,
 )
@@ -138,6 +137,7 @@ class SceneTruth:
     world: SceneWorld
     rig: SensorRig
     samples: list = field(default_factory=list)
+    town: str = ""  # the town the scene is in: a named one, or "seed-S" (the world seed's own layout)
 
     @property
     def decisions(self) -> list:
@@ -189,11 +189,14 @@ class WorldSummary:
 
 def scene_description(sc: "SceneTruth") -> str:
     """The scene table's description: machine-readable ``key=value`` fields first, separated by "; ", then prose,
-    e.g. "scenario=lead_brake; event_t=8.75; synthetic lead_brake drive, boston-seaport" (event_t: seconds from
-    the first keyframe to the event, event scenarios only). stp3.metrics.breakdown.parse_description reads it."""
+    e.g. "scenario=lead_brake; event_t=8.75; town=eastleigh; synthetic lead_brake drive, boston-seaport" (event_t:
+    seconds from the first keyframe to the event, event scenarios only; town: a named town or "seed-S", the
+    layout of world seed S). stp3.metrics.breakdown.parse_description reads it."""
     fields = [f"scenario={sc.scenario}"]
     if sc.world.event_time is not None:
         fields.append(f"event_t={sc.world.event_time:.2f}")
+    if sc.town:
+        fields.append(f"town={sc.town}")
     return "; ".join(fields + [f"synthetic {sc.scenario} drive, {sc.location}"])
 
 
@@ -252,6 +255,7 @@ def build_world(
     scenarios=None,
     lidar_azimuths: int | None = None,
     dataroot=None,
+    town: str | None = None,
 ) -> WorldSummary:
     """The world's truth without writing files (deterministic per arguments); ``generate_world`` writes it.
 
@@ -278,7 +282,7 @@ def build_world(
         )
     scen += ["random"] * (n_scenes - len(scen))
     rng = np.random.default_rng(seed)
-    city = make_city(np.random.default_rng([seed, 1]))
+    city = town_city(seed, town)
     renderer = Renderer(city, seed=seed)
     scenes_w = make_world_scenes(
         city,
@@ -302,6 +306,7 @@ def build_world(
                 scenario=sw.scenario,
                 world=sw,
                 rig=rig,
+                town=city.town,
             )
         )
     del rng
@@ -340,6 +345,7 @@ def generate_world(
     lidar_azimuths: int | None = None,
     jpeg_quality: int = 90,
     progress=None,
+    town: str | None = None,
 ) -> WorldSummary:
     """Generate a world and write it as a nuScenes dataroot at ``out_dir`` (which must not exist or be empty).
 
@@ -361,6 +367,7 @@ def generate_world(
         scenarios,
         lidar_azimuths,
         dataroot=out,
+        town=town,
     )
     write_world(summary, out, jpeg_quality, progress)
     summary.seconds = time.time() - t0
@@ -825,7 +832,7 @@ def _map_expansion(m, tok) -> dict:
     for k, r in enumerate(m.lane):
         t = lane_tokens[k]
         (xa, ya), (xb, yb) = r["start"], r["end"]
-        across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * LANE_WIDTH / 2
+        across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * m.lane_width / 2
         lanes.append(
             {
                 "token": t,

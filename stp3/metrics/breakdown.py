@@ -45,6 +45,12 @@ def scenario_label(text: str | None) -> Optional[str]:
     return parse_description(text).get("scenario") or None
 
 
+def scene_towns(descriptions) -> list:
+    """The sorted ``town`` fields of scene descriptions (iterable of str or None), scenes without one left out: the
+    synthetic towns a dataset's scenes are in."""
+    return sorted({t for t in (parse_description(d).get("town") for d in descriptions) if t})
+
+
 class PlanningBreakdown:
     """Planning metrics per group of windows: ``scenario`` (the scene's label) and ``command`` (LEFT / FORWARD /
     RIGHT of the window's GT). ``make_metric(protocol)`` builds one PlanningMetrics; ``scene_scenarios`` maps scene

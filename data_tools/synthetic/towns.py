@@ -1,0 +1,80 @@
+"""Named towns: fixed road layouts, split into towns to train on and towns held out for evaluation.
+
+A world (``stp3 synth --seed SEED``) is one town: without a name, the town's layout is drawn from the seed itself
+(every seed is a different city); with ``--town NAME`` the layout (roads, lanes, closed segments, buildings, ground
+tint, sun) is the named town's whatever the seed, and the seed draws only the drives, traffic and road grades. A
+benchmark trains on ``TRAIN_TOWNS`` and evaluates on ``HELDOUT_TOWNS``, which no training world contains.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stp3.errors import UserError
+
+from .world import City, make_city
+
+
+@dataclass(frozen=True)
+class Town:
+    name: str
+    layout_seed: int  # the seed make_city draws the town from
+    split: str  # "train" or "heldout"
+
+
+TOWNS = {
+    t.name: t
+    for t in (
+        # 1 lane each way, parking strips, one closed segment
+        Town("ashford", 101, "train"),
+        # 2 lanes, parking, two closed segments
+        Town("brookfield", 102, "train"),
+        # 3 lanes, parking, two closed segments
+        Town("carrow", 107, "train"),
+        # 2 lanes without parking strips, one closed segment
+        Town("dunmore", 110, "train"),
+        # 2 lanes without parking, three closed segments
+        Town("eastleigh", 119, "heldout"),
+        # 3 lanes, parking, two closed segments
+        Town("fairhaven", 123, "heldout"),
+    )
+}
+TRAIN_TOWNS = tuple(n for n, t in TOWNS.items() if t.split == "train")
+HELDOUT_TOWNS = tuple(n for n, t in TOWNS.items() if t.split == "heldout")
+
+
+def check_town(town: str | None) -> str | None:
+    """The town name (lower case), None for none; UserError for an unknown one."""
+    if town is None or town == "":
+        return None
+    name = str(town).strip().lower()
+    if name not in TOWNS:
+        raise UserError(f"unknown town {town!r}: use one of {', '.join(TOWNS)}")
+    return name
+
+
+def town_city(seed: int, town: str | None = None) -> City:
+    """The city of the world ``stp3 synth --seed seed [--town town]`` writes."""
+    name = check_town(town)
+    layout_seed = TOWNS[name].layout_seed if name else seed
+    city = make_city(np.random.default_rng([layout_seed, 1]))
+    city.town = name or seed_town(seed)
+    return city
+
+
+def seed_town(seed: int) -> str:
+    """The name a world seed's own layout goes by in scene descriptions and results ("seed-3")."""
+    return f"seed-{int(seed)}"
+
+
+def check_held_out(train_towns, eval_towns) -> None:
+    """UserError when an evaluation town is one that training saw (town names as City.town: a named town or a
+    seed's own layout, "seed-S")."""
+    seen = sorted(set(t for t in train_towns if t) & set(t for t in eval_towns if t))
+    if seen:
+        raise UserError(
+            f"evaluation on town(s) {', '.join(seen)} that training saw: evaluate on held-out towns "
+            f"({', '.join(HELDOUT_TOWNS)}) or towns not trained on"
+        )
