@@ -8,7 +8,6 @@ per-sample skipping of missing / corrupt inputs, and the final summary.
 from __future__ import annotations
 
 import copy
-import fcntl
 import logging
 import multiprocessing as mp
 import os
@@ -30,6 +29,7 @@ from stp3.data import cache
 from stp3.data.depth_bins import check_depth_bins_config, depth_bins_spec, sample_depth_bins
 from stp3.data.images import encode_jpeg, read_image, resize_crop
 from stp3.errors import UserError, check_writable
+from stp3.files import LockHeld, hold_lock, lock_owners
 from stp3.geometry import BEVGrid, egomotion
 from stp3.metrics.breakdown import scenario_label
 
@@ -332,39 +332,17 @@ def remove_stale_temps(final: Path) -> list[Path]:
     return removed
 
 
-def _held_shards(out: Path) -> list[str]:
-    """Pids of the shard runs now holding their lock in ``out`` (each shard lock has one holder, who wrote it)."""
-    pids = []
-    for p in sorted(out.glob(".preprocess-*-of-*.lock")):
-        with open(p, "a+") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                fh.seek(0)
-                pids.append(fh.read().strip() or "unknown")
-    return pids
-
-
-def _lock(path: Path, mode: int, out: Path):
-    fh = open(path, "a+")
+def _lock(path: Path, exclusive: bool, out: Path):
     try:
-        fcntl.flock(fh, mode | fcntl.LOCK_NB)
-    except BlockingIOError:
-        fh.seek(0)
-        owner = fh.read().strip()
-        fh.close()
-        if mode == fcntl.LOCK_EX and path.name == ".preprocess.lock":  # held shared: by shard runs
-            owner = ", ".join(_held_shards(out)) or owner
+        return hold_lock(path, exclusive)
+    except LockHeld as e:
+        owner = e.owner
+        if exclusive and path.name == ".preprocess.lock":  # held shared: by shard runs
+            owner = ", ".join(lock_owners(sorted(out.glob(".preprocess-*-of-*.lock")))) or owner
         raise UserError(
             f"another stp3 preprocess (pid {owner or 'unknown'}) is writing {out}; wait for it to finish "
             "or choose another --out"
         ) from None
-    if mode == fcntl.LOCK_EX:  # the holder's pid, for the message above
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
-    return fh
 
 
 @contextmanager
@@ -378,10 +356,10 @@ def preprocess_lock(out: Path, shard: tuple[int, int] = (0, 1)):
     held = []
     try:
         if n == 1:
-            held.append(_lock(out / ".preprocess.lock", fcntl.LOCK_EX, out))
+            held.append(_lock(out / ".preprocess.lock", True, out))
         else:
-            held.append(_lock(out / f".preprocess-{k}-of-{n}.lock", fcntl.LOCK_EX, out))
-            held.append(_lock(out / ".preprocess.lock", fcntl.LOCK_SH, out))
+            held.append(_lock(out / f".preprocess-{k}-of-{n}.lock", True, out))
+            held.append(_lock(out / ".preprocess.lock", False, out))
         yield
     finally:
         for fh in held:  # not unlinked: removing a lock file races with a process about to lock it
@@ -428,7 +406,8 @@ def _run_locked(cfg: Config, opts: PreprocessOptions, nusc, scenes, out: Path, t
     summary = Summary(scenes_total=len(scenes))
     todo = []
     for s, sp in scenes:
-        if cache.is_complete(cache.scene_file(out, s["name"]), chash):
+        # verified as `stp3 preprocess --check` does: a file it condemns (e.g. a damaged JPEG) is redone
+        if cache.is_complete(cache.scene_file(out, s["name"]), chash, verify=True):
             summary.scenes_skipped_complete += 1
         else:
             todo.append((s, sp))

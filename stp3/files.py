@@ -61,3 +61,68 @@ def file_sha256(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+class LockHeld(Exception):
+    """:func:`hold_lock` found the lock taken; ``owner`` is what its holder wrote into the file (its pid)."""
+
+    def __init__(self, path: Path, owner: str):
+        super().__init__(f"{path} is held by pid {owner or 'unknown'}")
+        self.path, self.owner = path, owner
+
+
+def hold_lock(path: str | Path, exclusive: bool = True):
+    """Take a ``flock`` on ``path`` without waiting and return the open file (the lock lasts while it stays open,
+    and ends with the process however it ends, a SIGKILL included); LockHeld when another holder has it. An
+    exclusive holder writes its pid into the file, for the message of the next one. The file is never removed:
+    removing a lock file races with a process about to lock it."""
+    import fcntl
+
+    path = Path(path)
+    fh = open(path, "a+")
+    try:
+        fcntl.flock(fh, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        owner = fh.read().strip()
+        fh.close()
+        raise LockHeld(path, owner) from None
+    if exclusive:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+    return fh
+
+
+def lock_owners(paths) -> list[str]:
+    """The pids written into those of ``paths`` (exclusive lock files) that are held now."""
+    import fcntl
+
+    owners = []
+    for p in paths:
+        with open(p, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                owners.append(fh.read().strip() or "unknown")
+    return owners
+
+
+def check_outside_inputs(out: str | Path, inputs: dict[str, str | Path | None], flag: str = "--out") -> None:
+    """Refuse an output folder that is one of the ``inputs`` ({what: path}, None entries skipped) or lies inside
+    one: a command never writes into what it reads (a cache, a dataroot). A UserError naming both."""
+    from stp3.errors import UserError
+
+    o = Path(out).resolve()
+    for what, p in inputs.items():
+        if p is None:
+            continue
+        q = Path(p).resolve()
+        if o == q or q in o.parents:
+            where = "is" if o == q else "lies inside"
+            raise UserError(
+                f"{flag} {out} {where} the {what} {p}, which this command only reads (inputs are never "
+                f"written); choose an {flag} outside it"
+            )

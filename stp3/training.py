@@ -49,7 +49,7 @@ from stp3.data import cache as cache_mod
 from stp3.data.dataset import collate, make_dataloader, move_to_device
 from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distributed, setup_distributed
 from stp3.errors import CacheError, UserError, check_writable
-from stp3.files import atomic_write
+from stp3.files import atomic_write, check_outside_inputs
 from stp3.metrics import dumps_strict
 from stp3.stages import STAGES, get_stage, lr_factor
 
@@ -241,6 +241,7 @@ class Trainer:
         steps = max_steps if max_steps else cfg.optim.max_steps
         self.total_steps = int(steps) if steps else cfg.optim.epochs * self.steps_per_epoch
         self.step, self.nan_skipped, self.nan_streak = 0, 0, 0
+        self.resume_changes: list[dict] = []  # settings changed by resumes: [{key, was, now, step}]
         self.ckpt_path = self.out_dir / "checkpoints" / CHECKPOINT_NAME
         self._tb = None
 
@@ -280,6 +281,7 @@ class Trainer:
             # the image path the network was trained on (a closed loop must feed it the same)
             "data_source": self._data_source(),
             "finished": self.step >= self.total_steps,
+            "resume_changes": list(self.resume_changes),
         }
 
     def save(self) -> Path:
@@ -311,6 +313,7 @@ class Trainer:
         self.step = int(ckpt["step"])
         self.nan_skipped = int(ckpt.get("nan_skipped", 0))
         self.nan_streak = int(ckpt.get("nan_streak", 0))
+        self.resume_changes = list(ckpt.get("resume_changes", []))
         rngs = ckpt.get("rng") or []
         if len(rngs) == self.info.world_size:
             set_rng_state(rngs[self.info.rank], self.info.device)
@@ -604,6 +607,115 @@ class Trainer:
         return (stats[0].item() if finite else float("nan")), _scalar(grad_norm), terms
 
 
+# ---------------------------------------------------------------------------------------------- run folder
+
+TRAIN_LOCK = ".train.lock"
+# Keys a resumed run may change: they steer how long it runs, how often it logs / validates / saves and how the
+# data are loaded, never the numbers it computes (the data order is a function of the seed and the epoch alone,
+# validation runs under saved RNG states). Any other change is refused: the checkpoint's optimizer, loss weights and
+# RNG states belong to the config they were trained with, and a resume that took some of a new config and kept the
+# rest (the optimizer keeps its stored learning rate) would be neither run.
+RESUME_MAY_CHANGE = (
+    "preset",
+    "optim.max_steps",
+    "optim.epochs",
+    "logging.",
+    "data.num_workers",
+    "data.pin_memory",
+    "data.persistent_workers",
+)
+
+
+def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested config data -> {dotted key: value} (lists are values)."""
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, dict) and v:
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _differences(a: dict, b: dict) -> list[tuple[str, Any, Any]]:
+    """(dotted key, value in a, value in b) for every key whose value differs, in key order."""
+    fa, fb = _flat(a), _flat(b)
+    missing = object()
+    return [
+        (k, fa.get(k), fb.get(k))
+        for k in sorted(set(fa) | set(fb))
+        if fa.get(k, missing) != fb.get(k, missing)
+    ]
+
+
+def _may_change(key: str) -> bool:
+    return any(key == p or (p.endswith(".") and key.startswith(p)) for p in RESUME_MAY_CHANGE)
+
+
+def resume_changes(cfg: Config, ckpt: dict, ckpt_path: Path, out_dir: Path) -> list[dict[str, Any]]:
+    """What ``--resume`` with ``cfg`` changes in the run's config, as [{key, was, now}], when every change is one
+    a resume may make (:data:`RESUME_MAY_CHANGE`); otherwise a UserError naming the key. Also a UserError when the
+    run folder's config.yaml differs both from the checkpoint's config and from ``cfg`` (the file was edited: its
+    change is neither what the run trained with nor what this command asks for)."""
+    from stp3.checkpoint import checkpoint_config
+    from stp3.config import load_config
+
+    stored = config_to_dict(checkpoint_config(ckpt, ckpt_path))
+    wanted = config_to_dict(cfg)
+    yaml_path = out_dir / "config.yaml"
+    if yaml_path.is_file():
+        try:
+            on_disk = config_to_dict(load_config(str(yaml_path)))
+        except UserError as e:
+            raise UserError(
+                f"{yaml_path} was changed after the run wrote it and is no longer a valid config ({e}); restore it "
+                f"or remove it (it is rewritten from the checkpoint's config)"
+            ) from None
+        edited = _differences(stored, on_disk)
+        if edited and _differences(on_disk, wanted):
+            key, was, now = edited[0]
+            raise UserError(
+                f"{yaml_path} was changed after the run wrote it ('{key}': {now!r} in the file, {was!r} in "
+                f"{ckpt_path}{f', and {len(edited) - 1} more key(s)' if len(edited) > 1 else ''}); editing it "
+                f"changes nothing: restore it (or remove it) and pass a change a resume may make with --set"
+            )
+    changes = _differences(stored, wanted)
+    refused = [c for c in changes if not _may_change(c[0])]
+    if refused:
+        key, was, now = refused[0]
+        more = f" and {len(refused) - 1} more key(s)" if len(refused) > 1 else ""
+        raise UserError(
+            f"--resume: the requested config changes '{key}' ({was!r} in {ckpt_path}, {now!r} requested){more}; a "
+            f"resumed run keeps the settings it was trained with (it may change only optim.max_steps, "
+            f"optim.epochs, logging.*, data.num_workers / pin_memory / persistent_workers): rerun with "
+            f"--config {yaml_path}, or start a new run from this one with --init {ckpt_path}"
+        )
+    return [{"key": k, "was": was, "now": now} for k, was, now in changes]
+
+
+def _stored_dataroot(cache_dir: str | Path) -> Optional[str]:
+    """The dataroot the cache's manifest names (images are read there when not cached); None when unreadable
+    (the manifest check that follows names the problem)."""
+    try:
+        stored = json.loads((Path(cache_dir) / cache_mod.MANIFEST).read_text()).get("dataroot")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return stored if isinstance(stored, str) and stored else None
+
+
+def _run_lock(out_dir: Path):
+    """The run folder's writer lock (stp3.files.hold_lock on ``TRAIN_LOCK``), or a UserError naming the holder."""
+    from stp3.files import LockHeld, hold_lock
+
+    try:
+        return hold_lock(out_dir / TRAIN_LOCK)
+    except LockHeld as e:
+        raise UserError(
+            f"another stp3 train (pid {e.owner or 'unknown'}) is writing {out_dir}; wait for it to finish or "
+            f"choose another --out"
+        ) from None
+
+
 def train(
     cache_dir: str | Path,
     cfg: Config,
@@ -632,9 +744,15 @@ def train(
     out_dir = Path(out_dir)
     own_info = info is None
     info = info or setup_distributed(device)
+    lock = None
     try:
+        check_outside_inputs(
+            out_dir,
+            {"cache": cache_dir, "dataroot": dataroot, "dataroot of the cache": _stored_dataroot(cache_dir)},
+        )
         if info.is_main:
             check_writable(out_dir)
+            lock = _run_lock(out_dir)  # one writer per run folder, held until this run ends
         ckpt_path = out_dir / "checkpoints" / CHECKPOINT_NAME
         if resume and not ckpt_path.is_file():
             raise UserError(f"--resume: no checkpoint at {ckpt_path}; drop --resume to start a new run")
@@ -643,6 +761,10 @@ def train(
                 f"{out_dir} already holds a run ({ckpt_path}); pass --resume to continue it or choose "
                 f"another --out"
             )
+        resumed, changes = None, []
+        if resume:  # the config check comes before anything is built or written
+            resumed = load_checkpoint(ckpt_path, map_location=info.device)
+            changes = resume_changes(cfg, resumed, ckpt_path, out_dir)
         cache_dir = Path(cache_dir)
         manifest = cache_mod.check_manifest(cache_dir)
         stored = manifest.get("dataroot")
@@ -700,12 +822,21 @@ def train(
             budget_clock=budget_clock,
         )
         seed_everything(cfg.optim.seed + 1 + info.rank)  # per-rank streams for stochastic layers
-        if resume:
-            ck = load_checkpoint(ckpt_path, map_location=info.device)
-            trainer.load_state(ck, str(ckpt_path))
+        if resumed is not None:
+            trainer.load_state(resumed, str(ckpt_path))
             log.info("resumed %s at step %d", ckpt_path, trainer.step)
+            if changes:
+                log.warning(
+                    "resumed with changed settings (recorded in the checkpoint's resume_changes and in "
+                    "config.yaml): %s",
+                    ", ".join(f"{c['key']} {c['was']!r} -> {c['now']!r}" for c in changes),
+                )
+                trainer.resume_changes += [c | {"step": trainer.step} for c in changes]
+            del resumed
         return trainer.fit()
     finally:
+        if lock is not None:
+            lock.close()
         if own_info:
             cleanup_distributed()
 

@@ -42,11 +42,13 @@ def eval_cmd(checkpoint, cache_dir, split, out_dir, protocol, ego_mlp, dataroot,
     from pathlib import Path
 
     from stp3.evaluation import evaluate, format_report, write_report
+    from stp3.files import check_outside_inputs
 
     if out_dir is None:
         ck = Path(checkpoint)
         run = ck.parent.parent if ck.parent.name == "checkpoints" else ck.parent
         out_dir = run / f"eval_{split}"
+    check_outside_inputs(out_dir, {"cache": cache_dir, "dataroot": dataroot})
     report = evaluate(
         checkpoint,
         cache_dir,

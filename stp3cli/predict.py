@@ -27,9 +27,11 @@ import click
 def predict(checkpoint, cache_dir, dataroot, version, scene, out_dir, video, device, no_progress):
     """Per frame: six cameras with the plan drawn into CAM_FRONT, BEV panels, cost map; predictions.json."""
     from stp3.errors import UserError
+    from stp3.files import check_outside_inputs
     from stp3.inference import check_scene_name, predict_scene
 
     out_dir = out_dir or f"predict_{check_scene_name(scene)}"  # never a path built from an unchecked name
+    check_outside_inputs(out_dir, {"cache": cache_dir, "dataroot": dataroot})
     if cache_dir is not None:
         result = predict_scene(
             checkpoint,

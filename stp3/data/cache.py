@@ -233,8 +233,10 @@ def read_attrs(path: str | Path) -> dict[str, Any]:
         return _decode_attrs(f)
 
 
-def is_complete(path: str | Path, config_hash: str | None = None) -> bool:
-    """True when ``path`` is a readable scene file of this schema (and of this config hash, if given)."""
+def is_complete(path: str | Path, config_hash: str | None = None, verify: bool = False) -> bool:
+    """True when ``path`` is a readable scene file of this schema (and of this config hash, if given). With
+    ``verify`` also every check of :func:`check_scene` (``stp3 preprocess --check``: all data read, every cached JPEG
+    decoded), so that a file the check condemns counts as not done."""
     path = Path(path)
     if not path.is_file():
         return False
@@ -244,7 +246,14 @@ def is_complete(path: str | Path, config_hash: str | None = None) -> bool:
         return False
     if attrs.get("schema_version") != SCHEMA_VERSION:
         return False
-    return config_hash is None or attrs.get("config_hash") == config_hash
+    if config_hash is not None and attrs.get("config_hash") != config_hash:
+        return False
+    if verify:
+        res = check_scene(path)
+        if not res.ok:
+            log.warning("%s fails the cache check (%s): redone", path, "; ".join(res.problems[:2]))
+        return res.ok
+    return True
 
 
 def _identity(f: h5py.File) -> tuple[int, int, int, int]:
@@ -339,6 +348,13 @@ class SceneReader:
         except (TypeError, ValueError):
             self._fd = None
         self.attrs = _decode_attrs(f)
+        version = self.attrs.get("schema_version")
+        if version != SCHEMA_VERSION:  # another layout read as this one would give wrong data, not an error
+            f.close()
+            raise CacheError(
+                f"cache file {self.path} has schema_version {version}, this toolkit reads {SCHEMA_VERSION}; rerun "
+                f"`stp3 preprocess --out {self.path.parent}` to redo it"
+            )
         self.arrays: dict[str, np.ndarray] = {}
         try:
             for name in self.SMALL:
@@ -647,11 +663,21 @@ def check_scene(path: str | Path) -> CheckResult:
                     arr = ds[()]  # reading everything also catches truncated chunks
                     if kind.startswith("float") and not np.isfinite(arr).all():
                         res.problems.append(f"{name}: non-finite values")
-                    if name in ("depth/index", "boxes/sample_index", "camera/jpeg_index", "depth/bins"):
+                    if name in (
+                        "depth/index",
+                        "boxes/sample_index",
+                        "camera/jpeg_index",
+                        "camera/jpeg_data",
+                        "depth/bins",
+                        "valid",
+                        "sample_token",
+                    ):
                         data[name] = arr
                 except (OSError, RuntimeError, KeyError) as e:
                     res.problems.append(f"{name}: unreadable ({str(e).splitlines()[0]})")
             res.problems += _check_indices(f, data, sizes)
+            if not res.problems:  # the JPEGs, once their index is known to be sound
+                res.problems += _check_jpegs(f, data)
             res.n_samples = sizes.get("n", 0)
     except (OSError, RuntimeError) as e:
         res.problems.append(f"unreadable: {str(e).splitlines()[0]}")
@@ -695,6 +721,58 @@ def _check_indices(f: h5py.File, data: dict[str, np.ndarray], sizes: dict[str, i
         except (TypeError, ValueError, KeyError):
             out.append("depth/bins: attribute depth_bins missing or malformed")
     return out
+
+
+# problems listed per file before the rest is only counted
+_MAX_JPEG_PROBLEMS = 3
+
+
+def _check_jpegs(f: h5py.File, data: dict[str, np.ndarray]) -> list[str]:
+    """Every cached JPEG of a valid sample decodes to the file's image size (attrs ``image_final_dim``), with its
+    start (FFD8) and end (FFD9) markers: OpenCV decodes a JPEG cut short or partly overwritten by filling in what is
+    missing, so the markers are checked as well. Problems name the sample (index and token) and the camera."""
+    import cv2
+
+    index, blob = data.get("camera/jpeg_index"), data.get("camera/jpeg_data")
+    if index is None or blob is None:
+        return []
+    valid = data.get("valid")
+    tokens = data.get("sample_token")
+    try:
+        cams = json.loads(_attr(f.attrs.get("cameras")))
+    except (TypeError, ValueError):
+        cams = []
+    try:
+        h, w = (int(x) for x in json.loads(_attr(f.attrs.get("image_final_dim"))))
+    except (TypeError, ValueError):
+        h = w = None
+    problems, count = [], 0
+    for i in range(index.shape[0]):
+        if valid is not None and not bool(valid[i]):
+            continue  # a skipped sample holds no image (never read: no window uses it)
+        for c in range(index.shape[1]):
+            start, n = (int(x) for x in index[i, c])
+            buf = blob[start : start + n]
+            why = None
+            if n < 4 or buf[0] != 0xFF or buf[1] != 0xD8:
+                why = "no JPEG start marker"
+            elif buf[-1024:].tobytes().find(b"\xff\xd9") < 0:
+                why = "no JPEG end marker (cut short)"
+            else:
+                img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+                if img is None:
+                    why = "cannot be decoded"
+                elif h is not None and img.shape[:2] != (h, w):
+                    why = f"decodes to {img.shape[1]}x{img.shape[0]}, not {w}x{h}"
+            if why:
+                count += 1
+                if count <= _MAX_JPEG_PROBLEMS:
+                    token = _attr(tokens[i]) if tokens is not None and i < len(tokens) else "?"
+                    cam = cams[c] if c < len(cams) else f"camera {c}"
+                    problems.append(f"sample {i} (token {token}) {cam}: cached JPEG {why}")
+    if count > _MAX_JPEG_PROBLEMS:
+        problems.append(f"{count - _MAX_JPEG_PROBLEMS} more cached JPEGs with problems")
+    return problems
 
 
 def check_cache(cache_dir: str | Path) -> list[CheckResult]:

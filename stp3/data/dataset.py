@@ -54,7 +54,7 @@ from stp3.data import cache as cache_mod
 from stp3.data.depth_bins import depth_bins_spec
 from stp3.data.images import decode_jpeg_into, image_transform, read_image, resize_crop
 from stp3.data.targets import depth_bin_targets, instance_targets, rasterize_boxes, visibility_keep
-from stp3.errors import UserError
+from stp3.errors import CacheError, UserError
 from stp3.geometry import (
     BEVGrid,
     command_from_trajectory,
@@ -326,7 +326,14 @@ class SequenceDataset(Dataset):
             for a in range(len(frames)):
                 for b, c in enumerate(self.cam_idx):
                     st, n = index[a, c]
-                    decode_jpeg_into(data[st : st + n], out[a, b])
+                    try:
+                        decode_jpeg_into(data[st : st + n], out[a, b])
+                    except UserError as e:  # which file and sample: the decoder only sees bytes
+                        raise CacheError(
+                            f"cache file {r.path}, sample {int(frames[a])} "
+                            f"(token {r.arrays['sample_token'][frames[a]]}) camera {self.cfg.image.cameras[b]}: "
+                            f"{e}"
+                        ) from None
         else:
             for a, f in enumerate(frames):
                 for b, c in enumerate(self.cam_idx):
