@@ -71,8 +71,13 @@ def drive(
     step_limit,
 ):
     """Drive N routes of the synthetic world in closed loop; print the score table and write results.json."""
-    from data_tools.closed_loop.runner import DriveOptions, run_drive
+    from pathlib import Path
 
+    from data_tools.closed_loop.runner import DriveOptions, run_drive
+    from stp3.files import check_outside_inputs
+
+    if Path(world).exists():  # a dataroot (synthetic[:...] names a generated world)
+        check_outside_inputs(out, {"world dataroot": world})
     opts = DriveOptions(
         world=world,
         out=out,
