@@ -198,9 +198,9 @@ def test_resume_without_a_run_and_rerun_without_resume(capsys, synth_cache, tmp_
     assert code == 0
     code, err = run_cli(capsys, *args, "--max-steps", 2)
     assert_one_error(code, err, "already holds a run", "--resume")
-    # resuming under a config whose model does not fit the checkpoint
+    # resuming under another config (here one whose model would not fit the checkpoint) is refused, naming the key
     code, err = run_cli(capsys, *args, "--resume", "--set", "planning.horizon=4", "--max-steps", 3)
-    assert_one_error(code, err, "does not fit")
+    assert_one_error(code, err, "--resume", "'planning.horizon'")
 
 
 def test_predict_unknown_scene(capsys, synth_cache, tmp_path):
