@@ -28,7 +28,7 @@ from stp3cli.common import config_options, resolve_config
     "check_dir",
     type=click.Path(file_okay=False),
     default=None,
-    help="Validate an existing cache instead of writing one.",
+    help="Validate an existing cache instead of writing one (every dataset read, every cached JPEG decoded).",
 )
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @config_options

@@ -12,6 +12,7 @@ import copy
 import io
 import json
 import os
+import shutil
 import signal
 import struct
 import time
@@ -302,6 +303,26 @@ def test_eval_refuses_a_memo_bomb_checkpoint_with_one_line(bomb_checkpoint, tmp_
     )
     one_line(rc, err, str(bomb_checkpoint), "memo bomb")
     assert not (tmp_path / "e").exists()
+
+
+def test_train_resume_refuses_a_memo_bomb_checkpoint_with_one_line(bomb_checkpoint, tmp_path):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(bomb_checkpoint, run / "checkpoints" / "last.pt")
+    rc, err = stp3(
+        "train",
+        "--cache",
+        tmp_path / "none",
+        "--config",
+        "tiny",
+        "--stage",
+        "ego-mlp",
+        "--out",
+        run,
+        "--resume",
+    )
+    one_line(rc, err, str(run / "checkpoints" / "last.pt"), "memo bomb")
+    assert not (run / "config.yaml").exists() and not (run / "metrics.jsonl").exists()
 
 
 def test_drive_refuses_a_memo_bomb_ego_mlp_checkpoint_with_one_line(bomb_checkpoint, tmp_path):
