@@ -29,7 +29,7 @@ from stp3.data import cache
 from stp3.data.depth_bins import check_depth_bins_config, depth_bins_spec, sample_depth_bins
 from stp3.data.images import encode_jpeg, read_image, resize_crop
 from stp3.errors import UserError, check_writable
-from stp3.files import LockHeld, hold_lock, lock_owners
+from stp3.files import LockHeld, check_outside_inputs, hold_lock, lock_owners
 from stp3.geometry import BEVGrid, egomotion
 from stp3.metrics.breakdown import scenario_label
 
@@ -379,6 +379,7 @@ def _worker(job: tuple[dict, str]) -> dict[str, Any]:
 def run_preprocess(cfg: Config, opts: PreprocessOptions) -> Summary:
     """Preprocess the chosen splits / shard of a nuScenes dataroot into ``opts.out``. Returns the summary."""
     t0 = time.perf_counter()
+    check_outside_inputs(opts.out, {"dataroot": opts.dataroot})
     cfg = effective_config(cfg, opts)
     labels_mod.check_layers(cfg.data.hdmap_layers)
     nusc = nu.open_dataset(opts.dataroot, opts.version)

@@ -238,6 +238,16 @@ def test_train_out_in_the_dataroot_the_cache_names_is_refused(tmp_path, capsys, 
     assert not out.exists()
 
 
+def test_preprocess_out_in_the_dataroot_is_refused(tmp_path, capsys):
+    dataroot = tmp_path / "nuscenes"
+    dataroot.mkdir()
+    code, _, err = run_cli(
+        capsys, "preprocess", "--dataroot", dataroot, "--version", "v1.0-mini", "--out", dataroot / "cache"
+    )
+    one_error(code, err, f"--out {dataroot / 'cache'}", "dataroot", "only reads")
+    assert list(dataroot.iterdir()) == []
+
+
 def test_drive_out_in_the_world_dataroot_is_refused(tmp_path, capsys):
     world = tmp_path / "world"
     world.mkdir()
