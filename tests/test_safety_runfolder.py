@@ -295,6 +295,25 @@ def test_check_names_scene_and_sample_of_a_zeroed_jpeg(scene_cache, tiny, capsys
     assert code == 2 and f.name in line and "sample 2 (token tok2)" in line and cam in line
 
 
+def test_check_finds_zeroed_bytes_that_still_decode(scene_cache, tiny):
+    """Zeros inside the compressed data: OpenCV still decodes a picture of the right size; the CRC-32 stored when
+    the file was written does not match."""
+    import cv2
+
+    f = cache.scene_file(scene_cache, "scene-0001")
+    with h5py.File(f, "r") as h:
+        start, count = (int(x) for x in h["camera/jpeg_index"][3, 0])
+    _zero_jpeg(f, 3, 0, at=count // 2, n=16)
+    buf = cache.SceneReader(f).jpeg(3)[0]
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[:2] == tuple(tiny.image.final_dim)  # the damage decodes
+    res = cache.check_scene(f)
+    assert res.problems == [
+        f"sample 3 (token tok3) {tiny.image.cameras[0]}: cached JPEG bytes differ from those "
+        "written (CRC-32 mismatch)"
+    ]
+
+
 def test_training_names_the_file_of_an_undecodable_jpeg(scene_cache, tiny):
     f = cache.scene_file(scene_cache, "scene-0001")
     with h5py.File(f, "r") as h:

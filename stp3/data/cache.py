@@ -20,6 +20,8 @@ camera/path           (n, N)          str        image path relative to the data
 camera/jpeg_index     (n, N, 2)       int64      optional: (start, count) of each image's bytes in jpeg_data
 camera/jpeg_data      (J,)            uint8      optional: resized + cropped JPEGs at image.final_dim, one after
                                                  the other in (sample, camera) order
+camera/jpeg_crc32     (n, N)          uint32     optional: CRC-32 of each image's bytes as written (files
+                                                 written before it existed have none)
 labels/segmentation   (n, X, Y)       uint8      vehicles, own frame, no visibility filter
 labels/pedestrian     (n, X, Y)       uint8      pedestrians, own frame, no visibility filter
 labels/instance       (n, X, Y)       int32      scene instance ids (0 = background), own frame
@@ -60,6 +62,7 @@ import json
 import logging
 import os
 import socket
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,7 +114,11 @@ SCHEMA: dict[str, tuple[str, tuple]] = {
     "depth/uvd": ("float32", ("P", 3)),
     "depth/bins": ("uint8", ("n", "N", "He", "We")),
 }
-OPTIONAL = {"camera/jpeg_index": ("int64", ("n", "N", 2)), "camera/jpeg_data": ("uint8", ("J",))}
+OPTIONAL = {
+    "camera/jpeg_index": ("int64", ("n", "N", 2)),
+    "camera/jpeg_data": ("uint8", ("J",)),
+    "camera/jpeg_crc32": ("uint32", ("n", "N")),
+}
 
 
 @dataclass
@@ -176,6 +183,9 @@ def write_scene(path: str | Path, data: SceneData) -> Path:
                 f.create_dataset("camera/jpeg_index", data=index, track_times=False)
                 # uncompressed: JPEG bytes do not compress, and a window's images are one plain slice read
                 f.create_dataset("camera/jpeg_data", data=jdata, track_times=False)
+                # damage that still decodes (zeros inside the compressed data) shows only against a checksum
+                crc = np.array([[zlib.crc32(b) for b in row] for row in data.jpeg], dtype=np.uint32)
+                f.create_dataset("camera/jpeg_crc32", data=crc.reshape(index.shape[:2]), track_times=False)
             for k, v in data.attrs.items():
                 f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
             f.attrs["schema_version"] = SCHEMA_VERSION
@@ -668,6 +678,7 @@ def check_scene(path: str | Path) -> CheckResult:
                         "boxes/sample_index",
                         "camera/jpeg_index",
                         "camera/jpeg_data",
+                        "camera/jpeg_crc32",
                         "depth/bins",
                         "valid",
                         "sample_token",
@@ -728,9 +739,10 @@ _MAX_JPEG_PROBLEMS = 3
 
 
 def _check_jpegs(f: h5py.File, data: dict[str, np.ndarray]) -> list[str]:
-    """Every cached JPEG of a valid sample decodes to the file's image size (attrs ``image_final_dim``), with its
-    start (FFD8) and end (FFD9) markers: OpenCV decodes a JPEG cut short or partly overwritten by filling in what is
-    missing, so the markers are checked as well. Problems name the sample (index and token) and the camera."""
+    """Every cached JPEG of a valid sample has the CRC-32 it was written with (when the file stores them), and
+    decodes to the file's image size (attrs ``image_final_dim``) with its start (FFD8) and end (FFD9) markers:
+    OpenCV decodes a JPEG cut short or partly overwritten by filling in what is missing, so the markers are checked
+    as well. Problems name the sample (index and token) and the camera."""
     import cv2
 
     index, blob = data.get("camera/jpeg_index"), data.get("camera/jpeg_data")
@@ -738,6 +750,9 @@ def _check_jpegs(f: h5py.File, data: dict[str, np.ndarray]) -> list[str]:
         return []
     valid = data.get("valid")
     tokens = data.get("sample_token")
+    crc = data.get("camera/jpeg_crc32")
+    if crc is not None and crc.shape != index.shape[:2]:
+        return [f"camera/jpeg_crc32: shape {crc.shape}, expected {index.shape[:2]}"]
     try:
         cams = json.loads(_attr(f.attrs.get("cameras")))
     except (TypeError, ValueError):
@@ -758,6 +773,8 @@ def _check_jpegs(f: h5py.File, data: dict[str, np.ndarray]) -> list[str]:
                 why = "no JPEG start marker"
             elif buf[-1024:].tobytes().find(b"\xff\xd9") < 0:
                 why = "no JPEG end marker (cut short)"
+            elif crc is not None and zlib.crc32(buf.tobytes()) != int(crc[i, c]):
+                why = "bytes differ from those written (CRC-32 mismatch)"
             else:
                 img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
                 if img is None:
