@@ -938,8 +938,9 @@ def _is_trainer_weight(name: str) -> bool:
 
 
 def network_state(ckpt: dict, source: str) -> dict[str, torch.Tensor]:
-    """The reference network's tensors: ``state_dict`` entries under ``model.``, prefix stripped, without the
-    trainer's loss weights."""
+    """The reference network's tensors (each of its own shape, as stored): ``state_dict`` entries under
+    ``model.``, prefix stripped, without the trainer's loss weights. A non-tensor entry or a floating tensor with a
+    NaN / Inf value is an OfficialCheckpointError naming it."""
     state = ckpt["state_dict"]
     net = {
         k[len("model.") :]: v
