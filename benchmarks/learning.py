@@ -2,11 +2,12 @@
 
     PYTHONPATH=. .venv/bin/python benchmarks/learning.py --out DIR --minutes N [--world benchmark|demo]
         [--config tiny] [--set KEY=VALUE ...] [--eval-every S] [--seed 0] [--clock wall|cpu]
-        [--shares perception=45,prediction=20,planning=30,ego-mlp=5]
+        [--shares perception=45,prediction=20,planning=30,ego-mlp=5] [--town NAME] [--eval-town NAME ...]
 
 Steps (each one reused when DIR already holds its result, so a rerun with the same DIR continues):
 
-1. the world: ``stp3 synth --preset <world>`` (data_tools/synthetic/presets.py) into DIR/world;
+1. the world: ``stp3 synth --preset <world> [--town NAME]`` (data_tools/synthetic/presets.py; the seed's own
+   layout without ``--town``, a named town of data_tools/synthetic/towns.py with it) into DIR/world;
 2. the cache: ``stp3 preprocess`` into DIR/cache (complete scenes are skipped, so an interrupted one resumes);
 3. training: perception -> prediction -> planning (each initialised from the previous stage) and the ego-MLP
    baseline, with the benchmark's shares of the budget (LEARNING_SHARES: 45 / 20 / 30 / 5 %) or ``--shares``;
@@ -18,14 +19,26 @@ Steps (each one reused when DIR already holds its result, so a rerun with the sa
    last.pt (stp3.training's exact resume); the budget counts the training calls (``--clock``: wall time, or CPU
    time per torch thread), evaluation excluded;
 4. the final report: the planning checkpoint with the ego-MLP beside it (``stp3 eval --protocol all``), written
-   to DIR/eval/metrics.json + metrics.md, with the planning breakdown by scenario and command.
+   to DIR/eval/metrics.json + metrics.md, with the planning breakdown by scenario and command;
+5. held-out towns (``--eval-town``, repeatable or a comma list; none by default): per town, a world of the same
+   preset, seed and world settings in that town (DIR/heldout/<town>/world), its cache with the same config
+   (.../cache), and the final planning checkpoint with the ego-MLP beside it evaluated as in step 4 on ALL its
+   scenes (no scene of it was trained on; .../all is a manifest listing the cache's train and val scenes under
+   the one split "heldout") into .../eval. A town's numbers are kept in .../heldout.json with what was
+   evaluated (the two checkpoints' provenance, the world), so a rerun reuses them when these match. An
+   evaluation town that is the training town (``--town``, or the seed's own layout "seed-S", which no named
+   town is) is refused before anything is written, and so is an unknown name; after training, the towns the
+   checkpoints record (``data_source["towns"]``) are checked again.
 
 Outputs (written atomically: a killed run leaves the previous file or none, never a part):
 
-- DIR/learning.json  strict JSON: {"benchmark": settings and timings, "curves": {stage: [point]}, "final":
-  the table's numbers, "baselines", "targets": [{"name", "value", "reference", "op", "passed", ...}]};
-- DIR/learning.md    the eval table next to the baselines, the targets with pass / fail, the breakdown by
-  scenario;
+- DIR/learning.json  strict JSON: {"benchmark": settings (among them "town": the training town's name,
+  "seed-S" for the seed's own layout, "eval_towns", and "train_towns": those the final checkpoints record) and
+  timings, "curves": {stage: [point]}, "final": the table's numbers, "baselines", "targets": [{"name", "value",
+  "reference", "op", "passed", ...}], "heldout": {town: {"scenes", "samples", "windows", "final", "baselines",
+  "targets", "report", ...}}};
+- DIR/learning.md    the eval table next to the baselines, the targets with pass / fail, per held-out town a
+  table of its numbers next to the training town's with the change, the breakdown by scenario;
 - DIR/learning.png   one panel per metric: val metric vs training step per stage, baselines as horizontal lines;
 - DIR/learning_state.json  progress of the run (what a rerun continues from).
 
@@ -218,39 +231,58 @@ def parse_shares(text: str) -> dict:
     return {n: out[n] / total for n in names}
 
 
+def world_spec(
+    world: str, seed: int, world_overrides: Optional[dict] = None, town: Optional[str] = None
+) -> dict:
+    """What a world is made from: the preset's generate_world arguments, the seed and the town (the key only when a
+    town is named, so that world.json files written before towns existed still match)."""
+    from data_tools.synthetic.presets import preset_kwargs
+
+    kw = preset_kwargs(world, **(world_overrides or {}))
+    return {
+        "preset": world,
+        "seed": seed,
+        **({"town": town} if town else {}),
+        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()},
+    }
+
+
 def prepare_world(
-    out: Path, world: str, seed: int, world_overrides: Optional[dict] = None
+    out: Path,
+    world: str,
+    seed: int,
+    world_overrides: Optional[dict] = None,
+    town: Optional[str] = None,
 ) -> tuple[Path, dict]:
-    """DIR/world from the preset (generated once; a DIR made with other world settings is an error)."""
+    """``out``/world from the preset, in ``town`` (None: the seed's own layout); generated once, a folder made with
+    other world settings is an error."""
     from data_tools.synthetic import generate_world
     from data_tools.synthetic.presets import preset_kwargs
 
     kw = preset_kwargs(world, **(world_overrides or {}))
-    spec = {
-        "preset": world,
-        "seed": seed,
-        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()},
-    }
+    spec = world_spec(world, seed, world_overrides, town)
     root, spec_path = out / "world", out / "world.json"
     if spec_path.is_file() and (root / kw["version"]).is_dir():
         old = json.loads(spec_path.read_text())
         if old != spec:
             raise UserError(
                 f"{out} holds a world made with other settings ({spec_path}: preset {old.get('preset')}, "
-                f"{old.get('n_scenes')} scenes, seed {old.get('seed')}); use another --out"
+                f"{old.get('n_scenes')} scenes, seed {old.get('seed')}, town {old.get('town') or 'of the seed'}); "
+                f"use another --out"
             )
         log.info("world: reusing %s", root)
         return root, spec
     if root.exists():  # a world without its spec file: not ours, or written by a run killed in between
         raise UserError(f"{root} exists but {spec_path} does not: remove {root} or use another --out")
     log.info(
-        "world: preset %s (%d scenes x %d samples) -> %s",
+        "world: preset %s (%d scenes x %d samples), town %s -> %s",
         world,
         kw["n_scenes"],
         kw["samples_per_scene"],
+        town or "of the seed",
         root,
     )
-    generate_world(root, seed=seed, **kw)  # writes <root>.tmp-synth and renames it at the end
+    generate_world(root, seed=seed, town=town, **kw)  # writes <root>.tmp-synth and renames it at the end
     _write_json(spec_path, spec)
     return root, spec
 
@@ -276,6 +308,145 @@ def prepare_cache(cfg, world_root: Path, version: str, cache: Path) -> None:
         s.scenes_skipped_complete,
         time.time() - t,
     )
+
+
+# ---------------------------------------------------------------------------------------------------- towns
+HELDOUT_SPLIT = "heldout"  # the one split of a held-out town's evaluation view: every scene of its world
+
+
+def parse_towns(values) -> list[str]:
+    """``--eval-town`` values (each a town name or a comma list of them) -> the names, lower case, in the order
+    given, each once; UserError (one line) for an unknown name."""
+    from data_tools.synthetic.towns import check_town
+
+    out: list[str] = []
+    for value in [values] if isinstance(values, str) else values or ():
+        for part in str(value).split(","):
+            name = check_town(part.strip())
+            if name and name not in out:
+                out.append(name)
+    return out
+
+
+def check_towns(town: Optional[str], eval_towns, seed: int) -> tuple[Optional[str], list[str], str]:
+    """The towns of a run, checked before anything is written: (the training world's town or None for the seed's
+    own layout, the evaluation towns, the training town's name as scene descriptions and checkpoints give it:
+    the named town or "seed-S"). UserError for an unknown town or an evaluation town that is the training one."""
+    from data_tools.synthetic.towns import check_held_out, check_town, seed_town
+
+    town = check_town(town)
+    evals = parse_towns(eval_towns)
+    train_name = town or seed_town(seed)
+    check_held_out([train_name], evals)
+    return town, evals, train_name
+
+
+def trained_towns(runs: Path) -> Optional[list[str]]:
+    """The towns of the scenes the final checkpoints (planning, ego-MLP) trained on, from their ``data_source``;
+    None when a checkpoint records none."""
+    from stp3.checkpoint import load_checkpoint
+
+    towns: set = set()
+    for stage in ("planning", "ego-mlp"):
+        got = (load_checkpoint(_ckpt(runs, stage), check_config=False).get("data_source") or {}).get("towns")
+        if got is None:
+            return None
+        towns |= set(got)
+    return sorted(towns)
+
+
+def write_heldout_view(cache: Path, view: Path) -> dict:
+    """``view``/manifest.json: the manifest of ``cache`` with every scene under the one split HELDOUT_SPLIT, its
+    file named relative to ``view`` (the scene files stay where preprocessing wrote them; the cache itself keeps
+    its own train / val manifest). A held-out world is not trained on, so all its scenes are evaluated: the
+    dataset reads the view like any cache. Rewritten on every call (cheap). Returns the view's manifest."""
+    import os
+
+    from stp3.data.cache import MANIFEST, check_manifest
+
+    m = check_manifest(cache)
+    view.mkdir(parents=True, exist_ok=True)
+    scenes = {
+        name: dict(s, split=HELDOUT_SPLIT, file=os.path.relpath(cache / s["file"], view))
+        for name, s in m["scenes"].items()
+    }
+    manifest = dict(m, scenes=scenes, splits={HELDOUT_SPLIT: sorted(scenes)}, view_of=str(cache))
+    with atomic_write(view / MANIFEST) as tmp:
+        tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    return manifest
+
+
+def evaluate_heldout(
+    cfg,
+    out: Path,
+    town: str,
+    world: str,
+    seed: int,
+    world_overrides: Optional[dict],
+    runs: Path,
+    key: dict,
+) -> dict:
+    """One held-out town into ``out``/heldout/<town>: its world (the training world's preset, seed and overrides in
+    ``town``), its cache (the same config), the view of all its scenes and the evaluation of the final planning
+    checkpoint with the ego-MLP beside it (protocol all, as the training town's final report) in eval/. Returns
+    the town's learning.json section, also kept in heldout.json with ``key`` (what was evaluated: the two
+    checkpoints' provenance and the world); a rerun whose key matches reuses it without any work."""
+    from dataclasses import asdict
+
+    from stp3.evaluation import evaluate, write_report
+
+    d = out / "heldout" / town
+    record_path = d / "heldout.json"
+    key = dict(key, world=world_spec(world, seed, world_overrides, town))
+    if record_path.is_file():
+        rec = json.loads(record_path.read_text())
+        if rec.get("key") == key:
+            log.info("held-out %s: reusing %s", town, rec["section"]["report"])
+            return rec["section"]
+    d.mkdir(parents=True, exist_ok=True)
+    root, spec = prepare_world(d, world, seed, world_overrides, town=town)
+    prepare_cache(cfg, root, spec["version"], d / "cache")
+    manifest = write_heldout_view(d / "cache", d / "all")
+    t = time.time()
+    report = evaluate(
+        _ckpt(runs, "planning"),
+        d / "all",
+        HELDOUT_SPLIT,
+        "all",
+        ego_mlp=_ckpt(runs, "ego-mlp"),
+        progress=False,
+    )
+    report_path = write_report(report, d / "eval")
+    final, base = point_from_report(report), baselines_from_report(report)
+    section = {
+        "town": town,
+        "world_settings": spec,
+        "split": "all scenes",
+        "scenes": manifest["n_scenes"],
+        "samples": manifest["n_samples"],
+        "windows": report.samples.evaluated,
+        "skipped": report.samples.skipped,
+        "checkpoint": asdict(report.checkpoint),
+        "ego_mlp_checkpoint": asdict(report.ego_mlp_checkpoint),
+        "eval_seconds": time.time() - t,
+        "report": str(report_path),
+        "final": final,
+        "baselines": base,
+        "targets": targets(final, base),
+        "breakdown": report.planning_breakdown,
+    }
+    _write_json(record_path, {"key": key, "section": section})
+    section = json.loads(record_path.read_text())[
+        "section"
+    ]  # as a rerun reads it (strict JSON: nulls, lists)
+    log.info(
+        "held-out %s: %d scenes, %d windows: %s",
+        town,
+        section["scenes"],
+        section["windows"],
+        ", ".join(f"{k} {v:.2f}" for k, v in final.items() if v is not None),
+    )
+    return section
 
 
 def _ckpt(runs: Path, stage: str) -> Path:
@@ -393,7 +564,7 @@ def format_markdown(result: dict, breakdown_md: str) -> str:
     b, f, base = result["benchmark"], result["final"], result["baselines"]
     steps = ", ".join(f"{s} {n}" for s, n in b["steps"].items())
     lines = [
-        f"# Learning benchmark: world `{b['world']}`, config `{b['config']}`",
+        f"# Learning benchmark: world `{b['world']}`, town `{b.get('town', '-')}`, config `{b['config']}`",
         "",
         f"Budget {b['minutes']:g} min of training by the {b.get('clock', 'wall')} clock "
         f"({b['train_seconds'] / 60:.1f} min used, {b.get('train_wall_seconds', b['train_seconds']) / 60:.1f} min "
@@ -429,9 +600,81 @@ def format_markdown(result: dict, breakdown_md: str) -> str:
         )
     n_pass = sum(t["passed"] for t in result["targets"])
     lines += ["", f"{n_pass} of {len(result['targets'])} targets met.", ""]
+    heldout_md = format_heldout_markdown(result)
+    if heldout_md:
+        lines += [heldout_md]
     if breakdown_md:
-        lines += ["## Planning by scenario and command", "", breakdown_md, ""]
+        lines += ["## Planning by scenario and command (training town, val)", "", breakdown_md, ""]
     lines += [f"Full report: `{b['report']}`; curves: `learning.png`, numbers: `learning.json`.", ""]
+    return "\n".join(lines)
+
+
+# (metric, method, its number in a section's "final" / "baselines", decimals): the rows of a held-out table
+HELDOUT_ROWS = [
+    ("vehicle IoU (%)", "ST-P3", ("final", "vehicle_iou"), 1),
+    ("drivable area IoU (%)", "ST-P3", ("final", "drivable_iou"), 1),
+    ("future vehicle IoU (%)", "ST-P3", ("final", "future_iou"), 1),
+    ("future vehicle IoU (%)", "Static", ("baselines", "static_iou"), 1),
+    ("future vehicle PQ (%)", "ST-P3", ("final", "future_pq"), 1),
+    ("future vehicle PQ (%)", "Static", ("baselines", "static_pq"), 1),
+    ("L2 3 s (m)", "ST-P3", ("final", "l2_3s"), 2),
+    ("L2 3 s (m)", "constant velocity", ("baselines", "constant_velocity_l2_3s"), 2),
+    ("L2 3 s (m)", "constant motion", ("baselines", "constant_motion_l2_3s"), 2),
+    ("L2 3 s (m)", "ego-status MLP", ("baselines", "ego_mlp_l2_3s"), 2),
+    ("collision 3 s (%)", "ST-P3", ("final", "collision_3s"), 2),
+    ("collision 3 s (%)", "constant velocity", ("baselines", "constant_velocity_collision_3s"), 2),
+    ("collision 3 s (%)", "constant motion", ("baselines", "constant_motion_collision_3s"), 2),
+    ("collision 3 s (%)", "ego-status MLP", ("baselines", "ego_mlp_collision_3s"), 2),
+]
+
+
+def _change(new, old, digits: int) -> str:
+    ok = all(x is not None and math.isfinite(x) for x in (new, old))
+    return f"{new - old:+.{digits}f}" if ok else "-"
+
+
+def format_heldout_markdown(result: dict) -> str:
+    """learning.md's held-out section: per held-out town, its numbers (all its scenes) next to the training
+    town's (val split) and the change, then the targets on both. Empty without held-out towns."""
+    held = result.get("heldout") or {}
+    if not held:
+        return ""
+    b = result["benchmark"]
+    train = f"`{b['town']}` (val)"
+    lines = [
+        "## Held-out towns",
+        "",
+        f"The final checkpoints (trained on `{b['town']}`) scored on every scene of a world in a town training "
+        "never saw (the same preset and seed), by the same evaluation and baselines; change = held-out minus "
+        "training town.",
+        "",
+    ]
+    for town, h in held.items():
+        lines += [
+            f"### `{town}`: {h['scenes']} scenes, {h['samples']} samples, {h['windows']} windows",
+            "",
+            f"| metric | method | {train} | `{town}` (all scenes) | change |",
+            "|---|---|---|---|---|",
+        ]
+        for metric, method, (part, name), digits in HELDOUT_ROWS:
+            a, c = result[part][name], h[part][name]
+            lines.append(
+                f"| {metric} | {method} | {_fmt(a, digits)} | {_fmt(c, digits)} | {_change(c, a, digits)} |"
+            )
+        lines += ["", f"| target | {train} | `{town}` |", "|---|---|---|"]
+        for t, u in zip(result["targets"], h["targets"]):
+
+            def cell(x):
+                return f"{'pass' if x['passed'] else 'FAIL'} ({_fmt(x['value'], 2)})"
+
+            lines.append(f"| {t['name']} | {cell(t)} | {cell(u)} |")
+        n_a, n_c = sum(t["passed"] for t in result["targets"]), sum(t["passed"] for t in h["targets"])
+        lines += [
+            "",
+            f"{n_c} of {len(h['targets'])} targets met on `{town}` ({n_a} on the training town). "
+            f"Report: `{h['report']}`.",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -530,12 +773,16 @@ def run(
     progress: bool = False,
     clock: str = "wall",
     shares: Optional[dict] = None,
+    town: Optional[str] = None,
+    eval_towns=(),
 ) -> dict:
     """The whole benchmark into ``out`` (see the module docstring); returns the learning.json object.
 
     ``world_overrides``: generate_world arguments replacing the preset's (e.g. {"n_scenes": 4} for a test);
     ``clock``: what the budget counts ("wall" seconds, or "cpu": this process's CPU seconds per torch thread, the
-    same on an idle machine and fair on a shared one)."""
+    same on an idle machine and fair on a shared one); ``town``: the training world's town (None: the seed's own
+    layout); ``eval_towns``: towns (names or comma lists) whose worlds the final checkpoints are also evaluated on,
+    each refused (before anything is written) when it is the training town."""
     from stp3.config import load_config
     from stp3.errors import check_writable
     from stp3.evaluation import evaluate, write_report
@@ -545,6 +792,7 @@ def run(
         raise UserError(f"--minutes must be > 0, got {minutes}")
     if eval_every < 0:
         raise UserError(f"--eval-every must be >= 0 seconds (0: at each stage's end only), got {eval_every}")
+    town, eval_towns, train_town = check_towns(town, eval_towns, seed)
     t0 = time.time()
     out = Path(out)
     check_writable(out)
@@ -558,6 +806,7 @@ def run(
         # absent when default, so that run folders made before these options still continue
         **({"clock": clock} if clock != "wall" else {}),
         **({"shares": shares} if shares else {}),
+        **({"town": town} if town else {}),
     }
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
     if state and state.get("settings") != settings:
@@ -568,7 +817,7 @@ def run(
     state["settings"] = settings
     state["minutes"] = minutes  # a rerun may raise the budget of the stages that have not started yet
     cfg = load_config(config, [*BASE_OVERRIDES, *overrides])  # a bad override fails before any work
-    world_root, spec = prepare_world(out, world, seed, world_overrides)
+    world_root, spec = prepare_world(out, world, seed, world_overrides, town=town)
     cache, runs = out / "cache", out / "runs"
     prepare_cache(cfg, world_root, spec["version"], cache)
     _write_json(state_path, state)
@@ -588,6 +837,9 @@ def run(
             "config": config,
             "overrides": list(overrides),
             "seed": seed,
+            "town": train_town,
+            "eval_towns": eval_towns,
+            "train_towns": trained_towns(runs),  # as the final checkpoints record them
             "world_settings": spec,
             "minutes": minutes,
             "eval_every_s": eval_every,
@@ -609,15 +861,42 @@ def run(
         "baselines": base,
         "targets": targets(final, base),
         "breakdown": report.planning_breakdown,
+        "heldout": {},  # town -> its section (evaluate_heldout), filled below
     }
     from stp3.evaluation import METHOD_NAMES
 
     breakdown_md = format_breakdown(report.planning_breakdown, METHOD_NAMES)
     result["benchmark"]["panels"] = plot_curves(result, out / "learning.png")
+    write_outputs(out, result, breakdown_md)  # the training town's results stand while the held-out ones run
+    if eval_towns:
+        from dataclasses import asdict
+
+        seen = result["benchmark"]["train_towns"]
+        if seen is None:
+            log.warning("the final checkpoints record no training towns; the held-out check used --town only")
+        else:
+            from data_tools.synthetic.towns import check_held_out
+
+            check_held_out(seen, eval_towns)
+        key = {
+            "checkpoint": asdict(report.checkpoint),
+            "ego_mlp_checkpoint": asdict(report.ego_mlp_checkpoint),
+        }
+        for name in eval_towns:
+            result["heldout"][name] = evaluate_heldout(
+                cfg, out, name, world, seed, world_overrides, runs, key
+            )
+        result["benchmark"]["eval_seconds"] += sum(h["eval_seconds"] for h in result["heldout"].values())
+        result["benchmark"]["total_seconds"] = time.time() - t0
+        write_outputs(out, result, breakdown_md)
+    return result
+
+
+def write_outputs(out: Path, result: dict, breakdown_md: str) -> None:
+    """learning.md and learning.json (atomically) from the result object."""
     with atomic_write(out / "learning.md") as tmp:
         tmp.write_text(format_markdown(result, breakdown_md))
     _write_json(out / "learning.json", result)
-    return result
 
 
 def main(argv=None) -> int:
@@ -652,6 +931,19 @@ def main(argv=None) -> int:
         help="split of the budget, e.g. perception=45,prediction=20,planning=30,ego-mlp=5 "
         "(default: 45 / 20 / 30 / 5; stp3 demo's is 55 / 25 / 15 / 5)",
     )
+    ap.add_argument(
+        "--town",
+        help="the training world's town (data_tools/synthetic/towns.py; default: the seed's own layout)",
+    )
+    ap.add_argument(
+        "--eval-town",
+        dest="eval_towns",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also evaluate the final checkpoints on every scene of a world in this town (repeat or comma "
+        "list; e.g. eastleigh,fairhaven, the held-out towns); the training town is refused",
+    )
     ap.add_argument("--progress", action="store_true", help="tqdm bars while training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[learning] %(message)s")
@@ -672,14 +964,19 @@ def main(argv=None) -> int:
             progress=args.progress,
             clock=args.clock,
             shares=shares,
+            town=args.town,
+            eval_towns=args.eval_towns,
         )
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print((Path(args.out) / "learning.md").read_text())
+    held = "".join(
+        f", {sum(t['passed'] for t in h['targets'])} on {name}" for name, h in res["heldout"].items()
+    )
     print(
         f"wrote {Path(args.out) / 'learning.json'}, {Path(args.out) / 'learning.png'}; "
-        f"{sum(t['passed'] for t in res['targets'])} of {len(res['targets'])} targets met"
+        f"{sum(t['passed'] for t in res['targets'])} of {len(res['targets'])} targets met{held}"
     )
     return 0
 

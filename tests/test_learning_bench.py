@@ -268,3 +268,136 @@ def test_curve_point_reads_the_typed_report():
     base = bench.baselines_from_report(report)
     assert base["constant_velocity_l2_3s"] == 2.0 and isinstance(base["constant_velocity_l2_3s"], float)
     assert base["static_iou"] is None and base["ego_mlp_collision_3s"] is None
+
+
+# ------------------------------------------------------------------------------------------------ towns
+def test_eval_town_that_is_the_training_town_is_refused(tmp_path, capsys):
+    """An evaluation town training saw, or an unknown one, is one line and a non-zero exit before anything is
+    written; run() refuses the same."""
+    bench = _bench()
+    out = tmp_path / "x"
+    for argv, msg in (
+        (["--town", "ashford", "--eval-town", "eastleigh,ashford"], "ashford that training saw"),
+        (
+            ["--town", "Dunmore", "--eval-town", "fairhaven", "--eval-town", "dunmore"],
+            "dunmore that training saw",
+        ),
+        (["--eval-town", "nowhere"], "unknown town 'nowhere'"),
+        (["--town", "nowhere", "--eval-town", "eastleigh"], "unknown town 'nowhere'"),
+    ):
+        assert bench.main(["--out", str(out), "--minutes", "1", *argv]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], (argv, err)
+        assert not out.exists(), argv
+    with pytest.raises(UserError, match="carrow that training saw"):
+        bench.run(out, minutes=1, town="carrow", eval_towns=["carrow"], world_overrides=WORLD)
+    assert not out.exists()
+
+
+def test_town_arguments_parse():
+    """--eval-town values: names or comma lists, any case, each once in the order given; the default training
+    layout is the seed's own ("seed-S"), which no named town is."""
+    bench = _bench()
+    assert bench.parse_towns(["Eastleigh,fairhaven", " eastleigh ", "ashford,"]) == [
+        "eastleigh",
+        "fairhaven",
+        "ashford",
+    ]
+    assert bench.parse_towns([]) == [] and bench.parse_towns("fairhaven,eastleigh") == [
+        "fairhaven",
+        "eastleigh",
+    ]
+    assert bench.check_towns(None, ["eastleigh", "carrow"], 3) == (None, ["eastleigh", "carrow"], "seed-3")
+    assert bench.check_towns("ashford", ["eastleigh"], 0) == ("ashford", ["eastleigh"], "ashford")
+
+
+def _world_truth(root: Path) -> dict:
+    """Scenes, samples and town of a world written by stp3 synth, read from its devkit tables."""
+    (version,) = [p for p in root.iterdir() if p.name.startswith("v1.0")]
+    scenes = json.loads((version / "scene.json").read_text())
+    samples = json.loads((version / "sample.json").read_text())
+    per_scene = {s["token"]: 0 for s in scenes}
+    for s in samples:
+        per_scene[s["scene_token"]] += 1
+    towns = {t for s in scenes for t in re.findall(r"town=([\w-]+)", s["description"])}
+    return {
+        "scenes": len(scenes),
+        "samples": len(samples),
+        "per_scene": list(per_scene.values()),
+        "towns": towns,
+    }
+
+
+# 2 scenes: 1 train, 1 val, so that "all scenes" of a held-out world differs from its val split
+TOWN_WORLD = {"n_scenes": 2, "samples_per_scene": 16}
+
+
+@pytest.mark.slow
+def test_held_out_town_evaluation(tmp_path, monkeypatch):
+    """Train on the seed's own layout, evaluate on eastleigh too: the held-out section counts every scene and sample
+    of the eastleigh world the run generated, its numbers are those of its evaluation report, and a rerun reuses
+    the world, the cache and the evaluation."""
+    bench = _bench()
+    from stp3.config import load_config
+
+    out = tmp_path / "bench"
+    kw = dict(minutes=0.1, world="demo", overrides=OVERRIDES, eval_every=0, world_overrides=TOWN_WORLD)
+    res = bench.run(out, eval_towns=["eastleigh"], **kw)
+    data = _strict((out / "learning.json").read_text())
+    b = data["benchmark"]
+    assert b["town"] == "seed-0" and b["eval_towns"] == ["eastleigh"] and b["train_towns"] == ["seed-0"]
+    assert set(data["heldout"]) == {"eastleigh"}
+    h = data["heldout"]["eastleigh"]
+
+    # independent truth: the worlds as written (devkit tables)
+    train_world = _world_truth(out / "world")
+    truth = _world_truth(out / "heldout" / "eastleigh" / "world")
+    assert train_world["towns"] == {"seed-0"} and truth["towns"] == {"eastleigh"}
+    assert h["scenes"] == truth["scenes"] == TOWN_WORLD["n_scenes"]
+    assert h["samples"] == truth["samples"]
+    cfg = load_config("tiny", [*bench.BASE_OVERRIDES, *OVERRIDES])
+    S = cfg.time.receptive_field + cfg.future_frames(True)  # frames of one planning window
+    assert h["windows"] == sum(n - S + 1 for n in truth["per_scene"]) > b["val_windows"]
+
+    # its numbers are those of its own report (same evaluation, protocol all, the ego-MLP beside it)
+    rep = _strict((out / "heldout" / "eastleigh" / "eval" / "metrics.json").read_text())
+    assert rep["samples"]["evaluated"] == h["windows"] and rep["protocols"] == ["stp3", "uniad"]
+    assert rep["checkpoint"]["stage"] == "planning" and rep["ego_mlp_checkpoint"]["stage"] == "ego-mlp"
+    st = rep["planning"]["stp3"]
+    f, base = h["final"], h["baselines"]
+    assert f["vehicle_iou"] == rep["perception"]["vehicle"] and f["future_pq"] == rep["prediction"]["pq"]
+    assert f["l2_3s"] == st["stp3"]["l2_3s"] and f["collision_3s"] == st["stp3"]["collision_box_3s"]
+    assert base["static_iou"] == rep["prediction"]["static_iou"]
+    assert base["constant_velocity_l2_3s"] == st["constant_velocity"]["l2_3s"]
+    assert base["ego_mlp_collision_3s"] == st["ego_mlp"]["collision_box_3s"]
+    assert [t["name"] for t in h["targets"]] == [t["name"] for t in data["targets"]]
+    for t in h["targets"]:
+        assert t["passed"] == _expected_pass(t["name"], t["value"], t["reference"]), t
+
+    # learning.md: the held-out table next to the training town's numbers, with the change
+    md = (out / "learning.md").read_text()
+    part = md.split("### `eastleigh`")[1]
+    assert part.startswith(f": {truth['scenes']} scenes, {truth['samples']} samples, {h['windows']} windows")
+    rows = [
+        r for r in part.split("\n\n")[1].splitlines() if r.startswith("| ") and not r.startswith("| metric")
+    ]
+    assert len(rows) == len(bench.HELDOUT_ROWS)
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]  # vehicle IoU, ST-P3
+    assert cells[:2] == ["vehicle IoU (%)", "ST-P3"]
+    assert float(cells[2]) == round(data["final"]["vehicle_iou"], 1) and float(cells[3]) == round(
+        f["vehicle_iou"], 1
+    )
+    assert float(cells[4]) == pytest.approx(f["vehicle_iou"] - data["final"]["vehicle_iou"], abs=0.051)
+
+    # a rerun reuses the held-out world, cache and evaluation: the only evaluation is the training town's report
+    import stp3.evaluation
+
+    stamp = {p: p.stat().st_mtime_ns for p in (out / "heldout" / "eastleigh").rglob("*") if p.is_file()}
+    calls = []
+    real = stp3.evaluation.evaluate
+    monkeypatch.setattr(stp3.evaluation, "evaluate", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    res2 = bench.run(out, eval_towns=["eastleigh"], **kw)
+    assert [Path(c) for c in calls] == [out / "cache"]
+    assert res2["heldout"] == res["heldout"] and res2["benchmark"]["steps"] == res["benchmark"]["steps"]
+    assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
+    assert _strict((out / "learning.json").read_text())["heldout"] == data["heldout"]
