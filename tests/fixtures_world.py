@@ -72,3 +72,17 @@ def drivable_truth(city, X, Y):
         for y in ys:
             out |= (np.abs(X - x) <= hw) & (np.abs(Y - y) <= hw)
     return out
+
+
+def grid_tolerance(city, tol: float) -> float:
+    """A world-frame distance tolerance ``tol`` (m) as a grid-frame one: scaled by the largest stretch of the inverse
+    of the town's warp (the Jacobian's smallest singular value), sampled every 5 m over the canvas."""
+    w = city.bend
+    if w.identity:
+        return tol
+    g = np.stack(np.meshgrid(*(np.arange(0.0, w.size, 5.0),) * 2), -1).reshape(-1, 2)
+    e = 1e-3
+    jx = (w(g + [e, 0.0]) - w(g - [e, 0.0])) / (2 * e)
+    jy = (w(g + [0.0, e]) - w(g - [0.0, e])) / (2 * e)
+    J = np.stack([jx, jy], -1)  # (N, 2, 2): columns d world / d grid x, d grid y
+    return tol / float(np.linalg.svd(J, compute_uv=False)[:, -1].min())

@@ -33,6 +33,14 @@ def world():
 
 
 @pytest.fixture(scope="module")
+def straight_world():
+    """A town without a bend (eastleigh), where a straight route is a straight line: hand-computed motion."""
+    w = open_world("synthetic:0:eastleigh", (64, 36))
+    assert w.city.warp is None
+    return w
+
+
+@pytest.fixture(scope="module")
 def cfg():
     return load_config("tiny")
 
@@ -68,7 +76,8 @@ def test_expert_completes_every_scenario_with_100(world, cfg):
         assert res["length_m"] == pytest.approx(chords, abs=1e-5) and chords <= route.path.length + 1e-9
 
 
-def test_constant_velocity_hits_a_stopped_vehicle_at_the_hand_computed_step(world, cfg):
+def test_constant_velocity_hits_a_stopped_vehicle_at_the_hand_computed_step(straight_world, cfg):
+    world = straight_world
     route = make_route(world, 0, 5, 6.0, 6, 0.5, 2.0, scenario="straight")
     # the straight scenario drives at 7 m/s: the ego's front closes a gap of 10.33 m after 10.33 / 7 = 1.476 s,
     # i.e. in the 30th motion substep of 0.05 s (0.35 m each: 29 * 0.35 = 10.15 < 10.33 <= 30 * 0.35 = 10.5),
@@ -117,12 +126,13 @@ def test_reactive_vehicle_stops_behind_a_standing_ego(world):
     assert result[True][-1] < 10.0 and acts.v[i] < 0.1  # and it has stopped behind
 
 
-def test_ego_status_and_egomotion_follow_the_script(world, cfg):
+def test_ego_status_and_egomotion_follow_the_script(straight_world, cfg):
     """The batch's ego inputs, computed by the loop through the dataset's functions, equal the world's truth:
     7 m/s straight ahead -> speed 7, curvature 0, each past egomotion 3.5 m forward up the road's grade; the
     command is FORWARD."""
     from data_tools.closed_loop.sensors import build_batch
 
+    world = straight_world
     route = make_route(world, 0, 5, 3.0, 6, 0.5, 2.0, scenario="straight")
     seen = []
     spy = _Spy(cfg, seen)

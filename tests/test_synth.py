@@ -7,7 +7,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from fixtures_world import drivable_truth
+from fixtures_world import drivable_truth, grid_tolerance
 from nuscenes.can_bus.can_bus_api import NuScenesCanBus
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
@@ -163,6 +163,9 @@ def test_map_expansion_masks_match_the_city(synth_world, nusc):
         ys = cy - 50 + (np.arange(200) + 0.5) * 0.5
         xs = cx - 50 + (np.arange(200) + 0.5) * 0.5
         X, Y = np.meshgrid(xs, ys)
+        # the town's roads are straight in grid coordinates: compare there (its warp bends them into the world)
+        G = city.bend.inverse(np.stack([X, Y], -1))
+        X, Y = G[..., 0], G[..., 1]
         dx = np.min(np.abs(X[..., None] - roads_x), -1)
         dy = np.min(np.abs(Y[..., None] - roads_y), -1)
         S = city.size  # the map ends at the canvas edge
@@ -172,11 +175,12 @@ def test_map_expansion_masks_match_the_city(synth_world, nusc):
         # away from the drivable area's edges: road sides, and the ends of closed segments at the nodes
         near_y = np.min(np.abs(Y[..., None] - roads_y), -1)
         near_x = np.min(np.abs(X[..., None] - roads_x), -1)
+        m_tol = grid_tolerance(city, 0.75)
         margin = (
-            (np.minimum(np.abs(dx - hw), np.abs(dy - hw)) > 0.75)
-            & (np.abs(near_y - hw) > 0.75)
-            & (np.abs(near_x - hw) > 0.75)
-            & (edge > 0.75)
+            (np.minimum(np.abs(dx - hw), np.abs(dy - hw)) > m_tol)
+            & (np.abs(near_y - hw) > m_tol)
+            & (np.abs(near_x - hw) > m_tol)
+            & (edge > m_tol)
         )
         assert truth[margin].any() and (~truth[margin]).any()
         assert np.array_equal(masks[0].astype(bool)[margin], truth[margin])
@@ -187,8 +191,9 @@ def test_map_expansion_masks_match_the_city(synth_world, nusc):
         else:
             assert lane.sum() > 100
         offs = lw * np.arange(1, city.lanes)[None, None]
-        on_x = (np.min(np.abs(dx[..., None] - offs), -1, initial=9.0) < 0.75) & (dy > hw - 0.75)
-        on_y = (np.min(np.abs(dy[..., None] - offs), -1, initial=9.0) < 0.75) & (dx > hw - 0.75)
+        tol = grid_tolerance(city, 0.75)  # 0.75 m in the world: half a cell's diagonal and a little more
+        on_x = (np.min(np.abs(dx[..., None] - offs), -1, initial=9.0) < tol) & (dy > hw - tol)
+        on_y = (np.min(np.abs(dy[..., None] - offs), -1, initial=9.0) < tol) & (dx > hw - tol)
         assert (lane & ~(on_x | on_y)).sum() == 0
         break
 
@@ -396,8 +401,16 @@ def test_scenarios_and_lidar_sweeps(synth_world_scenarios):
             - Quaternion(poses[0]["rotation"]).yaw_pitch_roll[0]
         )
         yaw_end = (yaw_end + np.pi) % (2 * np.pi) - np.pi
+        # the grid's own headings (the town's warp bends roads and skews crossings in the world): the directions
+        # of the first and the last keyframe step in grid coordinates
+        g = w.summary.city.bend.inverse(np.array([p["translation"][:2] for p in poses]))
+        h0, h1 = (np.arctan2(*(b - a)[::-1]) for a, b in ((g[0], g[1]), (g[-2], g[-1])))
+        yaw_end = (h1 - h0 + np.pi) % (2 * np.pi) - np.pi
         if truth.scenario == "straight":
-            assert np.abs(local[:, 1]).max() < 0.05 and abs(yaw_end) < 1e-6
+            # straight along a road of the grid: a line in grid coordinates
+            d = (g[-1] - g[0]) / np.linalg.norm(g[-1] - g[0])
+            lateral = (g - g[0]) @ np.array([-d[1], d[0]])
+            assert np.abs(lateral).max() < 0.05 and min(np.abs(d)) < 1e-6  # along an axis of the grid
             steps = np.linalg.norm(np.diff(local, axis=0), axis=1)
             assert np.allclose(steps, steps[0], atol=1e-3) and steps[0] > 1.0  # constant speed, no stop
         elif truth.scenario == "left_turn":
@@ -494,7 +507,10 @@ def test_lane_graph_with_the_devkit(synth_world, synth_world_scenarios):
         end = nmap.get_arcline_path(inc)[-1]["end_pose"]
         start = nmap.get_arcline_path(out)[0]["start_pose"]
         assert np.hypot(*(poses[0, :2] - end[:2])) < 1e-6 and np.hypot(*(poses[-1, :2] - start[:2])) < 0.05
-        assert abs((poses[-1, 2] - start[2] + np.pi) % (2 * np.pi) - np.pi) < 1e-6
+        # exact on a straight town; a bent one's lanes are chains of circular arcs through the bent centre line,
+        # whose end headings agree to the arcs' second-order error
+        tol = 1e-6 if city.warp is None else 1e-4
+        assert abs((poses[-1, 2] - start[2] + np.pi) % (2 * np.pi) - np.pi) < tol
         assert rec["token"] in nmap.get_outgoing_lane_ids(inc)
     checked = 0
     for w in (synth_world, synth_world_scenarios):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures_world import drivable_truth
+from fixtures_world import drivable_truth, grid_tolerance
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.map_expansion.utils import get_disconnected_lanes
 
@@ -124,12 +124,49 @@ def test_every_town_is_a_valid_map_for_the_devkit(town, tmp_path):
     gx = c[0] - 60 + (np.arange(240) + 0.5) * 0.5
     gy = c[1] - 60 + (np.arange(240) + 0.5) * 0.5
     X, Y = np.meshgrid(gx, gy)
+    G = city.bend.inverse(np.stack([X, Y], -1))  # the roads are straight in grid coordinates
+    X, Y = G[..., 0], G[..., 1]
     truth = drivable_truth(city, X, Y)
     dx = np.min(np.abs(X[..., None] - xs), -1)
     dy = np.min(np.abs(Y[..., None] - ys), -1)
     hw = city.half_width
-    margin = (np.abs(dx - hw) > 0.75) & (np.abs(dy - hw) > 0.75)
+    tol = grid_tolerance(city, 0.75)
+    margin = (np.abs(dx - hw) > tol) & (np.abs(dy - hw) > tol)
     assert np.array_equal(mask[margin], truth[margin])
+
+
+def test_bent_towns_have_curved_roads_crossing_off_square(tmp_path):
+    """Read back through the devkit: a bent town's lanes turn along their length (curved roads) and two crossing
+    roads meet off 90 degrees; a straight town's lanes do not turn. The warp is invertible and fixes the border."""
+    bent = [t for t in TOWNS if town_city(0, t).warp is not None]
+    straight = [t for t in TOWNS if town_city(0, t).warp is None]
+    assert bent and straight  # both kinds among the named towns
+    for town, want_bent in ((bent[0], True), (straight[0], False)):
+        city = town_city(0, town)
+        root = tmp_path / town
+        (root / "maps" / "expansion").mkdir(parents=True)
+        blob = _map_expansion(build_map(city), _Tokens(0))
+        (root / "maps" / "expansion" / "boston-seaport.json").write_text(json.dumps(blob))
+        nmap = NuScenesMap(str(root), "boston-seaport")
+        poses = nmap.discretize_lanes([r["token"] for r in nmap.lane], 0.5)
+        turn = [
+            abs(np.unwrap(np.array(p)[:, 2])[-1] - np.array(p)[0, 2]) for p in poses.values() if len(p) > 20
+        ]
+        if want_bent:
+            assert max(turn) > np.radians(2.0), town
+        else:
+            assert max(turn) < 1e-6, town
+        # crossing angles: heading of every lane near each inner node, folded onto [0, 90) degrees
+        heads = np.array([p[0][2] for p in poses.values()])
+        fold = np.degrees(np.remainder(heads, np.pi / 2))
+        off = np.minimum(fold, 90 - fold)
+        assert (off.max() > 1.0) == want_bent, town
+    w = town_city(0, bent[0]).bend
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, w.size, (500, 2))
+    assert np.abs(w.inverse(w(p)) - p).max() < 1e-6
+    edge = np.array([[0.0, 50.0], [w.size, 80.0], [120.0, 0.0], [200.0, w.size]])
+    assert np.abs(w(edge) - edge).max() < 1e-9
 
 
 @pytest.mark.parametrize(

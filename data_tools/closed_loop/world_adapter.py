@@ -413,7 +413,7 @@ def _build(spec: str, seed: int, image_size: tuple, town: Optional[str] = None) 
     buildings = (
         np.array([x.center[:2] for x in b]).reshape(-1, 2),
         np.array([x.size[:2] / 2 for x in b]).reshape(-1, 2),
-        np.zeros(len(b)),
+        np.array([x.yaw for x in b], dtype=np.float64),
     )
     return DriveWorld(
         spec=spec,
@@ -521,14 +521,14 @@ def make_route(
     n_samples = HISTORY_FRAMES + int(round(seconds / W.KEYFRAME_DT)) + 1
     rng = np.random.default_rng([seed, 17, index])
     start_us = 1_533_151_603_547_590 + index * 3_600_000_000
-    for attempt in range(20):
+    for attempt in range(W.SCENE_ATTEMPTS):
         try:
             sw = W.make_scene(
                 world.city, rng, index, name, W.LOCATIONS[index % len(W.LOCATIONS)], n_samples, scen, start_us
             )
             break
         except RuntimeError:
-            if attempt == 19:
+            if attempt == W.SCENE_ATTEMPTS - 1:
                 raise UserError(
                     f"route {index}: the world's {scen} scenario does not fit {seconds} s in this city; "
                     "use shorter routes (--seconds)"

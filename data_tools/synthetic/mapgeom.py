@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import shapely
 from shapely.geometry import LineString, MultiPolygon, Polygon, box
 from shapely.ops import unary_union
 
@@ -55,13 +56,25 @@ class CityMap:
     stop_line: list = field(default_factory=list)  # "geom", "lanes", "crossing" (ped_crossing index), "light"
     traffic_light: list = field(default_factory=list)  # "geom" (LineString), "pose" (x, y, yaw)
 
+    grid: "CityMap | None" = None  # the same map in grid coordinates, when this one is bent
+    warp: object = None  # world.Warp of a bent map
+
     def polygons(self, layer: str) -> list:
         """Shapely geometries of a layer (polygon or line layers)."""
         return [r["geom"] for r in getattr(self, layer)]
 
 
 def build_map(city: City) -> CityMap:
-    """The town's map layers: roads as segments between intersections (closed segments left out), lanes per
+    """The town's map in world coordinates: the grid map (``grid_map``) bent by the town's warp. The result keeps
+    the grid map as ``.grid`` (the ground texture is drawn from it) and the warp as ``.warp``."""
+    m = grid_map(city)
+    if city.bend.identity:
+        return m
+    return _warp_map(m, city.bend)
+
+
+def grid_map(city: City) -> CityMap:
+    """The town's map layers in grid coordinates (straight roads): roads as segments between intersections (closed segments left out), lanes per
     direction ending at the stop lines, parking strips, dividers, zebra crossings on each open arm, sidewalks round
     every block, and the lane graph (connectors, stop lines, traffic lights)."""
     xs, ys = city.road_coords
@@ -135,6 +148,11 @@ def build_map(city: City) -> CityMap:
                     "axis": seg["axis"],
                     "direction": direction,
                     "span": (a2, b2) if direction > 0 else (b2, a2),
+                    # the block's two edges across the road (where its lanes start and end)
+                    "edges": [
+                        [(u, lo), (u, hi)] if seg["axis"] == 0 else [(lo, u), (hi, u)]
+                        for u in ((a2, b2) if direction > 0 else (b2, a2))
+                    ],
                 }
             )
             if city.parking > 0:
@@ -258,6 +276,7 @@ def _lane_graph(m: CityMap, city: City) -> None:
                         {
                             "geom": geom,
                             "pieces": pieces,
+                            "line": line,
                             "from_lane": k_in,
                             "to_lane": starts[key(exit_)],
                             "turn": turn,
@@ -298,6 +317,115 @@ def _lane_graph(m: CityMap, city: City) -> None:
                 )
 
 
+def _warp_geom(geom, warp, step: float = 1.0):
+    """A shapely geometry bent by ``warp`` (densified to ``step`` m first, so that straight edges follow the bend)."""
+    return shapely.transform(shapely.segmentize(geom, step), lambda xy: warp(xy))
+
+
+def _sample_pieces(pieces: list, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arcline pieces (kind, start (x, y, yaw), length, radius) sampled every at most ``step`` m along each piece
+    (each piece's own ends included, so no interval spans two pieces): points (N, 2) and exact tangents (N,),
+    consecutive pieces' shared point once."""
+    pts, tan = [], []
+    for kind, (x, y, yaw), length, radius in pieces:
+        u = np.linspace(0.0, length, max(1, int(math.ceil(length / step))) + 1)
+        if kind == "S":
+            p = np.stack([x + u * math.cos(yaw), y + u * math.sin(yaw)], -1)
+            t = np.full(len(u), yaw)
+        else:
+            sgn = 1.0 if kind == "L" else -1.0
+            cx, cy = x - sgn * radius * math.sin(yaw), y + sgn * radius * math.cos(yaw)
+            t = yaw + sgn * u / radius
+            p = np.stack([cx + sgn * radius * np.sin(t), cy - sgn * radius * np.cos(t)], -1)
+        first = 1 if pts else 0
+        pts.append(p[first:])
+        tan.append(t[first:])
+    return np.concatenate(pts), np.concatenate(tan)
+
+
+def bent_pieces(pieces: list, warp, step: float) -> tuple[list, np.ndarray, np.ndarray]:
+    """Grid arcline pieces (kind, start (x, y, yaw), length, radius) bent by ``warp``, as world arcline pieces: per
+    sample interval of at most ``step`` m (never spanning two grid pieces), the circular arc (or straight) that
+    leaves its sample with the bent line's heading there and ends on the next sample. Returns the pieces, the bent
+    samples (M, 2) and their world headings (M,)."""
+    g, tangents = _sample_pieces(pieces, step)
+    w = warp(g)
+    h = warp.heading(g, tangents)
+    c = np.diff(w, axis=0)
+    chord = np.hypot(c[:, 0], c[:, 1])
+    delta = np.remainder(np.arctan2(c[:, 1], c[:, 0]) - h[:-1] + np.pi, 2 * np.pi) - np.pi
+    with np.errstate(divide="ignore"):
+        radius = chord / (2 * np.abs(np.sin(delta)))
+    out = []
+    for k in np.nonzero(chord > 1e-9)[0]:
+        start = (float(w[k, 0]), float(w[k, 1]), float(h[k]))
+        if abs(delta[k]) < 1e-7:
+            out.append(("S", start, float(chord[k]), None))
+        else:
+            R = float(radius[k])
+            out.append(("L" if delta[k] > 0 else "R", start, R * 2 * abs(float(delta[k])), R))
+    return out, w, h
+
+
+def _warp_map(g: CityMap, warp) -> CityMap:
+    """The grid map ``g`` in world coordinates: every geometry bent, lane and connector centre lines as arcline
+    pieces along the bent lines, poses and orientations turned with the bend."""
+    m = CityMap(size=g.size, lane_width=g.lane_width, grid=g, warp=warp)
+    for layer in ("drivable_area", "road_segment", "ped_crossing", "walkway", "road_divider", "lane_divider"):
+        setattr(m, layer, [{**r, "geom": _warp_geom(r["geom"], warp)} for r in getattr(g, layer)])
+    m.stop_line = [{**r, "geom": _warp_geom(r["geom"], warp, 0.2)} for r in g.stop_line]
+    for r in g.lane:
+        (xa, ya), (xb, yb) = r["start"], r["end"]
+        pieces, w, h = bent_pieces([("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)], warp, 2.0)
+        m.lane.append(
+            {
+                **r,
+                "geom": _warp_geom(r["geom"], warp),
+                "start": tuple(w[0]),
+                "end": tuple(w[-1]),
+                "yaw": float(h[0]),
+                "end_yaw": float(h[-1]),
+                "pieces": pieces,
+            }
+        )
+    for r in g.lane_connector:
+        pieces, w, _ = bent_pieces(r["pieces"], warp, 2.0 if r["turn"] == "S" else 0.5)  # turns: short pieces
+        m.lane_connector.append({**r, "geom": _warp_geom(r["geom"], warp, 0.5), "pieces": pieces, "line": w})
+    for r in g.road_block:
+        edges = [warp(np.asarray(e, np.float64)) for e in r["edges"]]
+        m.road_block.append({**r, "geom": _warp_geom(r["geom"], warp), "edges": edges})
+    for r in g.parking:
+        c = np.array(r["geom"].centroid.coords[0])
+        m.parking.append({**r, "geom": _warp_geom(r["geom"], warp), "yaw": float(warp.heading(c, r["yaw"]))})
+    for r in g.traffic_light:
+        x, y, yaw = r["pose"]
+        p = warp(np.array([x, y]))
+        m.traffic_light.append(
+            {
+                **r,
+                "geom": _warp_geom(r["geom"], warp, 0.2),
+                "pose": (float(p[0]), float(p[1]), float(warp.heading(np.array([x, y]), yaw))),
+            }
+        )
+    return m
+
+
+def warp_raster(grid_raster: np.ndarray, warp, res: float) -> np.ndarray:
+    """A (rows=y, cols=x) raster drawn in grid coordinates, resampled onto world coordinates (nearest cell: the
+    raster holds material codes). The inverse warp is solved on a ~2 m lattice and interpolated (it is smooth)."""
+    n0, n1 = grid_raster.shape
+    m0, m1 = max(2, int(math.ceil(n0 * res / 2.0))), max(2, int(math.ceil(n1 * res / 2.0)))
+    c0, c1 = n0 * res / m0, n1 * res / m1  # lattice spacing (m) per axis: m nodes span the n pixels exactly
+    # node k at world (k + 0.5) c: cv2.resize to n pixels then puts pixel j's centre, (j + 0.5) res, on it
+    X, Y = np.meshgrid((np.arange(m1) + 0.5) * c1, (np.arange(m0) + 0.5) * c0)
+    G = warp.inverse(np.stack([X, Y], -1)).astype(np.float32)
+    gx = cv2.resize(np.ascontiguousarray(G[..., 0]), (n1, n0), interpolation=cv2.INTER_LINEAR)
+    gy = cv2.resize(np.ascontiguousarray(G[..., 1]), (n1, n0), interpolation=cv2.INTER_LINEAR)
+    return cv2.remap(
+        grid_raster, gx / res - 0.5, gy / res - 0.5, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+    )
+
+
 def _poly_px(geom: Polygon, res: float) -> list:
     """Shapely polygon -> list of int32 pixel rings (exterior first), (col=x/res, row=y/res)."""
     rings = [geom.exterior] + list(geom.interiors)
@@ -320,7 +448,10 @@ def rasterize_polygons(
 
 
 def material_raster(m: CityMap, res: float = 0.1) -> np.ndarray:
-    """(rows=y, cols=x) uint8 ground materials at ``res`` m per pixel; row r covers y in [r res, (r+1) res)."""
+    """(rows=y, cols=x) uint8 ground materials at ``res`` m per pixel; row r covers y in [r res, (r+1) res). A bent
+    map's materials are drawn on its grid map (straight markings, zebra bars) and resampled through the warp."""
+    if m.grid is not None:
+        return warp_raster(material_raster(m.grid, res), m.warp, res)
     n = int(round(m.size / res))
     mat = np.full((n, n), GRASS, np.uint8)
     rasterize_polygons(m.polygons("walkway"), mat.shape, res, SIDEWALK_MAT, mat)

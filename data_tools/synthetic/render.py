@@ -116,7 +116,7 @@ class Renderer:
         b = city.buildings
         self.bld_center = np.array([[x.center[0], x.center[1], 0.0] for x in b]).reshape(-1, 3)
         self.bld_size = np.array([x.size for x in b]).reshape(-1, 3)
-        self.bld_yaw = np.zeros(len(b))
+        self.bld_yaw = np.array([x.yaw for x in b], dtype=np.float64)
         self.bld_colour = np.array([x.colour for x in b], dtype=np.float32).reshape(-1, 3)
         self._sky_cache: dict = {}
 

@@ -292,7 +292,8 @@ def plan_ped_crossing(city, rng, times, n_samples) -> Plan:
         s_cross = s_ego0 + v * (t_reach - times[0]) + EGO_CENTER_AHEAD
         pxy, pyaw, _ = path.at(np.array([s_cross]))
         along_x = abs(math.cos(pyaw[0])) > 0.5
-        along_road, cross = (pxy[0, 0], xs) if along_x else (pxy[0, 1], ys)
+        g = city.bend.inverse(pxy[0])  # grid coordinates, where the roads are straight
+        along_road, cross = (g[0], xs) if along_x else (g[1], ys)
         if np.min(np.abs(cross - along_road)) > city.stop_line + 6 and 5 < along_road < city.size - 5:
             break
     else:
@@ -355,8 +356,8 @@ def _stream_candidates(city, rng, node, ego_dir: int, t_lo: float, t_hi: float, 
         a[ax], b[ax] = (lo, hi) if dvec[ax] > 0 else (hi, lo)
         a = np.clip(a, 0.5, city.size - 0.5)
         b = np.clip(b, 0.5, city.size - 0.5)
-        path = Path(_segment(a, b, 0.5))
-        s_c = float(np.dot(centre + right * off - a, dvec))
+        path = Path(city.bend(_segment(a, b, 0.5)))
+        s_c = float(project(path, city.bend(centre + right * off)[None])[0][0])
         t_c = float(rng.uniform(t_lo, t_hi))
         s = s_c + v * (times - t_c)
         if s[0] < 0 or s[-1] > path.length:
@@ -373,7 +374,7 @@ def plan_intersection(city, rng, times, n_samples, turn: str, stop: bool) -> Pla
     dvec = DIRS[d].astype(np.float64)
     # arc length of the stop line on the ego path: stop_line before the centre along the approach
     stop_at = centre - dvec * city.stop_line + np.array([dvec[1], -dvec[0]]) * city.ego_offset
-    s_line, _ = project(path, stop_at[None])
+    s_line, _ = project(path, city.bend(stop_at)[None])
     s_line = float(s_line[0])
     t_ev = _event_time(rng, n_samples)
     p = IDMParams()

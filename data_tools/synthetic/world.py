@@ -24,6 +24,9 @@ EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT, EGO_CENTER_AHEAD = 4.084, 1.85, 1.56, 1.44
 DT = 0.05  # motion integration step (s)
 FLOAT_GAP = 0.02  # objects stand this far above the ground (m): the annotation box's bottom lies in between
 KEYFRAME_DT = 0.5
+# draws of a scene before giving up: an event scenario is redrawn until constant velocity fails around its event
+# (the intersection ones succeed in about one draw of eight on some towns)
+SCENE_ATTEMPTS = 60
 
 BASIC_SCENARIOS = ("straight", "left_turn", "right_turn", "random")
 # scenes built around an event where the trivial planners are wrong (scenarios.py)
@@ -82,9 +85,68 @@ KINDS = {k.category: k for k in (CAR, TRUCK, BUS, PEDESTRIAN, BARRIER, CONE)}
 
 @dataclass
 class Building:
-    center: np.ndarray  # (2,)
-    size: np.ndarray  # (3,) length (x), width (y), height
+    center: np.ndarray  # (2,) world frame
+    size: np.ndarray  # (3,) length (along yaw), width, height
     colour: tuple
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class Warp:
+    """A smooth bend of the town: the road grid is laid out straight in grid coordinates, and a grid point p goes
+    to the world point p + d(p) with d = (ax b(p) sin(2 pi y / lx + px), ay b(p) sin(2 pi x / ly + py)) and the
+    bump b = sin(pi x / S) sin(pi y / S), zero on the canvas' border (roads still meet the edge where they did).
+    Roads become gentle curves (radius of curvature >= ~250 m for the ranges sample_layout draws) and cross at up
+    to ~10 degrees off square; lengths change by a few per cent. ax = ay = 0 is the identity."""
+
+    size: float = 330.0
+    ax: float = 0.0
+    ay: float = 0.0
+    lx: float = 300.0
+    ly: float = 300.0
+    px: float = 0.0
+    py: float = 0.0
+
+    @property
+    def identity(self) -> bool:
+        return self.ax == 0.0 and self.ay == 0.0
+
+    def offset(self, xy: np.ndarray) -> np.ndarray:
+        """d(p): grid points (..., 2) -> displacements (..., 2)."""
+        xy = np.asarray(xy, np.float64)
+        x, y = xy[..., 0], xy[..., 1]
+        b = np.sin(np.pi * x / self.size) * np.sin(np.pi * y / self.size)
+        dx = self.ax * b * np.sin(2 * np.pi * y / self.lx + self.px)
+        dy = self.ay * b * np.sin(2 * np.pi * x / self.ly + self.py)
+        return np.stack([dx, dy], -1)
+
+    def __call__(self, xy) -> np.ndarray:
+        """Grid points (..., 2) -> world points (..., 2)."""
+        xy = np.asarray(xy, np.float64)
+        return xy if self.identity else xy + self.offset(xy)
+
+    def inverse(self, xy) -> np.ndarray:
+        """World points (..., 2) -> grid points (..., 2): fixed-point iteration (d's slope is below ~0.2, so 30
+        rounds leave an error far below a millimetre)."""
+        xy = np.asarray(xy, np.float64)
+        if self.identity:
+            return xy
+        g = xy.copy()
+        for _ in range(30):
+            g = xy - self.offset(g)
+        return g
+
+    def heading(self, xy, yaw) -> np.ndarray:
+        """World heading (...,) of grid heading ``yaw`` (...,) at grid points xy (..., 2): the direction the
+        warp's Jacobian turns it to."""
+        xy, yaw = np.asarray(xy, np.float64), np.asarray(yaw, np.float64)
+        if self.identity:
+            return yaw
+        e = 1e-3
+        step = np.stack([np.cos(yaw), np.sin(yaw)], -1) * e
+        d = self(xy + step) - self(xy - step)
+        # unwrap against the grid heading, so that a heading sequence stays continuous
+        return yaw + np.remainder(np.arctan2(d[..., 1], d[..., 0]) - yaw + np.pi, 2 * np.pi) - np.pi
 
 
 # the ranges make_city draws a town's layout from (nuScenes' cities: Boston's 3.0-3.7 m lanes and one to three
@@ -98,6 +160,8 @@ LAYOUT_RANGES = {
     "parking": (2.0, 2.6),  # when a town has parking strips
     "sidewalk": (2.8, 4.2),
     "closed": (0, 3),  # road segments between two intersections closed (each makes two T-junctions)
+    "bend": (0.0, 6.0),  # m, the warp's amplitude per axis (a third of the towns stay straight)
+    "bend_wavelength": (220.0, 420.0),  # m
 }
 
 
@@ -109,7 +173,9 @@ class City:
     T-junctions). Roads run to the edge of the square canvas of side ``size``. Intersections are rectangles of the
     crossing roads' drivable width with a zebra crossing on each open arm.
 
-    Node (i, j) is the intersection of road x = xs[i] and road y = ys[j]; directions d = 0..3 are E, N, W, S."""
+    Node (i, j) is the intersection of road x = xs[i] and road y = ys[j]; directions d = 0..3 are E, N, W, S. All of
+    this is in grid coordinates; ``warp`` bends them into world coordinates (curved roads, skewed crossings), and
+    everything the world hands out (paths, poses, map geometry, buildings) is in world coordinates."""
 
     xs: tuple = (45.0, 105.0, 165.0, 225.0, 285.0)
     ys: tuple = (45.0, 105.0, 165.0, 225.0, 285.0)
@@ -124,7 +190,13 @@ class City:
     building_height: tuple = (6.0, 22.0)
     grass_tint: tuple = (0, 0, 0)  # RGB added to the grass colour
     sun: tuple = (0.35, -0.45, 0.82)  # direction towards the sun (world frame), for the buildings' shading
+    warp: Warp | None = None  # the bend from grid to world coordinates (None: straight roads)
     buildings: list = field(default_factory=list)
+
+    @property
+    def bend(self) -> Warp:
+        """The town's warp (grid -> world), the identity for a straight town."""
+        return self.warp if self.warp is not None else Warp(self.size)
 
     @property
     def half_width(self) -> float:
@@ -306,6 +378,11 @@ def sample_layout(rng: np.random.Generator) -> City:
     city.grass_tint = tuple(int(v) for v in rng.integers(-20, 21, 3))
     az, el = float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.5, 1.2))
     city.sun = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+    if rng.random() < 2 / 3:
+        ax, ay = (round(float(v), 2) for v in rng.uniform(*R["bend"], 2))
+        lx, ly = (round(float(v), 1) for v in rng.uniform(*R["bend_wavelength"], 2))
+        px, py = (round(float(v), 3) for v in rng.uniform(-math.pi, math.pi, 2))
+        city.warp = Warp(size, ax, ay, lx, ly, px, py)
     return city
 
 
@@ -337,7 +414,9 @@ def make_city(rng: np.random.Generator, layout: City | None = None) -> City:
                     tint = rng.integers(-25, 26, size=3)
                     col = tuple(int(np.clip(g + t, 0, 255)) for t in tint)
                     h = rng.uniform(*city.building_height)
-                    city.buildings.append(Building(np.array([cx, cy]), np.array([w, d, h]), col))
+                    c = np.array([cx, cy])
+                    yaw = float(city.bend.heading(c, 0.0))  # the block's bend turns the building with it
+                    city.buildings.append(Building(city.bend(c), np.array([w, d, h]), col, yaw))
     return city
 
 
@@ -473,7 +552,7 @@ def lane_route(
     end[last_d % 2] = city.next_stop(last_i, last_j, last_d)
     end = np.clip(end, 1.0, city.size - 1.0)
     corners.append(end)
-    return Path(_fillet_polyline(corners, radii)), [t[:3] for t in taken]
+    return Path(city.bend(_fillet_polyline(corners, radii))), [t[:3] for t in taken]
 
 
 # ---------------------------------------------------------------------------------------------- motion
@@ -864,7 +943,7 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
     agents = []
     nx, ny = city.shape
     xs, ys = city.road_coords
-    near = est["xy"][:: max(1, len(times) // 8)]
+    near = city.bend.inverse(est["xy"][:: max(1, len(times) // 8)])  # in grid coordinates
 
     def try_add(kind, size, colour, track=None, xy=None, yaw=0.0, parked=False, margin=0.6):
         ag = Agent(
@@ -989,6 +1068,7 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
             continue
         size = sized(CAR)
         size[1] = min(size[1], city.parking - 0.4 + 0.5)
+        xy, yaw = city.bend(xy), float(city.bend.heading(xy, yaw))
         try_add(CAR, size, colour(CAR), xy=xy, yaw=yaw, parked=True, margin=0.3)
     # pedestrians: walk on sidewalks between block corners and cross at crosswalks
     a = hw + city.sidewalk / 2
@@ -1010,7 +1090,9 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
                 elif city.inside(i, j + sy):
                     j, sy = j + sy, -sy
             pts.append(city.intersection(i, j) + a * np.array([sx, sy]))
-        path = Path(np.concatenate([_segment(pts[k], pts[k + 1], 0.2) for k in range(len(pts) - 1)]))
+        path = Path(
+            city.bend(np.concatenate([_segment(pts[k], pts[k + 1], 0.2) for k in range(len(pts) - 1)]))
+        )
         if path.length < 5:
             continue
         v = 0.0 if rng.random() < 0.15 else rng.uniform(1.0, 1.6)
@@ -1038,6 +1120,7 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         yaw = math.atan2(dvec[1], dvec[0]) + (math.pi / 2 if kind is BARRIER else 0.0)
         if kind is BARRIER:
             yaw = math.atan2(dvec[1], dvec[0])  # along the curb
+        xy, yaw = city.bend(xy), float(city.bend.heading(xy, yaw))
         try_add(kind, sized(kind), colour(kind), xy=xy, yaw=yaw, margin=0.2)
     scene.agents = agents
 
@@ -1056,7 +1139,7 @@ def make_world_scenes(
     scenes = []
     for k, (name, sc) in enumerate(zip(names, scenarios)):
         start_us = base_us + k * 3_600_000_000  # an hour apart
-        for attempt in range(20):
+        for attempt in range(SCENE_ATTEMPTS):
             try:
                 scenes.append(
                     make_scene(city, rng, k, name, LOCATIONS[k % len(LOCATIONS)], n_samples, sc, start_us)
@@ -1064,6 +1147,6 @@ def make_world_scenes(
                 scenes[-1].ground = scene_ground(grades, scenes[-1].location, city.size)
                 break
             except RuntimeError:
-                if attempt == 19:
+                if attempt == SCENE_ATTEMPTS - 1:
                     raise
     return scenes

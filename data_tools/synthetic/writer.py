@@ -832,19 +832,24 @@ def _map_expansion(m, tok) -> dict:
     for k, r in enumerate(m.lane):
         t = lane_tokens[k]
         (xa, ya), (xb, yb) = r["start"], r["end"]
+        yaw_b = r.get("end_yaw", r["yaw"])
         across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * m.lane_width / 2
+        across_b = np.array([-math.sin(yaw_b), math.cos(yaw_b)]) * m.lane_width / 2
         lanes.append(
             {
                 "token": t,
                 "polygon_token": polygon(r["geom"]),
                 "lane_type": "CAR",
                 "from_edge_line_token": line([np.array(r["start"]) - across, np.array(r["start"]) + across]),
-                "to_edge_line_token": line([np.array(r["end"]) - across, np.array(r["end"]) + across]),
+                "to_edge_line_token": line([np.array(r["end"]) - across_b, np.array(r["end"]) + across_b]),
                 "left_lane_divider_segments": [],
                 "right_lane_divider_segments": [],
             }
         )
-        arcs[t] = [_arcline("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)]
+        if "pieces" in r:  # a bent lane: arcs along its centre line
+            arcs[t] = [_arcline(*piece) for piece in r["pieces"]]
+        else:
+            arcs[t] = [_arcline("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)]
     connectors = []
     for k, r in enumerate(m.lane_connector):
         t = conn_tokens[k]
@@ -857,13 +862,7 @@ def _map_expansion(m, tok) -> dict:
         conn[b_]["incoming"].append(t)
     blocks = []
     for k, r in enumerate(m.road_block):
-        (ua, ub), horiz = r["span"], r["axis"] == 0
-        x0, y0, x1, y1 = r["geom"].bounds
-        e_a, e_b = (
-            ([(ua, y0), (ua, y1)], [(ub, y0), (ub, y1)])
-            if horiz
-            else ([(x0, ua), (x1, ua)], [(x0, ub), (x1, ub)])
-        )
+        e_a, e_b = (np.asarray(e, np.float64) for e in r["edges"])
         blocks.append(
             {
                 "token": block_tokens[k],
