@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 
+from data_tools.pipeline import RunFolders, stage_budget  # noqa: F401  (the rule BUDGET_SHARES is applied by)
 from stp3.errors import UserError
 from stp3.stages import STAGES
 
@@ -20,15 +21,6 @@ TOP = ("world", "cache", "runs", "eval", "predict")  # what the demo writes into
 # split of the training budget over the stages (perception learns the BEV that everything else builds on);
 # benchmarks/learning.py has its own (LEARNING_SHARES)
 BUDGET_SHARES = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
-
-
-def stage_budget(shares: dict[str, float], stage: str, left_s: float) -> float:
-    """Seconds that ``stage`` gets of ``left_s``, the budget still left to it and the stages after it in the order
-    of ``shares``: its share over the sum of its own and the later shares, so that time an earlier stage left
-    unused carries over; at least 5 s (the trainer always does one step)."""
-    names = list(shares)
-    later = names[names.index(stage) :]
-    return max(left_s * shares[stage] / sum(shares[s] for s in later), 5.0)
 
 
 def _own_entries() -> list[str]:
@@ -128,12 +120,11 @@ def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
 def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite):
     """The whole workflow on the synthetic world, bounded to about --minutes of training on the CPU."""
     import data_tools.preprocess as prep
-    from data_tools.synthetic import generate_world
-    from data_tools.synthetic.presets import preset_kwargs
+    from data_tools import pipeline
     from stp3.config import load_config
-    from stp3.evaluation import evaluate, format_report, write_report
+    from stp3.evaluation import format_report
     from stp3.inference import predict_scene
-    from stp3.training import check_writable, train
+    from stp3.training import check_writable
 
     t0 = time.time()
     cfg = load_config(
@@ -146,49 +137,64 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
             *overrides,
         ],
     )
-    world, cache, runs = out_dir / "world", out_dir / "cache", out_dir / "runs"
-    popts = prep.PreprocessOptions(
-        dataroot=str(world),
-        version=VERSION,
-        out=str(cache),
-        splits=("train", "val"),
-        cache_images=True,
-        progress=False,
-    )
+    folders = RunFolders(out_dir)
+    world, cache, runs = folders.world, folders.cache, folders.runs
+    popts = pipeline.cache_options(world, VERSION, cache)
     claim_folder(out_dir, overwrite, prep.cache_config_hash(prep.effective_config(cfg, popts), VERSION))
     check_writable(out_dir)
-    if not (world / VERSION).is_dir():
-        click.echo(f"[demo] synthetic world: {scenes} scenes x {samples_per_scene} samples -> {world}")
-        # the demo preset's event scenes (its val scenes too), so that the val split tells planners apart
-        generate_world(
-            world, **preset_kwargs("demo", n_scenes=scenes, samples_per_scene=samples_per_scene), seed=seed
-        )
+    # the demo preset's event scenes (its val scenes too), so that the val split tells planners apart
+    pipeline.build_world(
+        world,
+        "demo",
+        seed,
+        {"n_scenes": scenes, "samples_per_scene": samples_per_scene},
+        on_generate=lambda kw: click.echo(
+            f"[demo] synthetic world: {scenes} scenes x {samples_per_scene} samples -> {world}"
+        ),
+    )
     click.echo(f"[demo] preprocess -> {cache}")
-    prep.run_preprocess(cfg, popts)
-    budget = minutes * 60.0
-    t_train = time.time()
-    ckpt = {}
-    for stage, st in STAGES.items():
-        init = ckpt.get(st.init_from) if st.init_from else None
-        # unused time of earlier stages carries over to later ones
-        stage_s = stage_budget(BUDGET_SHARES, stage, budget - (time.time() - t_train))
-        click.echo(f"[demo] train {stage} for up to {stage_s:.0f} s" + (f" from {init}" if init else ""))
-        # the stage's learning rate factor (optim.lr_factor) is applied by train itself
-        res = train(cache, cfg, stage, runs / stage, init=init, time_budget_s=stage_s, progress=True)
-        ckpt[stage] = res.checkpoint
+    pipeline.build_cache(cfg, popts)
+
+    def chunk_start(chunk, rec):
+        init = chunk.init
+        click.echo(
+            f"[demo] train {chunk.stage} for up to {chunk.seconds:.0f} s" + (f" from {init}" if init else "")
+        )
+
+    def chunk_end(stage, rec, res):
         click.echo(
             f"[demo]   {res.step} steps in {res.seconds:.0f} s, last loss "
             f"{next((x for x in reversed(res.losses) if x == x), float('nan')):.4f}"
         )
+
+    t_train = time.time()
+    records: dict = {}
+    # one training call per stage; unused time of earlier stages carries over to later ones
+    ckpt = pipeline.train_stages(
+        cfg,
+        cache,
+        runs,
+        minutes * 60.0,
+        BUDGET_SHARES,
+        records=records,
+        progress=True,
+        on_chunk_start=chunk_start,
+        on_chunk_end=chunk_end,
+    )
     train_s = time.time() - t_train
     click.echo("[demo] evaluate on val")
-    report = evaluate(ckpt["planning"], cache, "val", "all", ego_mlp=ckpt["ego-mlp"])
-    report.extra["demo"] = {
-        "train_seconds": train_s,
-        "total_seconds": time.time() - t0,
-        "steps": {s: int(_step(p)) for s, p in ckpt.items()},
-    }
-    write_report(report, out_dir / "eval")
+    report, _ = pipeline.final_report(
+        ckpt,
+        cache,
+        folders.eval,
+        extra=lambda: {
+            "demo": {
+                "train_seconds": train_s,
+                "total_seconds": time.time() - t0,
+                "steps": {s: int(r["step"]) for s, r in records.items()},
+            }
+        },
+    )
     click.echo(f"[demo] predict {VAL_SCENE}")
     pred = predict_scene(ckpt["planning"], cache, VAL_SCENE, out_dir / "predict", video=True)
     click.echo("")
@@ -203,9 +209,3 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
         f"pictures: {out_dir / 'predict' / 'frames'} ({len(pred['frames'])} PNG), video "
         f"{out_dir / 'predict' / pred['video']}, loss curves {runs}/<stage>/loss_curve.png"
     )
-
-
-def _step(path) -> int:
-    from stp3.checkpoint import load_checkpoint
-
-    return load_checkpoint(path)["step"]
