@@ -180,8 +180,12 @@ def test_predict_frames_video_and_json(pipeline):
     for k, f in enumerate(out["frames"]):
         p = k + 2  # the first window's present is sample R - 1 = 2
         assert f["sample_token"] == truth.samples[p].token
-        # the ground-truth plan is the world's own future ego positions in the present ego frame
-        rel = np.stack([np.linalg.inv(poses[p]) @ poses[p + t] for t in range(1, T + 1)])
+        # the ground-truth plan is the world's own future ego positions in the present ego frame: the present pose
+        # flattened to its yaw (design.md), so that the road's grade does not tilt the plan
+        flat = poses[p].copy()
+        yaw = np.arctan2(flat[1, 0], flat[0, 0])
+        flat[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+        rel = np.stack([np.linalg.inv(flat) @ poses[p + t] for t in range(1, T + 1)])
         assert np.allclose(np.array(f["gt_trajectory"])[:, :2], rel[:, :2, 3], atol=2e-3)
         assert np.isfinite(np.array(f["refined_trajectory"])).all()
         assert np.array(f["refined_trajectory"]).shape == (T, 3)

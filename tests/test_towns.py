@@ -231,3 +231,32 @@ def test_checkpoints_record_their_training_towns_and_the_benchmark_refuses_those
         parse_worlds("x:eastleigh")
     with pytest.raises(UserError, match="unknown town"):
         parse_worlds("0:atlantis")
+
+
+@pytest.mark.parametrize(
+    "town", [pytest.param(t, marks=[] if t == "fairhaven" else pytest.mark.slow) for t in TOWNS]
+)
+def test_every_town_passes_the_worlds_self_checks(town, tmp_path):
+    """A small world of each town, written and read back with the devkit: the dataset check finds nothing, and the
+    synthetic world's own consistency checks hold there (map masks vs the town's roads, box corners vs the
+    cameras' object ids, LiDAR vs camera surfaces, LiDAR inside the annotated boxes, visibility levels)."""
+    import test_synth as checks
+    from fixtures_world import SynthWorld
+    from nuscenes.nuscenes import NuScenes
+
+    from data_tools.check import check_dataset
+    from data_tools.synthetic import generate_world
+
+    root = tmp_path / "world"
+    summary = generate_world(
+        root, version="v1.0-mini", n_scenes=2, samples_per_scene=8, image_size=(400, 225), seed=0, town=town
+    )
+    assert summary.city.town == town
+    assert not check_dataset(root, "v1.0-mini").problems
+    world = SynthWorld(root, "v1.0-mini", summary)
+    nusc = NuScenes("v1.0-mini", str(root), verbose=False)
+    checks.test_map_expansion_masks_match_the_city(world, nusc)
+    checks.test_box_corners_land_on_the_object(world, nusc)
+    checks.test_lidar_points_project_onto_the_same_surface(world, nusc)
+    checks.test_lidar_returns_inside_annotated_boxes(world, nusc)
+    checks.test_visibility_from_what_cameras_see(world, nusc)
