@@ -1,11 +1,11 @@
-"""Checkpoints: the file (save / load), the config inside it, fitting its tensors into a model, RNG states, and
-the trained model of a checkpoint.
+"""Checkpoints: the file (save / load), the config inside it, fitting its tensors into a model, and the trained
+model of a checkpoint.
 
 A checkpoint is a dict of tensors and plain containers only (loadable with ``torch.load(weights_only=True)``):
 ``model``, ``loss`` (learnable loss weights), ``optimizer``, ``scaler``, ``step``, ``epoch``, ``batch_in_epoch``,
 ``nan_skipped``, ``nan_streak``, ``stage``, ``world_size``, ``rng`` (one entry per rank: torch, cuda, numpy,
-python states), ``config`` (``stp3.config.config_to_dict``) and ``finished``. The trainer (stp3.training) writes
-it; evaluation and inference read it through this module only.
+python states, as :func:`stp3.seeding.rng_state` returns them), ``config`` (``stp3.config.config_to_dict``) and
+``finished``. The trainer (stp3.training) writes it; evaluation and inference read it through this module only.
 """
 
 from __future__ import annotations
@@ -13,11 +13,9 @@ from __future__ import annotations
 import copy
 import errno
 import pickle
-import random
 import shutil
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -328,51 +326,6 @@ def load_model_state(model: nn.Module, state: dict, strict: bool, source: str) -
         )
     model.load_state_dict(state, strict=False)
     return missing, unexpected
-
-
-def rng_state(device: torch.device) -> dict:
-    """This process's torch, numpy, python (and CUDA on a CUDA ``device``) RNG states, as checkpoint data."""
-    np_state = np.random.get_state()
-    state = {
-        "torch": torch.get_rng_state(),
-        # numpy arrays are not allowed under weights_only: store the MT19937 key as a tensor
-        "numpy": {
-            "key": torch.from_numpy(np_state[1].astype(np.int64)),
-            "pos": int(np_state[2]),
-            "has_gauss": int(np_state[3]),
-            "cached_gaussian": float(np_state[4]),
-        },
-        "python": _to_lists(random.getstate()),
-    }
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _to_lists(x):
-    return [_to_lists(v) for v in x] if isinstance(x, (tuple, list)) else x
-
-
-def _to_tuples(x):
-    return tuple(_to_tuples(v) for v in x) if isinstance(x, (tuple, list)) else x
-
-
-def set_rng_state(state: dict, device: torch.device) -> None:
-    """Restore what :func:`rng_state` returned."""
-    torch.set_rng_state(state["torch"].cpu())
-    n = state["numpy"]
-    np.random.set_state(
-        ("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
-    )
-    random.setstate(_to_tuples(state["python"]))
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 def load_trained_model(checkpoint: str | Path, device: torch.device | str = "cpu"):

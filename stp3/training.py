@@ -2,7 +2,8 @@
 
 What a stage is (future frames, windows, images, model and loss, learning-rate factor, skipped losses) comes from
 the stage registry, :mod:`stp3.stages`; the checkpoint format from :mod:`stp3.checkpoint`; ranks, reductions and
-the data order from :mod:`stp3.distributed`; the loaders from :func:`stp3.data.dataset.make_dataloader`.
+the data order from :mod:`stp3.distributed`; seeding and RNG states from :mod:`stp3.seeding`; the loaders from
+:func:`stp3.data.dataset.make_dataloader`.
 
 Run folder layout (``out_dir``)::
 
@@ -35,15 +36,7 @@ import torch.distributed as dist
 from torch import nn
 
 from stp3.builders import build_loss, build_model
-from stp3.checkpoint import (
-    CHECKPOINT_NAME,
-    load_checkpoint,
-    load_model_state,
-    rng_state,
-    save_checkpoint,
-    seed_everything,
-    set_rng_state,
-)
+from stp3.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_model_state, save_checkpoint
 from stp3.config import Config, config_to_dict, save_config
 from stp3.data import cache as cache_mod
 from stp3.data.dataset import collate, make_dataloader, move_to_device
@@ -51,6 +44,7 @@ from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distrib
 from stp3.errors import CacheError, UserError, check_writable
 from stp3.files import atomic_write, check_outside_inputs
 from stp3.metrics import dumps_strict
+from stp3.seeding import rng_state, seed_everything, set_rng_state
 from stp3.stages import STAGES, get_stage, lr_factor
 
 

@@ -67,3 +67,15 @@ def test_stage_registry_imports_no_model_or_loss():
 def test_models_and_losses_take_the_stages_from_the_registry_not_the_builders():
     mods = loaded_after("stp3.models.stp3", "stp3.losses")
     assert "stp3.stages" in mods and "stp3.builders" not in mods
+
+
+def test_seeding_and_distributed_import_nothing_of_the_project_above_them():
+    """stp3.seeding is a leaf; stp3.distributed takes only the errors; the checkpoint format holds no RNG code."""
+    assert {m for m in loaded_after("stp3.seeding") if m.startswith("stp3")} == {"stp3", "stp3.seeding"}
+    assert {m for m in loaded_after("stp3.distributed") if m.startswith("stp3")} == {
+        "stp3",
+        "stp3.distributed",
+        "stp3.errors",
+    }
+    assert "stp3.seeding" not in loaded_after("stp3.checkpoint")
+    assert {"stp3.seeding", "stp3.distributed"} <= loaded_after("stp3.training")

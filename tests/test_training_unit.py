@@ -12,11 +12,12 @@ import torch
 from torch import nn
 from torch.utils.data import default_collate
 
-from stp3.checkpoint import load_checkpoint, load_model_state, rng_state, save_checkpoint, set_rng_state
+from stp3.checkpoint import load_checkpoint, load_model_state, save_checkpoint
 from stp3.config import load_config
 from stp3.distributed import EpochSampler
 from stp3.errors import UserError
 from stp3.models.baselines import EgoMLP, EgoMLPLoss, ego_features
+from stp3.seeding import rng_state, set_rng_state
 from stp3.training import Trainer, TrainingDiverged, autocast_dtype, read_metrics
 
 # ---------------------------------------------------------------------------------------------- toy task
