@@ -79,3 +79,13 @@ def test_seeding_and_distributed_import_nothing_of_the_project_above_them():
     }
     assert "stp3.seeding" not in loaded_after("stp3.checkpoint")
     assert {"stp3.seeding", "stp3.distributed"} <= loaded_after("stp3.training")
+
+
+def test_synthetic_world_imports_neither_the_scenarios_nor_the_scene_assembly():
+    """world.py is the static town; scenes.py assembles scenes from it and from scenarios.py, never the reverse."""
+    mods = loaded_after("data_tools.synthetic.world")
+    assert "data_tools.synthetic.world" in mods
+    assert "data_tools.synthetic.scenarios" not in mods and "data_tools.synthetic.scenes" not in mods
+    assert {"data_tools.synthetic.scenarios", "data_tools.synthetic.world"} <= loaded_after(
+        "data_tools.synthetic.scenes"
+    )

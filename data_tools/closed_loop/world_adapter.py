@@ -394,6 +394,7 @@ def _image_size(version_dir: Path) -> tuple:
 def _build(spec: str, seed: int, image_size: tuple, town: Optional[str] = None) -> DriveWorld:
     from data_tools.synthetic import world as W
     from data_tools.synthetic.mapgeom import build_map, rasterize_polygons
+    from data_tools.synthetic.scenes import SCENARIOS
     from data_tools.synthetic.towns import town_city
 
     city = town_city(seed, town)  # as writer.build_world
@@ -430,7 +431,7 @@ def _build(spec: str, seed: int, image_size: tuple, town: Optional[str] = None) 
         grades=W.world_grades(seed),
         stop_lines=stop_lines,
         stop_headings=stop_headings,
-        scenarios=tuple(W.SCENARIOS),
+        scenarios=tuple(SCENARIOS),
     )
 
 
@@ -514,6 +515,7 @@ def make_route(
     s (the same rule as the dataset's command, on the route instead of the driven future)."""
     from data_tools.synthetic import world as W
     from data_tools.synthetic.render import make_rig
+    from data_tools.synthetic.scenes import SCENE_ATTEMPTS, make_scene
 
     check_route_seconds(seconds)
     scen = scenario or world.scenarios[index % len(world.scenarios)]
@@ -521,14 +523,14 @@ def make_route(
     n_samples = HISTORY_FRAMES + int(round(seconds / W.KEYFRAME_DT)) + 1
     rng = np.random.default_rng([seed, 17, index])
     start_us = 1_533_151_603_547_590 + index * 3_600_000_000
-    for attempt in range(W.SCENE_ATTEMPTS):
+    for attempt in range(SCENE_ATTEMPTS):
         try:
-            sw = W.make_scene(
+            sw = make_scene(
                 world.city, rng, index, name, W.LOCATIONS[index % len(W.LOCATIONS)], n_samples, scen, start_us
             )
             break
         except RuntimeError:
-            if attempt == W.SCENE_ATTEMPTS - 1:
+            if attempt == SCENE_ATTEMPTS - 1:
                 raise UserError(
                     f"route {index}: the world's {scen} scenario does not fit {seconds} s in this city; "
                     "use shorter routes (--seconds)"

@@ -68,24 +68,24 @@ exactly on them) and
 vehicle_monitor (2 Hz), route, meta.
 """
 
-from .writer import (
-    AnnotationTruth,
-    SampleTruth,
-    SceneTruth,
-    WorldSummary,
-    build_world,
-    generate_world,
-    scene_names,
-    visibility_level,
-)
+# the names below load their modules on first use, so that importing one submodule (the static town in world.py,
+# say) does not import the writer and everything it needs
+_EXPORTS = {
+    "AnnotationTruth": "writer",
+    "SampleTruth": "writer",
+    "SceneTruth": "writer",
+    "WorldSummary": "writer",
+    "build_world": "writer",
+    "generate_world": "writer",
+    "scene_names": "writer",
+    "visibility_level": "writer",
+}
+__all__ = sorted(_EXPORTS)
 
-__all__ = [
-    "AnnotationTruth",
-    "SampleTruth",
-    "SceneTruth",
-    "WorldSummary",
-    "build_world",
-    "generate_world",
-    "scene_names",
-    "visibility_level",
-]
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib import import_module
+
+    return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)

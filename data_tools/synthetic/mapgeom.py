@@ -15,7 +15,7 @@ import shapely
 from shapely.geometry import LineString, MultiPolygon, Polygon, box
 from shapely.ops import unary_union
 
-from .world import DIRS, City, _fillet_polyline
+from .world import DIRS, City, fillet_polyline
 
 # ground materials (raster values)
 GRASS, SIDEWALK_MAT, ROAD, PARKING_MAT, CROSSING, MARKING_WHITE, MARKING_YELLOW = range(7)
@@ -259,7 +259,7 @@ def _lane_graph(m: CityMap, city: City) -> None:
                         assert ab[0] >= R - 1e-9 and ab[1] >= R - 1e-9, (
                             "turn radius does not fit the intersection"
                         )
-                        line = _fillet_polyline([entry, corner, exit_], [R], 0.2)
+                        line = fillet_polyline([entry, corner, exit_], [R], 0.2)
                     else:
                         line = np.stack([entry, exit_])
                     pieces = _arc_pieces(entry, d_in, d_out, corner, R)

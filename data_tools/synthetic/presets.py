@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from stp3.errors import UserError
 
-from .world import EVENT_SCENARIOS
+from .scenarios import EVENT_SCENARIOS
 
 BENCHMARK_CYCLE = EVENT_SCENARIOS + ("random", "random")
 DEMO_MIX = (

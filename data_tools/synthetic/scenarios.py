@@ -2,7 +2,7 @@
 what a good planner should do, and driving straight on at constant speed hits someone.
 
 Each builder returns the ego's motion along its route and the actors that make the event; the background traffic
-is added afterwards by world._populate (which keeps everything collision-free against the ego's GT track).
+is added afterwards by scenes.make_scene (which keeps everything collision-free against the ego's GT track).
 
 - ``lead_brake``: a lead vehicle in the ego's lane brakes hard to a stop, waits, drives on; the ego follows (IDM).
 - ``ped_crossing``: a pedestrian walks off the right sidewalk and across the road mid-block in front of the ego;
@@ -40,14 +40,23 @@ from .world import (
     City,
     Path,
     Track,
-    _rect_overlap,
-    _segment,
     edge_start,
     lane_route,
+    rect_overlap,
+    segment_points,
     turn_site,
 )
 
 EGO_FRONT = EGO_CENTER_AHEAD + EGO_LENGTH / 2  # rear axle -> front bumper
+# the scenes built around an event, one plan_* builder each (make_plan)
+EVENT_SCENARIOS = (
+    "lead_brake",
+    "ped_crossing",
+    "cut_in",
+    "intersection_yield",
+    "intersection_left",
+    "intersection_right",
+)
 
 
 @dataclass(frozen=True)
@@ -306,7 +315,7 @@ def plan_ped_crossing(city, rng, times, n_samples) -> Plan:
     a = centre - left * side - fwd * float(rng.uniform(4, 10))  # walking along the right sidewalk, towards it
     b = centre - left * side
     e = centre + left * side
-    ped_path = Path(np.concatenate([_segment(a, b, 0.2), _segment(b, e, 0.2)]))
+    ped_path = Path(np.concatenate([segment_points(a, b, 0.2), segment_points(b, e, 0.2)]))
     size = _sized(rng, PEDESTRIAN)
     # arc length at which they step onto the road (the curb, half_width from the centre)
     s_curb = float(np.linalg.norm(b - a)) + (side - hw)
@@ -356,7 +365,7 @@ def _stream_candidates(city, rng, node, ego_dir: int, t_lo: float, t_hi: float, 
         a[ax], b[ax] = (lo, hi) if dvec[ax] > 0 else (hi, lo)
         a = np.clip(a, 0.5, city.size - 0.5)
         b = np.clip(b, 0.5, city.size - 0.5)
-        path = Path(city.bend(_segment(a, b, 0.5)))
+        path = Path(city.bend(segment_points(a, b, 0.5)))
         s_c = float(project(path, city.bend(centre + right * off)[None])[0][0])
         t_c = float(rng.uniform(t_lo, t_hi))
         s = s_c + v * (times - t_c)
@@ -440,7 +449,7 @@ def cv_collisions(
         yy = np.full(horizon, yaw)
         for xy, ayaw, half in agent_states:
             if np.any(
-                _rect_overlap(
+                rect_overlap(
                     c, yy, half_e, xy[k + 1 : k + 1 + horizon], ayaw[k + 1 : k + 1 + horizon], half, margin
                 )
             ):

@@ -25,23 +25,22 @@ from stp3.errors import UserError, check_writable
 from stp3.geometry import matrix_to_quaternion, yaw_quaternion
 
 from .render import CAMERA_SPECS, Renderer, SensorRig, make_rig
+from .scenarios import EVENT_SCENARIOS
+from .scenes import SCENARIOS, make_world_scenes
 from .towns import town_city
 from .world import (
     BARRIER,
     BUS,
     CAR,
     CONE,
-    EVENT_SCENARIOS,
     FLOAT_GAP,
     KEYFRAME_DT,
     LOCATIONS,
     PEDESTRIAN,
-    SCENARIOS,
     TRUCK,
     City,
     SceneWorld,
     ground_pose,
-    make_world_scenes,
     world_grades,
 )
 
@@ -259,7 +258,7 @@ def build_world(
 ) -> WorldSummary:
     """The world's truth without writing files (deterministic per arguments); ``generate_world`` writes it.
 
-    scenarios: None (all "random") or a list of per-scene names from world.SCENARIOS (shorter lists are padded
+    scenarios: None (all "random") or a list of per-scene names from scenes.SCENARIOS (shorter lists are padded
     with "random")."""
     names = scene_names(version, n_scenes)
     if samples_per_scene < 2:
