@@ -15,6 +15,7 @@ from nuscenes.map_expansion.utils import get_disconnected_lanes
 from data_tools.closed_loop.agents import make_agent
 from data_tools.closed_loop.engine import run_route
 from data_tools.closed_loop.world_adapter import WorldError, make_route, open_world, parse_world_spec
+from data_tools.synthetic.mapexpansion import map_expansion
 from data_tools.synthetic.mapgeom import build_map, rasterize_polygons
 from data_tools.synthetic.towns import (
     HELDOUT_TOWNS,
@@ -24,8 +25,8 @@ from data_tools.synthetic.towns import (
     check_town,
     town_city,
 )
+from data_tools.synthetic.truth import Tokens
 from data_tools.synthetic.world import LAYOUT_RANGES
-from data_tools.synthetic.writer import _map_expansion, _Tokens
 from stp3.config import load_config
 from stp3.errors import UserError
 
@@ -97,7 +98,7 @@ def test_every_town_is_a_valid_map_for_the_devkit(town, tmp_path):
     city = town_city(0, town)
     m = build_map(city)
     (tmp_path / "maps" / "expansion").mkdir(parents=True)
-    blob = _map_expansion(m, _Tokens(0))
+    blob = map_expansion(m, Tokens(0))
     (tmp_path / "maps" / "expansion" / "boston-seaport.json").write_text(json.dumps(blob))
     nmap = NuScenesMap(str(tmp_path), "boston-seaport")
     assert get_disconnected_lanes(nmap) == []
@@ -145,7 +146,7 @@ def test_bent_towns_have_curved_roads_crossing_off_square(tmp_path):
         city = town_city(0, town)
         root = tmp_path / town
         (root / "maps" / "expansion").mkdir(parents=True)
-        blob = _map_expansion(build_map(city), _Tokens(0))
+        blob = map_expansion(build_map(city), Tokens(0))
         (root / "maps" / "expansion" / "boston-seaport.json").write_text(json.dumps(blob))
         nmap = NuScenesMap(str(root), "boston-seaport")
         poses = nmap.discretize_lanes([r["token"] for r in nmap.lane], 0.5)

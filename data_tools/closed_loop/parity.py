@@ -84,10 +84,11 @@ class ParityResult:
 def route_dataroot(world: DriveWorld, routes: list[Route], out_dir: Path, version: str = "v1.0-mini"):
     """Write the routes' scenes (their expert drive, actors, rig and grade) as a dataroot at ``out_dir``.
     Returns {scene name: route}."""
-    from data_tools.synthetic.writer import SceneTruth, WorldSummary, _Tokens, scene_names, write_world
+    from data_tools.synthetic.truth import SceneTruth, Tokens, WorldSummary, scene_names
+    from data_tools.synthetic.writer import write_world
 
     names = scene_names(version, len(routes))
-    tok = _Tokens(world.seed)
+    tok = Tokens(world.seed)
     scenes = [
         SceneTruth(
             name=name,

@@ -1,5 +1,5 @@
 """The one module of the closed loop that knows the synthetic world's internals (data_tools.synthetic: City,
-Path, Track, Agent, make_scene, Renderer, make_rig, CityMap, the writer's camera timing and tokens).
+Path, Track, Agent, make_scene, Renderer, make_rig, CityMap, the writer's camera timing, the truth's tokens).
 
 Everything else in data_tools.closed_loop sees only what is defined here: :class:`DriveWorld` (static map
 geometry, rendering), :class:`Route` (start, goal, waypoints, command sequence, the expert's script, the other
@@ -330,8 +330,8 @@ def _dataroot_world(root: Path) -> tuple[int, tuple, Optional[str]]:
             f"--world {root} has no map (maps/expansion/*.json): the closed loop needs the map for "
             "the off-road and lane events; regenerate the world with stp3 synth"
         )
+    from data_tools.synthetic.truth import Tokens
     from data_tools.synthetic.world import LOCATIONS
-    from data_tools.synthetic.writer import _Tokens
 
     maps = json.loads((versions[0] / "map.json").read_text())
     exp = json.loads(expansions[0].read_text())
@@ -345,7 +345,7 @@ def _dataroot_world(root: Path) -> tuple[int, tuple, Optional[str]]:
         if hashlib.sha1(f"stp3-synth/{cand}".encode() + suffix).hexdigest()[:32] in want:
             seed = cand
             break
-    if seed is None or _Tokens(seed)("map", loc) not in want:
+    if seed is None or Tokens(seed)("map", loc) not in want:
         raise WorldError(
             f"--world {root}: no seed in 0..{MAX_SEED_SEARCH - 1} matches its tokens; not a world "
             "written by stp3 synth (use --world synthetic:SEED for other seeds)"

@@ -71,13 +71,13 @@ vehicle_monitor (2 Hz), route, meta.
 # the names below load their modules on first use, so that importing one submodule (the static town in world.py,
 # say) does not import the writer and everything it needs
 _EXPORTS = {
-    "AnnotationTruth": "writer",
-    "SampleTruth": "writer",
-    "SceneTruth": "writer",
-    "WorldSummary": "writer",
-    "build_world": "writer",
+    "AnnotationTruth": "truth",
+    "SampleTruth": "truth",
+    "SceneTruth": "truth",
+    "WorldSummary": "truth",
+    "build_world": "truth",
     "generate_world": "writer",
-    "scene_names": "writer",
+    "scene_names": "truth",
     "visibility_level": "writer",
 }
 __all__ = sorted(_EXPORTS)
