@@ -170,6 +170,12 @@ def _scalar(v) -> float:
     return float(v.detach().float().item()) if isinstance(v, torch.Tensor) else float(v)
 
 
+def _scalar_terms(losses: dict) -> dict[str, float]:
+    """The loss terms that are one number each (tensors of one element: () or (1,)), ``total`` among them, as
+    floats; other entries a loss may return (per-sample tensors, non-tensors) are left out."""
+    return {k: _scalar(v) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
+
+
 class Trainer:
     """Runs one stage. Use :func:`train` for the usual cache -> run folder path.
 
@@ -205,6 +211,8 @@ class Trainer:
         if len(train_set) == 0:
             raise UserError(f"the training split has no samples; check the cache (stage {stage})")
         dev = self.info.device
+        # ``module``: model + loss, the plain module (its state is what a checkpoint holds); ``net``: what a training
+        # step calls, the module itself or, under torchrun, its DDP wrapper (net.module is module)
         self.module = _TrainModule(model, loss).to(dev)
         amp_dtype = autocast_dtype(cfg.optim.precision, dev.type)  # the forwards use precision_autocast
         if amp_dtype is not None and dev.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
@@ -215,13 +223,13 @@ class Trainer:
         self.optimizer = torch.optim.Adam(params, lr=self.lr, weight_decay=cfg.optim.weight_decay)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.scaled)
         if self.info.distributed:
-            self.ddp = nn.parallel.DistributedDataParallel(
+            self.net = nn.parallel.DistributedDataParallel(
                 self.module,
                 device_ids=[dev.index] if dev.type == "cuda" else None,
                 find_unused_parameters=True,
             )  # stage heads that a stage does not use
         else:
-            self.ddp = self.module
+            self.net = self.module
         B = cfg.optim.batch_size
         self.sampler = EpochSampler(
             len(train_set), self.info.world_size, self.info.rank, shuffle=True, seed=cfg.optim.seed
@@ -381,17 +389,15 @@ class Trainer:
             iou = PerceptionMetrics.from_config(self.cfg)
         try:  # restored also when a CacheError stops the run here: the checkpoint then saved is the training state
             for batch in loader:
-                batch = move_to_device(batch, self.info.device)
-                with precision_autocast(self.cfg.optim.precision, self.info.device.type):
-                    outputs, losses = self.module(batch)
+                # the plain module, not its DDP wrapper: validation has no gradients to reduce
+                batch, outputs, losses = self._shared_step(self.module, batch)
                 if iou is not None and not {"segmentation", "pedestrian", "hdmap"} <= set(outputs):
                     iou = None  # a model without BEV outputs (same on every rank): losses only
                 if iou is not None:
                     iou.update(outputs, batch)
                 n = len(batch["scene"]) if "scene" in batch else 1
-                for k, v in losses.items():
-                    if isinstance(v, torch.Tensor) and v.numel() == 1:
-                        sums[k] = sums.get(k, 0.0) + _scalar(v) * n
+                for k, v in _scalar_terms(losses).items():
+                    sums[k] = sums.get(k, 0.0) + v * n
                 count += n
         finally:
             self.module.train()
@@ -555,12 +561,19 @@ class Trainer:
                 stop.signum = int(flag.item())
         return bool(flag.item())
 
+    def _shared_step(self, net: nn.Module, batch: dict) -> tuple[dict, dict, dict]:
+        """The forward of training and validation: ``batch`` (the collated dict, see stp3.data.dataset) moved to
+        this rank's device, then ``net`` (model + loss: :attr:`net` to train, :attr:`module` to validate) under
+        ``optim.precision``'s autocast. Returns (batch on the device, outputs, loss terms with ``total``)."""
+        batch = move_to_device(batch, self.info.device)
+        with precision_autocast(self.cfg.optim.precision, self.info.device.type):
+            outputs, losses = net(batch)
+        return batch, outputs, losses
+
     def _train_step(self, batch: dict) -> tuple[float, float, dict]:
         """One optimisation step; a non-finite loss or gradient skips it (counted, and capped by nan_patience)."""
         cfg, info = self.cfg, self.info
-        batch = move_to_device(batch, info.device)
-        with precision_autocast(cfg.optim.precision, info.device.type):
-            _, losses = self.ddp(batch)
+        _, _, losses = self._shared_step(self.net, batch)
         total = losses["total"]
         # backward runs even for a non-finite loss so DDP's gradient reduction stays in step across ranks
         self.optimizer.zero_grad(set_to_none=True)
@@ -593,11 +606,7 @@ class Trainer:
                     f"training diverged: {self.nan_streak} non-finite losses in a row at step {self.step + 1} "
                     f"(logging.nan_patience={cfg.logging.nan_patience}); lower optim.lr or check the data"
                 )
-        terms = {
-            f"loss/{k}": _scalar(v)
-            for k, v in losses.items()
-            if k != "total" and isinstance(v, torch.Tensor) and v.numel() == 1
-        }
+        terms = {f"loss/{k}": v for k, v in _scalar_terms(losses).items() if k != "total"}
         return (stats[0].item() if finite else float("nan")), _scalar(grad_norm), terms
 
 
