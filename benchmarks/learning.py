@@ -4,7 +4,8 @@
         [--config tiny] [--set KEY=VALUE ...] [--eval-every S] [--seed 0] [--clock wall|cpu]
         [--shares perception=45,prediction=20,planning=30,ego-mlp=5] [--town NAME] [--eval-town NAME ...]
 
-Steps (each one reused when DIR already holds its result, so a rerun with the same DIR continues):
+Steps (each one reused when DIR already holds its result, so a rerun with the same DIR continues; steps 1 to 4
+are data_tools/pipeline.py's, which stp3 demo runs too):
 
 1. the world: ``stp3 synth --preset <world> [--town NAME]`` (data_tools/synthetic/presets.py; the seed's own
    layout without ``--town``, a named town of data_tools/synthetic/towns.py with it) into DIR/world;
@@ -61,13 +62,15 @@ from typing import Optional
 if __package__ in (None, ""):  # run as a script: the project root (this file's parent's parent) on the path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from data_tools import pipeline  # noqa: E402
+from data_tools.pipeline import stage_checkpoint as _ckpt  # noqa: E402
+from data_tools.pipeline import write_json as _write_json  # noqa: E402
 from stp3.errors import UserError  # noqa: E402
 from stp3.files import atomic_write  # noqa: E402
 
 log = logging.getLogger("stp3.benchmarks.learning")
 
 STATE_NAME = "learning_state.json"
-MIN_CHUNK_S = 1.0  # a chunk shorter than this is not started (the trainer always does one step)
 # the planning stage trains only the decoder's heads (the cost volume among them) and the planner: with the whole
 # network trainable the planning loss, which dominates the total, reshapes the BEV features that the other heads
 # read, and every step pays for the backward through the image encoder (docs/learning.md has the runs)
@@ -108,13 +111,6 @@ METRICS = [
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
-def _write_json(path: Path, obj) -> None:
-    from stp3.metrics import json_safe
-
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
-
-
 def point_from_report(report) -> dict:
     """The curve metrics of one evaluation report (stp3.evaluation.EvaluationReport): None where the checkpoint's
     stage does not produce them (a perception checkpoint has no future, only a planning one plans)."""
@@ -231,22 +227,6 @@ def parse_shares(text: str) -> dict:
     return {n: out[n] / total for n in names}
 
 
-def world_spec(
-    world: str, seed: int, world_overrides: Optional[dict] = None, town: Optional[str] = None
-) -> dict:
-    """What a world is made from: the preset's generate_world arguments, the seed and the town (the key only when a
-    town is named, so that world.json files written before towns existed still match)."""
-    from data_tools.synthetic.presets import preset_kwargs
-
-    kw = preset_kwargs(world, **(world_overrides or {}))
-    return {
-        "preset": world,
-        "seed": seed,
-        **({"town": town} if town else {}),
-        **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()},
-    }
-
-
 def prepare_world(
     out: Path,
     world: str,
@@ -254,54 +234,37 @@ def prepare_world(
     world_overrides: Optional[dict] = None,
     town: Optional[str] = None,
 ) -> tuple[Path, dict]:
-    """``out``/world from the preset, in ``town`` (None: the seed's own layout); generated once, a folder made with
-    other world settings is an error."""
-    from data_tools.synthetic import generate_world
-    from data_tools.synthetic.presets import preset_kwargs
+    """``out``/world from the preset, in ``town`` (None: the seed's own layout); generated once, its settings kept
+    in ``out``/world.json: a folder made with other world settings is an error."""
+    folders = pipeline.RunFolders(out)
+    root = folders.world
 
-    kw = preset_kwargs(world, **(world_overrides or {}))
-    spec = world_spec(world, seed, world_overrides, town)
-    root, spec_path = out / "world", out / "world.json"
-    if spec_path.is_file() and (root / kw["version"]).is_dir():
-        old = json.loads(spec_path.read_text())
-        if old != spec:
-            raise UserError(
-                f"{out} holds a world made with other settings ({spec_path}: preset {old.get('preset')}, "
-                f"{old.get('n_scenes')} scenes, seed {old.get('seed')}, town {old.get('town') or 'of the seed'}); "
-                f"use another --out"
-            )
-        log.info("world: reusing %s", root)
-        return root, spec
-    if root.exists():  # a world without its spec file: not ours, or written by a run killed in between
-        raise UserError(f"{root} exists but {spec_path} does not: remove {root} or use another --out")
-    log.info(
-        "world: preset %s (%d scenes x %d samples), town %s -> %s",
-        world,
-        kw["n_scenes"],
-        kw["samples_per_scene"],
-        town or "of the seed",
+    def generating(kw):
+        log.info(
+            "world: preset %s (%d scenes x %d samples), town %s -> %s",
+            world,
+            kw["n_scenes"],
+            kw["samples_per_scene"],
+            town or "of the seed",
+            root,
+        )
+
+    spec = pipeline.build_world(
         root,
+        world,
+        seed,
+        world_overrides,
+        town=town,
+        spec_path=folders.world_spec,
+        on_generate=generating,
+        on_reuse=lambda: log.info("world: reusing %s", root),
     )
-    generate_world(root, seed=seed, town=town, **kw)  # writes <root>.tmp-synth and renames it at the end
-    _write_json(spec_path, spec)
     return root, spec
 
 
 def prepare_cache(cfg, world_root: Path, version: str, cache: Path) -> None:
-    from data_tools.preprocess import PreprocessOptions, run_preprocess
-
     t = time.time()
-    s = run_preprocess(
-        cfg,
-        PreprocessOptions(
-            dataroot=str(world_root),
-            version=version,
-            out=str(cache),
-            splits=("train", "val"),
-            cache_images=True,
-            progress=False,
-        ),
-    )
+    s = pipeline.build_cache(cfg, pipeline.cache_options(world_root, version, cache))
     log.info(
         "cache: %d scenes preprocessed, %d already complete (%.0f s)",
         s.scenes_done,
@@ -393,11 +356,9 @@ def evaluate_heldout(
     checkpoints' provenance and the world); a rerun whose key matches reuses it without any work."""
     from dataclasses import asdict
 
-    from stp3.evaluation import evaluate, write_report
-
     d = out / "heldout" / town
     record_path = d / "heldout.json"
-    key = dict(key, world=world_spec(world, seed, world_overrides, town))
+    key = dict(key, world=pipeline.world_spec(world, seed, world_overrides, town))
     if record_path.is_file():
         rec = json.loads(record_path.read_text())
         if rec.get("key") == key:
@@ -405,18 +366,12 @@ def evaluate_heldout(
             return rec["section"]
     d.mkdir(parents=True, exist_ok=True)
     root, spec = prepare_world(d, world, seed, world_overrides, town=town)
-    prepare_cache(cfg, root, spec["version"], d / "cache")
-    manifest = write_heldout_view(d / "cache", d / "all")
+    folders = pipeline.RunFolders(d)
+    prepare_cache(cfg, root, spec["version"], folders.cache)
+    manifest = write_heldout_view(folders.cache, d / "all")
     t = time.time()
-    report = evaluate(
-        _ckpt(runs, "planning"),
-        d / "all",
-        HELDOUT_SPLIT,
-        "all",
-        ego_mlp=_ckpt(runs, "ego-mlp"),
-        progress=False,
-    )
-    report_path = write_report(report, d / "eval")
+    ckpts = {s: _ckpt(runs, s) for s in ("planning", "ego-mlp")}
+    report, report_path = pipeline.final_report(ckpts, d / "all", folders.eval, HELDOUT_SPLIT, progress=False)
     final, base = point_from_report(report), baselines_from_report(report)
     section = {
         "town": town,
@@ -449,12 +404,6 @@ def evaluate_heldout(
     return section
 
 
-def _ckpt(runs: Path, stage: str) -> Path:
-    from stp3.checkpoint import CHECKPOINT_NAME
-
-    return runs / stage / "checkpoints" / CHECKPOINT_NAME
-
-
 def _evaluate_point(runs: Path, cache: Path, stage: str) -> tuple[dict, float]:
     """Score the stage's current checkpoint on val (protocol stp3); the ego-MLP is scored beside the planning
     checkpoint (evaluate needs a network checkpoint). Returns (curve metrics, seconds)."""
@@ -481,77 +430,51 @@ def train_stages(
     progress: bool,
     clock: str = "wall",
     shares: Optional[dict] = None,
-) -> None:
+) -> dict[str, Path]:
     """Train every stage within ``budget_s`` seconds of ``clock`` (stp3.training.BUDGET_CLOCKS; see the module
-    docstring), recording the curves in ``state`` (saved to ``state_path`` after every chunk)."""
-    from stp3.stages import STAGES
-    from stp3.training import BUDGET_CLOCKS, train
-    from stp3cli.demo import stage_budget
+    docstring) in chunks of ``eval_every`` seconds (0: one per stage), each continuing the stage's last.pt and
+    scored after it; the curves and progress are kept in ``state``["stages"] (saved to ``state_path`` after every
+    chunk), so that a rerun continues. Returns {stage: its last checkpoint}."""
 
-    now = BUDGET_CLOCKS[clock]
+    def chunk_start(chunk, st):
+        log.info(
+            "train %s: %.0f s of %.0f s left, chunk %.0f s%s",
+            chunk.stage,
+            st["budget_s"] - st["train_s"],
+            st["budget_s"],
+            chunk.seconds,
+            " (resumed)" if chunk.resume else (f" from {chunk.init}" if chunk.init else ""),
+        )
 
-    given = shares or LEARNING_SHARES
-    shares = {s: given[s] for s in STAGES if s in given}  # schedule order: what "later stages" means
-    stages = state.setdefault("stages", {})
-    for stage in shares:
-        st = stages.get(stage)
-        if st is not None and st["done"]:
-            continue
-        if st is None:
-            used = sum(s["train_s"] for s in stages.values())
-            st = stages[stage] = {
-                "budget_s": stage_budget(shares, stage, budget_s - used),
-                "train_s": 0.0,
-                "wall_s": 0.0,
-                "eval_s": 0.0,
-                "step": 0,
-                "chunks": 0,
-                "done": False,
-                "curve": [],
-            }
-        init_from = STAGES[stage].init_from
-        init = _ckpt(runs, init_from) if init_from else None
-        while st["budget_s"] - st["train_s"] >= MIN_CHUNK_S:
-            chunk = st["budget_s"] - st["train_s"]
-            if eval_every > 0:
-                chunk = min(chunk, eval_every)
-            resume = _ckpt(runs, stage).is_file()
-            log.info(
-                "train %s: %.0f s of %.0f s left, chunk %.0f s%s",
-                stage,
-                st["budget_s"] - st["train_s"],
-                st["budget_s"],
-                chunk,
-                " (resumed)" if resume else (f" from {init}" if init else ""),
-            )
-            t, c = time.time(), now()
-            res = train(
-                cache,
-                cfg,
-                stage,
-                runs / stage,
-                init=None if resume else init,
-                resume=resume,
-                time_budget_s=chunk,
-                progress=progress,
-                budget_clock=clock,
-            )
-            st["train_s"] += now() - c
-            st["wall_s"] = st.get("wall_s", 0.0) + time.time() - t
-            st["step"], st["chunks"] = int(res.step), st["chunks"] + 1
-            point, eval_s = _evaluate_point(runs, cache, stage)
-            st["eval_s"] += eval_s
-            st["curve"].append({"step": st["step"], "train_s": st["train_s"]} | point)
-            log.info(
-                "  %s step %d: %s (eval %.0f s)",
-                stage,
-                st["step"],
-                ", ".join(f"{k} {v:.2f}" for k, v in point.items() if v is not None),
-                eval_s,
-            )
-            _write_json(state_path, state)
-        st["done"] = True
+    def chunk_end(stage, st, res):
+        point, eval_s = _evaluate_point(runs, cache, stage)
+        st["eval_s"] += eval_s
+        st["curve"].append({"step": st["step"], "train_s": st["train_s"]} | point)
+        log.info(
+            "  %s step %d: %s (eval %.0f s)",
+            stage,
+            st["step"],
+            ", ".join(f"{k} {v:.2f}" for k, v in point.items() if v is not None),
+            eval_s,
+        )
         _write_json(state_path, state)
+
+    return pipeline.train_stages(
+        cfg,
+        cache,
+        runs,
+        budget_s,
+        shares or LEARNING_SHARES,
+        records=state.setdefault("stages", {}),
+        clock=clock,
+        chunk_s=eval_every if eval_every > 0 else math.inf,
+        resume=True,
+        progress=progress,
+        record_fields={"eval_s": 0.0, "curve": []},
+        on_chunk_start=chunk_start,
+        on_chunk_end=chunk_end,
+        on_stage_end=lambda stage, st: _write_json(state_path, state),
+    )
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
@@ -785,7 +708,6 @@ def run(
     each refused (before anything is written) when it is the training town."""
     from stp3.config import load_config
     from stp3.errors import check_writable
-    from stp3.evaluation import evaluate, write_report
     from stp3.metrics.breakdown import format_breakdown
 
     if not minutes > 0:
@@ -818,16 +740,16 @@ def run(
     state["minutes"] = minutes  # a rerun may raise the budget of the stages that have not started yet
     cfg = load_config(config, [*BASE_OVERRIDES, *overrides])  # a bad override fails before any work
     world_root, spec = prepare_world(out, world, seed, world_overrides, town=town)
-    cache, runs = out / "cache", out / "runs"
+    folders = pipeline.RunFolders(out)
+    cache, runs = folders.cache, folders.runs
     prepare_cache(cfg, world_root, spec["version"], cache)
     _write_json(state_path, state)
-    train_stages(cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress, clock, shares)
+    ckpts = train_stages(
+        cfg, cache, runs, minutes * 60.0, eval_every, state, state_path, progress, clock, shares
+    )
 
     t = time.time()
-    report = evaluate(
-        _ckpt(runs, "planning"), cache, "val", "all", ego_mlp=_ckpt(runs, "ego-mlp"), progress=False
-    )
-    report_path = write_report(report, out / "eval")
+    report, report_path = pipeline.final_report(ckpts, cache, folders.eval, progress=False)
     final_eval_s = time.time() - t
     final, base = point_from_report(report), baselines_from_report(report)
     stages = state["stages"]

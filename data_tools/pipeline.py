@@ -5,7 +5,8 @@
 2. the cache: ``cache_options`` (train and val, images cached) and ``build_cache`` (stp3 preprocess: complete
    scene files are skipped, so an interrupted cache resumes);
 3. training: ``train_stages`` trains the stages of a split of the time budget in schedule order (perception ->
-   prediction -> planning, each initialised from the checkpoint of the stage it starts from, and the ego-MLP).
+   prediction -> planning, each from the checkpoint of the stage stp3.stages initialises it from, and the
+   ego-MLP).
    A stage's budget is fixed when it starts (``stage_budget``: its share of what is left, so unused time of an
    earlier stage carries over); the budget counts the training calls by a clock of
    stp3.training.BUDGET_CLOCKS. A stage trains in one call, or in chunks that continue its last.pt (exact
