@@ -696,6 +696,46 @@ def resume_changes(cfg: Config, ckpt: dict, ckpt_path: Path, out_dir: Path) -> l
     return [{"key": k, "was": was, "now": now} for k, was, now in changes]
 
 
+def _shape_text(v) -> str:
+    return str(tuple(v.shape)) if isinstance(v, torch.Tensor) else type(v).__name__
+
+
+def load_loss_state(loss: nn.Module, state: dict, source: str) -> list[str]:
+    """Start ``loss`` from the loss state of ``source`` (an ``--init`` checkpoint of the same stage): every tensor
+    of ``state`` whose name and shape ``loss`` has is loaded; the rest are not, and one warning names them (those
+    ``loss`` has and ``state`` lacks keep their initial values, a learned log-variance 0; those only ``state`` has,
+    or with another shape, are ignored). So a config that adds or drops a term (a map layer, the pedestrian head)
+    still starts from the weights it shares, like the model's strict=False start; ``--resume`` refuses instead.
+    Returns the names not loaded, sorted."""
+    own = loss.state_dict()
+    fits = {
+        k: v
+        for k, v in state.items()
+        if k in own and isinstance(v, torch.Tensor) and tuple(v.shape) == tuple(own[k].shape)
+    }
+    lacking = [k for k in own if k not in state]
+    ignored = [k for k in state if k not in own]
+    reshaped = [k for k in state if k in own and k not in fits]
+    loss.load_state_dict(fits, strict=False)
+    if lacking or ignored or reshaped:
+        parts = []
+        if lacking:
+            parts.append(f"not in the checkpoint (initial values kept): {', '.join(lacking)}")
+        if ignored:
+            parts.append(f"not in this loss (ignored): {', '.join(ignored)}")
+        if reshaped:
+            named = ", ".join(f"{k} {_shape_text(state[k])} for {_shape_text(own[k])}" for k in reshaped)
+            parts.append(f"another shape (initial values kept): {named}")
+        log.warning(
+            "--init %s: loaded %d of the loss's %d tensors; %s",
+            source,
+            len(fits),
+            len(own),
+            "; ".join(parts),
+        )
+    return sorted(lacking + ignored + reshaped)
+
+
 def _stored_dataroot(cache_dir: str | Path) -> Optional[str]:
     """The dataroot the cache's manifest names (images are read there when not cached); None when unreadable
     (the manifest check that follows names the problem)."""
@@ -737,7 +777,8 @@ def train(
     """Train one stage from a cache into ``out_dir`` (see the module docstring for what lands there).
 
     ``init``: a checkpoint of an earlier stage (or any compatible one) whose matching tensors initialise the model
-    (strict=False; missing / unexpected keys are logged). ``resume``: continue ``out_dir/checkpoints/last.pt``
+    (strict=False; missing / unexpected keys are logged); one of the same stage also gives its loss weights, those
+    that fit (:func:`load_loss_state`: the others are named in a warning). ``resume``: continue ``out_dir/checkpoints/last.pt``
     exactly. Under torchrun (WORLD_SIZE > 1) every process calls this; rank 0 logs and saves.
     ``time_budget_s``: stop (and save) after that many seconds of training, measured by ``budget_clock`` ("wall",
     or "cpu": this process's CPU seconds per torch thread, see :func:`core_seconds`); ``dataroot``: where images
@@ -805,10 +846,7 @@ def train(
             if unexpected:
                 log.info("unexpected (ignored): %s", ", ".join(unexpected[:20]))
             if ck.get("stage") == stage and "loss" in ck:
-                try:
-                    loss.load_state_dict(ck["loss"])
-                except RuntimeError:
-                    pass
+                load_loss_state(loss, ck["loss"], str(init))
         trainer = Trainer(
             cfg,
             stage,

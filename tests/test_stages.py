@@ -162,3 +162,41 @@ def test_stage_budget_carries_unused_time_over():
     assert stage_budget(BUDGET_SHARES, "prediction", 60.0) == pytest.approx(60.0 * 0.25 / 0.45)
     assert stage_budget(BUDGET_SHARES, "ego-mlp", 30.0) == pytest.approx(30.0)  # the last stage gets all
     assert stage_budget(BUDGET_SHARES, "planning", 1.0) == 5.0  # the floor
+
+
+def test_init_from_the_same_stage_takes_the_loss_weights_that_fit(synth_cache, tmp_path, caplog):
+    """train(init=...) of the same stage: the loss state's fitting weights start the run, the others are named."""
+    from stp3.checkpoint import load_checkpoint, save_checkpoint
+    from stp3.config import config_to_dict
+    from stp3.training import train
+
+    cfg = load_config("tiny", ["optim.batch_size=1", "logging.val_every=0", "logging.ckpt_every=0"])
+    state = {
+        k: torch.full_like(v, 0.7) if k.startswith("log_variance.") else v
+        for k, v in build_loss(cfg, "perception").state_dict().items()
+    }
+    del state["log_variance.segmentation"]
+    state["log_variance.retired_term"] = torch.tensor(0.7)
+    init = save_checkpoint(
+        tmp_path / "init.pt",
+        {
+            "model": build_model(cfg, "perception").state_dict(),
+            "loss": state,
+            "config": config_to_dict(cfg),
+            "stage": "perception",
+        },
+    )
+    with caplog.at_level("WARNING", logger="stp3.training"):
+        run = train(
+            synth_cache.cache_dir, cfg, "perception", tmp_path / "run", init=init, max_steps=1, progress=False
+        )
+    [msg] = [r.getMessage() for r in caplog.records if str(init) in r.getMessage()]
+    assert "log_variance.segmentation" in msg and "log_variance.retired_term" in msg
+    lv = {
+        k: v.item()
+        for k, v in load_checkpoint(run.checkpoint)["loss"].items()
+        if k.startswith("log_variance.")
+    }
+    lr = cfg.optim.lr  # one Adam step moves a weight by about lr
+    assert abs(lv.pop("log_variance.segmentation")) < 2 * lr  # started from 0
+    assert all(abs(v - 0.7) < 2 * lr for v in lv.values())  # started from the checkpoint

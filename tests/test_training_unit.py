@@ -409,3 +409,45 @@ def test_unknown_budget_clock_is_refused(tmp_path):
             time_budget_s=1.0,
             budget_clock="gpu",
         )
+
+
+def test_init_loss_state_loads_what_fits_and_names_the_rest(caplog):
+    """A same-stage --init whose loss state differs from this config's loss: the tensors of the same name and shape
+    load, every other one is named in one warning."""
+    from stp3.builders import build_loss
+    from stp3.training import load_loss_state
+
+    cfg = load_config("tiny")
+    state = build_loss(cfg, "planning").state_dict()  # + planning_margin / planning_l1 weights
+    for k in state:
+        if k.startswith("log_variance."):
+            state[k] = torch.tensor(0.7)
+    del state["log_variance.segmentation"]
+    state["vehicle_weights"] = torch.ones(3)  # (2,) in the loss
+    loss = build_loss(cfg, "perception")
+    with caplog.at_level("WARNING", logger="stp3.training"):
+        skipped = load_loss_state(loss, state, "ck.pt")
+    assert skipped == sorted(
+        [
+            "log_variance.segmentation",
+            "log_variance.planning_margin",
+            "log_variance.planning_l1",
+            "vehicle_weights",
+        ]
+    )
+    lv = loss.log_variance
+    assert lv["segmentation"].item() == 0.0  # kept its initial value
+    assert all(v.item() == pytest.approx(0.7) for k, v in lv.items() if k != "segmentation")
+    assert torch.equal(loss.vehicle_weights, torch.tensor(cfg.semantic.vehicle_weights, dtype=torch.float32))
+    [rec] = [r for r in caplog.records if "ck.pt" in r.getMessage()]
+    msg, n = rec.getMessage(), len(loss.state_dict())
+    assert "not in the checkpoint (initial values kept): log_variance.segmentation" in msg
+    assert (
+        "not in this loss (ignored): log_variance.planning_" in msg
+        and f"loaded {n - 2} of the loss's {n} tensors" in msg
+    )
+    assert "vehicle_weights (3,) for (2,)" in msg
+    caplog.clear()
+    assert (
+        load_loss_state(loss, loss.state_dict(), "same.pt") == [] and not caplog.records
+    )  # all fits: silent
