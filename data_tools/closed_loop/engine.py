@@ -30,6 +30,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from data_tools.synthetic.scenarios import IDMParams, idm_step
 from data_tools.synthetic.world import ground_pose, planar_pose, plane_z
 from stp3.errors import UserError
 from stp3.metrics.closed_loop import (
@@ -50,8 +51,9 @@ from .world_adapter import HISTORY_FRAMES, DriveWorld, Route, SceneView
 
 SUBSTEPS = 10
 BLOCKED_TIME = 10.0  # s below 0.1 m/s that end a route as blocked (CARLA: 180 s on routes of 1-2 km)
-# IDM (reactive vehicles): max acceleration, comfortable braking, time headway, jam distance, exponent
-IDM_A, IDM_B, IDM_T, IDM_S0, IDM_DELTA, IDM_HARD = 1.5, 2.5, 1.5, 2.0, 4.0, 8.0
+# the reactive vehicles' IDM: max acceleration, comfortable braking, time headway, jam gap, free-road exponent and
+# hard braking once the gap is gone (the desired speed is each vehicle's scripted one)
+REACTIVE_IDM = IDMParams(a_max=1.5, b=2.5, headway=1.5, gap0=2.0, delta=4.0, a_min=-8.0)
 
 
 # ---------------------------------------------------------------------------------------------- geometry
@@ -150,27 +152,28 @@ class Actors:
     def step(self, t_new: float, ego_xy: np.ndarray, ego_yaw: float, ego_speed: float) -> None:
         xy, yaw, sp = self.scripted(t_new)
         L = self.world.ego_size[0]
-        for i in self.reactive:
+        n = len(self.reactive)
+        v, v_goal = np.zeros(n), np.zeros(n)
+        gap, v_lead = np.full((n, 1), np.inf), np.zeros((n, 1))  # the ego, when it is the vehicle's leader
+        for k, i in enumerate(self.reactive):
             a = self.actors[i]
-            s, v = self.s[i], self.v[i]
-            v0 = max(float(a.script(t_new)[2][0]), 0.1)
-            acc = IDM_A * (1 - (v / v0) ** IDM_DELTA)
+            s = self.s[i]
+            v[k] = self.v[i]
+            v_goal[k] = max(float(a.script(t_new)[2][0]), 0.1)
             s_p, dist = a.lane.project(ego_xy, s, s + 60.0)
             if dist < self.world.lane_half_width + self.world.ego_size[1] / 2 and s_p > s:
-                gap = s_p - s - a.size[0] / 2 - L / 2
+                gap[k, 0] = s_p - s - a.size[0] / 2 - L / 2
                 _, lane_yaw = a.lane.at([s_p])
-                dv = v - ego_speed * math.cos(ego_yaw - float(lane_yaw[0]))
-                if gap <= 0.1:
-                    acc = -IDM_HARD
-                else:
-                    s_star = IDM_S0 + max(0.0, v * IDM_T + v * dv / (2 * math.sqrt(IDM_A * IDM_B)))
-                    acc -= IDM_A * (s_star / gap) ** 2
-            acc = float(np.clip(acc, -IDM_HARD, IDM_A))
-            v = max(0.0, v + acc * self.sub)
-            s = min(s + v * self.sub, a.lane.length)
-            self.s[i], self.v[i] = s, v
+                v_lead[k, 0] = ego_speed * math.cos(ego_yaw - float(lane_yaw[0]))
+        if n:
+            v = idm_step(v, v_goal, gap, v_lead, self.sub, REACTIVE_IDM)
+        for k, i in enumerate(self.reactive):
+            a = self.actors[i]
+            vk = float(v[k])
+            s = min(self.s[i] + vk * self.sub, a.lane.length)
+            self.s[i], self.v[i] = s, vk
             p, y = a.lane.at([s])
-            xy[i], yaw[i], sp[i] = p[0], y[0], v
+            xy[i], yaw[i], sp[i] = p[0], y[0], vk
         self.log.push((xy, yaw, sp))
 
     def latest(self):

@@ -16,8 +16,8 @@ is added afterwards by scenes.make_scene (which keeps everything collision-free 
 
 The ego's longitudinal motion comes from :func:`idm_step` (Treiber's Intelligent Driver Model interaction term,
 combined with the curvature speed limit of world.speed_profile), stepped on the motion grid against "obstacles":
-arc lengths along the ego's path of things it must stay behind. ``idm_step`` is also the per-step API a closed loop
-can use for reactive agents.
+arc lengths along the ego's path of things it must stay behind. ``idm_step`` is also the per-step model of the
+closed loop's reactive vehicles (the full model with its free-road exponent, ``IDMParams.delta``).
 """
 
 from __future__ import annotations
@@ -62,15 +62,20 @@ EVENT_SCENARIOS = (
 @dataclass(frozen=True)
 class IDMParams:
     """Intelligent Driver Model parameters (Treiber et al. 2000): comfortable acceleration / deceleration (m/s^2),
-    jam gap s0 (m), time headway T (s), plus the hard braking limit and the lateral-acceleration speed limit."""
+    jam gap s0 (m), time headway T (s), plus the hard braking limit and the lateral-acceleration speed limit.
+
+    ``delta``: the free-road exponent of the full model, a = a_max (1 - (v / v_goal)^delta - (s* / s)^2); None
+    (the scenarios' ego): the speed tracks v_goal at a_max / a_dec instead, capped by the interaction term alone,
+    a_max (1 - (s* / s)^2)."""
 
     a_max: float = 1.5
     b: float = 2.0
     gap0: float = 2.5
     headway: float = 1.2
     a_min: float = -7.0
-    a_dec: float = 2.5  # approach of a lower target / curve speed
+    a_dec: float = 2.5  # approach of a lower target / curve speed (delta None)
     a_lat: float = 2.0
+    delta: float | None = None
 
 
 def idm_step(
@@ -82,17 +87,27 @@ def idm_step(
     p: IDMParams = IDMParams(),
 ) -> np.ndarray:
     """One step of the longitudinal model for K vehicles: v, v_goal (K,) m/s, gap (K, M) m to each of M obstacles
-    ahead (bumper to obstacle edge; inf = none), v_obstacle (K, M) their speeds along the path. Returns the new
-    speeds (K,): towards v_goal at a_max / a_dec, and never above what IDM's interaction term allows."""
+    ahead (bumper to obstacle edge; inf = none; gaps below 5 cm count as 5 cm, so a vehicle at or past contact
+    brakes at a_min), v_obstacle (K, M) their speeds along the path. Returns the new speeds (K,): with
+    ``p.delta`` None towards v_goal at a_max / a_dec, and never above what IDM's interaction term allows; with an
+    exponent, the full model against the nearest-acting obstacle (the largest (s* / s)^2). The acceleration is
+    never below a_min."""
     v = np.asarray(v, np.float64)
-    a_track = np.clip((np.asarray(v_goal) - v) / dt, -p.a_dec, p.a_max)
     dv = v[:, None] - v_obstacle
     s_star = p.gap0 + np.maximum(
         0.0, v[:, None] * p.headway + v[:, None] * dv / (2 * math.sqrt(p.a_max * p.b))
     )
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a_int = np.where(np.isfinite(gap), p.a_max * (1 - (s_star / np.maximum(gap, 0.05)) ** 2), np.inf)
-    a = np.minimum(a_track, a_int.min(1) if a_int.shape[1] else np.inf)
+    if p.delta is None:
+        a_track = np.clip((np.asarray(v_goal) - v) / dt, -p.a_dec, p.a_max)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a_int = np.where(np.isfinite(gap), p.a_max * (1 - (s_star / np.maximum(gap, 0.05)) ** 2), np.inf)
+        a = np.minimum(a_track, a_int.min(1) if a_int.shape[1] else np.inf)
+    else:
+        a = p.a_max * (1 - (v / np.asarray(v_goal, np.float64)) ** p.delta)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            push = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
+        if push.shape[1]:
+            a = a - p.a_max * push.max(1)
     a = np.maximum(a, p.a_min)
     return np.maximum(v + a * dt, 0.0)
 
