@@ -70,7 +70,9 @@ def test_bad_inputs_give_one_line(tmp_path, capsys):
         capsys,
     )
     assert code == 2 and "stage 'ego-mlp'" in err and err.strip().count("\n") == 0
-    code, _, err = _cli(["--world", str(tmp_path), "--agent", "expert", "--out", str(tmp_path / "o")], capsys)
+    folder = tmp_path / "not-a-world"  # a folder, but no dataroot (the output beside it, not inside)
+    folder.mkdir()
+    code, _, err = _cli(["--world", str(folder), "--agent", "expert", "--out", str(tmp_path / "o")], capsys)
     assert code == 2 and "not a nuScenes dataroot" in err
 
 
