@@ -46,7 +46,8 @@ Truth (``WorldSummary``)::
     summary.map_layer(name)      shapely geometries of a map layer (drivable_area, road_segment, lane,
                                  ped_crossing, walkway, road_divider, lane_divider, lane_connector, road_block,
                                  stop_line, traffic_light, parking = carpark_area), world frame
-    summary.city                 world.City: road_coords, size, buildings
+    summary.city                 world.City: the town (grid roads xs / ys, lanes and widths, closed segments,
+                                 the warp that bends it into the world, buildings, town name)
     summary.render(scene, t, ego_pose, channels=CAMERAS) -> render.CameraFrame
                                  images (N, H, W, 3) uint8 RGB, depth (N, H, W) float32 camera z (0 = sky),
                                  ids (N, H, W) int32 (0 ground/sky, k agent index, < 0 building), projected
@@ -61,7 +62,7 @@ above it (upright boxes); calibrated_sensor = sensor -> ego (cameras: z forward,
 with yaw -90 degrees like nuScenes, x to the ego's right). Camera sample_data fire 5-45 ms around the LiDAR
 keyframe (as the LiDAR sweeps past them), each with its own ego_pose. Annotations: agents within 75 m seen by
 the LiDAR or a camera; visibility from the fraction of the object's silhouette visible across the six cameras.
-Map expansion v1.3 (identical city for the four nuScenes locations; scene k is in location k mod 4; lanes end at
+Map expansion v1.3 (one town for the four nuScenes locations; scene k is in location k mod 4; lanes end at
 the stop lines, lane connectors with arcline paths run through every intersection; the ego and the traffic drive
 exactly on them) and
 ``maps/<token>.png`` drivable-area masks at 0.1 m; CAN bus pose (50 Hz), ms_imu and steeranglefeedback (100 Hz),
