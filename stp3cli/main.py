@@ -8,7 +8,6 @@ import sys
 
 import click
 
-from stp3.config import ConfigError
 from stp3.errors import UserError
 
 # name -> "module:attribute"; each module defines one click command
@@ -64,7 +63,7 @@ def main(argv=None):
     except click.ClickException as e:
         e.show()
         sys.exit(e.exit_code)
-    except (UserError, ConfigError) as e:
+    except UserError as e:  # ConfigError, CacheError, ... are UserErrors
         if debug:
             raise
         click.echo(f"error: {e}", err=True)
