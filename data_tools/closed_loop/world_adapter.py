@@ -172,6 +172,7 @@ class DriveWorld:
     )
     stop_headings: Optional[np.ndarray] = None
     scenarios: tuple = field(default_factory=tuple)
+    city_map: object = field(default=None, repr=False)  # the mapgeom.CityMap the rasters came from
     _renderer: object = field(default=None, repr=False)
 
     @property
@@ -181,7 +182,7 @@ class DriveWorld:
         if self._renderer is None:
             from data_tools.synthetic.render import Renderer
 
-            self._renderer = Renderer(self.city, seed=self.seed)
+            self._renderer = Renderer(self.city, seed=self.seed, city_map=self.city_map)
         return self._renderer
 
     # ---- per-point map queries (the event detectors')
@@ -398,7 +399,7 @@ def _build(spec: str, seed: int, image_size: tuple, town: Optional[str] = None) 
     from data_tools.synthetic.towns import town_city
 
     city = town_city(seed, town)  # as writer.build_world
-    m = build_map(city)  # what Renderer(city) draws its ground from
+    m = build_map(city)  # what the renderer draws its ground from (handed to it: built once)
     n = int(round(city.size / RASTER_RES))
     drivable = rasterize_polygons(m.polygons("drivable_area"), (n, n), RASTER_RES)
     dist = cv2.distanceTransform((drivable == 0).astype(np.uint8), cv2.DIST_L2, 5) * RASTER_RES
@@ -421,6 +422,7 @@ def _build(spec: str, seed: int, image_size: tuple, town: Optional[str] = None) 
         seed=seed,
         image_size=tuple(int(v) for v in image_size),
         city=city,
+        city_map=m,
         ego_size=(W.EGO_LENGTH, W.EGO_WIDTH, W.EGO_CENTER_AHEAD),
         lane_half_width=city.lane_width / 2,
         outside_raster=dist > OUTSIDE_TOLERANCE,

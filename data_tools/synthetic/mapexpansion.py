@@ -58,8 +58,7 @@ def map_expansion(m, tok) -> dict:
     lanes, arcs, conn = [], {}, {t: {"incoming": [], "outgoing": []} for t in lane_tokens + conn_tokens}
     for k, r in enumerate(m.lane):
         t = lane_tokens[k]
-        (xa, ya), (xb, yb) = r["start"], r["end"]
-        yaw_b = r.get("end_yaw", r["yaw"])
+        yaw_b = r["end_yaw"]
         across = np.array([-math.sin(r["yaw"]), math.cos(r["yaw"])]) * m.lane_width / 2
         across_b = np.array([-math.sin(yaw_b), math.cos(yaw_b)]) * m.lane_width / 2
         lanes.append(
@@ -73,10 +72,7 @@ def map_expansion(m, tok) -> dict:
                 "right_lane_divider_segments": [],
             }
         )
-        if "pieces" in r:  # a bent lane: arcs along its centre line
-            arcs[t] = [arcline(*piece) for piece in r["pieces"]]
-        else:
-            arcs[t] = [arcline("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)]
+        arcs[t] = [arcline(*piece) for piece in r["pieces"]]
     connectors = []
     for k, r in enumerate(m.lane_connector):
         t = conn_tokens[k]

@@ -136,6 +136,9 @@ def grid_map(city: City) -> CityMap:
                         "start": start,
                         "end": end,
                         "yaw": yaw,
+                        "end_yaw": yaw,
+                        # the centre line as arcline pieces (one straight; a bent map's are arcs)
+                        "pieces": [("S", (*start, yaw), abs(u1 - u0), None)],
                         "offset": (k + 0.5) * lw,
                         "block": len(m.road_block),
                     }
@@ -375,8 +378,7 @@ def _warp_map(g: CityMap, warp) -> CityMap:
         setattr(m, layer, [{**r, "geom": _warp_geom(r["geom"], warp)} for r in getattr(g, layer)])
     m.stop_line = [{**r, "geom": _warp_geom(r["geom"], warp, 0.2)} for r in g.stop_line]
     for r in g.lane:
-        (xa, ya), (xb, yb) = r["start"], r["end"]
-        pieces, w, h = bent_pieces([("S", (xa, ya, r["yaw"]), math.hypot(xb - xa, yb - ya), None)], warp, 2.0)
+        pieces, w, h = bent_pieces(r["pieces"], warp, 2.0)
         m.lane.append(
             {
                 **r,

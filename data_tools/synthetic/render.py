@@ -106,9 +106,9 @@ class CameraFrame:
 class Renderer:
     """Static part of the world (ground texture, buildings) prepared once; render any scene state from any pose."""
 
-    def __init__(self, city: City, seed: int = 0, texture_res: float = 0.1):
+    def __init__(self, city: City, seed: int = 0, texture_res: float = 0.1, city_map=None):
         self.city = city
-        self.map = build_map(city)
+        self.map = city_map if city_map is not None else build_map(city)  # a caller may hand in its own build
         self.res = texture_res
         self.materials = material_raster(self.map, texture_res)
         self.texture = ground_texture(self.materials, seed, city.grass_tint)

@@ -480,15 +480,13 @@ def lane_route(
     heading_dir: int,
     turns: list,
     offset: float,
-    r_left: float | None = None,
-    r_right: float | None = None,
     lead_in: float = 0.0,
 ) -> tuple[Path, list]:
     """A lane-following path through the town.
 
     start = (i, j) intersection the vehicle leaves, heading_dir in 0..3 (E, N, W, S), turns = list of
     "S"/"L"/"R" decisions at the following intersections, offset = lane centre distance right of the road
-    centre line; turn radii default to the map's lane connectors (City.turn_radius). ``lead_in`` metres of the
+    centre line; the turns have the map's lane connectors' radii (City.turn_radius). ``lead_in`` metres of the
     previous leg are prepended. Returns the path and the list of (i, j, decision) actually taken (a decision onto
     a closed segment or off the grid is replaced by one that stays on built roads; the route ends on a stub to the
     canvas edge only when nothing else is left). RuntimeError when the start leaves on no road.
@@ -531,8 +529,7 @@ def lane_route(
         # the lane lines before and after the turn meet at the corner: c + rin*o + dprev*a = c + rout*o + dnext*b
         ab = np.linalg.solve(np.stack([dprev, -dnext], 1), (rout - rin) * offset)
         corners.append(c + rin * offset + dprev * ab[0])
-        given = r_left if choice == "L" else r_right
-        radii.append(given if given is not None else city.turn_radius(offset, choice))
+        radii.append(city.turn_radius(offset, choice))
     last_i, last_j, last_d = nodes[-1]
     dl = DIRS[last_d].astype(np.float64)
     rl = np.array([dl[1], -dl[0]])
