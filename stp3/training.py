@@ -44,6 +44,7 @@ from stp3.distributed import DistInfo, EpochSampler, all_reduce, cleanup_distrib
 from stp3.errors import CacheError, UserError, check_writable
 from stp3.files import atomic_write, check_outside_inputs
 from stp3.metrics import dumps_strict
+from stp3.precision import require_native_cpu_bf16
 from stp3.seeding import rng_state, seed_everything, set_rng_state
 from stp3.stages import STAGES, get_stage, lr_factor
 
@@ -60,7 +61,8 @@ def core_seconds() -> float:
 def autocast_dtype(precision: str, device_type: str) -> Optional[torch.dtype]:
     """The dtype that ``optim.precision`` autocasts to on this device, None for fp32: "16" -> fp16 on CUDA only
     (the CPU has neither fast fp16 kernels nor the gradient scaling it needs), "bf16" -> bf16 on CUDA and on the
-    CPU (oneDNN's bf16 kernels: AMX / AVX512-BF16), "32" -> None."""
+    CPU (oneDNN's bf16 kernels: AMX / AVX512-BF16; a Trainer refuses it on a CPU without them, stp3.precision),
+    "32" -> None."""
     if precision == "bf16" and device_type in ("cuda", "cpu"):
         return torch.bfloat16
     if precision == "16" and device_type == "cuda":
@@ -215,8 +217,8 @@ class Trainer:
         # step calls, the module itself or, under torchrun, its DDP wrapper (net.module is module)
         self.module = _TrainModule(model, loss).to(dev)
         amp_dtype = autocast_dtype(cfg.optim.precision, dev.type)  # the forwards use precision_autocast
-        if amp_dtype is not None and dev.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            log.warning("optim.precision=bf16 on a CPU without bf16 instructions: emulated, slower than fp32")
+        if amp_dtype == torch.bfloat16 and dev.type == "cpu":  # emulated bf16 is refused: orders slower
+            require_native_cpu_bf16()
         self.scaled = amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
         params = [p for p in self.module.parameters() if p.requires_grad]
         self.lr = cfg.optim.lr * lr_factor(cfg, stage)

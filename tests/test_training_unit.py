@@ -217,9 +217,10 @@ def test_training_reduces_the_toy_loss(tmp_path):
 @pytest.mark.parametrize(
     "precision, dtype", [("bf16", torch.bfloat16), ("16", torch.float32), ("32", torch.float32)]
 )
-def test_cpu_precision(tmp_path, precision, dtype):
+def test_cpu_precision(tmp_path, monkeypatch, precision, dtype):
     """On the CPU, bf16 autocasts the forward (linear layers compute in bf16) with fp32 weights and optimiser;
     "16" (fp16 needs CUDA's kernels and gradient scaling) and "32" train in fp32."""
+    monkeypatch.setenv("STP3_ALLOW_EMULATED_BF16", "1")  # a CPU without native bf16 refuses it otherwise
     cfg = toy_cfg(**{"optim.epochs": 30, "optim.lr": 0.05, "optim.precision": precision})
     trainer = toy_trainer(tmp_path, cfg)
     seen = []
