@@ -483,6 +483,18 @@ def main(argv=None) -> int:
         )
         print(json.dumps(res))
         return 0
+    if args.bf16:  # emulated CPU bf16 is orders slower: the rows would never finish
+        from stp3.errors import ConfigError
+        from stp3.precision import require_native_cpu_bf16
+
+        try:
+            line = require_native_cpu_bf16("--bf16")
+        except ConfigError as e:
+            print(f"{e}; the bf16 rows are left out", file=sys.stderr)
+            args.bf16 = False
+        else:
+            if line:
+                print(line, file=sys.stderr)
     if args.reference_repo:
         print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         res = reference_table(
