@@ -22,22 +22,11 @@ from typing import Callable, Dict, Iterable, Optional
 
 import torch
 
+from stp3.data.description import parse_description  # lives in the leaf module; readers may import it here
 from stp3.geometry import COMMAND_NAMES
 
 # keys of the batch that PlanningMetrics.update_from_batch reads; a group's sub-batch carries only these
 _PLANNING_KEYS = ("gt_trajectory", "gt_trajectory_mask", "segmentation", "pedestrian")
-
-
-def parse_description(text: str | None) -> Dict[str, str]:
-    """The ``key=value`` fields of a scene description (parts separated by ";"; a key has no spaces). Parts
-    without "=" are prose and ignored. "scenario=cut_in; event_t=8.50; synthetic ..." -> {"scenario": "cut_in",
-    "event_t": "8.50"}."""
-    out: Dict[str, str] = {}
-    for part in (text or "").split(";"):
-        key, eq, value = part.strip().partition("=")
-        if eq and key and " " not in key.strip():
-            out[key.strip()] = value.strip()
-    return out
 
 
 def scenario_label(text: str | None) -> Optional[str]:
