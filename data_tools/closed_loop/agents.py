@@ -8,7 +8,9 @@ controller takes them from the poses (control.py).
 - ``model``: the ST-P3 network of a planning checkpoint (its refined trajectory);
 - ``ego-mlp``: :class:`stp3.models.baselines.EgoMLP` from an ego-mlp checkpoint (speed, curvature, command only);
 - ``constant-velocity``: straight ahead at the current speed (stp3.metrics.planning.constant_velocity_trajectory);
-- ``expert``: the world's own route follower: the scripted ego drive the route was generated with.
+- ``expert``: the world's own route follower: the scripted ego drive the route was generated with, from wherever
+  the ego is (recovery.py: on its script it is the script; off it, it returns to its lane and never gets ahead
+  of the script's own position).
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ import numpy as np
 import torch
 
 from stp3.errors import UserError
-from stp3.geometry import invert_pose
 
 AGENTS = ("model", "constant-velocity", "ego-mlp", "expert")
 log = logging.getLogger(__name__)
@@ -33,7 +34,8 @@ log = logging.getLogger(__name__)
 class Observation:
     """What an agent may use at a keyframe: time (s), ego pose (4, 4) ego -> world, speed (m/s), curvature
     (1/m), command (LEFT 0 / FORWARD 1 / RIGHT 2), frames (the last R sensors.CameraFrame, oldest first; empty
-    for agents without cameras) and, for the expert only, the route."""
+    for agents without cameras) and, for the expert only, the route and the ego's exact state (6,) = (x, y,
+    yaw, v, k, a)."""
 
     time: float
     pose: np.ndarray
@@ -42,6 +44,7 @@ class Observation:
     command: int
     frames: list = field(default_factory=list)
     route: object = None
+    state: Optional[tuple] = None
 
 
 def load_model(checkpoint: str | Path, device: str = "cpu"):
@@ -78,17 +81,29 @@ class ConstantVelocityAgent(Agent):
 
 
 class ExpertAgent(Agent):
-    """The route's script (the world's ego drive), expressed in the present ego frame, with its speed and
-    curvature at each waypoint: (T, 5)."""
+    """The recovering expert (recovery.py) on the route's script (the world's ego drive), in the present ego
+    frame, with its speed and curvature at each waypoint: (T, 5). On the script it is the script's own poses at
+    t + k dt; from anywhere else it returns to the script's lane, at or behind the script's position."""
 
     name = "expert"
 
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self._script = (None, None)  # (route, its recovery.Script): built once per route
+
+    def script(self, route):
+        if self._script[0] is not route:
+            self._script = (route, route.script())
+        return self._script[1]
+
     def plan(self, obs: Observation) -> np.ndarray:
-        inv = invert_pose(obs.pose)
-        st = np.array([obs.route.expert_track(obs.time + k * self.dt) for k in range(1, self.horizon + 1)])
-        xy = st[:, :2] @ inv[:2, :2].T + inv[:2, 3]  # world -> present ego frame (the flat pose: yaw only)
-        yaw = st[:, 2] - math.atan2(obs.pose[1, 0], obs.pose[0, 0])
-        return np.stack([xy[:, 0], xy[:, 1], np.angle(np.exp(1j * yaw)), st[:, 3], st[:, 4]], -1)
+        from .recovery import recovery_plan
+
+        if obs.state is not None:
+            state = obs.state[:4]
+        else:  # the pose and the measured speed
+            state = (obs.pose[0, 3], obs.pose[1, 3], math.atan2(obs.pose[1, 0], obs.pose[0, 0]), obs.speed)
+        return recovery_plan(self.script(obs.route), obs.time, state, obs.pose, self.horizon, self.dt)
 
 
 class _TorchAgent(Agent):

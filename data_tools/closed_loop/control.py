@@ -151,11 +151,18 @@ def k_limit(v: float) -> float:
 
 
 def control_period(
-    start: EgoState, plan: np.ndarray, present_pose: np.ndarray, dt: float, sub: float, v_present: float
+    start: EgoState,
+    plan: np.ndarray,
+    present_pose: np.ndarray,
+    dt: float,
+    sub: float,
+    v_present: float,
+    latency: int = 1,
 ) -> list[EgoState]:
     """The ego's states at the substeps of one control period, from ``start`` (its state when the control takes
-    effect, ``sub`` after the plan's keyframe) to dt + sub after the keyframe: (dt / sub) states, the first at
-    start + sub, the (dt / sub - 1)-th at the first waypoint's time, the last one substep beyond it.
+    effect, ``latency`` substeps after the plan's keyframe: 1 in the loop, 0 for a takeover that needs no
+    cameras) to dt + sub after the keyframe: (dt / sub + 1 - latency) states, the first at start + sub, the one
+    before the last at the first waypoint's time, the last one substep beyond it.
 
     plan: (T, 3) or (T, 5) in the frame of present_pose (4, 4), the ego's (flat) pose at the plan's keyframe;
     v_present: the ego's speed then (m/s)."""
@@ -170,7 +177,7 @@ def control_period(
     x1, y1 = cy * dx + sy * dy, -sy * dx + cy * dy
     yaw1 = W[2] + yaw_p - start.yaw
     yaw1 = (yaw1 + math.pi) % (2 * math.pi) - math.pi  # heading change to reach, in (-pi, pi]
-    n_sub = int(round(dt / sub))
+    n_sub = int(round(dt / sub)) + 1 - int(latency)
     tau_end = (n_sub - 1) * sub  # the waypoint's time after the control takes effect
     v1 = float(np.clip(W[3], 0.0, V_MAX)) if np.isfinite(W[3]) else 0.0
     k1 = float(W[4]) if np.isfinite(W[4]) else 0.0

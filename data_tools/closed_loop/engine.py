@@ -196,13 +196,25 @@ def run_route(
     progress: Optional[Callable] = None,
     step_limit: Optional[int] = None,
     replay: bool = False,
+    takeover: Optional[Callable[[float], Optional[Agent]]] = None,
+    trace: Optional[dict] = None,
+    until: Optional[float] = None,
 ) -> dict:
     """Drive ``route`` with ``agent``; returns the route's result (docs/closed_loop.md: scores, infractions,
     events with their step and time, termination). ``frame_hook(info)`` is called at every keyframe (videos);
     ``progress(step, max_steps)`` after every step; ``step_limit`` ends the route after that many steps
     (termination 'step_limit', no penalty: for quick looks and tests, not for scores). ``replay``: the ego drives
     the expert's script exactly while the agent still observes and plans every step (its plans are not executed:
-    replay parity compares what the agent sees with the dataset's batches of the same drive)."""
+    replay parity compares what the agent sees with the dataset's batches of the same drive).
+
+    Recording drives (data_tools.closed_loop.collect): ``takeover(t)`` is asked at every keyframe t; an agent
+    it returns (one that needs no cameras: the expert, a perturbation) drives that period instead of ``agent``,
+    its control taking effect at t itself (it plans from the state at t, so no latency), while ``agent`` goes
+    on observing. ``trace`` (a dict) receives the ego's substep log: ``t`` (N,) times, ``state`` (N, 6) =
+    (x, y, yaw unwrapped, v, k, a), ``driver`` (N,) who produced each state from the one before ("expert" for
+    the script before the takeover and for any agent named expert, else the agent's name), and ``end`` (the
+    last time). ``until``: the route runs until that scene time even when completed (other terminations
+    stand; termination 'until')."""
     cfg = agent.cfg
     dt = float(cfg.time.dt)
     if abs(dt - 0.5) > 1e-9:
@@ -222,15 +234,21 @@ def run_route(
 
     # -- history: the expert's script up to the takeover
     ego = _Log(n_first, sub)  # rows: the ego's state (x, y, yaw unwrapped, v, k, a) at each substep
+    drivers: list = []  # per row: whose control produced it (the trace)
     actors = Actors(route, world, reactive, n_first, sub)
     for n in range(n_first, n0 + 1):
         t = n * sub
         ego.push(np.array(route.expert_track(t)))
+        drivers.append("expert")
         actors.push_scripted(t)
     actors.start_reactive(route.t0)
     view = SceneView(route.actors, actors.state_at, route.ground)
     # until the agent's first control takes effect (one substep after the takeover) the expert's drive goes on
     pending = [EgoState(*route.expert_track((n0 + 1) * sub))]
+    control = {"by": "expert"}  # who made the pending states
+
+    def driver_name(a) -> str:
+        return "expert" if a.name == "expert" else str(a.name)
 
     def state_at(t):
         """(x, y, yaw) of the ego at time t: between substeps linear in the log; replayed, the script's own."""
@@ -320,6 +338,7 @@ def run_route(
         moved = float(np.hypot(nx - x, ny - y))
         state["distance"] += moved
         ego.push(nxt.row())
+        drivers.append(control["by"])
         state["n"] = n + 1
         axle.update(np.array([nx, ny]))
         filt.tick(t_new, c_new)
@@ -356,7 +375,10 @@ def run_route(
                 counts["stop_sign"] += k
                 event("stop_sign", t_new, c_new)
         # termination
-        if prog.completed(c_new):
+        if until is not None:
+            if t_new >= until - 1e-9:
+                return "until"
+        elif prog.completed(c_new):
             return "completed"
         if float(np.min(np.linalg.norm(route.waypoints - c_new, axis=1))) > ROUTE_DEVIATION:
             counts["route_deviation"] += 1
@@ -373,9 +395,23 @@ def run_route(
             return "route_timeout"
         return None
 
+    def expert_obs(t):
+        """The observation of an agent that needs no cameras at keyframe t, with the route and the ego's state."""
+        sp, cv = status(t)
+        x, y, _ = state_at(t)
+        cmd = route.command_at(axle.position(np.array([x, y])))
+        return Observation(t, flat_pose_at(t), sp, cv, cmd, [], route, tuple(float(v) for v in ego.at(t)))
+
     termination = None
     while termination is None:
         t_key = state["n"] * sub
+        oracle = takeover(t_key) if takeover is not None else None
+        if oracle is not None:  # it plans from the state at t_key and drives from t_key on: no latency
+            o_obs = expert_obs(t_key)
+            o_plan = _checked(oracle, oracle.plan(o_obs))
+            start = EgoState(*(float(v) for v in ego.rows[-1]))
+            pending[:] = control_period(start, o_plan, o_obs.pose, dt, sub, v_present=o_obs.speed, latency=0)
+            control["by"] = driver_name(oracle)
         termination = substep()  # the previous control runs on until the new one takes effect
         if termination:
             break
@@ -384,6 +420,7 @@ def run_route(
         command = route.command_at(axle.position(np.array([x, y])))
         if agent.uses_cameras:
             frames.append(observe(t_key))
+        expert = agent.name == "expert"
         obs = Observation(
             t_key,
             flat_pose_at(t_key),
@@ -391,19 +428,19 @@ def run_route(
             curv,
             command,
             list(frames),
-            route if agent.name == "expert" else None,
+            route if expert else None,
+            tuple(float(v) for v in ego.at(t_key)) if expert else None,
         )
-        plan = np.asarray(agent.plan(obs), dtype=np.float64)
-        if plan.ndim != 2 or plan.shape[1] not in (3, 5) or len(plan) < 1 or not np.all(np.isfinite(plan)):
-            raise UserError(
-                f"agent {agent.name} returned a plan of shape {plan.shape} or non-finite values; a plan is "
-                "(T, 3) (x, y, yaw) or (T, 5) with speed and curvature"
-            )
-        if replay:
+        if oracle is not None:  # the takeover drives this period; the agent only observed
+            plan = o_plan
+        elif replay:
+            plan = _checked(agent, agent.plan(obs))
             pending[:] = [EgoState(*route.expert_track(t_key + j * sub)) for j in range(2, SUBSTEPS + 2)]
         else:
+            plan = _checked(agent, agent.plan(obs))
             start = EgoState(*(float(v) for v in ego.rows[-1]))
             pending[:] = control_period(start, plan, obs.pose, dt, sub, v_present=speed)
+            control["by"] = driver_name(agent)
         if frame_hook is not None:
             frame_hook(
                 {
@@ -434,6 +471,11 @@ def run_route(
             progress(state["step"], max_steps)
         if termination is None and step_limit is not None and state["step"] >= step_limit:
             termination = "step_limit"
+    if trace is not None:
+        trace["t"] = (n_first + np.arange(len(ego.rows))) * sub
+        trace["state"] = np.array(ego.rows, dtype=np.float64)
+        trace["driver"] = np.array(drivers)
+        trace["end"] = float(state["n"] * sub)
     completed = termination == "completed"
     counts["outside_route_lanes"] = round(prog.outside_percentage, 6)
     scores = route_scores(counts, prog.percentage, completed, prog.outside_percentage)
@@ -453,6 +495,17 @@ def run_route(
         "infractions": counts,
         "events": events,
     }
+
+
+def _checked(agent, plan) -> np.ndarray:
+    """An agent's plan as (T, 3) or (T, 5) float64, or one UserError naming the agent."""
+    plan = np.asarray(plan, dtype=np.float64)
+    if plan.ndim != 2 or plan.shape[1] not in (3, 5) or len(plan) < 1 or not np.all(np.isfinite(plan)):
+        raise UserError(
+            f"agent {agent.name} returned a plan of shape {plan.shape} or non-finite values; a plan is "
+            "(T, 3) (x, y, yaw) or (T, 5) with speed and curvature"
+        )
+    return plan
 
 
 def _approach(front: np.ndarray, lines: np.ndarray, headings: np.ndarray, yaw: float) -> np.ndarray:

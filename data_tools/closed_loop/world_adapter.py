@@ -137,6 +137,13 @@ class Route:
         """(speed m/s, curvature 1/m) of the expert at time t."""
         return self.expert_track(t)[3:5]
 
+    def script(self):
+        """The expert's script as arrays (recovery.Script: its path and its arc length over time), what the
+        recovering expert plans on."""
+        from .recovery import Script
+
+        return Script.from_track(self.scene.ego)
+
     @property
     def start_pose(self) -> np.ndarray:
         return self.expert_pose(self.t0)
