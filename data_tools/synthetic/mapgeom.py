@@ -96,10 +96,17 @@ def grid_map(city: City) -> CityMap:
                     if not city.linked(*node, 1 if axis == 1 else 0):
                         continue
                 spans.append((axis, r, float(cc), float(a), float(b)))
-    for axis, _road, cc, a, b in spans:
+    for axis, road, cc, a, b in spans:
         geom = box(cc - hw, a, cc + hw, b) if axis == 1 else box(a, cc - hw, b, cc + hw)
         m.road_segment.append(
-            {"geom": geom, "is_intersection": False, "axis": axis, "centre": cc, "span": (a, b)}
+            {
+                "geom": geom,
+                "is_intersection": False,
+                "axis": axis,
+                "centre": cc,
+                "span": (a, b),
+                "one_way": city.way(axis, road),  # its traffic's direction along the axis, 0: both ways
+            }
         )
     first_node = len(m.road_segment)
     for x in xs:  # node (i, j) is intersection first_node + i * ny + j
@@ -117,9 +124,20 @@ def grid_map(city: City) -> CityMap:
         a2 = a + city.crosswalk if a > 0 else a
         b2 = b - city.crosswalk if b < S else b
         cc = seg["centre"]
+        one_way = seg["one_way"]
+        if one_way:  # one road block: all the lanes go one way
+            block = len(m.road_block)
+            lo, hi = cc - city.lanes * lw, cc + city.lanes * lw
+            m.road_block.append(_road_block(seg_id, seg["axis"], one_way, a2, b2, lo, hi))
         for side in (-1, 1):
             # right-hand traffic: heading +x keeps y below the centre; heading +y keeps x above it
             direction = (1 if side < 0 else -1) if seg["axis"] == 0 else (1 if side > 0 else -1)
+            # a one-way road's lanes on the side that would carry the other direction go its way too, left of
+            # its centre line looking along the traffic
+            left = bool(one_way) and direction != one_way
+            direction = one_way or direction
+            if not one_way:
+                block = len(m.road_block)
             for k in range(city.lanes):
                 lo, hi = sorted((cc + side * k * lw, cc + side * (k + 1) * lw))
                 g = box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2)
@@ -139,25 +157,14 @@ def grid_map(city: City) -> CityMap:
                         "end_yaw": yaw,
                         # the centre line as arcline pieces (one straight; a bent map's are arcs)
                         "pieces": [("S", (*start, yaw), abs(u1 - u0), None)],
-                        "offset": (k + 0.5) * lw,
-                        "block": len(m.road_block),
+                        # right of the road's centre line looking along the lane (City.lane_offsets)
+                        "offset": -(k + 0.5) * lw if left else (k + 0.5) * lw,
+                        "block": block,
                     }
                 )
-            lo, hi = sorted((cc, cc + side * city.lanes * lw))
-            m.road_block.append(
-                {
-                    "geom": box(a2, lo, b2, hi) if seg["axis"] == 0 else box(lo, a2, hi, b2),
-                    "segment": seg_id,
-                    "axis": seg["axis"],
-                    "direction": direction,
-                    "span": (a2, b2) if direction > 0 else (b2, a2),
-                    # the block's two edges across the road (where its lanes start and end)
-                    "edges": [
-                        [(u, lo), (u, hi)] if seg["axis"] == 0 else [(lo, u), (hi, u)]
-                        for u in ((a2, b2) if direction > 0 else (b2, a2))
-                    ],
-                }
-            )
+            if not one_way:
+                lo, hi = sorted((cc, cc + side * city.lanes * lw))
+                m.road_block.append(_road_block(seg_id, seg["axis"], direction, a2, b2, lo, hi))
             if city.parking > 0:
                 lo, hi = sorted((cc + side * city.lanes * lw, cc + side * hw))
                 m.parking.append(
@@ -166,7 +173,7 @@ def grid_map(city: City) -> CityMap:
                         "yaw": (0.0 if direction > 0 else math.pi)
                         if seg["axis"] == 0
                         else (math.pi / 2 if direction > 0 else -math.pi / 2),
-                        "block": len(m.road_block) - 1,
+                        "block": block,
                     }
                 )
             for k in range(1, city.lanes):
@@ -174,7 +181,8 @@ def grid_map(city: City) -> CityMap:
                 pts = [(a, off), (b, off)] if seg["axis"] == 0 else [(off, a), (off, b)]
                 m.lane_divider.append({"geom": LineString(pts), "segment": seg_id})
         pts = [(a, cc), (b, cc)] if seg["axis"] == 0 else [(cc, a), (cc, b)]
-        m.road_divider.append({"geom": LineString(pts), "segment": seg_id})
+        # a one-way road has lanes of one direction on both sides of its centre line: a lane divider there
+        (m.lane_divider if one_way else m.road_divider).append({"geom": LineString(pts), "segment": seg_id})
     # zebra crossings on the open arms of every intersection, on the sidewalk band's extension
     cw = city.crosswalk
     for i, x in enumerate(xs):
@@ -200,6 +208,23 @@ def grid_map(city: City) -> CityMap:
     return m
 
 
+def _road_block(seg_id: int, axis: int, direction: int, a2: float, b2: float, lo: float, hi: float) -> dict:
+    """The road block of a segment's lanes of one direction: along ``axis`` from a2 to b2 (the lanes' ends),
+    across it from lo to hi."""
+    return {
+        "geom": box(a2, lo, b2, hi) if axis == 0 else box(lo, a2, hi, b2),
+        "segment": seg_id,
+        "axis": axis,
+        "direction": direction,
+        "span": (a2, b2) if direction > 0 else (b2, a2),
+        # the block's two edges across the road (where its lanes start and end)
+        "edges": [
+            [(u, lo), (u, hi)] if axis == 0 else [(lo, u), (hi, u)]
+            for u in ((a2, b2) if direction > 0 else (b2, a2))
+        ],
+    }
+
+
 def _arc_pieces(entry, d_in, d_out, corner, R) -> list:
     """A connector's centre line as arcline pieces: (kind, start (x, y, yaw), length, radius) with kind "S"
     (straight), "L" or "R" (quarter circle of radius R around the ``corner`` of the two lane lines)."""
@@ -217,9 +242,24 @@ def _arc_pieces(entry, d_in, d_out, corner, R) -> list:
     return pieces
 
 
+def _exit_offsets(offset: float, same_kind: bool, one_way: bool) -> list:
+    """The offsets of the exit lanes a connector joins the approach lane at ``offset`` to: the same offset between
+    roads of one kind (two-way or one-way); from a two-way road into a one-way one also its mirror image, from a
+    one-way road into a two-way one the two-way lane on the same side of the centre line as one of them."""
+    if same_kind:
+        return [offset]
+    return [abs(offset)] if one_way else [offset, -offset]
+
+
 def _lane_graph(m: CityMap, city: City) -> None:
     """Lane connectors through every intersection (from each incoming lane straight on, left and right into the
-    outgoing lane of the same offset), stop lines across each approach, and a traffic light per approach."""
+    outgoing lane of the same offset), stop lines across each approach, and a traffic light per approach.
+
+    One-way roads: no approach comes in against their direction and no connector leaves into one against it.
+    Between a two-way and a one-way road a turn also joins each lane to the lane of the mirrored offset on the
+    other side of the one-way road's centre line (two-way lane o into one-way lanes o and -o, one-way lanes o and
+    -o into two-way lane o), so that every lane of both is entered and left; the world's routes on either half of
+    a one-way road (world.lane_route's one_way_side) drive these connectors."""
     key = lambda p: (round(float(p[0]), 3), round(float(p[1]), 3))  # noqa: E731
     ends = {key(r["end"]): k for k, r in enumerate(m.lane)}
     starts = {key(r["start"]): k for k, r in enumerate(m.lane)}
@@ -228,25 +268,31 @@ def _lane_graph(m: CityMap, city: City) -> None:
     }
     xs, ys = city.road_coords
     stop, lw, hw = city.stop_line, city.lane_width, city.half_width
-    offsets = [float(o) for o in city.offsets]
     for i, x in enumerate(xs):
         for j, y in enumerate(ys):
             c = np.array([x, y])
             for d in range(4):
-                if not city.arm_open(i, j, (d + 2) % 4):
-                    continue  # no road comes in from that side
+                if not city.entry_open(i, j, (d + 2) % 4):
+                    continue  # no road comes in from that side (or its traffic goes the other way)
                 d_in = DIRS[d].astype(np.float64)
                 r_in = np.array([d_in[1], -d_in[0]])
+                one_way = bool(city.way(*city.road(i, j, d)))
+                offsets = [float(o) for o in city.lane_offsets(*city.road(i, j, d))]
                 approach = [ends[key(c - d_in * stop + r_in * o)] for o in offsets]
+                exits = {t: (d + k) % 4 for t, k in (("S", 0), ("L", 1), ("R", 3))}
+                same = {t: bool(city.way(*city.road(i, j, e))) == one_way for t, e in exits.items()}
+
                 # each lane straight on and both turns into the lane of the same offset; besides, left into the
                 # next lane out and right into the next lane in (so that the lanes of a road are one network);
-                # only onto open arms
-                moves = [(o, t, o) for o in offsets for t in "SLR"]
-                moves += [(o, "L", o2) for o, o2 in zip(offsets[:-1], offsets[1:])]
-                moves += [(o2, "R", o) for o, o2 in zip(offsets[:-1], offsets[1:])]
+                # only onto open arms in their roads' direction
+                moves = [
+                    (o, t, o2) for o in offsets for t in "SLR" for o2 in _exit_offsets(o, same[t], one_way)
+                ]
+                moves += [(o, "L", o2) for o, o2 in zip(offsets[:-1], offsets[1:]) if same["L"]]
+                moves += [(o2, "R", o) for o, o2 in zip(offsets[:-1], offsets[1:]) if same["R"]]
                 for o, turn, o2 in moves:
-                    d2 = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}[turn]
-                    if not city.arm_open(i, j, d2):
+                    d2 = exits[turn]
+                    if not city.exit_open(i, j, d2):
                         continue
                     entry = c - d_in * stop + r_in * o
                     k_in = ends[key(entry)]
@@ -258,7 +304,7 @@ def _lane_graph(m: CityMap, city: City) -> None:
                         # the lane lines meet at the corner: entry + d_in a = exit - d_out b
                         ab = np.linalg.solve(np.stack([d_in, d_out], 1), exit_ - entry)
                         corner = entry + d_in * ab[0]
-                        R = city.turn_radius(o, turn)
+                        R = city.turn_radius(o, turn) if o2 == o else city.turn_radius(o, turn, o2)
                         assert ab[0] >= R - 1e-9 and ab[1] >= R - 1e-9, (
                             "turn radius does not fit the intersection"
                         )
@@ -288,12 +334,21 @@ def _lane_graph(m: CityMap, city: City) -> None:
                     )
                 # stop line: 0.3 m across the incoming lanes, just before the zebra crossing
                 a = c - d_in * stop
-                q = [
-                    a,
-                    a - d_in * 0.3,
-                    a - d_in * 0.3 + r_in * city.lanes * lw,
-                    a + r_in * city.lanes * lw,
-                ]
+                if one_way:  # the lanes span the road's width
+                    a = a - r_in * city.lanes * lw
+                    q = [
+                        a,
+                        a - d_in * 0.3,
+                        a - d_in * 0.3 + r_in * 2 * city.lanes * lw,
+                        a + r_in * 2 * city.lanes * lw,
+                    ]
+                else:
+                    q = [
+                        a,
+                        a - d_in * 0.3,
+                        a - d_in * 0.3 + r_in * city.lanes * lw,
+                        a + r_in * city.lanes * lw,
+                    ]
                 zebra = c - d_in * (hw + city.crosswalk / 2)
                 cross = next(
                     k

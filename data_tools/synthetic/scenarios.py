@@ -367,7 +367,11 @@ def _stream_candidates(city, rng, node, ego_dir: int, t_lo: float, t_hi: float, 
         arm = (ego_dir + [1, 3, 1, 3, 2][int(rng.integers(5))]) % 4
         if not (city.arm_open(*node, arm) and city.arm_open(*node, (arm + 2) % 4)):
             continue  # no straight road through the node on that axis (a T-junction's stem)
+        if not city.allows(*node, arm):
+            continue  # a one-way road the other way (no oncoming traffic beside the ego on a one-way road)
         off = city.ego_offset if rng.random() < 0.5 else city.inner_offset
+        if city.way(*city.road(*node, arm)) and rng.random() < 0.5:
+            off = -off  # a one-way road's lanes left of its centre line
         kind = [CAR, CAR, CAR, TRUCK, BUS][int(rng.integers(5))]
         size = _sized(rng, kind)
         v = float(rng.uniform(7.0, 10.0))

@@ -95,7 +95,7 @@ def make_scene(
         s = s_mid + v * (times - t_mid)
     else:
         start = (int(rng.integers(nx)), int(rng.integers(ny)))
-        d = int(rng.choice([k for k in range(4) if city.arm_open(*start, k)]))
+        d = int(rng.choice([k for k in range(4) if city.exit_open(*start, k)]))
         turns = list(rng.choice(["S", "L", "R"], size=2 * max(nx, ny), p=[0.4, 0.3, 0.3]))
         path, taken = lane_route(city, start, d, turns, ego_offset, lead_in=30.0)
         # target speeds change every few seconds; sometimes a stop of 1.5-3 s
@@ -217,17 +217,15 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         i = int(np.clip(np.argmin(np.abs(xs - p[0])) + rng.integers(-1, 2), 0, nx - 1))
         j = int(np.clip(np.argmin(np.abs(ys - p[1])) + rng.integers(-1, 2), 0, ny - 1))
         d = int(rng.integers(4))
-        if not city.linked(i, j, d):
+        if not city.leads(i, j, d):
             continue
         kind = rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS])
-        path, _ = lane_route(
-            city,
-            (i, j),
-            d,
-            list(rng.choice(["S", "L", "R"], size=max(nx, ny))),
-            city.inner_offset,
-            lead_in=float(rng.uniform(0, 30)),
-        )
+        turns = list(rng.choice(["S", "L", "R"], size=max(nx, ny)))
+        lead_in = float(rng.uniform(0, 30))
+        # on one-way roads, half the vehicles keep to the lanes left of the centre line (drawn only in towns
+        # with one-way roads: the others' traffic stays what it was)
+        side = -1 if city.one_way and rng.random() < 0.5 else 1
+        path, _ = lane_route(city, (i, j), d, turns, city.inner_offset, lead_in=lead_in, one_way_side=side)
         v = rng.uniform(4, 10)
         target = np.full(len(times), v)
         if rng.random() < 0.35:
@@ -243,17 +241,18 @@ def _populate(scene: SceneWorld, city: City, rng: np.random.Generator, times: np
         p = near[int(rng.integers(len(near)))]
         horizontal = rng.random() < 0.5
         side = rng.choice([-1.0, 1.0])
+        # parked in the direction of the traffic beside them (on a one-way road, its direction on both kerbs)
         if horizontal:
             k_road = int(np.argmin(np.abs(ys - p[1])))
             x = p[0] + rng.uniform(-50, 50)
             xy = np.array([x, ys[k_road] + side * (hw - city.parking / 2)])
-            yaw = 0.0 if side < 0 else math.pi
+            yaw = 0.0 if (city.way(0, k_road) or -side) > 0 else math.pi
             along, cross = x, xs
         else:
             k_road = int(np.argmin(np.abs(xs - p[0])))
             y = p[1] + rng.uniform(-50, 50)
             xy = np.array([xs[k_road] + side * (hw - city.parking / 2), y])
-            yaw = math.pi / 2 if side > 0 else -math.pi / 2
+            yaw = math.pi / 2 if (city.way(1, k_road) or side) > 0 else -math.pi / 2
             along, cross = y, ys
         if np.min(np.abs(cross - along)) < city.stop_line + 3.0 or not (5 < along < city.size - 5):
             continue

@@ -22,6 +22,9 @@ class Town:
     name: str
     layout_seed: int  # the seed make_city draws the town from
     split: str  # "train" or "heldout"
+    # whether the town keeps the one-way roads its seed draws (the others stay two-way, as the measurements in the
+    # docs were made on them; the rest of a layout does not depend on its one-way draw)
+    one_way: bool = False
 
 
 TOWNS = {
@@ -33,12 +36,15 @@ TOWNS = {
         Town("brookfield", 102, "train"),
         # 3 lanes, parking, two closed segments
         Town("carrow", 107, "train"),
-        # 2 lanes without parking strips, one closed segment
-        Town("dunmore", 110, "train"),
+        # 2 lanes without parking strips, one closed segment, two one-way north-south roads (the western border
+        # road southbound, an inner one northbound)
+        Town("dunmore", 110, "train", one_way=True),
         # 2 lanes without parking, three closed segments
         Town("eastleigh", 119, "heldout"),
         # 3 lanes, parking, two closed segments
         Town("fairhaven", 123, "heldout"),
+        # 1 lane, parking, no closed segment, two crossing one-way inner roads (one eastbound, one southbound)
+        Town("glenmoor", 158, "heldout", one_way=True),
     )
 }
 TRAIN_TOWNS = tuple(n for n, t in TOWNS.items() if t.split == "train")
@@ -59,7 +65,7 @@ def town_city(seed: int, town: str | None = None) -> City:
     """The city of the world ``stp3 synth --seed seed [--town town]`` writes."""
     name = check_town(town)
     layout_seed = TOWNS[name].layout_seed if name else seed
-    city = make_city(np.random.default_rng([layout_seed, 1]))
+    city = make_city(np.random.default_rng([layout_seed, 1]), one_way=TOWNS[name].one_way if name else True)
     city.town = name or seed_town(seed)
     return city
 

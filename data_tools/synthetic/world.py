@@ -7,10 +7,11 @@ positive, like nuScenes maps). Traffic drives on the right. Everything here is t
 nuScenes tables and the renderer draws it; tests compare both against these objects.
 
 Road geometry (per road, across it from the centre line): ``City.lanes`` lanes of ``City.lane_width`` each way,
-then a parking strip (drivable; some towns have none), then a sidewalk. The layout (road spacing, lane counts and
-widths, closed segments, buildings, ground tint, sun) is drawn per town by ``sample_layout``. Intersections are
-squares of the road's drivable width, with a zebra crossing on each open arm lying on the sidewalk band's
-extension.
+then a parking strip (drivable; some towns have none), then a sidewalk. A one-way road (``City.one_way``) has the
+same width with all its 2 x ``lanes`` lanes in its one direction. The layout (road spacing, lane counts and
+widths, closed segments, one-way roads, buildings, ground tint, sun) is drawn per town by ``sample_layout``.
+Intersections are squares of the road's drivable width, with a zebra crossing on each open arm lying on the
+sidewalk band's extension.
 """
 
 from __future__ import annotations
@@ -149,7 +150,11 @@ LAYOUT_RANGES = {
     "closed": (0, 3),  # road segments between two intersections closed (each makes two T-junctions)
     "bend": (0.0, 6.0),  # m, the warp's amplitude per axis (a third of the towns stay straight)
     "bend_wavelength": (220.0, 420.0),  # m
+    # whole roads carrying traffic one way (none in a share 1 - ONE_WAY_SHARE of the towns; fewer than drawn where
+    # the directed network would not stay strongly connected)
+    "one_way": (0, 2),
 }
+ONE_WAY_SHARE = 0.5  # share of the towns with one-way roads
 
 
 @dataclass
@@ -157,8 +162,14 @@ class City:
     """A town: north-south roads at x = ``xs``, east-west roads at y = ``ys`` (irregular spacing), every road with
     ``lanes`` lanes per direction of ``lane_width``, then a ``parking`` strip (0 = none) and a ``sidewalk``; road
     segments between two intersections listed in ``closed`` are not built (the intersections at their ends become
-    T-junctions). Roads run to the edge of the square canvas of side ``size``. Intersections are rectangles of the
-    crossing roads' drivable width with a zebra crossing on each open arm.
+    T-junctions). Roads listed in ``one_way`` carry traffic in one direction only, along their whole length: the
+    same width as a two-way road, with its 2 x ``lanes`` lanes all in that direction (lane dividers between all of
+    them, no road divider), parking strips on both kerbs. Roads run to the edge of the square canvas of side
+    ``size``. Intersections are rectangles of the crossing roads' drivable width with a zebra crossing on each open
+    arm.
+
+    A road is (axis, index): axis 0 the east-west road y = ys[index], axis 1 the north-south road x = xs[index];
+    ``one_way`` holds ((axis, index), direction) pairs, direction +1 (east / north) or -1 (west / south).
 
     Node (i, j) is the intersection of road x = xs[i] and road y = ys[j]; directions d = 0..3 are E, N, W, S. All of
     this is in grid coordinates; ``warp`` bends them into world coordinates (curved roads, skewed crossings), and
@@ -172,6 +183,7 @@ class City:
     parking: float = 2.5
     sidewalk: float = 3.5
     closed: frozenset = frozenset()  # of sorted ((i, j), (i2, j2)) node pairs
+    one_way: frozenset = frozenset()  # of ((axis, index), direction) pairs
     town: str = ""  # a named town (towns.py), or "seed-S" for the layout world seed S draws
     building_skip: float = 0.25  # share of building lots left empty
     building_height: tuple = (6.0, 22.0)
@@ -202,8 +214,34 @@ class City:
 
     @property
     def offsets(self) -> np.ndarray:
-        """(lanes,) lane centre distances right of a road's centre line, inner lane first."""
+        """(lanes,) lane centre distances right of a two-way road's centre line, inner lane first."""
         return (np.arange(self.lanes) + 0.5) * self.lane_width
+
+    def way(self, axis: int, index: int) -> int:
+        """The traffic direction along its axis of road (axis, index): +1 / -1 on a one-way road, 0 on a two-way
+        one."""
+        for road, direction in self.one_way:
+            if road == (axis, index):
+                return int(direction)
+        return 0
+
+    @staticmethod
+    def road(i: int, j: int, d: int) -> tuple:
+        """The road (axis, index) through node (i, j) along direction d."""
+        return (0, j) if d % 2 == 0 else (1, i)
+
+    def allows(self, i: int, j: int, d: int) -> bool:
+        """Whether traffic may head in direction d on the road through node (i, j)."""
+        w = self.way(*self.road(i, j, d))
+        return w == 0 or w == (1 if d in (0, 1) else -1)
+
+    def lane_offsets(self, axis: int, index: int) -> np.ndarray:
+        """Lane centre distances right of road (axis, index)'s centre line, looking along its traffic, from left to
+        right: ``offsets`` (lanes,) on a two-way road; on a one-way road (2 lanes,), their mirror images left of
+        the centre line first."""
+        if self.way(axis, index) == 0:
+            return self.offsets
+        return np.concatenate([-self.offsets[::-1], self.offsets])
 
     @property
     def ego_offset(self) -> float:
@@ -214,15 +252,21 @@ class City:
     def inner_offset(self) -> float:
         return float(self.offsets[0])
 
-    def turn_radius(self, offset: float, turn: str) -> float:
-        """Radius (m) of the lane connector turning ``turn`` ("L" / "R") from the lane at ``offset`` into the lane of
-        the same offset: the map's connectors and the world's routes drive the same arcs. A right turn's arc must
-        end before the corner the lane lines meet at, stop_line - offset from both lines."""
-        room = self.stop_line - offset
+    def turn_radius(self, offset: float, turn: str, offset_out: float | None = None) -> float:
+        """Radius (m) of the lane connector turning ``turn`` ("L" / "R") from the lane at ``offset`` into the lane at
+        ``offset_out`` (default: the same offset; offsets right of each road's centre line looking along its
+        traffic, negative on a one-way road's left half): the map's connectors and the world's routes drive the
+        same arcs. The arc must end before the corner the two lane lines meet at, which lies stop_line - offset
+        (right turn; + for a left one) from the exit's stop line and stop_line - offset_out from the approach's."""
         if turn == "R":
+            room = self.stop_line - offset
+            if offset_out is not None:
+                room = min(room, self.stop_line - offset_out)
             return float(min(room - 0.3, max(5.5, room - 1.75)))
         # a left turn sweeps the wider corner: half its room, at least 7 m where the room allows
         room = self.stop_line + offset
+        if offset_out is not None:
+            room = min(room, self.stop_line + offset_out)
         return float(max(0.5 * room, min(room - 0.5, 7.0)))
 
     @property
@@ -252,6 +296,20 @@ class City:
         canvas edge from a node on the grid's border."""
         ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
         return self.linked(i, j, d) or (self.inside(i, j) and not self.inside(ni, nj))
+
+    def leads(self, i: int, j: int, d: int) -> bool:
+        """Whether a vehicle may drive from node (i, j) in direction d to the neighbouring node (a built segment
+        whose traffic goes that way)."""
+        return self.linked(i, j, d) and self.allows(i, j, d)
+
+    def exit_open(self, i: int, j: int, d: int) -> bool:
+        """Whether a vehicle may leave node (i, j) in direction d: along a built segment or a stub to the edge
+        whose traffic goes that way."""
+        return self.arm_open(i, j, d) and self.allows(i, j, d)
+
+    def entry_open(self, i: int, j: int, d: int) -> bool:
+        """Whether traffic comes into node (i, j) along its arm d (heading the opposite way)."""
+        return self.arm_open(i, j, d) and self.allows(i, j, (d + 2) % 4)
 
     def next_stop(self, i: int, j: int, d: int) -> float:
         """The coordinate (along d's axis) of the next node from (i, j) in direction d, or the canvas edge."""
@@ -305,6 +363,86 @@ def _connected(city: City) -> bool:
     return len(seen) == nx * ny
 
 
+def _strongly_connected(city: City) -> bool:
+    """Whether the directed road network takes a vehicle (straight on or turning at the nodes, never back) from
+    everywhere to everywhere, apart from the canvas edge. A state is a node left in a direction (a leg: a built
+    segment driven one way, or an exit to the edge); with the world beyond the edge as one more state (exits lead
+    there, entries lead from there), every state reaches every other (no node that cannot be left or entered),
+    and the legs out of and into every inner node (one not on the grid's border) are one strongly connected set
+    without it (no part of the town reached only from the edge; two-way towns have such legs only at border nodes
+    next to a closed segment)."""
+    nx, ny = city.shape
+    outside = None
+
+    def after(i, j, d):  # the states open to a vehicle that arrived at node (i, j) heading d
+        return [(i, j, e) for e in (d, (d + 1) % 4, (d + 3) % 4) if city.exit_open(i, j, e)]
+
+    succ: dict = {outside: []}
+    for i in range(nx):
+        for j in range(ny):
+            for d in range(4):
+                ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
+                if city.exit_open(i, j, d):
+                    succ[(i, j, d)] = after(ni, nj, d) if city.linked(i, j, d) else [outside]
+                if city.entry_open(i, j, d) and not city.inside(ni, nj):  # an entry from the edge along arm d
+                    succ[outside] += after(i, j, (d + 2) % 4)
+    pred: dict = {s: [] for s in succ}
+    for s, nxt in succ.items():
+        for t in nxt:
+            pred[t].append(s)
+
+    def reach(start, step, skip=()):
+        seen, todo = {start}, [start]
+        while todo:
+            for t in step[todo.pop()]:
+                if t not in seen and t not in skip:
+                    seen.add(t)
+                    todo.append(t)
+        return seen
+
+    if len(reach(outside, succ)) != len(succ) or len(reach(outside, pred)) != len(succ):
+        return False
+    inner = [(i, j) for i in range(1, nx - 1) for j in range(1, ny - 1)]
+    if not inner:
+        return True
+    into: dict = {}  # node -> the legs arriving there
+    for leg in succ:
+        if leg is not outside and city.linked(*leg):
+            into.setdefault((leg[0] + int(DIRS[leg[2]][0]), leg[1] + int(DIRS[leg[2]][1])), []).append(leg)
+    for d in range(4):  # the strongly connected set of one of the first inner node's legs must hold them all
+        if (*inner[0], d) not in succ:
+            continue
+        core = reach((*inner[0], d), succ, {outside}) & reach((*inner[0], d), pred, {outside})
+        if all(
+            any((i, j, e) in core for e in range(4)) and any(leg in core for leg in into.get((i, j), []))
+            for i, j in inner
+        ):
+            return True
+    return False
+
+
+def _draw_one_way(city: City, rng: np.random.Generator) -> frozenset:
+    """One-way roads for ``city`` (its ``one_way`` field) drawn from LAYOUT_RANGES and ONE_WAY_SHARE: whole roads,
+    each kept only where the directed network stays strongly connected (``_strongly_connected``)."""
+    if rng.random() >= ONE_WAY_SHARE:
+        return frozenset()
+    lo, hi = LAYOUT_RANGES["one_way"]
+    want = int(rng.integers(max(lo, 1), hi + 1))
+    nx, ny = city.shape
+    roads = [(0, j) for j in range(ny)] + [(1, i) for i in range(nx)]
+    chosen: dict = {}
+    for k in rng.permutation(len(roads)):
+        if len(chosen) >= want:
+            break
+        direction = 1 if rng.random() < 0.5 else -1
+        trial = {**chosen, roads[int(k)]: direction}
+        if _strongly_connected(
+            City(**{**city.__dict__, "one_way": frozenset(trial.items()), "buildings": []})
+        ):
+            chosen = trial
+    return frozenset(chosen.items())
+
+
 def _road_positions(rng: np.random.Generator, n: int, block_lo: float, block_hi: float, extent: tuple):
     """n road coordinates with irregular spacing, the first ~45-60 m from the canvas edge, and the axis' extent
     (first road's margin + blocks + last margin) inside ``extent``; None when the draw does not fit."""
@@ -316,8 +454,10 @@ def _road_positions(rng: np.random.Generator, n: int, block_lo: float, block_hi:
     return m0 + np.concatenate([[0.0], np.cumsum(blocks)]), total
 
 
-def sample_layout(rng: np.random.Generator) -> City:
-    """A town's road network drawn from LAYOUT_RANGES (no buildings yet)."""
+def sample_layout(rng: np.random.Generator, one_way: bool = True) -> City:
+    """A town's road network drawn from LAYOUT_RANGES (no buildings yet); without ``one_way``, no one-way roads.
+    The one-way roads come from a stream of their own (``rng.spawn``), so every other draw from ``rng``, here and
+    in make_city, is what it is without them."""
     R = LAYOUT_RANGES
     lanes = int(rng.integers(R["lanes"][0], R["lanes"][1] + 1))
     lane_width = round(float(rng.uniform(*R["lane_width"])), 2)
@@ -359,6 +499,8 @@ def sample_layout(rng: np.random.Generator) -> City:
         if min(arms) >= 3 and _connected(trial):
             closed.add(e)
     city.closed = frozenset(closed)
+    if one_way:
+        city.one_way = _draw_one_way(city, rng.spawn(1)[0])
     city.building_skip = float(rng.uniform(0.1, 0.5))
     lo = float(rng.uniform(4.0, 9.0))
     city.building_height = (lo, lo + float(rng.uniform(8.0, 30.0)))
@@ -373,10 +515,11 @@ def sample_layout(rng: np.random.Generator) -> City:
     return city
 
 
-def make_city(rng: np.random.Generator, layout: City | None = None) -> City:
+def make_city(rng: np.random.Generator, layout: City | None = None, one_way: bool = True) -> City:
     """A town with a few buildings per block (static, not annotated: scenery for the cameras and LiDAR): the road
-    network ``layout`` (default: drawn from ``rng`` by sample_layout), buildings drawn from ``rng``."""
-    city = sample_layout(rng) if layout is None else City(**{**layout.__dict__, "buildings": []})
+    network ``layout`` (default: drawn from ``rng`` by sample_layout, with one-way roads unless ``one_way`` is
+    False), buildings drawn from ``rng``."""
+    city = sample_layout(rng, one_way) if layout is None else City(**{**layout.__dict__, "buildings": []})
     xs, ys = city.road_coords
     edge = city.half_width + city.sidewalk + 2.0  # set back from the sidewalk
     lots = []
@@ -481,19 +624,22 @@ def lane_route(
     turns: list,
     offset: float,
     lead_in: float = 0.0,
+    one_way_side: int = 1,
 ) -> tuple[Path, list]:
     """A lane-following path through the town.
 
     start = (i, j) intersection the vehicle leaves, heading_dir in 0..3 (E, N, W, S), turns = list of
     "S"/"L"/"R" decisions at the following intersections, offset = lane centre distance right of the road
-    centre line; the turns have the map's lane connectors' radii (City.turn_radius). ``lead_in`` metres of the
+    centre line (on one-way roads: right of it for ``one_way_side`` 1, left of it for -1, in the lanes of its
+    left half); the turns have the map's lane connectors' radii (City.turn_radius). ``lead_in`` metres of the
     previous leg are prepended. Returns the path and the list of (i, j, decision) actually taken (a decision onto
-    a closed segment or off the grid is replaced by one that stays on built roads; the route ends on a stub to the
-    canvas edge only when nothing else is left). RuntimeError when the start leaves on no road.
+    a closed segment, against a one-way road or off the grid is replaced by one that stays on built roads in
+    their direction; the route ends on a stub to the canvas edge only when nothing else is left). RuntimeError
+    when the start leaves on no road in its direction.
     """
     i, j = start
     d = heading_dir
-    if not city.arm_open(i, j, d):
+    if not city.exit_open(i, j, d):
         raise RuntimeError(f"no road leaves node {start} heading {d}")
     nodes = [(i, j, d)]
     taken = []
@@ -503,21 +649,25 @@ def lane_route(
         i, j = i + int(DIRS[d][0]), j + int(DIRS[d][1])
         options = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}
         order = [t] + [o for o in "SLR" if o != t]
-        choice = next((o for o in order if city.linked(i, j, options[o])), None)
+        choice = next((o for o in order if city.leads(i, j, options[o])), None)
         if choice is None:
-            choice = next((o for o in order if city.arm_open(i, j, options[o])), None)
+            choice = next((o for o in order if city.exit_open(i, j, options[o])), None)
         if choice is None:
             raise RuntimeError(f"node {(i, j)} is a dead end")
         taken.append((i, j, choice, d, options[choice]))
         d = options[choice]
         nodes.append((i, j, d))
+
+    def lane(i, j, d):  # the path's offset on the road through node (i, j) along d
+        return offset * one_way_side if city.way(*city.road(i, j, d)) else offset
+
     # one more leg to the next intersection (or the canvas edge) so the path does not end inside a turn
     corners = []
     radii = []
     first = city.intersection(*start)
     dvec = DIRS[heading_dir].astype(np.float64)
     right = np.array([dvec[1], -dvec[0]])
-    corners.append(first - dvec * lead_in + right * offset)
+    corners.append(first - dvec * lead_in + right * lane(*start, heading_dir))
     for ii, jj, choice, d_in, d_out in taken:
         if choice == "S":
             continue
@@ -526,14 +676,19 @@ def lane_route(
         dnext = DIRS[d_out].astype(np.float64)
         rin = np.array([dprev[1], -dprev[0]])
         rout = np.array([dnext[1], -dnext[0]])
-        # the lane lines before and after the turn meet at the corner: c + rin*o + dprev*a = c + rout*o + dnext*b
-        ab = np.linalg.solve(np.stack([dprev, -dnext], 1), (rout - rin) * offset)
-        corners.append(c + rin * offset + dprev * ab[0])
-        radii.append(city.turn_radius(offset, choice))
+        o_in, o_out = lane(ii, jj, d_in), lane(ii, jj, d_out)
+        # the lane lines before and after the turn meet at the corner: c + rin*o + dprev*a = c + rout*o' + dnext*b
+        if o_in == o_out:
+            ab = np.linalg.solve(np.stack([dprev, -dnext], 1), (rout - rin) * o_in)
+            radii.append(city.turn_radius(o_in, choice))
+        else:
+            ab = np.linalg.solve(np.stack([dprev, -dnext], 1), rout * o_out - rin * o_in)
+            radii.append(city.turn_radius(o_in, choice, o_out))
+        corners.append(c + rin * o_in + dprev * ab[0])
     last_i, last_j, last_d = nodes[-1]
     dl = DIRS[last_d].astype(np.float64)
     rl = np.array([dl[1], -dl[0]])
-    end = city.intersection(last_i, last_j) + rl * offset
+    end = city.intersection(last_i, last_j) + rl * lane(last_i, last_j, last_d)
     end[last_d % 2] = city.next_stop(last_i, last_j, last_d)
     end = np.clip(end, 1.0, city.size - 1.0)
     corners.append(end)
@@ -542,29 +697,33 @@ def lane_route(
 
 def edge_start(city: City, d: int, rng: np.random.Generator) -> tuple:
     """A node on the grid's border from which a road leads inwards in direction d (an inner road where one is
-    built: the roads on the border run along the canvas' margin)."""
+    built and goes that way: the roads on the border run along the canvas' margin). RuntimeError when no road
+    does (all of them one-way the other way or closed there)."""
     nx, ny = city.shape
     n_across = ny if d % 2 == 0 else nx
     ks = [k for k in range(1, n_across - 1)] or [0]
     node = {0: lambda k: (0, k), 1: lambda k: (k, 0), 2: lambda k: (nx - 1, k), 3: lambda k: (k, ny - 1)}[d]
-    good = [k for k in ks if city.linked(*node(k), d)] or [
-        k for k in range(n_across) if city.linked(*node(k), d)
+    good = [k for k in ks if city.leads(*node(k), d)] or [
+        k for k in range(n_across) if city.leads(*node(k), d)
     ]
+    if not good:
+        raise RuntimeError(f"no road leads inwards heading {d}")
     return node(int(rng.choice(good)))
 
 
 def turn_site(city: City, rng: np.random.Generator, turn: str, tries: int = 200) -> tuple:
     """(start node, heading d, turn node) for a route that leaves ``start`` heading d, reaches the neighbouring
-    node and turns ``turn`` ("S" / "L" / "R") there onto a built segment. RuntimeError when none is found."""
+    node and turns ``turn`` ("S" / "L" / "R") there onto a built segment, both legs in their roads' direction.
+    RuntimeError when none is found."""
     nx, ny = city.shape
     for _ in range(tries):
         i, j = int(rng.integers(nx)), int(rng.integers(ny))
         d = int(rng.integers(4))
-        if not city.linked(i, j, d):
+        if not city.leads(i, j, d):
             continue
         ni, nj = i + int(DIRS[d][0]), j + int(DIRS[d][1])
         nd = {"S": d, "L": (d + 1) % 4, "R": (d + 3) % 4}[turn]
-        if city.linked(ni, nj, nd):
+        if city.leads(ni, nj, nd):
             return (i, j), d, (ni, nj)
     raise RuntimeError(f"no intersection for a {turn} turn")
 
