@@ -15,7 +15,7 @@ def planning_loss(
     weights=(1.0, 1.0),
     formulation: str = "toolkit",
 ) -> dict:
-    """Planning loss terms, each a scalar (mean over the batch).
+    """Planning loss terms, each a scalar (mean over the batch elements with at least one valid step; 0 without).
 
     outputs: the Planner's dict: trajectories (B, K, T, 3), refined_trajectory (B, T, 3), and the costs, either
     per step (cost_steps (B, K, T) and expert_cost_steps (B, T): preferred, both then summed over the valid steps
@@ -43,6 +43,7 @@ def planning_loss(
         raise UserError(f"planning_loss: formulation must be toolkit or reference, got '{formulation}'")
     mask = torch.ones(B, T, dtype=torch.bool, device=traj.device) if gt_mask is None else gt_mask
     m = mask.to(traj.dtype)
+    has = mask.any(-1)  # an element without a valid step (its future is not the expert's) contributes nothing
     gt = gt_trajectory.to(traj.dtype)
     if "expert_cost_steps" not in outputs and "expert_cost" not in outputs:
         raise UserError(
@@ -68,7 +69,7 @@ def planning_loss(
         if "valid" in outputs:
             margin = margin * outputs["valid"].to(margin.dtype)
         l1 = (l1 * m[..., None]).sum((-1, -2)) / (2 * n_valid)
-        return {"planning_margin": 0.5 * margin.amax(-1).mean(), "planning_l1": l1.mean()}
+        return {"planning_margin": 0.5 * _mean_over(margin.amax(-1), has), "planning_l1": _mean_over(l1, has)}
     if per_step:
         sample_cost = (outputs["cost_steps"] * m[:, None]).sum(-1) + whole
         expert_cost = (outputs["expert_cost_steps"] * m).sum(-1) + expert_whole
@@ -79,4 +80,11 @@ def planning_loss(
     if "valid" in outputs:
         margin = margin * outputs["valid"].to(margin.dtype)
     l1 = (l1.sum(-1) * m).sum(-1) / n_valid
-    return {"planning_margin": margin.amax(-1).mean(), "planning_l1": l1.mean()}
+    return {"planning_margin": _mean_over(margin.amax(-1), has), "planning_l1": _mean_over(l1, has)}
+
+
+def _mean_over(x: torch.Tensor, has: torch.Tensor) -> torch.Tensor:
+    """The mean of x (B,) over the elements where has (B,) is True; 0 when there is none (the plain mean when
+    all are, bit for bit)."""
+    part = (x * has.to(x.dtype)).sum() / has.sum().clamp(min=1).to(x.dtype)
+    return torch.where(has.all(), x.mean(), part)
