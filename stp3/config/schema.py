@@ -88,6 +88,10 @@ class EncoderConfig:
     # network's native resolution (380 for B4), as efficientnet_pytorch does (asymmetric on stride-2 convs)
     padding: str = "symmetric"
     bn_eps: float = 1.0e-5  # trunk BatchNorm eps (torchvision 1e-5; efficientnet_pytorch 1e-3)
+    # train the encoder on the past frames too (true: the paper's and the reference's way); false: the past frames'
+    # image features are computed without gradient (as BEVFormer computes its history BEV), so the encoder learns
+    # from the present frame and its backward costs a third; everything after the lift still learns from all frames
+    past_grad: bool = True
 
 
 @dataclass
@@ -135,6 +139,8 @@ class PredictionConfig:
 @dataclass
 class DecoderConfig:
     trunk_channels: int = 64
+    # channels of the trunk's stem + layer1, layer2 and layer3 (ResNet-18's by default; narrower for a CPU)
+    widths: List[int] = field(default_factory=lambda: [64, 128, 256])
     upsample_kernel: int = 3  # conv of each upsample-and-add step (reference 1)
     # skip at full resolution: "conv" (1x1 conv to trunk_channels) or "identity" (the BEV input itself, the
     # reference's; needs trunk_channels == model.bev_channels)
@@ -157,6 +163,9 @@ class ModelConfig:
     # pass instead of keeping them (stp3/models/recompute.py): the same function, less training memory, one more
     # forward of those modules per step
     recompute: bool = False
+    # run the image encoder and the BEV decoder on channels-last (NHWC) activations: oneDNN's faster layout for
+    # convolutions on the CPU (the depthwise ones above all); the same function, outputs returned contiguous
+    channels_last: bool = False
 
 
 @dataclass

@@ -67,6 +67,7 @@ RANGES = [
     ("model.temporal.extra_in_channels", _nonneg, ">= 0"),
     ("model.distribution.latent_dim", _pos, "> 0"),
     ("model.decoder.trunk_channels", _pos, "> 0"),
+    ("model.decoder.widths", _n(3, _pos), "three widths > 0 (stem + layer1, layer2, layer3)"),
     ("model.bev_channels", _pos, "> 0"),
     ("ego.length", _pos, "> 0 (m)"),
     ("ego.width", _pos, "> 0 (m)"),

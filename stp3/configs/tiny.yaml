@@ -17,13 +17,16 @@ model:
   encoder:
     name: efficientnet_b0
     out_channels: 16
+    past_grad: false     # the encoder learns from the present frame: its backward costs a third
   temporal:
     start_out_channels: 16
   distribution:
     latent_dim: 16
   decoder:
     trunk_channels: 32
+    widths: [32, 64, 128]   # half of ResNet-18's: the decoder was 64 % of the step's work
   bev_channels: 16
+  channels_last: true       # oneDNN's fast layout on the CPU (depthwise convolutions above all)
 planning:
   horizon: 6
   n_samples: 300

@@ -17,8 +17,11 @@ import torch
 import torch.nn.functional as F
 import torchvision
 from torch import nn
+from torchvision.models.resnet import BasicBlock
 
 from stp3.config import Config
+
+RESNET18_WIDTHS = (64, 128, 256)  # widths of ResNet-18's stem + layer1, layer2, layer3
 
 
 class _UpAdd(nn.Module):
@@ -31,6 +34,26 @@ class _UpAdd(nn.Module):
     def forward(self, x, skip):
         x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
         return self.conv(x) + skip
+
+
+def _basic_stage(cin: int, cout: int, stride: int, zero_init_residual: bool) -> nn.Sequential:
+    """Two ResNet basic blocks (the first strided, with a 1x1 conv-BN shortcut when the shape changes),
+    initialised as torchvision initialises ResNet: He-normal convs (fan-out), BatchNorm 1 / 0, and the blocks'
+    last BatchNorm at 0 with ``zero_init_residual``."""
+    down = None
+    if stride != 1 or cin != cout:
+        down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+    stage = nn.Sequential(BasicBlock(cin, cout, stride, down), BasicBlock(cout, cout))
+    for m in stage.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+    if zero_init_residual:
+        for block in stage:
+            nn.init.zeros_(block.bn2.weight)
+    return stage
 
 
 def _head(c: int, cout: int) -> nn.Sequential:
@@ -56,12 +79,18 @@ class Decoder(nn.Module):
         cin = cfg.model.bev_channels
         c = dcfg.trunk_channels
         k = dcfg.upsample_kernel
+        w1, w2, w3 = dcfg.widths
         res = torchvision.models.resnet18(weights=None, zero_init_residual=dcfg.zero_init_residual)
-        self.stem = nn.Sequential(nn.Conv2d(cin, 64, 7, 2, 3, bias=False), res.bn1, res.relu)
+        if (w1, w2, w3) != RESNET18_WIDTHS:  # ResNet-18's own (and its random stream) unless narrowed
+            res.bn1 = nn.BatchNorm2d(w1)
+            res.layer1 = _basic_stage(w1, w1, 1, dcfg.zero_init_residual)
+            res.layer2 = _basic_stage(w1, w2, 2, dcfg.zero_init_residual)
+            res.layer3 = _basic_stage(w2, w3, 2, dcfg.zero_init_residual)
+        self.stem = nn.Sequential(nn.Conv2d(cin, w1, 7, 2, 3, bias=False), res.bn1, res.relu)
         self.layer1, self.layer2, self.layer3 = res.layer1, res.layer2, res.layer3
-        self.up3 = _UpAdd(256, 128, k)
-        self.up2 = _UpAdd(128, 64, k)
-        self.up1 = _UpAdd(64, c, k)
+        self.up3 = _UpAdd(w3, w2, k)
+        self.up2 = _UpAdd(w2, w1, k)
+        self.up1 = _UpAdd(w1, c, k)
         self.skip0 = nn.Conv2d(cin, c, 1) if dcfg.input_skip == "conv" else nn.Identity()
         n_out = {
             "segmentation": 2,
@@ -72,7 +101,10 @@ class Decoder(nn.Module):
             "instance_flow": 2,
             "costvolume": 1,
         }
+        self.channels_last = cfg.model.channels_last
         self.heads = nn.ModuleDict({name: _head(c, n_out[name]) for name in dcfg.heads})
+        if self.channels_last:  # the kernels as well: oneDNN's fast path needs both in NHWC
+            self.to(memory_format=torch.channels_last)
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """x (B*, C, X, Y) -> (B*, trunk_channels, X, Y)."""
@@ -83,14 +115,17 @@ class Decoder(nn.Module):
 
     def forward(self, x: torch.Tensor, present_index: int) -> dict[str, torch.Tensor]:
         B, S = x.shape[:2]
-        feat = self.trunk(x.flatten(0, 1))
+        x = x.flatten(0, 1)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        feat = self.trunk(x)
         feat_s = feat.view(B, S, *feat.shape[1:])
         out = {}
         for name, head in self.heads.items():
             if name == "hdmap":
-                out[name] = head(feat_s[:, present_index])
+                out[name] = head(feat_s[:, present_index]).contiguous()
                 continue
-            y = head(feat)
+            y = head(feat).contiguous()  # NCHW again (a no-op unless channels-last)
             y = y.view(B, S, *y.shape[1:])
             if name == "instance_center":
                 y = torch.sigmoid(y)

@@ -248,6 +248,7 @@ class Encoder(nn.Module):
         self.out_channels = ecfg.out_channels
         self.depth_bins = cfg.depth_bins
         self.head_kind = ecfg.head
+        self.channels_last = cfg.model.channels_last
         if ecfg.head == "reference":
             self.feature_head = ASPPHead(c16, c16, 64)
             self.feature_up = UpsampleConcat(c16 + c8, ecfg.out_channels)
@@ -257,16 +258,26 @@ class Encoder(nn.Module):
             mid = max(ecfg.out_channels, 128)
             self.fuse = nn.Sequential(_conv_bn_relu(c8 + c16, mid), _conv_bn_relu(mid, mid))
             self.head = nn.Conv2d(mid, ecfg.out_channels + cfg.depth_bins, 1)
+        if (
+            self.channels_last
+        ):  # kernels too: oneDNN's fast path needs both in NHWC (10x on depthwise backward)
+            self.to(memory_format=torch.channels_last)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """image: (B*, 3, H, W) -> features (B*, C, H/8, W/8), depth logits (B*, D, H/8, W/8)."""
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
         x8 = self.stem(image)
         x16 = self.deep(x8)
         if self.head_kind == "reference":
-            return self.feature_up(self.feature_head(x16), x8), self.depth_up(self.depth_head(x16), x8)
-        up = F.interpolate(x16, size=x8.shape[-2:], mode="bilinear", align_corners=False)
-        out = self.head(self.fuse(torch.cat([x8, up], 1)))
-        return out[:, : self.out_channels], out[:, self.out_channels :]
+            feat, depth = self.feature_up(self.feature_head(x16), x8), self.depth_up(self.depth_head(x16), x8)
+        else:
+            up = F.interpolate(x16, size=x8.shape[-2:], mode="bilinear", align_corners=False)
+            out = self.head(self.fuse(torch.cat([x8, up], 1)))
+            feat, depth = out[:, : self.out_channels], out[:, self.out_channels :]
+        if self.channels_last:  # the lift indexes them as NCHW
+            feat, depth = feat.contiguous(), depth.contiguous()
+        return feat, depth
 
 
 def _last_out_channels(seq: nn.Module) -> int:

@@ -140,9 +140,20 @@ class STP3(nn.Module):
         # uint8 images are normalised here, on the model's device (4x fewer bytes through the loader)
         img = normalize_images(batch["image"], self.cfg.image.mean, self.cfg.image.std)
         B, R, N = img.shape[:3]
-        feat, depth_logits = recomputed(self.encoder, img.flatten(0, 2), enabled=self.recompute)
-        feat = feat.view(B, R, N, *feat.shape[1:])
-        depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
+        if self.cfg.model.encoder.past_grad or R == 1 or not torch.is_grad_enabled():
+            feat, depth_logits = recomputed(self.encoder, img.flatten(0, 2), enabled=self.recompute)
+            feat = feat.view(B, R, N, *feat.shape[1:])
+            depth_logits = depth_logits.view(B, R, N, *depth_logits.shape[1:])
+        else:  # past frames without gradient (model.encoder.past_grad=false), the present with it
+            with torch.no_grad():
+                f_past, d_past = self.encoder(img[:, : R - 1].flatten(0, 2))
+            f_now, d_now = recomputed(self.encoder, img[:, R - 1].flatten(0, 1), enabled=self.recompute)
+            feat = torch.cat(
+                [f_past.view(B, R - 1, N, *f_past.shape[1:]), f_now.view(B, 1, N, *f_now.shape[1:])], 1
+            )
+            depth_logits = torch.cat(
+                [d_past.view(B, R - 1, N, *d_past.shape[1:]), d_now.view(B, 1, N, *d_now.shape[1:])], 1
+            )
         # geometry (no parameters) + pooling in one call: the points' cells are computed inside, never kept
         geo = torch.float64 if self.cfg.lift.geometry_dtype == "float64" else torch.float32
         bev = lift_splat(
