@@ -71,23 +71,8 @@ from stp3.files import atomic_write  # noqa: E402
 log = logging.getLogger("stp3.benchmarks.learning")
 
 STATE_NAME = "learning_state.json"
-# the planning stage trains only the decoder's heads (the cost volume among them) and the planner: with the whole
-# network trainable the planning loss, which dominates the total, reshapes the BEV features that the other heads
-# read, and every step pays for the backward through the image encoder (docs/learning.md has the runs)
-PLANNING_FROZEN = [
-    "encoder",
-    "temporal",
-    "distribution",
-    "predictor",
-    "decoder.stem",
-    "decoder.skip0",
-    "decoder.layer1",
-    "decoder.layer2",
-    "decoder.layer3",
-    "decoder.up1",
-    "decoder.up2",
-    "decoder.up3",
-]
+# the planning stage trains only the decoder's heads and the planner (pipeline.PLANNING_FROZEN, as stp3 demo)
+PLANNING_FROZEN = list(pipeline.PLANNING_FROZEN)
 # training defaults of the benchmark (epochs beyond any budget: the budget stops a stage; PLANNING_FROZEN); the
 # trainer's own loss-only validation is off (val_every beyond any run) because the benchmark scores the
 # checkpoints itself, outside the budget
@@ -96,7 +81,7 @@ BASE_OVERRIDES = [
     "logging.log_every=10",
     "logging.ckpt_every=200",
     "logging.val_every=1000000000",
-    f"optim.freeze.planning=[{','.join(PLANNING_FROZEN)}]",
+    pipeline.PLANNING_FROZEN_OVERRIDE,
 ]
 
 # (key in a curve point, panel title, unit): the metrics plotted and tabled

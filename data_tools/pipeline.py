@@ -29,6 +29,26 @@ from typing import Callable, Optional
 
 from stp3.errors import UserError
 
+# the planning stage of a CPU budget trains the decoder's heads (the cost volume among them) and the planner only:
+# with the whole network trainable the planning loss, which dominates the total, reshapes the BEV features that
+# the other heads read (vehicle IoU 45.8 -> 37.8 in one 60-minute run), and every step pays for the backward
+# through the image encoder (2.4x fewer steps); docs/learning.md has the runs
+PLANNING_FROZEN = (
+    "encoder",
+    "temporal",
+    "distribution",
+    "predictor",
+    "decoder.stem",
+    "decoder.skip0",
+    "decoder.layer1",
+    "decoder.layer2",
+    "decoder.layer3",
+    "decoder.up1",
+    "decoder.up2",
+    "decoder.up3",
+)
+PLANNING_FROZEN_OVERRIDE = f"optim.freeze.planning=[{','.join(PLANNING_FROZEN)}]"
+
 MIN_CHUNK_S = 1.0  # a chunk shorter than this is not started (the trainer always does one step)
 MIN_STAGE_S = 5.0  # the least budget a stage gets
 

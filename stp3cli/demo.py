@@ -134,6 +134,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
             "logging.log_every=10",
             "logging.ckpt_every=200",
             "logging.val_every=0",
+            pipeline.PLANNING_FROZEN_OVERRIDE,  # the planning stage keeps the learned BEV (pipeline.py says why)
             *overrides,
         ],
     )
