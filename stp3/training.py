@@ -761,8 +761,18 @@ def _run_lock(out_dir: Path):
         ) from None
 
 
+def _several_caches(caches: list, dataroot) -> list:
+    """Several caches train side by side (e.g. a world's cache and the cache of drives recorded in it): each
+    one's manifest checked; -> one dataroot per cache, the one its manifest names (None where it is gone), as
+    each cache's images come from itself or its own dataroot."""
+    if dataroot is not None:
+        raise UserError("--dataroot names the images of one cache; with several caches each reads its own")
+    roots = [cache_mod.check_manifest(c).get("dataroot") for c in caches]
+    return [d if isinstance(d, str) and d and Path(d).is_dir() else None for d in roots]
+
+
 def train(
-    cache_dir: str | Path,
+    cache_dir: str | Path | list,
     cfg: Config,
     stage: str,
     out_dir: str | Path,
@@ -784,18 +794,22 @@ def train(
     exactly. Under torchrun (WORLD_SIZE > 1) every process calls this; rank 0 logs and saves.
     ``time_budget_s``: stop (and save) after that many seconds of training, measured by ``budget_clock`` ("wall",
     or "cpu": this process's CPU seconds per torch thread, see :func:`core_seconds`); ``dataroot``: where images
-    are read when the cache holds none.
+    are read when the cache holds none. ``cache_dir`` may be a list of caches (:func:`_several_caches`).
     """
     get_stage(stage)  # an unknown stage is a UserError before anything is written
     out_dir = Path(out_dir)
     own_info = info is None
     info = info or setup_distributed(device)
     lock = None
+    if isinstance(cache_dir, (list, tuple)):
+        cache_dir = [Path(c) for c in cache_dir] if len(cache_dir) != 1 else cache_dir[0]
+    several = isinstance(cache_dir, list)
     try:
-        check_outside_inputs(
-            out_dir,
-            {"cache": cache_dir, "dataroot": dataroot, "dataroot of the cache": _stored_dataroot(cache_dir)},
-        )
+        caches = cache_dir if several else [cache_dir]
+        for c in caches:
+            check_outside_inputs(
+                out_dir, {"cache": c, "dataroot": dataroot, "dataroot of the cache": _stored_dataroot(c)}
+            )
         if info.is_main:
             check_writable(out_dir)
             lock = _run_lock(out_dir)  # one writer per run folder, held until this run ends
@@ -811,11 +825,14 @@ def train(
         if resume:  # the config check comes before anything is built or written
             resumed = load_checkpoint(ckpt_path, map_location=info.device)
             changes = resume_changes(cfg, resumed, ckpt_path, out_dir)
-        cache_dir = Path(cache_dir)
-        manifest = cache_mod.check_manifest(cache_dir)
-        stored = manifest.get("dataroot")
-        if dataroot is None and stored and Path(stored).is_dir():
-            dataroot = stored  # used only when the images are not cached (logged below)
+        if several:
+            dataroot, stored = _several_caches(cache_dir, dataroot), None
+        else:
+            cache_dir = Path(cache_dir)
+            manifest = cache_mod.check_manifest(cache_dir)
+            stored = manifest.get("dataroot")
+            if dataroot is None and stored and Path(stored).is_dir():
+                dataroot = stored  # used only when the images are not cached (logged below)
         train_set = build_dataset(cache_dir, cfg, "train", stage, dataroot)
         if getattr(train_set, "images", None) == "dataroot" and str(dataroot) == str(stored):
             log.info(

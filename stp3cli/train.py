@@ -12,7 +12,13 @@ from stp3cli.common import config_options, resolve_config
 
 @click.command("train")
 @click.option(
-    "--cache", "cache_dir", required=True, type=click.Path(), help="Cache folder (stp3 preprocess)."
+    "--cache",
+    "cache_dir",
+    required=True,
+    multiple=True,
+    type=click.Path(),
+    help="Cache folder (stp3 preprocess); repeat it to train on several side by side, e.g. a world's cache and "
+    "the cache of drives recorded in it (stp3 drive --collect).",
 )
 @config_options
 @click.option(
@@ -63,7 +69,7 @@ def train(
     logging.getLogger("stp3").setLevel(logging.INFO)
     cfg = resolve_config(config_name, overrides)
     result = run_training(
-        cache_dir,
+        list(cache_dir) if len(cache_dir) > 1 else cache_dir[0],
         cfg,
         stage,
         out_dir,

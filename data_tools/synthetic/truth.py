@@ -87,6 +87,8 @@ class SceneTruth:
     rig: SensorRig
     samples: list = field(default_factory=list)
     town: str = ""  # the town the scene is in: a named one, or "seed-S" (the world seed's own layout)
+    # more key=value fields of the description, in order (a drive recorded in the closed loop: recovery, expert)
+    fields: tuple = ()
 
     @property
     def decisions(self) -> list:

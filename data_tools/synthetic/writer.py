@@ -98,12 +98,14 @@ def scene_description(sc: SceneTruth) -> str:
     """The scene table's description: machine-readable ``key=value`` fields first, separated by "; ", then prose,
     e.g. "scenario=lead_brake; event_t=8.75; town=eastleigh; synthetic lead_brake drive, boston-seaport" (event_t:
     seconds from the first keyframe to the event, event scenarios only; town: a named town or "seed-S", the
-    layout of world seed S). stp3.metrics.breakdown.parse_description reads it."""
+    layout of world seed S), then the scene's own ``fields`` (a recorded drive: "recovery=perturb;
+    expert=0.00-6.00,7.50-19.90; ...", docs/closed_loop.md). stp3.data.description.parse_description reads it."""
     fields = [f"scenario={sc.scenario}"]
     if sc.world.event_time is not None:
         fields.append(f"event_t={sc.world.event_time:.2f}")
     if sc.town:
         fields.append(f"town={sc.town}")
+    fields += [f"{k}={v}" for k, v in sc.fields]
     return "; ".join(fields + [f"synthetic {sc.scenario} drive, {sc.location}"])
 
 

@@ -27,7 +27,8 @@ flow                   (B, S, 2, X, Y)             float32  (dx, dy) cells from 
                                                             instance's centre at t+1; ignore where undefined
 hdmap                  (B, L, X, Y)                int64    present frame map layers {0, 1}
 gt_trajectory          (B, T, 3)                   float32  future (x, y, yaw), present ego frame
-gt_trajectory_mask     (B, T)                      bool     valid future points (scene may end)
+gt_trajectory_mask     (B, T)                      bool     valid future points (scene may end; a recorded
+                                                            drive: the expert drove from the present to it)
 command                (B,)                        int64    LEFT 0, FORWARD 1, RIGHT 2
 speed                  (B,)                        float32  m/s at the present sample
 curvature              (B,)                        float32  1/m at the present sample (left positive)
@@ -52,6 +53,7 @@ from torch.utils.data import DataLoader, Dataset, default_collate
 from stp3.config import Config, config_hash
 from stp3.data import cache as cache_mod
 from stp3.data.depth_bins import depth_bins_spec
+from stp3.data.description import expert_drove, expert_intervals
 from stp3.data.images import decode_jpeg_into, image_transform, read_image, resize_crop
 from stp3.data.targets import depth_bin_targets, instance_targets, rasterize_boxes, visibility_keep
 from stp3.errors import CacheError, UserError
@@ -89,40 +91,61 @@ class SequenceDataset(Dataset):
     frame: exact (no nearest-neighbour resampling of rasters), nothing lost at the grid edges, and the
     visibility filter is applied per box before painting. Windows whose S frames are not all inside the scene
     and valid (not skipped by preprocessing) are dropped, as FIERY does; so gt_trajectory_mask is all True
-    whenever planning and F >= T.
+    whenever planning and F >= T, except in drives recorded in the closed loop (recovery data, their scene
+    description's ``expert=`` intervals, stp3.data.description): there a future point is a target only when
+    the expert drove all of the time from the present to it (the perturbation or the agent being trained is
+    never imitated); the command then comes from the last such point, FORWARD when there is none.
 
-    cache_dir: output of ``stp3 preprocess``; split: 'train' | 'val' | 'test' | a devkit split name;
-    planning: F = cfg.future_frames(True); dataroot: where images are read when not cached;
-    images: 'auto' (cached when usable, else dataroot) | 'cache' | 'dataroot' | 'none' (no image key).
+    cache_dir: output of ``stp3 preprocess``, or a list of them (their scenes side by side: e.g. a world's cache
+    and the cache of drives recorded in it); split: 'train' | 'val' | 'test' | a devkit split name;
+    planning: F = cfg.future_frames(True); dataroot: where images are read when not cached (one per cache for
+    several caches, or None); images: 'auto' (cached when usable, else dataroot) | 'cache' | 'dataroot' |
+    'none' (no image key).
     """
 
     def __init__(
         self,
-        cache_dir: str | Path,
+        cache_dir: str | Path | Sequence[str | Path],
         cfg: Config,
         split: str = "train",
         planning: bool = False,
-        dataroot: str | Path | None = None,
+        dataroot: str | Path | Sequence[str | Path | None] | None = None,
         images: str = "auto",
     ):
-        self.cache_dir = Path(cache_dir)
+        many = isinstance(cache_dir, (list, tuple))
+        self.cache_dirs = [Path(c) for c in cache_dir] if many else [Path(cache_dir)]
+        if not self.cache_dirs:
+            raise UserError("no cache given: name at least one stp3 preprocess output")
+        self.cache_dir = self.cache_dirs[0]
         self.cfg = cfg
         self.planning = planning
-        self.dataroot = Path(dataroot) if dataroot is not None else None
+        if isinstance(dataroot, (list, tuple)):
+            if len(dataroot) != len(self.cache_dirs):
+                raise UserError(
+                    f"{len(dataroot)} dataroots for {len(self.cache_dirs)} caches: give one per cache"
+                )
+            self.dataroots = [Path(d) if d is not None else None for d in dataroot]
+        elif dataroot is not None and len(self.cache_dirs) > 1:
+            raise UserError("one dataroot for several caches: give one per cache (or cache the images)")
+        else:
+            self.dataroots = [Path(dataroot) if dataroot is not None else None] * len(self.cache_dirs)
+        self.dataroot = self.dataroots[0]
         self.R = cfg.time.receptive_field
         self.F = cfg.future_frames(planning)
         self.S = self.R + self.F
         self.T = cfg.planning.horizon
         self.grid = BEVGrid.from_config(cfg.bev)
-        if not (self.cache_dir / cache_mod.MANIFEST).is_file():
-            raise UserError(
-                f"no {cache_mod.MANIFEST} in {self.cache_dir}; run `stp3 preprocess --out {self.cache_dir}`"
-            )
-        manifest = cache_mod.read_manifest(self.cache_dir)
-        splits = resolve_split(split, list(manifest["splits"]))
-        names = sorted(n for n, s in manifest["scenes"].items() if s["split"] in splits)
-        self.scenes = [cache_mod.SceneReader(self.cache_dir / manifest["scenes"][n]["file"]) for n in names]
+        self.scenes, self.scene_cache = [], []  # the readers, and which cache each one is from
+        for ci, cdir in enumerate(self.cache_dirs):
+            if not (cdir / cache_mod.MANIFEST).is_file():
+                raise UserError(f"no {cache_mod.MANIFEST} in {cdir}; run `stp3 preprocess --out {cdir}`")
+            manifest = cache_mod.read_manifest(cdir)
+            splits = resolve_split(split, list(manifest["splits"]))
+            names = sorted(n for n, s in manifest["scenes"].items() if s["split"] in splits)
+            self.scenes += [cache_mod.SceneReader(cdir / manifest["scenes"][n]["file"]) for n in names]
+            self.scene_cache += [ci] * len(names)
         self._check_compatible()
+        self.expert = [self._expert_intervals(r) for r in self.scenes]
         self.images = self._image_source(images)
         spec = depth_bins_spec(cfg)
         self.depth_from_cache = all(r.attrs.get("depth_bins") == spec for r in self.scenes)
@@ -145,6 +168,16 @@ class SequenceDataset(Dataset):
             log.warning("split '%s' of %s has no complete window of %d frames", split, self.cache_dir, self.S)
 
     # -- set-up checks
+    @staticmethod
+    def _expert_intervals(r: cache_mod.SceneReader):
+        """A scene's expert intervals (s from its first sample; None: the expert drove all of it)."""
+        try:
+            return expert_intervals(r.attrs.get("description"))
+        except ValueError as e:
+            raise CacheError(
+                f"cache file {r.path}: its scene description's expert field is unreadable: {e}"
+            ) from None
+
     def _check_compatible(self):
         for r in self.scenes:
             c = r.attrs["config"]
@@ -200,11 +233,12 @@ class SequenceDataset(Dataset):
             )
         if images == "auto":
             images = "cache" if cached else "dataroot"
-        if images == "dataroot" and (self.dataroot is None or not self.dataroot.is_dir()):
-            raise UserError(
-                "images are not cached for this config: pass the nuScenes dataroot "
-                f"(got {self.dataroot}) or rerun stp3 preprocess --cache-images"
-            )
+        for d in self.dataroots if images == "dataroot" else ():
+            if d is None or not d.is_dir():
+                raise UserError(
+                    "images are not cached for this config: pass the nuScenes dataroot "
+                    f"(got {d}) or rerun stp3 preprocess --cache-images"
+                )
         return images
 
     def __len__(self) -> int:
@@ -276,14 +310,20 @@ class SequenceDataset(Dataset):
         # ids are >= 0, so min(id, 1) is the vehicle mask (one pass, already int64)
         return {"instance": instance, "segmentation": np.minimum(instance, 1), "pedestrian": pedestrian}
 
-    def _trajectory(self, r: cache_mod.SceneReader, p: int):
-        """Future ego (x, y, yaw) in the present frame p: traj (T, 3) float32, mask (T,) bool, command int."""
+    def _trajectory(self, r: cache_mod.SceneReader, p: int, expert=None):
+        """Future ego (x, y, yaw) in the present frame p: traj (T, 3) float32, mask (T,) bool, command int.
+        ``expert``: the scene's expert intervals (None: all of it): a point is masked unless the expert drove
+        from the present to it."""
         poses = r.arrays["ego_pose"]
         T = self.T
         traj = np.zeros((T, 3), dtype=np.float32)
         mask = np.zeros(T, dtype=bool)
         k = np.arange(1, T + 1)
         ok = (p + k < r.n) & r.arrays["valid"][np.minimum(p + k, r.n - 1)]
+        if expert is not None:
+            ts = r.arrays["timestamp"]
+            sec = (ts[np.minimum(p + k, r.n - 1)] - ts[0]) * 1e-6  # scene seconds of the future samples
+            ok &= np.array(expert_drove((ts[p] - ts[0]) * 1e-6, sec, expert), dtype=bool)
         # the trajectory stops at the first missing future sample
         ok = np.logical_and.accumulate(ok)
         if ok.any():
@@ -317,8 +357,12 @@ class SequenceDataset(Dataset):
         ).reshape(K.shape)
         return Kf.astype(np.float32), E.astype(np.float32), scale, crop
 
-    def _images(self, r: cache_mod.SceneReader, frames: np.ndarray) -> np.ndarray:
-        """(R, N, 3, H, W) uint8 RGB of the consecutive ``frames`` (R,)."""
+    def _images(
+        self, r: cache_mod.SceneReader, frames: np.ndarray, dataroot: Path | None = None
+    ) -> np.ndarray:
+        """(R, N, 3, H, W) uint8 RGB of the consecutive ``frames`` (R,); ``dataroot``: the scene's (default the
+        first cache's)."""
+        dataroot = self.dataroot if dataroot is None else dataroot
         h, w = self.cfg.image.final_dim
         out = np.empty((len(frames), len(self.cam_idx), 3, h, w), dtype=np.uint8)
         if self.images == "cache":
@@ -337,9 +381,7 @@ class SequenceDataset(Dataset):
         else:
             for a, f in enumerate(frames):
                 for b, c in enumerate(self.cam_idx):
-                    img = resize_crop(
-                        read_image(self.dataroot / r.arrays["camera/path"][f, c]), self.cfg.image
-                    )
+                    img = resize_crop(read_image(dataroot / r.arrays["camera/path"][f, c]), self.cfg.image)
                     np.copyto(out[a, b], img.transpose(2, 0, 1))
         return out
 
@@ -372,12 +414,12 @@ class SequenceDataset(Dataset):
         tg = instance_targets(
             labels["instance"], self.cfg.instance.center_sigma, self.cfg.instance.ignore_index
         )
-        traj, mask, command = self._trajectory(r, p)
+        traj, mask, command = self._trajectory(r, p, self.expert[si])
         past = frames[: self.R]
         K, E, scale, crop = self._camera(r, past)
         out: dict[str, Any] = {}
         if self.images != "none":
-            out["image"] = torch.from_numpy(self._images(r, past))
+            out["image"] = torch.from_numpy(self._images(r, past, self.dataroots[self.scene_cache[si]]))
         out.update(
             {
                 "intrinsics": torch.from_numpy(K),
