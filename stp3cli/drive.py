@@ -53,6 +53,14 @@ from stp3cli.synth import _parse_size
     type=int,
     help="End each route after this many 2 Hz steps (a quick look; the scores then cover a partial route).",
 )
+@click.option(
+    "--collect",
+    default=None,
+    type=click.Path(),
+    help="Recovery data (DAgger): every 2-4 s the expert takes over for the planning horizon plus the receptive "
+    "field, then the agent resumes; the drives are written as a nuScenes v1.0-trainval dataroot at this new "
+    "folder (for stp3 preprocess; train on it beside the world's cache: stp3 train --cache A --cache B).",
+)
 def drive(
     world,
     checkpoint,
@@ -69,6 +77,7 @@ def drive(
     overrides,
     device,
     step_limit,
+    collect,
 ):
     """Drive N routes of the synthetic world in closed loop; print the score table and write results.json."""
     from pathlib import Path
@@ -94,6 +103,7 @@ def drive(
         overrides=list(overrides),
         device=device,
         step_limit=step_limit,
+        collect=collect,
     )
     res = run_drive(opts)
     click.echo(res["table"])
@@ -106,3 +116,9 @@ def drive(
     else:
         click.echo("all routes were already finished (resumed run)")
     click.echo(f"results: {out}/results.json")
+    if "collect" in res:
+        c = res["collect"]
+        click.echo(
+            f"collected: {c['scenes']} recorded drives, a {c['version']} dataroot at {c['dataroot']} "
+            f"(stp3 preprocess --dataroot {c['dataroot']} --version {c['version']} --out CACHE)"
+        )

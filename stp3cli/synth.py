@@ -26,11 +26,12 @@ def _parse_size(text: str) -> tuple[int, int]:
 )
 @click.option(
     "--preset",
-    type=click.Choice(["benchmark", "demo"]),
+    type=click.Choice(["benchmark", "demo", "recovery"]),
     default=None,
     help="A named world (data_tools/synthetic/presets.py): benchmark = 50 v1.0-trainval scenes x 40 "
-    "samples with the event scenarios (320 val windows); demo = the make-demo size. Options given "
-    "explicitly override the preset's values.",
+    "samples with the event scenarios (320 val windows); demo = the make-demo size; recovery = the benchmark "
+    "world with --recovery perturb --recovery-fraction 0.5 (its val scenes the benchmark's own). Options "
+    "given explicitly override the preset's values.",
 )
 @click.option(
     "--version",
@@ -64,9 +65,36 @@ def _parse_size(text: str) -> tuple[int, int]:
     help="A named town's road layout (ashford, brookfield, carrow, dunmore for training; eastleigh, fairhaven "
     "held out for evaluation); default: a layout drawn from --seed.",
 )
+@click.option(
+    "--recovery",
+    type=click.Choice(["none", "perturb"]),
+    default="none",
+    show_default=True,
+    help="Recovery data (docs/closed_loop.md): perturb = in a share of the train scenes the ego is pushed off "
+    "its lane, turned or slowed for 1-2 s and the expert recovers; those seconds are never planning targets.",
+)
+@click.option(
+    "--recovery-fraction",
+    default=0.5,
+    show_default=True,
+    type=float,
+    help="Share of the train scenes perturbed (with --recovery perturb).",
+)
 @click.pass_context
 def synth(
-    ctx, out, preset, version, scenes, samples_per_scene, image_size, seed, lidar_sweeps, scenarios, town
+    ctx,
+    out,
+    preset,
+    version,
+    scenes,
+    samples_per_scene,
+    image_size,
+    seed,
+    lidar_sweeps,
+    scenarios,
+    town,
+    recovery,
+    recovery_fraction,
 ):
     """Generate a synthetic city drive in the nuScenes on-disk format (tables, cameras, LiDAR, maps, CAN bus)."""
     from tqdm import tqdm
@@ -76,8 +104,16 @@ def synth(
 
     size = _parse_size(image_size)
     town = check_town(town)
+    given_here = {
+        k for k in ctx.params if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE
+    }
     if preset is not None:
-        from data_tools.synthetic.presets import preset_kwargs
+        from data_tools.synthetic.presets import RECOVERY_PRESETS, preset_kwargs
+
+        if preset in RECOVERY_PRESETS:
+            preset, kind, share = RECOVERY_PRESETS[preset]
+            recovery = recovery if "recovery" in given_here else kind
+            recovery_fraction = recovery_fraction if "recovery_fraction" in given_here else share
 
         given = {
             k
@@ -103,19 +139,26 @@ def synth(
         bars[0].n = done
         bars[0].refresh()
 
+    kwargs = dict(
+        version=version,
+        n_scenes=scenes,
+        samples_per_scene=samples_per_scene,
+        image_size=size,
+        seed=seed,
+        lidar_sweeps=lidar_sweeps,
+        scenarios=list(scenarios) or None,
+        town=town,
+    )
+    specs = None
     try:
-        summary = generate_world(
-            out,
-            version=version,
-            n_scenes=scenes,
-            samples_per_scene=samples_per_scene,
-            image_size=size,
-            seed=seed,
-            lidar_sweeps=lidar_sweeps,
-            scenarios=list(scenarios) or None,
-            progress=progress,
-            town=town,
-        )
+        if recovery == "perturb":
+            from data_tools.closed_loop.collect import generate_perturbed_world
+
+            summary, specs = generate_perturbed_world(out, recovery_fraction, progress=progress, **kwargs)
+        else:
+            if "recovery_fraction" in given_here:
+                raise UserError("--recovery-fraction needs --recovery perturb")
+            summary = generate_world(out, progress=progress, **kwargs)
     finally:
         for b in bars:
             b.close()
@@ -126,3 +169,10 @@ def synth(
         f"town {town or f'of seed {seed}'}, to {out} "
         f"in {summary.seconds:.1f} s"
     )
+    if specs is not None:
+        done = sum(v is not None for v in specs.values())
+        rest = " (the others had no stretch where a perturbation kept clear of the traffic)"
+        click.echo(
+            f"recovery: {done} of {len(specs)} chosen train scenes perturbed and recovered by the expert"
+            + (rest if done < len(specs) else "")
+        )

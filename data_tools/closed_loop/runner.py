@@ -6,6 +6,11 @@ Output folder::
     routes/route_XXX.json    one result per finished route, written atomically (a rerun skips these)
     results.json             {"settings", "aggregate", "routes": [...]} (strict JSON), rewritten at the end
     videos/route_XXX.mp4     with --video: BEV + front camera per keyframe; frames/route_XXX.png its middle frame
+    traces/route_XXX.npz     with --collect: the ego's substep log and the expert's takeovers of each route
+
+With ``collect`` (``stp3 drive --collect DIR``) the expert takes over every 2-4 s (collect.DaggerSchedule), the
+routes run to their scene's end, and the drives are written at the end as a nuScenes dataroot at DIR
+(collect.write_recordings; DIR/collect.json names the agent, its checkpoint's hash and every takeover).
 
 Nothing in results.json depends on timing or on the number of workers: two runs with the same settings write
 the same bytes.
@@ -28,6 +33,7 @@ from stp3.metrics.closed_loop import aggregate, format_table
 from .agents import AGENTS
 
 HARNESS_VERSION = 2  # 2: pose-true controller, CAN-bus ego status, graded routes, training image path
+COLLECT_VERSION = 1  # the takeover schedule and the recording of --collect runs
 
 
 @dataclass
@@ -50,6 +56,7 @@ class DriveOptions:
     device: str = "cpu"
     progress: bool = True
     step_limit: Optional[int] = None  # end each route after this many steps (quick looks / tests)
+    collect: Optional[str] = None  # a dataroot to write the drives to, with the expert's takeovers
 
 
 def _settings(o: DriveOptions, world, cfg) -> dict:
@@ -72,6 +79,8 @@ def _settings(o: DriveOptions, world, cfg) -> dict:
         "step_limit": o.step_limit,
         # the loop's version: routes scored by an earlier controller / sensor path are not mixed with these
         "harness": HARNESS_VERSION,
+        # drives with the expert's takeovers score something else (the key only then: older folders resume)
+        **({"collect": COLLECT_VERSION} if o.collect else {}),
     }
 
 
@@ -103,6 +112,8 @@ def _setup(o: DriveOptions):
     from .world_adapter import check_route_seconds
 
     check_route_seconds(o.seconds)  # before run.json is written: a corrected rerun is not "other settings"
+    if o.collect is not None:
+        _check_collect(o)
     cfg = load_config(o.config, list(o.overrides)) if (o.config or o.overrides) else None
     if cfg is None and o.agent not in ("model", "ego-mlp"):
         cfg = load_config("tiny")
@@ -115,6 +126,25 @@ def _setup(o: DriveOptions):
 
 
 _WORLDS: dict = {}
+
+
+def _check_collect(o: DriveOptions) -> None:
+    """--collect DIR: a new folder outside the inputs and the run folder, and drives the recording can keep."""
+    from stp3.files import check_outside_inputs
+
+    c = Path(o.collect)
+    if c.exists() and (not c.is_dir() or any(c.iterdir())):
+        raise UserError(
+            f"--collect {c} exists and is not empty: the drives are written as a new dataroot there"
+        )
+    if o.reactive:
+        raise UserError("--collect records the scene's scripted actors unchanged: drop --reactive")
+    if o.step_limit is not None:
+        raise UserError("--collect drives every route to its scene's end: drop --step-limit (use --seconds)")
+    world_root = o.world if Path(o.world).exists() else None  # synthetic[:...] names no folder
+    check_outside_inputs(c, {"run folder (--out)": o.out, "world dataroot": world_root}, flag="--collect")
+    check_outside_inputs(o.out, {"dataroot to write (--collect)": c})
+    check_writable(c.parent if str(c.parent) else Path("."))
 
 
 _WORKER: dict = {}
@@ -158,20 +188,28 @@ def _run_one(index: int) -> dict:
         bar.update(1)
 
     t0 = time.perf_counter()
+    out = Path(o.out)
     try:
-        result = run_route(
-            world,
-            route,
-            agent,
-            reactive=o.reactive,
-            frame_hook=rec.hook if rec else None,
-            progress=progress,
-            step_limit=o.step_limit,
-        )
+        if o.collect is not None:
+            from .collect import dagger_drive
+
+            result, trace, windows = dagger_drive(
+                world, route, agent, o.seed, progress=progress, frame_hook=rec.hook if rec else None
+            )
+            _write_trace(out / "traces" / f"{route.name}.npz", trace, windows)
+        else:
+            result = run_route(
+                world,
+                route,
+                agent,
+                reactive=o.reactive,
+                frame_hook=rec.hook if rec else None,
+                progress=progress,
+                step_limit=o.step_limit,
+            )
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    out = Path(o.out)
     if rec is not None:
         rec.write(out / "videos" / f"{route.name}.mp4", out / "frames" / f"{route.name}.png")
     _write_json(out / "routes" / f"{route.name}.json", result)
@@ -186,6 +224,8 @@ def run_drive(o: DriveOptions) -> dict:
     if o.video:
         check_writable(out / "videos")
         check_writable(out / "frames")
+    if o.collect is not None:
+        check_writable(out / "traces")
     settings = _settings(o, world, cfg)
     run_file = out / "run.json"
     if run_file.is_file():
@@ -202,7 +242,12 @@ def run_drive(o: DriveOptions) -> dict:
     else:
         _write_json(run_file, settings)
     names = [f"route-{i:03d}" for i in range(o.routes)]
-    todo = [i for i, n in enumerate(names) if not _valid(out / "routes" / f"{n}.json")]
+    todo = [
+        i
+        for i, n in enumerate(names)
+        if not _valid(out / "routes" / f"{n}.json")
+        or (o.collect is not None and not (out / "traces" / f"{n}.npz").is_file())
+    ]
     timing = {"steps": 0, "wall_s": 0.0, "routes_run": len(todo)}
     if todo:
         t0 = time.perf_counter()
@@ -231,7 +276,77 @@ def run_drive(o: DriveOptions) -> dict:
     results = {"settings": settings, "aggregate": agg, "routes": routes}
     _write_json(out / "results.json", results)
     rows = [(f"{r['name']} {r['scenario']}", r) for r in routes] + [(f"mean ({o.agent})", agg)]
-    return {"results": results, "table": format_table(rows), "timing": timing}
+    out_ = {"results": results, "table": format_table(rows), "timing": timing}
+    if o.collect is not None:
+        out_["collect"] = _write_collection(o, world, cfg, settings, routes)
+    return out_
+
+
+def _write_trace(path: Path, trace: dict, windows: list) -> None:
+    """A route's engine trace and takeover windows as .npz, atomically."""
+    import numpy as np
+
+    from stp3.files import atomic_write
+
+    with atomic_write(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(
+                f,
+                t=trace["t"],
+                state=trace["state"],
+                driver=trace["driver"].astype("U16"),
+                end=np.float64(trace["end"]),
+                windows=np.array(windows, dtype=np.float64).reshape(-1, 2),
+            )
+
+
+def _write_collection(o: DriveOptions, world, cfg, settings: dict, routes: list) -> dict:
+    """The collected drives as a dataroot at o.collect, and collect.json beside its tables; -> a summary."""
+    import numpy as np
+
+    from stp3.files import atomic_write
+
+    from .collect import recorded_scene, write_recordings
+    from .world_adapter import config_route
+
+    who = o.agent + (f"@{settings['checkpoint_sha256'][:12]}" if settings.get("checkpoint_sha256") else "")
+    recs, meta = [], []
+    for i, result in enumerate(routes):
+        route = config_route(world, i, o.seed, o.seconds, cfg)
+        with np.load(Path(o.out) / "traces" / f"{route.name}.npz") as z:
+            trace = {k: z[k] for k in ("t", "state", "driver")}
+            windows = z["windows"].tolist()
+        got = recorded_scene(route, trace, result, [("recovery", "dagger"), ("agent", who)])
+        if got is None:  # a drive that ended within its first second (a collision at once)
+            continue
+        sw, intervals, fields = got
+        recs.append((route, sw, fields))
+        meta.append(
+            {"route": route.name, "scenario": route.scenario, "expert": intervals, "takeovers": windows}
+        )
+    if not recs:
+        raise UserError("--collect: no route kept two keyframes before its first collision; nothing to write")
+    names = write_recordings(world, recs, o.collect)
+    for m, n in zip(meta, names):
+        m["scene"] = n
+    info = {
+        "recovery": "dagger",
+        "agent": o.agent,
+        "checkpoint": settings.get("checkpoint"),
+        "checkpoint_sha256": settings.get("checkpoint_sha256"),
+        "world": o.world,
+        "world_seed": int(world.seed),
+        "town": world.city.town,
+        "seed": o.seed,
+        "seconds": float(o.seconds),
+        "horizon": int(cfg.planning.horizon),
+        "receptive_field": int(cfg.time.receptive_field),
+        "version": "v1.0-trainval",
+        "scenes": meta,
+    }
+    with atomic_write(Path(o.collect) / "collect.json") as tmp:
+        tmp.write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    return {"dataroot": str(o.collect), "scenes": len(recs), "version": "v1.0-trainval"}
 
 
 def _valid(path: Path) -> bool:

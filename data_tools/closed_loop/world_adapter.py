@@ -545,9 +545,29 @@ def make_route(
                     "use shorter routes (--seconds)"
                 ) from None
     sw.ground = W.scene_ground(world.grades, sw.location, world.city.size)  # graded as in stp3 synth
+    rig = make_rig(world.image_size, np.random.default_rng([world.seed, 3, index]))  # as writer.build_world
+    return scene_route(world, sw, rig, index, name, scen, start_us, horizon, dt, command_threshold)
+
+
+def scene_route(
+    world: DriveWorld,
+    sw,
+    rig,
+    index: int,
+    name: str,
+    scenario: str,
+    start_us: int,
+    horizon: int,
+    dt: float,
+    command_threshold: float,
+) -> Route:
+    """The route of a world scene ``sw`` (a synthetic.world.SceneWorld, e.g. one of ``stp3 synth``'s) with its
+    sensor rig: the expert drives HISTORY_FRAMES keyframes, then the route runs to the scene's last keyframe."""
+    from data_tools.synthetic import world as W
+
     track = sw.ego
     t0 = HISTORY_FRAMES * W.KEYFRAME_DT
-    t_end = (n_samples - 1) * W.KEYFRAME_DT
+    t_end = float(sw.key_times[-1])
     s0, s1 = (float(x) for x in np.interp([t0, t_end], track.times, track.s))
     full = _polyline(track.path)
     m = max(2, int(math.ceil((s1 - s0) / 1.0)) + 1)
@@ -564,12 +584,11 @@ def make_route(
 
     rule = _command_rule(track, full, s0, horizon * dt, command_threshold)
     actors = [_actor(a) for a in sw.agents]
-    rig = make_rig(world.image_size, np.random.default_rng([world.seed, 3, index]))  # as writer.build_world
     D = t_end - t0
     return Route(
         index=index,
         name=name,
-        scenario=scen,
+        scenario=scenario,
         t0=t0,
         t_end=t_end,
         timeout=t_end + max(10.0, D),

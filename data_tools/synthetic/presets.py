@@ -6,6 +6,9 @@
   scenes over the world).
 - ``demo``: 10 v1.0-mini scenes x 20 keyframes at 400x225 (the size `make demo` trains on in about ten minutes);
   its two val scenes are event scenes (intersection_yield, lead_brake), so constant velocity collides there.
+- ``recovery`` (``stp3 synth`` only, RECOVERY_PRESETS): the ``benchmark`` world with half of its train scenes
+  perturbed and recovered by the expert (``--recovery perturb --recovery-fraction 0.5``,
+  data_tools.closed_loop.collect); its val scenes are the benchmark's own, byte for byte.
 """
 
 from __future__ import annotations
@@ -46,6 +49,10 @@ PRESETS = {
         "cycle": DEMO_MIX,
     },
 }
+
+
+# presets that are another preset's world plus recovery data: (base preset, recovery kind, share of train scenes)
+RECOVERY_PRESETS = {"recovery": ("benchmark", "perturb", 0.5)}
 
 
 def preset_kwargs(name: str, **overrides) -> dict:
