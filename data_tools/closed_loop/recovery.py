@@ -29,7 +29,7 @@ position on its lane keeps the ego clear of what drives ahead of it; but a late 
 passed before it (cross traffic at intersections, a pedestrian who has started to cross, a scripted vehicle
 following the ego, which does not react), an ego beside its lane may touch what the script passed at a distance
 (parked cars, the oncoming lane), and the expert does not see the actors at all. From a state ahead of the script
-(faster than the script, or placed ahead) it falls back behind it as fast as the limits allow, ahead meanwhile.
+(faster than the script, or placed ahead) it falls back behind it (gap rate 1.5 1/s), ahead meanwhile.
 Heading errors are taken as at most 80 degrees (a reversed ego is not recovered).
 """
 
@@ -47,6 +47,7 @@ A_EXTRA = 3.0  # m/s^2 of lateral acceleration beyond the script's own curve
 LATERAL_TIME = 1.0  # s: the return's length scale is max(ELL_MIN, v * LATERAL_TIME)
 ELL_MIN, ELL_MAX = 3.0, 40.0  # m
 GAP_RATE, GAP_RATE_MAX = 0.6, 3.0  # 1/s, the longitudinal gap's decay (the max keeps the integration stable)
+GAP_RATE_AHEAD = 1.5  # 1/s, the decay from a state ahead of the script (back behind it quickly)
 CATCH_UP = 3.0  # m/s at most faster than the script
 REL_ACCEL, REL_BRAKE = 2.0, 6.0  # m/s^2 relative to the script: catching up / falling back
 MAX_HEADING_ERROR = math.radians(80.0)
@@ -251,7 +252,7 @@ def gap_profile(g0: float, r0: float, v_script: np.ndarray, h: float) -> tuple[n
     """The longitudinal gap behind the script on the grid tau = n h, n = 0..N: g0 (m, > 0 behind), r0 = v_script -
     ds/dt (m/s) at tau = 0, v_script (N + 1,) the script's speed on the grid -> g (N + 1,), r (N + 1,), the rate
     used (1/s). Critically damped within the relative limits (module docstring); exactly zero when g0 = r0 = 0."""
-    lam = GAP_RATE
+    lam = GAP_RATE if g0 >= 0.0 else GAP_RATE_AHEAD
     if g0 > 1e-6 and r0 < -lam * g0:  # closing in faster than the decay would: decay faster, never overshoot
         lam = min(-r0 / g0, GAP_RATE_MAX)
     n = len(v_script)
