@@ -34,11 +34,10 @@ TOWNS = {
         Town("ashford", 101, "train"),
         # 2 lanes, parking, two closed segments
         Town("brookfield", 102, "train"),
-        # 3 lanes, parking, two closed segments
-        Town("carrow", 107, "train"),
-        # 2 lanes without parking strips, one closed segment, two one-way north-south roads (the western border
-        # road southbound, an inner one northbound)
-        Town("dunmore", 110, "train", one_way=True),
+        # 3 lanes, parking, two closed segments, an inner east-west road one-way eastbound (six lanes)
+        Town("carrow", 107, "train", one_way=True),
+        # 2 lanes without parking strips, one closed segment
+        Town("dunmore", 110, "train"),
         # 2 lanes without parking, three closed segments
         Town("eastleigh", 119, "heldout"),
         # 3 lanes, parking, two closed segments

@@ -367,10 +367,11 @@ def _strongly_connected(city: City) -> bool:
     """Whether the directed road network takes a vehicle (straight on or turning at the nodes, never back) from
     everywhere to everywhere, apart from the canvas edge. A state is a node left in a direction (a leg: a built
     segment driven one way, or an exit to the edge); with the world beyond the edge as one more state (exits lead
-    there, entries lead from there), every state reaches every other (no node that cannot be left or entered),
-    and the legs out of and into every inner node (one not on the grid's border) are one strongly connected set
-    without it (no part of the town reached only from the edge; two-way towns have such legs only at border nodes
-    next to a closed segment)."""
+    there, entries lead from there), every state reaches every other; every node reaches every other along the
+    legs (no node that cannot be left or entered but at the edge); and the legs out of and into every inner node
+    (one not on the grid's border) are one strongly connected set without the world beyond the edge (no part of
+    the town reached only from the edge; two-way towns have such legs only at border nodes next to a closed
+    segment)."""
     nx, ny = city.shape
     outside = None
 
@@ -401,6 +402,15 @@ def _strongly_connected(city: City) -> bool:
         return seen
 
     if len(reach(outside, succ)) != len(succ) or len(reach(outside, pred)) != len(succ):
+        return False
+    # every node reaches every other along the legs (none is left only to the edge or entered only from it)
+    hops: dict = {(i, j): [] for i in range(nx) for j in range(ny)}
+    back: dict = {(i, j): [] for i in range(nx) for j in range(ny)}
+    for i, j, d in succ.keys() - {outside}:
+        if city.linked(i, j, d):
+            hops[(i, j)].append((i + int(DIRS[d][0]), j + int(DIRS[d][1])))
+            back[hops[(i, j)][-1]].append((i, j))
+    if len(reach((0, 0), hops)) != nx * ny or len(reach((0, 0), back)) != nx * ny:
         return False
     inner = [(i, j) for i in range(1, nx - 1) for j in range(1, ny - 1)]
     if not inner:
