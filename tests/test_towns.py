@@ -256,7 +256,13 @@ def test_every_town_passes_the_worlds_self_checks(town, tmp_path):
     assert not check_dataset(root, "v1.0-mini").problems
     world = SynthWorld(root, "v1.0-mini", summary)
     nusc = NuScenes("v1.0-mini", str(root), verbose=False)
-    checks.test_map_expansion_masks_match_the_city(world, nusc)
+    if summary.city.one_way:  # a lane divider on a one-way road's centre line: the one-way-aware mask check
+        from test_one_way import check_map_masks
+
+        ego = summary.scenes[0].samples[3].ego_pose
+        check_map_masks(summary.city, NuScenesMap(str(root), "boston-seaport"), (ego[0, 3], ego[1, 3]))
+    else:
+        checks.test_map_expansion_masks_match_the_city(world, nusc)
     checks.test_box_corners_land_on_the_object(world, nusc)
     checks.test_lidar_points_project_onto_the_same_surface(world, nusc)
     checks.test_lidar_returns_inside_annotated_boxes(world, nusc)
