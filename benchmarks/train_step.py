@@ -23,7 +23,7 @@ Rows:
    add up to its time; the per-phase medians are in the JSON), medians over ``--steps`` steps after warm-up
    steps (tiny: 2 + 7, ``--quick`` 1 + 5; paper: 1 + 2); GFLOP per step and
    per forward, and GFLOP/s achieved (forward GFLOP / forward s, backward GFLOP / backward s, step GFLOP / step s)
-   with the share of the 2048 GEMM rate;
+   with the share of the 2048 GEMM rate, and the 1-minute load average after the stage;
 3. per stage and model part (image encoder, lift + BEV pooling, temporal model, prediction, BEV decoder,
    planning, loss, other): forward and backward GFLOP, the seconds its operators ran, and GFLOP/s. From one
    profiled step between the warm-up and the timed steps: FLOP counted by ``torch.utils.flop_counter.FlopCounterMode`` (its totals
@@ -41,7 +41,9 @@ Rows:
    ``git worktree`` (removed afterwards); each measurement in its own fresh subprocess (this file, with
    PYTHONPATH=<that tree>, so it imports that tree's stp3: only ``load_config``, the stage builders and the
    batches saved by this run), this tree and REV interleaved per stage and round; the ratio this tree / REV of
-   steps/s, per stage. Both sides step on the same preloaded batches, so the data phase is out of these steps.
+   steps/s, per stage (medians over ``--rounds``, with the range: on a shared machine the spread shows whether
+   a ratio means anything). Both sides step on the same preloaded batches, so the data phase is out of these
+   steps.
    A revision that lacks the config key or the builders is named in one line and skipped. "this tree" is the
    working tree as it is, uncommitted changes included.
 
@@ -691,8 +693,9 @@ def against(
 ) -> dict:
     """Table 4: ``rev`` checked out in a temporary worktree (removed afterwards); per round and stage a fresh child
     with this tree, then one with ``rev`` (work/tiny_<stage>.pt must hold the batches). Returns {"rev", "commit",
-    "stages": {stage: {"ours": [steps/s per round], "theirs": [...], "ratio": median ours / median theirs}} or
-    {"skipped": line}}."""
+    "label", "stages": {stage: {"ours": [steps/s per round], "theirs": [...], "ratio": median ours / median
+    theirs, "runs": {"ours" | "theirs": [each child's medians and the 1-minute load before it]}} or {"skipped":
+    line}}."""
     commit = subprocess.run(
         ["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"], capture_output=True, text=True
     )
@@ -700,14 +703,19 @@ def against(
         raise SystemExit(f"--against {rev}: not a revision of {ROOT} ({commit.stderr.strip()})")
     sha = commit.stdout.strip()
     tree = Path(tempfile.mkdtemp(prefix="stp3_against_")) / "tree"
-    subprocess.run(
+    added = subprocess.run(
         ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), sha],
-        check=True,
         capture_output=True,
+        text=True,
     )
-    out: dict = {"rev": rev, "commit": sha, "stages": {}}
+    if added.returncode != 0:
+        shutil.rmtree(tree.parent, ignore_errors=True)
+        raise SystemExit(f"--against {rev}: git worktree add failed: {added.stderr.strip()}")
+    label = rev if sha.startswith(rev) else f"{rev} ({sha[:7]})"
+    out: dict = {"rev": rev, "commit": sha, "label": label, "stages": {}}
     try:
         samples = {s: {"ours": [], "theirs": []} for s in stages}
+        runs = {s: {"ours": [], "theirs": []} for s in stages}
         skipped: dict[str, str] = {}
         for r in range(rounds):
             for stage in stages:
@@ -725,12 +733,15 @@ def against(
                     str(warmup),
                 ]
                 for side, root in (("ours", ROOT), ("theirs", tree)):
+                    load = _load()[0]
                     res = _run_child(root, threads, argv)
                     if "missing" in res:
                         skipped[stage] = f"{rev} ({sha[:7]}) lacks what the benchmark calls: {res['missing']}"
                         print(f"  --against: stage {stage} skipped: {skipped[stage]}", file=sys.stderr)
                         break
                     samples[stage][side].append(res["steps_per_s"])
+                    keep = ("step_s", "steps_per_s", "phases_s", "phase_medians_s")
+                    runs[stage][side].append({"load_1min_before": load} | {k: res[k] for k in keep})
                 if stage not in skipped:
                     print(
                         f"  round {r + 1}/{rounds} {stage}: this tree {samples[stage]['ours'][-1]:.3f} steps/s, "
@@ -742,7 +753,13 @@ def against(
                 out["stages"][stage] = {"skipped": skipped[stage]}
                 continue
             o, t = _median_finite(samples[stage]["ours"]), _median_finite(samples[stage]["theirs"])
-            out["stages"][stage] = {**samples[stage], "ours_median": o, "theirs_median": t, "ratio": o / t}
+            out["stages"][stage] = {
+                **samples[stage],
+                "ours_median": o,
+                "theirs_median": t,
+                "ratio": o / t,
+                "runs": runs[stage],
+            }
     finally:
         subprocess.run(
             ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True
@@ -771,9 +788,9 @@ def print_tables(res: dict) -> None:
     peak = lim["gemm_2048"]["gflop_s"]
     print(
         "\n| preset / stage | batch | data | steps/s | step s | data s | forward s | backward s | optimiser s "
-        "| GFLOP fwd / step | GFLOP/s fwd / bwd / step | step % of GEMM 2048 |"
+        "| GFLOP fwd / step | GFLOP/s fwd / bwd / step | step % of GEMM 2048 | load after |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in res["stages"]:
         ph = r["phases_s"]
         print(
@@ -781,7 +798,7 @@ def print_tables(res: dict) -> None:
             f"{ph['step']:.3f} | {_f(ph['data']) if r['data_timed'] else '-'} | {ph['forward']:.3f} | "
             f"{ph['backward']:.3f} | {ph['optimiser']:.3f} | {r['gflop']['forward']:.2f} / {r['gflop']['step']:.2f}"
             f" | {r['gflop_s']['forward']:.1f} / {r['gflop_s']['backward']:.1f} / {r['gflop_s']['step']:.1f} | "
-            f"{100 * r['gflop_s']['step'] / peak:.0f} % |"
+            f"{100 * r['gflop_s']['step'] / peak:.0f} % | {r['load_1min_after']:.1f} |"
         )
     print(
         "\n| preset / stage / part | fwd GFLOP | bwd GFLOP | fwd ops s | bwd ops s | fwd GFLOP/s | bwd GFLOP/s "
@@ -799,18 +816,19 @@ def print_tables(res: dict) -> None:
     ag = res.get("against")
     if ag:
         print(
-            f"\n| tiny stage | this tree steps/s | {ag['rev']} ({ag['commit'][:7]}) steps/s | this tree / "
+            f"\n| tiny stage (median of rounds; range) | this tree steps/s | {ag['label']} steps/s | this tree / "
             f"{ag['rev']} | rounds |"
         )
         print("|---|---|---|---|---|")
         for stage, v in ag["stages"].items():
             if "skipped" in v:
                 print(f"| {stage} | - | - | skipped: {v['skipped']} | - |")
-            else:
-                print(
-                    f"| {stage} | {v['ours_median']:.3f} | {v['theirs_median']:.3f} | {v['ratio']:.2f}x | "
-                    f"{len(v['ours'])} |"
-                )
+                continue
+            o, t = v["ours"], v["theirs"]
+            print(
+                f"| {stage} | {v['ours_median']:.3f} ({min(o):.3f}-{max(o):.3f}) | {v['theirs_median']:.3f} "
+                f"({min(t):.3f}-{max(t):.3f}) | {v['ratio']:.2f}x | {len(o)} |"
+            )
 
 
 # ---------------------------------------------------------------------------------------------- main
@@ -866,6 +884,7 @@ def run(
                 "warmup": warmup,
                 "wall_s": time.perf_counter() - t0,
             }
+            r["load_1min_after"] = _load()[0]
             res["stages"].append(r)
             print(
                 f"  {preset} {stage}: {r['steps_per_s']:.3f} steps/s ({r['wall_s']:.0f} s)", file=sys.stderr
@@ -895,6 +914,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--json", help="also write everything to this JSON file")
     ap.add_argument("--_child", dest="child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--limit-runs", type=int, default=5, help=argparse.SUPPRESS)  # the tests use fewer
     ap.add_argument("--work", help=argparse.SUPPRESS)
     ap.add_argument("--stage", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -915,7 +935,15 @@ def main(argv=None) -> int:
     child = (3, 1) if args.quick else (5, 2)
     with tempfile.TemporaryDirectory(prefix="stp3_train_step_") as tmp:
         res = run(
-            presets, args.data, args.threads, Path(tmp), args.against, rounds, child, args.torch_conv_formula
+            presets,
+            args.data,
+            args.threads,
+            Path(tmp),
+            args.against,
+            rounds,
+            child,
+            args.torch_conv_formula,
+            args.limit_runs,
         )
     res["settings"] = {"quick": args.quick, "data": args.data, "rounds": rounds, "child_steps_warmup": child}
     print_tables(res)

@@ -77,20 +77,8 @@ def _table(cfg, planning: bool) -> dict:
     H, W = cfg.image.final_dim
     He, We = cfg.feature_size
     X, Y = cfg.bev_size
-    sizes = {
-        "B": 2,
-        "R": R,
-        "N": N,
-        "H": H,
-        "W": W,
-        "H_e": He,
-        "W_e": We,
-        "X": X,
-        "Y": Y,
-        "S": R + cfg.future_frames(planning),
-        "L": len(cfg.data.hdmap_layers),
-        "T": cfg.planning.horizon,
-    }
+    sizes = dict(B=2, R=R, N=N, H=H, W=W, H_e=He, W_e=We, X=X, Y=Y, L=len(cfg.data.hdmap_layers))
+    sizes |= dict(S=R + cfg.future_frames(planning), T=cfg.planning.horizon)
     out = {}
     for line in dataset.__doc__.splitlines():
         m = re.match(r"^(\w+)\s+\(([^)]*)\)\s+(\w+)\s", line)
@@ -157,29 +145,17 @@ def test_a_timed_data_phase_is_part_of_the_step():
 
 def test_against_head_end_to_end(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    argv = [
-        "--quick",
-        "--data",
-        "random",
-        "--stages",
-        "ego-mlp",
-        "--steps",
-        "3",
-        "--warmup",
-        "1",
-        "--against",
-        "HEAD",
-        "--rounds",
-        "1",
-        "--json",
-        str(out),
-    ]
+    flags = (
+        "--quick --data random --stages ego-mlp --steps 3 --warmup 1 --against HEAD --rounds 1 --limit-runs 1"
+    )
+    argv = [*flags.split(), "--json", str(out)]
     assert ts.main(argv) == 0
     text = capsys.readouterr().out
     res = json.loads(out.read_text())
     ag = res["against"]["stages"]["ego-mlp"]
     assert len(ag["ours"]) == len(ag["theirs"]) == 1 and ag["ratio"] > 0
-    assert "| tiny stage | this tree steps/s | HEAD" in text and "fp32 GEMM 2048x2048x2048" in text
+    assert "| tiny stage (median of rounds; range) | this tree steps/s | HEAD (" in text
+    assert "fp32 GEMM 2048x2048x2048" in text and res["against"]["label"].startswith("HEAD (")
     m = res["machine"]
     assert m["threads"] == 2 and set(ts.FLAGS_OF_INTEREST) == set(m["flags"]) and m["cpu"]
     assert len(res["load_start"]) == 3 and len(res["load_end"]) == 3
