@@ -110,6 +110,7 @@ def _devkit_map(city, root) -> NuScenesMap:
 
 
 def _grid(city, xy) -> np.ndarray:
+    """World points or poses (..., 2 or 3) -> grid points (..., 2), where the town's roads are straight."""
     return city.bend.inverse(np.asarray(xy, np.float64)[..., :2])
 
 
@@ -139,6 +140,7 @@ def _arm_of(city, p) -> tuple | None:
 
 @pytest.mark.parametrize("town", ["glenmoor", pytest.param("carrow", marks=pytest.mark.slow)])
 def test_one_way_roads_in_the_devkit_map(town, tmp_path):
+    """The town's map read back with NuScenesMap: lanes, connectors, arms, the directed lane graph, dividers."""
     city = town_city(0, town)
     assert city.one_way
     nmap = _devkit_map(city, tmp_path)
