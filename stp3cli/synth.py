@@ -62,8 +62,8 @@ def _parse_size(text: str) -> tuple[int, int]:
 @click.option(
     "--town",
     default=None,
-    help="A named town's road layout (ashford, brookfield, carrow, dunmore for training; eastleigh, fairhaven "
-    "held out for evaluation); default: a layout drawn from --seed.",
+    help="A named town's road layout (ashford, brookfield, carrow, dunmore for training; eastleigh, fairhaven, "
+    "glenmoor held out for evaluation); default: a layout drawn from --seed.",
 )
 @click.option(
     "--recovery",
