@@ -136,7 +136,8 @@ def first_collision(result: dict, t0: float) -> Optional[float]:
 
 
 def recorded_scene(route, trace: dict, result: dict, fields: list):
-    """The route's scene (its actors, rig and grade unchanged) with the recorded drive as its ego: a
+    """trace: the engine's (t (N,), state (N, 6), driver (N,)); result: the route's result (its events). The
+    route's scene (its actors, rig and grade unchanged) with the recorded drive as its ego: a
     synthetic.world.SceneWorld whose keyframes end before the recording does (and before a first collision:
     what follows was not anybody's to imitate), and the expert intervals (s) in it. ``fields``: (key, value)
     description fields before ``expert=``. Returns (scene world, intervals, description fields) or None when
@@ -235,7 +236,7 @@ class PerturbAgent(Agent):
 @dataclass
 class _HeadingRamp:
     """d(sigma) whose heading against the path goes from psi0 to ``target`` (rad) at ``rate`` rad per metre,
-    then holds: d' = tan(psi)."""
+    then holds: d' = tan(psi). Called with sigma (K,) m -> d, d', d'' (K,) each."""
 
     d0: float
     psi0: float
@@ -261,7 +262,7 @@ class _HeadingRamp:
 def draw_perturbation(
     rng: np.random.Generator, script: Script, key_times: np.ndarray
 ) -> Optional[PerturbSpec]:
-    """A random perturbation of a scene: a kind, a start keyframe after the loop's 2 s of history where the
+    """A random perturbation of a scene with keyframes at key_times (K,) s: a kind, a start keyframe after the loop's 2 s of history where the
     script moves (>= 2 m/s over the stretch and a second after it: a perturbation at a standstill does nothing)
     and that leaves the stretch plus the planning horizon before the scene's last keyframe, a stretch of 1, 1.5
     or 2 s (rotate: 1 s, as a heading held for longer drifts the ego out of its lane), a side and a size (shift
@@ -318,7 +319,7 @@ RECOVERED = (0.3, math.radians(3.0), 6.0)  # m, rad within s after the handback 
 
 
 def acceptable(result: dict, trace: dict, script: Script, spec: PerturbSpec) -> bool:
-    """A perturbed drive worth keeping: it ran to its end without touching anything or leaving the lanes, never
+    """(trace: the engine's t (N,), state (N, 6).) A perturbed drive worth keeping: it ran to its end without touching anything or leaving the lanes, never
     more than MAX_OFFSET from its lane, and was back (offset and heading error within RECOVERED) 6 s after the
     handback or at the scene's end, whichever comes first."""
     if result["termination"] != "until" or result["infractions"]["outside_route_lanes"] != 0.0:

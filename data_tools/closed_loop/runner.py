@@ -283,7 +283,8 @@ def run_drive(o: DriveOptions) -> dict:
 
 
 def _write_trace(path: Path, trace: dict, windows: list) -> None:
-    """A route's engine trace and takeover windows as .npz, atomically."""
+    """A route's engine trace (t (N,), state (N, 6), driver (N,), end) and takeover windows (W, 2) s as .npz,
+    atomically."""
     import numpy as np
 
     from stp3.files import atomic_write
