@@ -24,7 +24,7 @@ from stp3cli.synth import _parse_size
     "--agent",
     default="model",
     show_default=True,
-    help="Who drives: model, constant-velocity, ego-mlp or expert.",
+    help="Who drives: model, constant-velocity, constant-motion (speed and yaw rate kept), ego-mlp or expert.",
 )
 @click.option(
     "--video", is_flag=True, help="Write an MP4 per route (BEV + front camera) and its middle frame."

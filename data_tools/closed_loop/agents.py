@@ -8,6 +8,8 @@ controller takes them from the poses (control.py).
 - ``model``: the ST-P3 network of a planning checkpoint (its refined trajectory);
 - ``ego-mlp``: :class:`stp3.models.baselines.EgoMLP` from an ego-mlp checkpoint (speed, curvature, command only);
 - ``constant-velocity``: straight ahead at the current speed (stp3.metrics.planning.constant_velocity_trajectory);
+- ``constant-motion``: the current speed and yaw rate kept, an arc (stp3.metrics.planning.constant_motion_trajectory,
+  the open-loop constant-motion baseline's own function);
 - ``expert``: the world's own route follower: the scripted ego drive the route was generated with, from wherever
   the ego is (recovery.py: on its script it is the script; off it, it returns to its lane and never gets ahead
   of the script's own position).
@@ -26,7 +28,7 @@ import torch
 
 from stp3.errors import UserError
 
-AGENTS = ("model", "constant-velocity", "ego-mlp", "expert")
+AGENTS = ("model", "constant-velocity", "constant-motion", "ego-mlp", "expert")
 log = logging.getLogger(__name__)
 
 
@@ -78,6 +80,44 @@ class ConstantVelocityAgent(Agent):
 
         v = torch.tensor([max(obs.speed, 0.0)], dtype=torch.float64)
         return constant_velocity_trajectory(v, self.horizon, self.dt)[0].numpy()
+
+
+def arc_motion(speed: float, curvature: float, dt: float) -> np.ndarray:
+    """The rigid motion (4, 4) of dt seconds along the arc of constant ``speed`` (m/s) and ``curvature`` (1/m)
+    from the origin: the pose of the ego dt later in its present frame (heading change speed x curvature x dt)."""
+    d = speed * dt  # arc length
+    dyaw = curvature * d
+    if abs(dyaw) < 1e-12:  # straight: the limit of the arc's formulas
+        x, y = d, 0.0
+    else:
+        x, y = math.sin(dyaw) / curvature, (1.0 - math.cos(dyaw)) / curvature
+    M = np.eye(4)
+    M[:2, :2] = [[math.cos(dyaw), -math.sin(dyaw)], [math.sin(dyaw), math.cos(dyaw)]]
+    M[0, 3], M[1, 3] = x, y
+    return M
+
+
+class ConstantMotionAgent(Agent):
+    """The present speed AND yaw rate kept over the horizon: an arc of the present curvature at the present speed.
+
+    The closed-loop counterpart of the open-loop constant-motion baseline, by the same definition and the same
+    function: ``stp3.metrics.planning.constant_motion_trajectory`` repeats one keyframe interval's rigid motion M
+    (pose k = M^k, constant speed and yaw rate). Open loop, M is the last past interval's egomotion; here it is
+    the motion of one interval along the arc of the ego status the network reads (the CAN-bus speed and
+    curvature, as constant velocity's speed), :func:`arc_motion`. Returns (T, 5): the poses with that constant
+    speed and curvature (the controller then follows the arc exactly within its limits). A negative speed is
+    taken as 0 (standing), as constant velocity does."""
+
+    name = "constant-motion"
+
+    def plan(self, obs: Observation) -> np.ndarray:
+        from stp3.metrics.planning import constant_motion_trajectory
+
+        v, k = max(float(obs.speed), 0.0), float(obs.curvature)
+        # the function takes the egomotion mapping the earlier frame into the later one: the motion's inverse
+        E = torch.from_numpy(np.linalg.inv(arc_motion(v, k, self.dt)))[None]
+        poses = constant_motion_trajectory(E, self.horizon)[0].double().numpy()  # (T, 3)
+        return np.column_stack([poses, np.full(self.horizon, v), np.full(self.horizon, k)])
 
 
 class ExpertAgent(Agent):
@@ -249,4 +289,6 @@ def make_agent(kind: str, checkpoint: Optional[str | Path] = None, cfg=None, dev
         from stp3.config import load_config
 
         cfg = load_config("tiny")
+    if kind == "constant-motion":
+        return ConstantMotionAgent(cfg)
     return ConstantVelocityAgent(cfg) if kind == "constant-velocity" else ExpertAgent(cfg)
