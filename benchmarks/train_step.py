@@ -186,10 +186,12 @@ class PartTracker:
             h.remove()
 
     def _pre(self, mod, args):
+        """Global forward pre-hook: ``args`` are the module's inputs, tensors of any shape (not read)."""
         if mod in self.parts:
             self.stack.append((mod, _sequence_now()))
 
     def _post(self, mod, args, out):
+        """Global forward hook: ``args`` / ``out`` the module's inputs and outputs, any shapes (not read)."""
         if mod in self.parts and self.stack and self.stack[-1][0] is mod:
             _, first = self.stack.pop()
             self.spans.append((first, _sequence_now(), self.parts[mod]))
@@ -218,6 +220,7 @@ class OpProfile(TorchDispatchMode):
         self.seconds = {p: defaultdict(float) for p in ("forward", "backward")}
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        """Any operator: ``args`` / ``kwargs`` its inputs (tensors of any shape), returns its outputs."""
         kwargs = kwargs or {}
         t0 = time.perf_counter()
         out = func(*args, **kwargs)
@@ -263,6 +266,9 @@ class _LiftPart(nn.Module):
         self.fn = fn
 
     def forward(self, *args, **kwargs):
+        """lift_splat's arguments (stp3.models.lift: features (B, R, N, C, H_e, W_e), depth probabilities
+        (B, R, N, D, H_e, W_e), the frustum, intrinsics, extrinsics, egomotion, the config) -> its BEV
+        (B, R, C, X, Y)."""
         return self.fn(*args, **kwargs)
 
 
@@ -476,7 +482,7 @@ def time_steps(
     warm, so that its operator times are not the first calls' kernel builds and allocations).
 
     Returns {"samples": [{"step", "data", "forward", "backward", "optimiser"} per timed step, seconds],
-    "step_s": median, "steps_per_s", "phases_s": the median step's phases, "phase_medians_s", "parameters",
+    "step_s": the median (the lower middle for an even count), "steps_per_s", "phases_s": that step's phases, "phase_medians_s", "parameters",
     "trained_parameters"}."""
     build_model, build_loss = _builders()
     torch.manual_seed(0)
@@ -512,12 +518,11 @@ def time_steps(
     if after_warmup is not None:
         after_warmup(model, loss, next_batch())
     samples = [one_step() for _ in range(steps)]
-    step = statistics.median(s["step"] for s in samples)
     mid = median_step(samples)
     return {
         "samples": samples,
-        "step_s": step,
-        "steps_per_s": 1.0 / step,
+        "step_s": mid["step"],
+        "steps_per_s": 1.0 / mid["step"],
         "phases_s": {p: mid[p] for p in PHASES} | {"step": mid["step"]},
         "phase_medians_s": {p: statistics.median(s[p] for s in samples) for p in PHASES},
         "parameters": sum(p.numel() for p in model.parameters()),

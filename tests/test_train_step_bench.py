@@ -106,7 +106,17 @@ def test_random_batch_has_the_dataset_tables_shapes(stage):
             assert tuple(v.shape) == shape and str(v.dtype) == f"torch.{dtype}", key
 
 
-def test_one_stage_measurement_keeps_its_invariants():
+@pytest.fixture
+def one_thread():
+    """One torch thread: the invariants do not need two, and on a shared 2-core machine a 2-thread parallel region
+    waits for its descheduled sibling (the step is several times slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_one_stage_measurement_keeps_its_invariants(one_thread):
     cfg = load_config("tiny", ts.OVERRIDES)
     batch = ts.random_batch(cfg, "perception", 2)
     res = ts.measure_stage(cfg, "perception", lambda: batch, steps=1, warmup=0, data_timed=False)
@@ -145,9 +155,8 @@ def test_a_timed_data_phase_is_part_of_the_step():
 
 def test_against_head_end_to_end(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    flags = (
-        "--quick --data random --stages ego-mlp --steps 3 --warmup 1 --against HEAD --rounds 1 --limit-runs 1"
-    )
+    flags = "--quick --data random --stages ego-mlp --steps 3 --warmup 1 --against HEAD --rounds 1"
+    flags += " --limit-runs 1 --threads 1"  # one thread: see one_thread
     argv = [*flags.split(), "--json", str(out)]
     assert ts.main(argv) == 0
     text = capsys.readouterr().out
@@ -157,7 +166,7 @@ def test_against_head_end_to_end(tmp_path, capsys):
     assert "| tiny stage (median of rounds; range) | this tree steps/s | HEAD (" in text
     assert "fp32 GEMM 2048x2048x2048" in text and res["against"]["label"].startswith("HEAD (")
     m = res["machine"]
-    assert m["threads"] == 2 and set(ts.FLAGS_OF_INTEREST) == set(m["flags"]) and m["cpu"]
+    assert m["threads"] == 1 and set(ts.FLAGS_OF_INTEREST) == set(m["flags"]) and m["cpu"]
     assert len(res["load_start"]) == 3 and len(res["load_end"]) == 3
     assert all(v["gflop_s"] > 0 for v in res["limits"].values())
     worktrees = subprocess.run(["git", "-C", str(ROOT), "worktree", "list"], capture_output=True, text=True)
