@@ -7,8 +7,9 @@ parity (does the loop feed a network what training fed it?).
     .venv/bin/python benchmarks/closed_loop.py --replay-parity --checkpoint CKPT [--routes 2] [--seconds 6]
         [--world synthetic:0] --out DIR
 
-Driving: every agent (default: expert, constant-velocity; add the network and the ego-MLP with ``--agent
-stp3=model:runs/planning/checkpoints/last.pt --agent ego-mlp=ego-mlp:runs/ego-mlp/checkpoints/last.pt``) drives
+Driving: every agent (default: expert, constant-velocity; add constant motion, the network and the ego-MLP with
+``--agent cm=constant-motion --agent stp3=model:runs/planning/checkpoints/last.pt --agent
+ego-mlp=ego-mlp:runs/ego-mlp/checkpoints/last.pt``) drives
 ``--routes`` routes of each world with ``stp3 drive``'s runner (one resumable run folder per agent and world under
 ``--out``: a rerun continues). A world is ``SEED`` (the town that seed draws) or ``SEED:TOWN`` (a named town,
 data_tools/synthetic/towns.py; the default is the two held-out towns); world j of the list drives the routes of
@@ -17,7 +18,8 @@ lists the towns of its training scenes): the table is for towns training never s
 pooled: DS, RC and IP are means over routes with a
 percentile bootstrap 95 % interval over routes; collisions, red lights etc. per driven km; outside route lanes
 as the mean percentage; completed routes. Prints a markdown table, writes ``table.md``, ``summary.json`` and
-``driving_score.png`` (DS per agent with its interval) into ``--out``.
+``driving_score.png`` (DS per agent with its interval) into ``--out`` (atomically). benchmarks/driving.py drives
+its trained checkpoints through :func:`drive_table`.
 
 Replay parity (``--replay-parity``): the expert drives ``--routes`` routes while the network of ``--checkpoint``
 plans; the same routes are written as a dataroot, preprocessed and read by the dataset; prints the largest
@@ -85,7 +87,12 @@ def check_unseen(agents: list, worlds: list) -> None:
 
 
 def drive_table(args) -> dict:
+    """Drive every agent of ``args.agent`` on ``args.routes`` routes of each world of ``args.worlds`` (the
+    command line's namespace; ``args.image_size``, (W, H) of the cameras, optional: default 400x225) into
+    ``args.out``/<agent>/world-<seed>-<town>, pool the routes per agent and write table.md, summary.json and
+    driving_score.png. Returns the summary."""
     from data_tools.closed_loop.runner import DriveOptions, run_drive
+    from stp3.files import atomic_write
     from stp3.metrics.closed_loop import aggregate
 
     out = Path(args.out)
@@ -114,6 +121,7 @@ def drive_table(args) -> dict:
                     seed=args.route_seed + j,
                     workers=args.workers,
                     seconds=args.seconds,
+                    image_size=getattr(args, "image_size", None),
                     progress=False,
                 )
             )
@@ -123,8 +131,10 @@ def drive_table(args) -> dict:
         print(f"{name}: {len(routes)} routes in {time.perf_counter() - t0:.0f} s", flush=True)
     table = format_summary(summary)
     print(table)
-    (out / "table.md").write_text(table + "\n")
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True, allow_nan=False) + "\n")
+    with atomic_write(out / "table.md") as tmp:
+        tmp.write_text(table + "\n")
+    with atomic_write(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True, allow_nan=False) + "\n")
     plot(summary, out / "driving_score.png")
     return summary
 
@@ -155,6 +165,7 @@ def format_summary(summary: dict) -> str:
 
 
 def plot(summary: dict, path: Path) -> None:
+    """driving_score.png: a bar per agent of the summary, its mean DS with the bootstrap 95 % interval."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -172,7 +183,10 @@ def plot(summary: dict, path: Path) -> None:
     n = summary["agents"][names[0]]["aggregate"]["routes"] if names else 0
     ax.set_title(f"{n} routes of towns {', '.join(summary['towns'])}, bootstrap 95 % intervals", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from stp3.files import atomic_write
+
+    with atomic_write(path, keep_suffix=True) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
 
 

@@ -1,6 +1,7 @@
 """The whole workflow on a synthetic world, as `stp3 demo` and benchmarks/learning.py run it.
 
-1. the world: ``build_world`` generates a synth preset's world (in a named town or the seed's own layout) once;
+1. the world: ``build_world`` generates a synth preset's world (in a named town or the seed's own layout; a
+   recovery preset with its perturbed drives) once;
    with a spec file it records what the world was made from and refuses a folder made with other settings;
 2. the cache: ``cache_options`` (train and val, images cached) and ``build_cache`` (stp3 preprocess: complete
    scene files are skipped, so an interrupted cache resumes);
@@ -97,16 +98,26 @@ def write_json(path: Path, obj) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------- world
-def world_spec(preset: str, seed: int, overrides: Optional[dict] = None, town: Optional[str] = None) -> dict:
-    """What a world is made from: the preset's generate_world arguments, the seed and the town (the key only when a
-    town is named, so that spec files written before towns existed still match)."""
-    from data_tools.synthetic.presets import preset_kwargs
+def world_recipe(preset: str, overrides: Optional[dict] = None) -> tuple[dict, Optional[tuple[str, float]]]:
+    """(generate_world arguments, recovery data) of synth preset ``preset``: a recovery preset
+    (presets.RECOVERY_PRESETS, e.g. ``recovery``) is its base preset's arguments and (kind, share of the train
+    scenes), as ``stp3 synth --preset`` makes it; any other preset has no recovery data (None)."""
+    from data_tools.synthetic.presets import RECOVERY_PRESETS, preset_kwargs
 
-    kw = preset_kwargs(preset, **(overrides or {}))
+    base, kind, share = RECOVERY_PRESETS.get(preset, (preset, None, 0.0))
+    return preset_kwargs(base, **(overrides or {})), ((kind, share) if kind else None)
+
+
+def world_spec(preset: str, seed: int, overrides: Optional[dict] = None, town: Optional[str] = None) -> dict:
+    """What a world is made from: the preset's generate_world arguments, the seed, the town and the recovery data
+    (the keys only when a town is named / the preset has recovery data, so that spec files written before
+    either existed still match)."""
+    kw, recovery = world_recipe(preset, overrides)
     return {
         "preset": preset,
         "seed": seed,
         **({"town": town} if town else {}),
+        **({"recovery": recovery[0], "recovery_fraction": recovery[1]} if recovery else {}),
         **{k: (list(v) if isinstance(v, tuple) else v) for k, v in kw.items()},
     }
 
@@ -122,17 +133,18 @@ def build_world(
     on_reuse: Optional[Callable[[], None]] = None,
 ) -> dict:
     """The world of synth preset ``preset`` (its arguments replaced by ``overrides``) at ``root``, in ``town``
-    (None: the seed's own layout), generated unless ``root`` already holds it. Returns its spec (``world_spec``).
+    (None: the seed's own layout), generated unless ``root`` already holds it; a recovery preset (``recovery``)
+    with its share of the train scenes perturbed (data_tools.closed_loop.collect.generate_perturbed_world, as
+    ``stp3 synth --preset recovery``). Returns its spec (``world_spec``).
 
     Without ``spec_path`` a world whose version folder exists is reused as it is. With it, the spec is written
     there after generating, and a world is reused only when that file exists and matches: other settings, or a
     ``root`` without the file (not ours, or a run killed between the two), are a UserError. ``on_generate(kw)``
     is called before generating with the generate_world arguments, ``on_reuse()`` when a world is reused."""
     from data_tools.synthetic import generate_world
-    from data_tools.synthetic.presets import preset_kwargs
 
     root = Path(root)
-    kw = preset_kwargs(preset, **(overrides or {}))
+    kw, recovery = world_recipe(preset, overrides)
     spec = world_spec(preset, seed, overrides, town)
     have = (root / kw["version"]).is_dir()
     if spec_path is None:
@@ -156,7 +168,13 @@ def build_world(
         return spec
     if on_generate:
         on_generate(kw)
-    generate_world(root, seed=seed, town=town, **kw)  # writes <root>.tmp-synth and renames it at the end
+    if recovery is not None:
+        # the only kind of recovery data a preset has: perturbed drives (written beside root, then renamed)
+        from data_tools.closed_loop.collect import generate_perturbed_world
+
+        generate_perturbed_world(root, recovery[1], seed=seed, town=town, **kw)
+    else:
+        generate_world(root, seed=seed, town=town, **kw)  # writes <root>.tmp-synth and renames it at the end
     if spec_path is not None:
         write_json(spec_path, spec)
     return spec
