@@ -111,6 +111,7 @@ class ConstantMotionAgent(Agent):
     name = "constant-motion"
 
     def plan(self, obs: Observation) -> np.ndarray:
+        """The arc of ``obs``' speed and curvature at dt, 2 dt, ..., T dt: (T, 5) = (x, y, yaw, speed, curvature)."""
         from stp3.metrics.planning import constant_motion_trajectory
 
         v, k = max(float(obs.speed), 0.0), float(obs.curvature)
