@@ -16,36 +16,37 @@ Rows:
    reader can tell whether the machine was idle), and its measured limits in the same run and threads: fp32 GEMM
    1024^3 and 2048^3, a 3x3 convolution (8 x 64 x 56 x 56, 64 -> 64 channels) in NCHW and channels-last, in
    GFLOP/s (median of 5 after 2 warm-ups); also the 1024 GEMM on one thread: when it beats the multi-threaded
-   one, other jobs hold the cores (a parallel region waits for its descheduled threads);
+   one, other jobs hold the cores (a parallel region waits for its descheduled threads: on a shared 2-core
+   machine ``--threads 1`` is then faster and steadier);
 2. per stage (``tiny``, batch 2: every stage of the schedule, perception, prediction, planning and ego-mlp;
    ``paper``, batch 1: perception and planning, one quick round, skipped by ``--quick`` unless ``--paper``):
    steps/s and the median step's seconds per phase (the phases of the step whose time is the median, so that they
-   add up to its time; the per-phase medians are in the JSON), medians over ``--steps`` steps after warm-up
-   steps (tiny: 2 + 7, ``--quick`` 1 + 5; paper: 1 + 2); GFLOP per step and
-   per forward, and GFLOP/s achieved (forward GFLOP / forward s, backward GFLOP / backward s, step GFLOP / step s)
-   with the share of the 2048 GEMM rate, and the 1-minute load average after the stage;
+   add up to its time; the per-phase medians are in the JSON), over ``--steps`` timed steps after the warm-up
+   ones (tiny: 2 + 7, ``--quick`` 1 + 5; paper: 1 + 2); GFLOP per forward and per step, and GFLOP/s achieved
+   (forward GFLOP / forward s, backward GFLOP / backward s, step GFLOP / step s, with per-phase medians) with the
+   step's share of the 2048 GEMM rate, and the 1-minute load average after the stage;
 3. per stage and model part (image encoder, lift + BEV pooling, temporal model, prediction, BEV decoder,
-   planning, loss, other): forward and backward GFLOP, the seconds its operators ran, and GFLOP/s. From one
-   profiled step between the warm-up and the timed steps: FLOP counted by ``torch.utils.flop_counter.FlopCounterMode`` (its totals
-   and its per-module forward table are in the JSON), each operator attributed to the innermost part it runs for:
-   in the forward, the module being called; in the backward, the module whose forward created the autograd node
-   being executed (FlopCounterMode's own module tracker loses its place in a backward whose module outputs feed
-   several consumers). Lift + BEV pooling is the network's ``lift_splat`` call (wrapped in a module for this step
-   only); other = the network's own code between its modules (image normalisation, BEV accumulation, the planner's
-   inputs) and the optimiser-free rest. Only matmuls, convolutions and attention have FLOP formulas: elementwise
-   work, normalisation, softmax and the pooling's index_add count 0 (so the lift shows time but few FLOP). torch
-   2.14's formula for the convolution backward counts a grouped (depthwise) convolution's weight gradient as if it
-   were dense (EfficientNet's depthwise layers: 8x the forward); here it is replaced (``--torch-conv-formula``
-   keeps it) by exactly the forward's multiply-adds per gradient computed;
+   planning, loss, other): forward and backward GFLOP, the seconds its operators ran, and GFLOP/s, from one
+   profiled step between the warm-up and the timed steps. FLOP are counted by
+   ``torch.utils.flop_counter.FlopCounterMode`` (its totals and its per-module forward table are in the JSON);
+   each operator goes to the innermost part it runs for: in the forward, the module being called; in the
+   backward, the module whose forward created the autograd node being executed (FlopCounterMode's own module
+   tracker loses its place in a backward whose module outputs feed several consumers). Lift + BEV pooling is the
+   network's ``lift_splat`` call (wrapped in a module for this step only); other = the network's own code between
+   its modules (image normalisation, BEV accumulation, the planner's inputs). Only matmuls, convolutions and
+   attention have FLOP formulas: elementwise work, normalisation, softmax and the pooling's index_add count 0
+   (so the lift shows time but no FLOP). torch 2.14's formula for the convolution backward counts a grouped
+   (depthwise) convolution's weight gradient as if it were dense (the tiny network's backward then reads 8x its
+   forward); here it is replaced (``--torch-conv-formula`` keeps it) by the forward's multiply-adds once per
+   gradient computed. Operator times exclude the Python between operators, so they add up to less than a step;
 4. ``--against REV``: the same stages of ``tiny`` for another git revision, checked out in a temporary
-   ``git worktree`` (removed afterwards); each measurement in its own fresh subprocess (this file, with
-   PYTHONPATH=<that tree>, so it imports that tree's stp3: only ``load_config``, the stage builders and the
-   batches saved by this run), this tree and REV interleaved per stage and round; the ratio this tree / REV of
-   steps/s, per stage (medians over ``--rounds``, with the range: on a shared machine the spread shows whether
-   a ratio means anything). Both sides step on the same preloaded batches, so the data phase is out of these
-   steps.
-   A revision that lacks the config key or the builders is named in one line and skipped. "this tree" is the
-   working tree as it is, uncommitted changes included.
+   ``git worktree`` (removed afterwards); each measurement (2 warm-up steps, then 5 timed, ``--quick`` 3) in its
+   own fresh subprocess (this file, with PYTHONPATH=<that tree>, so that it imports that tree's stp3: only
+   ``load_config``, the stage builders and the batches saved by this run), this tree and REV interleaved per
+   stage and round; the ratio this tree / REV of steps/s per stage (medians over ``--rounds``, with the range: on
+   a shared machine the spread shows whether a ratio means anything). Both sides step on the same preloaded
+   batches, so the data phase is out of these steps. A revision that lacks the config key or the builders is
+   named in one line and skipped. "this tree" is the working tree as it is, uncommitted changes included.
 
 Data: ``--data synthetic`` (default for tiny): real batches of a small synthetic world (one scene of 13 keyframes
 at 400x225, generated and preprocessed with the tiny config into a temporary folder, ~15 s), read through
@@ -482,8 +483,8 @@ def time_steps(
     warm, so that its operator times are not the first calls' kernel builds and allocations).
 
     Returns {"samples": [{"step", "data", "forward", "backward", "optimiser"} per timed step, seconds],
-    "step_s": the median (the lower middle for an even count), "steps_per_s", "phases_s": that step's phases, "phase_medians_s", "parameters",
-    "trained_parameters"}."""
+    "step_s": the median (the lower middle for an even count), "steps_per_s", "phases_s": that step's phases,
+    "phase_medians_s", "parameters", "trained_parameters"}."""
     build_model, build_loss = _builders()
     torch.manual_seed(0)
     model, loss = build_model(cfg, stage), build_loss(cfg, stage)
@@ -540,8 +541,9 @@ def measure_stage(
     torch_conv_formula: bool = False,
 ) -> dict:
     """The stage's row of tables 2 and 3: :func:`time_steps` with one profiled step after the warm-up
-    (:func:`profile`, its gradients discarded), then the FLOP per step and part and the rates. ``next_batch()`` -> a batch as in
-    stp3/data/dataset.py; ``data_timed``: whether fetching it is the data phase (real data) or preloaded.
+    (:func:`profile`, its gradients discarded), then the FLOP per step and part and the rates. ``next_batch()``
+    -> a batch as in stp3/data/dataset.py; ``data_timed``: whether fetching it is the data phase (real data) or
+    preloaded.
 
     Returns time_steps' dict plus "profile" (profile()'s dict), "gflop" {"forward", "backward", "step"},
     "gflop_s" {"forward", "backward", "step"} (with the timed medians) and "parts" {part: {"forward_gflop",
@@ -937,7 +939,7 @@ def main(argv=None) -> int:
     if args.paper or not args.quick:
         presets.append(("paper", 1, PAPER_STAGES, 2, 1))
     rounds = args.rounds or (2 if args.quick else 3)
-    child = (3, 1) if args.quick else (5, 2)
+    child = (3, 2) if args.quick else (5, 2)  # two warm-up steps: the first timed ones are slower after one
     with tempfile.TemporaryDirectory(prefix="stp3_train_step_") as tmp:
         res = run(
             presets,
