@@ -364,7 +364,7 @@ class OptimConfig:
     epochs: int = 20
     max_steps: int = 0  # 0 = run `epochs`
     # "32" | "16" (fp16 autocast + gradient scaling, CUDA only: fp32 on the CPU) | "bf16" (bf16 autocast, CUDA
-    # or CPU; fast on a CPU with AMX / AVX512-BF16, emulated and slow elsewhere: docs/reference.md)
+    # or CPU; fast on a CPU with AMX / AVX512-BF16, refused elsewhere: stp3/precision.py)
     precision: str = "16"
     seed: int = 0
     # per stage: the stage's learning rate is optim.lr * lr_factor[stage]; the planning stage fine-tunes a trained
