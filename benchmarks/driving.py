@@ -70,7 +70,6 @@ import json
 import logging
 import math
 import os
-import platform
 import shutil
 import sys
 import time
@@ -184,18 +183,16 @@ def check_drive_settings(worlds: str, town: str, routes: int, seconds: float, wo
 
 # ---------------------------------------------------------------------------------------------------- machine
 def machine_info() -> dict:
-    """The CPU's model name (/proc/cpuinfo, else platform), its logical cores, torch's intra-op threads."""
+    """The CPU's model name (stp3.precision.read_cpuinfo), its logical cores, torch's intra-op threads."""
     import torch
 
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu_model": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+    from stp3.precision import read_cpuinfo
+
+    return {
+        "cpu_model": read_cpuinfo().model,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 def load_average() -> Optional[list]:

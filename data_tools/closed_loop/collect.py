@@ -491,10 +491,9 @@ def write_recordings(world, recordings: list, out_dir, version: str = "v1.0-trai
     """Write recorded scenes as a nuScenes dataroot at ``out_dir`` (absent or empty; written beside it and
     renamed): recordings = [(route, scene world, description fields)], all train scenes. Returns the scene
     names."""
-    from pathlib import Path
+    from data_tools.synthetic.truth import SceneTruth, Tokens
 
-    from data_tools.synthetic.truth import SceneTruth, Tokens, WorldSummary
-    from data_tools.synthetic.writer import write_world
+    from .world_adapter import write_scenes
 
     names = train_scene_names(version, len(recordings))
     tok = Tokens(world.seed)
@@ -512,17 +511,7 @@ def write_recordings(world, recordings: list, out_dir, version: str = "v1.0-trai
         )
         for name, (route, sw, fields) in zip(names, recordings)
     ]
-    summary = WorldSummary(
-        dataroot=Path(out_dir),
-        version=version,
-        seed=world.seed,
-        image_size=world.image_size,
-        lidar_sweeps=0,
-        city=world.city,
-        renderer=world.renderer,
-        scenes=scenes,
-    )
-    write_world(summary, out_dir, progress=progress)
+    write_scenes(world, scenes, out_dir, version, progress)
     return names
 
 

@@ -22,7 +22,7 @@ import torch
 
 from .agents import Agent, ModelAgent
 from .engine import run_route
-from .world_adapter import DriveWorld, Route
+from .world_adapter import DriveWorld, Route, write_scenes
 
 # key -> (tolerance, unit): what counts as equal inputs
 TOLERANCES = {
@@ -84,8 +84,7 @@ class ParityResult:
 def route_dataroot(world: DriveWorld, routes: list[Route], out_dir: Path, version: str = "v1.0-mini"):
     """Write the routes' scenes (their expert drive, actors, rig and grade) as a dataroot at ``out_dir``.
     Returns {scene name: route}."""
-    from data_tools.synthetic.truth import SceneTruth, Tokens, WorldSummary, scene_names
-    from data_tools.synthetic.writer import write_world
+    from data_tools.synthetic.truth import SceneTruth, Tokens, scene_names
 
     names = scene_names(version, len(routes))
     tok = Tokens(world.seed)
@@ -101,17 +100,7 @@ def route_dataroot(world: DriveWorld, routes: list[Route], out_dir: Path, versio
         )
         for (name, split), r in zip(names, routes)
     ]
-    summary = WorldSummary(
-        dataroot=Path(out_dir),
-        version=version,
-        seed=world.seed,
-        image_size=world.image_size,
-        lidar_sweeps=0,
-        city=world.city,
-        renderer=world.renderer,
-        scenes=scenes,
-    )
-    write_world(summary, out_dir)
+    write_scenes(world, scenes, out_dir, version)
     return {name: r for (name, _), r in zip(names, routes)}
 
 

@@ -500,6 +500,25 @@ def _stop_lines(m, lane_dir: np.ndarray):
 # ---------------------------------------------------------------------------------------------- routes
 
 
+def write_scenes(world: DriveWorld, scenes: list, out_dir, version: str, progress=None) -> None:
+    """Write ``scenes`` (data_tools.synthetic.truth.SceneTruth, driven in ``world``) as a nuScenes dataroot at
+    ``out_dir`` with the synthetic writer: the world's seed, image size, town and renderer, no LiDAR sweeps."""
+    from data_tools.synthetic.truth import WorldSummary
+    from data_tools.synthetic.writer import write_world
+
+    summary = WorldSummary(
+        dataroot=Path(out_dir),
+        version=version,
+        seed=world.seed,
+        image_size=world.image_size,
+        lidar_sweeps=0,
+        city=world.city,
+        renderer=world.renderer,
+        scenes=scenes,
+    )
+    write_world(summary, out_dir, progress=progress)
+
+
 def check_route_seconds(seconds: float) -> None:
     """UserError unless ``seconds`` (of expert driving per route) is a number in 1..300."""
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and 1.0 <= seconds <= 300.0):
