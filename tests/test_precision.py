@@ -136,3 +136,16 @@ def test_the_measurement_is_bounded_and_restores_the_threads():
     timing = precision.measure_bf16_slowdown()
     assert time.perf_counter() - t0 < 1.0 and timing.n >= 64
     assert timing.bf16_s > 0 and timing.fp32_s > 0 and torch.get_num_threads() == threads
+
+
+def test_train_refuses_emulated_bf16_before_making_the_run_folder(monkeypatch, tmp_path):
+    """The refusal comes before anything is written: no empty run folder is left under --out."""
+    from stp3.training import train
+
+    _emulated(monkeypatch)
+    monkeypatch.delenv(ALLOW_ENV, raising=False)
+    cfg = load_config("tiny", ["optim.precision=bf16"])
+    out = tmp_path / "runs" / "perception"
+    with pytest.raises(ConfigError, match="has no native bf16"):
+        train(tmp_path / "cache", cfg, "perception", out, device="cpu", progress=False)
+    assert not out.exists() and not (tmp_path / "runs").exists()
