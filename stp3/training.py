@@ -810,7 +810,10 @@ def train(
             check_outside_inputs(
                 out_dir, {"cache": c, "dataroot": dataroot, "dataroot of the cache": _stored_dataroot(c)}
             )
-        if autocast_dtype(cfg.optim.precision, info.device.type) == torch.bfloat16 and info.device.type == "cpu":
+        if (
+            autocast_dtype(cfg.optim.precision, info.device.type) == torch.bfloat16
+            and info.device.type == "cpu"
+        ):
             require_native_cpu_bf16()  # refused before the run folder exists, so no empty run is left behind
         if info.is_main:
             check_writable(out_dir)

@@ -13,14 +13,29 @@ from data_tools.pipeline import RunFolders, stage_budget  # noqa: F401  (the rul
 from stp3.errors import UserError
 from stp3.stages import STAGES
 
-VAL_SCENE = "scene-0103"
-VERSION = "v1.0-mini"
+VERSION = "v1.0-trainval"  # the demo world's scene names (v1.0-mini has only 10 scenes)
 # written by the demo into --out: lists what it wrote there, so that a rerun replaces only that
 MARKER = ".stp3-demo.json"
 TOP = ("world", "cache", "runs", "eval", "predict")  # what the demo writes into --out
-# split of the training budget over the stages (perception learns the BEV that everything else builds on);
-# benchmarks/learning.py has its own (LEARNING_SHARES)
-BUDGET_SHARES = {"perception": 0.55, "prediction": 0.25, "planning": 0.15, "ego-mlp": 0.05}
+# split of the training budget over the stages (perception learns the BEV that everything else builds on, and
+# the vehicles are what ten minutes learn last: 8.6 % vehicle IoU after 680 steps, 26.1 % after 1,360 on the
+# demo world, docs/learning.md); benchmarks/learning.py has its own (LEARNING_SHARES)
+BUDGET_SHARES = {"perception": 0.70, "prediction": 0.17, "planning": 0.10, "ego-mlp": 0.03}
+# a short run learns faster at 3x tiny's rate (vehicle IoU 14.7 against 8.6 % after 680 perception steps; 5x gave
+# 14.5): tiny's own rate stays that of the hour-long runs it was measured with
+DEMO_LR = "optim.lr=3e-3"
+
+
+def demo_val_scene(n_scenes: int) -> str:
+    """The val scene whose pictures the demo draws: the first val scene of a world of ``n_scenes`` scenes."""
+    from data_tools.synthetic import scene_names
+
+    val = [name for name, split in scene_names(VERSION, n_scenes) if split == "val"]
+    if not val:
+        raise UserError(
+            f"--scenes {n_scenes}: a world of fewer than 2 scenes has no val scene to evaluate on"
+        )
+    return val[0]
 
 
 def _own_entries() -> list[str]:
@@ -107,8 +122,10 @@ def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
 @click.command("demo")
 @click.option("--out", "out_dir", default="demo_out", show_default=True, type=click.Path(path_type=Path))
 @click.option("--minutes", default=10.0, show_default=True, help="Training budget over all stages.")
-@click.option("--scenes", default=10, show_default=True, help="Synthetic scenes (v1.0-mini: 8 train, 2 val).")
-@click.option("--samples-per-scene", default=20, show_default=True)
+@click.option(
+    "--scenes", default=24, show_default=True, help="Synthetic scenes (v1.0-trainval names; a fifth are val)."
+)
+@click.option("--samples-per-scene", default=16, show_default=True, help="At least 16 (the event scenarios).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config overrides for training.")
 @click.option(
@@ -127,6 +144,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
     from stp3.training import check_writable
 
     t0 = time.time()
+    val_scene = demo_val_scene(scenes)  # a world without val scenes is refused before anything is written
     cfg = load_config(
         "tiny",
         [
@@ -134,6 +152,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
             "logging.log_every=10",
             "logging.ckpt_every=200",
             "logging.val_every=0",
+            DEMO_LR,
             pipeline.PLANNING_FROZEN_OVERRIDE,  # the planning stage keeps the learned BEV (pipeline.py says why)
             *overrides,
         ],
@@ -196,8 +215,8 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
             }
         },
     )
-    click.echo(f"[demo] predict {VAL_SCENE}")
-    pred = predict_scene(ckpt["planning"], cache, VAL_SCENE, out_dir / "predict", video=True)
+    click.echo(f"[demo] predict {val_scene}")
+    pred = predict_scene(ckpt["planning"], cache, val_scene, out_dir / "predict", video=True)
     click.echo("")
     click.echo(format_report(report))
     click.echo("")

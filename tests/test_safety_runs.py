@@ -87,6 +87,17 @@ def test_demo_overwrite_in_a_foreign_folder_keeps_user_files(tmp_path, capsys, n
     assert "notes.txt" not in marker["wrote"] and "runs" in marker["wrote"]
 
 
+def test_demo_without_a_val_scene_is_refused_before_writing(tmp_path, capsys, no_pipeline):
+    """One scene has no val scene to evaluate and draw: one line, and --out is not created."""
+    out = tmp_path / "new"
+    code, err = run_cli(capsys, "demo", "--out", out, "--scenes", 1)
+    one_error(code, err, "--scenes 1", "no val scene")
+    assert not out.exists()
+    from stp3cli.demo import demo_val_scene
+
+    assert demo_val_scene(24) == "scene-0003"  # v1.0-trainval's first val name (the devkit's val list)
+
+
 def test_demo_in_an_empty_or_new_folder_proceeds(tmp_path, capsys, no_pipeline):
     for out in (tmp_path / "new", tmp_path / "empty"):
         if out.name == "empty":

@@ -157,9 +157,9 @@ def test_stage_budget_carries_unused_time_over():
     """Hand-computed: the demo's split of 100 s; a stage that used less leaves its time to the later ones."""
     from stp3cli.demo import BUDGET_SHARES, stage_budget
 
-    assert stage_budget(BUDGET_SHARES, "perception", 100.0) == pytest.approx(55.0)
-    # perception used 40 s of its 55: prediction gets 0.25 / 0.45 of the 60 s left
-    assert stage_budget(BUDGET_SHARES, "prediction", 60.0) == pytest.approx(60.0 * 0.25 / 0.45)
+    assert stage_budget(BUDGET_SHARES, "perception", 100.0) == pytest.approx(70.0)
+    # perception used 40 s of its 70: prediction gets 0.17 / 0.30 of the 60 s left
+    assert stage_budget(BUDGET_SHARES, "prediction", 60.0) == pytest.approx(60.0 * 0.17 / 0.30)
     assert stage_budget(BUDGET_SHARES, "ego-mlp", 30.0) == pytest.approx(30.0)  # the last stage gets all
     assert stage_budget(BUDGET_SHARES, "planning", 1.0) == 5.0  # the floor
 

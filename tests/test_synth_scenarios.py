@@ -144,8 +144,11 @@ def test_presets():
     val = [k for k, (_, split) in enumerate(names) if split == "val"]
     assert len(val) >= 10 and len(val) * (kw["samples_per_scene"] - 2 - 6) >= 300
     assert set(EVENTS) <= {kw["scenarios"][k] for k in val}  # every event scenario is in val
-    demo = preset_kwargs("demo", n_scenes=10)
-    demo_val = [k for k, (_, split) in enumerate(scene_names("v1.0-mini", 10)) if split == "val"]
+    demo = preset_kwargs("demo")
+    demo_val = [
+        k for k, (_, split) in enumerate(scene_names(demo["version"], demo["n_scenes"])) if split == "val"
+    ]
+    assert len(demo_val) == 5 and len(demo_val) * (demo["samples_per_scene"] - 2 - 6) == 40
     assert all(demo["scenarios"][k] not in ("random", "straight") for k in demo_val)
     assert PRESETS["demo"]["samples_per_scene"] >= 16
     with pytest.raises(UserError, match="unknown synth preset"):

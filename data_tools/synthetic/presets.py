@@ -4,8 +4,10 @@
   32 planning windows each (R = 3 past+present, 6 future) = 320 val windows; the scenes cycle through the six
   event scenarios and two random drives, so that each appears in train and val (scene_names spreads the val
   scenes over the world).
-- ``demo``: 10 v1.0-mini scenes x 20 keyframes at 400x225 (the size `make demo` trains on in about ten minutes);
-  its two val scenes are event scenes (intersection_yield, lead_brake), so constant velocity collides there.
+- ``demo``: 24 v1.0-trainval scenes x 16 keyframes (8 s, the least the event scenarios need) at 400x225, the
+  world `make demo` trains on in about ten minutes: more scenes of fewer keyframes than a 20 s drive, since
+  successive keyframes of one scene teach little new; its five val scenes are event scenes (intersection_yield
+  twice, lead_brake, intersection_left, cut_in; 40 planning windows), so constant velocity collides there.
 - ``recovery`` (``stp3 synth`` only, RECOVERY_PRESETS): the ``benchmark`` world with half of its train scenes
   perturbed and recovered by the expert (``--recovery perturb --recovery-fraction 0.5``,
   data_tools.closed_loop.collect); its val scenes are the benchmark's own, byte for byte.
@@ -41,9 +43,9 @@ PRESETS = {
         "cycle": BENCHMARK_CYCLE,
     },
     "demo": {
-        "version": "v1.0-mini",
-        "n_scenes": 10,
-        "samples_per_scene": 20,
+        "version": "v1.0-trainval",
+        "n_scenes": 24,
+        "samples_per_scene": 16,
         "image_size": (400, 225),
         "lidar_sweeps": 0,
         "cycle": DEMO_MIX,
