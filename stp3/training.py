@@ -70,6 +70,13 @@ def autocast_dtype(precision: str, device_type: str) -> Optional[torch.dtype]:
     return None
 
 
+def refuse_emulated_bf16(precision: str, device_type: str) -> None:
+    """bf16 autocast on a CPU without native bf16 is emulated, orders of magnitude slower: a ConfigError naming the
+    CPU and the measured slowdown (stp3.precision.require_native_cpu_bf16; its override env var warns instead)."""
+    if autocast_dtype(precision, device_type) == torch.bfloat16 and device_type == "cpu":
+        require_native_cpu_bf16()
+
+
 def precision_autocast(precision: str, device_type: str) -> torch.autocast:
     """The autocast context in which a forward runs under ``optim.precision`` (disabled where it means fp32)."""
     dtype = autocast_dtype(precision, device_type)
@@ -217,8 +224,7 @@ class Trainer:
         # step calls, the module itself or, under torchrun, its DDP wrapper (net.module is module)
         self.module = _TrainModule(model, loss).to(dev)
         amp_dtype = autocast_dtype(cfg.optim.precision, dev.type)  # the forwards use precision_autocast
-        if amp_dtype == torch.bfloat16 and dev.type == "cpu":  # emulated bf16 is refused: orders slower
-            require_native_cpu_bf16()
+        refuse_emulated_bf16(cfg.optim.precision, dev.type)
         self.scaled = amp_dtype == torch.float16  # bf16 has fp32's range: no scaler
         params = [p for p in self.module.parameters() if p.requires_grad]
         self.lr = cfg.optim.lr * lr_factor(cfg, stage)
@@ -810,11 +816,7 @@ def train(
             check_outside_inputs(
                 out_dir, {"cache": c, "dataroot": dataroot, "dataroot of the cache": _stored_dataroot(c)}
             )
-        if (
-            autocast_dtype(cfg.optim.precision, info.device.type) == torch.bfloat16
-            and info.device.type == "cpu"
-        ):
-            require_native_cpu_bf16()  # refused before the run folder exists, so no empty run is left behind
+        refuse_emulated_bf16(cfg.optim.precision, info.device.type)  # before the run folder exists
         if info.is_main:
             check_writable(out_dir)
             lock = _run_lock(out_dir)  # one writer per run folder, held until this run ends

@@ -10,10 +10,12 @@ from pathlib import Path
 import click
 
 from data_tools.pipeline import RunFolders, stage_budget  # noqa: F401  (the rule BUDGET_SHARES is applied by)
+from data_tools.synthetic.presets import PRESETS
 from stp3.errors import UserError
 from stp3.stages import STAGES
 
-VERSION = "v1.0-trainval"  # the demo world's scene names (v1.0-mini has only 10 scenes)
+DEMO_WORLD = PRESETS["demo"]  # the world's size and scene names (v1.0-trainval: v1.0-mini has only 10 scenes)
+VERSION = DEMO_WORLD["version"]
 # written by the demo into --out: lists what it wrote there, so that a rerun replaces only that
 MARKER = ".stp3-demo.json"
 TOP = ("world", "cache", "runs", "eval", "predict")  # what the demo writes into --out
@@ -123,9 +125,17 @@ def claim_folder(out_dir: Path, overwrite: bool, cache_hash: str) -> None:
 @click.option("--out", "out_dir", default="demo_out", show_default=True, type=click.Path(path_type=Path))
 @click.option("--minutes", default=10.0, show_default=True, help="Training budget over all stages.")
 @click.option(
-    "--scenes", default=24, show_default=True, help="Synthetic scenes (v1.0-trainval names; a fifth are val)."
+    "--scenes",
+    default=DEMO_WORLD["n_scenes"],
+    show_default=True,
+    help="Synthetic scenes (v1.0-trainval names; a fifth are val).",
 )
-@click.option("--samples-per-scene", default=16, show_default=True, help="At least 16 (the event scenarios).")
+@click.option(
+    "--samples-per-scene",
+    default=DEMO_WORLD["samples_per_scene"],
+    show_default=True,
+    help="At least 16 (the event scenarios).",
+)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config overrides for training.")
 @click.option(
