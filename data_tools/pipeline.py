@@ -301,6 +301,7 @@ def train_stages(
                 time_budget_s=chunk.seconds,
                 progress=progress,
                 budget_clock=clock,
+                schedule_s=rec["budget_s"],  # a timed schedule spans the stage's budget, not one chunk
             )
             rec["train_s"] += now() - c
             rec["wall_s"] = rec.get("wall_s", 0.0) + time.time() - t

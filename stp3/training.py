@@ -70,6 +70,19 @@ def autocast_dtype(precision: str, device_type: str) -> Optional[torch.dtype]:
     return None
 
 
+def lr_multiplier(schedule: str, progress: float, step: int, warmup_steps: int, floor: float) -> float:
+    """The factor on the stage's learning rate for the next step.
+
+    ``progress``: the fraction of the run done, in [0, 1] (steps, or the time budget, see Trainer); ``step``: the
+    steps done. "constant" is 1; "cosine" falls from 1 at progress 0 to ``floor`` at progress 1 along half a
+    cosine. A linear warm-up ((step + 1) / warmup_steps) multiplies either over the first ``warmup_steps``."""
+    p = min(max(progress, 0.0), 1.0)
+    factor = 1.0 if schedule == "constant" else floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * p))
+    if step < warmup_steps:
+        factor *= (step + 1) / warmup_steps
+    return factor
+
+
 def refuse_emulated_bf16(precision: str, device_type: str) -> None:
     """bf16 autocast on a CPU without native bf16 is emulated, orders of magnitude slower: a ConfigError naming the
     CPU and the measured slowdown (stp3.precision.require_native_cpu_bf16; its override env var warns instead)."""
@@ -207,9 +220,13 @@ class Trainer:
         progress: bool = True,
         time_budget_s: Optional[float] = None,
         budget_clock: str = "wall",
+        schedule_s: Optional[float] = None,
     ):
         self.cfg, self.stage = cfg, stage
         self.time_budget_s = time_budget_s
+        # the clock seconds a timed learning-rate schedule spans (default: what earlier calls of the run spent
+        # plus this call's budget; a caller that trains one budget in several calls gives the whole of it)
+        self.schedule_s = schedule_s
         if budget_clock not in BUDGET_CLOCKS:
             raise UserError(f"unknown budget clock {budget_clock!r}; one of {', '.join(BUDGET_CLOCKS)}")
         self._clock = BUDGET_CLOCKS[budget_clock]
@@ -251,6 +268,8 @@ class Trainer:
         steps = max_steps if max_steps else cfg.optim.max_steps
         self.total_steps = int(steps) if steps else cfg.optim.epochs * self.steps_per_epoch
         self.step, self.nan_skipped, self.nan_streak = 0, 0, 0
+        # clock seconds of training of earlier calls of this run (a resume continues a timed schedule from them)
+        self.spent_before, self._t0 = 0.0, None
         self.resume_changes: list[dict] = []  # settings changed by resumes: [{key, was, now, step}]
         self.ckpt_path = self.out_dir / "checkpoints" / CHECKPOINT_NAME
         self._tb = None
@@ -292,6 +311,7 @@ class Trainer:
             "data_source": self._data_source(),
             "finished": self.step >= self.total_steps,
             "resume_changes": list(self.resume_changes),
+            "budget_spent_s": self.spent_s(),
         }
 
     def save(self) -> Path:
@@ -324,6 +344,7 @@ class Trainer:
         self.nan_skipped = int(ckpt.get("nan_skipped", 0))
         self.nan_streak = int(ckpt.get("nan_streak", 0))
         self.resume_changes = list(ckpt.get("resume_changes", []))
+        self.spent_before = float(ckpt.get("budget_spent_s", 0.0))
         rngs = ckpt.get("rng") or []
         if len(rngs) == self.info.world_size:
             set_rng_state(rngs[self.info.rank], self.info.device)
@@ -427,6 +448,7 @@ class Trainer:
 
         cfg, info = self.cfg, self.info
         t0, b0 = time.time(), self._clock()
+        self._t0 = b0
         if info.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             save_config(cfg, self.out_dir / "config.yaml")
@@ -499,6 +521,7 @@ class Trainer:
             # run's first epoch with persistent workers; the dataset draws no random numbers)
             self.train_loader.generator.manual_seed(cfg.optim.seed * 1_000_003 + epoch)
             for batch in self.train_loader:
+                self._set_lr()
                 loss_value, grad_norm, terms = self._train_step(batch)
                 self.step += 1
                 result.losses.append(loss_value)
@@ -550,6 +573,24 @@ class Trainer:
                     )
                     self.total_steps = self.step
                     return
+
+    def spent_s(self) -> float:
+        """Clock seconds of training of this run: earlier calls' and this one's so far."""
+        return self.spent_before + (self._clock() - self._t0 if self._t0 is not None else 0.0)
+
+    def _set_lr(self) -> None:
+        """The schedule's rate for the next step. Progress: the steps done over the run's steps, or, with a time
+        budget, the larger of that and the seconds spent over the seconds the schedule spans."""
+        o = self.cfg.optim
+        p = self.step / max(self.total_steps, 1)
+        if self.time_budget_s:
+            span = self.schedule_s or self.spent_before + self.time_budget_s
+            p = max(p, self.spent_s() / span)
+            if self.info.distributed and o.schedule != "constant":  # every rank steps at the same rate
+                p = float(all_reduce(torch.tensor([p]), self.info, dist.ReduceOp.MAX).item())
+        lr = self.lr * lr_multiplier(o.schedule, p, self.step, o.warmup_steps, o.lr_floor)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
 
     def _over_budget(self, t0: float) -> bool:
         if not self.time_budget_s:
@@ -791,6 +832,7 @@ def train(
     time_budget_s: Optional[float] = None,
     dataroot: Optional[str | Path] = None,
     budget_clock: str = "wall",
+    schedule_s: Optional[float] = None,
 ) -> TrainResult:
     """Train one stage from a cache into ``out_dir`` (see the module docstring for what lands there).
 
@@ -801,6 +843,8 @@ def train(
     ``time_budget_s``: stop (and save) after that many seconds of training, measured by ``budget_clock`` ("wall",
     or "cpu": this process's CPU seconds per torch thread, see :func:`core_seconds`); ``dataroot``: where images
     are read when the cache holds none. ``cache_dir`` may be a list of caches (:func:`_several_caches`).
+    ``schedule_s``: the clock seconds a timed ``optim.schedule`` spans (default: those earlier calls of the run
+    spent plus ``time_budget_s``), for a budget trained in several calls.
     """
     get_stage(stage)  # an unknown stage is a UserError before anything is written
     out_dir = Path(out_dir)
@@ -887,6 +931,7 @@ def train(
             progress=progress,
             time_budget_s=time_budget_s,
             budget_clock=budget_clock,
+            schedule_s=schedule_s,
         )
         seed_everything(cfg.optim.seed + 1 + info.rank)  # per-rank streams for stochastic layers
         if resumed is not None:

@@ -68,6 +68,9 @@ def test_overrides_apply_with_types():
         ("time.receptive_field=2.5", "time.receptive_field"),
         ("bev.x_bound=[0,10,3]", "bev.x_bound"),
         ("model.distribution.kind=laplace", "model.distribution.kind"),
+        ("optim.schedule=linear", "optim.schedule"),
+        ("optim.lr_floor=1.5", "optim.lr_floor"),
+        ("optim.warmup_steps=-1", "optim.warmup_steps"),
     ],
 )
 def test_bad_keys_and_types_name_the_key(override, key):

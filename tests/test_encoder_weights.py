@@ -180,3 +180,51 @@ def test_tf_same_padding_of_the_native_resolution(name, native, expected):
                 F.pad(x, (before, after, before, after)), m.weight, m.bias, m.stride, 0, m.dilation, m.groups
             ),
         )
+
+
+@pytest.mark.parametrize(
+    "name,c8,c16",
+    [("efficientnet_b0", 40, 112), ("mobilenet_v3_large", 40, 112), ("mobilenet_v3_small", 24, 48)],
+)
+def test_trunks_are_cut_at_strides_8_and_16(name, c8, c16):
+    """Each trunk's two taps are at 1/8 and 1/16 of a 64 x 128 image, with the channels of torchvision's blocks
+    there (its published architecture tables); the encoder's outputs are at stride 8."""
+    cfg = load_config("tiny", [f"model.encoder.name={name}"])
+    enc = Encoder(cfg)
+    x8 = enc.stem(torch.randn(1, 3, 64, 128))
+    assert tuple(x8.shape[1:]) == (c8, 8, 16)
+    assert tuple(enc.deep(x8).shape[1:]) == (c16, 4, 8)
+    feat, depth = enc(torch.randn(2, 3, 64, 128))
+    assert feat.shape == (2, cfg.model.encoder.out_channels, 8, 16) and depth.shape == (2, cfg.depth_bins, 8, 16)
+
+
+def test_mobilenet_weights_file_fills_the_kept_blocks(tmp_path, monkeypatch):
+    _offline(monkeypatch)
+    torch.manual_seed(3)
+    state = torchvision.models.mobilenet_v3_large(weights=None).state_dict()
+    torch.save(state, tmp_path / "m.pth")
+    cfg = load_config(
+        "tiny",
+        [
+            "model.encoder.name=mobilenet_v3_large",
+            "model.encoder.pretrained=true",
+            f"model.encoder.weights={tmp_path / 'm.pth'}",
+        ],
+    )
+    got = Encoder(cfg).state_dict()
+    for k, v in state.items():
+        if k.startswith("features.") and int(k.split(".")[1]) <= 12:
+            ours = ("stem." if int(k.split(".")[1]) <= 6 else "deep.") + k[len("features.") :]
+            assert torch.equal(got[ours], v), k
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        (["model.encoder.name=resnet18"], "model.encoder.name"),
+        (["model.encoder.name=mobilenet_v3_small", "model.encoder.padding=tf_same"], "tf_same"),
+    ],
+)
+def test_unknown_trunk_and_tf_same_on_mobilenet_are_refused(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config("tiny", override)

@@ -22,13 +22,14 @@ def fake_train(monkeypatch, tmp_path):
 
     clock = {"t": 0.0}
     monkeypatch.setitem(stp3.training.BUDGET_CLOCKS, "test", lambda: clock["t"])
-    calls, uses, steps = [], {}, {}
+    calls, uses, steps, spans = [], {}, {}, []
 
     def train(cache, cfg, stage, out_dir, init=None, resume=False, time_budget_s=None, **kw):
         planned = uses.get(stage) or []
         used = planned.pop(0) if planned else time_budget_s
         clock["t"] += used
         calls.append((stage, round(time_budget_s, 6), init, resume))
+        spans.append((stage, kw.get("schedule_s")))
         steps[stage] = steps.get(stage, 0) + 10
         ckpt = pipeline.stage_checkpoint(out_dir.parent, stage)
         ckpt.parent.mkdir(parents=True, exist_ok=True)
@@ -36,7 +37,7 @@ def fake_train(monkeypatch, tmp_path):
         return SimpleNamespace(step=steps[stage], checkpoint=ckpt)
 
     monkeypatch.setattr(stp3.training, "train", train)
-    return SimpleNamespace(calls=calls, uses=uses, runs=tmp_path / "runs")
+    return SimpleNamespace(calls=calls, uses=uses, spans=spans, runs=tmp_path / "runs")
 
 
 def test_unused_time_carries_over_to_the_later_stages(fake_train):
@@ -106,6 +107,8 @@ def test_chunks_resume_and_a_rerun_continues(fake_train):
     # the first call starts fresh, the later ones continue the stage's own last.pt (no init then)
     assert [c[2:] for c in f.calls[:3]] == [(None, False), (None, True), (None, True)]
     assert records["perception"]["curve"] == [10, 20, 30] and records["perception"]["chunks"] == 3
+    # a timed learning-rate schedule spans the stage's 20 s, not each chunk's
+    assert f.spans[:3] == [("perception", 20.0)] * 3
     # prediction: 25 - 20.5 = 4.5 left -> the 5 s floor, one chunk of 5 from perception's checkpoint
     assert f.calls[3] == ("prediction", 5.0, ck, False)
     assert events[3] == ("end", "perception") and events[-1] == ("end", "prediction")

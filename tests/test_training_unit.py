@@ -18,7 +18,7 @@ from stp3.distributed import EpochSampler
 from stp3.errors import UserError
 from stp3.models.baselines import EgoMLP, EgoMLPLoss, ego_features
 from stp3.seeding import rng_state, set_rng_state
-from stp3.training import Trainer, TrainingDiverged, autocast_dtype, read_metrics
+from stp3.training import Trainer, TrainingDiverged, autocast_dtype, lr_multiplier, read_metrics
 
 # ---------------------------------------------------------------------------------------------- toy task
 
@@ -452,3 +452,84 @@ def test_init_loss_state_loads_what_fits_and_names_the_rest(caplog):
     assert (
         load_loss_state(loss, loss.state_dict(), "same.pt") == [] and not caplog.records
     )  # all fits: silent
+
+
+# ---------------------------------------------------------------------------------------------- lr schedule
+
+
+def test_lr_multiplier_hand_values():
+    assert lr_multiplier("constant", 0.7, 50, 0, 0.0) == 1.0
+    assert lr_multiplier("cosine", 0.0, 50, 0, 0.0) == 1.0
+    assert lr_multiplier("cosine", 0.5, 50, 0, 0.0) == pytest.approx(0.5)
+    assert lr_multiplier("cosine", 0.5, 50, 0, 0.2) == pytest.approx(0.6)  # 0.2 + 0.8 * 0.5
+    assert lr_multiplier("cosine", 1.0, 50, 0, 0.1) == pytest.approx(0.1)
+    assert lr_multiplier("cosine", 1.7, 50, 0, 0.0) == pytest.approx(0.0)  # past the end: the floor
+    assert lr_multiplier("cosine", 0.25, 50, 0, 0.0) == pytest.approx(0.5 * (1 + math.sqrt(0.5)))
+    # warm-up: steps 0, 1, 2 of 4 at 1/4, 2/4, 3/4, then the schedule alone
+    assert [lr_multiplier("constant", 0.0, s, 4, 0.0) for s in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]
+    assert lr_multiplier("cosine", 0.5, 1, 4, 0.0) == pytest.approx(0.5 * 0.5)
+
+
+def test_cosine_schedule_over_the_run_steps(tmp_path):
+    """12 steps at lr 0.01: step k (1-based) runs at 0.01 * (1 + cos(pi (k - 1) / 12)) / 2, the rate logged with it;
+    the constant schedule logs 0.01 at every step."""
+    cfg = toy_cfg(**{"optim.epochs": 2, "optim.schedule": "cosine"})  # 6 steps per epoch
+    toy_trainer(tmp_path / "cos", cfg).fit()
+    rows = [r for r in read_metrics(tmp_path / "cos" / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["step"] for r in rows] == list(range(1, 13))
+    want = [0.01 * 0.5 * (1 + math.cos(math.pi * (k - 1) / 12)) for k in range(1, 13)]
+    assert [r["lr"] for r in rows] == pytest.approx(want, rel=1e-9)
+    toy_trainer(tmp_path / "const", toy_cfg(**{"optim.epochs": 2})).fit()
+    rows = [r for r in read_metrics(tmp_path / "const" / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["lr"] for r in rows] == [0.01] * 12
+
+
+def _sleepy_trainer(tmp, cfg, budget, schedule_s=None):
+    torch.manual_seed(0)
+    return Trainer(
+        cfg,
+        "perception",
+        tmp,
+        SleepyModel(),
+        ToyLoss(),
+        ToyData(),
+        None,
+        default_collate,
+        progress=False,
+        time_budget_s=budget,
+        budget_clock="wall",
+        schedule_s=schedule_s,
+    )
+
+
+def test_cosine_schedule_over_a_time_budget_and_its_resume(tmp_path):
+    """With a time budget (1000 epochs: the steps alone would keep the rate at its start) the cosine follows the
+    budget spent: the rate falls at every step and is low by the last one; the checkpoint keeps the progress, and
+    a resume starts its rate from there, not from the top."""
+    cfg = toy_cfg(**{"optim.epochs": 1000, "optim.schedule": "cosine"})
+    trainer = _sleepy_trainer(tmp_path, cfg, 2.0)  # 50 ms steps: up to 40, fewer after a slow setup
+    trainer.fit()
+    lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"]
+    assert len(lrs) >= 4
+    assert all(b < a for a, b in zip(lrs, lrs[1:]))
+    assert lrs[-1] < 0.002  # the last step starts within a step of the budget's end
+    spent = load_checkpoint(tmp_path / "checkpoints" / "last.pt")["budget_spent_s"]
+    assert spent >= 2.0
+    # a second call of 2 s: the schedule spans both calls' 4 s and starts the second at least half-way down
+    resumed = _sleepy_trainer(tmp_path, cfg, 2.0)
+    resumed.load_state(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")
+    resumed.fit()
+    later = [r["lr"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"][len(lrs) :]
+    assert len(later) >= 4 and all(b < a for a, b in zip(later, later[1:]))
+    assert later[0] <= 0.01 * 0.5 * (1 + math.cos(math.pi * spent / (spent + 2.0))) + 1e-12
+    assert later[-1] < 0.002
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["budget_spent_s"] >= spent + 2.0
+
+
+def test_timed_cosine_over_a_budget_given_in_pieces(tmp_path):
+    """A 2 s piece of a 4 s schedule (schedule_s): the rate of its last step is still about half the start's."""
+    cfg = toy_cfg(**{"optim.epochs": 1000, "optim.schedule": "cosine"})
+    _sleepy_trainer(tmp_path, cfg, 2.0, schedule_s=4.0).fit()
+    lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"]
+    # the last step starts before 2 s of the 4: cos(pi / 2) or above, within a step (50 ms) of it
+    assert 0.005 <= lrs[-1] < 0.01 * 0.5 * (1 + math.cos(math.pi * 1.7 / 4.0))

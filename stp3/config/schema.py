@@ -16,6 +16,9 @@ from stp3.stage_names import STAGE_NAMES
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 
 PRECISIONS = ("32", "16", "bf16")  # optim.precision
+LR_SCHEDULES = ("constant", "cosine")  # optim.schedule
+# model.encoder.name: torchvision trunks the encoder can cut at stride 8 and 16 (stp3/models/encoder.py)
+ENCODER_TRUNKS = (*(f"efficientnet_b{i}" for i in range(8)), "mobilenet_v3_large", "mobilenet_v3_small")
 LABEL_CONVENTIONS = ("centre", "reference")  # data.label_convention
 DECODER_HEADS = [
     "segmentation",
@@ -73,7 +76,7 @@ class TimeConfig:
 
 @dataclass
 class EncoderConfig:
-    name: str = "efficientnet_b4"  # any torchvision efficientnet_b0..b7
+    name: str = "efficientnet_b4"  # torchvision efficientnet_b0..b7, mobilenet_v3_large / _small
     # start the trunk from ImageNet: torchvision's weights API (downloads into $TORCH_HOME/hub/checkpoints once)
     pretrained: bool = False
     # a local ImageNet state dict instead of the download (machines without internet): torchvision's file, or
@@ -130,6 +133,10 @@ class PredictionConfig:
     # the state, a 3x3 decoder conv on pathway b, a bottleneck-block (LayerNorm, GELU) + 1x1 gate, warm-up
     # feeding x_1 twice (reference layers/temporal.py Dual_GRU)
     dual_gru: str = "ours"
+    # "ours" only: start the future as a copy of the present (update gates biased shut, the gate biased to the
+    # uncertainty pathway, whose state starts at the present), so that an untrained predictor is the Static
+    # baseline and training has only the motion to learn; false = PyTorch's default initialisation
+    copy_init: bool = False
     # after the dual GRU: residual blocks on the future, then this many spatial GRUs over all frames, each
     # followed by residual blocks (the last by an ASPP head); the reference has 2, ours 0
     spatial_gru_blocks: int = 0
@@ -363,6 +370,12 @@ class OptimConfig:
     batch_size: int = 1
     epochs: int = 20
     max_steps: int = 0  # 0 = run `epochs`
+    # learning-rate schedule over the run: "constant" (the reference's) or "cosine" (from the stage's rate down to
+    # lr_floor times it at the end of the run: its steps, or its --time-budget when one is set, so that a short
+    # run ends on small steps instead of a noisy iterate; stp3/training.py lr_multiplier)
+    schedule: str = "constant"
+    lr_floor: float = 0.0
+    warmup_steps: int = 0  # linear warm-up from 0 over the first steps (any schedule)
     # "32" | "16" (fp16 autocast + gradient scaling, CUDA only: fp32 on the CPU) | "bf16" (bf16 autocast, CUDA
     # or CPU; fast on a CPU with AMX / AVX512-BF16, refused elsewhere: stp3/precision.py)
     precision: str = "16"

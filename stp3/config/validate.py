@@ -9,7 +9,9 @@ import math
 from stp3.config.schema import (
     CAMERAS,
     DECODER_HEADS,
+    ENCODER_TRUNKS,
     LABEL_CONVENTIONS,
+    LR_SCHEDULES,
     PRECISIONS,
     Config,
     CostWeights,
@@ -103,6 +105,8 @@ RANGES = [
     ("optim.batch_size", lambda v: v >= 1, ">= 1"),
     ("optim.epochs", _nonneg, ">= 0"),
     ("optim.max_steps", _nonneg, ">= 0 (0 = run optim.epochs)"),
+    ("optim.lr_floor", lambda v: 0 <= v <= 1, "in [0, 1] (a fraction of the stage's rate)"),
+    ("optim.warmup_steps", _nonneg, ">= 0"),
     ("logging.log_every", lambda v: v >= 1, ">= 1"),
     ("logging.val_every", _nonneg, ">= 0 (0 = once per epoch)"),
     ("logging.ckpt_every", _nonneg, ">= 0 (0 = only at the end)"),
@@ -182,9 +186,16 @@ def validate(cfg: Config) -> None:
             f"config key 'model.distribution.kind': must be gaussian or bernoulli, got "
             f"'{cfg.model.distribution.kind}'"
         )
-    if not cfg.model.encoder.name.startswith("efficientnet_b"):
+    enc = cfg.model.encoder
+    if enc.name not in ENCODER_TRUNKS:
         raise ConfigError(
-            f"config key 'model.encoder.name': expected efficientnet_b0..b7, got '{cfg.model.encoder.name}'"
+            f"config key 'model.encoder.name': expected efficientnet_b0..b7, mobilenet_v3_large or "
+            f"mobilenet_v3_small, got '{enc.name}'"
+        )
+    if enc.padding == "tf_same" and not enc.name.startswith("efficientnet_b"):
+        raise ConfigError(
+            f"config key 'model.encoder.padding': tf_same is efficientnet_pytorch's padding, for "
+            f"efficientnet_b0..b7 only, not {enc.name}"
         )
     _validate_model(cfg)
     if cfg.time.receptive_field < 1 or cfg.time.n_future < 0:
@@ -230,6 +241,11 @@ def _validate_training_recipe(cfg: Config) -> None:
     bad = {k: v for k, v in cfg.optim.lr_factor.items() if not v > 0}
     if bad:
         raise ConfigError(f"config key 'optim.lr_factor': factors must be > 0, got {bad}")
+    if cfg.optim.schedule not in LR_SCHEDULES:
+        raise ConfigError(
+            f"config key 'optim.schedule': must be one of {', '.join(LR_SCHEDULES)}, got "
+            f"'{cfg.optim.schedule}'"
+        )
     if not 0.0 <= cfg.model.bn_momentum <= 1.0:
         raise ConfigError(f"config key 'model.bn_momentum': must be in [0, 1], got {cfg.model.bn_momentum}")
 
@@ -332,6 +348,11 @@ def _validate_model(cfg: Config) -> None:
                 f"({m.bev_channels}) with model.temporal.block=reference, got "
                 f"{m.temporal.start_out_channels}"
             )
+    if m.prediction.copy_init and m.prediction.dual_gru != "ours":
+        raise ConfigError(
+            "config key 'model.prediction.copy_init': only for model.prediction.dual_gru=ours (the reference's "
+            "dual GRU keeps its own initialisation)"
+        )
     if m.prediction.spatial_gru_blocks < 0 or m.prediction.res_layers < 0:
         raise ConfigError("config key 'model.prediction': spatial_gru_blocks and res_layers must be >= 0")
     if m.decoder.upsample_kernel not in (1, 3):

@@ -1,7 +1,10 @@
-"""Image encoder: a torchvision EfficientNet trunk giving C feature channels and D depth logits at stride 8.
+"""Image encoder: a torchvision EfficientNet (or MobileNetV3) trunk giving C feature channels and D depth logits
+at stride 8.
 
 The trunk is torchvision's ``efficientnet_bX`` cut after stage 5 (stride 16); the stride-8 features are the end
-of stage 3. Two heads (``model.encoder.head``):
+of stage 3. ``mobilenet_v3_large`` / ``_small`` (ours, for a CPU: no SiLU, fewer expanded channels at high
+resolution; the trunk's training step a half / a quarter of efficientnet_b0's on 64 x 128 images) are cut the
+same way, at their own stride-8 and stride-16 ends (``TRUNK_TAPS``). Two heads (``model.encoder.head``):
 
 - ``shared`` (ours): the stride-16 features are upsampled to stride 8 and fused with the stride-8 ones by two
   3x3 convolutions; a 1x1 convolution gives C + D channels, split into features and depth logits;
@@ -34,9 +37,12 @@ from stp3.config import Config
 from stp3.errors import UserError
 from stp3.models.layers import ASPPHead, UpsampleConcat
 
-# indices into torchvision's EfficientNet ``features``: outputs at stride 8 and stride 16
-_STRIDE8_STAGE = 3
-_STRIDE16_STAGE = 5
+# indices into torchvision's ``features`` of each trunk: the last blocks at stride 8 and at stride 16
+TRUNK_TAPS = {
+    **{f"efficientnet_b{i}": (3, 5) for i in range(8)},
+    "mobilenet_v3_large": (6, 12),
+    "mobilenet_v3_small": (3, 8),
+}
 # the resolution each EfficientNet was designed for; efficientnet_pytorch computes its static "SAME" padding
 # for it (efficientnet_pytorch/utils.py, efficientnet_params)
 NATIVE_RESOLUTION = {
@@ -137,7 +143,7 @@ def _load_weights_file(path: str, net: nn.Module, name: str) -> None:
         state = efficientnet_pytorch_to_torchvision(state, net)
     missing, unexpected = net.load_state_dict(state, strict=False)
     # only the stages the encoder keeps (up to stride 16) must be there; anything else means another architecture
-    kept = tuple(f"features.{s}." for s in range(_STRIDE16_STAGE + 1))
+    kept = tuple(f"features.{s}." for s in range(TRUNK_TAPS[name][1] + 1))
     missing = [k for k in missing if k.startswith(kept)]
     unexpected = [k for k in unexpected if not k.startswith("classifier")]
     if missing or unexpected:
@@ -149,7 +155,7 @@ def _load_weights_file(path: str, net: nn.Module, name: str) -> None:
 
 
 def build_efficientnet(name: str, pretrained: bool, weights: str = "") -> nn.Module:
-    """torchvision ``efficientnet_bX``; with ``pretrained`` its ImageNet weights, from the file ``weights`` when
+    """torchvision ``name`` (a ``TRUNK_TAPS`` trunk); with ``pretrained`` its ImageNet weights, from the file ``weights`` when
     given, else through torchvision's weights API (a download the first time; a failure is one UserError line
     naming both ways)."""
     net = torchvision.models.get_model(name, weights=None)
@@ -221,7 +227,7 @@ def apply_tf_same_padding(features: nn.Module, native: int) -> None:
 
 
 class Encoder(nn.Module):
-    """EfficientNet trunk -> (features, depth logits) at stride 8.
+    """EfficientNet / MobileNetV3 trunk -> (features, depth logits) at stride 8.
 
     forward(image: (B*, 3, H, W)) -> (features (B*, C, H/8, W/8), depth_logits (B*, D, H/8, W/8)),
     C = ``model.encoder.out_channels``, D = ``cfg.depth_bins``.
@@ -241,8 +247,9 @@ class Encoder(nn.Module):
             if isinstance(m, nn.BatchNorm2d):
                 m.eps = ecfg.bn_eps
         # keep the stages up to stride 16; the deeper (stride 32) ones are unused
-        self.stem = net.features[: _STRIDE8_STAGE + 1]
-        self.deep = net.features[_STRIDE8_STAGE + 1 : _STRIDE16_STAGE + 1]
+        s8, s16 = TRUNK_TAPS[ecfg.name]
+        self.stem = net.features[: s8 + 1]
+        self.deep = net.features[s8 + 1 : s16 + 1]
         c8 = _last_out_channels(self.stem)
         c16 = _last_out_channels(self.deep)
         self.out_channels = ecfg.out_channels

@@ -39,6 +39,12 @@ class ConvGRUCell(nn.Module):
         return (1 - update) * h + update * cand
 
 
+# ``model.prediction.copy_init``: sigmoid(-4) = 0.018 of each update is the candidate, softmax(+-2) gives
+# pathway a 0.98 of the mix: four future steps start within a few per cent of the present state
+COPY_INIT_UPDATE_BIAS = -4.0
+COPY_INIT_GATE_BIAS = 2.0
+
+
 class DualPathwayPredictor(nn.Module):
     """Ours. forward(history (B, R, C, X, Y), latent (B, L, X, Y), n_future) -> future states (B, F, C, X, Y).
 
@@ -51,6 +57,11 @@ class DualPathwayPredictor(nn.Module):
         self.gru_a = ConvGRUCell(cfg.model.distribution.latent_dim, c)
         self.gru_b = ConvGRUCell(c, c)
         self.gate = nn.Conv2d(2 * c, 2, 3, padding=1)
+        if cfg.model.prediction.copy_init:
+            with torch.no_grad():
+                for gru in (self.gru_a, self.gru_b):
+                    gru.gates.bias[:c].fill_(COPY_INIT_UPDATE_BIAS)  # the update half of (update, reset)
+                self.gate.bias.copy_(torch.tensor([COPY_INIT_GATE_BIAS, -COPY_INIT_GATE_BIAS]))
 
     def forward(self, history: torch.Tensor, latent: torch.Tensor, n_future: int) -> torch.Tensor:
         """history (B, R, C, X, Y) (present = R-1), latent (B, L, X, Y) -> (B, n_future, C, X, Y)."""
