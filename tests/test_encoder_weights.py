@@ -195,7 +195,8 @@ def test_trunks_are_cut_at_strides_8_and_16(name, c8, c16):
     assert tuple(x8.shape[1:]) == (c8, 8, 16)
     assert tuple(enc.deep(x8).shape[1:]) == (c16, 4, 8)
     feat, depth = enc(torch.randn(2, 3, 64, 128))
-    assert feat.shape == (2, cfg.model.encoder.out_channels, 8, 16) and depth.shape == (2, cfg.depth_bins, 8, 16)
+    assert feat.shape == (2, cfg.model.encoder.out_channels, 8, 16)
+    assert depth.shape == (2, cfg.depth_bins, 8, 16)
 
 
 def test_mobilenet_weights_file_fills_the_kept_blocks(tmp_path, monkeypatch):
