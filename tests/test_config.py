@@ -46,7 +46,7 @@ def test_paper_preset_is_the_papers_appendix():
 def test_tiny_is_small():
     cfg = load_config("tiny")
     assert cfg.bev_size[0] * cfg.bev_size[1] < 200 * 200 / 4
-    assert cfg.model.encoder.name == "efficientnet_b0"
+    assert cfg.model.encoder.name == "mobilenet_v3_small"
 
 
 def test_overrides_apply_with_types():

@@ -19,6 +19,9 @@ from stp3.models.encoder import (
 )
 
 
+B0 = "model.encoder.name=efficientnet_b0"  # tiny's trunk is a MobileNetV3; these tests are EfficientNet's
+
+
 def _offline(monkeypatch):
     def download(url, *a, **k):
         raise OSError(f"<urlopen error [Errno -3] Temporary failure in name resolution> ({url})")
@@ -43,7 +46,7 @@ def _trunk_equal(enc, state):
 def test_download_failure_names_both_ways(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     _offline(monkeypatch)
-    cfg = load_config("tiny", ["model.encoder.pretrained=true"])
+    cfg = load_config("tiny", [B0, "model.encoder.pretrained=true"])
     with pytest.raises(UserError) as e:
         Encoder(cfg)
     msg = str(e.value)
@@ -60,7 +63,7 @@ def test_weights_api_reads_torchvisions_cache(tmp_path, monkeypatch):
     path = pretrained_weights_path("efficientnet_b0")
     os.makedirs(os.path.dirname(path))
     torch.save(state, path)
-    _trunk_equal(Encoder(load_config("tiny", ["model.encoder.pretrained=true"])), state)
+    _trunk_equal(Encoder(load_config("tiny", [B0, "model.encoder.pretrained=true"])), state)
 
 
 def test_local_weights_file(tmp_path, monkeypatch):
@@ -68,7 +71,7 @@ def test_local_weights_file(tmp_path, monkeypatch):
     state = _random_b0_state(2)
     torch.save(state, tmp_path / "b0.pth")
     cfg = load_config(
-        "tiny", ["model.encoder.pretrained=true", f"model.encoder.weights={tmp_path / 'b0.pth'}"]
+        "tiny", [B0, "model.encoder.pretrained=true", f"model.encoder.weights={tmp_path / 'b0.pth'}"]
     )
     _trunk_equal(Encoder(cfg), state)
 
@@ -76,7 +79,7 @@ def test_local_weights_file(tmp_path, monkeypatch):
 def test_local_weights_file_errors(tmp_path):
     def enc(path):
         return Encoder(
-            load_config("tiny", ["model.encoder.pretrained=true", f"model.encoder.weights={path}"])
+            load_config("tiny", [B0, "model.encoder.pretrained=true", f"model.encoder.weights={path}"])
         )
 
     with pytest.raises(UserError, match="no file"):
@@ -89,7 +92,7 @@ def test_local_weights_file_errors(tmp_path):
     with pytest.raises(UserError, match="does not fit torchvision's efficientnet_b0"):
         enc(tmp_path / "b1.pth")
     with pytest.raises(ConfigError, match="pretrained is false"):
-        load_config("tiny", [f"model.encoder.weights={tmp_path / 'b1.pth'}"])
+        load_config("tiny", [B0, f"model.encoder.weights={tmp_path / 'b1.pth'}"])
 
 
 def test_efficientnet_pytorch_names_are_translated():

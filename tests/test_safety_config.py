@@ -214,7 +214,7 @@ def test_presets_win_over_files_named_like_them(tmp_path, monkeypatch):
     Path("paper").mkdir()  # a run folder named like the preset
     (Path("paper") / "config.yaml").write_text("optim:\n  lr: 0.25\n")
     tiny = load_config("tiny")
-    assert tiny.optim.lr == pytest.approx(1e-3) and tiny.model.encoder.name == "efficientnet_b0"
+    assert tiny.optim.lr == pytest.approx(1e-3) and tiny.model.encoder.name == "mobilenet_v3_small"
     paper = load_config("paper")
     assert paper.bev_size == (200, 200) and paper.optim.lr == pytest.approx(2e-4)
     # an argument that looks like a path is a path

@@ -15,13 +15,15 @@ time:
   n_future: 4
 model:
   encoder:
-    name: efficientnet_b0
+    name: mobilenet_v3_small   # its training step a quarter of efficientnet_b0's here (docs/learning.md)
     out_channels: 16
     past_grad: false     # the encoder learns from the present frame: its backward costs a third
   temporal:
     start_out_channels: 16
   distribution:
     latent_dim: 16
+  prediction:
+    copy_init: true          # the future starts as the present (Static); training learns the motion
   decoder:
     trunk_channels: 32
     widths: [32, 64, 128]   # half of ResNet-18's: the decoder was 64 % of the step's work
