@@ -18,7 +18,6 @@ from stp3.models.encoder import (
     pretrained_weights_path,
 )
 
-
 B0 = "model.encoder.name=efficientnet_b0"  # tiny's trunk is a MobileNetV3; these tests are EfficientNet's
 
 
