@@ -24,8 +24,10 @@ TOP = ("world", "cache", "runs", "eval", "predict")  # what the demo writes into
 # demo world, docs/learning.md); benchmarks/learning.py has its own (LEARNING_SHARES)
 BUDGET_SHARES = {"perception": 0.70, "prediction": 0.17, "planning": 0.10, "ego-mlp": 0.03}
 # a short run learns faster at 3x tiny's rate (vehicle IoU 14.7 against 8.6 % after 680 perception steps; 5x gave
-# 14.5): tiny's own rate stays that of the hour-long runs it was measured with
-DEMO_LR = "optim.lr=3e-3"
+# 14.5): tiny's own rate stays that of the hour-long runs it was measured with. The prediction stage keeps tiny's
+# rate (a third of the demo's): at 3x its first hundred steps unlearn the present's vehicles (one A/B from the
+# same perception checkpoint: vehicle IoU 12.1 against 20.5, future IoU 3.3 against 5.9, docs/learning.md)
+DEMO_LR = ("optim.lr=3e-3", "optim.lr_factor.prediction=0.3333333333")
 
 
 def demo_val_scene(n_scenes: int) -> str:
@@ -162,7 +164,7 @@ def demo(out_dir, minutes, scenes, samples_per_scene, seed, overrides, overwrite
             "logging.log_every=10",
             "logging.ckpt_every=200",
             "logging.val_every=0",
-            DEMO_LR,
+            *DEMO_LR,
             pipeline.PLANNING_FROZEN_OVERRIDE,  # the planning stage keeps the learned BEV (pipeline.py says why)
             *overrides,
         ],
