@@ -369,26 +369,30 @@ class SleepyModel(ToyModel):
         return super().forward(batch)
 
 
-@pytest.mark.parametrize("clock", ["wall", "cpu"])
-def test_time_budget_clock(tmp_path, clock):
-    """A 0.4 s budget: by the wall clock the 50 ms waits end the run after a few of its 18 steps; by the CPU
-    clock (CPU seconds per thread) waiting costs nothing, so all 18 steps run."""
-    cfg = toy_cfg(**{"optim.epochs": 3})  # 24 samples / batch 4 = 6 steps per epoch
+def _sleepy_trainer(tmp, cfg, budget, schedule_s=None, clock="wall"):
     torch.manual_seed(0)
-    trainer = Trainer(
+    return Trainer(
         cfg,
         "perception",
-        tmp_path,
+        tmp,
         SleepyModel(),
         ToyLoss(),
         ToyData(),
         None,
         default_collate,
         progress=False,
-        time_budget_s=0.4,
+        time_budget_s=budget,
         budget_clock=clock,
+        schedule_s=schedule_s,
     )
-    res = trainer.fit()
+
+
+@pytest.mark.parametrize("clock", ["wall", "cpu"])
+def test_time_budget_clock(tmp_path, clock):
+    """A 0.4 s budget: by the wall clock the 50 ms waits end the run after a few of its 18 steps; by the CPU
+    clock (CPU seconds per thread) waiting costs nothing, so all 18 steps run."""
+    cfg = toy_cfg(**{"optim.epochs": 3})  # 24 samples / batch 4 = 6 steps per epoch
+    res = _sleepy_trainer(tmp_path, cfg, 0.4, clock=clock).fit()
     if clock == "wall":
         assert 1 <= res.step <= 9
     else:
@@ -457,6 +461,11 @@ def test_init_loss_state_loads_what_fits_and_names_the_rest(caplog):
 # ---------------------------------------------------------------------------------------------- lr schedule
 
 
+def _train_lrs(run) -> list:
+    """The learning rate of every logged training step of the run folder ``run``."""
+    return [r["lr"] for r in read_metrics(run / "metrics.jsonl") if r["split"] == "train"]
+
+
 def test_lr_multiplier_hand_values():
     assert lr_multiplier("constant", 0.7, 50, 0, 0.0) == 1.0
     assert lr_multiplier("cosine", 0.0, 50, 0, 0.0) == 1.0
@@ -478,28 +487,9 @@ def test_cosine_schedule_over_the_run_steps(tmp_path):
     rows = [r for r in read_metrics(tmp_path / "cos" / "metrics.jsonl") if r["split"] == "train"]
     assert [r["step"] for r in rows] == list(range(1, 13))
     want = [0.01 * 0.5 * (1 + math.cos(math.pi * (k - 1) / 12)) for k in range(1, 13)]
-    assert [r["lr"] for r in rows] == pytest.approx(want, rel=1e-9)
+    assert _train_lrs(tmp_path / "cos") == pytest.approx(want, rel=1e-9)
     toy_trainer(tmp_path / "const", toy_cfg(**{"optim.epochs": 2})).fit()
-    rows = [r for r in read_metrics(tmp_path / "const" / "metrics.jsonl") if r["split"] == "train"]
-    assert [r["lr"] for r in rows] == [0.01] * 12
-
-
-def _sleepy_trainer(tmp, cfg, budget, schedule_s=None):
-    torch.manual_seed(0)
-    return Trainer(
-        cfg,
-        "perception",
-        tmp,
-        SleepyModel(),
-        ToyLoss(),
-        ToyData(),
-        None,
-        default_collate,
-        progress=False,
-        time_budget_s=budget,
-        budget_clock="wall",
-        schedule_s=schedule_s,
-    )
+    assert _train_lrs(tmp_path / "const") == [0.01] * 12
 
 
 def test_cosine_schedule_over_a_time_budget_and_its_resume(tmp_path):
@@ -509,7 +499,7 @@ def test_cosine_schedule_over_a_time_budget_and_its_resume(tmp_path):
     cfg = toy_cfg(**{"optim.epochs": 1000, "optim.schedule": "cosine"})
     trainer = _sleepy_trainer(tmp_path, cfg, 2.0)  # 50 ms steps: up to 40, fewer after a slow setup
     trainer.fit()
-    lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"]
+    lrs = _train_lrs(tmp_path)
     assert len(lrs) >= 4
     assert all(b < a for a, b in zip(lrs, lrs[1:]))
     assert lrs[-1] < 0.002  # the last step starts within a step of the budget's end
@@ -519,7 +509,7 @@ def test_cosine_schedule_over_a_time_budget_and_its_resume(tmp_path):
     resumed = _sleepy_trainer(tmp_path, cfg, 2.0)
     resumed.load_state(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")
     resumed.fit()
-    later = [r["lr"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"][len(lrs) :]
+    later = _train_lrs(tmp_path)[len(lrs) :]
     assert len(later) >= 4 and all(b < a for a, b in zip(later, later[1:]))
     assert later[0] <= 0.01 * 0.5 * (1 + math.cos(math.pi * spent / (spent + 2.0))) + 1e-12
     assert later[-1] < 0.002
@@ -530,6 +520,6 @@ def test_timed_cosine_over_a_budget_given_in_pieces(tmp_path):
     """A 2 s piece of a 4 s schedule (schedule_s): the rate of its last step is still about half the start's."""
     cfg = toy_cfg(**{"optim.epochs": 1000, "optim.schedule": "cosine"})
     _sleepy_trainer(tmp_path, cfg, 2.0, schedule_s=4.0).fit()
-    lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"]
+    lrs = _train_lrs(tmp_path)
     # the last step starts before 2 s of the 4: cos(pi / 2) or above, within a step (50 ms) of it
     assert 0.005 <= lrs[-1] < 0.01 * 0.5 * (1 + math.cos(math.pi * 1.7 / 4.0))
